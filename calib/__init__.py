@@ -1,0 +1,1 @@
+"""Rig calibration: ChArUco views to DSLR and RealSense intrinsics and the DSLR→RealSense pose."""

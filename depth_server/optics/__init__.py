@@ -1,0 +1,20 @@
+"""Thin-lens optics: circle of confusion, PSFs and the differentiable defocus forward model."""
+
+from defocus_common.lens import PAPER_LENS, ThinLens
+from depth_server.optics.coc import coc_diameter_px
+from depth_server.optics.psf import DiscPSF, GaussianPSF, RadialPSF, get_psf
+from depth_server.optics.render import CoCClampedWarning, WindowPlan, plan_window, render_defocus
+
+__all__ = [
+    "PAPER_LENS",
+    "CoCClampedWarning",
+    "DiscPSF",
+    "GaussianPSF",
+    "RadialPSF",
+    "ThinLens",
+    "WindowPlan",
+    "coc_diameter_px",
+    "get_psf",
+    "plan_window",
+    "render_defocus",
+]

@@ -1,0 +1,27 @@
+"""Circle of confusion of a thin lens, differentiable in depth."""
+
+from __future__ import annotations
+
+import torch
+
+from defocus_common.lens import ThinLens
+
+
+def coc_diameter_px(depth_m: torch.Tensor, lens: ThinLens) -> torch.Tensor:
+    """CoC diameter in pixels, c(d) = f²/N · |d − F| / (d (F − f) s), elementwise.
+
+    Args:
+        depth_m: depth in metres, any shape, > 0.
+        lens: focal length f, focus distance F, f-number N and pixel pitch s.
+
+    Returns:
+        Tensor of ``depth_m``'s shape and dtype; zero at the focus distance, growing on either side.
+    """
+    return lens.coc_scale_px * (depth_m - lens.focus_distance_m).abs() / depth_m
+
+
+def coc_ddepth_px_per_m(depth_m: torch.Tensor, lens: ThinLens) -> torch.Tensor:
+    """∂c/∂d in pixels per metre: f²/(N (F − f) s) · sign(d − F) · F / d² (0 at the focus distance)."""
+    return (
+        (lens.coc_scale_px * lens.focus_distance_m) * torch.sign(depth_m - lens.focus_distance_m) / (depth_m * depth_m)
+    )

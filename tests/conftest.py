@@ -1,0 +1,20 @@
+import numpy as np
+import pytest
+import torch
+
+from defocus_common.lens import PAPER_LENS, ThinLens
+
+
+@pytest.fixture(autouse=True)
+def _deterministic():
+    torch.manual_seed(0)
+
+
+def depth_for_coc(coc_px: np.ndarray, lens: ThinLens = PAPER_LENS, side: str = "near") -> np.ndarray:
+    """Depths (m) at which ``lens`` has the given CoC diameters, on the near or far side of focus."""
+    k = lens.coc_scale_px
+    focus = lens.focus_distance_m
+    if side == "near":
+        return focus / (1.0 + coc_px / k)
+    assert np.all(coc_px < k), "the far side cannot reach this CoC"
+    return focus / (1.0 - coc_px / k)
