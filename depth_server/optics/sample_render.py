@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from defocus_common.files import refuse_overwrite
 from defocus_common.lens import ThinLens
 from defocus_common.sample import fill_invalid_nearest, linear_to_srgb8, load_sample_scene
 from depth_server.optics.coc import coc_diameter_px
@@ -38,9 +39,7 @@ def render_sample(
     lenses = [lens.with_f_number(n) for n in f_numbers]  # validates every f-number before writing
     out_dir = Path(out_dir)
     names = ["aif.png", "render.json"] + [f"{kind}_f{n:g}.png" for n in f_numbers for kind in ("blurred", "coc")]
-    existing = [name for name in names if (out_dir / name).exists()]
-    if existing:
-        raise FileExistsError(f"{out_dir} already holds {', '.join(existing)}; choose an empty output folder")
+    refuse_overwrite(out_dir, names)
     out_dir.mkdir(parents=True, exist_ok=True)
 
     scene = load_sample_scene()

@@ -1,0 +1,381 @@
+"""The scene directory: ``scene.json`` plus ``.npy`` arrays. One reader and one writer, used by both sides.
+
+Layout (schema 1)::
+
+    scene.json            metadata, below
+    <frame>.npy           float32 [H, W, 3] linear RGB, energy-normalised to the AIF frame
+    <realsense>.npy       float32 [h, w] RealSense depth in metres, 0 = invalid (optional)
+
+``scene.json`` keys (other tools rely on these names; new fields may be added, none renamed):
+
+- ``schema`` (int, 1), ``id`` (1–64 of ``A-Za-z0-9._-``), ``name`` (str), ``captured_at`` (ISO 8601)
+- ``lens``: ``focal_length_m``, ``focus_distance_m``, ``pixel_pitch_m`` (pitch at the stored resolution)
+- ``frames``: list of ``{file, f_number, exposure_s, iso, role, energy_factor}``; ``role`` is ``aif``
+  (exactly one, ``energy_factor`` 1) or ``blurred``; ``energy_factor`` is the factor already applied
+  to bring the frame to the AIF exposure, (t_aif / t) · (N² / N_aif²)
+- ``realsense`` (optional): ``{file, intrinsics: {fx, fy, cx, cy}, depth_units: "m", view}``; ``view``
+  is ``"aif"`` when the depth is already registered to the AIF frame (same H×W), ``"realsense"`` when
+  it is in the RealSense's own camera and needs the rig calibration
+- ``calibration`` (optional): the rig calibration object, or null
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from defocus_common.files import refuse_overwrite
+from defocus_common.lens import ThinLens
+
+SCHEMA_VERSION = 1
+ROLES = ("aif", "blurred")
+REALSENSE_VIEWS = ("aif", "realsense")
+_SAFE_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
+_SAFE_FILE = re.compile(r"[A-Za-z0-9._-]{1,128}\.npy")
+
+
+class SceneError(ValueError):
+    """A scene directory or its ``scene.json`` broke the format; the message names the field."""
+
+
+@dataclass(frozen=True)
+class LensInfo:
+    focal_length_m: float
+    focus_distance_m: float
+    pixel_pitch_m: float
+
+    def at(self, f_number: float) -> ThinLens:
+        """The thin lens of this scene stopped to ``f_number``."""
+        return ThinLens(self.focal_length_m, self.focus_distance_m, f_number, self.pixel_pitch_m)
+
+
+@dataclass(frozen=True)
+class FrameInfo:
+    file: str
+    f_number: float
+    exposure_s: float
+    iso: float
+    role: str
+    energy_factor: float
+
+
+@dataclass(frozen=True)
+class RealSenseInfo:
+    file: str
+    intrinsics: dict[str, float]
+    depth_units: str = "m"
+    view: str = "aif"
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    """Everything ``scene.json`` says. ``extra`` keeps fields this reader does not know, for round trips."""
+
+    id: str
+    name: str
+    captured_at: str
+    lens: LensInfo
+    frames: tuple[FrameInfo, ...]
+    realsense: RealSenseInfo | None = None
+    calibration: dict[str, Any] | None = None
+    schema: int = SCHEMA_VERSION
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def aif(self) -> FrameInfo:
+        return next(f for f in self.frames if f.role == "aif")
+
+    @property
+    def blurred(self) -> tuple[FrameInfo, ...]:
+        return tuple(f for f in self.frames if f.role == "blurred")
+
+    def to_json(self) -> dict[str, Any]:
+        doc: dict[str, Any] = dict(self.extra)
+        doc.update(
+            schema=self.schema,
+            id=self.id,
+            name=self.name,
+            captured_at=self.captured_at,
+            lens=vars(self.lens).copy(),
+            frames=[vars(f).copy() for f in self.frames],
+            realsense=None if self.realsense is None else vars(self.realsense).copy(),
+            calibration=self.calibration,
+        )
+        return doc
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A validated scene with its arrays loaded. ``frames`` maps each frame's file name to its array."""
+
+    info: SceneInfo
+    frames: dict[str, np.ndarray]
+    realsense_depth_m: np.ndarray | None
+    root: Path | None = None
+
+    @property
+    def aif_image(self) -> np.ndarray:
+        return self.frames[self.info.aif.file]
+
+    def image(self, frame: FrameInfo) -> np.ndarray:
+        return self.frames[frame.file]
+
+
+# --- field checks -------------------------------------------------------------------------------
+
+
+def _require(doc: dict[str, Any], key: str, where: str) -> Any:
+    if key not in doc:
+        raise SceneError(f"scene.json: {where}{key} is missing")
+    return doc[key]
+
+
+def _number(value: Any, where: str, *, positive: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SceneError(f"scene.json: {where} must be a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number) or (positive and number <= 0):
+        raise SceneError(f"scene.json: {where} must be finite{' and > 0' if positive else ''}, got {value!r}")
+    return number
+
+
+def _string(value: Any, where: str) -> str:
+    if not isinstance(value, str):
+        raise SceneError(f"scene.json: {where} must be a string, got {value!r}")
+    return value
+
+
+def _file_name(value: Any, where: str) -> str:
+    name = _string(value, where)
+    if not _SAFE_FILE.fullmatch(name) or name.startswith("."):
+        raise SceneError(f"scene.json: {where} must be a plain file name ending in .npy ([A-Za-z0-9._-]), got {name!r}")
+    return name
+
+
+def _object(value: Any, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise SceneError(f"scene.json: {where} must be an object, got {type(value).__name__}")
+    return value
+
+
+def parse_scene_info(doc: Any) -> SceneInfo:
+    """Validate a decoded ``scene.json`` document (without touching arrays) and return its SceneInfo."""
+    doc = _object(doc, "the top level")
+    schema = _require(doc, "schema", "")
+    if schema != SCHEMA_VERSION or isinstance(schema, bool):
+        raise SceneError(f"scene.json: unknown schema version {schema!r} (this reader knows {SCHEMA_VERSION})")
+    scene_id = _string(_require(doc, "id", ""), "id")
+    if not _SAFE_ID.fullmatch(scene_id):
+        raise SceneError(f"scene.json: id must be 1–64 characters of A-Za-z0-9._-, got {scene_id!r}")
+    name = _string(_require(doc, "name", ""), "name")
+    captured_at = _string(_require(doc, "captured_at", ""), "captured_at")
+    try:
+        datetime.fromisoformat(captured_at)
+    except ValueError:
+        raise SceneError(f"scene.json: captured_at must be an ISO 8601 time, got {captured_at!r}") from None
+
+    lens_doc = _object(_require(doc, "lens", ""), "lens")
+    lens = LensInfo(
+        **{f.name: _number(_require(lens_doc, f.name, "lens."), f"lens.{f.name}") for f in dataclasses.fields(LensInfo)}
+    )
+    if lens.focus_distance_m <= lens.focal_length_m:
+        raise SceneError(
+            f"scene.json: lens.focus_distance_m must be > lens.focal_length_m ({lens.focal_length_m} m), "
+            f"got {lens.focus_distance_m} m"
+        )
+
+    frames_doc = _require(doc, "frames", "")
+    if not isinstance(frames_doc, list) or not frames_doc:
+        raise SceneError("scene.json: frames must be a non-empty list")
+    frames = []
+    for i, item in enumerate(frames_doc):
+        where = f"frames[{i}]."
+        item = _object(item, f"frames[{i}]")
+        role = _string(_require(item, "role", where), where + "role")
+        if role not in ROLES:
+            raise SceneError(f"scene.json: {where}role must be one of {ROLES}, got {role!r}")
+        frames.append(
+            FrameInfo(
+                file=_file_name(_require(item, "file", where), where + "file"),
+                f_number=_number(_require(item, "f_number", where), where + "f_number"),
+                exposure_s=_number(_require(item, "exposure_s", where), where + "exposure_s"),
+                iso=_number(_require(item, "iso", where), where + "iso"),
+                role=role,
+                energy_factor=_number(_require(item, "energy_factor", where), where + "energy_factor"),
+            )
+        )
+    aifs = [i for i, f in enumerate(frames) if f.role == "aif"]
+    if len(aifs) != 1:
+        raise SceneError(f"scene.json: frames must hold exactly one frame with role 'aif', found {len(aifs)}")
+    aif = frames[aifs[0]]
+    if aif.energy_factor != 1.0:
+        raise SceneError(
+            f"scene.json: frames[{aifs[0]}].energy_factor of the aif frame must be 1, got {aif.energy_factor}"
+        )
+    for i, frame in enumerate(frames):
+        if frame.role == "blurred" and frame.f_number == aif.f_number:
+            raise SceneError(
+                f"scene.json: frames[{i}].f_number equals the aif frame's (f/{aif.f_number:g}): "
+                "a blurred frame must be taken at another aperture"
+            )
+    names = [f.file for f in frames]
+    if len(set(names)) != len(names):
+        raise SceneError(f"scene.json: frames[].file must be distinct, got {names}")
+
+    realsense = None
+    rs_doc = doc.get("realsense")
+    if rs_doc is not None:
+        rs_doc = _object(rs_doc, "realsense")
+        intr_doc = _object(_require(rs_doc, "intrinsics", "realsense."), "realsense.intrinsics")
+        intrinsics = {
+            k: _number(
+                _require(intr_doc, k, "realsense.intrinsics."), f"realsense.intrinsics.{k}", positive=k in ("fx", "fy")
+            )
+            for k in ("fx", "fy", "cx", "cy")
+        }
+        units = _string(rs_doc.get("depth_units", "m"), "realsense.depth_units")
+        if units != "m":
+            raise SceneError(f"scene.json: realsense.depth_units must be 'm' (arrays hold metres), got {units!r}")
+        view = _string(rs_doc.get("view", "aif"), "realsense.view")
+        if view not in REALSENSE_VIEWS:
+            raise SceneError(f"scene.json: realsense.view must be one of {REALSENSE_VIEWS}, got {view!r}")
+        realsense = RealSenseInfo(
+            file=_file_name(_require(rs_doc, "file", "realsense."), "realsense.file"),
+            intrinsics=intrinsics,
+            depth_units=units,
+            view=view,
+        )
+        if realsense.file in names:
+            raise SceneError(f"scene.json: realsense.file {realsense.file!r} is also a frame's file")
+    calibration = doc.get("calibration")
+    if calibration is not None:
+        calibration = _object(calibration, "calibration")
+    known = {"schema", "id", "name", "captured_at", "lens", "frames", "realsense", "calibration"}
+    return SceneInfo(
+        id=scene_id,
+        name=name,
+        captured_at=captured_at,
+        lens=lens,
+        frames=tuple(frames),
+        realsense=realsense,
+        calibration=calibration,
+        extra={k: v for k, v in doc.items() if k not in known},
+    )
+
+
+def _check_frame_array(array: np.ndarray, where: str, shape: tuple[int, ...] | None) -> None:
+    if array.dtype != np.float32:
+        raise SceneError(f"{where} must be float32, got {array.dtype}")
+    if array.ndim != 3 or array.shape[2] != 3 or array.shape[0] < 1 or array.shape[1] < 1:
+        raise SceneError(f"{where} must have shape [H, W, 3], got {list(array.shape)}")
+    if shape is not None and array.shape != shape:
+        raise SceneError(
+            f"{where} has shape {list(array.shape)}, but the aif frame has {list(shape)}: frames must match"
+        )
+    if not np.isfinite(array).all():
+        raise SceneError(f"{where} holds non-finite values (NaN or inf)")
+
+
+def _check_depth_array(array: np.ndarray, where: str, shape: tuple[int, int] | None) -> None:
+    if array.dtype != np.float32:
+        raise SceneError(f"{where} must be float32, got {array.dtype}")
+    if array.ndim != 2:
+        raise SceneError(f"{where} must have shape [H, W], got {list(array.shape)}")
+    if shape is not None and array.shape != shape:
+        raise SceneError(
+            f"{where} has shape {list(array.shape)}; with view 'aif' it must match the aif frame {list(shape)}"
+        )
+    if not np.isfinite(array).all() or (array < 0).any():
+        raise SceneError(f"{where} must hold finite depths ≥ 0 m (0 = invalid)")
+
+
+def validate_arrays(info: SceneInfo, frames: dict[str, np.ndarray], realsense_depth_m: np.ndarray | None) -> None:
+    """Check every array against ``info``: dtype, shape, agreement between frames, finiteness."""
+    aif = frames.get(info.aif.file)
+    if aif is None:
+        raise SceneError(f"aif frame {info.aif.file!r} has no array")
+    _check_frame_array(aif, f"frame {info.aif.file}", None)
+    for frame in info.frames:
+        if frame.file not in frames:
+            raise SceneError(f"frame {frame.file!r} has no array")
+        _check_frame_array(frames[frame.file], f"frame {frame.file}", aif.shape)
+    extra = sorted(set(frames) - {f.file for f in info.frames})
+    if extra:
+        raise SceneError(f"arrays {extra} are not frames of scene.json")
+    if (info.realsense is None) != (realsense_depth_m is None):
+        raise SceneError("realsense depth array and scene.json's realsense entry must come together")
+    if info.realsense is not None and realsense_depth_m is not None:
+        shape = aif.shape[:2] if info.realsense.view == "aif" else None
+        _check_depth_array(realsense_depth_m, f"realsense depth {info.realsense.file}", shape)
+
+
+def _load_npy(path: Path, where: str) -> np.ndarray:
+    if not path.is_file():
+        raise SceneError(f"{where}: file {path.name!r} is missing from {path.parent}")
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as error:
+        raise SceneError(f"{where}: {path.name!r} is not a readable .npy array ({error})") from None
+
+
+def read_scene(directory: str | os.PathLike[str]) -> Scene:
+    """Read and validate a scene directory. Raises :class:`SceneError` naming the first problem found."""
+    root = Path(directory)
+    meta = root / "scene.json"
+    if not meta.is_file():
+        raise SceneError(f"{root} is not a scene directory: scene.json is missing")
+    try:
+        doc = json.loads(meta.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise SceneError(f"scene.json is not valid JSON: {error}") from None
+    info = parse_scene_info(doc)
+    frames = {f.file: _load_npy(root / f.file, f"frame {f.file}") for f in info.frames}
+    depth = None
+    if info.realsense is not None:
+        depth = _load_npy(root / info.realsense.file, f"realsense depth {info.realsense.file}")
+    validate_arrays(info, frames, depth)
+    return Scene(info=info, frames=frames, realsense_depth_m=depth, root=root)
+
+
+def _atomic_write(path: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_scene(directory: str | os.PathLike[str], scene: Scene) -> Path:
+    """Write ``scene`` as a scene directory; arrays first, ``scene.json`` last, each atomically.
+
+    Refuses (FileExistsError) to write into a directory that already holds a ``scene.json`` or any of
+    the scene's array files: nothing captured is ever overwritten. Returns the directory.
+    """
+    root = Path(directory)
+    info = parse_scene_info(scene.info.to_json())  # the same checks the reader makes
+    validate_arrays(info, scene.frames, scene.realsense_depth_m)
+    arrays = dict(scene.frames)
+    if info.realsense is not None and scene.realsense_depth_m is not None:
+        arrays[info.realsense.file] = scene.realsense_depth_m
+    root.mkdir(parents=True, exist_ok=True)
+    refuse_overwrite(root, ["scene.json", *arrays], "a scene is never overwritten")
+    for name, array in arrays.items():
+        _atomic_write(root / name, lambda handle, a=array: np.save(handle, np.ascontiguousarray(a), allow_pickle=False))
+    text = json.dumps(info.to_json(), indent=2, sort_keys=False) + "\n"
+    _atomic_write(root / "scene.json", lambda handle: handle.write(text.encode("utf-8")))
+    return root

@@ -1,0 +1,1 @@
+"""Evaluation of metric depth against a reference depth map."""

@@ -1,0 +1,193 @@
+"""Solve a scene directory: pick the frames, build the prior, run the solver, score and write results."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from defocus_common.files import refuse_overwrite
+from defocus_common.scene import FrameInfo, Scene, SceneInfo, read_scene
+from depth_server.evaluation.metrics import DepthMetrics, depth_metrics
+from depth_server.solve import BlurredFrame, Progress, SolveOptions, SolveResult, solve
+
+PRIORS = ("none", "marigold-lcm")
+PAPER_BEST_F_NUMBER = 8.0
+OUTPUT_FILES = ("depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "solve.json", "metrics.json")
+
+
+@dataclass(frozen=True)
+class PriorSettings:
+    """Which prior, and what it needs: Marigold weights (path or hub id), processing resolution."""
+
+    name: str = "none"
+    marigold: str | None = None
+    processing_resolution: int | None = None
+    empty_text_embedding: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.name not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, got {self.name!r}")
+
+
+@dataclass
+class SceneSolve:
+    result: SolveResult
+    frames: list[FrameInfo]
+    metrics: DepthMetrics | None
+
+
+def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> list[FrameInfo]:
+    """The blurred frames to fit: ``None`` — the one nearest f/8 (the paper's best); ``"all"``; or by f-number."""
+    blurred = list(info.blurred)
+    if not blurred:
+        raise ValueError("the scene has no blurred frame: it needs one besides the aif frame")
+    have = ", ".join(f"f/{f.f_number:g}" for f in blurred)
+    if f_numbers is None:
+        return [min(blurred, key=lambda f: (abs(math.log(f.f_number / PAPER_BEST_F_NUMBER)), f.f_number))]
+    if f_numbers == "all":
+        return blurred
+    chosen = []
+    for n in f_numbers:
+        match = [f for f in blurred if math.isclose(f.f_number, float(n), rel_tol=1e-6)]
+        if not match:
+            raise ValueError(f"blurred: the scene has no blurred frame at f/{float(n):g}; it has {have}")
+        chosen.append(match[0])
+    return chosen
+
+
+def _tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].to(device)
+
+
+def resolve_device(device: str) -> torch.device:
+    """A torch device, with a clear error when CUDA is asked for and absent."""
+    try:
+        resolved = torch.device(device)
+    except RuntimeError:
+        raise ValueError(f"device must be cpu, cuda or cuda:N, got {device!r}") from None
+    if resolved.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r} was asked for, but torch sees no CUDA GPU on this machine")
+    return resolved
+
+
+def build_prior(settings: PriorSettings, aif: torch.Tensor, options: SolveOptions):
+    """The prior for this AIF image [1, 3, H, W]."""
+    if settings.name == "none":
+        from depth_server.prior.smooth import SmoothDepthPrior
+
+        return SmoothDepthPrior(*aif.shape[-2:], device=aif.device)
+    from depth_server.prior.marigold import WEIGHTS_HELP, MarigoldLCMPrior, MarigoldWeightsError, load_marigold
+
+    if not settings.marigold:
+        raise MarigoldWeightsError(f"--prior marigold-lcm needs --marigold PATH_OR_ID. {WEIGHTS_HELP}")
+    components = load_marigold(settings.marigold, device=aif.device, empty_text_embedding=settings.empty_text_embedding)
+    return MarigoldLCMPrior(
+        components, aif, processing_resolution=settings.processing_resolution, lr=options.lr_latent, seed=options.seed
+    )
+
+
+def solve_scene(
+    scene: Scene,
+    options: SolveOptions = SolveOptions(),
+    prior: PriorSettings = PriorSettings(),
+    *,
+    blurred: Sequence[float] | str | None = None,
+    blurred_weights: Sequence[float] | None = None,
+    device: str = "cpu",
+    progress: Callable[[Progress], None] | None = None,
+    eval_range_m: tuple[float, float] = (1e-3, math.inf),
+) -> SceneSolve:
+    """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view."""
+    frames = select_blurred(scene.info, blurred)
+    if blurred_weights is not None and len(blurred_weights) != len(frames):
+        raise ValueError(f"blurred_weights has {len(blurred_weights)} weights for {len(frames)} blurred frames")
+    weights = list(blurred_weights) if blurred_weights is not None else [1.0] * len(frames)
+    torch_device = resolve_device(device)
+    aif = _tensor(scene.aif_image, torch_device)
+    observations = [
+        BlurredFrame(_tensor(scene.image(f), torch_device), scene.info.lens.at(f.f_number), w, f.file)
+        for f, w in zip(frames, weights, strict=True)
+    ]
+    result = solve(aif, observations, build_prior(prior, aif, options), options, progress)
+    metrics = None
+    rs = scene.info.realsense
+    if rs is not None and rs.view == "aif" and scene.realsense_depth_m is not None:
+        metrics = depth_metrics(
+            result.depth_m, scene.realsense_depth_m, min_depth_m=eval_range_m[0], max_depth_m=eval_range_m[1]
+        )
+    return SceneSolve(result=result, frames=frames, metrics=metrics)
+
+
+def write_depth_png(path: Path, depth_m: np.ndarray, title: str) -> None:
+    """Colour-mapped depth with a colour bar in metres."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = depth_m.shape
+    fig, ax = plt.subplots(figsize=(8.0, 8.0 * h / w + 0.6), dpi=100)
+    shown = ax.imshow(depth_m, cmap="turbo_r")
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=10)
+    fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label="depth (m)")
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve, prior: PriorSettings) -> list[Path]:
+    """Write depth.npy, depth_mm.png, depth.png, confidence.npy, solve.json (and metrics.json). Never overwrites."""
+    from PIL import Image
+
+    out_dir = Path(out_dir)
+    refuse_overwrite(out_dir, OUTPUT_FILES)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result = solved.result
+    np.save(out_dir / "depth.npy", result.depth_m.astype(np.float32))
+    np.save(out_dir / "confidence.npy", result.confidence.astype(np.float32))
+    millimetres = np.round(result.depth_m.astype(np.float64) * 1000.0)
+    if millimetres.max() > np.iinfo(np.uint16).max:
+        raise ValueError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
+    Image.fromarray(millimetres.astype(np.uint16)).save(out_dir / "depth_mm.png")
+    write_depth_png(out_dir / "depth.png", result.depth_m, f"{scene.info.name or scene.info.id} — prior {prior.name}")
+    record: dict[str, Any] = {
+        "scene": {"id": scene.info.id, "name": scene.info.name, "root": str(scene.root) if scene.root else None},
+        "frames": [{"file": f.file, "f_number": f.f_number} for f in solved.frames],
+        "options": result.options,
+        "prior": result.prior,
+        "alpha": result.alpha,
+        "beta": result.beta,
+        "final_loss": result.final_loss,
+        "iterations_run": result.iterations_run,
+        "stopped_early": result.stopped_early,
+        "loss_history": result.loss_history,
+        "timings": result.timings,
+    }
+    (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
+    written = [out_dir / name for name in OUTPUT_FILES[:5]]
+    if solved.metrics is not None:
+        (out_dir / "metrics.json").write_text(json.dumps(solved.metrics.to_json(), indent=2) + "\n")
+        written.append(out_dir / "metrics.json")
+    return written
+
+
+def solve_scene_dir(
+    scene_dir: Path,
+    out_dir: Path,
+    options: SolveOptions = SolveOptions(),
+    prior: PriorSettings = PriorSettings(),
+    **kwargs: Any,
+) -> SceneSolve:
+    """Read a scene directory, solve it and write the result files into ``out_dir``."""
+    scene = read_scene(scene_dir)
+    refuse_overwrite(Path(out_dir), OUTPUT_FILES)  # before minutes of work, and again when writing
+    solved = solve_scene(scene, options, prior, **kwargs)
+    write_outputs(out_dir, scene, solved, prior)
+    return solved

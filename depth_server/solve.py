@@ -1,0 +1,340 @@
+"""Inference-time optimisation of metric depth through the defocus forward model (the paper's Eq. 7).
+
+    min over a, b, z_T of  Σ_k w_k ‖x_b,k − g(x, d_m, f, F, N_k)‖²   s.t. ‖z_T‖ = √M
+    d_m = s_max·σ(a)·d + s_min·σ(b),   d = prior(z_T) ∈ [0, 1]
+
+Read top to bottom: parameters, optimiser, loss, projection, as in the paper. Priors without a
+learned relative depth (``none``) are mapped linearly onto the scene bounds instead of the affine.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from defocus_common.lens import ThinLens
+from depth_server.optics import coc_diameter_px, plan_window, render_defocus
+from depth_server.optics.coc import coc_ddepth_px_per_m
+from depth_server.optics.psf import get_psf
+from depth_server.prior.base import DepthPrior
+
+SIDES = ("far", "near")
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Solver settings; the defaults are the paper's.
+
+    Attributes:
+        iterations: Adam steps (paper: 200).
+        lr_latent: learning rate of z_T (paper: 1.5e-3).
+        lr_scale: learning rate of a and b (paper: 5e-3).
+        s_min, s_max: scene bounds in metres (paper: 1.49, 3.5). For the affine map they bound the
+            offset and the scale; for prior ``none`` they are the depth range itself.
+        psf: ``"disc"`` or ``"gaussian"``.
+        max_window: largest PSF window in pixels (odd; paper: 63).
+        fix_latent: optimise a and b only, z_T fixed (the paper's ablation).
+        side: ``"far"`` or ``"near"`` of the focus distance, for prior ``none``.
+        early_stop_rel: stop when the loss improved by less than this fraction over
+            ``early_stop_patience`` iterations; None runs every iteration.
+        border_px: frame margin left out of the loss (zero-flux borders of the model); None = the
+            support radius of the largest CoC the depth bounds allow, capped by the window and by
+            1/8 of the frame's shorter side.
+        seed: seeds z_T's initialisation; runs are deterministic on the CPU.
+        confidence_ref_m: depth uncertainty at which the confidence is 0.5.
+    """
+
+    iterations: int = 200
+    lr_latent: float = 1.5e-3
+    lr_scale: float = 5e-3
+    s_min: float = 1.49
+    s_max: float = 3.5
+    psf: str = "disc"
+    max_window: int = 63
+    fix_latent: bool = False
+    side: str = "far"
+    early_stop_rel: float | None = None
+    early_stop_patience: int = 20
+    border_px: int | None = None
+    seed: int = 0
+    confidence_ref_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        def positive(name: str) -> None:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"SolveOptions.{name} must be finite and > 0, got {value!r}")
+
+        for name in ("lr_latent", "lr_scale", "s_min", "s_max", "confidence_ref_m"):
+            positive(name)
+        if self.s_min >= self.s_max:
+            raise ValueError(f"SolveOptions.s_min must be < s_max, got s_min={self.s_min} ≥ s_max={self.s_max}")
+        if not isinstance(self.iterations, int) or self.iterations < 1:
+            raise ValueError(f"SolveOptions.iterations must be an integer ≥ 1, got {self.iterations!r}")
+        if not isinstance(self.max_window, int) or self.max_window < 1 or self.max_window % 2 == 0:
+            raise ValueError(f"SolveOptions.max_window must be an odd integer ≥ 1, got {self.max_window!r}")
+        get_psf(self.psf)
+        if self.side not in SIDES:
+            raise ValueError(f"SolveOptions.side must be one of {SIDES}, got {self.side!r}")
+        if self.early_stop_rel is not None and not (0 < self.early_stop_rel < 1):
+            raise ValueError(f"SolveOptions.early_stop_rel must be in (0, 1) or None, got {self.early_stop_rel!r}")
+        if self.early_stop_patience < 1:
+            raise ValueError(f"SolveOptions.early_stop_patience must be ≥ 1, got {self.early_stop_patience!r}")
+        if self.border_px is not None and self.border_px < 0:
+            raise ValueError(f"SolveOptions.border_px must be ≥ 0 or None, got {self.border_px!r}")
+
+
+@dataclass(frozen=True)
+class BlurredFrame:
+    """One defocused observation: image [1, C, H, W] (energy-normalised to the AIF), its lens, its loss weight."""
+
+    image: torch.Tensor
+    lens: ThinLens
+    weight: float = 1.0
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class Progress:
+    iteration: int
+    iterations: int
+    loss: float
+    alpha: float | None
+    beta: float | None
+    elapsed_s: float
+
+
+@dataclass
+class SolveResult:
+    """depth_m and confidence are [H, W] float32 at the AIF resolution."""
+
+    depth_m: np.ndarray
+    confidence: np.ndarray
+    alpha: float | None
+    beta: float | None
+    loss_history: list[float]
+    final_loss: float
+    iterations_run: int
+    stopped_early: bool
+    timings: dict[str, float]
+    prior: dict[str, Any]
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+class AffineDepth:
+    """The paper's d_m = s_max·σ(a)·d + s_min·σ(b), with a = b = 0 at the start."""
+
+    def __init__(self, s_min: float, s_max: float, lr: float, device: torch.device) -> None:
+        self.s_min, self.s_max, self.lr = s_min, s_max, lr
+        self.a = torch.zeros((), device=device, requires_grad=True)
+        self.b = torch.zeros((), device=device, requires_grad=True)
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        return [{"params": [self.a, self.b], "lr": self.lr}]
+
+    def __call__(self, relative: torch.Tensor) -> torch.Tensor:
+        return self.s_max * torch.sigmoid(self.a) * relative + self.s_min * torch.sigmoid(self.b)
+
+    def alpha_beta(self) -> tuple[float, float]:
+        with torch.no_grad():
+            return float(self.s_max * torch.sigmoid(self.a)), float(self.s_min * torch.sigmoid(self.b))
+
+    def depth_range(self) -> tuple[float, float]:
+        return 0.0, self.s_min + self.s_max
+
+
+class BoundedDepth:
+    """d_m = lo + (hi − lo)·d for a prior that is already a bounded field."""
+
+    def __init__(self, lo: float, hi: float) -> None:
+        self.lo, self.hi = lo, hi
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        return []
+
+    def __call__(self, relative: torch.Tensor) -> torch.Tensor:
+        return self.lo + (self.hi - self.lo) * relative
+
+    def alpha_beta(self) -> tuple[None, None]:
+        return None, None
+
+    def depth_range(self) -> tuple[float, float]:
+        return self.lo, self.hi
+
+
+def side_bounds(s_min: float, s_max: float, focus_distance_m: float, side: str) -> tuple[float, float]:
+    """The part of [s_min, s_max] on one side of the focus distance; ValueError if it is empty."""
+    lo, hi = (max(s_min, focus_distance_m), s_max) if side == "far" else (s_min, min(s_max, focus_distance_m))
+    if lo >= hi:
+        raise ValueError(
+            f"side={side!r} leaves no depth: the scene bounds [s_min, s_max] = [{s_min}, {s_max}] m lie "
+            f"{'in front of' if side == 'far' else 'beyond'} the focus distance {focus_distance_m} m"
+        )
+    return lo, hi
+
+
+def _border_mask(shape: tuple[int, int], border: int, device: torch.device) -> torch.Tensor:
+    h, w = shape
+    if 2 * border >= min(h, w):
+        raise ValueError(f"border_px={border} leaves no pixel of a {h}×{w} frame for the loss; lower it")
+    mask = torch.zeros((1, 1, h, w), device=device)
+    mask[..., border : h - border, border : w - border] = 1.0
+    return mask
+
+
+def _auto_border(
+    mapping: AffineDepth | BoundedDepth, frames: Sequence[BlurredFrame], options: SolveOptions, shape: tuple[int, int]
+) -> int:
+    lo, hi = mapping.depth_range()
+    psf = get_psf(options.psf)
+    worst = 0
+    for frame in frames:
+        ends = torch.tensor([max(lo, 1e-6), hi], dtype=torch.float64)
+        worst = max(worst, plan_window(float(coc_diameter_px(ends, frame.lens).max()), psf, options.max_window).half_px)
+    return min(worst, min(shape) // 8)
+
+
+def _box(x: torch.Tensor, size: int) -> torch.Tensor:
+    return F.avg_pool2d(x, size, stride=1, padding=size // 2, count_include_pad=False)
+
+
+def confidence_map(
+    aif: torch.Tensor, depth_m: torch.Tensor, frames: Sequence[BlurredFrame], options: SolveOptions, window: int = 9
+) -> torch.Tensor:
+    """Per-pixel confidence in [0, 1] from the local defocus residual and the depth sensitivity of the CoC.
+
+    A depth error δ changes the rendered blur by about ½·|∇x_b|·|∂c/∂d|·δ (intensity), so with R the
+    local mean squared residual and E the local mean of (½·|∇x_b|·|∂c/∂d|)², σ_d = sqrt(R / E) is a
+    depth uncertainty in metres; confidence = 1 / (1 + σ_d / confidence_ref_m). Low where the scene is
+    textureless (E → 0), where the model does not fit (occlusions, motion) and where the CoC barely
+    changes with depth.
+    """
+    residual = torch.zeros_like(depth_m)
+    signal = torch.zeros_like(depth_m)
+    for frame in frames:
+        rendered = render_defocus(aif, depth_m, frame.lens, psf=options.psf, max_window=options.max_window)
+        residual += frame.weight * ((rendered - frame.image) ** 2).mean(dim=1, keepdim=True)
+        gy = F.pad(rendered[..., 1:, :] - rendered[..., :-1, :], (0, 0, 0, 1))
+        gx = F.pad(rendered[..., :, 1:] - rendered[..., :, :-1], (0, 1, 0, 0))
+        gradient2 = (gx**2 + gy**2).mean(dim=1, keepdim=True)
+        sensitivity = coc_ddepth_px_per_m(depth_m, frame.lens).abs()
+        signal += frame.weight * 0.25 * gradient2 * sensitivity**2
+    sigma_m = torch.sqrt(_box(residual, window) / (_box(signal, window) + 1e-20))
+    return 1.0 / (1.0 + sigma_m / options.confidence_ref_m)
+
+
+def solve(
+    aif: torch.Tensor,
+    frames: Sequence[BlurredFrame],
+    prior: DepthPrior,
+    options: SolveOptions = SolveOptions(),
+    progress: Callable[[Progress], None] | None = None,
+) -> SolveResult:
+    """Optimise the prior and the depth map so the forward model reproduces every blurred frame.
+
+    Args:
+        aif: [1, C, H, W] linear all-in-focus image.
+        frames: the blurred observations, same shape as ``aif``, with their lenses (one focus distance).
+        prior: the depth prior, built for this image (see :mod:`depth_server.prior`).
+        options: solver settings.
+        progress: called after every iteration.
+    """
+    start = time.perf_counter()
+    if aif.dim() != 4 or aif.shape[0] != 1:
+        raise ValueError(f"aif must have shape [1, C, H, W], got {tuple(aif.shape)}")
+    if not frames:
+        raise ValueError("frames must hold at least one blurred frame")
+    for k, frame in enumerate(frames):
+        if frame.image.shape != aif.shape:
+            raise ValueError(
+                f"frames[{k}] has shape {tuple(frame.image.shape)}, the aif {tuple(aif.shape)}: they must match"
+            )
+        if not (frame.weight > 0 and math.isfinite(frame.weight)):
+            raise ValueError(f"frames[{k}].weight must be finite and > 0, got {frame.weight}")
+    focus = frames[0].lens.focus_distance_m
+    if any(frame.lens.focus_distance_m != focus for frame in frames):
+        raise ValueError("all blurred frames must share one focus distance")
+    device = aif.device
+
+    # Parameters: the prior's (z_T, or the smooth grid) and the depth map's (a, b).
+    if prior.affine:
+        mapping: AffineDepth | BoundedDepth = AffineDepth(options.s_min, options.s_max, options.lr_scale, device)
+    else:
+        mapping = BoundedDepth(*side_bounds(options.s_min, options.s_max, focus, options.side))
+    groups = prior.param_groups(options.fix_latent) + mapping.param_groups()
+    if not groups:
+        raise ValueError(f"fix_latent leaves prior {prior.name!r} with nothing to optimise")
+    optimiser = torch.optim.Adam(groups)
+    fixed_relative = None
+    if options.fix_latent:
+        with torch.no_grad():
+            fixed_relative = prior.relative_depth()
+
+    shape = (aif.shape[-2], aif.shape[-1])
+    border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
+    mask = _border_mask(shape, border, device)
+    weight_sum = sum(frame.weight for frame in frames)
+
+    def data_loss(depth_m: torch.Tensor) -> torch.Tensor:
+        total = aif.new_zeros(())
+        for frame in frames:
+            rendered = render_defocus(aif, depth_m, frame.lens, psf=options.psf, max_window=options.max_window)
+            total = total + frame.weight * (((rendered - frame.image) ** 2) * mask).sum() / (mask.sum() * aif.shape[1])
+        return total / weight_sum
+
+    setup_s = time.perf_counter() - start
+    history: list[float] = []
+    stopped_early = False
+    loop_start = time.perf_counter()
+    for iteration in range(options.iterations):
+        optimiser.zero_grad(set_to_none=True)
+        relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
+        # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
+        loss = data_loss(mapping(relative)) + prior.regulariser()
+        loss.backward()
+        optimiser.step()
+        # Projection: ‖z_T‖ = √M for Marigold; nothing for the others.
+        prior.project()
+        history.append(float(loss.detach()))
+        alpha, beta = mapping.alpha_beta()
+        if progress is not None:
+            progress(Progress(iteration + 1, options.iterations, history[-1], alpha, beta, time.perf_counter() - start))
+        patience = options.early_stop_patience
+        if options.early_stop_rel is not None and len(history) > patience:
+            past = history[-patience - 1]
+            if past - history[-1] < options.early_stop_rel * abs(past):
+                stopped_early = True
+                break
+    solve_s = time.perf_counter() - loop_start
+
+    with torch.no_grad():
+        relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
+        depth = mapping(relative)
+        final_loss = float(data_loss(depth) + prior.regulariser())
+        confidence = confidence_map(aif, depth, frames, options)
+    alpha, beta = mapping.alpha_beta()
+    return SolveResult(
+        depth_m=depth[0, 0].float().cpu().numpy(),
+        confidence=confidence[0, 0].float().cpu().numpy(),
+        alpha=alpha,
+        beta=beta,
+        loss_history=history,
+        final_loss=final_loss,
+        iterations_run=len(history),
+        stopped_early=stopped_early,
+        timings={
+            "setup_s": setup_s,
+            "solve_s": solve_s,
+            "per_iteration_s": solve_s / max(len(history), 1),
+            "total_s": time.perf_counter() - start,
+        },
+        prior=dict(prior.describe(), border_px=border, depth_range_m=list(mapping.depth_range())),
+        options=asdict(options),
+    )

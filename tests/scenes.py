@@ -1,0 +1,66 @@
+"""Synthetic scenes for solver tests: a real texture (the TUM frame) on a known depth, blurred by the model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from defocus_common.energy import energy_factor
+from defocus_common.lens import PAPER_LENS
+from defocus_common.sample import load_sample_scene
+from defocus_common.scene import FrameInfo, LensInfo, RealSenseInfo, Scene, SceneInfo, write_scene
+from depth_server.optics import render_defocus
+
+LENS = LensInfo(PAPER_LENS.focal_length_m, PAPER_LENS.focus_distance_m, PAPER_LENS.pixel_pitch_m)
+AIF_F, AIF_T = 22.0, 0.5
+
+
+def texture(height: int, width: int) -> np.ndarray:
+    """A [H, W, 3] float32 linear crop of the shipped TUM colour frame (centre)."""
+    rgb = load_sample_scene().rgb_linear
+    top, left = (rgb.shape[0] - height) // 2, (rgb.shape[1] - width) // 2
+    return np.ascontiguousarray(rgb[top : top + height, left : left + width])
+
+
+def slanted_plane(height: int, width: int, near_m: float, far_m: float) -> np.ndarray:
+    """Depth rising linearly from ``near_m`` at the left edge to ``far_m`` at the right edge."""
+    return np.tile(np.linspace(near_m, far_m, width, dtype=np.float32), (height, 1))
+
+
+def blur(aif: np.ndarray, depth_m: np.ndarray, f_number: float) -> np.ndarray:
+    image = torch.from_numpy(aif).permute(2, 0, 1)[None]
+    depth = torch.from_numpy(depth_m)[None, None]
+    with torch.no_grad():
+        out = render_defocus(image, depth, LENS.at(f_number))
+    return out[0].permute(1, 2, 0).numpy().astype(np.float32)
+
+
+def make_scene(aif: np.ndarray, depth_m: np.ndarray, f_numbers=(8.0,), *, realsense: bool = True) -> Scene:
+    """A scene whose blurred frames are rendered from ``aif`` at ``depth_m``; RealSense depth = the truth."""
+    frames = [FrameInfo("aif.npy", AIF_F, AIF_T, 100.0, "aif", 1.0)]
+    arrays = {"aif.npy": aif}
+    for n in f_numbers:
+        exposure = AIF_T * (n / AIF_F) ** 2
+        name = f"f{n:g}.npy"
+        frames.append(FrameInfo(name, n, exposure, 100.0, "blurred", energy_factor(exposure, n, AIF_T, AIF_F)))
+        arrays[name] = blur(aif, depth_m, n)
+    rs = (
+        RealSenseInfo("realsense_depth.npy", {"fx": 525.0, "fy": 525.0, "cx": 160.0, "cy": 120.0})
+        if realsense
+        else None
+    )
+    info = SceneInfo(
+        id="synthetic-1",
+        name="synthetic",
+        captured_at="2026-12-13T10:00:00+00:00",
+        lens=LENS,
+        frames=tuple(frames),
+        realsense=rs,
+    )
+    return Scene(info=info, frames=arrays, realsense_depth_m=depth_m.astype(np.float32) if realsense else None)
+
+
+def write_test_scene(root: Path, aif: np.ndarray, depth_m: np.ndarray, f_numbers=(8.0,), **kwargs) -> Path:
+    return write_scene(root, make_scene(aif, depth_m, f_numbers, **kwargs))

@@ -1,0 +1,83 @@
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from depth_server.cli import main
+from tests.scenes import slanted_plane, texture, write_test_scene
+from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
+
+
+@pytest.fixture
+def scene_dir(tmp_path):
+    return write_test_scene(tmp_path / "scene", texture(64, 96), slanted_plane(64, 96, 1.6, 2.4), f_numbers=(8.0, 16.0))
+
+
+def test_solve_writes_every_result_file(tmp_path, scene_dir, capsys):
+    out = tmp_path / "out"
+    assert main(["solve", str(scene_dir), "-o", str(out), "--iterations", "60", "--blurred", "8"]) == 0
+    depth = np.load(out / "depth.npy")
+    assert depth.shape == (64, 96) and depth.dtype == np.float32
+    millimetres = np.asarray(Image.open(out / "depth_mm.png"))
+    np.testing.assert_array_equal(millimetres, np.round(depth.astype(np.float64) * 1000).astype(np.uint16))
+    assert Image.open(out / "depth.png").mode in ("RGB", "RGBA")
+    assert np.load(out / "confidence.npy").shape == (64, 96)
+    record = json.loads((out / "solve.json").read_text())
+    assert record["frames"] == [{"file": "f8.npy", "f_number": 8.0}]
+    assert record["options"]["iterations"] == 60 and len(record["loss_history"]) == 60
+    assert record["prior"]["prior"] == "none" and record["alpha"] is None
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) == {"abs_rel", "rmse_m", "log10", "delta1", "delta2", "delta3", "valid_pixels"}
+    assert metrics["rmse_m"] < 0.2 and metrics["valid_pixels"] == 64 * 96
+    printed = capsys.readouterr().out
+    assert "60 iterations" in printed and "vs RealSense: RMSE" in printed
+
+    assert main(["solve", str(scene_dir), "-o", str(out), "--iterations", "1"]) == 2
+    assert "already holds depth.npy" in capsys.readouterr().err
+
+
+def test_solve_with_marigold_weights_from_a_directory(tmp_path, scene_dir, capsys):
+    weights = tmp_path / "marigold"
+    build_tiny_marigold(weights)
+    add_tiny_text_encoder(weights)
+    out = tmp_path / "out"
+    args = ["solve", str(scene_dir), "-o", str(out), "--prior", "marigold-lcm", "--marigold", str(weights)]
+    assert main([*args, "--iterations", "3", "--blurred", "all"]) == 0
+    record = json.loads((out / "solve.json").read_text())
+    assert record["prior"]["prior"] == "marigold-lcm" and record["prior"]["processing_resolution"] == 64
+    assert [f["f_number"] for f in record["frames"]] == [8.0, 16.0]
+    assert 0 < record["alpha"] < 3.5 and "alpha" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--prior", "marigold-lcm"], "needs --marigold PATH_OR_ID"),
+        (["--prior", "marigold-lcm", "--marigold", "/nonexistent/weights"], "no Marigold-LCM checkpoint at"),
+        (["--s-min", "3", "--s-max", "2"], "s_min must be < s_max"),
+        (["--blurred", "5.6"], "no blurred frame at f/5.6; it has f/8, f/16"),
+        (["--blurred", "all", "8"], "'all' stands alone"),
+        (["--blurred", "8", "16", "--blurred-weights", "1"], "1 weights for 2 blurred frames"),
+        (["--device", "cuda"], "sees no CUDA GPU"),
+    ],
+)
+def test_solve_reports_bad_options(tmp_path, scene_dir, capsys, extra, message):
+    assert main(["solve", str(scene_dir), "-o", str(tmp_path / "out"), "--iterations", "1", *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "out" / "depth.npy").exists()
+
+
+def test_incomplete_marigold_directory_is_named(tmp_path, scene_dir, capsys):
+    weights = tmp_path / "marigold"
+    build_tiny_marigold(weights)  # no text encoder or tokenizer
+    args = ["solve", str(scene_dir), "-o", str(tmp_path / "o"), "--prior", "marigold-lcm", "--marigold", str(weights)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "missing ['text_encoder', 'tokenizer']" in err and "huggingface-cli download" in err
+
+
+def test_solve_reports_a_broken_scene(tmp_path, capsys):
+    (tmp_path / "scene.json").write_text(json.dumps({"schema": 9}))
+    assert main(["solve", str(tmp_path), "-o", str(tmp_path / "out")]) == 2
+    assert "unknown schema version 9" in capsys.readouterr().err

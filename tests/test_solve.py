@@ -1,0 +1,192 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from depth_server.prior import SmoothDepthPrior
+from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold
+from depth_server.scene_solve import PriorSettings, select_blurred, solve_scene
+from depth_server.solve import BlurredFrame, SolveOptions, solve
+from tests.scenes import LENS, blur, make_scene, slanted_plane, texture
+from tests.tiny_marigold import build_tiny_marigold
+
+
+class OraclePrior:
+    """The true depth, normalised to [0, 1]: isolates the affine scale recovery."""
+
+    name = "oracle"
+    affine = True
+
+    def __init__(self, depth_m: np.ndarray) -> None:
+        d = torch.from_numpy(depth_m)[None, None]
+        self.relative = (d - d.min()) / (d.max() - d.min())
+
+    def param_groups(self, fix_latent):
+        return []
+
+    def relative_depth(self):
+        return self.relative
+
+    def regulariser(self):
+        return torch.zeros(())
+
+    def project(self):
+        pass
+
+    def describe(self):
+        return {"prior": self.name}
+
+
+def _tensor(image):
+    return torch.from_numpy(image).permute(2, 0, 1)[None]
+
+
+@pytest.mark.slow
+def test_textured_fronto_parallel_plane_is_recovered_by_defocus_alone():
+    # The paper's texture-coupling case: a real photo on a plane at 1.6 m, blurred at f/8 (paper RMSE 0.01 m).
+    aif = texture(240, 320)
+    depth = np.full((240, 320), 1.6, dtype=np.float32)
+    frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0))]
+    result = solve(_tensor(aif), frames, SmoothDepthPrior(240, 320), SolveOptions())
+    rmse = float(np.sqrt(np.mean((result.depth_m - 1.6) ** 2)))
+    assert rmse <= 0.005, rmse
+    assert result.alpha is None and result.iterations_run == 200
+    assert result.depth_m.shape == (240, 320) and result.depth_m.dtype == np.float32
+
+
+def test_affine_scale_is_recovered_with_an_oracle_relative_depth():
+    # Slanted plane 1.0–2.2 m: α = 1.2 m, β = 1.0 m (within s_max = 3.5, s_min = 1.49). From a = b = 0
+    # (α = 1.75, β = 0.745) Adam at the paper's lr 5e-3 needs about 500 steps to settle within 1 %.
+    aif = texture(96, 128)
+    depth = slanted_plane(96, 128, 1.0, 2.2)
+    frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0))]
+    result = solve(_tensor(aif), frames, OraclePrior(depth), SolveOptions(fix_latent=True, iterations=600))
+    assert result.alpha == pytest.approx(1.2, rel=0.01)
+    assert result.beta == pytest.approx(1.0, rel=0.01)
+    assert result.loss_history[-1] < 1e-3 * result.loss_history[0]
+
+
+def test_marigold_path_runs_decreases_the_loss_and_keeps_the_latent_on_its_sphere(tmp_path):
+    embedding = build_tiny_marigold(tmp_path)
+    components = load_marigold(tmp_path, empty_text_embedding=embedding)
+    aif = texture(48, 64)
+    depth = slanted_plane(48, 64, 1.2, 2.4)
+    frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0))]
+    prior = MarigoldLCMPrior(components, _tensor(aif), lr=1e-2)
+    norms = []
+    result = solve(
+        _tensor(aif),
+        frames,
+        prior,
+        SolveOptions(iterations=20),
+        progress=lambda p: norms.append(float(prior.z_T.detach().norm())),
+    )
+    assert result.iterations_run == 20 and len(norms) == 20
+    assert result.loss_history[-1] < result.loss_history[0]
+    np.testing.assert_allclose(norms, math.sqrt(prior.z_T.numel()), rtol=1e-5)
+    assert prior.z_T.shape == (1, 4, 24, 32)
+    assert result.prior["prediction_type"] == "v_prediction" and result.prior["timestep"] == 999
+    assert 0.0 < result.alpha < 3.5 and 0.0 < result.beta < 1.49
+
+
+def test_marigold_prior_gradients_reach_only_the_latent(tmp_path):
+    embedding = build_tiny_marigold(tmp_path)
+    components = load_marigold(tmp_path, empty_text_embedding=embedding)
+    prior = MarigoldLCMPrior(components, torch.rand(1, 3, 40, 56))
+    depth = prior.relative_depth()
+    assert depth.shape == (1, 1, 40, 56) and 0.0 <= float(depth.detach().min()) and float(depth.detach().max()) <= 1.0
+    depth.mean().backward()
+    assert prior.z_T.grad is not None and float(prior.z_T.grad.abs().sum()) > 0
+    assert all(p.grad is None for p in components.unet.parameters())
+    assert not prior.image_latent.requires_grad
+
+
+def test_solver_is_deterministic_and_seeded(tmp_path):
+    embedding = build_tiny_marigold(tmp_path)
+    aif = texture(32, 48)
+    frames = [BlurredFrame(_tensor(blur(aif, slanted_plane(32, 48, 1.2, 2.0), 8.0)), LENS.at(8.0))]
+
+    def run(seed):
+        components = load_marigold(tmp_path, empty_text_embedding=embedding)
+        prior = MarigoldLCMPrior(components, _tensor(aif), seed=seed)
+        return solve(_tensor(aif), frames, prior, SolveOptions(iterations=3, seed=seed))
+
+    a, b, c = run(0), run(0), run(1)
+    np.testing.assert_array_equal(a.depth_m, b.depth_m)
+    assert a.loss_history == b.loss_history
+    assert not np.array_equal(a.depth_m, c.depth_m)
+
+
+def test_joint_loss_over_several_apertures_and_confidence():
+    aif = texture(96, 128)
+    depth = np.full((96, 128), 2.0, dtype=np.float32)
+    scene = make_scene(aif, depth, f_numbers=(4.0, 8.0, 16.0))
+    solved = solve_scene(scene, SolveOptions(iterations=150), blurred="all", blurred_weights=[1.0, 1.0, 0.5])
+    assert [f.f_number for f in solved.frames] == [4.0, 8.0, 16.0]
+    assert float(np.sqrt(np.mean((solved.result.depth_m - 2.0) ** 2))) < 0.02
+    assert solved.metrics is not None and solved.metrics.delta1 == 1.0
+    conf = solved.result.confidence
+    assert conf.shape == (96, 128) and 0.0 <= conf.min() and conf.max() <= 1.0
+    # A flat patch has no defocus signal: its confidence must be below the textured rest.
+    flat = aif.copy()
+    flat[:, :48] = 0.3
+    flat_scene = make_scene(flat, depth, f_numbers=(8.0,))
+    flat_conf = solve_scene(flat_scene, SolveOptions(iterations=30)).result.confidence
+    assert flat_conf[20:76, 8:30].mean() < 0.5 * flat_conf[20:76, 70:120].mean()
+
+
+def test_early_stop_on_a_plateau():
+    aif = texture(48, 64)
+    depth = np.full((48, 64), 1.8, dtype=np.float32)
+    scene = make_scene(aif, depth)
+    solved = solve_scene(scene, SolveOptions(iterations=400, early_stop_rel=1e-2, early_stop_patience=10))
+    assert solved.result.stopped_early and solved.result.iterations_run < 400
+
+
+def test_frame_selection():
+    scene = make_scene(texture(16, 16), np.full((16, 16), 1.6, np.float32), f_numbers=(4.0, 11.0, 16.0))
+    assert [f.f_number for f in select_blurred(scene.info, None)] == [11.0]  # nearest f/8 in stops
+    assert [f.f_number for f in select_blurred(scene.info, [16, 4])] == [16.0, 4.0]
+    with pytest.raises(ValueError, match="no blurred frame at f/8; it has f/4, f/11, f/16"):
+        select_blurred(scene.info, [8])
+
+
+def test_bad_solver_inputs():
+    aif = torch.rand(1, 3, 16, 16)
+    frame = BlurredFrame(torch.rand(1, 3, 16, 16), LENS.at(8.0))
+    with pytest.raises(ValueError, match=r"frames\[0\] has shape \(1, 3, 16, 12\)"):
+        solve(aif, [BlurredFrame(torch.rand(1, 3, 16, 12), LENS.at(8.0))], SmoothDepthPrior(16, 16))
+    with pytest.raises(ValueError, match="at least one blurred frame"):
+        solve(aif, [], SmoothDepthPrior(16, 16))
+    with pytest.raises(ValueError, match="s_min must be < s_max, got s_min=3.5 ≥ s_max=1.49"):
+        SolveOptions(s_min=3.5, s_max=1.49)
+    with pytest.raises(ValueError, match="s_min must be < s_max"):
+        SolveOptions(s_min=2.0, s_max=2.0)
+    with pytest.raises(ValueError, match="max_window must be an odd integer"):
+        SolveOptions(max_window=64)
+    with pytest.raises(ValueError, match="iterations must be an integer ≥ 1"):
+        SolveOptions(iterations=0)
+    with pytest.raises(ValueError, match="lr_latent must be finite and > 0"):
+        SolveOptions(lr_latent=-1.0)
+    with pytest.raises(ValueError, match="side='near' leaves no depth"):
+        solve(aif, [frame], SmoothDepthPrior(16, 16), SolveOptions(side="near"))
+    with pytest.raises(ValueError, match="fix_latent leaves prior 'none' with nothing to optimise"):
+        solve(aif, [frame], SmoothDepthPrior(16, 16), SolveOptions(fix_latent=True))
+    with pytest.raises(ValueError, match="border_px=8 leaves no pixel"):
+        solve(aif, [frame], SmoothDepthPrior(16, 16), SolveOptions(border_px=8))
+    with pytest.raises(ValueError, match="share one focus distance"):
+        other = BlurredFrame(frame.image, LENS.at(4.0).__class__(0.05, 1.0, 4.0, 32e-6))
+        solve(aif, [frame, other], SmoothDepthPrior(16, 16))
+    with pytest.raises(ValueError, match="prior must be one of"):
+        PriorSettings("midas")
+
+
+def test_near_side_prior_none():
+    aif = texture(64, 64)
+    depth = np.full((64, 64), 0.6, dtype=np.float32)
+    frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0))]
+    options = SolveOptions(side="near", s_min=0.4, s_max=3.0, iterations=150)
+    result = solve(_tensor(aif), frames, SmoothDepthPrior(64, 64), options)
+    assert result.prior["depth_range_m"] == [0.4, 0.8]
+    assert float(np.abs(result.depth_m - 0.6).mean()) < 0.01
