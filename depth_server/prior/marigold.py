@@ -149,7 +149,11 @@ def prior_input(aif_linear: torch.Tensor) -> torch.Tensor:
 
 
 class MarigoldLCMPrior:
-    """The learnable latent z_T and the differentiable one-step path to relative depth."""
+    """The learnable latent z_T and the differentiable one-step path to relative depth.
+
+    ``autocast_dtype`` (e.g. ``torch.bfloat16`` on a GPU) runs the UNet and the decoder under autocast;
+    z_T, the depth map and the forward model stay float32.
+    """
 
     name = "marigold-lcm"
     affine = True
@@ -162,11 +166,13 @@ class MarigoldLCMPrior:
         processing_resolution: int | None = None,
         lr: float = 1.5e-3,
         seed: int = 0,
+        autocast_dtype: torch.dtype | None = None,
     ) -> None:
         from diffusers.pipelines.marigold.marigold_image_processing import MarigoldImageProcessor
 
         self.c = components
         self.lr = lr
+        self.autocast_dtype = autocast_dtype
         self.resolution = processing_resolution or components.default_processing_resolution
         factor = components.vae_scale_factor
         if self.resolution % factor != 0:
@@ -203,9 +209,13 @@ class MarigoldLCMPrior:
         return scheduler.step(model_output, self.timestep, z_T).prev_sample
 
     def relative_depth(self) -> torch.Tensor:
-        z_0 = self.denoise(self.z_T)
-        decoded = self.c.vae.decode(z_0 / self.c.vae.config.scaling_factor).sample
-        depth = (decoded.mean(dim=1, keepdim=True).clip(-1.0, 1.0) + 1.0) / 2.0
+        device_type = self.z_T.device.type
+        with torch.autocast(
+            device_type, dtype=self.autocast_dtype or torch.float32, enabled=self.autocast_dtype is not None
+        ):
+            z_0 = self.denoise(self.z_T)
+            decoded = self.c.vae.decode(z_0 / self.c.vae.config.scaling_factor).sample
+        depth = (decoded.float().mean(dim=1, keepdim=True).clip(-1.0, 1.0) + 1.0) / 2.0
         depth = self.processor.unpad_image(depth, self.padding)
         return self.processor.resize_antialias(depth, self.output_size, "bilinear", is_aa=False).float()
 
@@ -225,4 +235,5 @@ class MarigoldLCMPrior:
             "latent_norm": float(self.z_T.detach().norm()),
             "timestep": int(self.timestep),
             "prediction_type": self.c.scheduler.config.prediction_type,
+            "autocast": None if self.autocast_dtype is None else str(self.autocast_dtype).removeprefix("torch."),
         }

@@ -1,0 +1,223 @@
+"""Seconds per solver iteration and peak GPU memory with the full-size Marigold-LCM architecture.
+
+The UNet (Stable Diffusion 2 layout, 8 input channels) and the VAE are instantiated from their
+configs with random weights, so speed and memory are real without the checkpoint. A 750×1126 scene
+(the shipped TUM frame upsampled, blurred at f/8 by the forward model) is solved at processing
+resolutions 768 and 1152, in fp32 (TF32 matmuls) and bf16 autocast, with and without torch.compile
+and channels-last. FLOPs of one iteration (10.5 TFLOP at 768, 26.7 at 1152) are counted with torch's FlopCounterMode
+on the meta device; the achieved fraction is against --peak-tflops (H100 SXM dense bf16 by default).
+
+    python bench/marigold_bench.py                      # on a CUDA machine
+    python bench/marigold_bench.py --dry-run            # tiny config on the CPU: checks the script runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import torch
+import torch.nn.functional as F
+
+from defocus_common.lens import PAPER_LENS
+from defocus_common.sample import fill_invalid_nearest, load_sample_scene
+from depth_server.optics import render_defocus
+from depth_server.prior.marigold import MarigoldComponents, MarigoldLCMPrior
+from depth_server.solve import BlurredFrame, SolveOptions, solve
+
+MARIGOLD_UNET = {
+    "act_fn": "silu",
+    "attention_head_dim": [5, 10, 20, 20],
+    "block_out_channels": [320, 640, 1280, 1280],
+    "center_input_sample": False,
+    "cross_attention_dim": 1024,
+    "down_block_types": ["CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "CrossAttnDownBlock2D", "DownBlock2D"],
+    "downsample_padding": 1,
+    "flip_sin_to_cos": True,
+    "freq_shift": 0,
+    "in_channels": 8,
+    "layers_per_block": 2,
+    "mid_block_scale_factor": 1,
+    "norm_eps": 1e-05,
+    "norm_num_groups": 32,
+    "out_channels": 4,
+    "sample_size": 96,
+    "up_block_types": ["UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"],
+    "use_linear_projection": True,
+}
+SD2_VAE = {
+    "act_fn": "silu",
+    "block_out_channels": [128, 256, 512, 512],
+    "down_block_types": ["DownEncoderBlock2D"] * 4,
+    "up_block_types": ["UpDecoderBlock2D"] * 4,
+    "in_channels": 3,
+    "out_channels": 3,
+    "latent_channels": 4,
+    "layers_per_block": 2,
+    "norm_num_groups": 32,
+    "sample_size": 768,
+    "scaling_factor": 0.18215,
+}
+LCM = {
+    "beta_start": 0.00085,
+    "beta_end": 0.012,
+    "beta_schedule": "scaled_linear",
+    "num_train_timesteps": 1000,
+    "original_inference_steps": 50,
+    "prediction_type": "v_prediction",
+    "set_alpha_to_one": True,
+    "steps_offset": 1,
+    "timestep_spacing": "leading",
+    "timestep_scaling": 10.0,
+}
+TINY_UNET = dict(
+    MARIGOLD_UNET,
+    block_out_channels=[32, 64, 64, 64],
+    attention_head_dim=[2, 4, 4, 4],
+    cross_attention_dim=32,
+    norm_num_groups=16,
+    layers_per_block=1,
+)
+TINY_VAE = dict(SD2_VAE, block_out_channels=[16, 16, 32, 32], norm_num_groups=8, layers_per_block=1)
+
+
+def build_components(device: torch.device, tiny: bool) -> MarigoldComponents:
+    from diffusers import AutoencoderKL, LCMScheduler, UNet2DConditionModel
+
+    torch.manual_seed(0)
+    unet = UNet2DConditionModel(**(TINY_UNET if tiny else MARIGOLD_UNET)).to(device).eval().requires_grad_(False)
+    vae = AutoencoderKL(**(TINY_VAE if tiny else SD2_VAE)).to(device).eval().requires_grad_(False)
+    text = torch.randn(1, 2, unet.config.cross_attention_dim, device=device)
+    return MarigoldComponents(unet, vae, LCMScheduler(**LCM), text, 768, "random weights (architecture only)")
+
+
+def scene(height: int, width: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    sample = load_sample_scene()
+    rgb = torch.from_numpy(sample.rgb_linear).permute(2, 0, 1)[None]
+    depth = torch.from_numpy(fill_invalid_nearest(sample.depth_m))[None, None]
+    depth = 0.3 + 3.5 * (depth - depth.min()) / (depth.max() - depth.min())  # the paper's 0.3–3.8 m range
+    aif = F.interpolate(rgb, (height, width), mode="bilinear", align_corners=False).to(device)
+    depth = F.interpolate(depth, (height, width), mode="bilinear", align_corners=False).to(device)
+    with torch.no_grad():
+        blurred = render_defocus(aif, depth, PAPER_LENS)
+    return aif, blurred
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def count_tflop(latent_shape: tuple[int, ...], tiny: bool) -> float:
+    """TFLOP of one iteration's network part (UNet, VAE decode, backward to z_T), counted on the meta device.
+
+    The forward model's elementwise work is not counted (FlopCounterMode counts matmuls and convolutions).
+    """
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with torch.device("meta"):
+        unet = UNet2DConditionModel(**(TINY_UNET if tiny else MARIGOLD_UNET)).requires_grad_(False)
+        vae = AutoencoderKL(**(TINY_VAE if tiny else SD2_VAE)).requires_grad_(False)
+        z_T = torch.randn(latent_shape, requires_grad=True)
+        image_latent = torch.randn(latent_shape)
+        text = torch.randn(1, 2, unet.config.cross_attention_dim)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        z_0 = unet(torch.cat([image_latent, z_T], dim=1), 999, encoder_hidden_states=text).sample
+        vae.decode(z_0).sample.mean().backward()
+    return counter.get_total_flops() / 1e12
+
+
+def run_variant(components, aif, frame, resolution, precision, compiled, channels_last, iterations, warmup) -> dict:
+    device = aif.device
+    if channels_last:
+        components.unet.to(memory_format=torch.channels_last)
+        components.vae.to(memory_format=torch.channels_last)
+    unet, decoder = components.unet, components.vae.decoder
+    if compiled:
+        components.unet = torch.compile(unet)
+        components.vae.decoder = torch.compile(decoder)
+    autocast = torch.bfloat16 if precision == "bf16" else None
+    try:
+        prior = MarigoldLCMPrior(components, aif, processing_resolution=resolution, autocast_dtype=autocast)
+        stamps: list[float] = []
+
+        def progress(_):
+            sync(device)
+            stamps.append(time.perf_counter())
+
+        if device.type == "cuda":
+            torch.cuda.reset_peak_memory_stats()
+        sync(device)
+        start = time.perf_counter()
+        solve(aif, [frame], prior, SolveOptions(iterations=warmup + iterations), progress)
+        steps = [b - a for a, b in zip([start, *stamps[:-1]], stamps, strict=True)][warmup:]
+        per_iteration = statistics.median(steps)
+        peak = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else float("nan")
+        return {"s_per_it": per_iteration, "peak_gib": peak, "latent": list(prior.z_T.shape[-2:])}
+    finally:
+        components.unet, components.vae.decoder = unet, decoder
+        components.unet.to(memory_format=torch.contiguous_format)
+        components.vae.to(memory_format=torch.contiguous_format)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dry-run", action="store_true", help="tiny config, small scene, CPU")
+    parser.add_argument("--resolutions", type=int, nargs="+", default=[768, 1152])
+    parser.add_argument("--iterations", type=int, default=20, help="timed iterations per variant")
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--peak-tflops", type=float, default=989.0, help="for the achieved fraction")
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile variants")
+    args = parser.parse_args()
+
+    device = torch.device("cpu" if args.dry_run or not torch.cuda.is_available() else "cuda")
+    if device.type == "cpu" and not args.dry_run:
+        sys.exit("marigold_bench: no CUDA GPU here; use --dry-run to check the script on the CPU")
+    torch.backends.cuda.matmul.allow_tf32 = True
+    torch.backends.cudnn.allow_tf32 = True
+    size = (60, 90) if args.dry_run else (750, 1126)
+    resolutions = [64] if args.dry_run else args.resolutions
+    iterations, warmup = (2, 1) if args.dry_run else (args.iterations, args.warmup)
+    components = build_components(device, tiny=args.dry_run)
+    aif, blurred = scene(*size, device)
+    frame = BlurredFrame(blurred, PAPER_LENS)
+    name = torch.cuda.get_device_name() if device.type == "cuda" else "CPU (dry run, tiny config)"
+    print(f"{name}; torch {torch.__version__}; scene {size[0]}×{size[1]}, f/8, {iterations} timed its after {warmup}")
+    variants = [("fp32", False, False), ("bf16", False, False), ("bf16", False, True)]
+    if not args.no_compile:
+        variants += [("fp32", True, False), ("bf16", True, False), ("bf16", True, True)]
+    print(
+        f"{'res':>5} {'latent':>8} {'precision':>9} {'compile':>7} {'ch-last':>7} {'s/it':>8} {'peak GiB':>8} "
+        f"{'TFLOP/it':>8} {'% peak':>7}"
+    )
+    for resolution in resolutions:
+        # FLOPs depend on neither precision nor compilation: counted once per resolution.
+        latent = MarigoldLCMPrior(components, aif, processing_resolution=resolution).z_T.shape
+        tflop = count_tflop(tuple(latent), tiny=args.dry_run)
+        for precision, compiled, channels_last in variants:
+            try:
+                r = run_variant(
+                    components, aif, frame, resolution, precision, compiled, channels_last, iterations, warmup
+                )
+            except Exception as error:  # report and go on: one failing variant must not hide the others
+                print(
+                    f"{resolution:>5} {precision:>9} compile={compiled} channels_last={channels_last}: "
+                    f"{type(error).__name__}: {str(error).splitlines()[0][:100]}",
+                    flush=True,
+                )
+                continue
+            achieved = tflop / r["s_per_it"] / args.peak_tflops * 100
+            print(
+                f"{resolution:>5} {'×'.join(map(str, r['latent'])):>8} {precision:>9} {compiled!s:>7} "
+                f"{channels_last!s:>7} {r['s_per_it']:>8.4f} {r['peak_gib']:>8.2f} {tflop:>8.2f} "
+                f"{achieved:>6.1f}%",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
