@@ -4,6 +4,8 @@
 #   bash bench/gpu_check.sh --dry-run   # here, on the CPU: checks the scripts run (tiny configs)
 # Python packages the GPU image lacks (diffusers) travel as wheels in .whl/ (see README, Benchmarks).
 set -uo pipefail
+DRY_RUN=""
+for arg in "$@"; do [ "$arg" = "--dry-run" ] && DRY_RUN=1; done
 cd "$(dirname "$0")/.."
 export PYTHONUNBUFFERED=1
 PY=${PYTHON:-python3}
@@ -17,5 +19,6 @@ fi
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda, torch.cuda.is_available() and torch.cuda.get_device_name())"
 status=0
+"$PY" bench/optics_gpu_bench.py ${DRY_RUN:+--dry-run} || status=$?
 "$PY" bench/marigold_bench.py "$@" || status=$?
 exit $status

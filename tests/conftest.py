@@ -1,3 +1,8 @@
+import os
+
+# The Triton kernels run on CPU tensors only under the interpreter, chosen when they are defined.
+os.environ.setdefault("TRITON_INTERPRET", "1")
+
 import numpy as np
 import pytest
 import torch

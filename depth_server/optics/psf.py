@@ -29,7 +29,7 @@ class RadialPSF(Protocol):
         ...
 
     def support_px(self, coc_px: float) -> float:
-        """Support radius R(c): W(m; c) = 0 for every m ≥ R(c). Non-decreasing in c."""
+        """Support radius R(c): W(m; c) = 0 for every m ≥ R(c). Non-decreasing in c; elementwise on tensors."""
         ...
 
     def coc_at_support_px(self, radius_px: float) -> float:
@@ -88,7 +88,7 @@ class GaussianPSF:
         return self.weight(dist_px, coc_px) * (dist_px * dist_px) * coc_px / (16.0 * sigma2 * sigma2)
 
     def support_px(self, coc_px: float) -> float:
-        return 3.0 * math.sqrt((0.25 * coc_px) ** 2 + self.sigma_floor_px**2)
+        return 3.0 * ((0.25 * coc_px) ** 2 + self.sigma_floor_px**2) ** 0.5
 
     def coc_at_support_px(self, radius_px: float) -> float:
         sigma = radius_px / 3.0

@@ -13,7 +13,7 @@ from depth_server.optics.coc import coc_diameter_px
 from depth_server.optics.gather import defocus, offset_groups
 from depth_server.optics.psf import RadialPSF, get_psf
 
-BACKENDS = ("auto", "torch")
+BACKENDS = ("auto", "torch", "triton")
 
 
 class CoCClampedWarning(UserWarning):
@@ -119,7 +119,9 @@ def render_defocus(
         psf: ``"disc"`` (the paper's model), ``"gaussian"`` (ablation), or a :class:`RadialPSF`.
         max_window: largest gather window in pixels (odd). The window used is only as large as the
             largest CoC present needs; CoCs beyond the cap are clamped with a :class:`CoCClampedWarning`.
-        backend: ``"auto"`` or ``"torch"`` (the PyTorch gather).
+        backend: ``"torch"`` (the PyTorch gather), ``"triton"`` (the fused kernels: CUDA tensors, or CPU
+            tensors under TRITON_INTERPRET=1), or ``"auto"``: Triton for CUDA tensors where it is
+            installed, PyTorch otherwise.
 
     Returns:
         [B, C, H, W] blurred image, differentiable with respect to ``aif`` and ``depth_m``. Borders are
@@ -139,5 +141,13 @@ def render_defocus(
             ),
             stacklevel=2,
         )
+    if backend == "triton" or (backend == "auto" and aif.is_cuda):
+        from depth_server.optics import triton_defocus
+
+        reason = triton_defocus.unavailable_reason(aif.device, kernel)
+        if reason is None:
+            return triton_defocus.defocus_triton(aif, depth_m, lens, plan.coc_cap_px, kernel, plan.half_px)
+        if backend == "triton":
+            raise ValueError(f"backend='triton' cannot run here: {reason}")
     groups = offset_groups(plan.half_px, plan.support_px)
     return defocus(aif, depth_m, lens, plan.coc_cap_px, kernel, groups)
