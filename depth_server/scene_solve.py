@@ -15,6 +15,7 @@ import torch
 from defocus_common.files import refuse_overwrite
 from defocus_common.scene import FrameInfo, Scene, SceneInfo, read_scene
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics
+from depth_server.prior.base import DepthPrior
 from depth_server.solve import BlurredFrame, Progress, SolveOptions, SolveResult, solve
 
 PRIORS = ("none", "marigold-lcm")
@@ -77,7 +78,7 @@ def resolve_device(device: str) -> torch.device:
     return resolved
 
 
-def build_prior(settings: PriorSettings, aif: torch.Tensor, options: SolveOptions):
+def build_prior(settings: PriorSettings, aif: torch.Tensor, options: SolveOptions) -> DepthPrior:
     """The prior for this AIF image [1, 3, H, W]."""
     if settings.name == "none":
         from depth_server.prior.smooth import SmoothDepthPrior
