@@ -23,9 +23,10 @@ import torch.nn.functional as F
 
 from defocus_common.lens import PAPER_LENS
 from defocus_common.sample import fill_invalid_nearest, load_sample_scene
+from defocus_common.solve_options import SolveOptions
 from depth_server.optics import render_defocus
 from depth_server.prior.marigold import MarigoldComponents, MarigoldLCMPrior
-from depth_server.solve import BlurredFrame, SolveOptions, solve
+from depth_server.solve import BlurredFrame, solve
 
 MARIGOLD_UNET = {
     "act_fn": "silu",

@@ -3,21 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 from defocus_common.lens import PAPER_LENS, ThinLens
-from depth_server.scene_solve import PRIORS, PriorSettings
-from depth_server.solve import SolveOptions
-
-
-def _odd_window(text: str) -> int:
-    value = int(text)
-    if value < 1 or value % 2 == 0:
-        raise argparse.ArgumentTypeError(f"must be an odd integer ≥ 1, got {value}")
-    return value
+from defocus_common.solve_options import add_solve_arguments, solve_request_from_args
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--focal-length-m", type=float, default=PAPER_LENS.focal_length_m, help="focal length f")
     render.add_argument("--pixel-pitch-m", type=float, default=PAPER_LENS.pixel_pitch_m, help="pixel pitch s")
     render.add_argument("--psf", choices=["disc", "gaussian"], default="disc")
-    render.add_argument("--max-window", type=_odd_window, default=63, help="largest gather window, odd (default 63)")
+    render.add_argument("--max-window", type=int, default=63, help="largest gather window, odd (default 63)")
     render.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0")
 
     solve = commands.add_parser(
@@ -50,76 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     solve.add_argument("scene", type=Path, help="scene directory (scene.json + .npy arrays)")
     solve.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")
-    add_solve_options(solve)
+    add_solve_arguments(solve)
     solve.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
     return parser
-
-
-def _blurred(text: str) -> str | float:
-    if text == "all":
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an f-number or 'all', got {text!r}") from None
-
-
-def add_solve_options(parser: argparse.ArgumentParser) -> None:
-    """The solve options, shared by every command that submits a solve."""
-    defaults = SolveOptions()
-    group = parser.add_argument_group("solve options (defaults: the paper's)")
-    group.add_argument("--prior", choices=PRIORS, default="none", help="depth prior (default none: defocus alone)")
-    group.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights: local folder or hub id")
-    group.add_argument("--processing-resolution", type=int, help="Marigold's long edge (default: the checkpoint's)")
-    group.add_argument(
-        "--blurred",
-        type=_blurred,
-        nargs="+",
-        help="f-numbers of the blurred frames to fit, or 'all' (default: nearest f/8)",
-    )
-    group.add_argument("--blurred-weights", type=float, nargs="+", help="loss weight per blurred frame")
-    group.add_argument("--iterations", type=int, default=defaults.iterations)
-    group.add_argument("--lr-latent", type=float, default=defaults.lr_latent)
-    group.add_argument("--lr-scale", type=float, default=defaults.lr_scale)
-    group.add_argument("--s-min", type=float, default=defaults.s_min, help="scene bound s_min in m")
-    group.add_argument("--s-max", type=float, default=defaults.s_max, help="scene bound s_max in m")
-    group.add_argument("--psf", choices=["disc", "gaussian"], default=defaults.psf)
-    group.add_argument("--max-window", type=_odd_window, default=defaults.max_window)
-    group.add_argument("--fix-latent", action="store_true", help="optimise a and b only (the paper's ablation)")
-    group.add_argument("--side", choices=["far", "near"], default=defaults.side, help="side of focus, prior none")
-    group.add_argument("--early-stop", type=float, metavar="REL", help="stop on a relative-loss plateau below REL")
-    group.add_argument("--seed", type=int, default=defaults.seed)
-    group.add_argument("--eval-min-m", type=float, default=1e-3, help="metrics: nearest valid reference depth")
-    group.add_argument("--eval-max-m", type=float, default=math.inf, help="metrics: farthest valid reference depth")
-
-
-def solve_options_from(args: argparse.Namespace) -> tuple[SolveOptions, PriorSettings, dict]:
-    """SolveOptions, PriorSettings and the frame selection from parsed ``add_solve_options`` arguments."""
-    options = SolveOptions(
-        iterations=args.iterations,
-        lr_latent=args.lr_latent,
-        lr_scale=args.lr_scale,
-        s_min=args.s_min,
-        s_max=args.s_max,
-        psf=args.psf,
-        max_window=args.max_window,
-        fix_latent=args.fix_latent,
-        side=args.side,
-        early_stop_rel=args.early_stop,
-        seed=args.seed,
-    )
-    prior = PriorSettings(args.prior, args.marigold, args.processing_resolution)
-    blurred = args.blurred
-    if blurred is not None and "all" in blurred:
-        if len(blurred) > 1:
-            raise ValueError("--blurred: 'all' stands alone")
-        blurred = "all"
-    selection = {
-        "blurred": blurred,
-        "blurred_weights": args.blurred_weights,
-        "eval_range_m": (args.eval_min_m, args.eval_max_m),
-    }
-    return options, prior, selection
 
 
 def _run_solve(args: argparse.Namespace) -> int:
@@ -130,11 +54,11 @@ def _run_solve(args: argparse.Namespace) -> int:
     from depth_server.scene_solve import solve_scene_dir
 
     try:
-        options, prior, selection = solve_options_from(args)
+        request = solve_request_from_args(args)
     except ValueError as error:
         print(f"depth-server solve: {error}", file=sys.stderr)
         return 2
-    bar = tqdm(total=options.iterations, desc="solve", unit="it", disable=not sys.stderr.isatty())
+    bar = tqdm(total=request.options.iterations, desc="solve", unit="it", disable=not sys.stderr.isatty())
 
     def progress(p) -> None:
         scale = "" if p.alpha is None else f" α={p.alpha:.3f} β={p.beta:.3f}"
@@ -142,9 +66,7 @@ def _run_solve(args: argparse.Namespace) -> int:
         bar.update(1)
 
     try:
-        solved = solve_scene_dir(
-            args.scene, args.out, options, prior, device=args.device, progress=progress, **selection
-        )
+        solved = solve_scene_dir(args.scene, args.out, request, device=args.device, progress=progress)
     except (SceneError, MarigoldWeightsError, ValueError, FileExistsError) as error:
         bar.close()
         print(f"depth-server solve: {error}", file=sys.stderr)

@@ -14,27 +14,13 @@ import torch
 
 from defocus_common.files import refuse_overwrite
 from defocus_common.scene import FrameInfo, Scene, SceneInfo, read_scene
+from defocus_common.solve_options import SolveRequest
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics
 from depth_server.prior.base import DepthPrior
-from depth_server.solve import BlurredFrame, Progress, SolveOptions, SolveResult, solve
+from depth_server.solve import BlurredFrame, Progress, SolveResult, solve
 
-PRIORS = ("none", "marigold-lcm")
 PAPER_BEST_F_NUMBER = 8.0
 OUTPUT_FILES = ("depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "solve.json", "metrics.json")
-
-
-@dataclass(frozen=True)
-class PriorSettings:
-    """Which prior, and what it needs: Marigold weights (path or hub id), processing resolution."""
-
-    name: str = "none"
-    marigold: str | None = None
-    processing_resolution: int | None = None
-    empty_text_embedding: torch.Tensor | None = None
-
-    def __post_init__(self) -> None:
-        if self.name not in PRIORS:
-            raise ValueError(f"prior must be one of {PRIORS}, got {self.name!r}")
 
 
 @dataclass
@@ -42,6 +28,7 @@ class SceneSolve:
     result: SolveResult
     frames: list[FrameInfo]
     metrics: DepthMetrics | None
+    prior: str
 
 
 def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> list[FrameInfo]:
@@ -78,52 +65,53 @@ def resolve_device(device: str) -> torch.device:
     return resolved
 
 
-def build_prior(settings: PriorSettings, aif: torch.Tensor, options: SolveOptions) -> DepthPrior:
-    """The prior for this AIF image [1, 3, H, W]."""
-    if settings.name == "none":
+def build_prior(
+    request: SolveRequest, aif: torch.Tensor, empty_text_embedding: torch.Tensor | None = None
+) -> DepthPrior:
+    """The prior ``request`` names, built for this AIF image [1, 3, H, W]."""
+    if request.prior == "none":
         from depth_server.prior.smooth import SmoothDepthPrior
 
         return SmoothDepthPrior(*aif.shape[-2:], device=aif.device)
     from depth_server.prior.marigold import WEIGHTS_HELP, MarigoldLCMPrior, MarigoldWeightsError, load_marigold
 
-    if not settings.marigold:
+    if not request.marigold:
         raise MarigoldWeightsError(f"--prior marigold-lcm needs --marigold PATH_OR_ID. {WEIGHTS_HELP}")
-    components = load_marigold(settings.marigold, device=aif.device, empty_text_embedding=settings.empty_text_embedding)
+    components = load_marigold(request.marigold, device=aif.device, empty_text_embedding=empty_text_embedding)
+    options = request.options
     return MarigoldLCMPrior(
-        components, aif, processing_resolution=settings.processing_resolution, lr=options.lr_latent, seed=options.seed
+        components, aif, processing_resolution=request.processing_resolution, lr=options.lr_latent, seed=options.seed
     )
 
 
 def solve_scene(
     scene: Scene,
-    options: SolveOptions = SolveOptions(),
-    prior: PriorSettings = PriorSettings(),
+    request: SolveRequest = SolveRequest(),
     *,
-    blurred: Sequence[float] | str | None = None,
-    blurred_weights: Sequence[float] | None = None,
     device: str = "cpu",
     progress: Callable[[Progress], None] | None = None,
-    eval_range_m: tuple[float, float] = (1e-3, math.inf),
+    empty_text_embedding: torch.Tensor | None = None,
 ) -> SceneSolve:
     """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view."""
-    frames = select_blurred(scene.info, blurred)
-    if blurred_weights is not None and len(blurred_weights) != len(frames):
-        raise ValueError(f"blurred_weights has {len(blurred_weights)} weights for {len(frames)} blurred frames")
-    weights = list(blurred_weights) if blurred_weights is not None else [1.0] * len(frames)
+    frames = select_blurred(scene.info, request.blurred)
+    weights = request.blurred_weights
+    if weights is not None and len(weights) != len(frames):
+        raise ValueError(f"blurred_weights has {len(weights)} weights for {len(frames)} blurred frames")
+    weights = list(weights) if weights is not None else [1.0] * len(frames)
     torch_device = resolve_device(device)
     aif = _tensor(scene.aif_image, torch_device)
     observations = [
         BlurredFrame(_tensor(scene.image(f), torch_device), scene.info.lens.at(f.f_number), w, f.file)
         for f, w in zip(frames, weights, strict=True)
     ]
-    result = solve(aif, observations, build_prior(prior, aif, options), options, progress)
+    prior = build_prior(request, aif, empty_text_embedding)
+    result = solve(aif, observations, prior, request.options, progress)
     metrics = None
     rs = scene.info.realsense
     if rs is not None and rs.view == "aif" and scene.realsense_depth_m is not None:
-        metrics = depth_metrics(
-            result.depth_m, scene.realsense_depth_m, min_depth_m=eval_range_m[0], max_depth_m=eval_range_m[1]
-        )
-    return SceneSolve(result=result, frames=frames, metrics=metrics)
+        lo, hi = request.eval_range_m
+        metrics = depth_metrics(result.depth_m, scene.realsense_depth_m, min_depth_m=lo, max_depth_m=hi)
+    return SceneSolve(result=result, frames=frames, metrics=metrics, prior=request.prior)
 
 
 def write_depth_png(path: Path, depth_m: np.ndarray, title: str) -> None:
@@ -143,7 +131,7 @@ def write_depth_png(path: Path, depth_m: np.ndarray, title: str) -> None:
     plt.close(fig)
 
 
-def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve, prior: PriorSettings) -> list[Path]:
+def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[Path]:
     """Write depth.npy, depth_mm.png, depth.png, confidence.npy, solve.json (and metrics.json). Never overwrites."""
     from PIL import Image
 
@@ -157,7 +145,7 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve, prior: PriorS
     if millimetres.max() > np.iinfo(np.uint16).max:
         raise ValueError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
     Image.fromarray(millimetres.astype(np.uint16)).save(out_dir / "depth_mm.png")
-    write_depth_png(out_dir / "depth.png", result.depth_m, f"{scene.info.name or scene.info.id} — prior {prior.name}")
+    write_depth_png(out_dir / "depth.png", result.depth_m, f"{scene.info.name or scene.info.id} — prior {solved.prior}")
     record: dict[str, Any] = {
         "scene": {"id": scene.info.id, "name": scene.info.name, "root": str(scene.root) if scene.root else None},
         "frames": [{"file": f.file, "f_number": f.f_number} for f in solved.frames],
@@ -182,13 +170,12 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve, prior: PriorS
 def solve_scene_dir(
     scene_dir: Path,
     out_dir: Path,
-    options: SolveOptions = SolveOptions(),
-    prior: PriorSettings = PriorSettings(),
+    request: SolveRequest = SolveRequest(),
     **kwargs: Any,
 ) -> SceneSolve:
     """Read a scene directory, solve it and write the result files into ``out_dir``."""
     scene = read_scene(scene_dir)
     refuse_overwrite(Path(out_dir), OUTPUT_FILES)  # before minutes of work, and again when writing
-    solved = solve_scene(scene, options, prior, **kwargs)
-    write_outputs(out_dir, scene, solved, prior)
+    solved = solve_scene(scene, request, **kwargs)
+    write_outputs(out_dir, scene, solved)
     return solved

@@ -20,75 +20,11 @@ import torch
 import torch.nn.functional as F
 
 from defocus_common.lens import ThinLens
+from defocus_common.solve_options import SolveOptions
 from depth_server.optics import coc_diameter_px, plan_window, render_defocus
 from depth_server.optics.coc import coc_ddepth_px_per_m
 from depth_server.optics.psf import get_psf
 from depth_server.prior.base import DepthPrior
-
-SIDES = ("far", "near")
-
-
-@dataclass(frozen=True)
-class SolveOptions:
-    """Solver settings; the defaults are the paper's.
-
-    Attributes:
-        iterations: Adam steps (paper: 200).
-        lr_latent: learning rate of z_T (paper: 1.5e-3).
-        lr_scale: learning rate of a and b (paper: 5e-3).
-        s_min, s_max: scene bounds in metres (paper: 1.49, 3.5). For the affine map they bound the
-            offset and the scale; for prior ``none`` they are the depth range itself.
-        psf: ``"disc"`` or ``"gaussian"``.
-        max_window: largest PSF window in pixels (odd; paper: 63).
-        fix_latent: optimise a and b only, z_T fixed (the paper's ablation).
-        side: ``"far"`` or ``"near"`` of the focus distance, for prior ``none``.
-        early_stop_rel: stop when the loss improved by less than this fraction over
-            ``early_stop_patience`` iterations; None runs every iteration.
-        border_px: frame margin left out of the loss (zero-flux borders of the model); None = the
-            support radius of the largest CoC the depth bounds allow, capped by the window and by
-            1/8 of the frame's shorter side.
-        seed: seeds z_T's initialisation; runs are deterministic on the CPU.
-        confidence_ref_m: depth uncertainty at which the confidence is 0.5.
-    """
-
-    iterations: int = 200
-    lr_latent: float = 1.5e-3
-    lr_scale: float = 5e-3
-    s_min: float = 1.49
-    s_max: float = 3.5
-    psf: str = "disc"
-    max_window: int = 63
-    fix_latent: bool = False
-    side: str = "far"
-    early_stop_rel: float | None = None
-    early_stop_patience: int = 20
-    border_px: int | None = None
-    seed: int = 0
-    confidence_ref_m: float = 0.05
-
-    def __post_init__(self) -> None:
-        def positive(name: str) -> None:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"SolveOptions.{name} must be finite and > 0, got {value!r}")
-
-        for name in ("lr_latent", "lr_scale", "s_min", "s_max", "confidence_ref_m"):
-            positive(name)
-        if self.s_min >= self.s_max:
-            raise ValueError(f"SolveOptions.s_min must be < s_max, got s_min={self.s_min} ≥ s_max={self.s_max}")
-        if not isinstance(self.iterations, int) or self.iterations < 1:
-            raise ValueError(f"SolveOptions.iterations must be an integer ≥ 1, got {self.iterations!r}")
-        if not isinstance(self.max_window, int) or self.max_window < 1 or self.max_window % 2 == 0:
-            raise ValueError(f"SolveOptions.max_window must be an odd integer ≥ 1, got {self.max_window!r}")
-        get_psf(self.psf)
-        if self.side not in SIDES:
-            raise ValueError(f"SolveOptions.side must be one of {SIDES}, got {self.side!r}")
-        if self.early_stop_rel is not None and not (0 < self.early_stop_rel < 1):
-            raise ValueError(f"SolveOptions.early_stop_rel must be in (0, 1) or None, got {self.early_stop_rel!r}")
-        if self.early_stop_patience < 1:
-            raise ValueError(f"SolveOptions.early_stop_patience must be ≥ 1, got {self.early_stop_patience!r}")
-        if self.border_px is not None and self.border_px < 0:
-            raise ValueError(f"SolveOptions.border_px must be ≥ 0 or None, got {self.border_px!r}")
 
 
 @dataclass(frozen=True)

@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 import torch
 
+from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.prior import SmoothDepthPrior
 from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold
-from depth_server.scene_solve import PriorSettings, select_blurred, solve_scene
-from depth_server.solve import BlurredFrame, SolveOptions, solve
+from depth_server.scene_solve import select_blurred, solve_scene
+from depth_server.solve import BlurredFrame, solve
 from tests.scenes import LENS, blur, make_scene, slanted_plane, texture
 from tests.tiny_marigold import build_tiny_marigold
 
@@ -122,7 +123,8 @@ def test_joint_loss_over_several_apertures_and_confidence():
     aif = texture(96, 128)
     depth = np.full((96, 128), 2.0, dtype=np.float32)
     scene = make_scene(aif, depth, f_numbers=(4.0, 8.0, 16.0))
-    solved = solve_scene(scene, SolveOptions(iterations=150), blurred="all", blurred_weights=[1.0, 1.0, 0.5])
+    request = SolveRequest(SolveOptions(iterations=150), blurred="all", blurred_weights=(1.0, 1.0, 0.5))
+    solved = solve_scene(scene, request)
     assert [f.f_number for f in solved.frames] == [4.0, 8.0, 16.0]
     assert float(np.sqrt(np.mean((solved.result.depth_m - 2.0) ** 2))) < 0.02
     assert solved.metrics is not None and solved.metrics.delta1 == 1.0
@@ -132,7 +134,7 @@ def test_joint_loss_over_several_apertures_and_confidence():
     flat = aif.copy()
     flat[:, :48] = 0.3
     flat_scene = make_scene(flat, depth, f_numbers=(8.0,))
-    flat_conf = solve_scene(flat_scene, SolveOptions(iterations=30)).result.confidence
+    flat_conf = solve_scene(flat_scene, SolveRequest(SolveOptions(iterations=30))).result.confidence
     assert flat_conf[20:76, 8:30].mean() < 0.5 * flat_conf[20:76, 70:120].mean()
 
 
@@ -140,7 +142,7 @@ def test_early_stop_on_a_plateau():
     aif = texture(48, 64)
     depth = np.full((48, 64), 1.8, dtype=np.float32)
     scene = make_scene(aif, depth)
-    solved = solve_scene(scene, SolveOptions(iterations=400, early_stop_rel=1e-2, early_stop_patience=10))
+    solved = solve_scene(scene, SolveRequest(SolveOptions(iterations=400, early_stop_rel=1e-2, early_stop_patience=10)))
     assert solved.result.stopped_early and solved.result.iterations_run < 400
 
 
@@ -179,7 +181,9 @@ def test_bad_solver_inputs():
         other = BlurredFrame(frame.image, LENS.at(4.0).__class__(0.05, 1.0, 4.0, 32e-6))
         solve(aif, [frame, other], SmoothDepthPrior(16, 16))
     with pytest.raises(ValueError, match="prior must be one of"):
-        PriorSettings("midas")
+        SolveRequest(prior="midas")
+    with pytest.raises(ValueError, match="psf must be one of"):
+        SolveOptions(psf="box")
 
 
 def test_near_side_prior_none():

@@ -1,0 +1,190 @@
+"""Solve settings shared by every side: the offline CLI, the service and the capture agent's client.
+
+Pure Python (no torch), so that the agent can parse and send the same options the server solves with.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+PRIORS = ("none", "marigold-lcm")
+PSF_NAMES = ("disc", "gaussian")
+SIDES = ("far", "near")
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Solver settings; the defaults are the paper's.
+
+    Attributes:
+        iterations: Adam steps (paper: 200).
+        lr_latent: learning rate of z_T (paper: 1.5e-3).
+        lr_scale: learning rate of a and b (paper: 5e-3).
+        s_min, s_max: scene bounds in metres (paper: 1.49, 3.5). For the affine map they bound the
+            offset and the scale; for prior ``none`` they are the depth range itself.
+        psf: ``"disc"`` or ``"gaussian"``.
+        max_window: largest PSF window in pixels (odd; paper: 63).
+        fix_latent: optimise a and b only, z_T fixed (the paper's ablation).
+        side: ``"far"`` or ``"near"`` of the focus distance, for prior ``none``.
+        early_stop_rel: stop when the loss improved by less than this fraction over
+            ``early_stop_patience`` iterations; None runs every iteration.
+        border_px: frame margin left out of the loss (zero-flux borders of the model); None = the
+            support radius of the largest CoC the depth bounds allow, capped by the window and by
+            1/8 of the frame's shorter side.
+        seed: seeds z_T's initialisation; runs are deterministic on the CPU.
+        confidence_ref_m: depth uncertainty at which the confidence is 0.5.
+    """
+
+    iterations: int = 200
+    lr_latent: float = 1.5e-3
+    lr_scale: float = 5e-3
+    s_min: float = 1.49
+    s_max: float = 3.5
+    psf: str = "disc"
+    max_window: int = 63
+    fix_latent: bool = False
+    side: str = "far"
+    early_stop_rel: float | None = None
+    early_stop_patience: int = 20
+    border_px: int | None = None
+    seed: int = 0
+    confidence_ref_m: float = 0.05
+
+    def __post_init__(self) -> None:
+        def positive(name: str) -> None:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"SolveOptions.{name} must be finite and > 0, got {value!r}")
+
+        for name in ("lr_latent", "lr_scale", "s_min", "s_max", "confidence_ref_m"):
+            positive(name)
+        if self.s_min >= self.s_max:
+            raise ValueError(f"SolveOptions.s_min must be < s_max, got s_min={self.s_min} ≥ s_max={self.s_max}")
+        if not isinstance(self.iterations, int) or self.iterations < 1:
+            raise ValueError(f"SolveOptions.iterations must be an integer ≥ 1, got {self.iterations!r}")
+        if not isinstance(self.max_window, int) or self.max_window < 1 or self.max_window % 2 == 0:
+            raise ValueError(f"SolveOptions.max_window must be an odd integer ≥ 1, got {self.max_window!r}")
+        if self.psf not in PSF_NAMES:
+            raise ValueError(f"SolveOptions.psf must be one of {PSF_NAMES}, got {self.psf!r}")
+        if self.side not in SIDES:
+            raise ValueError(f"SolveOptions.side must be one of {SIDES}, got {self.side!r}")
+        if self.early_stop_rel is not None and not (0 < self.early_stop_rel < 1):
+            raise ValueError(f"SolveOptions.early_stop_rel must be in (0, 1) or None, got {self.early_stop_rel!r}")
+        if self.early_stop_patience < 1:
+            raise ValueError(f"SolveOptions.early_stop_patience must be ≥ 1, got {self.early_stop_patience!r}")
+        if self.border_px is not None and self.border_px < 0:
+            raise ValueError(f"SolveOptions.border_px must be ≥ 0 or None, got {self.border_px!r}")
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    """What to solve a scene with: solver options, prior and frame selection.
+
+    Attributes:
+        options: the solver's settings.
+        prior: ``"none"`` or ``"marigold-lcm"``.
+        marigold: Marigold-LCM weights (local folder or hub id), for offline solves; the service uses its own.
+        processing_resolution: Marigold's long edge; None = the checkpoint's default.
+        blurred: f-numbers of the blurred frames to fit, ``"all"``, or None (the one nearest f/8).
+        blurred_weights: loss weight per selected blurred frame (None = equal).
+        eval_range_m: valid reference depths for the metrics.
+    """
+
+    options: SolveOptions = field(default_factory=SolveOptions)
+    prior: str = "none"
+    marigold: str | None = None
+    processing_resolution: int | None = None
+    blurred: tuple[float, ...] | str | None = None
+    blurred_weights: tuple[float, ...] | None = None
+    eval_range_m: tuple[float, float] = (1e-3, math.inf)
+
+    def __post_init__(self) -> None:
+        if self.prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")
+        if isinstance(self.blurred, str) and self.blurred != "all":
+            raise ValueError(f"blurred must be f-numbers or 'all', got {self.blurred!r}")
+        if self.processing_resolution is not None and self.processing_resolution < 8:
+            raise ValueError(f"processing_resolution must be ≥ 8, got {self.processing_resolution}")
+        lo, hi = self.eval_range_m
+        if not (0 <= lo < hi):
+            raise ValueError(f"eval range must satisfy 0 ≤ min < max, got {lo} and {hi}")
+
+
+def _odd_window(text: str) -> int:
+    value = int(text)
+    if value < 1 or value % 2 == 0:
+        raise argparse.ArgumentTypeError(f"must be an odd integer ≥ 1, got {value}")
+    return value
+
+
+def _blurred(text: str) -> str | float:
+    if text == "all":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an f-number or 'all', got {text!r}") from None
+
+
+def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool = True) -> None:
+    """The solve options, the same on every command that solves or submits a solve."""
+    defaults = SolveOptions()
+    group = parser.add_argument_group("solve options (defaults: the paper's)")
+    group.add_argument("--prior", choices=PRIORS, default="none", help="depth prior (default none: defocus alone)")
+    if marigold_path:
+        group.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights: local folder or hub id")
+    group.add_argument("--processing-resolution", type=int, help="Marigold's long edge (default: the checkpoint's)")
+    group.add_argument(
+        "--blurred",
+        type=_blurred,
+        nargs="+",
+        help="f-numbers of the blurred frames to fit, or 'all' (default: nearest f/8)",
+    )
+    group.add_argument("--blurred-weights", type=float, nargs="+", help="loss weight per blurred frame")
+    group.add_argument("--iterations", type=int, default=defaults.iterations)
+    group.add_argument("--lr-latent", type=float, default=defaults.lr_latent)
+    group.add_argument("--lr-scale", type=float, default=defaults.lr_scale)
+    group.add_argument("--s-min", type=float, default=defaults.s_min, help="scene bound s_min in m")
+    group.add_argument("--s-max", type=float, default=defaults.s_max, help="scene bound s_max in m")
+    group.add_argument("--psf", choices=PSF_NAMES, default=defaults.psf)
+    group.add_argument("--max-window", type=_odd_window, default=defaults.max_window)
+    group.add_argument("--fix-latent", action="store_true", help="optimise a and b only (the paper's ablation)")
+    group.add_argument("--side", choices=SIDES, default=defaults.side, help="side of focus, prior none")
+    group.add_argument("--early-stop", type=float, metavar="REL", help="stop on a relative-loss plateau below REL")
+    group.add_argument("--seed", type=int, default=defaults.seed)
+    group.add_argument("--eval-min-m", type=float, default=1e-3, help="metrics: nearest valid reference depth")
+    group.add_argument("--eval-max-m", type=float, default=math.inf, help="metrics: farthest valid reference depth")
+
+
+def solve_request_from_args(args: argparse.Namespace) -> SolveRequest:
+    """A SolveRequest from arguments declared by :func:`add_solve_arguments`; ValueError names a bad one."""
+    options = SolveOptions(
+        iterations=args.iterations,
+        lr_latent=args.lr_latent,
+        lr_scale=args.lr_scale,
+        s_min=args.s_min,
+        s_max=args.s_max,
+        psf=args.psf,
+        max_window=args.max_window,
+        fix_latent=args.fix_latent,
+        side=args.side,
+        early_stop_rel=args.early_stop,
+        seed=args.seed,
+    )
+    blurred: Sequence[float | str] | str | None = args.blurred
+    if blurred is not None and "all" in blurred:
+        if len(blurred) > 1:
+            raise ValueError("--blurred: 'all' stands alone")
+        blurred = "all"
+    return SolveRequest(
+        options=options,
+        prior=args.prior,
+        marigold=getattr(args, "marigold", None),
+        processing_resolution=args.processing_resolution,
+        blurred=blurred if blurred in (None, "all") else tuple(float(n) for n in blurred),
+        blurred_weights=None if args.blurred_weights is None else tuple(args.blurred_weights),
+        eval_range_m=(args.eval_min_m, args.eval_max_m),
+    )
