@@ -6,15 +6,19 @@ BIN    := $(VENV)/bin
 TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
 
-.PHONY: install test lint demo bench clean
+.PHONY: install proto test lint demo bench clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py proto/defocus/v1/*.proto
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet "$(TORCH)"
 	$(BIN)/pip install --quiet -e ".[agent,server,calib,dev]"
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# The gRPC code is generated next to the .proto files; every install runs this too (setup.py).
+proto: $(STAMP)
+	$(BIN)/python proto/generate.py
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from defocus_common.lens import PAPER_LENS, ThinLens
 from defocus_common.solve_options import add_solve_arguments, solve_request_from_args
+from depth_server.service.scenes import Limits
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,7 +44,68 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")
     add_solve_arguments(solve)
     solve.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
+
+    limits = Limits()
+    serve = commands.add_parser(
+        "serve",
+        help="run the gRPC depth service",
+        description="Serve DepthService: resumable scene uploads, a durable job queue with one worker per device, "
+        "results. State lives in --data-dir and survives restarts.",
+    )
+    serve.add_argument("--listen", default="127.0.0.1:50051", help="HOST:PORT (default 127.0.0.1:50051; port 0 = any)")
+    serve.add_argument("--data-dir", type=Path, default=Path("depth-server-data"), help="scenes, jobs and results")
+    serve.add_argument("--device", default="cpu", help="comma-separated devices, one worker each: cpu or cuda:0,cuda:1")
+    serve.add_argument("--max-queue", type=int, default=64, help="queued jobs before RESOURCE_EXHAUSTED")
+    serve.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights for jobs with prior marigold-lcm")
+    serve.add_argument("--token-file", type=Path, help="'RIG TOKEN' lines; without it every caller is rig 'default'")
+    serve.add_argument("--tls-cert", type=Path, help="PEM certificate chain")
+    serve.add_argument("--tls-key", type=Path, help="PEM private key")
+    serve.add_argument("--client-ca", type=Path, help="PEM CA bundle: require client certificates (mutual TLS)")
+    serve.add_argument("--max-scene-bytes", type=int, default=limits.max_scene_bytes, help="encoded bytes per scene")
+    serve.add_argument("--max-array-bytes", type=int, default=limits.max_array_bytes, help="decoded bytes per array")
+    serve.add_argument("--max-image-side", type=int, default=limits.max_image_side, help="pixels per image side")
+    serve.add_argument("--max-concurrent-uploads", type=int, default=limits.max_concurrent_uploads)
+    serve.add_argument("--max-chunk-bytes", type=int, default=limits.max_chunk_bytes)
+    serve.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     return parser
+
+
+def _run_serve(args: argparse.Namespace) -> int:
+    import asyncio
+    import logging
+
+    from depth_server.service.server import ServerConfig, serve
+
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    devices = tuple(d.strip() for d in args.device.split(",") if d.strip())
+    try:
+        from depth_server.scene_solve import resolve_device
+
+        for device in devices:
+            resolve_device(device)
+        config = ServerConfig(
+            listen=args.listen,
+            data_dir=args.data_dir,
+            devices=devices,
+            max_queue=args.max_queue,
+            limits=Limits(
+                args.max_scene_bytes,
+                args.max_array_bytes,
+                args.max_image_side,
+                args.max_concurrent_uploads,
+                args.max_chunk_bytes,
+            ),
+            token_file=args.token_file,
+            tls_cert=args.tls_cert,
+            tls_key=args.tls_key,
+            client_ca=args.client_ca,
+            marigold=args.marigold,
+        )
+        asyncio.run(serve(config, announce=lambda line: print(line, flush=True)))
+    except (ValueError, OSError) as error:
+        print(f"depth-server serve: {error}", file=sys.stderr)
+        return 2
+    return 0
 
 
 def _run_solve(args: argparse.Namespace) -> int:
@@ -116,6 +178,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"wrote {args.out}/")
     elif args.command == "solve":
         return _run_solve(args)
+    elif args.command == "serve":
+        return _run_serve(args)
     return 0
 
 

@@ -93,9 +93,21 @@ if TRITON_AVAILABLE:
 
     @triton.jit
     def _normaliser_kernel(
-        depth_ptr, inv_norm_ptr, radius_ptr, H, W, tiles_x, n_tiles, k, focus, cap, sigma0,
-        PSF: tl.constexpr, TH: tl.constexpr, TW: tl.constexpr,
-    ):  # fmt: skip
+        depth_ptr,
+        inv_norm_ptr,
+        radius_ptr,
+        H,
+        W,
+        tiles_x,
+        n_tiles,
+        k,
+        focus,
+        cap,
+        sigma0,
+        PSF: tl.constexpr,
+        TH: tl.constexpr,
+        TW: tl.constexpr,
+    ):
         t = tl.program_id(0)
         b = tl.program_id(1)
         idx = tl.arange(0, TH * TW)
@@ -116,9 +128,25 @@ if TRITON_AVAILABLE:
 
     @triton.jit
     def _forward_kernel(
-        image_ptr, depth_ptr, inv_norm_ptr, out_ptr, radius_ptr, C, H, W, tiles_x, n_tiles, k, focus, cap, sigma0,
-        PSF: tl.constexpr, BLOCK_C: tl.constexpr, TH: tl.constexpr, TW: tl.constexpr,
-    ):  # fmt: skip
+        image_ptr,
+        depth_ptr,
+        inv_norm_ptr,
+        out_ptr,
+        radius_ptr,
+        C,
+        H,
+        W,
+        tiles_x,
+        n_tiles,
+        k,
+        focus,
+        cap,
+        sigma0,
+        PSF: tl.constexpr,
+        BLOCK_C: tl.constexpr,
+        TH: tl.constexpr,
+        TW: tl.constexpr,
+    ):
         t = tl.program_id(0)
         b = tl.program_id(1)
         acc_t = inv_norm_ptr.dtype.element_ty
@@ -148,11 +176,29 @@ if TRITON_AVAILABLE:
 
     @triton.jit
     def _backward_kernel(
-        image_ptr, depth_ptr, grad_out_ptr, grad_image_ptr, grad_depth_ptr, radius_ptr,
-        C, H, W, tiles_x, n_tiles, k, focus, cap, sigma0,
-        PSF: tl.constexpr, NEED_IMAGE: tl.constexpr, NEED_DEPTH: tl.constexpr, ACC: tl.constexpr,
-        BLOCK_C: tl.constexpr, TH: tl.constexpr, TW: tl.constexpr,
-    ):  # fmt: skip
+        image_ptr,
+        depth_ptr,
+        grad_out_ptr,
+        grad_image_ptr,
+        grad_depth_ptr,
+        radius_ptr,
+        C,
+        H,
+        W,
+        tiles_x,
+        n_tiles,
+        k,
+        focus,
+        cap,
+        sigma0,
+        PSF: tl.constexpr,
+        NEED_IMAGE: tl.constexpr,
+        NEED_DEPTH: tl.constexpr,
+        ACC: tl.constexpr,
+        BLOCK_C: tl.constexpr,
+        TH: tl.constexpr,
+        TW: tl.constexpr,
+    ):
         t = tl.program_id(0)
         b = tl.program_id(1)
         acc_t = ACC
@@ -185,16 +231,20 @@ if TRITON_AVAILABLE:
                 norm += w
                 norm_dc += wd
                 ok = inside & (ty >= 0) & (ty < H) & (tx >= 0) & (tx < W)
-                g = tl.load(grad_out_ptr + plane[:, None] + (ty * W + tx)[None, :], mask=ch_ok[:, None] & ok[None, :],
-                            other=0.0).to(acc_t)  # fmt: skip
+                g = tl.load(
+                    grad_out_ptr + plane[:, None] + (ty * W + tx)[None, :], mask=ch_ok[:, None] & ok[None, :], other=0.0
+                ).to(acc_t)
                 gathered += g * w[None, :]
                 xg = tl.sum(x * g, axis=0)
                 dot_w += w * xg
                 dot_dc += wd * xg
         inv = 1.0 / norm
         if NEED_IMAGE:
-            tl.store(grad_image_ptr + plane[:, None] + own[None, :],
-                     (gathered * inv[None, :]).to(grad_image_ptr.dtype.element_ty), mask=own_mask)  # fmt: skip
+            tl.store(
+                grad_image_ptr + plane[:, None] + own[None, :],
+                (gathered * inv[None, :]).to(grad_image_ptr.dtype.element_ty),
+                mask=own_mask,
+            )
         if NEED_DEPTH:
             grad_c = (dot_dc - norm_dc * inv * dot_w) * inv
             raw = k * tl.abs(d - focus) / d
@@ -249,11 +299,27 @@ class _TritonDefocus(torch.autograd.Function):
         scalars = (lens.coc_scale_px, lens.focus_distance_m, coc_cap_px, getattr(psf, "sigma_floor_px", 0.25))
         inv_norm = torch.empty((b, 1, h, w), dtype=acc, device=image.device)
         grid = (n_tiles, b)
-        _normaliser_kernel[grid](depth_m, inv_norm, own, h, w, tiles_x, n_tiles, *scalars,
-                                 PSF=psf_code(psf), TH=tile[0], TW=tile[1])  # fmt: skip
+        _normaliser_kernel[grid](
+            depth_m, inv_norm, own, h, w, tiles_x, n_tiles, *scalars, PSF=psf_code(psf), TH=tile[0], TW=tile[1]
+        )
         out = torch.empty_like(image)
-        _forward_kernel[grid](image, depth_m, inv_norm, out, reach, c, h, w, tiles_x, n_tiles, *scalars,
-                              PSF=psf_code(psf), BLOCK_C=block_c, TH=tile[0], TW=tile[1])  # fmt: skip
+        _forward_kernel[grid](
+            image,
+            depth_m,
+            inv_norm,
+            out,
+            reach,
+            c,
+            h,
+            w,
+            tiles_x,
+            n_tiles,
+            *scalars,
+            PSF=psf_code(psf),
+            BLOCK_C=block_c,
+            TH=tile[0],
+            TW=tile[1],
+        )
         ctx.save_for_backward(image, depth_m, own)
         ctx.args = (lens, coc_cap_px, psf, tile, scalars)
         return out
@@ -269,10 +335,26 @@ class _TritonDefocus(torch.autograd.Function):
         grad_image = torch.empty_like(image) if need_image else image  # a placeholder pointer when unused
         grad_depth = torch.empty_like(depth_m) if need_depth else depth_m
         _backward_kernel[(n_tiles, b)](
-            image, depth_m, grad_out.contiguous(), grad_image, grad_depth, own, c, h, w, tiles_x, n_tiles, *scalars,
-            PSF=psf_code(psf), NEED_IMAGE=need_image, NEED_DEPTH=need_depth, ACC=_acc_dtype(image),
-            BLOCK_C=block_c, TH=tile[0], TW=tile[1],
-        )  # fmt: skip
+            image,
+            depth_m,
+            grad_out.contiguous(),
+            grad_image,
+            grad_depth,
+            own,
+            c,
+            h,
+            w,
+            tiles_x,
+            n_tiles,
+            *scalars,
+            PSF=psf_code(psf),
+            NEED_IMAGE=need_image,
+            NEED_DEPTH=need_depth,
+            ACC=_acc_dtype(image),
+            BLOCK_C=block_c,
+            TH=tile[0],
+            TW=tile[1],
+        )
         return (grad_image if need_image else None), (grad_depth if need_depth else None), None, None, None, None, None
 
 

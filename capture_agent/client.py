@@ -1,0 +1,238 @@
+"""DepthClient: the rig's side of DepthService — resumable uploads, jobs, progress and results.
+
+Retries are explicit and bounded: UNAVAILABLE and DEADLINE_EXCEEDED are retried with exponential
+backoff (a restarted or late server), everything else is raised as :class:`DepthServiceError`
+carrying the status code and the server's message. An upload resumes from the bytes the server
+reports holding, so nothing acknowledged is sent twice.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TypeVar
+
+import grpc
+import numpy as np
+
+from defocus.v1 import depth_service_pb2 as pb
+from defocus.v1 import depth_service_pb2_grpc as pb_grpc
+from defocus_common.files import refuse_overwrite
+from defocus_common.scene import read_scene
+from defocus_common.solve_options import SolveRequest
+from defocus_common.wire import CHUNK_BYTES, EncodedArray, encode_array, request_to_proto
+
+RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+T = TypeVar("T")
+
+
+class DepthServiceError(RuntimeError):
+    """A call the server refused; ``code`` is the gRPC status code."""
+
+    def __init__(self, code: grpc.StatusCode, message: str) -> None:
+        super().__init__(f"{code.name}: {message}")
+        self.code = code
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    attempts: int = 8
+    first_delay_s: float = 0.25
+    max_delay_s: float = 8.0
+
+
+def _encoded_scene(scene_dir: Path) -> tuple[pb.SceneManifest, dict[str, EncodedArray], str]:
+    scene = read_scene(scene_dir)
+    arrays = dict(scene.frames)
+    if scene.info.realsense is not None and scene.realsense_depth_m is not None:
+        arrays[scene.info.realsense.file] = scene.realsense_depth_m
+    encoded = {name: encode_array(name, np.asarray(a)) for name, a in arrays.items()}
+    scene_json = (Path(scene_dir) / "scene.json").read_text(encoding="utf-8")
+    manifest = pb.SceneManifest(scene_json=scene_json, arrays=[e.manifest for e in encoded.values()])
+    return manifest, encoded, scene.info.id
+
+
+class DepthClient:
+    """A client for one depth server.
+
+    Args:
+        target: ``HOST:PORT``.
+        token: the rig's bearer token, when the server runs with --token-file.
+        root_certificates: PEM CA bundle to verify a TLS server (None = plaintext).
+        client_certificate: (PEM key, PEM chain) for mutual TLS.
+        timeout_s: deadline of each unary call.
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        token: str | None = None,
+        root_certificates: bytes | None = None,
+        client_certificate: tuple[bytes, bytes] | None = None,
+        timeout_s: float = 60.0,
+        retry: RetryPolicy = RetryPolicy(),
+    ) -> None:
+        options = [("grpc.max_receive_message_length", 8 << 20), ("grpc.max_send_message_length", 8 << 20)]
+        if root_certificates is not None or client_certificate is not None:
+            key, chain = client_certificate or (None, None)
+            credentials = grpc.ssl_channel_credentials(root_certificates, key, chain)
+            self.channel = grpc.secure_channel(target, credentials, options=options)
+        else:
+            self.channel = grpc.insecure_channel(target, options=options)
+        self.stub = pb_grpc.DepthServiceStub(self.channel)
+        self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self.timeout_s, self.retry = timeout_s, retry
+        self.bytes_sent = 0  # encoded array bytes sent over this client's life (for checks and reports)
+
+    def close(self) -> None:
+        self.channel.close()
+
+    def __enter__(self) -> DepthClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _call(self, fn: Callable[[], T]) -> T:
+        delay = self.retry.first_delay_s
+        for attempt in range(1, self.retry.attempts + 1):
+            try:
+                return fn()
+            except grpc.RpcError as error:
+                code = error.code()
+                if code not in RETRIED or attempt == self.retry.attempts:
+                    raise DepthServiceError(code, error.details() or "") from None
+                time.sleep(delay)
+                delay = min(delay * 2, self.retry.max_delay_s)
+        raise AssertionError("unreachable")
+
+    # --- uploads ------------------------------------------------------------------------------
+
+    def held_bytes(self, scene_id: str) -> dict[str, int] | None:
+        """Encoded bytes the server holds per array; None when it knows nothing of the scene."""
+        try:
+            reply = self._call(
+                lambda: self.stub.QueryUpload(
+                    pb.QueryUploadRequest(scene_id=scene_id), timeout=self.timeout_s, metadata=self.metadata
+                )
+            )
+        except DepthServiceError as error:
+            if error.code == grpc.StatusCode.NOT_FOUND:
+                return None
+            raise
+        return {a.name: a.received for a in reply.arrays}
+
+    def upload(self, scene_dir: str | Path) -> str:
+        """Upload a scene directory (resuming a broken upload); return its scene id once the server holds it."""
+        manifest, encoded, scene_id = _encoded_scene(Path(scene_dir))
+
+        def attempt() -> pb.UploadReply:
+            held = self.held_bytes(scene_id) or {}
+
+            def messages() -> Iterator[pb.UploadChunk]:
+                yield pb.UploadChunk(manifest=manifest)
+                for name, array in encoded.items():
+                    for offset in range(held.get(name, 0), len(array.data), CHUNK_BYTES):
+                        data = array.data[offset : offset + CHUNK_BYTES]
+                        self.bytes_sent += len(data)
+                        yield pb.UploadChunk(chunk=pb.ArrayChunk(name=name, offset=offset, data=data))
+
+            return self.stub.UploadScene(messages(), metadata=self.metadata)
+
+        return self._call(attempt).scene_id
+
+    # --- jobs ---------------------------------------------------------------------------------
+
+    def submit(self, scene_id: str, request: SolveRequest = SolveRequest()) -> str:
+        message = pb.SubmitJobRequest(scene_id=scene_id, options=request_to_proto(request))
+        status = self._call(lambda: self.stub.SubmitJob(message, timeout=self.timeout_s, metadata=self.metadata))
+        return status.job_id
+
+    def status(self, job_id: str) -> pb.JobStatus:
+        jobs = self._call(
+            lambda: self.stub.ListJobs(pb.ListJobsRequest(), timeout=self.timeout_s, metadata=self.metadata)
+        )
+        for job in jobs.jobs:
+            if job.job_id == job_id:
+                return job
+        raise DepthServiceError(grpc.StatusCode.NOT_FOUND, f"job {job_id} is unknown")
+
+    def watch(self, job_id: str) -> Iterator[pb.JobEvent]:
+        """Events until the job ends; reconnects (bounded) if the server goes away meanwhile."""
+        delay = self.retry.first_delay_s
+        failures = 0
+        while True:
+            try:
+                for event in self.stub.WatchJob(pb.WatchJobRequest(job_id=job_id), metadata=self.metadata):
+                    failures = 0
+                    yield event
+                    if event.status.state in (pb.JOB_STATE_FINISHED, pb.JOB_STATE_FAILED, pb.JOB_STATE_CANCELLED):
+                        return
+                return
+            except grpc.RpcError as error:
+                failures += 1
+                if error.code() not in RETRIED or failures >= self.retry.attempts:
+                    raise DepthServiceError(error.code(), error.details() or "") from None
+                time.sleep(delay)
+                delay = min(delay * 2, self.retry.max_delay_s)
+
+    def cancel(self, job_id: str) -> pb.JobStatus:
+        return self._call(
+            lambda: self.stub.CancelJob(
+                pb.CancelJobRequest(job_id=job_id), timeout=self.timeout_s, metadata=self.metadata
+            )
+        )
+
+    def result(self, job_id: str, out_dir: str | Path) -> pb.ResultMetadata:
+        """Write the job's result files (the same as ``depth-server solve``) into ``out_dir``; never overwrites."""
+        out = Path(out_dir)
+
+        def fetch() -> tuple[pb.ResultMetadata, dict[str, bytes]]:
+            metadata, files, current, expected = None, {}, None, {}
+            for chunk in self.stub.GetResult(pb.GetResultRequest(job_id=job_id), metadata=self.metadata):
+                kind = chunk.WhichOneof("kind")
+                if kind == "metadata":
+                    metadata = chunk.metadata
+                elif kind == "file":
+                    current = chunk.file.name
+                    expected[current] = chunk.file
+                    files[current] = bytearray()
+                elif kind == "chunk" and current == chunk.chunk.name:
+                    files[current] += chunk.chunk.data
+            for name, data in files.items():
+                if len(data) != expected[name].byte_length or hashlib.sha256(data).hexdigest() != expected[name].sha256:
+                    raise DepthServiceError(grpc.StatusCode.DATA_LOSS, f"result file {name} arrived damaged")
+            return metadata, {n: bytes(d) for n, d in files.items()}
+
+        metadata, files = self._call(fetch)
+        refuse_overwrite(out, files)
+        out.mkdir(parents=True, exist_ok=True)
+        for name, data in files.items():
+            (out / name).write_bytes(data)
+        return metadata
+
+    def solve(
+        self,
+        scene_dir: str | Path,
+        out_dir: str | Path,
+        request: SolveRequest = SolveRequest(),
+        progress: Callable[[pb.JobEvent], None] | None = None,
+    ) -> pb.ResultMetadata:
+        """Upload, submit, watch and fetch: the result files land in ``out_dir``."""
+        refuse_overwrite(Path(out_dir), ("depth.npy", "solve.json"))
+        job_id = self.submit(self.upload(scene_dir), request)
+        final = None
+        for event in self.watch(job_id):
+            final = event
+            if progress is not None:
+                progress(event)
+        if final is None or final.status.state != pb.JOB_STATE_FINISHED:
+            state = pb.JobState.Name(final.status.state) if final else "unknown"
+            raise DepthServiceError(
+                grpc.StatusCode.ABORTED, f"job {job_id} ended {state}: {final.status.error if final else ''}"
+            )
+        return self.result(job_id, out_dir)

@@ -1,0 +1,167 @@
+"""What travels over gRPC besides the protocol itself: array encoding, checksums, solve options.
+
+Both sides import this module: the agent to encode, the server to decode and check. Arrays travel as
+their raw row-major bytes (explicit dtype with byte order), zstd-compressed, one frame per array.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import BinaryIO
+
+import numpy as np
+import zstandard
+
+from defocus.v1 import depth_service_pb2 as pb
+from defocus_common.solve_options import SolveOptions, SolveRequest
+
+ARRAY_DTYPES = ("<f4",)
+CHUNK_BYTES = 1 << 20
+ZSTD_LEVEL = 3
+MAX_ZSTD_WINDOW = 1 << 25  # decoder refuses frames asking for larger windows (bounded memory)
+
+
+class WireError(ValueError):
+    """Bytes or a manifest that do not match what they claim; the message names the array."""
+
+
+@dataclass(frozen=True)
+class EncodedArray:
+    manifest: pb.ArrayManifest
+    data: bytes
+
+
+def encode_array(name: str, array: np.ndarray) -> EncodedArray:
+    """The manifest and zstd-encoded bytes of ``array`` (float32, row-major, little-endian)."""
+    if array.dtype != np.float32:
+        raise WireError(f"array {name}: only float32 arrays travel, got {array.dtype}")
+    raw = np.ascontiguousarray(array, dtype="<f4").tobytes()
+    data = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(raw)
+    manifest = pb.ArrayManifest(
+        name=name,
+        dtype="<f4",
+        shape=list(array.shape),
+        byte_length=len(raw),
+        sha256=hashlib.sha256(raw).hexdigest(),
+        codec=pb.CODEC_ZSTD,
+        encoded_length=len(data),
+    )
+    return EncodedArray(manifest, data)
+
+
+def check_array_manifest(m: pb.ArrayManifest) -> None:
+    """Internal consistency of one array's manifest (dtype, shape, lengths, digest form)."""
+    if m.dtype not in ARRAY_DTYPES:
+        raise WireError(f"array {m.name}: dtype must be one of {ARRAY_DTYPES}, got {m.dtype!r}")
+    if not m.shape or any(d == 0 for d in m.shape):
+        raise WireError(f"array {m.name}: shape must have positive dimensions, got {list(m.shape)}")
+    expected = math.prod(m.shape) * np.dtype(m.dtype).itemsize
+    if m.byte_length != expected:
+        raise WireError(f"array {m.name}: byte_length {m.byte_length} ≠ {expected} for shape {list(m.shape)} {m.dtype}")
+    if len(m.sha256) != 64 or any(ch not in "0123456789abcdef" for ch in m.sha256):
+        raise WireError(f"array {m.name}: sha256 must be 64 lowercase hex digits")
+    if m.codec not in (pb.CODEC_NONE, pb.CODEC_ZSTD):
+        raise WireError(f"array {m.name}: unknown codec {m.codec}")
+    if m.codec == pb.CODEC_NONE and m.encoded_length != m.byte_length:
+        raise WireError(f"array {m.name}: with codec NONE encoded_length must equal byte_length")
+    if m.encoded_length == 0:
+        raise WireError(f"array {m.name}: encoded_length must be > 0")
+
+
+def decode_stream(m: pb.ArrayManifest, source: BinaryIO, read_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
+    """Yield the decoded bytes of one array from its encoded stream, checking length and sha256.
+
+    Memory stays bounded (one read plus the zstd window, itself capped) whatever the frame claims:
+    a frame that decodes past ``byte_length`` (a decompression bomb) fails as soon as it does.
+    """
+    digest = hashlib.sha256()
+    total = 0
+    if m.codec == pb.CODEC_ZSTD:
+        decoder = zstandard.ZstdDecompressor(max_window_size=MAX_ZSTD_WINDOW)
+        reader = decoder.stream_reader(source, read_size=read_bytes, read_across_frames=False)
+    else:
+        reader = source
+    try:
+        while True:
+            block = reader.read(read_bytes)
+            if not block:
+                break
+            total += len(block)
+            if total > m.byte_length:
+                raise WireError(f"array {m.name}: decodes past its declared byte_length {m.byte_length}")
+            digest.update(block)
+            yield block
+    except zstandard.ZstdError as error:
+        raise WireError(f"array {m.name}: not a valid zstd frame ({error})") from None
+    if total != m.byte_length:
+        raise WireError(f"array {m.name}: decodes to {total} bytes, its manifest says {m.byte_length}")
+    if digest.hexdigest() != m.sha256:
+        raise WireError(f"array {m.name}: sha256 of the decoded bytes does not match the manifest")
+
+
+def request_to_proto(request: SolveRequest) -> pb.SolveOptions:
+    """The wire form of a solve request (the server's own Marigold weights are used, never a path)."""
+    o = request.options
+    message = pb.SolveOptions(
+        prior=request.prior,
+        iterations=o.iterations,
+        lr_latent=o.lr_latent,
+        lr_scale=o.lr_scale,
+        s_min=o.s_min,
+        s_max=o.s_max,
+        psf=o.psf,
+        max_window=o.max_window,
+        fix_latent=o.fix_latent,
+        side=o.side,
+        seed=o.seed,
+        eval_min_m=request.eval_range_m[0],
+        eval_max_m=request.eval_range_m[1],
+    )
+    if o.early_stop_rel is not None:
+        message.early_stop_rel = o.early_stop_rel
+    if request.processing_resolution is not None:
+        message.processing_resolution = request.processing_resolution
+    if request.blurred == "all":
+        message.blurred_all = True
+    elif request.blurred is not None:
+        message.blurred_f_numbers.extend(request.blurred)
+    if request.blurred_weights is not None:
+        message.blurred_weights.extend(request.blurred_weights)
+    return message
+
+
+def request_from_proto(message: pb.SolveOptions, marigold: str | None = None) -> SolveRequest:
+    """A SolveRequest from the wire; unset fields take the defaults. ValueError names a bad field."""
+    defaults = SolveOptions()
+    fields = (
+        "iterations",
+        "lr_latent",
+        "lr_scale",
+        "s_min",
+        "s_max",
+        "psf",
+        "max_window",
+        "fix_latent",
+        "side",
+        "early_stop_rel",
+        "seed",
+    )
+    values = {f: getattr(message, f) if message.HasField(f) else getattr(defaults, f) for f in fields}
+    if message.blurred_all and message.blurred_f_numbers:
+        raise ValueError("options: blurred_all and blurred_f_numbers exclude each other")
+    blurred = "all" if message.blurred_all else (tuple(message.blurred_f_numbers) or None)
+    return SolveRequest(
+        options=SolveOptions(**values),
+        prior=message.prior if message.HasField("prior") else "none",
+        marigold=marigold,
+        processing_resolution=message.processing_resolution if message.HasField("processing_resolution") else None,
+        blurred=blurred,
+        blurred_weights=tuple(message.blurred_weights) or None,
+        eval_range_m=(
+            message.eval_min_m if message.HasField("eval_min_m") else 1e-3,
+            message.eval_max_m if message.HasField("eval_max_m") else math.inf,
+        ),
+    )

@@ -1,0 +1,1 @@
+"""The gRPC depth service: scene store, durable job queue, servicer."""

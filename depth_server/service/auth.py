@@ -1,0 +1,88 @@
+"""Per-rig bearer tokens: a token file, and a server interceptor that refuses calls without one."""
+
+from __future__ import annotations
+
+import hmac
+import re
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+
+import grpc
+
+RIG_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+ANONYMOUS_RIG = "default"
+OPEN_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
+
+
+def load_tokens(path: Path) -> dict[str, str]:
+    """Read ``RIG TOKEN`` lines (``#`` comments, blank lines allowed); return token → rig."""
+    tokens: dict[str, str] = {}
+    for number, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.split()
+        if len(parts) != 2 or not RIG_NAME.fullmatch(parts[0]) or len(parts[1]) < 16:
+            raise ValueError(f"{path}:{number}: expected 'RIG TOKEN' (rig of A-Za-z0-9._-, token of ≥ 16 characters)")
+        if parts[1] in tokens:
+            raise ValueError(f"{path}:{number}: this token is already given to rig {tokens[parts[1]]!r}")
+        tokens[parts[1]] = parts[0]
+    if not tokens:
+        raise ValueError(f"{path}: no token in the file")
+    return tokens
+
+
+class Authenticator:
+    """Maps call metadata to a rig. Without tokens every caller is the one anonymous rig."""
+
+    def __init__(self, tokens: dict[str, str] | None = None) -> None:
+        self.tokens = tokens
+
+    def rig(self, metadata) -> str | None:
+        if self.tokens is None:
+            return ANONYMOUS_RIG
+        header = dict(metadata or ()).get("authorization", "")
+        if not header.startswith("Bearer "):
+            return None
+        offered = header[len("Bearer ") :].strip()
+        for token, rig in self.tokens.items():
+            if hmac.compare_digest(token.encode(), offered.encode()):
+                return rig
+        return None
+
+
+class AuthInterceptor(grpc.aio.ServerInterceptor):
+    """UNAUTHENTICATED for every call without a valid token, except health checking and reflection."""
+
+    def __init__(self, authenticator: Authenticator) -> None:
+        self.authenticator = authenticator
+
+    async def intercept_service(
+        self,
+        continuation: Callable[[grpc.HandlerCallDetails], Awaitable[grpc.RpcMethodHandler]],
+        details: grpc.HandlerCallDetails,
+    ) -> grpc.RpcMethodHandler:
+        handler = await continuation(details)
+        if handler is None or details.method.startswith(OPEN_PREFIXES):
+            return handler
+        if self.authenticator.rig(details.invocation_metadata) is not None:
+            return handler
+
+        async def refuse(request_or_iterator, context):
+            await context.abort(
+                grpc.StatusCode.UNAUTHENTICATED, "a valid bearer token is required (authorization: Bearer …)"
+            )
+
+        if handler.unary_unary:
+            return grpc.unary_unary_rpc_method_handler(
+                refuse, handler.request_deserializer, handler.response_serializer
+            )
+        if handler.unary_stream:
+            return grpc.unary_stream_rpc_method_handler(
+                refuse, handler.request_deserializer, handler.response_serializer
+            )
+        if handler.stream_unary:
+            return grpc.stream_unary_rpc_method_handler(
+                refuse, handler.request_deserializer, handler.response_serializer
+            )
+        return grpc.stream_stream_rpc_method_handler(refuse, handler.request_deserializer, handler.response_serializer)
