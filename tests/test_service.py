@@ -269,3 +269,114 @@ def test_sigterm_stops_gracefully_and_the_job_resumes(tmp_path, scene_dir):
         assert [e.status.state for e in client.watch(job)][-1] == pb.JOB_STATE_FINISHED
         client.result(job, tmp_path / "out")
     assert (tmp_path / "out" / "depth.npy").exists()
+
+
+ALLOWED = {
+    grpc.StatusCode.INVALID_ARGUMENT,
+    grpc.StatusCode.FAILED_PRECONDITION,
+    grpc.StatusCode.RESOURCE_EXHAUSTED,
+    grpc.StatusCode.ALREADY_EXISTS,
+    grpc.StatusCode.NOT_FOUND,
+}
+
+
+def test_fuzzed_manifests_and_chunks_get_clean_refusals(server, stub, scene_dir):
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    scene_json, arrays = _encoded(scene_dir)
+    names = list(arrays)
+
+    @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+    @given(
+        scene_id=st.from_regex(r"fuzz-[a-z0-9]{1,8}", fullmatch=True),
+        mutation=st.sampled_from(["dtype", "shape", "byte_length", "sha", "codec", "encoded", "json", "none"]),
+        value=st.integers(min_value=0, max_value=2**40),
+        text=st.text(max_size=12),
+        chunks=st.lists(
+            st.tuples(st.sampled_from([*names, "ghost.npy"]), st.integers(0, 70000), st.binary(max_size=2048)),
+            max_size=4,
+        ),
+    )
+    def case(scene_id, mutation, value, text, chunks):
+        manifest = _manifest(scene_json, arrays, id=scene_id)
+        m = manifest.arrays[value % len(manifest.arrays)]
+        if mutation == "dtype":
+            m.dtype = text
+        elif mutation == "shape":
+            m.shape.append(value % 5)
+        elif mutation == "byte_length":
+            m.byte_length = value
+        elif mutation == "sha":
+            m.sha256 = text
+        elif mutation == "codec":
+            m.codec = value % 4
+        elif mutation == "encoded":
+            m.encoded_length = value
+        elif mutation == "json":
+            manifest.scene_json = manifest.scene_json[: value % max(len(manifest.scene_json), 1)] + text
+        messages = [pb.UploadChunk(chunk=pb.ArrayChunk(name=n, offset=o, data=d)) for n, o, d in chunks]
+        try:
+            _upload(stub, manifest, messages)
+        except grpc.RpcError as error:
+            assert error.code() in ALLOWED, (error.code(), error.details())
+            assert error.details()
+
+    case()
+    assert server.healthy()
+
+
+def test_reflection_lists_the_services(server):
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+    with grpc.insecure_channel(server.target) as channel:
+        stub = reflection_pb2_grpc.ServerReflectionStub(channel)
+        request = reflection_pb2.ServerReflectionRequest(list_services="")
+        reply = next(stub.ServerReflectionInfo(iter([request]), timeout=10))
+    names = {s.name for s in reply.list_services_response.service}
+    assert {"defocus.v1.DepthService", "grpc.health.v1.Health"} <= names
+
+
+def test_full_queue_and_cancelling_a_running_job(tmp_path, scene_dir):
+    with ServerProcess(tmp_path / "data", "--max-queue", "1") as server, DepthClient(server.target) as client:
+        scene_id = client.upload(scene_dir)
+        long = SolveRequest(SolveOptions(iterations=5000))
+        running = client.submit(scene_id, long)
+        for event in client.watch(running):
+            if event.status.state == pb.JOB_STATE_RUNNING:
+                break
+        queued = client.submit(scene_id, long)
+        with pytest.raises(DepthServiceError) as info:
+            client.submit(scene_id, long)
+        assert info.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED and "retry in ~" in str(info.value)
+        assert client.cancel(queued).state == pb.JOB_STATE_CANCELLED
+        client.cancel(running)
+        states = [e.status.state for e in client.watch(running)]
+        assert states[-1] == pb.JOB_STATE_CANCELLED
+        assert client.status(running).iteration < 5000
+        with pytest.raises(DepthServiceError) as info:
+            client.result(running, tmp_path / "out")
+        assert info.value.code == grpc.StatusCode.FAILED_PRECONDITION and "cancelled" in str(info.value)
+
+
+def test_tls_and_mutual_tls(tmp_path, scene_dir):
+    from tests.certs import make_certificates
+
+    certs = make_certificates(tmp_path)
+    ca = certs["ca"].read_bytes()
+    tls = ("--tls-cert", str(certs["server"]), "--tls-key", str(certs["server_key"]))
+    fast = RetryPolicy(attempts=1)
+    with ServerProcess(tmp_path / "tls", *tls) as server:
+        with DepthClient(server.target, root_certificates=ca) as client:
+            assert client.upload(scene_dir) == "synthetic-1"
+        with DepthClient(server.target, retry=fast) as plain, pytest.raises(DepthServiceError):
+            plain.held_bytes("synthetic-1")  # plaintext cannot talk to a TLS server
+    with ServerProcess(tmp_path / "mtls", *tls, "--client-ca", str(certs["ca"])) as server:
+        pair = (certs["client_key"].read_bytes(), certs["client"].read_bytes())
+        with DepthClient(server.target, root_certificates=ca, client_certificate=pair) as client:
+            assert client.upload(scene_dir) == "synthetic-1"
+        with (
+            DepthClient(server.target, root_certificates=ca, retry=fast) as anonymous,
+            pytest.raises(DepthServiceError),
+        ):
+            anonymous.held_bytes("synthetic-1")  # no client certificate: refused in the handshake
