@@ -44,7 +44,17 @@ class RetryPolicy:
     max_delay_s: float = 8.0
 
 
-def _encoded_scene(scene_dir: Path) -> tuple[pb.SceneManifest, dict[str, EncodedArray], str]:
+@dataclass(frozen=True)
+class EncodedScene:
+    """A scene directory ready to send: its manifest and each array's encoded bytes."""
+
+    scene_id: str
+    manifest: pb.SceneManifest
+    arrays: dict[str, EncodedArray]
+
+
+def encode_scene(scene_dir: str | Path) -> EncodedScene:
+    """Read and validate a scene directory, then encode every array for the wire."""
     scene = read_scene(scene_dir)
     arrays = dict(scene.frames)
     if scene.info.realsense is not None and scene.realsense_depth_m is not None:
@@ -52,7 +62,7 @@ def _encoded_scene(scene_dir: Path) -> tuple[pb.SceneManifest, dict[str, Encoded
     encoded = {name: encode_array(name, np.asarray(a)) for name, a in arrays.items()}
     scene_json = (Path(scene_dir) / "scene.json").read_text(encoding="utf-8")
     manifest = pb.SceneManifest(scene_json=scene_json, arrays=[e.manifest for e in encoded.values()])
-    return manifest, encoded, scene.info.id
+    return EncodedScene(scene.info.id, manifest, encoded)
 
 
 class DepthClient:
@@ -126,16 +136,17 @@ class DepthClient:
             raise
         return {a.name: a.received for a in reply.arrays}
 
-    def upload(self, scene_dir: str | Path) -> str:
-        """Upload a scene directory (resuming a broken upload); return its scene id once the server holds it."""
-        manifest, encoded, scene_id = _encoded_scene(Path(scene_dir))
+    def upload(self, scene: str | Path | EncodedScene) -> str:
+        """Upload a scene (a directory, or one already encoded), resuming a broken upload; return its
+        scene id once the server holds a verified copy."""
+        encoded = scene if isinstance(scene, EncodedScene) else encode_scene(scene)
 
         def attempt() -> pb.UploadReply:
-            held = self.held_bytes(scene_id) or {}
+            held = self.held_bytes(encoded.scene_id) or {}
 
             def messages() -> Iterator[pb.UploadChunk]:
-                yield pb.UploadChunk(manifest=manifest)
-                for name, array in encoded.items():
+                yield pb.UploadChunk(manifest=encoded.manifest)
+                for name, array in encoded.arrays.items():
                     for offset in range(held.get(name, 0), len(array.data), CHUNK_BYTES):
                         data = array.data[offset : offset + CHUNK_BYTES]
                         self.bytes_sent += len(data)

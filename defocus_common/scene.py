@@ -273,7 +273,7 @@ def parse_scene_info(doc: Any) -> SceneInfo:
     )
 
 
-def _check_frame_array(array: np.ndarray, where: str, shape: tuple[int, ...] | None) -> None:
+def _check_frame_array(array: np.ndarray, where: str, shape: tuple[int, ...] | None, values: bool = True) -> None:
     if array.dtype != np.float32:
         raise SceneError(f"{where} must be float32, got {array.dtype}")
     if array.ndim != 3 or array.shape[2] != 3 or array.shape[0] < 1 or array.shape[1] < 1:
@@ -282,11 +282,23 @@ def _check_frame_array(array: np.ndarray, where: str, shape: tuple[int, ...] | N
         raise SceneError(
             f"{where} has shape {list(array.shape)}, but the aif frame has {list(shape)}: frames must match"
         )
-    if not np.isfinite(array).all():
+    if values:
+        check_frame_values(array, where)
+
+
+def check_frame_values(values: np.ndarray, where: str) -> None:
+    """Frame values must be finite (any block of a frame may be checked on its own)."""
+    if not np.isfinite(values).all():
         raise SceneError(f"{where} holds non-finite values (NaN or inf)")
 
 
-def _check_depth_array(array: np.ndarray, where: str, shape: tuple[int, int] | None) -> None:
+def check_depth_values(values: np.ndarray, where: str) -> None:
+    """Depth values must be finite and ≥ 0 (any block of a depth map may be checked on its own)."""
+    if not np.isfinite(values).all() or (values < 0).any():
+        raise SceneError(f"{where} must hold finite depths ≥ 0 m (0 = invalid)")
+
+
+def _check_depth_array(array: np.ndarray, where: str, shape: tuple[int, int] | None, values: bool = True) -> None:
     if array.dtype != np.float32:
         raise SceneError(f"{where} must be float32, got {array.dtype}")
     if array.ndim != 2:
@@ -295,20 +307,22 @@ def _check_depth_array(array: np.ndarray, where: str, shape: tuple[int, int] | N
         raise SceneError(
             f"{where} has shape {list(array.shape)}; with view 'aif' it must match the aif frame {list(shape)}"
         )
-    if not np.isfinite(array).all() or (array < 0).any():
-        raise SceneError(f"{where} must hold finite depths ≥ 0 m (0 = invalid)")
+    if values:
+        check_depth_values(array, where)
 
 
-def validate_arrays(info: SceneInfo, frames: dict[str, np.ndarray], realsense_depth_m: np.ndarray | None) -> None:
-    """Check every array against ``info``: dtype, shape, agreement between frames, finiteness."""
+def validate_arrays(
+    info: SceneInfo, frames: dict[str, np.ndarray], realsense_depth_m: np.ndarray | None, *, values: bool = True
+) -> None:
+    """Check every array against ``info``: dtype, shape, agreement between frames, and (``values``) finiteness."""
     aif = frames.get(info.aif.file)
     if aif is None:
         raise SceneError(f"aif frame {info.aif.file!r} has no array")
-    _check_frame_array(aif, f"frame {info.aif.file}", None)
+    _check_frame_array(aif, f"frame {info.aif.file}", None, values)
     for frame in info.frames:
         if frame.file not in frames:
             raise SceneError(f"frame {frame.file!r} has no array")
-        _check_frame_array(frames[frame.file], f"frame {frame.file}", aif.shape)
+        _check_frame_array(frames[frame.file], f"frame {frame.file}", aif.shape, values)
     extra = sorted(set(frames) - {f.file for f in info.frames})
     if extra:
         raise SceneError(f"arrays {extra} are not frames of scene.json")
@@ -316,20 +330,24 @@ def validate_arrays(info: SceneInfo, frames: dict[str, np.ndarray], realsense_de
         raise SceneError("realsense depth array and scene.json's realsense entry must come together")
     if info.realsense is not None and realsense_depth_m is not None:
         shape = aif.shape[:2] if info.realsense.view == "aif" else None
-        _check_depth_array(realsense_depth_m, f"realsense depth {info.realsense.file}", shape)
+        _check_depth_array(realsense_depth_m, f"realsense depth {info.realsense.file}", shape, values)
 
 
-def _load_npy(path: Path, where: str) -> np.ndarray:
+def _load_npy(path: Path, where: str, mmap: bool) -> np.ndarray:
     if not path.is_file():
         raise SceneError(f"{where}: file {path.name!r} is missing from {path.parent}")
     try:
-        return np.load(path, allow_pickle=False)
+        return np.load(path, allow_pickle=False, mmap_mode="r" if mmap else None)
     except (ValueError, OSError, EOFError) as error:
         raise SceneError(f"{where}: {path.name!r} is not a readable .npy array ({error})") from None
 
 
-def read_scene(directory: str | os.PathLike[str]) -> Scene:
-    """Read and validate a scene directory. Raises :class:`SceneError` naming the first problem found."""
+def read_scene(directory: str | os.PathLike[str], *, mmap: bool = False, values: bool = True) -> Scene:
+    """Read and validate a scene directory. Raises :class:`SceneError` naming the first problem found.
+
+    ``mmap`` maps the arrays read-only instead of reading them; ``values=False`` skips the checks
+    that read every value (for a caller that checked them while writing the files).
+    """
     root = Path(directory)
     meta = root / "scene.json"
     if not meta.is_file():
@@ -339,11 +357,11 @@ def read_scene(directory: str | os.PathLike[str]) -> Scene:
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise SceneError(f"scene.json is not valid JSON: {error}") from None
     info = parse_scene_info(doc)
-    frames = {f.file: _load_npy(root / f.file, f"frame {f.file}") for f in info.frames}
+    frames = {f.file: _load_npy(root / f.file, f"frame {f.file}", mmap) for f in info.frames}
     depth = None
     if info.realsense is not None:
-        depth = _load_npy(root / info.realsense.file, f"realsense depth {info.realsense.file}")
-    validate_arrays(info, frames, depth)
+        depth = _load_npy(root / info.realsense.file, f"realsense depth {info.realsense.file}", mmap)
+    validate_arrays(info, frames, depth, values=values)
     return Scene(info=info, frames=frames, realsense_depth_m=depth, root=root)
 
 

@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import BinaryIO
 
 import numpy as np
 import zstandard
@@ -71,35 +70,64 @@ def check_array_manifest(m: pb.ArrayManifest) -> None:
         raise WireError(f"array {m.name}: encoded_length must be > 0")
 
 
-def decode_stream(m: pb.ArrayManifest, source: BinaryIO, read_bytes: int = CHUNK_BYTES) -> Iterator[bytes]:
-    """Yield the decoded bytes of one array from its encoded stream, checking length and sha256.
+class ArrayDecoder:
+    """Decode one array's encoded bytes as they arrive, in order, with bounded memory.
 
-    Memory stays bounded (one read plus the zstd window, itself capped) whatever the frame claims:
-    a frame that decodes past ``byte_length`` (a decompression bomb) fails as soon as it does.
+    Decoded blocks go to ``sink``; ``check`` (optional) sees every decoded value, block by block,
+    as a numpy array of the manifest's dtype. A zstd frame that decodes past ``byte_length`` (a
+    decompression bomb) fails as soon as it does; :meth:`close` checks the length and the sha256.
+    Raises :class:`WireError` naming the array.
     """
-    digest = hashlib.sha256()
-    total = 0
-    if m.codec == pb.CODEC_ZSTD:
-        decoder = zstandard.ZstdDecompressor(max_window_size=MAX_ZSTD_WINDOW)
-        reader = decoder.stream_reader(source, read_size=read_bytes, read_across_frames=False)
-    else:
-        reader = source
-    try:
-        while True:
-            block = reader.read(read_bytes)
-            if not block:
-                break
-            total += len(block)
-            if total > m.byte_length:
-                raise WireError(f"array {m.name}: decodes past its declared byte_length {m.byte_length}")
-            digest.update(block)
-            yield block
-    except zstandard.ZstdError as error:
-        raise WireError(f"array {m.name}: not a valid zstd frame ({error})") from None
-    if total != m.byte_length:
-        raise WireError(f"array {m.name}: decodes to {total} bytes, its manifest says {m.byte_length}")
-    if digest.hexdigest() != m.sha256:
-        raise WireError(f"array {m.name}: sha256 of the decoded bytes does not match the manifest")
+
+    def __init__(
+        self, m: pb.ArrayManifest, sink: Callable[[bytes], object], check: Callable[[np.ndarray], None] | None = None
+    ) -> None:
+        self.m, self.sink, self.check = m, sink, check
+        self.total = 0
+        self.digest = hashlib.sha256()
+        self.itemsize = np.dtype(m.dtype).itemsize
+        self.pending = b""
+        self.writer = None
+        if m.codec == pb.CODEC_ZSTD:
+            decoder = zstandard.ZstdDecompressor(max_window_size=MAX_ZSTD_WINDOW)
+            self.writer = decoder.stream_writer(self, write_size=CHUNK_BYTES, closefd=False)
+
+    def write(self, block: bytes) -> int:  # called by the zstd stream writer with decoded bytes
+        self.total += len(block)
+        if self.total > self.m.byte_length:
+            raise WireError(f"array {self.m.name}: decodes past its declared byte_length {self.m.byte_length}")
+        self.digest.update(block)
+        if self.check is not None:
+            joined = self.pending + block
+            usable = len(joined) // self.itemsize * self.itemsize
+            self.check(np.frombuffer(joined[:usable], dtype=self.m.dtype))
+            self.pending = joined[usable:]
+        self.sink(block)
+        return len(block)
+
+    def feed(self, data: bytes) -> None:
+        """Decode the next encoded bytes of the array."""
+        try:
+            if self.writer is None:
+                self.write(data)
+            else:
+                self.writer.write(data)
+        except zstandard.ZstdError as error:
+            raise WireError(f"array {self.m.name}: not a valid zstd frame ({error})") from None
+
+    def close(self) -> None:
+        """All encoded bytes were fed: check the decoded length and digest."""
+        if self.writer is not None:
+            try:
+                self.writer.flush()
+            except zstandard.ZstdError as error:
+                raise WireError(f"array {self.m.name}: not a valid zstd frame ({error})") from None
+        if self.total != self.m.byte_length:
+            raise WireError(
+                f"array {self.m.name}: decodes to {self.total} bytes, its manifest says {self.m.byte_length}"
+            )
+        if self.digest.hexdigest() != self.m.sha256:
+            raise WireError(f"array {self.m.name}: sha256 of the decoded bytes does not match the manifest")
 
 
 def request_to_proto(request: SolveRequest) -> pb.SolveOptions:

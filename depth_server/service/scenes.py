@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from defocus.v1 import depth_service_pb2 as pb
-from defocus_common.scene import SceneError, parse_scene_info, read_scene
-from defocus_common.wire import WireError, check_array_manifest, decode_stream
+from defocus_common.scene import SceneError, check_depth_values, check_frame_values, parse_scene_info, read_scene
+from defocus_common.wire import CHUNK_BYTES, ArrayDecoder, WireError, check_array_manifest
 from depth_server.service.errors import (
     Aborted,
     AlreadyExists,
@@ -61,16 +61,86 @@ def write_atomic(path: Path, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
+class _ArrayWriter:
+    """One array of an upload: its part file (encoded, for resuming) and its decoded .npy, fed together."""
+
+    def __init__(self, m: pb.ArrayManifest, folder: Path, check) -> None:
+        self.m = m
+        self.part_path, self.npy_path = folder / f"{m.name}.part", folder / "scene" / m.name
+        held = self.part_path.stat().st_size if self.part_path.exists() else 0
+        self.npy = open(self.npy_path, "wb")
+        np.lib.format.write_array_header_1_0(
+            self.npy, {"descr": m.dtype, "fortran_order": False, "shape": tuple(m.shape)}
+        )
+        self.decoder = ArrayDecoder(m, self.npy.write, check)
+        with open(self.part_path, "ab+") as part:  # catch up on the bytes held since an earlier call
+            part.seek(0)
+            while block := part.read(CHUNK_BYTES):
+                self.decoder.feed(block)
+        self.held = held
+        self.part = open(self.part_path, "ab")
+
+    def append(self, data: bytes) -> None:
+        self.part.write(data)
+        self.part.flush()  # in the kernel's hands: survives the process being killed
+        self.held += len(data)
+        self.decoder.feed(data)
+
+    def close(self) -> None:
+        self.part.close()
+        self.decoder.close()
+        self.npy.flush()
+        os.fsync(self.npy.fileno())
+        self.npy.close()
+
+    def discard(self, keep_part: bool) -> None:
+        self.part.close()
+        self.npy.close()
+        if not keep_part:
+            self.part_path.unlink(missing_ok=True)
+
+
 class Upload:
-    """One scene's upload in progress (held by one call at a time)."""
+    """One scene's upload in progress (held by one call at a time). Arrays are decoded and checked
+    while they arrive, so a bad array fails at its first bad byte and finishing is cheap."""
 
     def __init__(self, store: SceneStore, rig: str, manifest: pb.SceneManifest, folder: Path) -> None:
         self.store, self.rig, self.manifest, self.folder = store, rig, manifest, folder
         self.arrays = {a.name: a for a in manifest.arrays}
-        self.scene_id = json.loads(manifest.scene_json)["id"]
+        info = parse_scene_info(json.loads(manifest.scene_json))
+        self.scene_id = info.id
+        self.depth_file = info.realsense.file if info.realsense else None
         self.bytes_written = 0
+        self.writers: dict[str, _ArrayWriter] = {}
+
+    def _checker(self, name: str):
+        if name == self.depth_file:
+            return lambda values: check_depth_values(values, f"realsense depth {name}")
+        return lambda values: check_frame_values(values, f"frame {name}")
+
+    def _writer(self, name: str) -> _ArrayWriter:
+        if name not in self.writers:
+            (self.folder / "scene").mkdir(exist_ok=True)
+            self.writers[name] = self._guard(
+                name, lambda: _ArrayWriter(self.arrays[name], self.folder, self._checker(name))
+            )
+        return self.writers[name]
+
+    def _guard(self, name: str, action):
+        """Run ``action``; bad bytes or values drop the array's bytes so that the rig sends it again."""
+        try:
+            return action()
+        except (WireError, SceneError) as error:
+            writer = self.writers.pop(name, None)
+            if writer is not None:
+                writer.discard(keep_part=False)
+            else:
+                (self.folder / f"{name}.part").unlink(missing_ok=True)
+            raise InvalidArgument(f"{error}; send {name} again") from None
 
     def received(self, name: str) -> int:
+        if name in self.writers:
+            return self.writers[name].held
         part = self.folder / f"{name}.part"
         return part.stat().st_size if part.exists() else 0
 
@@ -85,20 +155,28 @@ class Upload:
         end = chunk.offset + len(chunk.data)
         if end > m.encoded_length:
             raise InvalidArgument(f"chunk of {chunk.name} ends at {end}, past its encoded_length {m.encoded_length}")
-        held = self.received(chunk.name)
-        if chunk.offset > held:
-            raise FailedPrecondition(f"chunk of {chunk.name} starts at {chunk.offset}, but only {held} bytes are held")
-        if end <= held:
+        writer = self._writer(chunk.name)
+        if chunk.offset > writer.held:
+            raise FailedPrecondition(
+                f"chunk of {chunk.name} starts at {chunk.offset}, but only {writer.held} bytes are held"
+            )
+        if end <= writer.held:
             return
-        with open(self.folder / f"{chunk.name}.part", "ab") as handle:
-            handle.write(chunk.data[held - chunk.offset :])
-        self.bytes_written += end - held
+        new = chunk.data[writer.held - chunk.offset :]
+        self._guard(chunk.name, lambda: writer.append(new))
+        self.bytes_written += len(new)
 
     def progress(self) -> list[pb.ArrayProgress]:
         return [
             pb.ArrayProgress(name=n, received=self.received(n), encoded_length=m.encoded_length)
             for n, m in self.arrays.items()
         ]
+
+    def close(self) -> None:
+        """End this call's hold on the upload; what arrived stays for a later call."""
+        for writer in self.writers.values():
+            writer.discard(keep_part=True)
+        self.writers.clear()
 
     def finish(self) -> Path:
         """Verify every array and publish the scene; FailedPrecondition if bytes are still missing."""
@@ -109,26 +187,14 @@ class Upload:
         ]
         if missing:
             raise FailedPrecondition(f"upload of scene {self.scene_id} is incomplete: {'; '.join(missing)}; resume it")
+        for name in self.arrays:
+            writer = self._writer(name)
+            self._guard(name, writer.close)
+            self.writers.pop(name)
         staging = self.folder / "scene"
-        shutil.rmtree(staging, ignore_errors=True)
-        staging.mkdir()
-        for name, m in self.arrays.items():
-            part = self.folder / f"{name}.part"
-            try:
-                with open(part, "rb") as source, open(staging / name, "wb") as out:
-                    np.lib.format.write_array_header_1_0(
-                        out, {"descr": m.dtype, "fortran_order": False, "shape": tuple(m.shape)}
-                    )
-                    for block in decode_stream(m, source):
-                        out.write(block)
-                    out.flush()
-                    os.fsync(out.fileno())
-            except WireError as error:
-                part.unlink(missing_ok=True)  # bad bytes: the rig must send this array again
-                raise InvalidArgument(f"{error}; send {name} again") from None
         (staging / "scene.json").write_text(self.manifest.scene_json, encoding="utf-8")
         try:
-            read_scene(staging)
+            read_scene(staging, mmap=True, values=False)  # every value was checked as it arrived
         except SceneError as error:
             shutil.rmtree(self.folder)
             raise InvalidArgument(f"scene {self.scene_id}: {error}") from None
@@ -219,6 +285,7 @@ class SceneStore:
         return Upload(self, rig, manifest, folder)
 
     def end(self, upload: Upload) -> None:
+        upload.close()
         with self._lock:
             self._active.discard((upload.rig, upload.scene_id))
 

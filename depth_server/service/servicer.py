@@ -91,7 +91,7 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
             async for message in request_iterator:
                 if message.WhichOneof("kind") != "chunk":
                     raise errors.InvalidArgument("only the first message of UploadScene may be a manifest")
-                await asyncio.to_thread(upload.write, message.chunk)
+                upload.write(message.chunk)  # one append and an incremental decode: quick enough for the loop
             await asyncio.to_thread(upload.finish)
             return pb.UploadReply(scene_id=upload.scene_id, bytes_received=upload.bytes_written)
         except errors.ServiceError as error:
