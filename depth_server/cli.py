@@ -67,16 +67,17 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--max-concurrent-uploads", type=int, default=limits.max_concurrent_uploads)
     serve.add_argument("--max-chunk-bytes", type=int, default=limits.max_chunk_bytes)
     serve.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    serve.add_argument("--log-format", default="text", choices=["text", "json"], help="json: one object a line")
     return parser
 
 
 def _run_serve(args: argparse.Namespace) -> int:
     import asyncio
-    import logging
 
+    from depth_server.service.logs import configure
     from depth_server.service.server import ServerConfig, serve
 
-    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure(args.log_level, as_json=args.log_format == "json")
     devices = tuple(d.strip() for d in args.device.split(",") if d.strip())
     try:
         from depth_server.scene_solve import resolve_device

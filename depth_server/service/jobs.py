@@ -165,6 +165,7 @@ class JobQueue:
             )
             self._save(record)
             self._cond.notify()
+        log.info("job queued", extra={"fields": {"job": record.job_id, "rig": rig, "scene": scene_id}})
         self._publish(record)
         return record
 
@@ -253,6 +254,7 @@ class JobQueue:
 
     def _work(self, device: str) -> None:
         while (record := self._next()) is not None:
+            log.info("job started", extra={"fields": {"job": record.job_id, "rig": record.rig, "device": device}})
             self._publish(record)
             self._run(record, device)
 
@@ -286,6 +288,10 @@ class JobQueue:
             log.exception("job %s failed", job_id)
             outcome = {"state": "failed", "error": f"{type(error).__name__}: {error}"}
         shutil.rmtree(tmp, ignore_errors=True)
+        fields = {"job": job_id, "rig": record.rig, "device": device, "seconds": round(time.time() - start, 2)}
+        if "error" in outcome:
+            fields["error"] = outcome["error"]
+        log.info(f"job {outcome['state']}", extra={"fields": fields})
         with self._cond:
             self._cancel.discard(job_id)
             done = outcome["state"] in DONE

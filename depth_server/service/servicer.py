@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import json
+import logging
 from collections.abc import AsyncIterator
 
 import grpc
@@ -33,6 +34,7 @@ STATE = {
     "failed": pb.JOB_STATE_FAILED,
     "cancelled": pb.JOB_STATE_CANCELLED,
 }
+log = logging.getLogger("depth_server.service")
 RESULT_ORDER = ("depth.npy", "confidence.npy", "depth_mm.png", "depth.png", "solve.json", "metrics.json")
 
 
@@ -93,8 +95,14 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
                     raise errors.InvalidArgument("only the first message of UploadScene may be a manifest")
                 upload.write(message.chunk)  # one append and an incremental decode: quick enough for the loop
             await asyncio.to_thread(upload.finish)
+            log.info(
+                "scene held", extra={"fields": {"rig": rig, "scene": upload.scene_id, "bytes": upload.bytes_written}}
+            )
             return pb.UploadReply(scene_id=upload.scene_id, bytes_received=upload.bytes_written)
         except errors.ServiceError as error:
+            log.info(
+                "upload refused", extra={"fields": {"rig": rig, "code": STATUS[type(error)].name, "reason": str(error)}}
+            )
             await self._fail(context, error)
         finally:
             if upload is not None:
