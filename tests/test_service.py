@@ -380,3 +380,14 @@ def test_tls_and_mutual_tls(tmp_path, scene_dir):
             pytest.raises(DepthServiceError),
         ):
             anonymous.held_bytes("synthetic-1")  # no client certificate: refused in the handshake
+
+
+def test_non_finite_values_are_refused_while_they_arrive(stub, scene_dir):
+    scene_json, arrays = _encoded(scene_dir)
+    bad = np.load(scene_dir / "f8.npy")
+    bad[5, 7, 1] = np.nan
+    arrays = dict(arrays, **{"f8.npy": encode_array("f8.npy", bad)})
+    manifest = _manifest(scene_json, arrays, id="nan-1")
+    code, details = _code(lambda: _upload(stub, manifest, list(_chunks(arrays))))
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and "frame f8.npy holds non-finite values" in details
+    assert _code(lambda: stub.SubmitJob(pb.SubmitJobRequest(scene_id="nan-1")))[0] == grpc.StatusCode.NOT_FOUND

@@ -13,6 +13,8 @@ import json
 import os
 import shutil
 import threading
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,7 +64,14 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 
 class _ArrayWriter:
-    """One array of an upload: its part file (encoded, for resuming) and its decoded .npy, fed together."""
+    """One array of an upload: its part file (encoded, for resuming) and its decoded .npy.
+
+    Appending is synchronous; decoding runs on a worker thread of its own, in order, at most
+    ``IN_FLIGHT`` chunks behind (bounded memory), so receiving and verifying overlap. An error of the
+    decoder surfaces at the next append or at close.
+    """
+
+    IN_FLIGHT = 4
 
     def __init__(self, m: pb.ArrayManifest, folder: Path, check) -> None:
         self.m = m
@@ -73,10 +82,16 @@ class _ArrayWriter:
             self.npy, {"descr": m.dtype, "fortran_order": False, "shape": tuple(m.shape)}
         )
         self.decoder = ArrayDecoder(m, self.npy.write, check)
-        with open(self.part_path, "ab+") as part:  # catch up on the bytes held since an earlier call
-            part.seek(0)
-            while block := part.read(CHUNK_BYTES):
-                self.decoder.feed(block)
+        self.pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"decode-{m.name}")
+        self.pending: deque[Future] = deque()
+        try:
+            with open(self.part_path, "ab+") as part:  # catch up on the bytes held since an earlier call
+                part.seek(0)
+                while block := part.read(CHUNK_BYTES):
+                    self.decoder.feed(block)
+        except BaseException:
+            self.discard(keep_part=True)
+            raise
         self.held = held
         self.part = open(self.part_path, "ab")
 
@@ -84,17 +99,30 @@ class _ArrayWriter:
         self.part.write(data)
         self.part.flush()  # in the kernel's hands: survives the process being killed
         self.held += len(data)
-        self.decoder.feed(data)
+        self.pending.append(self.pool.submit(self.decoder.feed, data))
+        while len(self.pending) > self.IN_FLIGHT or (self.pending and self.pending[0].done()):
+            self.pending.popleft().result()
+
+    def _drain(self) -> None:
+        while self.pending:
+            self.pending.popleft().result()
 
     def close(self) -> None:
         self.part.close()
+        self._drain()
+        self.pool.shutdown()
         self.decoder.close()
         self.npy.flush()
         os.fsync(self.npy.fileno())
         self.npy.close()
 
     def discard(self, keep_part: bool) -> None:
-        self.part.close()
+        for future in self.pending:
+            future.cancel()
+        self.pool.shutdown(wait=True)
+        self.pending.clear()
+        if hasattr(self, "part"):
+            self.part.close()
         self.npy.close()
         if not keep_part:
             self.part_path.unlink(missing_ok=True)
