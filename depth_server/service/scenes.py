@@ -166,6 +166,12 @@ class Upload:
                 (self.folder / f"{name}.part").unlink(missing_ok=True)
             raise InvalidArgument(f"{error}; send {name} again") from None
 
+    def resume(self) -> None:
+        """Re-decode the bytes an earlier call left (here, off the event loop) so that new chunks follow on."""
+        for name in self.arrays:
+            if (self.folder / f"{name}.part").exists():
+                self._writer(name)
+
     def received(self, name: str) -> int:
         if name in self.writers:
             return self.writers[name].held
@@ -310,7 +316,13 @@ class SceneStore:
             shutil.rmtree(folder, ignore_errors=True)  # a changed manifest restarts the (unacknowledged) upload
             folder.mkdir(parents=True)
             write_atomic(stored, encoded)
-        return Upload(self, rig, manifest, folder)
+        upload = Upload(self, rig, manifest, folder)
+        try:
+            upload.resume()
+        except BaseException:
+            self.end(upload)
+            raise
+        return upload
 
     def end(self, upload: Upload) -> None:
         upload.close()
