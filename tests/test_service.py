@@ -391,3 +391,11 @@ def test_non_finite_values_are_refused_while_they_arrive(stub, scene_dir):
     code, details = _code(lambda: _upload(stub, manifest, list(_chunks(arrays))))
     assert code == grpc.StatusCode.INVALID_ARGUMENT and "frame f8.npy holds non-finite values" in details
     assert _code(lambda: stub.SubmitJob(pb.SubmitJobRequest(scene_id="nan-1")))[0] == grpc.StatusCode.NOT_FOUND
+
+
+def test_a_busy_port_or_data_dir_is_refused(tmp_path, server, capsys):
+    assert depth_server_main(["serve", "--listen", server.target, "--data-dir", str(tmp_path / "other")]) == 2
+    assert "cannot bind (address in use" in capsys.readouterr().err
+    assert depth_server_main(["serve", "--listen", "127.0.0.1:0", "--data-dir", str(server.data_dir)]) == 2
+    assert "is in use by another depth-server (pid" in capsys.readouterr().err
+    assert server.healthy()
