@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import os
+import tempfile
+from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import BinaryIO
 
 
 def refuse_overwrite(directory: Path, names: Iterable[str], what: str = "choose an empty output folder") -> None:
@@ -11,3 +14,33 @@ def refuse_overwrite(directory: Path, names: Iterable[str], what: str = "choose 
     taken = [name for name in names if (Path(directory) / name).exists()]
     if taken:
         raise FileExistsError(f"{directory} already holds {', '.join(taken)}; {what}")
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a directory's entries (a rename, a new file) durable."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def write_atomic(path: Path, content: bytes | Callable[[BinaryIO], object]) -> None:
+    """Replace ``path`` with ``content`` (bytes, or a function writing to a binary handle) all at once:
+    a temporary file in the same folder, fsync, rename, fsync of the folder. Readers see the old file
+    or the new one, never a part."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            if isinstance(content, bytes):
+                handle.write(content)
+            else:
+                content(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    fsync_dir(path.parent)

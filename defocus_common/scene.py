@@ -26,7 +26,6 @@ import json
 import math
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -34,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from defocus_common.files import refuse_overwrite
+from defocus_common.files import refuse_overwrite, write_atomic
 from defocus_common.lens import ThinLens
 
 SCHEMA_VERSION = 1
@@ -365,19 +364,6 @@ def read_scene(directory: str | os.PathLike[str], *, mmap: bool = False, values:
     return Scene(info=info, frames=frames, realsense_depth_m=depth, root=root)
 
 
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def write_scene(directory: str | os.PathLike[str], scene: Scene) -> Path:
     """Write ``scene`` as a scene directory; arrays first, ``scene.json`` last, each atomically.
 
@@ -393,7 +379,7 @@ def write_scene(directory: str | os.PathLike[str], scene: Scene) -> Path:
     root.mkdir(parents=True, exist_ok=True)
     refuse_overwrite(root, ["scene.json", *arrays], "a scene is never overwritten")
     for name, array in arrays.items():
-        _atomic_write(root / name, lambda handle, a=array: np.save(handle, np.ascontiguousarray(a), allow_pickle=False))
+        write_atomic(root / name, lambda handle, a=array: np.save(handle, np.ascontiguousarray(a), allow_pickle=False))
     text = json.dumps(info.to_json(), indent=2, sort_keys=False) + "\n"
-    _atomic_write(root / "scene.json", lambda handle: handle.write(text.encode("utf-8")))
+    write_atomic(root / "scene.json", text.encode("utf-8"))
     return root

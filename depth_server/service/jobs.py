@@ -24,6 +24,7 @@ from typing import Any
 from google.protobuf import json_format
 
 from defocus.v1 import depth_service_pb2 as pb
+from defocus_common.files import write_atomic
 from defocus_common.solve_options import SolveRequest
 from defocus_common.wire import request_from_proto
 from depth_server.service.errors import (
@@ -33,7 +34,7 @@ from depth_server.service.errors import (
     PermissionDenied,
     ResourceExhausted,
 )
-from depth_server.service.scenes import SceneStore, write_atomic
+from depth_server.service.scenes import SceneStore
 
 log = logging.getLogger("depth_server.jobs")
 STATES = ("queued", "running", "finished", "failed", "cancelled")

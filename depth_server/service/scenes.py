@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from defocus.v1 import depth_service_pb2 as pb
+from defocus_common.files import fsync_dir, write_atomic
 from defocus_common.scene import SceneError, check_depth_values, check_frame_values, parse_scene_info, read_scene
 from defocus_common.wire import CHUNK_BYTES, ArrayDecoder, WireError, check_array_manifest
 from depth_server.service.errors import (
@@ -42,25 +43,6 @@ class Limits:
     max_image_side: int = 8192  # pixels, either dimension
     max_concurrent_uploads: int = 8
     max_chunk_bytes: int = 4 << 20
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file, fsync and rename."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
 
 
 class _ArrayWriter:
@@ -236,7 +218,7 @@ class Upload:
         final = self.store.scene_dir(self.rig, self.scene_id)
         final.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, final)
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
         shutil.rmtree(self.folder)
         return final
 
