@@ -27,8 +27,9 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
+# Each run writes a new folder under demo-out/: results are never overwritten.
 demo: $(STAMP)
-	$(BIN)/depth-server render-sample -o demo-out
+	$(BIN)/depth-server render-sample -o demo-out/$$(date +%Y%m%d-%H%M%S)
 
 bench: $(STAMP)
 	$(BIN)/python bench/optics_bench.py
