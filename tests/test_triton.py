@@ -157,3 +157,19 @@ def test_depth_server_works_without_triton_installed():
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "triton is not installed" in done.stdout
+
+
+def test_kernels_compile_for_hopper_without_spills():
+    # The whole compiler (Triton IR to cubin via ptxas) runs without a GPU: the compiled path is
+    # checked here even though only the interpreter can execute on this machine.
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
+    script = Path(__file__).resolve().parent.parent / "bench" / "triton_compile_report.py"
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0, done.stdout + done.stderr
+    rows = [line for line in done.stdout.splitlines() if line.startswith(("normaliser", "forward", "backward"))]
+    assert len(rows) == 24 and all(line.split()[-3:-1] == ["0", "0"] for line in rows), done.stdout
