@@ -131,7 +131,7 @@ def write_depth_png(path: Path, depth_m: np.ndarray, title: str) -> None:
     plt.close(fig)
 
 
-def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[Path]:
+def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     """Write depth.npy, depth_mm.png, depth.png, confidence.npy, solve.json (and metrics.json). Never overwrites."""
     from PIL import Image
 
@@ -160,11 +160,8 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[Path]
         "timings": result.timings,
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
-    written = [out_dir / name for name in OUTPUT_FILES[:5]]
     if solved.metrics is not None:
         (out_dir / "metrics.json").write_text(json.dumps(solved.metrics.to_json(), indent=2) + "\n")
-        written.append(out_dir / "metrics.json")
-    return written
 
 
 def solve_scene_dir(

@@ -142,7 +142,11 @@ def _box(x: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def confidence_map(
-    aif: torch.Tensor, depth_m: torch.Tensor, frames: Sequence[BlurredFrame], options: SolveOptions, window: int = 9
+    depth_m: torch.Tensor,
+    frames: Sequence[BlurredFrame],
+    rendered: Sequence[torch.Tensor],
+    options: SolveOptions,
+    window: int = 9,
 ) -> torch.Tensor:
     """Per-pixel confidence in [0, 1] from the local defocus residual and the depth sensitivity of the CoC.
 
@@ -150,15 +154,14 @@ def confidence_map(
     local mean squared residual and E the local mean of (½·|∇x_b|·|∂c/∂d|)², σ_d = sqrt(R / E) is a
     depth uncertainty in metres; confidence = 1 / (1 + σ_d / confidence_ref_m). Low where the scene is
     textureless (E → 0), where the model does not fit (occlusions, motion) and where the CoC barely
-    changes with depth.
+    changes with depth. ``rendered`` holds the forward model of each frame at ``depth_m``.
     """
     residual = torch.zeros_like(depth_m)
     signal = torch.zeros_like(depth_m)
-    for frame in frames:
-        rendered = render_defocus(aif, depth_m, frame.lens, psf=options.psf, max_window=options.max_window)
-        residual += frame.weight * ((rendered - frame.image) ** 2).mean(dim=1, keepdim=True)
-        gy = F.pad(rendered[..., 1:, :] - rendered[..., :-1, :], (0, 0, 0, 1))
-        gx = F.pad(rendered[..., :, 1:] - rendered[..., :, :-1], (0, 1, 0, 0))
+    for frame, blurred in zip(frames, rendered, strict=True):
+        residual += frame.weight * ((blurred - frame.image) ** 2).mean(dim=1, keepdim=True)
+        gy = F.pad(blurred[..., 1:, :] - blurred[..., :-1, :], (0, 0, 0, 1))
+        gx = F.pad(blurred[..., :, 1:] - blurred[..., :, :-1], (0, 1, 0, 0))
         gradient2 = (gx**2 + gy**2).mean(dim=1, keepdim=True)
         sensitivity = coc_ddepth_px_per_m(depth_m, frame.lens).abs()
         signal += frame.weight * 0.25 * gradient2 * sensitivity**2
@@ -216,14 +219,14 @@ def solve(
     shape = (aif.shape[-2], aif.shape[-1])
     border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
     mask = _border_mask(shape, border, device)
-    weight_sum = sum(frame.weight for frame in frames)
+    normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
 
-    def data_loss(depth_m: torch.Tensor) -> torch.Tensor:
-        total = aif.new_zeros(())
-        for frame in frames:
-            rendered = render_defocus(aif, depth_m, frame.lens, psf=options.psf, max_window=options.max_window)
-            total = total + frame.weight * (((rendered - frame.image) ** 2) * mask).sum() / (mask.sum() * aif.shape[1])
-        return total / weight_sum
+    def render(depth_m: torch.Tensor) -> list[torch.Tensor]:
+        return [render_defocus(aif, depth_m, f.lens, psf=options.psf, max_window=options.max_window) for f in frames]
+
+    def data_loss(rendered: Sequence[torch.Tensor]) -> torch.Tensor:
+        total = sum(f.weight * (((r - f.image) ** 2) * mask).sum() for f, r in zip(frames, rendered, strict=True))
+        return total / normaliser
 
     setup_s = time.perf_counter() - start
     history: list[float] = []
@@ -233,7 +236,7 @@ def solve(
         optimiser.zero_grad(set_to_none=True)
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
-        loss = data_loss(mapping(relative)) + prior.regulariser()
+        loss = data_loss(render(mapping(relative))) + prior.regulariser()
         loss.backward()
         optimiser.step()
         # Projection: ‖z_T‖ = √M for Marigold; nothing for the others.
@@ -253,8 +256,9 @@ def solve(
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
-        final_loss = float(data_loss(depth) + prior.regulariser())
-        confidence = confidence_map(aif, depth, frames, options)
+        rendered = render(depth)
+        final_loss = float(data_loss(rendered) + prior.regulariser())
+        confidence = confidence_map(depth, frames, rendered, options)
     alpha, beta = mapping.alpha_beta()
     return SolveResult(
         depth_m=depth[0, 0].float().cpu().numpy(),
