@@ -107,18 +107,24 @@ class DepthClient:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
+    def _wait_or_raise(self, error: grpc.RpcError, attempt: int, delay: float) -> float:
+        """After failed attempt number ``attempt``: raise unless its code is retried and attempts remain;
+        otherwise sleep ``delay`` and return the next, doubled up to the policy's cap."""
+        code = error.code()
+        if code not in RETRIED or attempt >= self.retry.attempts:
+            raise DepthServiceError(code, error.details() or "") from None
+        time.sleep(delay)
+        return min(delay * 2, self.retry.max_delay_s)
+
     def _call(self, fn: Callable[[], T]) -> T:
         delay = self.retry.first_delay_s
-        for attempt in range(1, self.retry.attempts + 1):
+        attempt = 0
+        while True:
+            attempt += 1
             try:
                 return fn()
             except grpc.RpcError as error:
-                code = error.code()
-                if code not in RETRIED or attempt == self.retry.attempts:
-                    raise DepthServiceError(code, error.details() or "") from None
-                time.sleep(delay)
-                delay = min(delay * 2, self.retry.max_delay_s)
-        raise AssertionError("unreachable")
+                delay = self._wait_or_raise(error, attempt, delay)
 
     # --- uploads ------------------------------------------------------------------------------
 
@@ -186,10 +192,7 @@ class DepthClient:
                 return
             except grpc.RpcError as error:
                 failures += 1
-                if error.code() not in RETRIED or failures >= self.retry.attempts:
-                    raise DepthServiceError(error.code(), error.details() or "") from None
-                time.sleep(delay)
-                delay = min(delay * 2, self.retry.max_delay_s)
+                delay = self._wait_or_raise(error, failures, delay)
 
     def cancel(self, job_id: str) -> pb.JobStatus:
         return self._call(
