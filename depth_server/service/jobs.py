@@ -210,19 +210,17 @@ class JobQueue:
             self._subscribers[job_id] = [s for s in self._subscribers.get(job_id, []) if s[1] is not queue]
 
     def _publish(self, record: JobRecord, progress: Any = None) -> None:
+        """Send an event to the job's watchers; a change of state also tells every queued job its new place."""
         with self._cond:
-            subscribers = list(self._subscribers.get(record.job_id, []))
-            queued = [r.job_id for r in self._queued()]
-        event = JobEvent(record, queued.index(record.job_id) + 1 if record.job_id in queued else 0, progress)
-        for loop, queue in subscribers:
+            if progress is not None:  # per iteration: the job is running, nobody else moves
+                targets = [(record.job_id, JobEvent(record, 0, progress))]
+            else:
+                place = {r.job_id: i + 1 for i, r in enumerate(self._queued())}
+                targets = [(record.job_id, JobEvent(record, place.get(record.job_id, 0)))]
+                targets += [(j, JobEvent(self._jobs[j], n)) for j, n in place.items() if j != record.job_id]
+            sends = [(loop, queue, event) for j, event in targets for loop, queue in self._subscribers.get(j, [])]
+        for loop, queue, event in sends:
             loop.call_soon_threadsafe(queue.put_nowait, event)
-        if progress is None:  # a change of state moves everyone behind it
-            for other in queued:
-                if other != record.job_id:
-                    for loop, queue in self._subscribers.get(other, []):
-                        loop.call_soon_threadsafe(
-                            queue.put_nowait, JobEvent(self._jobs[other], queued.index(other) + 1)
-                        )
 
     # --- workers ------------------------------------------------------------------------------
 
