@@ -19,10 +19,9 @@ import sys
 import time
 
 import torch
-import torch.nn.functional as F
 
+from bench.sample_inputs import paper_range_sample
 from defocus_common.lens import PAPER_LENS
-from defocus_common.sample import fill_invalid_nearest, load_sample_scene
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics import render_defocus
 from depth_server.prior.marigold import MarigoldComponents, MarigoldLCMPrior
@@ -95,12 +94,7 @@ def build_components(device: torch.device, tiny: bool) -> MarigoldComponents:
 
 
 def scene(height: int, width: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    sample = load_sample_scene()
-    rgb = torch.from_numpy(sample.rgb_linear).permute(2, 0, 1)[None]
-    depth = torch.from_numpy(fill_invalid_nearest(sample.depth_m))[None, None]
-    depth = 0.3 + 3.5 * (depth - depth.min()) / (depth.max() - depth.min())  # the paper's 0.3–3.8 m range
-    aif = F.interpolate(rgb, (height, width), mode="bilinear", align_corners=False).to(device)
-    depth = F.interpolate(depth, (height, width), mode="bilinear", align_corners=False).to(device)
+    aif, depth = paper_range_sample(height, width, device)
     with torch.no_grad():
         blurred = render_defocus(aif, depth, PAPER_LENS)
     return aif, blurred

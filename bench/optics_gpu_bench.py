@@ -19,22 +19,16 @@ if "--dry-run" in sys.argv:
     os.environ["TRITON_INTERPRET"] = "1"  # before triton defines the kernels
 
 import torch
-import torch.nn.functional as F
 
+from bench.sample_inputs import paper_range_sample
 from bench.unfold_baseline import unfold_disc_blur
 from defocus_common.lens import PAPER_LENS
-from defocus_common.sample import fill_invalid_nearest, load_sample_scene
 from depth_server.optics import coc_diameter_px, render_defocus
 
 
 def inputs(height: int, width: int, device: torch.device) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    sample = load_sample_scene()
-    rgb = torch.from_numpy(sample.rgb_linear).permute(2, 0, 1)[None]
-    depth = torch.from_numpy(fill_invalid_nearest(sample.depth_m))[None, None]
-    depth = 0.3 + 3.5 * (depth - depth.min()) / (depth.max() - depth.min())
-    image = F.interpolate(rgb, (height, width), mode="bilinear", align_corners=False).to(device)
-    depth = F.interpolate(depth, (height, width), mode="bilinear", align_corners=False).to(device)
-    return image.contiguous().requires_grad_(True), depth.contiguous().requires_grad_(True), torch.rand_like(image)
+    image, depth = paper_range_sample(height, width, device)
+    return image.requires_grad_(True), depth.requires_grad_(True), torch.rand_like(image)
 
 
 def step(method: str, x, d, grad, window):
