@@ -1,38 +1,98 @@
-"""``capture-agent``: the rig's command line."""
+"""``capture-agent``: the rig's command line. Thin: parse, call one library function, print."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from defocus_common.scene import SceneError
 from defocus_common.solve_options import add_solve_arguments, solve_request_from_args
 
 
-def _connection(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--server", required=True, help="depth server HOST:PORT")
+def _connection(parser: argparse.ArgumentParser, required: bool = True) -> None:
+    parser.add_argument("--server", required=required, help="depth server HOST:PORT")
     parser.add_argument("--token-file", type=Path, help="file holding this rig's bearer token (or $DEFOCUS_TOKEN)")
     parser.add_argument("--tls-ca", type=Path, help="PEM CA bundle: talk TLS and verify the server")
     parser.add_argument("--tls-cert", type=Path, help="PEM client certificate chain, for mutual TLS")
     parser.add_argument("--tls-key", type=Path, help="PEM client key, for mutual TLS")
 
 
+def _numbers(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    return values
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
+    return w, h
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="capture-agent", description="Capture aperture brackets and get metric depth."
+        prog="capture-agent", description="Capture aperture brackets on the rig and get metric depth."
     )
     commands = parser.add_subparsers(dest="command", required=True)
-    upload = commands.add_parser("upload", help="upload a scene directory (resumes a broken upload)")
-    upload.add_argument("scene", type=Path, help="scene directory")
+
+    capture = commands.add_parser("capture", help="bracket one scene into the spool (DSLR + RealSense)")
+    capture.add_argument("--rig", type=Path, required=True, help="rig.toml")
+    capture.add_argument("--scene", required=True, help="scene name (the id adds the time)")
+    capture.add_argument(
+        "--simulate", action="store_true", help="use the simulated rig on the shipped RGB-D frame instead of hardware"
+    )
+    capture.add_argument("--upload", action="store_true", help="then upload pending scenes to [server] / --server")
+    _connection(capture, required=False)
+    capture.add_argument("--json", action="store_true", help="print the report as JSON")
+
+    simulate = commands.add_parser("simulate", help="simulate a capture of an RGB-D pair into a scene directory")
+    simulate.add_argument("--color", type=Path, help="colour image (sRGB PNG/JPEG); default the shipped TUM frame")
+    simulate.add_argument("--depth", type=Path, help="depth: .npy in metres, or 16-bit PNG with --depth-scale")
+    simulate.add_argument("--depth-scale", type=float, help="PNG depth units per metre (TUM: 5000)")
+    simulate.add_argument("--fx", type=float, help="focal length in pixels of the colour image")
+    simulate.add_argument("--fy", type=float)
+    simulate.add_argument("--cx", type=float)
+    simulate.add_argument("--cy", type=float)
+    simulate.add_argument("--focal-length-mm", type=float, default=50.0)
+    simulate.add_argument("--focus-m", type=float, default=0.8, help="focus distance, metres")
+    simulate.add_argument("--f-numbers", type=_numbers, default=(22.0, 8.0), help="bracket, e.g. 22,8 (default)")
+    simulate.add_argument("--iso", type=float, default=100.0)
+    simulate.add_argument("--base-exposure-s", type=float, default=0.25, help="exposure at the largest f-number")
+    simulate.add_argument("--resolution", type=_size, help="working resolution WIDTHxHEIGHT (default the image's)")
+    simulate.add_argument("--no-realsense", action="store_true", help="leave the simulated RealSense depth out")
+    simulate.add_argument("--seed", type=int, default=0)
+    simulate.add_argument("--name", default="simulated", help="scene name")
+    simulate.add_argument("-o", "--out", type=Path, required=True, help="scene directory to create (must not exist)")
+    simulate.add_argument("--json", action="store_true", help="print the report as JSON")
+
+    upload = commands.add_parser("upload", help="upload a scene directory, or every pending scene of a spool")
+    target = upload.add_mutually_exclusive_group(required=True)
+    target.add_argument("scene", type=Path, nargs="?", help="scene directory")
+    target.add_argument("--spool", type=Path, help="spool folder: upload pending/ scenes, move each to done/")
     _connection(upload)
+
     solve = commands.add_parser("solve", help="upload a scene, solve it on the server and fetch the result files")
     solve.add_argument("scene", type=Path, help="scene directory")
     solve.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")
     _connection(solve)
     add_solve_arguments(solve, marigold_path=False)
+
+    status = commands.add_parser("status", help="spool contents; camera and RealSense detected?")
+    status.add_argument("--rig", type=Path, help="rig.toml (for its spool folder)")
+    status.add_argument("--spool", type=Path, help="spool folder (default: the rig's)")
+    status.add_argument("--json", action="store_true")
+
+    check = commands.add_parser("check-camera", help="list the camera's settings and the values it offers")
+    check.add_argument("--json", action="store_true")
     return parser
 
 
@@ -49,41 +109,221 @@ def _client(args: argparse.Namespace):
     return DepthClient(args.server, token=token, root_certificates=roots, client_certificate=client_certificate)
 
 
+class _Bars:
+    """One progress bar per stage, on a terminal only."""
+
+    def __init__(self) -> None:
+        from tqdm import tqdm
+
+        self._tqdm, self._bars = tqdm, {}
+
+    def __call__(self, stage: str, done: int, total: int) -> None:
+        bar = self._bars.get(stage)
+        if bar is None:
+            bar = self._bars[stage] = self._tqdm(total=total, desc=stage, disable=not sys.stderr.isatty(), leave=False)
+        bar.update(done - bar.n)
+
+    def close(self) -> None:
+        for bar in self._bars.values():
+            bar.close()
+
+
+def _print_report(report, as_json: bool) -> None:
+    if as_json:
+        doc = {"scene_id": report.scene_id, "scene_dir": str(report.scene_dir), "warnings": report.warnings,
+               "timings": report.timings}  # fmt: skip
+        print(json.dumps(doc, indent=2))
+        return
+    for warning in report.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    print(f"captured scene {report.scene_id} in {report.timings.get('total_s', 0):.1f} s → {report.scene_dir}/")
+
+
+def _capture(args: argparse.Namespace) -> int:
+    from capture_agent.capture import CaptureSettings, capture_scene
+    from capture_agent.rig import read_rig
+    from capture_agent.spool import Spool
+
+    rig = read_rig(args.rig)
+    spool = Spool(rig.spool_dir)
+    if args.simulate:
+        from capture_agent.sim.rig import simulated_rig
+        from capture_agent.sim.scene import sample_sim_scene
+
+        scene = sample_sim_scene(rig.bracket.working_resolution)
+        camera, depth, settings = simulated_rig(
+            scene, rig.focal_length_m, rig.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
+            realsense_frames=rig.realsense_frames,
+        )  # fmt: skip
+        settings = CaptureSettings(**{**vars(settings), "calibration": rig.calibration()})
+    else:
+        from capture_agent.camera.gphoto import GPhotoCamera
+
+        settings = CaptureSettings.from_rig(rig)
+        camera = GPhotoCamera()
+        depth = None
+        if rig.realsense_enabled:
+            from capture_agent.realsense import RealSenseCamera
+
+            depth = RealSenseCamera(filters=rig.realsense_filters)
+    bars = _Bars()
+    try:
+        report = capture_scene(camera, depth, settings, spool, args.scene, progress=bars)
+    finally:
+        bars.close()
+        camera.close()
+    _print_report(report, args.json)
+    if args.upload:
+        args.server = args.server or rig.server_target
+        args.token_file = args.token_file or rig.token_file
+        if args.server is None:
+            raise ValueError("--upload needs --server HOST:PORT or [server] target in rig.toml")
+        return _upload_spool(args, spool)
+    return 0
+
+
+def _upload_spool(args: argparse.Namespace, spool) -> int:
+    from capture_agent.spool import upload_pending
+
+    with _client(args) as client:
+        sent = upload_pending(spool, client.upload, lambda path, sid: print(f"uploaded {path.name} as scene {sid}"))
+    print(f"{len(sent)} scene(s) uploaded; {len(spool.state().pending)} pending")
+    return 0
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from capture_agent.capture import capture_into
+    from capture_agent.rig import BracketConfig
+    from capture_agent.sim.rig import simulated_rig
+    from capture_agent.sim.scene import load_rgbd, make_sim_scene, sample_sim_scene
+
+    if (args.color is None) != (args.depth is None):
+        raise ValueError("--color and --depth go together (leave both out for the shipped TUM frame)")
+    if args.color is None:
+        scene = sample_sim_scene(args.resolution)
+    else:
+        if args.fx is None:
+            raise ValueError("--fx (focal length of the colour image in pixels) is required with --color")
+        rgb, depth_m = load_rgbd(args.color, args.depth, args.depth_scale)
+        scene = make_sim_scene(rgb, depth_m, args.fx, args.fy, args.cx, args.cy, args.resolution)
+    if len(args.f_numbers) < 2:
+        raise ValueError("--f-numbers needs at least two apertures, e.g. 22,8")
+    bracket = BracketConfig(args.iso, args.f_numbers, max(args.f_numbers), args.base_exposure_s, None)
+    camera, depth, settings = simulated_rig(
+        scene, args.focal_length_mm / 1000.0, args.focus_m, bracket, realsense=not args.no_realsense, seed=args.seed
+    )
+    if args.out.exists():
+        raise FileExistsError(f"{args.out} already exists; choose a new scene directory")
+    bars = _Bars()
+    try:
+        report = capture_into(args.out, camera, depth, settings, args.name, args.out.name, progress=bars)
+    finally:
+        bars.close()
+    _print_report(report, args.json)
+    return 0
+
+
+def _status(args: argparse.Namespace) -> int:
+    from capture_agent.devices import detect_devices
+    from capture_agent.rig import read_rig
+    from capture_agent.spool import Spool
+
+    doc: dict[str, Any] = {}
+    spool_dir = args.spool or (read_rig(args.rig).spool_dir if args.rig else None)
+    if spool_dir is not None:
+        doc["spool"] = {"dir": str(spool_dir), **Spool(spool_dir).state().to_json()}
+    doc.update(detect_devices())
+    if args.json:
+        print(json.dumps(doc, indent=2))
+        return 0
+    if "spool" in doc:
+        s = doc["spool"]
+        print(f"spool {s['dir']}: {len(s['pending'])} pending, {len(s['done'])} uploaded, "
+              f"{len(s['partial'])} interrupted, {s['free_bytes'] / 2**30:.1f} GiB free")  # fmt: skip
+        for name in s["partial"]:
+            print(f"  interrupted capture kept in .partial/{name} (its RAW files are in raw/)")
+        for name in s["pending"]:
+            print(f"  pending {name}")
+    print(f"camera: {doc['camera']}")
+    print(f"realsense: {doc['realsense']}")
+    return 0
+
+
+def _check_camera(args: argparse.Namespace) -> int:
+    from capture_agent.camera.gphoto import GPhotoCamera
+
+    camera = GPhotoCamera()
+    try:
+        choices, settings = camera.choices(), camera.settings()
+        doc = {"camera": camera.description, "settings": settings, "choices": {
+            "f_numbers": choices.f_numbers, "exposures_s": choices.exposures_s, "isos": choices.isos,
+            "formats": choices.formats}}  # fmt: skip
+    finally:
+        camera.close()
+    if args.json:
+        print(json.dumps(doc, indent=2))
+        return 0
+    print(doc["camera"])
+    for name, value in settings.items():
+        print(f"  {name} = {value}")
+    for key, values in doc["choices"].items():
+        print(f"{key}: {', '.join(f'{v:g}' if isinstance(v, float) else str(v) for v in values) or '(no control)'}")
+    return 0
+
+
+def _remote(args: argparse.Namespace) -> int:
+    if args.command == "upload" and args.spool is not None:
+        from capture_agent.spool import Spool
+
+        return _upload_spool(args, Spool(args.spool))
+    with _client(args) as client:
+        if args.command == "upload":
+            scene_id = client.upload(args.scene)
+            print(f"uploaded {args.scene} as scene {scene_id} ({client.bytes_sent} bytes sent)")
+            return 0
+        request = solve_request_from_args(args)
+        from tqdm import tqdm
+
+        bar = tqdm(total=request.options.iterations, desc="solve", unit="it", disable=not sys.stderr.isatty())
+
+        def progress(event) -> None:
+            if event.HasField("progress"):
+                bar.update(event.progress.iteration - bar.n)
+                bar.set_postfix_str(f"loss={event.progress.loss:.3e}", refresh=False)
+            elif event.status.queue_position:
+                bar.set_description(f"queued #{event.status.queue_position}")
+
+        metadata = client.solve(args.scene, args.out, request, progress)
+        bar.close()
+        scale = "" if not metadata.HasField("alpha") else f", alpha {metadata.alpha:.4f} m, beta {metadata.beta:.4f} m"
+        print(f"{metadata.iterations_run} iterations, final loss {metadata.final_loss:.3e}{scale}")
+        print(f"wrote {args.out}/")
+    return 0
+
+
+COMMANDS = {"capture": _capture, "simulate": _simulate, "status": _status, "check-camera": _check_camera,
+            "upload": _remote, "solve": _remote}  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from capture_agent.client import DepthServiceError
+    from capture_agent.camera.base import CameraError
+    from capture_agent.exif import RawFileError
+    from capture_agent.realsense import RealSenseError
+    from capture_agent.rig import RigFileError
 
+    errors: tuple[type[BaseException], ...] = (
+        CameraError, RealSenseError, RigFileError, RawFileError, SceneError, ValueError, FileExistsError, OSError,
+    )  # fmt: skip
+    if args.command in ("upload", "solve") or getattr(args, "upload", False):
+        from capture_agent.client import DepthServiceError
+
+        errors = (DepthServiceError, *errors)
     try:
-        with _client(args) as client:
-            if args.command == "upload":
-                scene_id = client.upload(args.scene)
-                print(f"uploaded {args.scene} as scene {scene_id} ({client.bytes_sent} bytes sent)")
-            else:
-                request = solve_request_from_args(args)
-                from tqdm import tqdm
-
-                bar = tqdm(total=request.options.iterations, desc="solve", unit="it", disable=not sys.stderr.isatty())
-
-                def progress(event) -> None:
-                    if event.HasField("progress"):
-                        bar.update(event.progress.iteration - bar.n)
-                        bar.set_postfix_str(f"loss={event.progress.loss:.3e}", refresh=False)
-                    elif event.status.queue_position:
-                        bar.set_description(f"queued #{event.status.queue_position}")
-
-                metadata = client.solve(args.scene, args.out, request, progress)
-                bar.close()
-                scale = (
-                    ""
-                    if not metadata.HasField("alpha")
-                    else f", alpha {metadata.alpha:.4f} m, beta {metadata.beta:.4f} m"
-                )
-                print(f"{metadata.iterations_run} iterations, final loss {metadata.final_loss:.3e}{scale}")
-                print(f"wrote {args.out}/")
-    except (DepthServiceError, SceneError, ValueError, FileExistsError, OSError) as error:
+        return COMMANDS[args.command](args)
+    except errors as error:
         print(f"capture-agent {args.command}: {error}", file=sys.stderr)
         return 2
-    return 0
 
 
 if __name__ == "__main__":

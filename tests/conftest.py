@@ -1,7 +1,15 @@
+import atexit
 import os
+import shutil
+import tempfile
 
 # The Triton kernels run on CPU tensors only under the interpreter, chosen when they are defined.
 os.environ.setdefault("TRITON_INTERPRET", "1")
+# python-gphoto2 picks libgphoto2's virtual USB camera when this is set before its import; the gphoto2
+# backend tests put the files it serves there (tests/test_gphoto.py).
+if "VCAMERADIR" not in os.environ:
+    os.environ["VCAMERADIR"] = tempfile.mkdtemp(prefix="vcamera-")
+    atexit.register(shutil.rmtree, os.environ["VCAMERADIR"], True)
 
 import numpy as np
 import pytest

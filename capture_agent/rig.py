@@ -1,0 +1,202 @@
+"""``rig.toml``: the rig's lens, sensor, bracket, RealSense, calibration and spool settings.
+
+Example (every key; ``[realsense]``, ``[calibration]`` and ``[server]`` are optional)::
+
+    [lens]
+    focal_length_mm = 50
+    focus_distance_m = 0.80        # used when the body does not report it in EXIF
+
+    [sensor]
+    pixel_pitch_um = 6.41          # Canon EOS 5D Mark II
+
+    [bracket]
+    iso = 100
+    f_numbers = [22, 8]            # the largest is the all-in-focus frame
+    base_f_number = 22             # the exposure below is right at this f-number
+    base_exposure_s = 0.25
+    working_resolution = [1126, 750]   # width, height; default half the sensor
+
+    [realsense]
+    enabled = true
+    frames = 60
+    filters = []                   # "spatial", "temporal" (SDK post-processing)
+
+    [calibration]
+    file = "rig.json"              # from rig-calib; relative to this file
+
+    [spool]
+    dir = "spool"                  # relative to this file
+
+    [server]
+    target = "127.0.0.1:50051"
+    token_file = "rig.token"
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from capture_agent.realsense import DEFAULT_FRAMES, FILTERS
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+
+class RigFileError(ValueError):
+    """rig.toml broke a rule; the message names the key."""
+
+
+@dataclass(frozen=True)
+class BracketConfig:
+    iso: float
+    f_numbers: tuple[float, ...]
+    base_f_number: float
+    base_exposure_s: float
+    working_resolution: tuple[int, int] | None
+
+
+@dataclass(frozen=True)
+class Rig:
+    """A parsed, validated rig file. Lengths in metres."""
+
+    path: Path
+    focal_length_m: float
+    focus_distance_m: float
+    sensor_pixel_pitch_m: float
+    bracket: BracketConfig
+    realsense_enabled: bool
+    realsense_frames: int
+    realsense_filters: tuple[str, ...]
+    calibration_file: Path | None
+    spool_dir: Path
+    server_target: str | None
+    token_file: Path | None
+
+    def calibration(self) -> dict[str, Any] | None:
+        """The rig calibration document (JSON object), copied into every scene; None when the rig names none."""
+        if self.calibration_file is None:
+            return None
+        try:
+            doc = json.loads(self.calibration_file.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise RigFileError(f"rig.toml: calibration.file {self.calibration_file} does not exist") from None
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise RigFileError(f"rig.toml: calibration.file {self.calibration_file} is not JSON: {error}") from None
+        if not isinstance(doc, dict):
+            raise RigFileError(f"rig.toml: calibration.file {self.calibration_file} must hold a JSON object")
+        return doc
+
+
+def _get(doc: dict, table: str, key: str, default: Any = ...) -> Any:
+    section = doc.get(table, {})
+    if not isinstance(section, dict):
+        raise RigFileError(f"rig.toml: [{table}] must be a table")
+    if key not in section:
+        if default is ...:
+            raise RigFileError(f"rig.toml: {table}.{key} is missing")
+        return default
+    return section[key]
+
+
+def _positive(doc: dict, table: str, key: str, default: Any = ..., upper: float = math.inf) -> float:
+    value = _get(doc, table, key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value < upper):
+        bound = "> 0" if upper == math.inf else f"in (0, {upper:g})"
+        raise RigFileError(f"rig.toml: {table}.{key} must be a number {bound}, got {value!r}")
+    return float(value)
+
+
+def _path(base: Path, value: Any, where: str) -> Path:
+    if not isinstance(value, str) or not value:
+        raise RigFileError(f"rig.toml: {where} must be a path string, got {value!r}")
+    path = Path(value).expanduser()
+    return path if path.is_absolute() else base / path
+
+
+def parse_rig(doc: dict[str, Any], path: Path) -> Rig:
+    """Validate a decoded rig document; relative paths are taken from ``path``'s folder."""
+    base = path.parent
+    known = {"lens", "sensor", "bracket", "realsense", "calibration", "spool", "server"}
+    unknown = sorted(set(doc) - known)
+    if unknown:
+        raise RigFileError(f"rig.toml: unknown table(s) {unknown}; known: {sorted(known)}")
+    focal = _positive(doc, "lens", "focal_length_mm", upper=2000) / 1000.0
+    focus = _positive(doc, "lens", "focus_distance_m", upper=1000)
+    if focus <= focal:
+        raise RigFileError(f"rig.toml: lens.focus_distance_m ({focus} m) must exceed the focal length ({focal} m)")
+    pitch = _positive(doc, "sensor", "pixel_pitch_um", upper=100) * 1e-6
+    f_numbers = _get(doc, "bracket", "f_numbers")
+    if not isinstance(f_numbers, list) or len(f_numbers) < 2:
+        raise RigFileError(f"rig.toml: bracket.f_numbers must list at least two f-numbers, got {f_numbers!r}")
+    numbers = []
+    for i, n in enumerate(f_numbers):
+        if isinstance(n, bool) or not isinstance(n, (int, float)) or not (0.5 <= n <= 128):
+            raise RigFileError(f"rig.toml: bracket.f_numbers[{i}] must be a number in [0.5, 128], got {n!r}")
+        numbers.append(float(n))
+    if len(set(numbers)) != len(numbers):
+        raise RigFileError(f"rig.toml: bracket.f_numbers must be distinct, got {f_numbers}")
+    resolution = _get(doc, "bracket", "working_resolution", None)
+    if resolution is not None:
+        if (
+            not isinstance(resolution, list)
+            or len(resolution) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) and 2 <= v <= 20000 for v in resolution)
+        ):
+            raise RigFileError(
+                f"rig.toml: bracket.working_resolution must be [width, height] in pixels (2–20000), got {resolution!r}"
+            )
+        resolution = (resolution[0], resolution[1])
+    bracket = BracketConfig(
+        iso=_positive(doc, "bracket", "iso", upper=1e6),
+        f_numbers=tuple(numbers),
+        base_f_number=_positive(doc, "bracket", "base_f_number", max(numbers), upper=128),
+        base_exposure_s=_positive(doc, "bracket", "base_exposure_s", upper=3600),
+        working_resolution=resolution,
+    )
+    enabled = _get(doc, "realsense", "enabled", "realsense" in doc)
+    if not isinstance(enabled, bool):
+        raise RigFileError(f"rig.toml: realsense.enabled must be true or false, got {enabled!r}")
+    frames = _get(doc, "realsense", "frames", DEFAULT_FRAMES)
+    if isinstance(frames, bool) or not isinstance(frames, int) or not 1 <= frames <= 10000:
+        raise RigFileError(f"rig.toml: realsense.frames must be an integer in [1, 10000], got {frames!r}")
+    filters = _get(doc, "realsense", "filters", [])
+    if not isinstance(filters, list) or any(f not in FILTERS for f in filters):
+        raise RigFileError(f"rig.toml: realsense.filters must list some of {list(FILTERS)}, got {filters!r}")
+    calibration = _get(doc, "calibration", "file", None)
+    target = _get(doc, "server", "target", None)
+    if target is not None and (not isinstance(target, str) or ":" not in target):
+        raise RigFileError(f"rig.toml: server.target must be 'HOST:PORT', got {target!r}")
+    token = _get(doc, "server", "token_file", None)
+    return Rig(
+        path=path,
+        focal_length_m=focal,
+        focus_distance_m=focus,
+        sensor_pixel_pitch_m=pitch,
+        bracket=bracket,
+        realsense_enabled=enabled,
+        realsense_frames=frames,
+        realsense_filters=tuple(filters),
+        calibration_file=None if calibration is None else _path(base, calibration, "calibration.file"),
+        spool_dir=_path(base, _get(doc, "spool", "dir", "spool"), "spool.dir"),
+        server_target=target,
+        token_file=None if token is None else _path(base, token, "server.token_file"),
+    )
+
+
+def read_rig(path: str | Path) -> Rig:
+    """Read and validate ``rig.toml``. Raises :class:`RigFileError` naming the problem."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RigFileError(f"rig file {path} does not exist") from None
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
+        raise RigFileError(f"{path} is not valid TOML: {error}") from None
+    return parse_rig(doc, path)

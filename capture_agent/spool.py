@@ -1,0 +1,131 @@
+"""The spool: where captured scenes wait, on the rig's disk, until the server holds a verified copy.
+
+Layout under the spool root::
+
+    .partial/<id>/   a capture in progress; its raw/ files are written (fsync) as each frame arrives
+    pending/<id>/    complete scenes (moved here by one rename), not yet acknowledged
+    done/<id>/       scenes the server acknowledged, with upload.json (the receipt)
+
+Nothing is deleted: a killed capture leaves its .partial folder (reported by ``status``), and a
+scene moves to done/ only after the server has verified every array's checksum.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from defocus_common.files import fsync_dir, write_atomic
+
+SPACE_MARGIN_BYTES = 64 * 2**20
+"""Free space always left on the spool's disk, beyond a scene's estimate."""
+
+
+class SpoolFullError(OSError):
+    """The spool's disk lacks room for the next scene; nothing was captured."""
+
+
+@dataclass(frozen=True)
+class SpoolState:
+    partial: list[Path]
+    pending: list[Path]
+    done: list[Path]
+    free_bytes: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "partial": [p.name for p in self.partial],
+            "pending": [p.name for p in self.pending],
+            "done": [p.name for p in self.done],
+            "free_bytes": self.free_bytes,
+        }
+
+
+class Spool:
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root)
+        for sub in (".partial", "pending", "done"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+    def _list(self, sub: str) -> list[Path]:
+        return sorted(p for p in (self.root / sub).iterdir() if p.is_dir())
+
+    def state(self) -> SpoolState:
+        return SpoolState(
+            self._list(".partial"), self._list("pending"), self._list("done"), shutil.disk_usage(self.root).free
+        )
+
+    def check_space(self, needed_bytes: int) -> None:
+        """Raise :class:`SpoolFullError` unless the disk holds ``needed_bytes`` plus the margin."""
+        free = shutil.disk_usage(self.root).free
+        if free < needed_bytes + SPACE_MARGIN_BYTES:
+            raise SpoolFullError(
+                f"spool disk {self.root} has {free / 2**20:.0f} MiB free; the next scene needs about "
+                f"{(needed_bytes + SPACE_MARGIN_BYTES) / 2**20:.0f} MiB. Upload and move away done/ scenes or "
+                "point rig.toml's [spool] dir at a bigger disk; nothing was captured"
+            )
+
+    def new_id(self, name: str, now: datetime | None = None) -> str:
+        """A fresh scene id from ``name`` and the time, unused anywhere in the spool."""
+        stem = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.")[:40] or "scene"
+        stamp = (now or datetime.now()).strftime("%Y%m%dT%H%M%S")
+        taken = {p.name for sub in (".partial", "pending", "done") for p in self._list(sub)}
+        candidate, n = f"{stem}-{stamp}", 1
+        while candidate in taken:
+            n += 1
+            candidate = f"{stem}-{stamp}-{n}"
+        return candidate
+
+    def begin(self, scene_id: str) -> Path:
+        """Create ``.partial/<scene_id>/raw/`` for a capture in progress."""
+        folder = self.root / ".partial" / scene_id
+        (folder / "raw").mkdir(parents=True, exist_ok=False)
+        fsync_dir(folder.parent)
+        return folder
+
+    def commit(self, partial: Path) -> Path:
+        """Move a complete capture into pending/ (one rename), durably."""
+        target = self.root / "pending" / partial.name
+        if target.exists():
+            raise FileExistsError(f"{target} already exists; a scene is never overwritten")
+        os.rename(partial, target)
+        fsync_dir(target.parent)
+        fsync_dir(partial.parent)
+        return target
+
+    def mark_uploaded(self, scene_dir: Path, receipt: dict[str, Any]) -> Path:
+        """Write ``upload.json`` into a pending scene and move it to done/."""
+        write_atomic(scene_dir / "upload.json", (json.dumps(receipt, indent=2) + "\n").encode())
+        target = self.root / "done" / scene_dir.name
+        if target.exists():
+            raise FileExistsError(f"{target} already exists; a scene is never overwritten")
+        os.rename(scene_dir, target)
+        fsync_dir(target.parent)
+        fsync_dir(scene_dir.parent)
+        return target
+
+
+def upload_pending(
+    spool: Spool, upload: Callable[[Path], str], on_done: Callable[[Path, str], None] | None = None
+) -> list[tuple[Path, str]]:
+    """Upload every pending scene with ``upload`` (scene dir → server scene id, raising on failure).
+
+    A scene moves to done/ only once ``upload`` returned, i.e. the server acknowledged its checksums.
+    The first failure stops the loop and propagates; scenes not yet sent stay pending.
+    """
+    sent = []
+    for scene_dir in spool.state().pending:
+        scene_id = upload(scene_dir)
+        receipt = {"server_scene_id": scene_id, "uploaded_at": datetime.now(timezone.utc).isoformat()}
+        done = spool.mark_uploaded(scene_dir, receipt)
+        sent.append((done, scene_id))
+        if on_done is not None:
+            on_done(done, scene_id)
+    return sent
