@@ -9,6 +9,10 @@ STAMP  := $(VENV)/.installed
 .PHONY: install proto test lint demo bench clean
 
 $(STAMP): pyproject.toml setup.py proto/defocus/v1/*.proto
+	@# pyrealsense2's wheel links libusb-1.0 (Debian: libusb-1.0-0); installed here when we may.
+	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; } || \
+		echo "note: libusb-1.0 is missing (apt-get install libusb-1.0-0); the RealSense backend and its tests need it"
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet "$(TORCH)"
 	$(BIN)/pip install --quiet -e ".[agent,server,calib,dev]"

@@ -75,7 +75,7 @@ def make_sim_scene(
     if resolution is not None and tuple(resolution) != (w, h):
         rw, rh = int(resolution[0]), int(resolution[1])
         if not (2 <= rw <= w and 2 <= rh <= h):
-            raise ValueError(f"--resolution {rw}×{rh} must be between 2×2 and the image's {w}×{h}")
+            raise ValueError(f"working resolution {rw}×{rh} must be between 2×2 and the scene image's {w}×{h}")
         rgb = area_resize(rgb, (rw, rh))
         rows = ((np.arange(rh) + 0.5) * h / rh).astype(int)
         cols = ((np.arange(rw) + 0.5) * w / rw).astype(int)

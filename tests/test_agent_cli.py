@@ -1,0 +1,116 @@
+"""``capture-agent`` commands end to end: simulate, capture --simulate, upload from the spool, status, errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from capture_agent.cli import main
+from defocus_common.sample import sample_dir
+from defocus_common.scene import read_scene
+from tests.server_process import ServerProcess
+
+ROOT = Path(__file__).parents[1]
+
+
+def _rig(tmp_path: Path, **extra: str) -> Path:
+    path = tmp_path / "rig.toml"
+    path.write_text(
+        "[lens]\nfocal_length_mm = 50\nfocus_distance_m = 0.8\n[sensor]\npixel_pitch_um = 6.41\n"
+        "[bracket]\niso = 100\nf_numbers = [22, 8, 11]\nbase_exposure_s = 0.25\nworking_resolution = [160, 120]\n"
+        '[realsense]\nframes = 10\n[spool]\ndir = "spool"\n' + "".join(extra.values())
+    )
+    return path
+
+
+def test_simulate_the_shipped_frame(tmp_path, capsys):
+    assert main(["simulate", "-o", str(tmp_path / "s"), "--resolution", "160x120", "--f-numbers", "22,8,4"]) == 0
+    assert "captured scene s" in capsys.readouterr().out
+    scene = read_scene(tmp_path / "s")
+    assert scene.aif_image.shape == (120, 160, 3) and [f.f_number for f in scene.info.frames] == [22.0, 8.0, 4.0]
+    assert scene.info.realsense.view == "aif" and scene.realsense_depth_m.shape == (120, 160)
+    # pixel pitch from f / fx: TUM's fx = 525 px at 640 wide, a quarter at 160
+    assert scene.info.lens.pixel_pitch_m == pytest.approx(0.05 / (525.0 / 4), rel=1e-6)
+    assert main(["simulate", "-o", str(tmp_path / "s")]) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_simulate_from_user_files(tmp_path, capsys):
+    rgb = np.asarray(Image.open(sample_dir() / "color.png").convert("RGB"))[:96, :128]
+    Image.fromarray(rgb).save(tmp_path / "c.png")
+    depth = np.linspace(1.0, 3.0, 128, dtype=np.float32)[None].repeat(96, 0)
+    np.save(tmp_path / "d.npy", depth)
+    Image.fromarray((depth * 1000).astype(np.uint16)).save(tmp_path / "d.png")
+    base = ["simulate", "--color", str(tmp_path / "c.png"), "--fx", "100"]
+    assert main([*base, "--depth", str(tmp_path / "d.npy"), "-o", str(tmp_path / "a"), "--no-realsense"]) == 0
+    assert main([*base, "--depth", str(tmp_path / "d.png"), "--depth-scale", "1000", "-o", str(tmp_path / "b")]) == 0
+    a, b = read_scene(tmp_path / "a"), read_scene(tmp_path / "b")
+    assert a.realsense_depth_m is None and b.realsense_depth_m is not None
+    assert a.info.lens.pixel_pitch_m == pytest.approx(0.05 / 100)
+    np.testing.assert_allclose(a.aif_image, b.aif_image, rtol=0.2, atol=0.02)  # same scene, other noise draw
+    capsys.readouterr()
+    assert main([*base, "--depth", str(tmp_path / "d.png"), "-o", str(tmp_path / "c")]) == 2
+    assert "needs --depth-scale" in capsys.readouterr().err
+    assert main(["simulate", "--color", str(tmp_path / "c.png"), "--depth", str(tmp_path / "d.npy"), "-o", "x"]) == 2
+    assert "--fx" in capsys.readouterr().err
+
+
+def test_capture_upload_and_status(tmp_path, capsys):
+    rig = _rig(tmp_path)
+    assert main(["capture", "--rig", str(rig), "--scene", "bench top", "--simulate", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["scene_id"].startswith("bench-top-") and Path(report["scene_dir"]).parent.name == "pending"
+    scene = read_scene(report["scene_dir"])
+    assert [f.f_number for f in scene.info.frames] == [22.0, 11.0, 8.0]
+    assert scene.info.extra["capture"]["realsense"]["frames_averaged"] == 10
+    assert main(["status", "--rig", str(rig), "--json"]) == 0
+    status = json.loads(capsys.readouterr().out)
+    assert status["spool"]["pending"] == [report["scene_id"]] and "camera" in status and "realsense" in status
+    with ServerProcess(tmp_path / "data") as server:
+        assert main(["upload", "--spool", str(tmp_path / "spool"), "--server", server.target]) == 0
+        out = capsys.readouterr().out
+        assert f"uploaded {report['scene_id']}" in out and "1 scene(s) uploaded; 0 pending" in out
+    done = tmp_path / "spool" / "done" / report["scene_id"]
+    assert json.loads((done / "upload.json").read_text())["server_scene_id"]
+    read_scene(done)
+
+
+@pytest.mark.parametrize(
+    ("rig", "message"),
+    [
+        (None, "does not exist"),
+        (("f_numbers = [22, 8, 11]", "f_numbers = [22, 7]"), "does not offer f-number 7 (nearest: 7.1"),
+        (("working_resolution = [160, 120]", "working_resolution = [1126, 750]"), "must be between 2×2 and"),
+        (("iso = 100", "iso = 'a lot'"), "bracket.iso must be a number"),
+    ],
+)
+def test_errors_are_one_line(tmp_path, capsys, rig, message):
+    path = tmp_path / "missing.toml"
+    if rig is not None:
+        path = _rig(tmp_path)
+        path.write_text(path.read_text().replace(*rig))
+    assert main(["capture", "--rig", str(path), "--scene", "x", "--simulate"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and err.startswith("capture-agent capture: ")
+
+
+def test_capture_without_hardware_says_what_to_do(tmp_path, capsys):
+    rig = _rig(tmp_path)
+    code = subprocess.run(
+        [sys.executable, "-m", "capture_agent.cli", "capture", "--rig", str(rig), "--scene", "x"],
+        cwd=ROOT, capture_output=True, text=True, env={"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}, timeout=120,
+    )  # fmt: skip
+    assert code.returncode == 2 and "no camera found" in code.stderr and "Traceback" not in code.stderr
+
+
+def test_the_agent_never_imports_torch():
+    script = (
+        "import sys, capture_agent.cli, capture_agent.capture, capture_agent.client, capture_agent.camera.gphoto, "
+        "capture_agent.realsense, capture_agent.sim.rig, capture_agent.spool; "
+        "assert 'torch' not in sys.modules, 'torch was imported'"
+    )
+    subprocess.run([sys.executable, "-c", script], cwd=ROOT, check=True, timeout=120)
