@@ -28,7 +28,15 @@ from capture_agent.rig import BracketConfig, Rig
 from capture_agent.spool import Spool
 from defocus_common.energy import energy_factor, energy_normalise
 from defocus_common.files import write_atomic
-from defocus_common.scene import FrameInfo, LensInfo, RealSenseInfo, Scene, SceneInfo, write_scene
+from defocus_common.scene import (
+    FrameInfo,
+    LensInfo,
+    RealSenseInfo,
+    Scene,
+    SceneInfo,
+    check_frame_values,
+    write_scene,
+)
 
 SATURATED_LIMIT = 0.005
 """A frame with more than this fraction of saturated pixels is flagged."""
@@ -179,17 +187,16 @@ def capture_into(
     camera_thread = threading.Thread(target=camera_job, name="camera", daemon=True)
     camera_thread.start()
 
-    taken: list[tuple[_Taken, ShotExif, LinearFrame]] = []
+    frames: list[_Frame] = []
     white_balance = None
     while (item := shots.get()) is not None:
         if isinstance(item, BaseException):
             camera_thread.join()
             raise item
-        exif = read_exif(item.shot.data)
         if white_balance is None:  # the all-in-focus frame comes first; its as-shot balance is the scene's
             white_balance = as_shot_white_balance(item.shot.data)
-        taken.append((item, exif, decode_raw(item.shot.data, white_balance, settings.bracket.working_resolution)))
-        notify("decode", len(taken), len(plan))
+        frames.append(_process(item, frames[0].exif if frames else None, white_balance, settings, report))
+        notify("decode", len(frames), len(plan))
     camera_thread.join()
     report.timings["bracket_s"] = time.monotonic() - t0
 
@@ -200,25 +207,86 @@ def capture_into(
             raise depth_result["error"]
         depth = depth_result["capture"]
 
-    scene = _assemble(scene_id, name, settings, taken, white_balance, depth, report)
-    write_scene(folder, scene)
+    scene = _assemble(scene_id, name, settings, frames, white_balance, depth, report)
+    write_scene(folder, scene, values=False)  # every frame was checked while it was decoded
     if depth is not None:
         write_atomic(folder / "raw/realsense_valid_count.npy", lambda h: np.save(h, depth.valid_count))
     report.timings["total_s"] = time.monotonic() - t0
     return report
 
 
+@dataclass(frozen=True)
+class _Frame:
+    """One decoded, energy-normalised frame and what the scene records about it."""
+
+    taken: _Taken
+    exif: ShotExif
+    linear: LinearFrame
+    rgb: np.ndarray
+    energy_factor: float
+    record: dict[str, Any]
+
+
+def _process(
+    item: _Taken, aif: ShotExif | None, white_balance: tuple[float, float, float], settings: CaptureSettings,
+    report: CaptureReport,
+) -> _Frame:  # fmt: skip
+    """Decode one RAW file, normalise it to the all-in-focus exposure (``aif``; None for the AIF itself)."""
+    exif = read_exif(item.shot.data)
+    linear = decode_raw(item.shot.data, white_balance, settings.bracket.working_resolution)
+    check_frame_values(linear.rgb, f"frame {item.raw_file}")
+    if aif is None:
+        rgb, factor = linear.rgb, 1.0
+    else:
+        rgb = energy_normalise(linear.rgb, exif.exposure_s, exif.f_number, aif.exposure_s, aif.f_number)
+        factor = energy_factor(exif.exposure_s, exif.f_number, aif.exposure_s, aif.f_number)
+    saturated = float(linear.saturated.mean())
+    level = float(np.percentile(linear.rgb[::2, ::2], 99))
+    flags = []
+    if saturated > SATURATED_LIMIT:
+        flags.append("saturated")
+        report.warnings.append(
+            f"f/{exif.f_number:g}: {100 * saturated:.1f} % of pixels saturated; shorten bracket.base_exposure_s"
+        )
+    if level < UNDEREXPOSED_LEVEL:
+        flags.append("underexposed")
+        report.warnings.append(
+            f"f/{exif.f_number:g}: badly underexposed (99th percentile {level:.3f} of white); "
+            "lengthen bracket.base_exposure_s"
+        )
+    said = item.reported
+    if abs(exif.f_number - said.f_number) > 1e-3 * exif.f_number or abs(exif.exposure_s - said.exposure_s) > (
+        1e-3 * exif.exposure_s
+    ):
+        report.warnings.append(
+            f"frame {item.raw_file}: EXIF says f/{exif.f_number:g}, {exif.exposure_s:.4g} s but the camera "
+            f"reported f/{said.f_number:g}, {said.exposure_s:.4g} s; the EXIF values are used"
+        )
+    record = {
+        "file": _frame_file(item.planned.role, exif.f_number),
+        "raw_file": item.raw_file,
+        "camera_file": item.shot.filename,
+        "planned": asdict(item.planned),
+        "reported_by_camera": _exposure_json(said),
+        "exif": asdict(exif),
+        "saturated_fraction": saturated,
+        "level_p99": level,
+        "flags": flags,
+    }
+    return _Frame(item, exif, linear, rgb, factor, record)
+
+
 def _assemble(
     scene_id: str,
     name: str,
     settings: CaptureSettings,
-    taken: list[tuple[_Taken, ShotExif, LinearFrame]],
+    frames: list[_Frame],
     white_balance: tuple[float, float, float] | None,
     depth: DepthCapture | None,
     report: CaptureReport,
 ) -> Scene:
-    _, aif_exif, aif_frame = taken[0]
-    focus = aif_exif.focus_distance_m
+    aif = frames[0]
+    focus = aif.exif.focus_distance_m
     focus_source = "exif"
     if focus is None:
         focus, focus_source = settings.focus_distance_m, "rig"
@@ -227,63 +295,24 @@ def _assemble(
             f"the lens reports focus at {focus:.3f} m, rig.toml says {settings.focus_distance_m:.3f} m; "
             "using the lens's"
         )
-    frames, arrays, records = [], {}, []
-    for item, exif, linear in taken:
-        role = item.planned.role
-        reference = (aif_exif.exposure_s, aif_exif.f_number)
-        factor = 1.0 if role == "aif" else energy_factor(exif.exposure_s, exif.f_number, *reference)
-        file = _frame_file(role, exif.f_number)
-        arrays[file] = (
-            linear.rgb if role == "aif" else energy_normalise(linear.rgb, exif.exposure_s, exif.f_number, *reference)
+    infos = [
+        FrameInfo(
+            f.record["file"], f.exif.f_number, f.exif.exposure_s, f.exif.iso, f.taken.planned.role, f.energy_factor
         )
-        frames.append(FrameInfo(file, exif.f_number, exif.exposure_s, exif.iso, role, factor))
-        saturated = float(linear.saturated.mean())
-        level = float(np.percentile(linear.rgb, 99))
-        flags = []
-        if saturated > SATURATED_LIMIT:
-            flags.append("saturated")
-            report.warnings.append(
-                f"f/{exif.f_number:g}: {100 * saturated:.1f} % of pixels saturated; shorten bracket.base_exposure_s"
-            )
-        if level < UNDEREXPOSED_LEVEL:
-            flags.append("underexposed")
-            report.warnings.append(
-                f"f/{exif.f_number:g}: badly underexposed (99th percentile {level:.3f} of white); "
-                "lengthen bracket.base_exposure_s"
-            )
-        if (
-            abs(exif.f_number - item.reported.f_number) > 1e-3 * exif.f_number
-            or abs(exif.exposure_s - item.reported.exposure_s) > 1e-3 * exif.exposure_s
-        ):
-            report.warnings.append(
-                f"frame {item.raw_file}: EXIF says f/{exif.f_number:g}, {exif.exposure_s:.4g} s but the camera "
-                f"reported f/{item.reported.f_number:g}, {item.reported.exposure_s:.4g} s; the EXIF values are used"
-            )
-        records.append(
-            {
-                "file": file,
-                "raw_file": item.raw_file,
-                "camera_file": item.shot.filename,
-                "planned": asdict(item.planned),
-                "reported_by_camera": _exposure_json(item.reported),
-                "exif": asdict(exif),
-                "saturated_fraction": saturated,
-                "level_p99": level,
-                "flags": flags,
-            }
-        )
-    h, w = aif_frame.rgb.shape[:2]
+        for f in frames
+    ]
+    h, w = aif.rgb.shape[:2]
     realsense, depth_array = None, None
     capture: dict[str, Any] = {
         "agent": f"defocus-rig capture-agent {__version__}",
-        "camera": aif_exif.camera,
+        "camera": aif.exif.camera,
         "white_balance": list(white_balance or (1.0, 1.0, 1.0)),
         "focus_distance_source": focus_source,
-        "sensor_size": list(aif_frame.sensor_size),
+        "sensor_size": list(aif.linear.sensor_size),
         "working_resolution": [w, h],
-        "downsample": aif_frame.downsample,
+        "downsample": aif.linear.downsample,
         "sensor_pixel_pitch_m": settings.sensor_pixel_pitch_m,
-        "frames": records,
+        "frames": [f.record for f in frames],
         "warnings": report.warnings,
     }
     if depth is not None:
@@ -301,10 +330,10 @@ def _assemble(
         id=scene_id,
         name=name,
         captured_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        lens=LensInfo(settings.focal_length_m, focus, settings.sensor_pixel_pitch_m * aif_frame.downsample),
-        frames=tuple(frames),
+        lens=LensInfo(settings.focal_length_m, focus, settings.sensor_pixel_pitch_m * aif.linear.downsample),
+        frames=tuple(infos),
         realsense=realsense,
         calibration=settings.calibration,
         extra={"capture": capture},
     )
-    return Scene(info=info, frames=arrays, realsense_depth_m=depth_array)
+    return Scene(info=info, frames={f.record["file"]: f.rgb for f in frames}, realsense_depth_m=depth_array)

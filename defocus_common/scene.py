@@ -364,15 +364,17 @@ def read_scene(directory: str | os.PathLike[str], *, mmap: bool = False, values:
     return Scene(info=info, frames=frames, realsense_depth_m=depth, root=root)
 
 
-def write_scene(directory: str | os.PathLike[str], scene: Scene) -> Path:
+def write_scene(directory: str | os.PathLike[str], scene: Scene, *, values: bool = True) -> Path:
     """Write ``scene`` as a scene directory; arrays first, ``scene.json`` last, each atomically.
+
+    ``values=False`` skips the finiteness scan for a caller that checked every value already.
 
     Refuses (FileExistsError) to write into a directory that already holds a ``scene.json`` or any of
     the scene's array files: nothing captured is ever overwritten. Returns the directory.
     """
     root = Path(directory)
     info = parse_scene_info(scene.info.to_json())  # the same checks the reader makes
-    validate_arrays(info, scene.frames, scene.realsense_depth_m)
+    validate_arrays(info, scene.frames, scene.realsense_depth_m, values=values)
     arrays = dict(scene.frames)
     if info.realsense is not None and scene.realsense_depth_m is not None:
         arrays[info.realsense.file] = scene.realsense_depth_m
