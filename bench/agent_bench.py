@@ -95,6 +95,9 @@ class ReplayRealSense:
             yield self._frames[i % len(self._frames)]
         self.seconds = time.perf_counter() - start
 
+    def color_image(self):
+        return self._simulated.color_image()
+
     def stop(self) -> None:
         self._simulated.stop()
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from capture_agent import __version__
 from capture_agent.bracket import PlannedFrame, plan_bracket, run_bracket
@@ -211,6 +212,8 @@ def capture_into(
     write_scene(folder, scene, values=False)  # every frame was checked while it was decoded
     if depth is not None:
         write_atomic(folder / "raw/realsense_valid_count.npy", lambda h: np.save(h, depth.valid_count))
+        if depth.color is not None:
+            write_atomic(folder / "raw/realsense_color.png", lambda h: Image.fromarray(depth.color).save(h, "PNG"))
     report.timings["total_s"] = time.monotonic() - t0
     return report
 
@@ -320,7 +323,11 @@ def _assemble(
         view = "aif" if depth.stream.registered_to_dslr else "realsense"
         realsense = RealSenseInfo("realsense_depth.npy", {"fx": d.fx, "fy": d.fy, "cx": d.cx, "cy": d.cy}, "m", view)
         depth_array = depth.depth_m
-        capture["realsense"] = {**depth.metadata(), "valid_count_file": "raw/realsense_valid_count.npy"}
+        capture["realsense"] = {
+            **depth.metadata(),
+            "valid_count_file": "raw/realsense_valid_count.npy",
+            "color_file": None if depth.color is None else "raw/realsense_color.png",
+        }
         if view == "realsense" and settings.calibration is None:
             report.warnings.append(
                 "RealSense depth is in its own view and rig.toml names no calibration: the server cannot score "

@@ -57,13 +57,15 @@ class StreamInfo:
 
 @dataclass(frozen=True)
 class DepthCapture:
-    """Averaged depth: ``depth_m`` [h, w] float32 (0 = invalid), ``valid_count`` [h, w] uint16 frames with depth."""
+    """Averaged depth: ``depth_m`` [h, w] float32 (0 = invalid), ``valid_count`` [h, w] uint16 frames with depth;
+    ``color`` the colour camera's last frame [H, W, 3] uint8 sRGB, where the device has one."""
 
     depth_m: np.ndarray
     valid_count: np.ndarray
     frames: int
     stream: StreamInfo
     filters: tuple[str, ...]
+    color: np.ndarray | None = None
 
     def metadata(self) -> dict[str, Any]:
         """What the scene records about this capture (JSON-ready)."""
@@ -86,6 +88,10 @@ class DepthCamera(Protocol):
 
     def depth_frames(self, count: int) -> Iterator[np.ndarray]:
         """``count`` frames [h, w] uint16 in units of ``depth_scale_m`` (0 = no depth)."""
+        ...
+
+    def color_image(self) -> np.ndarray | None:
+        """The latest colour frame [H, W, 3] uint8, or None without a colour stream."""
         ...
 
     def stop(self) -> None: ...
@@ -127,9 +133,10 @@ def capture_depth(
     info = camera.start()
     try:
         depth, count, n = average_depth(camera.depth_frames(frames), info.depth_scale_m, min_valid_fraction)
+        color = camera.color_image()
     finally:
         camera.stop()
-    return DepthCapture(depth_m=depth, valid_count=count, frames=n, stream=info, filters=tuple(filters))
+    return DepthCapture(depth_m=depth, valid_count=count, frames=n, stream=info, filters=tuple(filters), color=color)
 
 
 # --- pyrealsense2 backend -------------------------------------------------------------------------
@@ -192,6 +199,7 @@ class RealSenseCamera:
         self.filters = tuple(filters)
         self._timeout_ms = int(timeout_s * 1000)
         self._sensor = self._queue = None
+        self._color_sensor = self._color_queue = None
 
     def _info(self, key: Any, default: str) -> str:
         return self._device.get_info(key) if self._device.supports(key) else default
@@ -210,10 +218,12 @@ class RealSenseCamera:
         rs = self._rs
         depth_profile = color_profile = None
         for sensor in self._device.query_sensors():
-            depth_profile = depth_profile or self._profile(sensor, rs.stream.depth, rs.format.z16, exact=True)
-            if depth_profile is not None and self._sensor is None:
-                self._sensor = sensor
-            color_profile = color_profile or self._profile(sensor, rs.stream.color, rs.format.rgb8, exact=False)
+            if depth_profile is None:
+                depth_profile = self._profile(sensor, rs.stream.depth, rs.format.z16, exact=True)
+                self._sensor = sensor if depth_profile is not None else None
+            if color_profile is None:
+                color_profile = self._profile(sensor, rs.stream.color, rs.format.rgb8, exact=False)
+                self._color_sensor = sensor if color_profile is not None else None
         if depth_profile is None:
             width, height, fps = self._mode
             raise RealSenseError(f"the RealSense offers no z16 depth mode {width}×{height} at {fps} fps")
@@ -222,6 +232,12 @@ class RealSenseCamera:
         self._queue = rs.frame_queue(max(64, 2 * self._mode[2]))
         sensor.open(depth_profile)
         sensor.start(self._queue)
+        if self._color_sensor is not None and self._color_sensor is not sensor:
+            self._color_queue = rs.frame_queue(1)  # keeps the latest frame only
+            self._color_sensor.open(color_profile)
+            self._color_sensor.start(self._color_queue)
+        else:
+            self._color_sensor = None
         name = self._info(rs.camera_info.name, "RealSense")
         serial = self._info(rs.camera_info.serial_number, "?")
         return StreamInfo(
@@ -247,8 +263,17 @@ class RealSenseCamera:
                 frame = block.process(frame)
             yield np.array(frame.get_data(), dtype=np.uint16, copy=True)
 
+    def color_image(self) -> np.ndarray | None:
+        if self._color_queue is None:
+            return None
+        frame = self._color_queue.poll_for_frame()
+        if not frame:
+            return None
+        return np.array(frame.get_data(), dtype=np.uint8, copy=True)
+
     def stop(self) -> None:
-        if self._sensor is not None:
-            self._sensor.stop()
-            self._sensor.close()
-            self._sensor = None
+        for sensor in (self._sensor, self._color_sensor):
+            if sensor is not None:
+                sensor.stop()
+                sensor.close()
+        self._sensor = self._color_sensor = self._color_queue = None

@@ -5,6 +5,7 @@ aperture currently set on the virtual body there just before each capture, so a 
 through libgphoto2's real PTP code.
 """
 
+import json
 import os
 from pathlib import Path
 
@@ -115,3 +116,17 @@ def test_a_whole_bracket_through_the_virtual_camera(sim, tmp_path):
     )
     assert record["reported_by_camera"] == {"f_number": 8.0, "exposure_s": 0.05, "iso": None}
     assert (tmp_path / "scene" / "raw" / "02_f8.jpg").read_bytes()[:4] == b"II*\x00"
+
+
+def test_check_camera_and_status_see_the_virtual_body(sim, capsys):
+    from capture_agent.cli import main
+
+    assert main(["check-camera", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert 8.0 in doc["choices"]["f_numbers"] and doc["choices"]["isos"] == []
+    assert "shutterspeed" in doc["settings"] and doc["camera"].endswith("on usb:001,001")
+    assert main(["check-camera"]) == 0
+    out = capsys.readouterr().out
+    assert "isos: (no control)" in out and "f-number = " in out
+    assert main(["status"]) == 0
+    assert "camera: " in capsys.readouterr().out

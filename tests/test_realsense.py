@@ -63,7 +63,7 @@ class SoftwareRealSense:
         self.device.register_info(rs.camera_info.serial_number, "000042")
         self.depth_sensor = self.device.add_sensor("Stereo Module")
         self.depth_sensor.add_read_only_option(rs.option.depth_units, 0.001)
-        color_sensor = self.device.add_sensor("RGB Camera")
+        self.color_sensor = color_sensor = self.device.add_sensor("RGB Camera")
         stream = rs.video_stream()
         stream.type, stream.index, stream.uid, stream.width, stream.height = rs.stream.depth, 0, 0, W, H
         stream.fps, stream.bpp, stream.fmt, stream.intrinsics = 30, 2, rs.format.z16, _intrinsics(50.0)
@@ -71,7 +71,7 @@ class SoftwareRealSense:
         cstream = rs.video_stream()
         cstream.type, cstream.index, cstream.uid, cstream.width, cstream.height = rs.stream.color, 0, 1, W, H
         cstream.fps, cstream.bpp, cstream.fmt, cstream.intrinsics = 30, 3, rs.format.rgb8, _intrinsics(60.0)
-        color_profile = color_sensor.add_video_stream(cstream)
+        self.color_profile = color_profile = color_sensor.add_video_stream(cstream).as_video_stream_profile()
         extrinsics = rs.extrinsics()
         extrinsics.rotation = [0.0, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, 1.0]  # column-major: a 90° turn about z
         extrinsics.translation = [0.015, 0.0, 0.0]
@@ -87,17 +87,30 @@ class SoftwareRealSense:
             frame.domain, frame.profile = rs.timestamp_domain.hardware_clock, self.depth_profile
             self.depth_sensor.on_video_frame(frame)
 
+    def inject_color(self, rgb):
+        self._keep.append(rgb)
+        frame = rs.software_video_frame()
+        frame.pixels, frame.bpp, frame.stride = rgb, 3, 3 * W
+        frame.timestamp, frame.frame_number = 0.0, 0
+        frame.domain, frame.profile = rs.timestamp_domain.hardware_clock, self.color_profile
+        self.color_sensor.on_video_frame(frame)
+
 
 class Injecting:
     """The backend, with frames injected into the SDK right after it starts streaming."""
 
-    def __init__(self, backend, device, frames):
-        self.backend, self.device, self.frames = backend, device, frames
+    def __init__(self, backend, device, frames, color=None):
+        self.backend, self.device, self.frames, self.color = backend, device, frames, color
 
     def start(self):
         info = self.backend.start()
+        if self.color is not None:
+            self.device.inject_color(self.color)
         self.device.inject(self.frames)
         return info
+
+    def color_image(self):
+        return self.backend.color_image()
 
     def depth_frames(self, count):
         return self.backend.depth_frames(count)
@@ -115,7 +128,9 @@ def test_software_device_averaging_and_calibration_export():
     for f in frames[:12]:
         f[0, 0] = 0  # valid in only 8 of 20 frames: dropped
     backend = RealSenseCamera(device.device, width=W, height=H, fps=30, timeout_s=2.0)
-    result = capture_depth(Injecting(backend, device, frames), frames=20)
+    color = rng.integers(0, 255, (H, W, 3)).astype(np.uint8)
+    result = capture_depth(Injecting(backend, device, frames, color), frames=20)
+    np.testing.assert_array_equal(result.color, color)
     want, _, _ = average_depth(frames, 0.001)
     np.testing.assert_allclose(result.depth_m, want, rtol=1e-6)
     assert result.depth_m[0, 0] == 0 and result.valid_count[0, 0] == 8

@@ -9,6 +9,7 @@ from scipy import ndimage
 
 from capture_agent.realsense import Intrinsics, StreamInfo
 from capture_agent.sim.scene import SimScene
+from defocus_common.sample import linear_to_srgb8
 
 DEPTH_SCALE_M = 0.001
 
@@ -50,6 +51,10 @@ class SimulatedRealSense:
             units = np.clip(np.round(noisy / DEPTH_SCALE_M), 0, 65535).astype(np.uint16)
             units[self.holes | (self._rng.random(z.shape) < self.dropout)] = 0
             yield units
+
+    def color_image(self) -> np.ndarray:
+        """What the colour camera sees: the scene, sRGB-encoded (it shares the DSLR's view here)."""
+        return linear_to_srgb8(self.scene.radiance)
 
     def stop(self) -> None:
         return None
