@@ -69,6 +69,16 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--base-exposure-s", type=float, default=0.25, help="exposure at the largest f-number")
     simulate.add_argument("--resolution", type=_size, help="working resolution WIDTHxHEIGHT (default the image's)")
     simulate.add_argument("--no-realsense", action="store_true", help="leave the simulated RealSense depth out")
+    simulate.add_argument(
+        "--realsense-at", type=_numbers, default=(0.03, -0.07, 0.0),
+        help="RealSense centre in DSLR coordinates X,Y,Z metres (x right, y down, z forward; default 0.03,-0.07,0)",
+    )  # fmt: skip
+    simulate.add_argument(
+        "--realsense-rotation-deg", type=_numbers, default=(1.0, -1.5, 0.5), help="RealSense rotation vector, degrees"
+    )
+    simulate.add_argument(
+        "--realsense-in-dslr-view", action="store_true", help="register the RealSense depth to the DSLR (no pose)"
+    )
     simulate.add_argument("--seed", type=int, default=0)
     simulate.add_argument("--name", default="simulated", help="scene name")
     simulate.add_argument("-o", "--out", type=Path, required=True, help="scene directory to create (must not exist)")
@@ -155,7 +165,8 @@ def _capture(args: argparse.Namespace) -> int:
             scene, rig.focal_length_m, rig.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
             realsense_frames=rig.realsense_frames,
         )  # fmt: skip
-        settings = CaptureSettings(**{**vars(settings), "calibration": rig.calibration()})
+        if rig.calibration_file is not None:  # the rig's own file wins over the simulator's exact one
+            settings = CaptureSettings(**{**vars(settings), "calibration": rig.calibration()})
     else:
         from capture_agent.camera.gphoto import GPhotoCamera
 
@@ -194,6 +205,7 @@ def _upload_spool(args: argparse.Namespace, spool) -> int:
 def _simulate(args: argparse.Namespace) -> int:
     from capture_agent.capture import capture_into
     from capture_agent.rig import BracketConfig
+    from capture_agent.sim.realsense import RealSensePose, default_pose
     from capture_agent.sim.rig import simulated_rig
     from capture_agent.sim.scene import load_rgbd, make_sim_scene, sample_sim_scene
 
@@ -209,9 +221,14 @@ def _simulate(args: argparse.Namespace) -> int:
     if len(args.f_numbers) < 2:
         raise ValueError("--f-numbers needs at least two apertures, e.g. 22,8")
     bracket = BracketConfig(args.iso, args.f_numbers, max(args.f_numbers), args.base_exposure_s, None)
+    if len(args.realsense_at) != 3 or len(args.realsense_rotation_deg) != 3:
+        raise ValueError("--realsense-at and --realsense-rotation-deg take three numbers each")
+    base = default_pose(scene)
+    pose = RealSensePose.mounted(args.realsense_at, args.realsense_rotation_deg, base.intrinsics)
     camera, depth, settings = simulated_rig(
-        scene, args.focal_length_mm / 1000.0, args.focus_m, bracket, realsense=not args.no_realsense, seed=args.seed
-    )
+        scene, args.focal_length_mm / 1000.0, args.focus_m, bracket, realsense=not args.no_realsense,
+        realsense_pose=pose, realsense_in_dslr_view=args.realsense_in_dslr_view, seed=args.seed,
+    )  # fmt: skip
     if args.out.exists():
         raise FileExistsError(f"{args.out} already exists; choose a new scene directory")
     bars = _Bars()

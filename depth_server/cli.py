@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="metric depth for a scene directory (offline, on this machine)",
         description="Optimise metric depth for a scene directory through the defocus model and write depth.npy, "
         "depth_mm.png, depth.png, confidence.npy, solve.json and, when the scene carries RealSense depth in the "
-        "AIF view, metrics.json.",
+        "AIF view (or in its own view with a rig calibration), metrics.json.",
     )
     solve.add_argument("scene", type=Path, help="scene directory (scene.json + .npy arrays)")
     solve.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")
@@ -150,8 +150,11 @@ def _run_solve(args: argparse.Namespace) -> int:
         m = solved.metrics
         print(
             f"vs RealSense: RMSE {m.rmse_m:.3f} m, AbsRel {m.abs_rel:.3f}, log10 {m.log10:.3f}, "
-            f"δ1 {m.delta1:.3f}, δ2 {m.delta2:.3f}, δ3 {m.delta3:.3f} ({m.valid_pixels} px)"
+            f"δ1 {m.delta1:.3f}, δ2 {m.delta2:.3f}, δ3 {m.delta3:.3f} "
+            f"({m.valid_pixels} px, in the {solved.metrics_view} view)"
         )
+    elif solved.unscored_reason:
+        print(f"no metrics: {solved.unscored_reason}")
     print(f"wrote {args.out}/")
     return 0
 

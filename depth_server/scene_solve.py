@@ -16,6 +16,7 @@ from defocus_common.files import refuse_overwrite
 from defocus_common.scene import FrameInfo, Scene, SceneInfo, read_scene
 from defocus_common.solve_options import SolveRequest
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics
+from depth_server.evaluation.reproject import align_for_metrics
 from depth_server.prior.base import DepthPrior
 from depth_server.solve import BlurredFrame, Progress, SolveResult, solve
 
@@ -29,6 +30,10 @@ class SceneSolve:
     frames: list[FrameInfo]
     metrics: DepthMetrics | None
     prior: str
+    metrics_view: str | None = None
+    """Where the metrics were computed: "aif" (RealSense depth registered to the AIF frame) or "realsense"
+    (the prediction reprojected into the RealSense through the rig calibration)."""
+    unscored_reason: str | None = None
 
 
 def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> list[FrameInfo]:
@@ -92,7 +97,8 @@ def solve_scene(
     progress: Callable[[Progress], None] | None = None,
     empty_text_embedding: torch.Tensor | None = None,
 ) -> SceneSolve:
-    """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view."""
+    """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view, or in the
+    RealSense's own view together with a rig calibration (:mod:`depth_server.evaluation.reproject`)."""
     frames = select_blurred(scene.info, request.blurred)
     weights = request.blurred_weights
     if weights is not None and len(weights) != len(frames):
@@ -106,12 +112,16 @@ def solve_scene(
     ]
     prior = build_prior(request, aif, empty_text_embedding)
     result = solve(aif, observations, prior, request.options, progress)
-    metrics = None
-    rs = scene.info.realsense
-    if rs is not None and rs.view == "aif" and scene.realsense_depth_m is not None:
-        lo, hi = request.eval_range_m
-        metrics = depth_metrics(result.depth_m, scene.realsense_depth_m, min_depth_m=lo, max_depth_m=hi)
-    return SceneSolve(result=result, frames=frames, metrics=metrics, prior=request.prior)
+    solved = SceneSolve(result=result, frames=frames, metrics=None, prior=request.prior)
+    if scene.realsense_depth_m is not None:
+        aligned = align_for_metrics(result.depth_m, scene.info, scene.realsense_depth_m)
+        if aligned is None:
+            solved.unscored_reason = "the RealSense depth is in its own view and the scene carries no rig calibration"
+        else:
+            lo, hi = request.eval_range_m
+            solved.metrics = depth_metrics(aligned.pred_m, aligned.reference_m, min_depth_m=lo, max_depth_m=hi)
+            solved.metrics_view = aligned.view
+    return solved
 
 
 def write_depth_png(path: Path, depth_m: np.ndarray, title: str) -> None:
@@ -161,7 +171,8 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
     if solved.metrics is not None:
-        (out_dir / "metrics.json").write_text(json.dumps(solved.metrics.to_json(), indent=2) + "\n")
+        doc = {**solved.metrics.to_json(), "view": solved.metrics_view}
+        (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
 
 
 def solve_scene_dir(

@@ -28,7 +28,8 @@ def test_solve_writes_every_result_file(tmp_path, scene_dir, capsys):
     assert record["options"]["iterations"] == 60 and len(record["loss_history"]) == 60
     assert record["prior"]["prior"] == "none" and record["alpha"] is None
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics) == {"abs_rel", "rmse_m", "log10", "delta1", "delta2", "delta3", "valid_pixels"}
+    assert set(metrics) == {"abs_rel", "rmse_m", "log10", "delta1", "delta2", "delta3", "valid_pixels", "view"}
+    assert metrics["view"] == "aif"
     assert metrics["rmse_m"] < 0.2 and metrics["valid_pixels"] == 64 * 96
     printed = capsys.readouterr().out
     assert "60 iterations" in printed and "vs RealSense: RMSE" in printed

@@ -38,8 +38,8 @@ def test_scene_lands_in_pending_complete(tmp_path):
     scene = read_scene(report.scene_dir)
     assert scene.info.id == report.scene_id and scene.realsense_depth_m is not None
     assert sorted(p.name for p in (report.scene_dir / "raw").iterdir()) == [
-        "01_f22.dng", "02_f8.dng", "realsense_color.png", "realsense_valid_count.npy"
-    ]  # fmt: skip
+        "01_f22.dng", "02_f8.dng", "realsense_valid_count.npy"
+    ]  # a posed simulated RealSense has no colour frame of its own  # fmt: skip
     assert spool.state().partial == [] and spool.new_id("desk") != report.scene_id
 
 

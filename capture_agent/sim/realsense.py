@@ -3,58 +3,122 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
 
 from capture_agent.realsense import Intrinsics, StreamInfo
 from capture_agent.sim.scene import SimScene
+from defocus_common.reproject import pixel_rays, reproject_depth
 from defocus_common.sample import linear_to_srgb8
 
 DEPTH_SCALE_M = 0.001
 
 
-class SimulatedRealSense:
-    """Depth frames of a :class:`SimScene` in the DSLR's own view, as z16 at 1 mm units.
+@dataclass(frozen=True)
+class RealSensePose:
+    """Where the RealSense sits on the rig: X_rs = R · X_dslr + t (metres), and its pinhole intrinsics."""
 
-    Noise grows with the square of the distance, as for a stereo camera: σ(z) = ``rms_at_1m_m`` · z²
-    (2 mm at 1 m, 8 mm at 2 m: inside the D435's < 2 % at 2 m). Holes: where the source had no
-    measurement, a band along depth edges (stereo occlusion), and a few random dropouts per frame.
+    R: np.ndarray
+    t: np.ndarray
+    intrinsics: Intrinsics
+
+    @classmethod
+    def mounted(
+        cls, position_m: tuple[float, float, float], rotation_deg: tuple[float, float, float], intrinsics: Intrinsics
+    ) -> RealSensePose:
+        """A RealSense whose centre is at ``position_m`` in DSLR coordinates (x right, y down, z forward),
+        turned by the rotation vector ``rotation_deg`` (axis × angle, degrees)."""
+        vector = np.radians(np.asarray(rotation_deg, np.float64))
+        angle = float(np.linalg.norm(vector))
+        r = np.eye(3)
+        if angle > 0:
+            k = vector / angle
+            cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+            r = np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
+        return cls(r, -r @ np.asarray(position_m, np.float64), intrinsics)
+
+    def calibration(self, dslr_k: np.ndarray, dslr_size: tuple[int, int]) -> dict:
+        """The rig calibration file a perfect ``rig-calib`` run would write for this rig."""
+        from defocus_common.calibration import CALIBRATION_VERSION, camera_json
+
+        i = self.intrinsics
+        rs_k = np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]])
+        return {
+            "version": CALIBRATION_VERSION,
+            "units": "m",
+            "source": "simulated rig (exact)",
+            "dslr": camera_json(dslr_k, np.zeros(5), dslr_size),
+            "realsense_color": camera_json(rs_k, np.zeros(5), (i.width, i.height)),
+            "realsense_from_dslr": {"R": self.R.tolist(), "t": self.t.tolist()},
+        }
+
+
+class SimulatedRealSense:
+    """Depth frames of a :class:`SimScene` as z16 at 1 mm units.
+
+    Without a ``pose`` the depth is in the DSLR's own view (registered, ``view: aif``); with one, the
+    true depth is carried into the RealSense by the same z-buffered projection the server's evaluation
+    uses (nearest surface wins), so scenes exercise the whole alignment path. Noise grows with the
+    square of the distance, as for a stereo camera: σ(z) = ``rms_at_1m_m`` · z² (2 mm at 1 m, 8 mm at
+    2 m: inside the D435's < 2 % at 2 m). Holes: where the source had no measurement, where no surface
+    projects, a band along depth edges (stereo occlusion), and a few random dropouts per frame.
     """
 
     def __init__(
-        self, scene: SimScene, *, rms_at_1m_m: float = 0.002, dropout: float = 0.02, edge_jump_m: float = 0.10,
-        seed: int = 1,
+        self, scene: SimScene, *, pose: RealSensePose | None = None, rms_at_1m_m: float = 0.002,
+        dropout: float = 0.02, edge_jump_m: float = 0.10, seed: int = 1,
     ) -> None:  # fmt: skip
-        self.scene = scene
+        self.scene, self.pose = scene, pose
         self.rms_at_1m_m = rms_at_1m_m
         self.dropout = dropout
         self._rng = np.random.default_rng(seed)
-        depth = scene.depth_m
-        gy, gx = np.abs(np.diff(depth, axis=0, append=depth[-1:])), np.abs(np.diff(depth, axis=1, append=depth[:, -1:]))
-        edges = ndimage.binary_dilation((gy > edge_jump_m) | (gx > edge_jump_m), iterations=1)
-        self.holes = edges | ~scene.measured
+        measured = np.where(scene.measured, scene.depth_m, 0.0)
+        if pose is None:
+            self.true_depth_m = measured.astype(np.float32)
+        else:
+            k = np.array([[scene.fx, 0.0, scene.cx], [0.0, scene.fy, scene.cy], [0.0, 0.0, 1.0]])
+            i = pose.intrinsics
+            rs_k = np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]])
+            rays = pixel_rays(k, scene.size)
+            self.true_depth_m = reproject_depth(measured, rays, pose.R, pose.t, rs_k, (i.width, i.height))
+        depth = self.true_depth_m
+        jump_y = np.abs(np.diff(depth, axis=0, append=depth[-1:]))
+        jump_x = np.abs(np.diff(depth, axis=1, append=depth[:, -1:]))
+        edges = ndimage.binary_dilation((jump_y > edge_jump_m) | (jump_x > edge_jump_m), iterations=1)
+        self.holes = edges | ~(depth > 0)
 
     def start(self) -> StreamInfo:
-        w, h = self.scene.size
         s = self.scene
-        intr = Intrinsics(w, h, s.fx, s.fy, s.cx, s.cy)
-        return StreamInfo(
-            description="Simulated RealSense (DSLR view)", depth_scale_m=DEPTH_SCALE_M, depth=intr, color=intr,
-            depth_to_color=None, registered_to_dslr=True,
-        )  # fmt: skip
+        if self.pose is None:
+            w, h = s.size
+            intr = Intrinsics(w, h, s.fx, s.fy, s.cx, s.cy)
+            return StreamInfo(
+                "Simulated RealSense (DSLR view)", DEPTH_SCALE_M, intr, intr, None, registered_to_dslr=True
+            )
+        intr = self.pose.intrinsics
+        return StreamInfo("Simulated RealSense", DEPTH_SCALE_M, intr, intr, None, registered_to_dslr=False)
 
     def depth_frames(self, count: int) -> Iterator[np.ndarray]:
-        z = self.scene.depth_m.astype(np.float64)
+        z = self.true_depth_m.astype(np.float64)
         for _ in range(count):
             noisy = z + self._rng.normal(0.0, 1.0, z.shape) * self.rms_at_1m_m * z * z
             units = np.clip(np.round(noisy / DEPTH_SCALE_M), 0, 65535).astype(np.uint16)
             units[self.holes | (self._rng.random(z.shape) < self.dropout)] = 0
             yield units
 
-    def color_image(self) -> np.ndarray:
-        """What the colour camera sees: the scene, sRGB-encoded (it shares the DSLR's view here)."""
-        return linear_to_srgb8(self.scene.radiance)
+    def color_image(self) -> np.ndarray | None:
+        """What the colour camera sees, where it shares the DSLR's view (None for a posed RealSense)."""
+        return linear_to_srgb8(self.scene.radiance) if self.pose is None else None
 
     def stop(self) -> None:
         return None
+
+
+def default_pose(scene: SimScene) -> RealSensePose:
+    """A RealSense on the hot shoe: 7 cm above and 3 cm right of the lens, slightly turned, with a
+    wider field of view (fx = 0.8 × the DSLR's) at the DSLR's working resolution."""
+    w, h = scene.size
+    intr = Intrinsics(w, h, 0.8 * scene.fx, 0.8 * scene.fy, (w - 1) / 2.0, (h - 1) / 2.0)
+    return RealSensePose.mounted((0.03, -0.07, 0.0), (1.0, -1.5, 0.5), intr)

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+
 from capture_agent.capture import CaptureSettings
 from capture_agent.rig import BracketConfig
 from capture_agent.sim.camera import SimulatedCamera
-from capture_agent.sim.realsense import SimulatedRealSense
+from capture_agent.sim.realsense import RealSensePose, SimulatedRealSense, default_pose
 from capture_agent.sim.scene import SimScene
+from defocus_common.calibration import CameraModel
 
 
 def simulated_rig(
@@ -18,6 +21,8 @@ def simulated_rig(
     bracket: BracketConfig,
     *,
     realsense: bool = True,
+    realsense_pose: RealSensePose | None = None,
+    realsense_in_dslr_view: bool = False,
     realsense_frames: int = 60,
     report_focus: bool = True,
     latency_s: float = 0.0,
@@ -26,16 +31,28 @@ def simulated_rig(
     """A simulated DSLR (and RealSense) looking at ``scene``, and settings whose sensor is the simulated one.
 
     The working resolution is the scene's own (the simulated sensor has twice as many pixels per axis).
+    The RealSense sits at ``realsense_pose`` (default :func:`default_pose`, a hot-shoe mount) and the
+    settings carry the rig calibration that goes with it, exactly; ``realsense_in_dslr_view`` puts it
+    in the DSLR's own view instead (depth registered to the AIF frame, no calibration needed).
     """
     camera = SimulatedCamera(
         scene, focal_length_m, focus_distance_m, report_focus=report_focus, latency_s=latency_s, seed=seed
     )
+    depth, calibration = None, None
+    if realsense:
+        pose = None if realsense_in_dslr_view else (realsense_pose or default_pose(scene))
+        depth = SimulatedRealSense(scene, pose=pose, seed=seed + 1)
+        if pose is not None:
+            k = np.array([[scene.fx, 0.0, scene.cx], [0.0, scene.fy, scene.cy], [0.0, 0.0, 1.0]])
+            w, h = scene.size
+            sensor = CameraModel(k, np.zeros(5), (w, h)).scaled_to((2 * w, 2 * h))
+            calibration = pose.calibration(sensor.K, sensor.size)
     settings = CaptureSettings(
         bracket=dataclasses.replace(bracket, working_resolution=None),
         focal_length_m=focal_length_m,
         focus_distance_m=focus_distance_m,
         sensor_pixel_pitch_m=camera.sensor_pixel_pitch_m,
         realsense_frames=realsense_frames,
+        calibration=calibration,
     )
-    depth = SimulatedRealSense(scene, seed=seed + 1) if realsense else None
     return camera, depth, settings

@@ -1,0 +1,138 @@
+"""The rig calibration file (``rig.json``, version 1): intrinsics, distortion and the DSLR→RealSense pose.
+
+Written by ``rig-calib solve``, copied by the agent into every scene (``scene.json``'s
+``calibration``), read by the server's evaluation. Units: metres, pixels; OpenCV's conventions
+(pixel centres at integer coordinates, distortion ``[k1, k2, p1, p2, k3]``; R, t map a point in
+DSLR camera coordinates to RealSense colour camera coordinates: X_rs = R · X_dslr + t)::
+
+    {"version": 1, "units": "m", "created_at": "...", "board": {...},
+     "dslr": {"K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "dist": [k1, k2, p1, p2, k3], "size": [w, h],
+              "rms_px": 0.21},
+     "realsense_color": {"K": ..., "dist": ..., "size": [w, h], "rms_px": ...},
+     "realsense_from_dslr": {"R": [[...], [...], [...]], "t": [x, y, z], "rms_px": ...}}
+
+Extra keys (per-view residuals, the SDK's intrinsics for comparison, ...) are allowed and kept.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+CALIBRATION_VERSION = 1
+ORTHONORMAL_TOLERANCE = 1e-6
+
+
+class CalibrationError(ValueError):
+    """A rig calibration document broke the format; the message names the key."""
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole intrinsics ``K`` (3×3), distortion ``dist`` (5,), at image ``size`` (width, height)."""
+
+    K: np.ndarray
+    dist: np.ndarray
+    size: tuple[int, int]
+
+    def scaled_to(self, size: tuple[int, int]) -> CameraModel:
+        """The same camera imaged at another resolution (a resampled image): x' = (x + ½) · s − ½."""
+        sx, sy = size[0] / self.size[0], size[1] / self.size[1]
+        k = self.K.copy()
+        k[0, 0], k[0, 1], k[0, 2] = k[0, 0] * sx, k[0, 1] * sx, (k[0, 2] + 0.5) * sx - 0.5
+        k[1, 1], k[1, 2] = k[1, 1] * sy, (k[1, 2] + 0.5) * sy - 0.5
+        return CameraModel(k, self.dist.copy(), (int(size[0]), int(size[1])))
+
+
+@dataclass(frozen=True)
+class RigCalibration:
+    dslr: CameraModel
+    realsense_color: CameraModel
+    R: np.ndarray
+    t: np.ndarray
+    doc: dict[str, Any]
+
+
+def _matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"calibration: {where} must be numbers of shape {list(shape)}") from None
+    if array.shape != shape:
+        raise CalibrationError(f"calibration: {where} must have shape {list(shape)}, got {list(array.shape)}")
+    if not np.isfinite(array).all():
+        raise CalibrationError(f"calibration: {where} holds non-finite values")
+    return array
+
+
+def _camera(doc: dict[str, Any], key: str) -> CameraModel:
+    cam = doc.get(key)
+    if not isinstance(cam, dict):
+        raise CalibrationError(f"calibration: {key} is missing (an object with K, dist, size)")
+    for field in ("K", "dist", "size"):
+        if field not in cam:
+            raise CalibrationError(f"calibration: {key}.{field} is missing")
+    k = _matrix(cam["K"], (3, 3), f"{key}.K")
+    if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0 or k[2, 0] != 0:
+        raise CalibrationError(f"calibration: {key}.K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+    dist = np.asarray(cam["dist"], dtype=object)
+    if dist.ndim != 1 or len(dist) not in (4, 5, 8, 12, 14):
+        raise CalibrationError(f"calibration: {key}.dist must list 4, 5, 8, 12 or 14 coefficients (OpenCV's order)")
+    dist = _matrix(cam["dist"], (len(dist),), f"{key}.dist")
+    size = cam["size"]
+    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        raise CalibrationError(f"calibration: {key}.size must be [width, height] in pixels, got {size!r}")
+    return CameraModel(k, dist, (size[0], size[1]))
+
+
+def parse_calibration(doc: Any) -> RigCalibration:
+    """Validate a decoded calibration document. Raises :class:`CalibrationError` naming the problem."""
+    if not isinstance(doc, dict):
+        raise CalibrationError("calibration must be a JSON object")
+    version = doc.get("version")
+    if version != CALIBRATION_VERSION or isinstance(version, bool):
+        raise CalibrationError(f"calibration: unknown version {version!r} (this reader knows {CALIBRATION_VERSION})")
+    if doc.get("units", "m") != "m":
+        raise CalibrationError(f"calibration: units must be 'm', got {doc.get('units')!r}")
+    dslr, rs = _camera(doc, "dslr"), _camera(doc, "realsense_color")
+    pose = doc.get("realsense_from_dslr")
+    if not isinstance(pose, dict) or "R" not in pose or "t" not in pose:
+        raise CalibrationError("calibration: realsense_from_dslr must be an object with R (3×3) and t (metres)")
+    rotation = _matrix(pose["R"], (3, 3), "realsense_from_dslr.R")
+    error = np.abs(rotation @ rotation.T - np.eye(3)).max()
+    if error > ORTHONORMAL_TOLERANCE or np.linalg.det(rotation) < 0:
+        det = np.linalg.det(rotation)
+        raise CalibrationError(
+            f"calibration: realsense_from_dslr.R is not a rotation (|R Rᵀ − I| = {error:.2g}, det {det:.3f})"
+        )
+    t = _matrix(pose["t"], (3,), "realsense_from_dslr.t")
+    if np.linalg.norm(t) > 10.0:
+        raise CalibrationError(f"calibration: realsense_from_dslr.t is {np.linalg.norm(t):.1f} m long: metres expected")
+    return RigCalibration(dslr, rs, rotation, t, doc)
+
+
+def read_calibration(path: str | Path) -> RigCalibration:
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise CalibrationError(f"calibration file {path} does not exist") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise CalibrationError(f"calibration file {path} is not JSON: {error}") from None
+    return parse_calibration(doc)
+
+
+def camera_json(K: np.ndarray, dist: np.ndarray, size: tuple[int, int], **extra: Any) -> dict[str, Any]:
+    """A camera entry of the calibration document."""
+    return {"K": np.asarray(K, float).tolist(), "dist": np.asarray(dist, float).ravel().tolist(),
+            "size": [int(size[0]), int(size[1])], **extra}  # fmt: skip
+
+
+def rotation_angle_deg(r: np.ndarray) -> float:
+    """The angle of a rotation matrix, degrees."""
+    return math.degrees(math.acos(float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
