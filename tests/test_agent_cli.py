@@ -79,7 +79,12 @@ def test_capture_upload_and_status(tmp_path, capsys):
         assert main(["upload", "--spool", str(tmp_path / "spool"), "--server", server.target]) == 0
         out = capsys.readouterr().out
         assert f"uploaded {report['scene_id']}" in out and "1 scene(s) uploaded; 0 pending" in out
-    done = tmp_path / "spool" / "done" / report["scene_id"]
+        done = tmp_path / "spool" / "done" / report["scene_id"]
+        # the server scores the scene through the rig calibration the simulated rig carries
+        solved = ["solve", str(done), "--server", server.target, "-o", str(tmp_path / "result"), "--iterations", "20"]
+        assert main(solved) == 0
+        metrics = json.loads((tmp_path / "result" / "metrics.json").read_text())
+        assert metrics["view"] == "realsense" and metrics["valid_pixels"] > 1000
     assert json.loads((done / "upload.json").read_text())["server_scene_id"]
     read_scene(done)
 
