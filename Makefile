@@ -5,14 +5,16 @@ BIN    := $(VENV)/bin
 # torch is pinned first so that pip takes the CPU build from local disk instead of a CUDA build.
 TORCH  ?= torch==2.13.0
 STAMP  := $(VENV)/.installed
+# Debian packages are installed when we are root on a Debian-like system; elsewhere a note says which.
+APT_INSTALL := sh -c '{ [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && apt-get update -qq && \
+	DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$$@" >/dev/null; } || \
+	echo "note: please install the Debian package(s) $$*"' apt-install
 
 .PHONY: install proto test lint demo bench clean
 
 $(STAMP): pyproject.toml setup.py proto/defocus/v1/*.proto
-	@# pyrealsense2's wheel links libusb-1.0 (Debian: libusb-1.0-0); installed here when we may.
-	@ldconfig -p | grep -q 'libusb-1.0.so.0' || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
-		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0 >/dev/null; } || \
-		echo "note: libusb-1.0 is missing (apt-get install libusb-1.0-0); the RealSense backend and its tests need it"
+	@# pyrealsense2's wheel links Debian's libusb-1.0-0 (the RealSense backend and its tests need it).
+	@ldconfig -p | grep -q 'libusb-1.0.so.0' || $(APT_INSTALL) libusb-1.0-0
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet "$(TORCH)"
 	$(BIN)/pip install --quiet -e ".[agent,server,calib,dev]"
@@ -25,15 +27,19 @@ proto: $(STAMP)
 	$(BIN)/python proto/generate.py
 
 test: $(STAMP)
+	@# the report test renders report.html in headless Chromium
+	@command -v chromium >/dev/null || $(APT_INSTALL) chromium
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-# Each run writes a new folder under demo-out/: results are never overwritten.
+# The whole workflow: a local depth-server, the simulated rig, upload, solve, report. Each run writes a new
+# folder under demo-out/. MARIGOLD=PATH (a local Marigold-LCM checkpoint) uses the paper's prior, on the GPU
+# where there is one.
 demo: $(STAMP)
-	$(BIN)/depth-server render-sample -o demo-out/$$(date +%Y%m%d-%H%M%S)
+	$(BIN)/capture-agent demo -o demo-out $(if $(MARIGOLD),--marigold "$(MARIGOLD)" --device auto)
 
 bench: $(STAMP)
 	$(BIN)/python bench/optics_bench.py

@@ -103,6 +103,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     check = commands.add_parser("check-camera", help="list the camera's settings and the values it offers")
     check.add_argument("--json", action="store_true")
+
+    demo = commands.add_parser("demo", help="the whole workflow on this machine: server, simulated rig, report")
+    demo.add_argument("-o", "--out", type=Path, default=Path("demo-out"), help="runs go to OUT/DATE-TIME/")
+    demo.add_argument("--resolution", type=_size, help="working resolution WIDTHxHEIGHT (default the frame's 640x480)")
+    demo.add_argument("--iterations", type=int, default=200)
+    demo.add_argument("--marigold", type=Path, help="local Marigold-LCM checkpoint folder: the paper's prior")
+    demo.add_argument("--device", default="cpu", help="the server's device: cpu, cuda:0 or auto")
     return parser
 
 
@@ -318,8 +325,14 @@ def _remote(args: argparse.Namespace) -> int:
     return 0
 
 
+def _demo(args: argparse.Namespace) -> int:
+    from capture_agent.demo import main_demo
+
+    return main_demo(args)
+
+
 COMMANDS = {"capture": _capture, "simulate": _simulate, "status": _status, "check-camera": _check_camera,
-            "upload": _remote, "solve": _remote}  # fmt: skip
+            "upload": _remote, "solve": _remote, "demo": _demo}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -331,8 +344,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     errors: tuple[type[BaseException], ...] = (
         CameraError, RealSenseError, RigFileError, RawFileError, SceneError, ValueError, FileExistsError, OSError,
+        RuntimeError, TimeoutError,
     )  # fmt: skip
-    if args.command in ("upload", "solve") or getattr(args, "upload", False):
+    if args.command in ("upload", "solve", "demo") or getattr(args, "upload", False):
         from capture_agent.client import DepthServiceError
 
         errors = (DepthServiceError, *errors)

@@ -9,6 +9,7 @@ reports holding, so nothing acknowledged is sent twice.
 from __future__ import annotations
 
 import hashlib
+import re
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from defocus_common.solve_options import SolveRequest
 from defocus_common.wire import CHUNK_BYTES, EncodedArray, encode_array, request_to_proto
 
 RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+_RESULT_NAME = re.compile(r"[A-Za-z0-9._-]{1,128}")  # a result file is a plain name inside the output folder
 T = TypeVar("T")
 
 
@@ -213,6 +215,8 @@ class DepthClient:
                     metadata = chunk.metadata
                 elif kind == "file":
                     current = chunk.file.name
+                    if not _RESULT_NAME.fullmatch(current) or current.startswith("."):
+                        raise DepthServiceError(grpc.StatusCode.DATA_LOSS, f"result file name {current!r} refused")
                     expected[current] = chunk.file
                     files[current] = bytearray()
                 elif kind == "chunk" and current == chunk.chunk.name:

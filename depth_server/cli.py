@@ -54,7 +54,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     serve.add_argument("--listen", default="127.0.0.1:50051", help="HOST:PORT (default 127.0.0.1:50051; port 0 = any)")
     serve.add_argument("--data-dir", type=Path, default=Path("depth-server-data"), help="scenes, jobs and results")
-    serve.add_argument("--device", default="cpu", help="comma-separated devices, one worker each: cpu or cuda:0,cuda:1")
+    serve.add_argument(
+        "--device",
+        default="cpu",
+        help="comma-separated devices, one worker each: cpu or cuda:0,cuda:1; auto: the first GPU, else cpu",
+    )
     serve.add_argument("--max-queue", type=int, default=64, help="queued jobs before RESOURCE_EXHAUSTED")
     serve.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights for jobs with prior marigold-lcm")
     serve.add_argument("--token-file", type=Path, help="'RIG TOKEN' lines; without it every caller is rig 'default'")
@@ -82,6 +86,10 @@ def _run_serve(args: argparse.Namespace) -> int:
     try:
         from depth_server.scene_solve import resolve_device
 
+        if devices == ("auto",):
+            import torch
+
+            devices = ("cuda:0",) if torch.cuda.is_available() else ("cpu",)
         for device in devices:
             resolve_device(device)
         config = ServerConfig(

@@ -16,12 +16,16 @@ from defocus_common.files import refuse_overwrite
 from defocus_common.scene import FrameInfo, Scene, SceneInfo, read_scene
 from defocus_common.solve_options import SolveRequest
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics
-from depth_server.evaluation.reproject import align_for_metrics
+from depth_server.evaluation.reproject import AlignedDepth, align_for_metrics
 from depth_server.prior.base import DepthPrior
 from depth_server.solve import BlurredFrame, Progress, SolveResult, solve
 
 PAPER_BEST_F_NUMBER = 8.0
-OUTPUT_FILES = ("depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "solve.json", "metrics.json")
+OUTPUT_FILES = (
+    "depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "solve.json", "metrics.json", "points.ply",
+    "report.html",
+)  # fmt: skip
+"""The fixed result files, in the order results travel; report.html brings its report_*.png beside it."""
 
 
 @dataclass
@@ -34,6 +38,8 @@ class SceneSolve:
     """Where the metrics were computed: "aif" (RealSense depth registered to the AIF frame) or "realsense"
     (the prediction reprojected into the RealSense through the rig calibration)."""
     unscored_reason: str | None = None
+    aligned: AlignedDepth | None = None
+    """Prediction and reference in the view the metrics were computed in."""
 
 
 def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> list[FrameInfo]:
@@ -121,32 +127,20 @@ def solve_scene(
             lo, hi = request.eval_range_m
             solved.metrics = depth_metrics(aligned.pred_m, aligned.reference_m, min_depth_m=lo, max_depth_m=hi)
             solved.metrics_view = aligned.view
+            solved.aligned = aligned
     return solved
 
 
-def write_depth_png(path: Path, depth_m: np.ndarray, title: str) -> None:
-    """Colour-mapped depth with a colour bar in metres."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    h, w = depth_m.shape
-    fig, ax = plt.subplots(figsize=(8.0, 8.0 * h / w + 0.6), dpi=100)
-    shown = ax.imshow(depth_m, cmap="turbo_r")
-    ax.set_axis_off()
-    ax.set_title(title, fontsize=10)
-    fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label="depth (m)")
-    fig.savefig(path, bbox_inches="tight")
-    plt.close(fig)
-
-
 def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
-    """Write depth.npy, depth_mm.png, depth.png, confidence.npy, solve.json (and metrics.json). Never overwrites."""
+    """Write depth.npy, depth_mm.png, depth.png, confidence.npy, solve.json, points.ply, report.html and its
+    PNGs (and metrics.json). Never overwrites."""
     from PIL import Image
 
+    from depth_server.export import dslr_camera, write_ply
+    from depth_server.report import report_files, write_map_png, write_report
+
     out_dir = Path(out_dir)
-    refuse_overwrite(out_dir, OUTPUT_FILES)
+    refuse_overwrite(out_dir, [*OUTPUT_FILES, *report_files(scene, solved)])
     out_dir.mkdir(parents=True, exist_ok=True)
     result = solved.result
     np.save(out_dir / "depth.npy", result.depth_m.astype(np.float32))
@@ -155,7 +149,8 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     if millimetres.max() > np.iinfo(np.uint16).max:
         raise ValueError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
     Image.fromarray(millimetres.astype(np.uint16)).save(out_dir / "depth_mm.png")
-    write_depth_png(out_dir / "depth.png", result.depth_m, f"{scene.info.name or scene.info.id} — prior {solved.prior}")
+    title = f"{scene.info.name or scene.info.id} — prior {solved.prior}"
+    write_map_png(out_dir / "depth.png", result.depth_m, title, "depth (m)")
     record: dict[str, Any] = {
         "scene": {"id": scene.info.id, "name": scene.info.name, "root": str(scene.root) if scene.root else None},
         "frames": [{"file": f.file, "f_number": f.f_number} for f in solved.frames],
@@ -167,12 +162,17 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
         "iterations_run": result.iterations_run,
         "stopped_early": result.stopped_early,
         "loss_history": result.loss_history,
+        "alpha_history": result.alpha_history,
+        "beta_history": result.beta_history,
         "timings": result.timings,
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
     if solved.metrics is not None:
         doc = {**solved.metrics.to_json(), "view": solved.metrics_view}
         (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
+    h, w = result.depth_m.shape
+    write_ply(out_dir / "points.ply", result.depth_m, scene.aif_image, dslr_camera(scene.info, (w, h)))
+    write_report(out_dir, scene, solved)
 
 
 def solve_scene_dir(

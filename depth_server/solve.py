@@ -62,6 +62,9 @@ class SolveResult:
     timings: dict[str, float]
     prior: dict[str, Any]
     options: dict[str, Any] = field(default_factory=dict)
+    alpha_history: list[float] = field(default_factory=list)
+    """α and β after each iteration (empty for priors without the affine scale)."""
+    beta_history: list[float] = field(default_factory=list)
 
 
 class AffineDepth:
@@ -230,6 +233,8 @@ def solve(
 
     setup_s = time.perf_counter() - start
     history: list[float] = []
+    alphas: list[float] = []
+    betas: list[float] = []
     stopped_early = False
     loop_start = time.perf_counter()
     for iteration in range(options.iterations):
@@ -243,6 +248,9 @@ def solve(
         prior.project()
         history.append(float(loss.detach()))
         alpha, beta = mapping.alpha_beta()
+        if alpha is not None:
+            alphas.append(alpha)
+            betas.append(beta)
         if progress is not None:
             progress(Progress(iteration + 1, options.iterations, history[-1], alpha, beta, time.perf_counter() - start))
         patience = options.early_stop_patience
@@ -266,6 +274,8 @@ def solve(
         alpha=alpha,
         beta=beta,
         loss_history=history,
+        alpha_history=alphas,
+        beta_history=betas,
         final_loss=final_loss,
         iterations_run=len(history),
         stopped_early=stopped_early,

@@ -7,6 +7,7 @@ import hashlib
 import json
 import logging
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 import grpc
 
@@ -35,7 +36,14 @@ STATE = {
     "cancelled": pb.JOB_STATE_CANCELLED,
 }
 log = logging.getLogger("depth_server.service")
-RESULT_ORDER = ("depth.npy", "confidence.npy", "depth_mm.png", "depth.png", "solve.json", "metrics.json")
+
+
+def result_files(folder: Path) -> list[Path]:
+    """A finished job's files in the order they travel: the fixed ones, then the report's PNGs."""
+    from depth_server.scene_solve import OUTPUT_FILES
+
+    fixed = [folder / name for name in OUTPUT_FILES if (folder / name).is_file()]
+    return fixed + sorted(p for p in folder.glob("report_*.png") if p.is_file())
 
 
 def status_message(record: JobRecord, queue_position: int) -> pb.JobStatus:
@@ -162,10 +170,8 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
         if (folder / "metrics.json").exists():
             metadata.metrics_json = (folder / "metrics.json").read_text()
         yield pb.ResultChunk(metadata=metadata)
-        for name in RESULT_ORDER:
-            path = folder / name
-            if not path.exists():
-                continue
+        for path in result_files(folder):
+            name = path.name
             data = path.read_bytes()
             yield pb.ResultChunk(
                 file=pb.ResultFile(name=name, byte_length=len(data), sha256=hashlib.sha256(data).hexdigest())

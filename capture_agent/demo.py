@@ -1,0 +1,113 @@
+"""The end-to-end field workflow on one machine, with the simulated rig: ``capture-agent demo``.
+
+Starts ``depth-server serve`` on a free loopback port (its own process, data under the run folder),
+captures an aperture bracket of the shipped TUM RGB-D frame with the simulated DSLR and RealSense into
+a spool, uploads it, streams the solve's progress, fetches the result files (depth, confidence,
+point cloud, report.html) and stops the server. Every run writes a new folder::
+
+    OUT/DATE-TIME/spool/        the captured scene (pending/ → done/ once the server verified it)
+    OUT/DATE-TIME/server/       the server's data dir (and server.log beside it)
+    OUT/DATE-TIME/result/       depth.npy, depth_mm.png, points.ply, report.html, metrics.json, …
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+from capture_agent.capture import capture_scene
+from capture_agent.local_server import LocalServer
+from capture_agent.rig import BracketConfig
+from capture_agent.sim.rig import simulated_rig
+from capture_agent.sim.scene import sample_sim_scene
+from capture_agent.spool import Spool, upload_pending
+from defocus_common.solve_options import SolveOptions, SolveRequest
+
+DEMO_BRACKET = BracketConfig(iso=100.0, f_numbers=(22.0, 8.0, 4.0), base_f_number=22.0, base_exposure_s=0.25,
+                             working_resolution=None)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class DemoRun:
+    folder: Path
+    result: Path
+    metrics_json: str
+    report: Path
+
+
+def run_demo(
+    out: Path,
+    *,
+    resolution: tuple[int, int] | None = None,
+    iterations: int = 200,
+    marigold: Path | None = None,
+    device: str = "cpu",
+    say: Callable[[str], None] = print,
+    progress: Callable[[str, int, int], None] | None = None,
+) -> DemoRun:
+    """Run the whole workflow into a new folder under ``out``; ``marigold`` (a local checkpoint folder)
+    switches to the paper's prior. Returns where everything went."""
+    from capture_agent.client import DepthClient
+
+    folder = Path(out) / datetime.now().strftime("%Y%m%d-%H%M%S")
+    if folder.exists():
+        raise FileExistsError(f"{folder} already exists; wait a second and run again")
+    folder.mkdir(parents=True)
+    args = ["--device", device]
+    if marigold is not None:
+        args += ["--marigold", str(marigold)]
+    say(f"starting depth-server ({'Marigold-LCM' if marigold else 'prior none'}, device {device}) …")
+    server = LocalServer(folder / "server", *args)
+    with server:
+        say(f"depth-server on {server.target}; log {server.log_path}")
+        scene = sample_sim_scene(resolution)
+        camera, depth, settings = simulated_rig(scene, 0.05, 0.80, DEMO_BRACKET)
+        spool = Spool(folder / "spool")
+        say(f"capturing f/{', f/'.join(f'{n:g}' for n in DEMO_BRACKET.f_numbers)} of the TUM frame "
+            f"({scene.size[0]}×{scene.size[1]}) with the simulated rig …")  # fmt: skip
+        report = capture_scene(camera, depth, settings, spool, "demo", progress=progress)
+        for warning in report.warnings:
+            say(f"warning: {warning}")
+        # Both blurred frames, jointly: at 1.5–3.5 m, far beyond the 0.8 m focus, f/4 adds the stronger cue.
+        request = SolveRequest(
+            prior="marigold-lcm" if marigold else "none", options=SolveOptions(iterations=iterations), blurred="all"
+        )
+        with DepthClient(server.target) as client:
+            sent = upload_pending(spool, client.upload)
+            done, scene_id = sent[-1]
+            say(f"uploaded {done.name} (server scene {scene_id}); solving {iterations} iterations …")
+            job = client.submit(scene_id, request)
+            for event in client.watch(job):
+                if progress is not None and event.HasField("progress"):
+                    progress("solve", event.progress.iteration, iterations)
+            result = folder / "result"
+            metadata = client.result(job, result)
+        server.kill(signal.SIGTERM)
+    say(f"server stopped; results in {result}/")
+    return DemoRun(folder, result, metadata.metrics_json, result / "report.html")
+
+
+def main_demo(args) -> int:
+    """``capture-agent demo``: run, print the metrics and where the report is."""
+    import json
+
+    from capture_agent.cli import _Bars
+
+    bars = _Bars()
+    try:
+        run = run_demo(
+            args.out, resolution=args.resolution, iterations=args.iterations, marigold=args.marigold,
+            device=args.device, say=lambda line: print(line, file=sys.stderr), progress=bars,
+        )  # fmt: skip
+    finally:
+        bars.close()
+    if run.metrics_json:
+        m = json.loads(run.metrics_json)
+        print(f"vs the simulated RealSense ({m['view']} view, {m['valid_pixels']} px): RMSE {m['rmse_m']:.3f} m, "
+              f"AbsRel {m['abs_rel']:.3f}, δ1 {m['delta1']:.3f}")  # fmt: skip
+    print(f"report: {run.report}")
+    return 0

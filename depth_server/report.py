@@ -1,0 +1,239 @@
+"""The result a person looks at: ``report.html`` and its PNGs, beside the result files.
+
+A self-contained page (no network; the PNGs sit next to it): the AIF and blurred inputs, the predicted
+depth and the RealSense depth in the same view and colour scale, the absolute error where the metrics
+were computed, the confidence, the loss curve and α/β over the iterations, the metrics beside the
+paper's Table 1, the solve options and the timings.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from defocus_common.sample import linear_to_srgb8
+
+if TYPE_CHECKING:
+    from defocus_common.scene import Scene
+    from depth_server.scene_solve import SceneSolve
+
+PAPER_TABLE1 = (
+    ("Depth Pro", 0.468, 0.246, 0.105, 0.597, 0.821, 0.990),
+    ("UniDepth", 0.644, 0.376, 0.157, 0.259, 0.684, 0.954),
+    ("Metric3D", 0.459, 0.295, 0.106, 0.650, 0.825, 0.895),
+    ("paper, Gaussian PSF", 0.528, 0.279, 0.142, 0.422, 0.695, 0.928),
+    ("paper, a,b only (z_T fixed)", 0.297, 0.156, 0.069, 0.743, 0.957, 0.990),
+    ("paper, disc PSF", 0.273, 0.125, 0.052, 0.879, 0.975, 0.991),
+)
+"""The paper's Table 1 (7 real indoor scenes, f/8): RMSE (m), AbsRel, log10, δ1, δ2, δ3."""
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_map_png(
+    path: Path,
+    values: np.ndarray,
+    title: str,
+    label: str,
+    *,
+    cmap: str = "turbo_r",
+    vmin: float | None = None,
+    vmax: float | None = None,
+    hide_zero: bool = False,
+) -> None:
+    """A colour-mapped [H, W] map with a colour bar labelled ``label``; ``hide_zero`` leaves 0 (no data) blank."""
+    plt = _pyplot()
+    shown_values = np.where(np.asarray(values) > 0, values, np.nan) if hide_zero else values
+    h, w = np.shape(values)
+    fig, ax = plt.subplots(figsize=(8.0, 8.0 * h / w + 0.6), dpi=100)
+    shown = ax.imshow(shown_values, cmap=cmap, vmin=vmin, vmax=vmax)
+    ax.set_axis_off()
+    ax.set_title(title, fontsize=10)
+    fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label=label)
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+def _write_image_png(path: Path, linear: np.ndarray, white: float) -> None:
+    from PIL import Image
+
+    Image.fromarray(linear_to_srgb8(np.asarray(linear) / white)).save(path)
+
+
+def _write_curves(path: Path, series: list[tuple[str, list[float]]], title: str, log: bool) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7.0, 3.2), dpi=100)
+    for name, values in series:
+        ax.plot(np.arange(1, len(values) + 1), values, label=name)
+    if log:
+        ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    if len(series) > 1:
+        ax.legend()
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+
+
+def report_files(scene: Scene, solved: SceneSolve) -> list[str]:
+    """The names :func:`write_report` will write (for overwrite checks before any work is done)."""
+    names = ["report.html", "report_aif.png", "report_depth.png", "report_loss.png", "report_confidence.png"]
+    names += [f"report_blurred_f{f.f_number:g}.png" for f in solved.frames]
+    if solved.result.alpha_history:
+        names.append("report_scale.png")
+    if scene.realsense_depth_m is not None:
+        names.append("report_realsense.png")
+    if solved.aligned is not None:
+        names.append("report_error.png")
+    return names
+
+
+def _table(rows: list[list[str]], header: list[str], cls: str = "") -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows)
+    return f'<table class="{cls}"><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def _figure(name: str, caption: str) -> str:
+    text = html.escape(caption)
+    return f'<figure><img src="{name}" alt="{text}"><figcaption>{text}</figcaption></figure>'
+
+
+def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
+    """Write report.html and its PNGs into ``out_dir`` (depth.png, metrics.json and solve.json are the
+    solve's own files, referenced from the page). Returns the names written."""
+    from defocus_common.calibration import parse_calibration
+    from depth_server.evaluation.reproject import realsense_in_dslr, realsense_view
+
+    out = Path(out_dir)
+    result, info = solved.result, scene.info
+    depth = result.depth_m
+    white = max(float(np.percentile(scene.aif_image, 99.5)), 1e-6)
+    figures = []
+    _write_image_png(out / "report_aif.png", scene.aif_image, white)
+    figures.append(
+        _figure("report_aif.png", f"all-in-focus input, f/{info.aif.f_number:g}, {info.aif.exposure_s:.4g} s")
+    )
+    for frame in solved.frames:
+        name = f"report_blurred_f{frame.f_number:g}.png"
+        _write_image_png(out / name, scene.image(frame), white)
+        figures.append(_figure(name, f"blurred input, f/{frame.f_number:g} (energy-normalised to the AIF)"))
+    lo, hi = float(np.min(depth)), float(np.max(depth))
+    in_dslr = None
+    if scene.realsense_depth_m is not None:
+        rs = scene.realsense_depth_m
+        h, w = depth.shape
+        if info.realsense.view == "aif":
+            in_dslr, where = rs, "registered to the AIF frame"
+        elif info.calibration is not None:
+            calibration = parse_calibration(info.calibration)
+            in_dslr = realsense_in_dslr(rs, calibration, realsense_view(info, calibration, rs.shape), (w, h))
+            where = "reprojected into the DSLR view through the rig calibration"
+        else:
+            in_dslr, where = rs, "in its own view (no rig calibration)"
+        valid = in_dslr[in_dslr > 0]
+        if valid.size:
+            lo, hi = min(lo, float(np.percentile(valid, 1))), max(hi, float(np.percentile(valid, 99)))
+    write_map_png(out / "report_depth.png", depth, "predicted metric depth", "depth (m)", vmin=lo, vmax=hi)
+    figures.append(_figure("report_depth.png", "predicted metric depth (m), on the RealSense's colour scale"))
+    if in_dslr is not None:
+        write_map_png(out / "report_realsense.png", in_dslr, f"RealSense depth, {where}", "depth (m)",
+                      vmin=lo, vmax=hi, hide_zero=True)  # fmt: skip
+        figures.append(_figure("report_realsense.png", f"RealSense depth ({where}; blank: no measurement)"))
+    if solved.aligned is not None:
+        a = solved.aligned
+        error = np.where((a.pred_m > 0) & (a.reference_m > 0), np.abs(a.pred_m - a.reference_m), 0.0)
+        top = float(np.percentile(error[error > 0], 99)) if np.any(error > 0) else 1.0
+        write_map_png(out / "report_error.png", error, f"|predicted − RealSense| in the {a.view} view", "error (m)",
+                      cmap="magma", vmin=0.0, vmax=top, hide_zero=True)  # fmt: skip
+        figures.append(_figure("report_error.png", f"absolute error (m), {a.view} view, pixels valid in both"))
+    write_map_png(out / "report_confidence.png", result.confidence, "confidence", "confidence (0–1)", cmap="viridis",
+                  vmin=0.0, vmax=1.0)  # fmt: skip
+    figures.append(_figure("report_confidence.png", "confidence: 1 / (1 + σ_d / 5 cm)"))
+    _write_curves(out / "report_loss.png", [("loss", result.loss_history)], "defocus loss", log=True)
+    curves = [_figure("report_loss.png", "loss over the iterations")]
+    if result.alpha_history:
+        _write_curves(out / "report_scale.png", [("α (m)", result.alpha_history), ("β (m)", result.beta_history)],
+                      "affine depth scale", log=False)  # fmt: skip
+        curves.append(_figure("report_scale.png", "α = s_max·σ(a) and β = s_min·σ(b) over the iterations"))
+
+    header = ["", "RMSE (m) ↓", "AbsRel ↓", "log10 ↓", "δ1 ↑", "δ2 ↑", "δ3 ↑"]
+    rows = []
+    if solved.metrics is not None:
+        m = solved.metrics
+        rows.append([f"this scene ({m.valid_pixels} px, {solved.metrics_view} view)"]
+                    + [f"{v:.3f}" for v in (m.rmse_m, m.abs_rel, m.log10, m.delta1, m.delta2, m.delta3)])  # fmt: skip
+    rows += [[name] + [f"{v:.3f}" for v in values] for name, *values in PAPER_TABLE1]
+    metrics_note = ""
+    if solved.metrics is None:
+        reason = solved.unscored_reason or "it carries no RealSense depth"
+        metrics_note = f"<p>No metrics for this scene: {html.escape(reason)}.</p>"
+    options = [[k, json.dumps(v)] for k, v in sorted(result.options.items())]
+    timings = [[k, f"{v:.3f}"] for k, v in result.timings.items()]
+    scale = "" if result.alpha is None else f", α {result.alpha:.4f} m, β {result.beta:.4f} m"
+    summary = (
+        f"{html.escape(info.name or info.id)} — prior {html.escape(solved.prior)}, {result.iterations_run} iterations, "
+        f"final loss {result.final_loss:.3e}{scale}; depth {float(depth.min()):.3f}–{float(depth.max()):.3f} m"
+    )
+    lens = info.lens
+    lens_line = (
+        f"Scene <code>{html.escape(info.id)}</code>, captured {html.escape(info.captured_at)}; lens "
+        f"{lens.focal_length_m * 1000:g} mm focused at {lens.focus_distance_m:g} m, "
+        f"{lens.pixel_pitch_m * 1e6:.2f} µm per pixel at {depth.shape[1]}×{depth.shape[0]}."
+    )
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>defocus-rig — {html.escape(info.id)}</title>
+<style>
+body {{ font-family: sans-serif; margin: 2em; color: #222; max-width: 1400px; }}
+.grid {{ display: flex; flex-wrap: wrap; gap: 1em; }}
+figure {{ margin: 0; width: 430px; }} figure img {{ width: 100%; border: 1px solid #ccc; }}
+figcaption {{ font-size: 0.85em; color: #555; }}
+table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }} td, th {{ border: 1px solid #ccc; padding: 0.2em 0.6em; }}
+table.metrics tbody tr:first-child {{ font-weight: bold; }}
+#image-status.missing {{ color: #b00; font-weight: bold; }}
+</style></head><body>
+<h1>Metric depth from defocus</h1>
+<p>{summary}</p>
+<p>{lens_line}</p>
+<p id="image-status"></p>
+<h2>Inputs and depth</h2><div class="grid">{"".join(figures)}</div>
+<h2>Optimisation</h2><div class="grid">{"".join(curves)}</div>
+<h2>Metrics</h2>{metrics_note}{_table(rows, header, "metrics")}
+<p>Reference rows: the paper's Table 1 (7 real indoor scenes at f/8, against the RealSense D435).</p>
+<h2>Solve options</h2>{_table(options, ["option", "value"])}
+<h2>Timings (s)</h2>{_table(timings, ["stage", "seconds"])}
+<h2>Files</h2><p><code>depth.npy</code> (float32 metres), <code>depth_mm.png</code> (16-bit millimetres),
+<code>depth.png</code> (colour map),
+<code>points.ply</code> (coloured point cloud, DSLR camera coordinates), <code>confidence.npy</code>,
+<code>solve.json</code>, <code>metrics.json</code>.</p>
+<script>
+// Say so when the PNGs did not travel with this page.
+window.addEventListener("load", function () {{
+  var images = Array.prototype.slice.call(document.images);
+  var broken = images.filter(function (img) {{ return !(img.complete && img.naturalWidth > 0); }});
+  var status = document.getElementById("image-status");
+  status.dataset.loaded = String(images.length - broken.length);
+  status.dataset.broken = String(broken.length);
+  if (broken.length) {{
+    status.className = "missing";
+    status.textContent = broken.length + " of " + images.length +
+      " images are missing: keep the report_*.png files beside report.html.";
+  }}
+}});
+</script>
+</body></html>
+"""
+    (out / "report.html").write_text(page, encoding="utf-8")
+    return report_files(scene, solved)

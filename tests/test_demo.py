@@ -1,0 +1,31 @@
+"""``capture-agent demo``: server process, simulated rig, spool, upload, solve, report — end to end."""
+
+import json
+
+from capture_agent.cli import main
+from capture_agent.demo import run_demo
+
+
+def test_demo_runs_the_whole_workflow(tmp_path):
+    lines = []
+    run = run_demo(tmp_path, resolution=(160, 120), iterations=10, say=lines.append)
+    assert (run.folder / "spool" / "pending").is_dir() and not any((run.folder / "spool" / "pending").iterdir())
+    done = list((run.folder / "spool" / "done").iterdir())
+    assert len(done) == 1 and (done[0] / "upload.json").is_file()
+    for name in ("report.html", "points.ply", "depth.npy", "depth_mm.png", "metrics.json", "report_depth.png"):
+        assert (run.result / name).is_file(), name
+    metrics = json.loads(run.metrics_json)
+    assert metrics["view"] == "realsense" and metrics["valid_pixels"] > 1000
+    solve = json.loads((run.result / "solve.json").read_text())
+    assert [f["f_number"] for f in solve["frames"]] == [8.0, 4.0] and solve["iterations_run"] == 10
+    assert any("server stopped" in line for line in lines)
+
+
+def test_demo_cli_prints_the_metrics_and_the_report(tmp_path, capsys):
+    assert main(["demo", "-o", str(tmp_path), "--resolution", "96x72", "--iterations", "3"]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "vs the simulated RealSense (realsense view" in out
+        and "report: " in out
+        and out.strip().endswith("report.html")
+    )
