@@ -167,7 +167,13 @@ def _capture(args: argparse.Namespace) -> int:
         from capture_agent.sim.rig import simulated_rig
         from capture_agent.sim.scene import sample_sim_scene
 
-        scene = sample_sim_scene(rig.bracket.working_resolution)
+        resolution = rig.bracket.working_resolution
+        native = sample_sim_scene().size
+        if resolution is not None and (resolution[0] > native[0] or resolution[1] > native[1]):
+            print(f"note: the simulated rig's frame is {native[0]}×{native[1]}; capturing at that instead of "
+                  f"bracket.working_resolution {resolution[0]}×{resolution[1]}", file=sys.stderr)  # fmt: skip
+            resolution = None
+        scene = sample_sim_scene(resolution)
         camera, depth, settings = simulated_rig(
             scene, rig.focal_length_m, rig.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
             realsense_frames=rig.realsense_frames,
@@ -353,7 +359,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except errors as error:
-        print(f"capture-agent {args.command}: {error}", file=sys.stderr)
+        message = str(error)
+        if getattr(error, "code", None) is not None and error.code.name == "UNAVAILABLE":
+            server = getattr(args, "server", None) or "the server"
+            message = (
+                f"cannot reach the depth server at {server}: is 'depth-server serve' running there, and is "
+                f"--server right? ({error})"
+            )
+        print(f"capture-agent {args.command}: {message}", file=sys.stderr)
         return 2
 
 

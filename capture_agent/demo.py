@@ -53,6 +53,12 @@ def run_demo(
     switches to the paper's prior. Returns where everything went."""
     from capture_agent.client import DepthClient
 
+    if marigold is not None and not (Path(marigold) / "model_index.json").is_file():
+        raise ValueError(
+            f"no Marigold-LCM checkpoint at {marigold} (model_index.json missing): download it once with "
+            f"'huggingface-cli download prs-eth/marigold-depth-lcm-v1-0 --local-dir {marigold}', "
+            "or leave MARIGOLD unset"
+        )
     folder = Path(out) / datetime.now().strftime("%Y%m%d-%H%M%S")
     if folder.exists():
         raise FileExistsError(f"{folder} already exists; wait a second and run again")

@@ -94,7 +94,7 @@ def test_capture_upload_and_status(tmp_path, capsys):
     [
         (None, "does not exist"),
         (("f_numbers = [22, 8, 11]", "f_numbers = [22, 7]"), "does not offer f-number 7 (nearest: 7.1"),
-        (("working_resolution = [160, 120]", "working_resolution = [1126, 750]"), "must be between 2×2 and"),
+        (("frames = 10", "frames = 0"), "realsense.frames must be an integer in [1, 10000]"),
         (("iso = 100", "iso = 'a lot'"), "bracket.iso must be a number"),
     ],
 )
@@ -106,6 +106,15 @@ def test_errors_are_one_line(tmp_path, capsys, rig, message):
     assert main(["capture", "--rig", str(path), "--scene", "x", "--simulate"]) == 2
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and err.startswith("capture-agent capture: ")
+
+
+def test_simulated_capture_with_a_real_rigs_resolution(tmp_path, capsys):
+    rig = _rig(tmp_path)
+    rig.write_text(rig.read_text().replace("working_resolution = [160, 120]", "working_resolution = [1126, 750]"))
+    assert main(["capture", "--rig", str(rig), "--scene", "x", "--simulate", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert "capturing at that instead of bracket.working_resolution 1126×750" in captured.err
+    assert read_scene(json.loads(captured.out)["scene_dir"]).aif_image.shape == (480, 640, 3)
 
 
 def test_capture_without_hardware_says_what_to_do(tmp_path, capsys):
