@@ -36,3 +36,15 @@ def test_demo_names_missing_weights_before_any_work(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "no Marigold-LCM checkpoint" in err and "huggingface-cli download" in err and err.count("\n") == 1
     assert not any(tmp_path.iterdir())
+
+
+def test_demo_with_marigold_weights_uses_the_papers_prior(tmp_path):
+    from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
+
+    weights = tmp_path / "marigold"
+    build_tiny_marigold(weights)
+    add_tiny_text_encoder(weights)
+    run = run_demo(tmp_path / "runs", resolution=(96, 72), iterations=3, marigold=weights, say=lambda line: None)
+    solve = json.loads((run.result / "solve.json").read_text())
+    assert solve["prior"]["prior"] == "marigold-lcm" and len(solve["alpha_history"]) == 3
+    assert (run.result / "report_scale.png").is_file()  # α/β over the iterations
