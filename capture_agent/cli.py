@@ -137,7 +137,10 @@ class _Bars:
     def __call__(self, stage: str, done: int, total: int) -> None:
         bar = self._bars.get(stage)
         if bar is None:
-            bar = self._bars[stage] = self._tqdm(total=total, desc=stage, disable=not sys.stderr.isatty(), leave=False)
+            unit = {"unit": "B", "unit_scale": True} if stage.startswith("upload") else {}
+            bar = self._bars[stage] = self._tqdm(
+                total=total, desc=stage, disable=not sys.stderr.isatty(), leave=False, **unit
+            )
         bar.update(done - bar.n)
 
     def close(self) -> None:
@@ -209,8 +212,16 @@ def _capture(args: argparse.Namespace) -> int:
 def _upload_spool(args: argparse.Namespace, spool) -> int:
     from capture_agent.spool import upload_pending
 
+    bars = _Bars()
     with _client(args) as client:
-        sent = upload_pending(spool, client.upload, lambda path, sid: print(f"uploaded {path.name} as scene {sid}"))
+        try:
+            sent = upload_pending(
+                spool,
+                lambda path: client.upload(path, lambda done, total: bars(f"upload {path.name}", done, total)),
+                lambda path, sid: print(f"uploaded {path.name} as scene {sid}"),
+            )
+        finally:
+            bars.close()
     print(f"{len(sent)} scene(s) uploaded; {len(spool.state().pending)} pending")
     return 0
 
@@ -308,7 +319,11 @@ def _remote(args: argparse.Namespace) -> int:
         return _upload_spool(args, Spool(args.spool))
     with _client(args) as client:
         if args.command == "upload":
-            scene_id = client.upload(args.scene)
+            bars = _Bars()
+            try:
+                scene_id = client.upload(args.scene, lambda done, total: bars("upload", done, total))
+            finally:
+                bars.close()
             print(f"uploaded {args.scene} as scene {scene_id} ({client.bytes_sent} bytes sent)")
             return 0
         request = solve_request_from_args(args)

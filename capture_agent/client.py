@@ -144,21 +144,26 @@ class DepthClient:
             raise
         return {a.name: a.received for a in reply.arrays}
 
-    def upload(self, scene: str | Path | EncodedScene) -> str:
+    def upload(self, scene: str | Path | EncodedScene, progress: Callable[[int, int], None] | None = None) -> str:
         """Upload a scene (a directory, or one already encoded), resuming a broken upload; return its
-        scene id once the server holds a verified copy."""
+        scene id once the server holds a verified copy. ``progress(bytes_held, total)`` follows the bytes."""
         encoded = scene if isinstance(scene, EncodedScene) else encode_scene(scene)
+        total = sum(len(a.data) for a in encoded.arrays.values())
 
         def attempt() -> pb.UploadReply:
             held = self.held_bytes(encoded.scene_id) or {}
 
             def messages() -> Iterator[pb.UploadChunk]:
                 yield pb.UploadChunk(manifest=encoded.manifest)
+                done = sum(held.values())
                 for name, array in encoded.arrays.items():
                     for offset in range(held.get(name, 0), len(array.data), CHUNK_BYTES):
                         data = array.data[offset : offset + CHUNK_BYTES]
                         self.bytes_sent += len(data)
+                        done += len(data)
                         yield pb.UploadChunk(chunk=pb.ArrayChunk(name=name, offset=offset, data=data))
+                        if progress is not None:
+                            progress(done, total)
 
             return self.stub.UploadScene(messages(), metadata=self.metadata)
 

@@ -83,7 +83,10 @@ def run_demo(
             prior="marigold-lcm" if marigold else "none", options=SolveOptions(iterations=iterations), blurred="all"
         )
         with DepthClient(server.target) as client:
-            sent = upload_pending(spool, client.upload)
+            sent = upload_pending(
+                spool,
+                lambda path: client.upload(path, None if progress is None else lambda d, t: progress("upload", d, t)),
+            )
             done, scene_id = sent[-1]
             say(f"uploaded {done.name} (server scene {scene_id}); solving {iterations} iterations …")
             job = client.submit(scene_id, request)

@@ -60,8 +60,9 @@ def _number(tags: dict, name: str, *, required: bool = True) -> float | None:
 
 
 def _canon_focus_distance_m(tags: dict) -> float | None:
-    """Canon bodies record the focus distance (upper/lower bound, cm) in their maker notes."""
-    tag = tags.get("MakerNote FocusDistanceUpper")
+    """Canon bodies record the focus distance in their maker notes (ShotInfo SubjectDistance, centimetres;
+    exifread decodes it as "MakerNote SubjectDistance"). 0 and 65535 mean unknown or infinity."""
+    tag = tags.get("MakerNote SubjectDistance")
     if tag is None:
         return None
     try:

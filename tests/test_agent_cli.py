@@ -80,6 +80,13 @@ def test_capture_upload_and_status(tmp_path, capsys):
         out = capsys.readouterr().out
         assert f"uploaded {report['scene_id']}" in out and "1 scene(s) uploaded; 0 pending" in out
         done = tmp_path / "spool" / "done" / report["scene_id"]
+        from capture_agent.client import DepthClient
+
+        seen = []
+        assert main(["simulate", "-o", str(tmp_path / "other"), "--resolution", "96x72"]) == 0
+        with DepthClient(server.target) as client:
+            client.upload(tmp_path / "other", lambda done_bytes, total: seen.append((done_bytes, total)))
+        assert seen and seen[-1][0] == seen[-1][1] and all(a[0] <= b[0] for a, b in zip(seen, seen[1:]))
         # the server scores the scene through the rig calibration the simulated rig carries
         solved = ["solve", str(done), "--server", server.target, "-o", str(tmp_path / "result"), "--iterations", "20"]
         assert main(solved) == 0

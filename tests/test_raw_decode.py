@@ -116,3 +116,19 @@ def test_mutated_dng_headers_fail_cleanly(data):
     except (RawFileError, ValueError):
         return
     assert frame.rgb.dtype == np.float32 and frame.rgb.ndim == 3
+
+
+def test_canon_maker_note_focus_distance():
+    from exifread.core.ifd_tag import IfdTag
+    from exifread.tags.fields import FieldType
+
+    from capture_agent.exif import _canon_focus_distance_m
+
+    def tag(value):
+        return IfdTag(printable=str(value), tag=0, field_type=FieldType.PROPRIETARY, values=value, field_offset=0,
+                      field_length=0)  # fmt: skip
+
+    assert _canon_focus_distance_m({"MakerNote SubjectDistance": tag(80)}) == pytest.approx(0.8)
+    assert _canon_focus_distance_m({"MakerNote SubjectDistance": tag(0)}) is None
+    assert _canon_focus_distance_m({"MakerNote SubjectDistance": tag(65535)}) is None
+    assert _canon_focus_distance_m({}) is None
