@@ -1,5 +1,6 @@
 """``capture-agent`` commands end to end: simulate, capture --simulate, upload from the spool, status, errors."""
 
+import itertools
 import json
 import subprocess
 import sys
@@ -86,7 +87,7 @@ def test_capture_upload_and_status(tmp_path, capsys):
         assert main(["simulate", "-o", str(tmp_path / "other"), "--resolution", "96x72"]) == 0
         with DepthClient(server.target) as client:
             client.upload(tmp_path / "other", lambda done_bytes, total: seen.append((done_bytes, total)))
-        assert seen and seen[-1][0] == seen[-1][1] and all(a[0] <= b[0] for a, b in zip(seen, seen[1:]))
+        assert seen and seen[-1][0] == seen[-1][1] and all(a[0] <= b[0] for a, b in itertools.pairwise(seen))
         # the server scores the scene through the rig calibration the simulated rig carries
         solved = ["solve", str(done), "--server", server.target, "-o", str(tmp_path / "result"), "--iterations", "20"]
         assert main(solved) == 0
