@@ -170,6 +170,15 @@ def capture_into(
         depth_thread.start()
 
     shots: queue.Queue[_Taken | BaseException | None] = queue.Queue(maxsize=1)
+    stop = threading.Event()  # set when decoding failed: the camera stops after the frame it is taking
+
+    def hand_over(item: _Taken | BaseException | None) -> None:
+        while not stop.is_set():
+            try:
+                shots.put(item, timeout=0.1)
+                return
+            except queue.Full:
+                continue
 
     def camera_job() -> None:
         try:
@@ -178,27 +187,31 @@ def capture_into(
                 raw_file = f"raw/{i + 1:02d}_f{planned.f_number:g}{suffix}"
                 write_atomic(folder / raw_file, shot.data)
                 notify("capture", i + 1, len(plan))
-                shots.put(_Taken(planned, reported, shot, raw_file))
+                hand_over(_Taken(planned, reported, shot, raw_file))
+                if stop.is_set():
+                    return
                 if check_space is not None and i + 1 < len(plan):
                     check_space((len(plan) - i - 1) * len(shot.data))
-            shots.put(None)
+            hand_over(None)
         except BaseException as error:
-            shots.put(error)
+            hand_over(error)
 
     camera_thread = threading.Thread(target=camera_job, name="camera", daemon=True)
     camera_thread.start()
 
     frames: list[_Frame] = []
     white_balance = None
-    while (item := shots.get()) is not None:
-        if isinstance(item, BaseException):
-            camera_thread.join()
-            raise item
-        if white_balance is None:  # the all-in-focus frame comes first; its as-shot balance is the scene's
-            white_balance = as_shot_white_balance(item.shot.data)
-        frames.append(_process(item, frames[0].exif if frames else None, white_balance, settings, report))
-        notify("decode", len(frames), len(plan))
-    camera_thread.join()
+    try:
+        while (item := shots.get()) is not None:
+            if isinstance(item, BaseException):
+                raise item
+            if white_balance is None:  # the all-in-focus frame comes first; its as-shot balance is the scene's
+                white_balance = as_shot_white_balance(item.shot.data)
+            frames.append(_process(item, frames[0].exif if frames else None, white_balance, settings, report))
+            notify("decode", len(frames), len(plan))
+    finally:
+        stop.set()
+        camera_thread.join()
     report.timings["bracket_s"] = time.monotonic() - t0
 
     depth: DepthCapture | None = None

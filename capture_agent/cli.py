@@ -192,7 +192,11 @@ def _capture(args: argparse.Namespace) -> int:
         if rig.realsense_enabled:
             from capture_agent.realsense import RealSenseCamera
 
-            depth = RealSenseCamera(filters=rig.realsense_filters)
+            try:
+                depth = RealSenseCamera(filters=rig.realsense_filters)
+            except BaseException:
+                camera.close()
+                raise
     bars = _Bars()
     try:
         report = capture_scene(camera, depth, settings, spool, args.scene, progress=bars)

@@ -13,6 +13,7 @@ import pytest
 
 from capture_agent import spool as spool_module
 from capture_agent.capture import capture_scene
+from capture_agent.exif import RawFileError
 from capture_agent.raw import decode_raw
 from capture_agent.sim.rig import simulated_rig
 from capture_agent.spool import Spool, SpoolFullError, upload_pending
@@ -126,3 +127,25 @@ def test_partial_folder_names_are_never_reused(tmp_path):
         spool.begin(folder.name)
     assert os.listdir(folder) == ["raw"]
     assert Spool(tmp_path / "spool").new_id("weird name/../..").startswith("weird-name-")
+
+
+def test_a_frame_that_will_not_decode_stops_the_bracket_and_keeps_the_raw_files(tmp_path):
+    spool = Spool(tmp_path / "spool")
+    camera, depth, settings = simulated_rig(
+        textured_scene(), 0.05, 0.8, BRACKET.__class__(100.0, (22.0, 8.0, 4.0), 22.0, 0.25, None)
+    )
+    real = camera.dng
+    calls = []
+
+    def broken_second(exposure):
+        calls.append(exposure.f_number)
+        data = real(exposure)
+        return data[:300] if len(calls) == 2 else data  # the body delivers a truncated file
+
+    camera.dng = broken_second
+    with pytest.raises(RawFileError):
+        capture_scene(camera, depth, settings, spool, "broken")
+    (partial,) = spool.state().partial
+    kept = sorted(p.name for p in (partial / "raw").iterdir())
+    assert kept[:2] == ["01_f22.dng", "02_f8.dng"] and len(calls) <= 3  # stopped, nothing captured is lost
+    assert spool.state().pending == []
