@@ -68,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--iso", type=float, default=100.0)
     simulate.add_argument("--base-exposure-s", type=float, default=0.25, help="exposure at the largest f-number")
     simulate.add_argument("--resolution", type=_size, help="working resolution WIDTHxHEIGHT (default the image's)")
+    simulate.add_argument(
+        "--pixel-pitch-um", type=float, help="pixel pitch at the working resolution, µm (default focal length / fx)"
+    )
     simulate.add_argument("--no-realsense", action="store_true", help="leave the simulated RealSense depth out")
     simulate.add_argument(
         "--realsense-at", type=_numbers, default=(0.03, -0.07, 0.0),
@@ -256,6 +259,7 @@ def _simulate(args: argparse.Namespace) -> int:
     camera, depth, settings = simulated_rig(
         scene, args.focal_length_mm / 1000.0, args.focus_m, bracket, realsense=not args.no_realsense,
         realsense_pose=pose, realsense_in_dslr_view=args.realsense_in_dslr_view, seed=args.seed,
+        pixel_pitch_m=None if args.pixel_pitch_um is None else args.pixel_pitch_um * 1e-6,
     )  # fmt: skip
     if args.out.exists():
         raise FileExistsError(f"{args.out} already exists; choose a new scene directory")

@@ -57,6 +57,8 @@ def test_simulate_from_user_files(tmp_path, capsys):
     a, b = read_scene(tmp_path / "a"), read_scene(tmp_path / "b")
     assert a.realsense_depth_m is None and b.realsense_depth_m is not None
     assert a.info.lens.pixel_pitch_m == pytest.approx(0.05 / 100)
+    assert main([*base, "--depth", str(tmp_path / "d.npy"), "--pixel-pitch-um", "32", "-o", str(tmp_path / "p")]) == 0
+    assert read_scene(tmp_path / "p").info.lens.pixel_pitch_m == pytest.approx(32e-6)
     np.testing.assert_allclose(a.aif_image, b.aif_image, rtol=0.2, atol=0.02)  # same scene, other noise draw
     capsys.readouterr()
     assert main([*base, "--depth", str(tmp_path / "d.png"), "-o", str(tmp_path / "c")]) == 2

@@ -41,6 +41,7 @@ class SimulatedCamera:
         sensor: the noise and level model.
         report_focus: write the focus distance into EXIF (SubjectDistance) as some bodies do.
         latency_s: extra time a capture takes beyond the exposure (mirror, readout, USB), slept for real.
+        pixel_pitch_m: pixel pitch at the working resolution (default f / fx, the pinhole's).
         seed: noise seed.
     """
 
@@ -53,14 +54,16 @@ class SimulatedCamera:
         sensor: SensorModel | None = None,
         report_focus: bool = True,
         latency_s: float = 0.0,
+        pixel_pitch_m: float | None = None,
         seed: int = 0,
     ) -> None:
         self.scene = scene
         self.sensor = sensor or SensorModel()
         self.focal_length_m = focal_length_m
         self.focus_distance_m = focus_distance_m
-        # fx = f / s: the pixel pitch at the scene's (working) resolution
-        self.lens = ThinLens(focal_length_m, focus_distance_m, 8.0, focal_length_m / scene.fx)
+        # the pixel pitch at the scene's (working) resolution: f / fx unless given
+        pitch = focal_length_m / scene.fx if pixel_pitch_m is None else pixel_pitch_m
+        self.lens = ThinLens(focal_length_m, focus_distance_m, 8.0, pitch)
         self.sensor_pixel_pitch_m = self.lens.pixel_pitch_m / 2.0
         self.report_focus = report_focus
         self.latency_s = latency_s

@@ -26,6 +26,7 @@ def simulated_rig(
     realsense_frames: int = 60,
     report_focus: bool = True,
     latency_s: float = 0.0,
+    pixel_pitch_m: float | None = None,
     seed: int = 0,
 ) -> tuple[SimulatedCamera, SimulatedRealSense | None, CaptureSettings]:
     """A simulated DSLR (and RealSense) looking at ``scene``, and settings whose sensor is the simulated one.
@@ -36,8 +37,9 @@ def simulated_rig(
     in the DSLR's own view instead (depth registered to the AIF frame, no calibration needed).
     """
     camera = SimulatedCamera(
-        scene, focal_length_m, focus_distance_m, report_focus=report_focus, latency_s=latency_s, seed=seed
-    )
+        scene, focal_length_m, focus_distance_m, report_focus=report_focus, latency_s=latency_s,
+        pixel_pitch_m=pixel_pitch_m, seed=seed,
+    )  # fmt: skip
     depth, calibration = None, None
     if realsense:
         pose = None if realsense_in_dslr_view else (realsense_pose or default_pose(scene))
