@@ -25,6 +25,15 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _read_umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_FILE_MODE = 0o666 & ~_read_umask()  # what open() would give a new file (mkstemp's are private, 0600)
+
+
 def write_atomic(path: Path, content: bytes | Callable[[BinaryIO], object]) -> None:
     """Replace ``path`` with ``content`` (bytes, or a function writing to a binary handle) all at once:
     a temporary file in the same folder, fsync, rename, fsync of the folder. Readers see the old file
@@ -32,6 +41,7 @@ def write_atomic(path: Path, content: bytes | Callable[[BinaryIO], object]) -> N
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, _FILE_MODE)
         with os.fdopen(fd, "wb") as handle:
             if isinstance(content, bytes):
                 handle.write(content)

@@ -180,3 +180,14 @@ def test_fuzzed_metadata_parses_or_raises_scene_error(scene, path, value):
         parse_scene_info(doc)
     except SceneError:
         pass
+
+
+def test_atomic_writes_get_ordinary_file_modes(tmp_path):
+    import os
+
+    from defocus_common.files import write_atomic
+
+    write_atomic(tmp_path / "x.bin", b"data")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "x.bin").stat().st_mode & 0o777 == 0o666 & ~mask
