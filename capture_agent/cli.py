@@ -91,6 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     target = upload.add_mutually_exclusive_group(required=True)
     target.add_argument("scene", type=Path, nargs="?", help="scene directory")
     target.add_argument("--spool", type=Path, help="spool folder: upload pending/ scenes, move each to done/")
+    upload.add_argument(
+        "--watch", type=float, metavar="SECONDS",
+        help="with --spool: keep running beside capture, looking for pending scenes every SECONDS (stop: Ctrl-C)",
+    )  # fmt: skip
     _connection(upload)
 
     solve = commands.add_parser("solve", help="upload a scene, solve it on the server and fetch the result files")
@@ -219,6 +223,8 @@ def _capture(args: argparse.Namespace) -> int:
 def _upload_spool(args: argparse.Namespace, spool) -> int:
     from capture_agent.spool import upload_pending
 
+    if getattr(args, "watch", None) is not None:
+        return _watch_spool(args, spool)
     bars = _Bars()
     with _client(args) as client:
         try:
@@ -230,6 +236,31 @@ def _upload_spool(args: argparse.Namespace, spool) -> int:
         finally:
             bars.close()
     print(f"{len(sent)} scene(s) uploaded; {len(spool.state().pending)} pending")
+    return 0
+
+
+def _watch_spool(args: argparse.Namespace, spool) -> int:
+    import signal
+    import threading
+
+    from capture_agent.spool import watch_spool
+
+    if args.watch <= 0:
+        raise ValueError(f"--watch must be > 0 seconds, got {args.watch}")
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def failed(path, error) -> None:
+        print(f"not yet uploaded {path.name}: {error}; trying again in {args.watch:g} s", file=sys.stderr)
+
+    print(f"watching {spool.root}/pending every {args.watch:g} s (Ctrl-C stops)", file=sys.stderr)
+    with _client(args) as client:
+        count = watch_spool(
+            spool, client.upload, stop, interval_s=args.watch,
+            on_done=lambda path, sid: print(f"uploaded {path.name} as scene {sid}", flush=True), on_error=failed,
+        )  # fmt: skip
+    print(f"stopped; {count} scene(s) uploaded, {len(spool.state().pending)} pending")
     return 0
 
 

@@ -16,6 +16,7 @@ import json
 import os
 import re
 import shutil
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -122,10 +123,43 @@ def upload_pending(
     """
     sent = []
     for scene_dir in spool.state().pending:
-        scene_id = upload(scene_dir)
-        receipt = {"server_scene_id": scene_id, "uploaded_at": datetime.now(timezone.utc).isoformat()}
-        done = spool.mark_uploaded(scene_dir, receipt)
-        sent.append((done, scene_id))
-        if on_done is not None:
-            on_done(done, scene_id)
+        sent += upload_pending_one(spool, scene_dir, upload, on_done)
     return sent
+
+
+def watch_spool(
+    spool: Spool,
+    upload: Callable[[Path], str],
+    stop: threading.Event,
+    *,
+    interval_s: float = 10.0,
+    on_done: Callable[[Path, str], None] | None = None,
+    on_error: Callable[[Path | None, BaseException], None] | None = None,
+) -> int:
+    """Upload pending scenes until ``stop`` is set, looking again every ``interval_s``: the uploader that
+    runs beside capture. A failed scene (server away, or refused) stays pending and is tried again next
+    round; the others go on. Returns how many scenes were uploaded."""
+    uploaded = 0
+    while not stop.is_set():
+        for scene_dir in spool.state().pending:
+            if stop.is_set():
+                break
+            try:
+                uploaded += len(upload_pending_one(spool, scene_dir, upload, on_done))
+            except Exception as error:  # reported, and the scene waits for the next round
+                if on_error is not None:
+                    on_error(scene_dir, error)
+        stop.wait(interval_s)
+    return uploaded
+
+
+def upload_pending_one(
+    spool: Spool, scene_dir: Path, upload: Callable[[Path], str], on_done: Callable[[Path, str], None] | None = None
+) -> list[tuple[Path, str]]:
+    """Upload one pending scene and move it to done/ once the server acknowledged it."""
+    scene_id = upload(scene_dir)
+    receipt = {"server_scene_id": scene_id, "uploaded_at": datetime.now(timezone.utc).isoformat()}
+    done = spool.mark_uploaded(scene_dir, receipt)
+    if on_done is not None:
+        on_done(done, scene_id)
+    return [(done, scene_id)]

@@ -143,3 +143,35 @@ def test_the_agent_never_imports_torch():
         "assert 'torch' not in sys.modules, 'torch was imported'"
     )
     subprocess.run([sys.executable, "-c", script], cwd=ROOT, check=True, timeout=120)
+
+
+def test_watching_uploader_waits_for_a_late_server(tmp_path):
+    import signal
+    import time
+
+    from tests.server_process import ServerProcess, free_port
+
+    assert main(["simulate", "-o", str(tmp_path / "scene"), "--resolution", "96x72"]) == 0
+    spool = tmp_path / "spool"
+    (spool / "pending").mkdir(parents=True)
+    (tmp_path / "scene").rename(spool / "pending" / "scene")
+    port = free_port()
+    watcher = subprocess.Popen(
+        [sys.executable, "-m", "capture_agent.cli", "upload", "--spool", str(spool), "--watch", "0.2",
+         "--server", f"127.0.0.1:{port}"],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        time.sleep(1.0)  # the server is not there yet
+        with ServerProcess(tmp_path / "data", port=port):
+            deadline = time.monotonic() + 120
+            while not (spool / "done" / "scene").exists() and time.monotonic() < deadline:
+                time.sleep(0.2)
+        watcher.send_signal(signal.SIGTERM)
+        out, err = watcher.communicate(timeout=120)
+    finally:
+        if watcher.poll() is None:
+            watcher.kill()
+    assert watcher.returncode == 0, err
+    assert (spool / "done" / "scene" / "upload.json").is_file()
+    assert "uploaded scene as scene" in out and "1 scene(s) uploaded, 0 pending" in out

@@ -149,3 +149,36 @@ def test_a_frame_that_will_not_decode_stops_the_bracket_and_keeps_the_raw_files(
     kept = sorted(p.name for p in (partial / "raw").iterdir())
     assert kept[:2] == ["01_f22.dng", "02_f8.dng"] and len(calls) <= 3  # stopped, nothing captured is lost
     assert spool.state().pending == []
+
+
+def test_watching_uploader_retries_and_picks_up_new_scenes(tmp_path):
+    import threading
+
+    from capture_agent.spool import watch_spool
+
+    spool = Spool(tmp_path / "spool")
+    first = _capture(spool, "first")
+    attempts: dict[str, int] = {}
+    errors = []
+    stop = threading.Event()
+
+    def flaky(path: Path) -> str:
+        attempts[path.name] = attempts.get(path.name, 0) + 1
+        if attempts[path.name] == 1:
+            raise ConnectionError("server restarting")
+        return "srv-" + path.name
+
+    def on_done(path: Path, scene_id: str) -> None:
+        if len(spool.state().done) == 2:
+            stop.set()
+
+    watcher = threading.Thread(
+        target=watch_spool, args=(spool, flaky, stop),
+        kwargs={"interval_s": 0.05, "on_done": on_done, "on_error": lambda p, e: errors.append((p.name, str(e)))},
+    )  # fmt: skip
+    watcher.start()
+    second = _capture(spool, "second")  # captured while the uploader runs
+    watcher.join(30)
+    assert not watcher.is_alive()
+    assert sorted(p.name for p in spool.state().done) == sorted([first.scene_id, second.scene_id])
+    assert attempts == {first.scene_id: 2, second.scene_id: 2} and (first.scene_id, "server restarting") in errors
