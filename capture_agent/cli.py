@@ -130,7 +130,14 @@ def _client(args: argparse.Namespace):
     if args.tls_cert is not None:
         client_certificate = (args.tls_key.read_bytes(), args.tls_cert.read_bytes())
     roots = args.tls_ca.read_bytes() if args.tls_ca else None
-    return DepthClient(args.server, token=token, root_certificates=roots, client_certificate=client_certificate)
+
+    def tell(code, attempt: int, delay_s: float) -> None:
+        if attempt == 1:
+            print(f"depth server at {args.server} not answering ({code.name}); retrying for a while …", file=sys.stderr)
+
+    return DepthClient(
+        args.server, token=token, root_certificates=roots, client_certificate=client_certificate, on_retry=tell
+    )
 
 
 class _Bars:

@@ -76,6 +76,8 @@ class DepthClient:
         root_certificates: PEM CA bundle to verify a TLS server (None = plaintext).
         client_certificate: (PEM key, PEM chain) for mutual TLS.
         timeout_s: deadline of each unary call.
+        retry: how often and how long to retry UNAVAILABLE / DEADLINE_EXCEEDED.
+        on_retry: called before each wait as ``on_retry(code, attempt, delay_s)`` (to tell a person).
     """
 
     def __init__(
@@ -87,6 +89,7 @@ class DepthClient:
         client_certificate: tuple[bytes, bytes] | None = None,
         timeout_s: float = 60.0,
         retry: RetryPolicy = RetryPolicy(),
+        on_retry: Callable[[grpc.StatusCode, int, float], None] | None = None,
     ) -> None:
         options = [("grpc.max_receive_message_length", 8 << 20), ("grpc.max_send_message_length", 8 << 20)]
         if root_certificates is not None or client_certificate is not None:
@@ -97,7 +100,7 @@ class DepthClient:
             self.channel = grpc.insecure_channel(target, options=options)
         self.stub = pb_grpc.DepthServiceStub(self.channel)
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
-        self.timeout_s, self.retry = timeout_s, retry
+        self.timeout_s, self.retry, self.on_retry = timeout_s, retry, on_retry
         self.bytes_sent = 0  # encoded array bytes sent over this client's life (for checks and reports)
 
     def close(self) -> None:
@@ -115,6 +118,8 @@ class DepthClient:
         code = error.code()
         if code not in RETRIED or attempt >= self.retry.attempts:
             raise DepthServiceError(code, error.details() or "") from None
+        if self.on_retry is not None:
+            self.on_retry(code, attempt, delay)
         time.sleep(delay)
         return min(delay * 2, self.retry.max_delay_s)
 
