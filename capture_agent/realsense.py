@@ -14,6 +14,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from defocus_common.reproject import pinhole_matrix
+
 DEFAULT_FRAMES = 60
 FILTERS = ("spatial", "temporal")
 
@@ -34,6 +36,11 @@ class Intrinsics:
     cy: float
     model: str = "none"
     coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """K, 3×3."""
+        return pinhole_matrix(self.fx, self.fy, self.cx, self.cy)
 
 
 @dataclass(frozen=True)

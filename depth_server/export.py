@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from defocus_common.calibration import CameraModel, parse_calibration
+from defocus_common.reproject import pinhole_matrix
 from defocus_common.sample import linear_to_srgb8
 from defocus_common.scene import SceneInfo
 from depth_server.evaluation.reproject import undistorted_rays
@@ -19,8 +20,7 @@ def dslr_camera(info: SceneInfo, size: tuple[int, int]) -> CameraModel:
         return parse_calibration(info.calibration).dslr.scaled_to(size)
     f = info.lens.focal_length_m / info.lens.pixel_pitch_m
     w, h = size
-    k = np.array([[f, 0.0, (w - 1) / 2.0], [0.0, f, (h - 1) / 2.0], [0.0, 0.0, 1.0]])
-    return CameraModel(k, np.zeros(5), size)
+    return CameraModel(pinhole_matrix(f, f, (w - 1) / 2.0, (h - 1) / 2.0), np.zeros(5), size)
 
 
 def write_ply(path: Path, depth_m: np.ndarray, aif_linear: np.ndarray, camera: CameraModel) -> int:

@@ -44,13 +44,12 @@ class RealSensePose:
         from defocus_common.calibration import CALIBRATION_VERSION, camera_json
 
         i = self.intrinsics
-        rs_k = np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]])
         return {
             "version": CALIBRATION_VERSION,
             "units": "m",
             "source": "simulated rig (exact)",
             "dslr": camera_json(dslr_k, np.zeros(5), dslr_size),
-            "realsense_color": camera_json(rs_k, np.zeros(5), (i.width, i.height)),
+            "realsense_color": camera_json(i.matrix, np.zeros(5), (i.width, i.height)),
             "realsense_from_dslr": {"R": self.R.tolist(), "t": self.t.tolist()},
         }
 
@@ -78,11 +77,9 @@ class SimulatedRealSense:
         if pose is None:
             self.true_depth_m = measured.astype(np.float32)
         else:
-            k = np.array([[scene.fx, 0.0, scene.cx], [0.0, scene.fy, scene.cy], [0.0, 0.0, 1.0]])
             i = pose.intrinsics
-            rs_k = np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]])
-            rays = pixel_rays(k, scene.size)
-            self.true_depth_m = reproject_depth(measured, rays, pose.R, pose.t, rs_k, (i.width, i.height))
+            rays = pixel_rays(scene.matrix, scene.size)
+            self.true_depth_m = reproject_depth(measured, rays, pose.R, pose.t, i.matrix, (i.width, i.height))
         depth = self.true_depth_m
         jump_y = np.abs(np.diff(depth, axis=0, append=depth[-1:]))
         jump_x = np.abs(np.diff(depth, axis=1, append=depth[:, -1:]))

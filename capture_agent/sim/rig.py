@@ -45,9 +45,8 @@ def simulated_rig(
         pose = None if realsense_in_dslr_view else (realsense_pose or default_pose(scene))
         depth = SimulatedRealSense(scene, pose=pose, seed=seed + 1)
         if pose is not None:
-            k = np.array([[scene.fx, 0.0, scene.cx], [0.0, scene.fy, scene.cy], [0.0, 0.0, 1.0]])
             w, h = scene.size
-            sensor = CameraModel(k, np.zeros(5), (w, h)).scaled_to((2 * w, 2 * h))
+            sensor = CameraModel(scene.matrix, np.zeros(5), (w, h)).scaled_to((2 * w, 2 * h))
             calibration = pose.calibration(sensor.K, sensor.size)
     settings = CaptureSettings(
         bracket=dataclasses.replace(bracket, working_resolution=None),

@@ -9,6 +9,7 @@ import numpy as np
 from PIL import Image
 
 from capture_agent.raw import area_resize
+from defocus_common.reproject import pinhole_matrix
 from defocus_common.sample import fill_invalid_nearest, load_sample_scene, srgb_to_linear
 
 
@@ -30,6 +31,11 @@ class SimScene:
     fy: float
     cx: float
     cy: float
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The DSLR's K at this resolution, 3×3."""
+        return pinhole_matrix(self.fx, self.fy, self.cx, self.cy)
 
     @property
     def size(self) -> tuple[int, int]:

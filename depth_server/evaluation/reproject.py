@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from defocus_common.calibration import CameraModel, RigCalibration, parse_calibration
-from defocus_common.reproject import pixel_rays, reproject_depth, zbuffer
+from defocus_common.reproject import pinhole_matrix, pixel_rays, reproject_depth, zbuffer
 from defocus_common.scene import SceneInfo
 
 
@@ -56,7 +56,7 @@ def realsense_view(info: SceneInfo, calibration: RigCalibration, depth_shape: tu
     if info.realsense is None:
         raise ValueError("the scene carries no RealSense depth")
     intr = info.realsense.intrinsics
-    k = np.array([[intr["fx"], 0.0, intr["cx"]], [0.0, intr["fy"], intr["cy"]], [0.0, 0.0, 1.0]])
+    k = pinhole_matrix(intr["fx"], intr["fy"], intr["cx"], intr["cy"])
     sdk: dict[str, Any] = info.extra.get("capture", {}).get("realsense", {}) or {}
     depth_intr = sdk.get("depth_intrinsics") or {}
     coeffs = depth_intr.get("coeffs") if depth_intr.get("model") == "brown_conrady" else None
