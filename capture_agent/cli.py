@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -182,10 +183,10 @@ def _capture(args: argparse.Namespace) -> int:
     spool = Spool(rig.spool_dir)
     if args.simulate:
         from capture_agent.sim.rig import simulated_rig
-        from capture_agent.sim.scene import sample_sim_scene
+        from capture_agent.sim.scene import sample_frame_size, sample_sim_scene
 
         resolution = rig.bracket.working_resolution
-        native = sample_sim_scene().size
+        native = sample_frame_size()
         if resolution is not None and (resolution[0] > native[0] or resolution[1] > native[1]):
             print(f"note: the simulated rig's frame is {native[0]}×{native[1]}; capturing at that instead of "
                   f"bracket.working_resolution {resolution[0]}×{resolution[1]}", file=sys.stderr)  # fmt: skip
@@ -196,7 +197,7 @@ def _capture(args: argparse.Namespace) -> int:
             realsense_frames=rig.realsense_frames,
         )  # fmt: skip
         if rig.calibration_file is not None:  # the rig's own file wins over the simulator's exact one
-            settings = CaptureSettings(**{**vars(settings), "calibration": rig.calibration()})
+            settings = dataclasses.replace(settings, calibration=rig.calibration())
     else:
         from capture_agent.camera.gphoto import GPhotoCamera
 

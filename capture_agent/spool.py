@@ -91,26 +91,24 @@ class Spool:
         fsync_dir(folder.parent)
         return folder
 
-    def commit(self, partial: Path) -> Path:
-        """Move a complete capture into pending/ (one rename), durably."""
-        target = self.root / "pending" / partial.name
+    def _move(self, folder: Path, sub: str) -> Path:
+        """Move a scene folder into ``sub``/ by one rename, durably; never over an existing one."""
+        target = self.root / sub / folder.name
         if target.exists():
             raise FileExistsError(f"{target} already exists; a scene is never overwritten")
-        os.rename(partial, target)
+        os.rename(folder, target)
         fsync_dir(target.parent)
-        fsync_dir(partial.parent)
+        fsync_dir(folder.parent)
         return target
+
+    def commit(self, partial: Path) -> Path:
+        """Move a complete capture into pending/."""
+        return self._move(partial, "pending")
 
     def mark_uploaded(self, scene_dir: Path, receipt: dict[str, Any]) -> Path:
         """Write ``upload.json`` into a pending scene and move it to done/."""
         write_atomic(scene_dir / "upload.json", (json.dumps(receipt, indent=2) + "\n").encode())
-        target = self.root / "done" / scene_dir.name
-        if target.exists():
-            raise FileExistsError(f"{target} already exists; a scene is never overwritten")
-        os.rename(scene_dir, target)
-        fsync_dir(target.parent)
-        fsync_dir(scene_dir.parent)
-        return target
+        return self._move(scene_dir, "done")
 
 
 def upload_pending(

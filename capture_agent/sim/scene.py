@@ -10,7 +10,7 @@ from PIL import Image
 
 from capture_agent.raw import area_resize
 from defocus_common.reproject import pinhole_matrix
-from defocus_common.sample import fill_invalid_nearest, load_sample_scene, srgb_to_linear
+from defocus_common.sample import fill_invalid_nearest, load_sample_scene, sample_dir, srgb_to_linear
 
 
 @dataclass(frozen=True)
@@ -119,6 +119,12 @@ def load_rgbd(color: Path, depth: Path, depth_scale: float | None = None) -> tup
             raise ValueError(f"{depth}: depth PNG must be single-channel 16-bit, got {raw.dtype} {list(raw.shape)}")
         depth_m = raw.astype(np.float32) / np.float32(depth_scale)
     return rgb, depth_m
+
+
+def sample_frame_size() -> tuple[int, int]:
+    """(width, height) of the shipped TUM frame, read from its header."""
+    with Image.open(sample_dir() / "color.png") as img:
+        return img.size
 
 
 def sample_sim_scene(resolution: tuple[int, int] | None = None) -> SimScene:
