@@ -34,7 +34,6 @@ Example (every key; ``[realsense]``, ``[calibration]`` and ``[server]`` are opti
 
 from __future__ import annotations
 
-import json
 import math
 import sys
 from dataclasses import dataclass
@@ -42,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from capture_agent.realsense import DEFAULT_FRAMES, FILTERS
+from defocus_common.calibration import CalibrationError, read_calibration
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -80,18 +80,14 @@ class Rig:
     token_file: Path | None
 
     def calibration(self) -> dict[str, Any] | None:
-        """The rig calibration document (JSON object), copied into every scene; None when the rig names none."""
+        """The rig calibration document, validated (``defocus_common.calibration``) and copied into every
+        scene; None when the rig names none."""
         if self.calibration_file is None:
             return None
         try:
-            doc = json.loads(self.calibration_file.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise RigFileError(f"rig.toml: calibration.file {self.calibration_file} does not exist") from None
-        except (UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise RigFileError(f"rig.toml: calibration.file {self.calibration_file} is not JSON: {error}") from None
-        if not isinstance(doc, dict):
-            raise RigFileError(f"rig.toml: calibration.file {self.calibration_file} must hold a JSON object")
-        return doc
+            return read_calibration(self.calibration_file).doc
+        except CalibrationError as error:
+            raise RigFileError(f"rig.toml: calibration.file: {error}") from None
 
 
 def _get(doc: dict, table: str, key: str, default: Any = ...) -> Any:

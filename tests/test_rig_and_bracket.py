@@ -1,5 +1,6 @@
 """rig.toml parsing and the bracket plan: snapping, order, and what gets recorded."""
 
+import json
 import math
 
 import numpy as np
@@ -9,8 +10,10 @@ from capture_agent.bracket import plan_bracket
 from capture_agent.camera.base import CameraError, Choices, Exposure
 from capture_agent.camera.values import nearest, parse_f_number, parse_iso, parse_shutter_s
 from capture_agent.capture import capture_into
+from capture_agent.realsense import Intrinsics
 from capture_agent.rig import RigFileError, parse_rig, read_rig
 from capture_agent.sim.camera import EXPOSURES_S, F_NUMBERS, ISOS
+from capture_agent.sim.realsense import RealSensePose
 from capture_agent.sim.rig import simulated_rig
 from defocus_common.scene import read_scene
 from tests.agent_helpers import BRACKET, flat_scene
@@ -47,10 +50,16 @@ def test_rig_file_round_trip(tmp_path):
     assert rig.bracket.working_resolution == (1126, 750)
     assert rig.realsense_enabled and rig.realsense_frames == 30 and rig.realsense_filters == ("spatial",)
     assert rig.calibration_file == tmp_path / "rig.json" and str(rig.spool_dir) == "/var/spool/defocus"
-    with pytest.raises(RigFileError, match="calibration.file .* does not exist"):
+    with pytest.raises(RigFileError, match="calibration.file: calibration file .* does not exist"):
         rig.calibration()
     (tmp_path / "rig.json").write_text('{"version": 1}')
-    assert rig.calibration() == {"version": 1}
+    with pytest.raises(RigFileError, match="calibration.file: calibration: dslr is missing"):
+        rig.calibration()  # a broken calibration is refused before anything is captured with it
+    doc = RealSensePose.mounted(
+        (0.03, -0.07, 0.0), (0.0, 0.0, 0.0), Intrinsics(64, 48, 50, 50, 31.5, 23.5)
+    ).calibration(np.diag([100.0, 100.0, 1.0]), (128, 96))
+    (tmp_path / "rig.json").write_text(json.dumps(doc))
+    assert rig.calibration() == doc
 
 
 @pytest.mark.parametrize(
