@@ -121,7 +121,7 @@ def upload_pending(
     """
     sent = []
     for scene_dir in spool.state().pending:
-        sent += upload_pending_one(spool, scene_dir, upload, on_done)
+        sent.append(upload_pending_one(spool, scene_dir, upload, on_done))
     return sent
 
 
@@ -143,7 +143,8 @@ def watch_spool(
             if stop.is_set():
                 break
             try:
-                uploaded += len(upload_pending_one(spool, scene_dir, upload, on_done))
+                upload_pending_one(spool, scene_dir, upload, on_done)
+                uploaded += 1
             except Exception as error:  # reported, and the scene waits for the next round
                 if on_error is not None:
                     on_error(scene_dir, error)
@@ -153,11 +154,11 @@ def watch_spool(
 
 def upload_pending_one(
     spool: Spool, scene_dir: Path, upload: Callable[[Path], str], on_done: Callable[[Path, str], None] | None = None
-) -> list[tuple[Path, str]]:
-    """Upload one pending scene and move it to done/ once the server acknowledged it."""
+) -> tuple[Path, str]:
+    """Upload one pending scene and move it to done/ once the server acknowledged it: (done folder, server id)."""
     scene_id = upload(scene_dir)
     receipt = {"server_scene_id": scene_id, "uploaded_at": datetime.now(timezone.utc).isoformat()}
     done = spool.mark_uploaded(scene_dir, receipt)
     if on_done is not None:
         on_done(done, scene_id)
-    return [(done, scene_id)]
+    return done, scene_id
