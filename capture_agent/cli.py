@@ -21,6 +21,10 @@ def _connection(parser: argparse.ArgumentParser, required: bool = True) -> None:
     parser.add_argument("--tls-ca", type=Path, help="PEM CA bundle: talk TLS and verify the server")
     parser.add_argument("--tls-cert", type=Path, help="PEM client certificate chain, for mutual TLS")
     parser.add_argument("--tls-key", type=Path, help="PEM client key, for mutual TLS")
+    parser.add_argument("--timeout-s", type=float, default=60.0, help="deadline of each call (default 60)")
+    parser.add_argument(
+        "--keepalive-s", type=float, default=10.0, help="give up on a server silent this long twice over (default 10)"
+    )
 
 
 def _numbers(text: str) -> tuple[float, ...]:
@@ -137,7 +141,13 @@ def _client(args: argparse.Namespace):
             print(f"depth server at {args.server} not answering ({code.name}); retrying for a while …", file=sys.stderr)
 
     return DepthClient(
-        args.server, token=token, root_certificates=roots, client_certificate=client_certificate, on_retry=tell
+        args.server,
+        token=token,
+        root_certificates=roots,
+        client_certificate=client_certificate,
+        timeout_s=args.timeout_s,
+        keepalive_s=args.keepalive_s,
+        on_retry=tell,
     )
 
 

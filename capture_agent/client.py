@@ -75,7 +75,12 @@ class DepthClient:
         token: the rig's bearer token, when the server runs with --token-file.
         root_certificates: PEM CA bundle to verify a TLS server (None = plaintext).
         client_certificate: (PEM key, PEM chain) for mutual TLS.
-        timeout_s: deadline of each unary call.
+        timeout_s: deadline of each unary call, and the fixed part of a stream's deadline.
+        min_rate_bytes_s: an upload's deadline also allows its bytes at this rate (a resumed upload goes on
+            from what arrived, so a deadline cut costs nothing sent).
+        watch_s: a WatchJob stream is re-opened after this long (a job's events go on in the new one).
+        keepalive_s: ping the server after this long without data; a server that does not answer within
+            the same time (frozen, or gone without closing the connection) fails the call as UNAVAILABLE.
         retry: how often and how long to retry UNAVAILABLE / DEADLINE_EXCEEDED.
         on_retry: called before each wait as ``on_retry(code, attempt, delay_s)`` (to tell a person).
     """
@@ -88,10 +93,24 @@ class DepthClient:
         root_certificates: bytes | None = None,
         client_certificate: tuple[bytes, bytes] | None = None,
         timeout_s: float = 60.0,
+        min_rate_bytes_s: float = 256e3,
+        watch_s: float = 600.0,
+        keepalive_s: float = 10.0,
         retry: RetryPolicy = RetryPolicy(),
         on_retry: Callable[[grpc.StatusCode, int, float], None] | None = None,
     ) -> None:
-        options = [("grpc.max_receive_message_length", 8 << 20), ("grpc.max_send_message_length", 8 << 20)]
+        for name, value in (("timeout_s", timeout_s), ("min_rate_bytes_s", min_rate_bytes_s), ("watch_s", watch_s),
+                            ("keepalive_s", keepalive_s)):  # fmt: skip
+            if not value > 0:
+                raise ValueError(f"{name} must be > 0, got {value}")
+        options = [
+            ("grpc.max_receive_message_length", 8 << 20),
+            ("grpc.max_send_message_length", 8 << 20),
+            ("grpc.keepalive_time_ms", int(keepalive_s * 1000)),
+            ("grpc.keepalive_timeout_ms", int(keepalive_s * 1000)),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.max_pings_without_data", 0),
+        ]
         if root_certificates is not None or client_certificate is not None:
             key, chain = client_certificate or (None, None)
             credentials = grpc.ssl_channel_credentials(root_certificates, key, chain)
@@ -101,6 +120,7 @@ class DepthClient:
         self.stub = pb_grpc.DepthServiceStub(self.channel)
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self.timeout_s, self.retry, self.on_retry = timeout_s, retry, on_retry
+        self.min_rate_bytes_s, self.watch_s = min_rate_bytes_s, watch_s
         self.bytes_sent = 0  # encoded array bytes sent over this client's life (for checks and reports)
 
     def close(self) -> None:
@@ -170,7 +190,9 @@ class DepthClient:
                         if progress is not None:
                             progress(done, total)
 
-            return self.stub.UploadScene(messages(), metadata=self.metadata)
+            remaining = total - sum(held.values())
+            deadline = self.timeout_s + remaining / self.min_rate_bytes_s
+            return self.stub.UploadScene(messages(), timeout=deadline, metadata=self.metadata)
 
         return self._call(attempt).scene_id
 
@@ -182,27 +204,40 @@ class DepthClient:
         return status.job_id
 
     def status(self, job_id: str) -> pb.JobStatus:
-        jobs = self._call(
-            lambda: self.stub.ListJobs(pb.ListJobsRequest(), timeout=self.timeout_s, metadata=self.metadata)
+        return self._call(
+            lambda: self.stub.GetJob(pb.GetJobRequest(job_id=job_id), timeout=self.timeout_s, metadata=self.metadata)
         )
-        for job in jobs.jobs:
-            if job.job_id == job_id:
-                return job
-        raise DepthServiceError(grpc.StatusCode.NOT_FOUND, f"job {job_id} is unknown")
+
+    def jobs(self, page_size: int = 0) -> Iterator[pb.JobStatus]:
+        """Every job of this rig, oldest first, fetched a page at a time."""
+        token = ""
+        while True:
+            request = pb.ListJobsRequest(page_size=page_size, page_token=token)
+            reply = self._call(lambda r=request: self.stub.ListJobs(r, timeout=self.timeout_s, metadata=self.metadata))
+            yield from reply.jobs
+            token = reply.next_page_token
+            if not token:
+                return
 
     def watch(self, job_id: str) -> Iterator[pb.JobEvent]:
-        """Events until the job ends; reconnects (bounded) if the server goes away meanwhile."""
+        """Events until the job ends; re-opens the stream every ``watch_s`` and reconnects (bounded) if the
+        server goes away meanwhile."""
         delay = self.retry.first_delay_s
         failures = 0
         while True:
+            received = False
             try:
-                for event in self.stub.WatchJob(pb.WatchJobRequest(job_id=job_id), metadata=self.metadata):
-                    failures = 0
+                for event in self.stub.WatchJob(
+                    pb.WatchJobRequest(job_id=job_id), timeout=self.watch_s, metadata=self.metadata
+                ):
+                    failures, received = 0, True
                     yield event
                     if event.status.state in (pb.JOB_STATE_FINISHED, pb.JOB_STATE_FAILED, pb.JOB_STATE_CANCELLED):
                         return
                 return
             except grpc.RpcError as error:
+                if error.code() == grpc.StatusCode.DEADLINE_EXCEEDED and received:
+                    continue  # the stream's own deadline: open the next one
                 failures += 1
                 delay = self._wait_or_raise(error, failures, delay)
 
@@ -219,7 +254,8 @@ class DepthClient:
 
         def fetch() -> tuple[pb.ResultMetadata, dict[str, bytes]]:
             metadata, files, current, expected = None, {}, None, {}
-            for chunk in self.stub.GetResult(pb.GetResultRequest(job_id=job_id), metadata=self.metadata):
+            request = pb.GetResultRequest(job_id=job_id)
+            for chunk in self.stub.GetResult(request, timeout=self.watch_s, metadata=self.metadata):
                 kind = chunk.WhichOneof("kind")
                 if kind == "metadata":
                     metadata = chunk.metadata

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from defocus_common.files import fsync_dir, write_atomic
+from defocus_common.ids import SceneId
 
 SPACE_MARGIN_BYTES = 64 * 2**20
 """Free space always left on the spool's disk, beyond a scene's estimate."""
@@ -73,7 +74,7 @@ class Spool:
                 "point rig.toml's [spool] dir at a bigger disk; nothing was captured"
             )
 
-    def new_id(self, name: str, now: datetime | None = None) -> str:
+    def new_id(self, name: str, now: datetime | None = None) -> SceneId:
         """A fresh scene id from ``name`` and the time, unused anywhere in the spool."""
         stem = re.sub(r"[^A-Za-z0-9._-]+", "-", name).strip("-.")[:40] or "scene"
         stamp = (now or datetime.now()).strftime("%Y%m%dT%H%M%S")
@@ -82,7 +83,7 @@ class Spool:
         while candidate in taken:
             n += 1
             candidate = f"{stem}-{stamp}-{n}"
-        return candidate
+        return SceneId(candidate)
 
     def begin(self, scene_id: str) -> Path:
         """Create ``.partial/<scene_id>/raw/`` for a capture in progress."""

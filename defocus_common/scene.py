@@ -8,7 +8,7 @@ Layout (schema 1)::
 
 ``scene.json`` keys (other tools rely on these names; new fields may be added, none renamed):
 
-- ``schema`` (int, 1), ``id`` (1–64 of ``A-Za-z0-9._-``), ``name`` (str), ``captured_at`` (ISO 8601)
+- ``schema`` (int, 1), ``id`` (a :class:`~defocus_common.ids.SceneId`), ``name`` (str), ``captured_at`` (ISO 8601)
 - ``lens``: ``focal_length_m``, ``focus_distance_m``, ``pixel_pitch_m`` (pitch at the stored resolution)
 - ``frames``: list of ``{file, f_number, exposure_s, iso, role, energy_factor}``; ``role`` is ``aif``
   (exactly one, ``energy_factor`` 1) or ``blurred``; ``energy_factor`` is the factor already applied
@@ -34,12 +34,12 @@ from typing import Any
 import numpy as np
 
 from defocus_common.files import refuse_overwrite, write_atomic
+from defocus_common.ids import IdError, SceneId
 from defocus_common.lens import ThinLens
 
 SCHEMA_VERSION = 1
 ROLES = ("aif", "blurred")
 REALSENSE_VIEWS = ("aif", "realsense")
-_SAFE_ID = re.compile(r"[A-Za-z0-9._-]{1,64}")
 _SAFE_FILE = re.compile(r"[A-Za-z0-9._-]{1,128}\.npy")
 
 
@@ -173,9 +173,10 @@ def parse_scene_info(doc: Any) -> SceneInfo:
     schema = _require(doc, "schema", "")
     if schema != SCHEMA_VERSION or isinstance(schema, bool):
         raise SceneError(f"scene.json: unknown schema version {schema!r} (this reader knows {SCHEMA_VERSION})")
-    scene_id = _string(_require(doc, "id", ""), "id")
-    if not _SAFE_ID.fullmatch(scene_id):
-        raise SceneError(f"scene.json: id must be 1–64 characters of A-Za-z0-9._-, got {scene_id!r}")
+    try:
+        scene_id = SceneId(_require(doc, "id", ""), "id")
+    except IdError as error:
+        raise SceneError(f"scene.json: {error}") from None
     name = _string(_require(doc, "name", ""), "name")
     captured_at = _string(_require(doc, "captured_at", ""), "captured_at")
     try:

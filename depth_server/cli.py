@@ -65,11 +65,32 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--tls-cert", type=Path, help="PEM certificate chain")
     serve.add_argument("--tls-key", type=Path, help="PEM private key")
     serve.add_argument("--client-ca", type=Path, help="PEM CA bundle: require client certificates (mutual TLS)")
-    serve.add_argument("--max-scene-bytes", type=int, default=limits.max_scene_bytes, help="encoded bytes per scene")
+    serve.add_argument(
+        "--max-scene-bytes",
+        type=int,
+        default=limits.max_scene_bytes,
+        help="disk bytes of one scene while it uploads: decoded arrays plus their encoded copies",
+    )
     serve.add_argument("--max-array-bytes", type=int, default=limits.max_array_bytes, help="decoded bytes per array")
     serve.add_argument("--max-image-side", type=int, default=limits.max_image_side, help="pixels per image side")
+    serve.add_argument("--max-arrays", type=int, default=limits.max_arrays, help="arrays (frames + depth) per scene")
+    serve.add_argument(
+        "--max-rig-bytes", type=int, default=limits.max_rig_bytes, help="disk bytes of one rig's scenes (its quota)"
+    )
+    serve.add_argument(
+        "--min-free-bytes", type=int, default=limits.min_free_bytes, help="free bytes always left on the data disk"
+    )
     serve.add_argument("--max-concurrent-uploads", type=int, default=limits.max_concurrent_uploads)
     serve.add_argument("--max-chunk-bytes", type=int, default=limits.max_chunk_bytes)
+    serve.add_argument(
+        "--stream-idle-s", type=float, default=60.0, help="close an upload stream silent this long (default 60)"
+    )
+    serve.add_argument(
+        "--keepalive-s", type=float, default=30.0, help="ping clients this often; drop those silent a third as long"
+    )
+    serve.add_argument(
+        "--max-attempts", type=int, default=3, help="runs of a job the server keeps stopping before it fails (3)"
+    )
     serve.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
     serve.add_argument("--log-format", default="text", choices=["text", "json"], help="json: one object a line")
     return parser
@@ -98,12 +119,18 @@ def _run_serve(args: argparse.Namespace) -> int:
             devices=devices,
             max_queue=args.max_queue,
             limits=Limits(
-                args.max_scene_bytes,
-                args.max_array_bytes,
-                args.max_image_side,
-                args.max_concurrent_uploads,
-                args.max_chunk_bytes,
+                max_scene_bytes=args.max_scene_bytes,
+                max_array_bytes=args.max_array_bytes,
+                max_image_side=args.max_image_side,
+                max_concurrent_uploads=args.max_concurrent_uploads,
+                max_chunk_bytes=args.max_chunk_bytes,
+                max_arrays=args.max_arrays,
+                max_rig_bytes=args.max_rig_bytes,
+                min_free_bytes=args.min_free_bytes,
             ),
+            stream_idle_s=args.stream_idle_s,
+            keepalive_s=args.keepalive_s,
+            max_attempts=args.max_attempts,
             token_file=args.token_file,
             tls_cert=args.tls_cert,
             tls_key=args.tls_key,

@@ -152,7 +152,7 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     title = f"{scene.info.name or scene.info.id} — prior {solved.prior}"
     write_map_png(out_dir / "depth.png", result.depth_m, title, "depth (m)")
     record: dict[str, Any] = {
-        "scene": {"id": scene.info.id, "name": scene.info.name, "root": str(scene.root) if scene.root else None},
+        "scene": {"id": scene.info.id, "name": scene.info.name},  # no path: results travel to other machines
         "frames": [{"file": f.file, "f_number": f.f_number} for f in solved.frames],
         "options": result.options,
         "prior": result.prior,

@@ -160,10 +160,16 @@ def test_zstd_bomb_fails_fast(stub, scene_dir):
 
 
 def test_unknown_ids_and_unfinished_results(stub, server, scene_dir):
+    unknown = "0" * 32
+    for job_id, expected in ((unknown, grpc.StatusCode.NOT_FOUND), ("nope", grpc.StatusCode.INVALID_ARGUMENT)):
+        for call in (
+            lambda: stub.CancelJob(pb.CancelJobRequest(job_id=job_id)),
+            lambda: stub.GetJob(pb.GetJobRequest(job_id=job_id)),
+            lambda: list(stub.WatchJob(pb.WatchJobRequest(job_id=job_id))),
+            lambda: list(stub.GetResult(pb.GetResultRequest(job_id=job_id))),
+        ):
+            assert _code(call)[0] == expected
     for call in (
-        lambda: stub.CancelJob(pb.CancelJobRequest(job_id="nope")),
-        lambda: list(stub.WatchJob(pb.WatchJobRequest(job_id="nope"))),
-        lambda: list(stub.GetResult(pb.GetResultRequest(job_id="nope"))),
         lambda: stub.QueryUpload(pb.QueryUploadRequest(scene_id="never-sent")),
         lambda: stub.SubmitJob(pb.SubmitJobRequest(scene_id="never-sent")),
     ):
@@ -348,7 +354,7 @@ def test_full_queue_and_cancelling_a_running_job(tmp_path, scene_dir):
         queued = client.submit(scene_id, long)
         with pytest.raises(DepthServiceError) as info:
             client.submit(scene_id, long)
-        assert info.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED and "retry in ~" in str(info.value)
+        assert info.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED and "retry when a job has ended" in str(info.value)
         assert client.cancel(queued).state == pb.JOB_STATE_CANCELLED
         client.cancel(running)
         states = [e.status.state for e in client.watch(running)]

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import hmac
-import re
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 
 import grpc
 
-RIG_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+from defocus_common.ids import IdError, RigName
+
 ANONYMOUS_RIG = "default"
 OPEN_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
 
@@ -22,8 +22,12 @@ def load_tokens(path: Path) -> dict[str, str]:
         if not line or line.startswith("#"):
             continue
         parts = line.split()
-        if len(parts) != 2 or not RIG_NAME.fullmatch(parts[0]) or len(parts[1]) < 16:
-            raise ValueError(f"{path}:{number}: expected 'RIG TOKEN' (rig of A-Za-z0-9._-, token of ≥ 16 characters)")
+        if len(parts) != 2 or len(parts[1]) < 16:
+            raise ValueError(f"{path}:{number}: expected 'RIG TOKEN' (a token of ≥ 16 characters)")
+        try:
+            RigName(parts[0], "the rig")
+        except IdError as error:
+            raise ValueError(f"{path}:{number}: {error}") from None
         if parts[1] in tokens:
             raise ValueError(f"{path}:{number}: this token is already given to rig {tokens[parts[1]]!r}")
         tokens[parts[1]] = parts[0]

@@ -1,5 +1,7 @@
 """Domain errors of the service; the servicer maps each to its gRPC status code."""
 
+from pathlib import Path
+
 
 class ServiceError(Exception):
     """Base: the message names the field or object and the bound it broke."""
@@ -31,3 +33,14 @@ class PermissionDenied(ServiceError):
 
 class Aborted(ServiceError):
     pass
+
+
+class DeadlineExceeded(ServiceError):
+    pass
+
+
+def redact(text: str, root: Path) -> str:
+    """``text`` without the server's data-directory path (it must not reach a client)."""
+    for form in sorted({str(Path(root).resolve()), str(Path(root).absolute())}, key=len, reverse=True):
+        text = text.replace(form, "DATA")
+    return text

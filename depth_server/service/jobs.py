@@ -1,30 +1,37 @@
 """A durable job queue: records on disk, one worker thread per device, restart-safe.
 
     DATA/jobs/<job id>.json     the record, rewritten atomically at every change of state
+    DATA/jobs/ended.jsonl       records of ended jobs, compacted into one file at start
     DATA/results/<job id>/      the result files, published by one rename when the job finishes
 
-On start every job that was queued or running is queued again (running ones start over), so a
-server killed mid-job finishes it after the restart; finished results stay fetchable.
+The result's rename is the commit point of a finished job: a restart that finds the folder marks the
+job finished, whatever its record said. A cancel is written to the record before it is acknowledged.
+On start every job that was queued or running is queued again (running ones start over, at most
+``max_attempts`` times in all), so a server killed mid-job finishes it after the restart.
 """
 
 from __future__ import annotations
 
 import asyncio
+import errno
 import json
 import logging
+import os
+import re
 import shutil
 import threading
 import time
 import uuid
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
 from google.protobuf import json_format
 
 from defocus.v1 import depth_service_pb2 as pb
-from defocus_common.files import write_atomic
+from defocus_common.files import fsync_dir, write_atomic
+from defocus_common.ids import SceneId, shown
 from defocus_common.solve_options import SolveRequest
 from defocus_common.wire import request_from_proto
 from depth_server.service.errors import (
@@ -33,12 +40,17 @@ from depth_server.service.errors import (
     NotFound,
     PermissionDenied,
     ResourceExhausted,
+    redact,
 )
 from depth_server.service.scenes import SceneStore
 
 log = logging.getLogger("depth_server.jobs")
 STATES = ("queued", "running", "finished", "failed", "cancelled")
 DONE = ("finished", "failed", "cancelled")
+JOB_ID = re.compile(r"[0-9a-f]{32}")
+DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE = 100, 1000
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
+ENDED_FILE = "ended.jsonl"
 
 
 @dataclass(frozen=True)
@@ -55,6 +67,14 @@ class JobRecord:
     iteration: int = 0
     iterations: int = 0
     attempts: int = 0
+    cancel_requested: bool = False
+
+    @classmethod
+    def from_json(cls, doc: Any) -> JobRecord:
+        known = {f.name for f in fields(cls)}
+        if not isinstance(doc, dict) or not {"job_id", "rig", "scene_id", "options"} <= doc.keys():
+            raise ValueError("not a job record")
+        return cls(**{k: v for k, v in doc.items() if k in known})
 
 
 @dataclass(frozen=True)
@@ -83,7 +103,14 @@ def run_solve(
     solve_scene_dir(scene_dir, out_dir, request, device=device, progress=progress)
 
 
+def disk_full(error: BaseException) -> bool:
+    return isinstance(error, OSError) and error.errno in DISK_FULL
+
+
 class JobQueue:
+    """Jobs of every rig. ``fault`` is set (and health turns NOT_SERVING) while the queue cannot write
+    its records — a full disk, say; the workers wait and try again, and it clears once a write succeeds."""
+
     def __init__(
         self,
         root: Path,
@@ -93,18 +120,23 @@ class JobQueue:
         max_queue: int = 64,
         marigold: str | None = None,
         runner: Runner = run_solve,
+        max_attempts: int = 3,
+        retry_wait_s: float = 2.0,
     ) -> None:
-        self.root, self.scenes, self.devices = Path(root), scenes, devices
+        self.root, self.scenes, self.devices = Path(root).absolute(), scenes, devices
         self.max_queue, self.marigold, self.runner = max_queue, marigold, runner
+        self.max_attempts, self.retry_wait_s = max_attempts, retry_wait_s
         (self.root / "jobs").mkdir(parents=True, exist_ok=True)
         (self.root / "results").mkdir(parents=True, exist_ok=True)
         self._cond = threading.Condition()
         self._jobs: dict[str, JobRecord] = {}
-        self._cancel: set[str] = set()
+        self._by_rig: dict[str, list[str]] = {}  # job ids in order of creation
+        self._queue: list[str] = []  # queued job ids in order of creation
         self._stopping = False
         self._threads: list[threading.Thread] = []
         self._subscribers: dict[str, list[tuple[asyncio.AbstractEventLoop, asyncio.Queue]]] = {}
-        self.seconds_per_job = 60.0  # running estimate, for the retry hint when the queue is full
+        self.seconds_per_job: float | None = None  # running estimate, for the retry hint when the queue is full
+        self.fault: str | None = None
         self._load()
 
     # --- records ------------------------------------------------------------------------------
@@ -116,33 +148,126 @@ class JobQueue:
         return self.root / "results" / job_id
 
     def _save(self, record: JobRecord) -> None:
-        write_atomic(self._path(record.job_id), (json.dumps(asdict(record), indent=1) + "\n").encode())
-        self._jobs[record.job_id] = record
+        """Write the record, then take it as current; on a failed write nothing changes (and ``fault`` says why)."""
+        try:
+            write_atomic(self._path(record.job_id), (json.dumps(asdict(record), indent=1) + "\n").encode())
+        except OSError as error:
+            self.fault = f"cannot write job records: {error.strerror or error}"
+            raise
+        self.fault = None
+        self._set(record)
 
-    def _load(self) -> None:
+    def _set(self, record: JobRecord) -> None:
+        old = self._jobs.get(record.job_id)
+        self._jobs[record.job_id] = record
+        if old is None:
+            self._by_rig.setdefault(record.rig, []).append(record.job_id)
+        was, now = old is not None and old.state == "queued", record.state == "queued"
+        if now and not was:
+            self._queue.append(record.job_id)
+            self._queue.sort(key=lambda j: self._jobs[j].created_at)
+        elif was and not now:
+            self._queue.remove(record.job_id)
+
+    def _save_until_stored(self, record: JobRecord) -> None:
+        """For the workers: retry a failed write until it succeeds (or the server stops); called holding the lock."""
+        while True:
+            try:
+                self._save(record)
+                return
+            except OSError:
+                log.exception("job %s: its record could not be written; trying again", record.job_id)
+                if self._stopping:
+                    raise
+                self._cond.wait(self.retry_wait_s)
+
+    def _read_records(self) -> dict[str, JobRecord]:
+        records: dict[str, JobRecord] = {}
+        ended = self.root / "jobs" / ENDED_FILE
+        if ended.exists():
+            for number, line in enumerate(ended.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
+                try:
+                    record = JobRecord.from_json(json.loads(line))
+                except (ValueError, TypeError):
+                    log.error("%s:%d: skipping an unreadable line (a write cut short)", ENDED_FILE, number)
+                    continue
+                records[record.job_id] = record
         for path in sorted((self.root / "jobs").glob("*.json")):
             try:
-                record = JobRecord(**json.loads(path.read_text()))
+                record = JobRecord.from_json(json.loads(path.read_text()))
             except (ValueError, TypeError) as error:
-                log.error("skipping unreadable job record %s: %s", path, error)
+                log.error("skipping unreadable job record %s: %s", path.name, error)
                 continue
-            if record.state in ("queued", "running"):
-                record = replace(record, state="queued", iteration=0)
-                self._save(record)
-                log.info("job %s re-queued after restart", record.job_id)
-            self._jobs[record.job_id] = record
+            records[record.job_id] = record
+        return records
 
-    def _queued(self) -> list[JobRecord]:
-        return sorted((r for r in self._jobs.values() if r.state == "queued"), key=lambda r: r.created_at)
+    def _recover(self, record: JobRecord) -> JobRecord:
+        """What a record left queued or running by an earlier server has become."""
+        if self.result_dir(record.job_id).is_dir():  # published: the job finished before the server stopped
+            return replace(record, state="finished", iteration=record.iterations, finished_at=time.time())
+        if record.cancel_requested:
+            return replace(record, state="cancelled", finished_at=time.time())
+        if record.state == "running" and record.attempts >= self.max_attempts:
+            return replace(
+                record,
+                state="failed",
+                finished_at=time.time(),
+                error=f"the server stopped during each of its {record.attempts} attempts (killed, or crashed by "
+                "this job); it is not tried again",
+            )
+        return replace(record, state="queued", iteration=0)
+
+    def _load(self) -> None:
+        self._sweep()
+        records = self._read_records()
+        for record in sorted(records.values(), key=lambda r: r.created_at):
+            if record.state in ("queued", "running"):
+                recovered = self._recover(record)
+                if recovered != record:
+                    self._save(recovered)
+                    log.info("job %s %s after restart", record.job_id, recovered.state)
+                record = recovered
+            self._set(record)
+        self._compact()
+
+    def _sweep(self) -> None:
+        """Remove what a killed server left half-written: temporary records and unpublished results."""
+        for path in (self.root / "jobs").glob(".*.tmp"):
+            path.unlink(missing_ok=True)
+        for path in (self.root / "results").glob(".*.tmp"):
+            shutil.rmtree(path, ignore_errors=True)
+
+    def _compact(self) -> None:
+        """Move the records of ended jobs into ended.jsonl (appended, fsync'd, then the files go), so that a
+        server with a long history starts by reading one file. A crash in between leaves both: the same record."""
+        ended = [r for r in self._jobs.values() if r.state in DONE and self._path(r.job_id).exists()]
+        if not ended:
+            return
+        lines = "".join(json.dumps(asdict(record)) + "\n" for record in ended).encode()
+        try:
+            with open(self.root / "jobs" / ENDED_FILE, "a+b") as handle:
+                if handle.tell() > 0:
+                    handle.seek(-1, os.SEEK_END)
+                    if handle.read(1) != b"\n":  # a line cut short by a crash stays a line of its own
+                        lines = b"\n" + lines
+                handle.write(lines)
+                handle.flush()
+                os.fsync(handle.fileno())
+        except OSError as error:  # only an optimisation: the records stay where they are
+            log.error("could not compact ended job records: %s", error.strerror)
+            return
+        for record in ended:
+            self._path(record.job_id).unlink()
+        fsync_dir(self.root / "jobs")
 
     def queue_position(self, job_id: str) -> int:
         with self._cond:
-            ids = [r.job_id for r in self._queued()]
-        return ids.index(job_id) + 1 if job_id in ids else 0
+            return self._queue.index(job_id) + 1 if job_id in self._queue else 0
 
     # --- requests -----------------------------------------------------------------------------
 
-    def submit(self, rig: str, scene_id: str, options: pb.SolveOptions) -> JobRecord:
+    def submit(self, rig: str, scene_id: SceneId, options: pb.SolveOptions) -> tuple[JobRecord, int]:
+        """Queue a job; returns its record and queue position."""
         try:
             request = request_from_proto(options, self.marigold)
         except ValueError as error:
@@ -151,26 +276,31 @@ class JobQueue:
             raise FailedPrecondition("this server has no Marigold-LCM weights (start it with --marigold PATH)")
         self.scenes.require_scene(rig, scene_id)
         with self._cond:
-            waiting = len(self._queued())
+            waiting = len(self._queue)
             if waiting >= self.max_queue:
-                hint = max(1, round(self.seconds_per_job * (waiting - self.max_queue + 1) / max(len(self.devices), 1)))
-                raise ResourceExhausted(
-                    f"the queue holds {waiting} jobs (--max-queue {self.max_queue}); retry in ~{hint} s"
-                )
+                if self.seconds_per_job is None:
+                    hint = "retry when a job has ended"
+                else:
+                    ahead = (waiting - self.max_queue + 1) / max(len(self.devices), 1)
+                    hint = f"retry in ~{max(1, round(self.seconds_per_job * ahead))} s"
+                raise ResourceExhausted(f"the queue holds {waiting} jobs (--max-queue {self.max_queue}); {hint}")
             record = JobRecord(
                 job_id=uuid.uuid4().hex,
                 rig=rig,
-                scene_id=scene_id,
+                scene_id=str(scene_id),
                 options=json_format.MessageToDict(options, preserving_proto_field_name=True),
                 iterations=request.options.iterations,
             )
             self._save(record)
+            position = self._queue.index(record.job_id) + 1
             self._cond.notify()
-        log.info("job queued", extra={"fields": {"job": record.job_id, "rig": rig, "scene": scene_id}})
+        log.info("job queued", extra={"fields": {"job": record.job_id, "rig": rig, "scene": str(scene_id)}})
         self._publish(record)
-        return record
+        return record, position
 
     def get(self, rig: str, job_id: str) -> JobRecord:
+        if not JOB_ID.fullmatch(job_id):
+            raise InvalidArgument(f"job_id must be 32 lowercase hex digits, got {shown(job_id)}")
         with self._cond:
             record = self._jobs.get(job_id)
         if record is None:
@@ -179,21 +309,33 @@ class JobQueue:
             raise PermissionDenied(f"job {job_id} belongs to another rig")
         return record
 
-    def list(self, rig: str) -> list[JobRecord]:
+    def list(self, rig: str, page_size: int = 0, page_token: str = "") -> tuple[list[tuple[JobRecord, int]], str]:
+        """One page of the rig's jobs, oldest first, each with its queue position; and the next page's token."""
+        size = page_size or DEFAULT_PAGE_SIZE
+        if size > MAX_PAGE_SIZE:
+            raise InvalidArgument(f"page_size must be ≤ {MAX_PAGE_SIZE}, got {page_size}")
         with self._cond:
-            return sorted((r for r in self._jobs.values() if r.rig == rig), key=lambda r: r.created_at)
+            ids = self._by_rig.get(rig, [])
+            if page_token and not (page_token.isdigit() and len(page_token) <= 12 and int(page_token) <= len(ids)):
+                raise InvalidArgument(f"page_token {shown(page_token)} is not one this server gave")
+            start = int(page_token or 0)
+            place = {j: i + 1 for i, j in enumerate(self._queue)}
+            page = [(self._jobs[j], place.get(j, 0)) for j in ids[start : start + size]]
+            following = start + size if start + size < len(ids) else None
+        return page, "" if following is None else str(following)
 
     def cancel(self, rig: str, job_id: str) -> JobRecord:
-        record = self.get(rig, job_id)
+        """Cancel a job, durably: the returned record is on disk (state cancelled, or cancel_requested)."""
+        self.get(rig, job_id)
         with self._cond:
             record = self._jobs[job_id]
             if record.state in DONE:
                 raise FailedPrecondition(f"job {job_id} has already ended ({record.state})")
             if record.state == "queued":
-                record = replace(record, state="cancelled", finished_at=time.time())
-                self._save(record)
+                record = replace(record, state="cancelled", cancel_requested=True, finished_at=time.time())
             else:
-                self._cancel.add(job_id)  # the worker stops at the next iteration
+                record = replace(record, cancel_requested=True)  # the worker stops at the next iteration
+            self._save(record)
         self._publish(record)
         return record
 
@@ -207,7 +349,11 @@ class JobQueue:
 
     def unsubscribe(self, job_id: str, queue: asyncio.Queue) -> None:
         with self._cond:
-            self._subscribers[job_id] = [s for s in self._subscribers.get(job_id, []) if s[1] is not queue]
+            left = [s for s in self._subscribers.get(job_id, []) if s[1] is not queue]
+            if left:
+                self._subscribers[job_id] = left
+            else:
+                self._subscribers.pop(job_id, None)
 
     def _publish(self, record: JobRecord, progress: Any = None) -> None:
         """Send an event to the job's watchers; a change of state also tells every queued job its new place."""
@@ -215,12 +361,19 @@ class JobQueue:
             if progress is not None:  # per iteration: the job is running, nobody else moves
                 targets = [(record.job_id, JobEvent(record, 0, progress))]
             else:
-                place = {r.job_id: i + 1 for i, r in enumerate(self._queued())}
+                place = {j: i + 1 for i, j in enumerate(self._queue)}
                 targets = [(record.job_id, JobEvent(record, place.get(record.job_id, 0)))]
-                targets += [(j, JobEvent(self._jobs[j], n)) for j, n in place.items() if j != record.job_id]
+                targets += [
+                    (j, JobEvent(self._jobs[j], n))
+                    for j, n in place.items()
+                    if j != record.job_id and j in self._subscribers
+                ]
             sends = [(loop, queue, event) for j, event in targets for loop, queue in self._subscribers.get(j, [])]
         for loop, queue, event in sends:
-            loop.call_soon_threadsafe(queue.put_nowait, event)
+            try:
+                loop.call_soon_threadsafe(queue.put_nowait, event)
+            except RuntimeError:  # that watcher's event loop has closed
+                pass
 
     # --- workers ------------------------------------------------------------------------------
 
@@ -238,62 +391,95 @@ class JobQueue:
         for thread in self._threads:
             thread.join(timeout_s)
 
+    def workers_alive(self) -> bool:
+        return all(thread.is_alive() for thread in self._threads) or self._stopping
+
     def _next(self) -> JobRecord | None:
         with self._cond:
             while not self._stopping:
-                queued = self._queued()
-                if queued:
-                    record = replace(
-                        queued[0], state="running", started_at=time.time(), attempts=queued[0].attempts + 1
-                    )
+                if self._queue:
+                    queued = self._jobs[self._queue[0]]
+                    record = replace(queued, state="running", started_at=time.time(), attempts=queued.attempts + 1)
                     self._save(record)
                     return record
                 self._cond.wait()
         return None
 
     def _work(self, device: str) -> None:
-        while (record := self._next()) is not None:
-            log.info("job started", extra={"fields": {"job": record.job_id, "rig": record.rig, "device": device}})
-            self._publish(record)
-            self._run(record, device)
+        """Take jobs until the server stops. A failure of the queue's own bookkeeping (a record that cannot
+        be written) must not end the thread: it is logged, ``fault`` says why, and the worker tries again."""
+        while True:
+            try:
+                record = self._next()
+                if record is None:
+                    return
+                log.info("job started", extra={"fields": {"job": record.job_id, "rig": record.rig, "device": device}})
+                self._publish(record)
+                self._run(record, device)
+            except Exception:
+                log.exception("worker %s: bookkeeping failed; trying again in %s s", device, self.retry_wait_s)
+                with self._cond:
+                    if self._stopping:
+                        return
+                    self._cond.wait(self.retry_wait_s)
 
     def _run(self, record: JobRecord, device: str) -> None:
         job_id = record.job_id
         final, tmp = self.result_dir(job_id), self.root / "results" / f".{job_id}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
-        request = request_from_proto(json_format.ParseDict(record.options, pb.SolveOptions()), self.marigold)
         start = time.time()
 
         def progress(p: Any) -> None:
             with self._cond:
+                current = self._jobs[job_id]
+                if current.cancel_requested:
+                    raise JobCancelled
                 if self._stopping:
                     raise JobInterrupted
-                if job_id in self._cancel:
-                    raise JobCancelled
-                current = replace(self._jobs[job_id], iteration=p.iteration)
+                current = replace(current, iteration=p.iteration)
                 self._jobs[job_id] = current
             self._publish(current, p)
 
+        outcome: dict[str, Any]
         try:
-            self.runner(self.scenes.require_scene(record.rig, record.scene_id), tmp, request, device, progress)
-            tmp.rename(final)
+            request = request_from_proto(json_format.ParseDict(record.options, pb.SolveOptions()), self.marigold)
+            self.runner(self.scenes.require_scene(record.rig, SceneId(record.scene_id)), tmp, request, device, progress)
             outcome = {"state": "finished"}
-            self.seconds_per_job = 0.7 * self.seconds_per_job + 0.3 * (time.time() - start)
         except JobInterrupted:
-            outcome = {"state": "queued", "iteration": 0}
+            outcome = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}  # not the job's fault
         except JobCancelled:
             outcome = {"state": "cancelled"}
-        except Exception as error:  # the job fails, the server keeps serving
-            log.exception("job %s failed", job_id)
-            outcome = {"state": "failed", "error": f"{type(error).__name__}: {error}"}
-        shutil.rmtree(tmp, ignore_errors=True)
-        fields = {"job": job_id, "rig": record.rig, "device": device, "seconds": round(time.time() - start, 2)}
-        if "error" in outcome:
-            fields["error"] = outcome["error"]
-        log.info(f"job {outcome['state']}", extra={"fields": fields})
+        except Exception as error:
+            if disk_full(error) and record.attempts < self.max_attempts:
+                log.error("job %s: the data disk is full; it goes back to the queue", job_id)
+                outcome = {"state": "queued", "iteration": 0}
+            else:  # the job fails, the server keeps serving
+                log.exception("job %s failed", job_id)
+                outcome = {"state": "failed", "error": redact(f"{type(error).__name__}: {error}", self.root)}
         with self._cond:
-            self._cancel.discard(job_id)
+            current = self._jobs[job_id]
+            if outcome["state"] in ("finished", "queued") and current.cancel_requested:
+                outcome = {"state": "cancelled"}
+            if outcome["state"] == "finished":  # publish and record under one lock: a cancel sees one or the other
+                try:
+                    if not final.exists():
+                        tmp.rename(final)
+                        fsync_dir(final.parent)
+                    outcome["iteration"] = current.iterations
+                except OSError as error:
+                    outcome = {"state": "failed", "error": f"the result could not be published: {error.strerror}"}
+                seconds = time.time() - start
+                previous = self.seconds_per_job
+                self.seconds_per_job = seconds if previous is None else 0.7 * previous + 0.3 * seconds
             done = outcome["state"] in DONE
-            record = replace(self._jobs[job_id], **outcome, finished_at=time.time() if done else None)
-            self._save(record)
+            record = replace(current, **outcome, finished_at=time.time() if done else None)
+            self._save_until_stored(record)
+        shutil.rmtree(tmp, ignore_errors=True)
+        fields_ = {"job": job_id, "rig": record.rig, "device": device, "seconds": round(time.time() - start, 2)}
+        if record.error:
+            fields_["error"] = record.error
+        log.info(f"job {record.state}", extra={"fields": fields_})
         self._publish(record)
+        if outcome["state"] == "queued" and not self._stopping:
+            with self._cond:
+                self._cond.wait(self.retry_wait_s)  # a full disk: give it a moment before the next try

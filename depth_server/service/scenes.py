@@ -4,24 +4,30 @@
     DATA/scenes/<rig>/<scene id>/scene.json, *.npy, .manifest.pb   verified scenes, never overwritten
 
 Bytes are appended as they arrive, so what a restarted server holds is exactly what QueryUpload
-reports. Every limit is checked from the manifest, before any byte is stored.
+reports. Every limit is checked from the manifest, before any byte is stored: the bytes a scene
+takes on disk, its number of arrays, the rig's quota and the disk's free space. Every path is built
+from validated names (:mod:`defocus_common.ids`) and checked again to stay under the data directory.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import threading
 from collections import deque
+from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from google.protobuf.message import DecodeError
 
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.files import fsync_dir, write_atomic
+from defocus_common.ids import RigName, SceneId, path_under, shown
 from defocus_common.scene import SceneError, check_depth_values, check_frame_values, parse_scene_info, read_scene
 from defocus_common.wire import CHUNK_BYTES, ArrayDecoder, WireError, check_array_manifest
 from depth_server.service.errors import (
@@ -38,11 +44,31 @@ from depth_server.service.errors import (
 class Limits:
     """Upload limits, each a server flag."""
 
-    max_scene_bytes: int = 2 << 30  # encoded bytes of all arrays together
+    max_scene_bytes: int = 4 << 30  # disk bytes of one scene while it uploads: decoded arrays + their encoded copies
     max_array_bytes: int = 1 << 30  # decoded bytes of one array
     max_image_side: int = 8192  # pixels, either dimension
     max_concurrent_uploads: int = 8
     max_chunk_bytes: int = 4 << 20
+    max_arrays: int = 16  # arrays of one scene (its frames and the RealSense depth)
+    max_rig_bytes: int = 100 << 30  # disk bytes of one rig's scenes, held and uploading
+    min_free_bytes: int = 256 << 20  # free space always left on the data disk
+    max_scene_json_bytes: int = 1 << 20
+
+
+def scene_disk_bytes(manifest: pb.SceneManifest) -> int:
+    """The most disk a scene's upload takes: every array decoded, plus its encoded bytes until published."""
+    return sum(a.byte_length + a.encoded_length for a in manifest.arrays)
+
+
+def _tree_bytes(folder: Path) -> int:
+    total = 0
+    for parent, _, files in os.walk(folder):
+        for name in files:
+            try:
+                total += os.lstat(os.path.join(parent, name)).st_size
+            except FileNotFoundError:  # published or removed meanwhile
+                pass
+    return total
 
 
 class _ArrayWriter:
@@ -103,9 +129,12 @@ class _ArrayWriter:
             future.cancel()
         self.pool.shutdown(wait=True)
         self.pending.clear()
-        if hasattr(self, "part"):
-            self.part.close()
-        self.npy.close()
+        for handle in (getattr(self, "part", None), self.npy):
+            try:
+                if handle is not None:
+                    handle.close()
+            except OSError:  # a full disk: what reached the file is a prefix, and resuming reads just that
+                pass
         if not keep_part:
             self.part_path.unlink(missing_ok=True)
 
@@ -194,6 +223,12 @@ class Upload:
             writer.discard(keep_part=True)
         self.writers.clear()
 
+    def __enter__(self) -> Upload:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.store.end(self)
+
     def finish(self) -> Path:
         """Verify every array and publish the scene; FailedPrecondition if bytes are still missing."""
         missing = [
@@ -219,99 +254,164 @@ class Upload:
         final.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, final)
         fsync_dir(final.parent)
-        shutil.rmtree(self.folder)
+        shutil.rmtree(self.folder)  # a crash before this leaves debris that the next start removes
         return final
 
 
 class SceneStore:
     def __init__(self, root: Path, limits: Limits = Limits()) -> None:
-        self.root, self.limits = Path(root), limits
+        self.root, self.limits = Path(root).absolute(), limits
         self._lock = threading.Lock()
         self._active: set[tuple[str, str]] = set()
+        self.sweep()
 
-    def scene_dir(self, rig: str, scene_id: str) -> Path:
-        return self.root / "scenes" / rig / scene_id
+    def scene_dir(self, rig: RigName, scene_id: SceneId) -> Path:
+        return path_under(self.root, "scenes", RigName(rig), SceneId(scene_id))
 
-    def _upload_dir(self, rig: str, scene_id: str) -> Path:
-        return self.root / "uploads" / rig / scene_id
+    def _upload_dir(self, rig: RigName, scene_id: SceneId) -> Path:
+        return path_under(self.root, "uploads", RigName(rig), SceneId(scene_id))
 
-    def held_manifest(self, rig: str, scene_id: str) -> pb.SceneManifest | None:
+    def sweep(self) -> None:
+        """Remove what a killed server left behind: upload folders of scenes already published (killed between
+        the publish and the clean-up) and upload folders that never got their manifest."""
+        uploads = self.root / "uploads"
+        for folder in uploads.glob("*/*") if uploads.is_dir() else ():
+            if not folder.is_dir():
+                continue
+            published = (self.root / "scenes" / folder.parent.name / folder.name / ".manifest.pb").exists()
+            if published or not (folder / "manifest.pb").exists():
+                shutil.rmtree(folder, ignore_errors=True)
+
+    def held_manifest(self, rig: RigName, scene_id: SceneId) -> pb.SceneManifest | None:
         path = self.scene_dir(rig, scene_id) / ".manifest.pb"
         return pb.SceneManifest.FromString(path.read_bytes()) if path.exists() else None
 
-    def check_manifest(self, manifest: pb.SceneManifest) -> str:
+    def check_manifest(self, manifest: pb.SceneManifest) -> SceneId:
         """Validate a manifest against scene.json and the limits; return the scene id."""
+        limits = self.limits
+        if len(manifest.scene_json.encode("utf-8", "surrogatepass")) > limits.max_scene_json_bytes:
+            raise InvalidArgument(f"manifest: scene_json exceeds {limits.max_scene_json_bytes} bytes")
+        if len(manifest.arrays) > limits.max_arrays:
+            raise ResourceExhausted(f"manifest: {len(manifest.arrays)} arrays exceed --max-arrays {limits.max_arrays}")
         try:
             info = parse_scene_info(json.loads(manifest.scene_json))
         except json.JSONDecodeError as error:
             raise InvalidArgument(f"manifest: scene_json is not valid JSON: {error}") from None
+        except RecursionError:
+            raise InvalidArgument("manifest: scene_json nests too deeply") from None
         except SceneError as error:
             raise InvalidArgument(f"manifest: {error}") from None
         files = {f.file for f in info.frames} | ({info.realsense.file} if info.realsense else set())
         names = [a.name for a in manifest.arrays]
         if len(set(names)) != len(names):
-            raise InvalidArgument(f"manifest: array names must be distinct, got {names}")
+            raise InvalidArgument(f"manifest: array names must be distinct, got {shown(names)}")
         if set(names) != files:
             extra, absent = sorted(set(names) - files), sorted(files - set(names))
-            raise InvalidArgument(f"manifest: arrays {extra} are not files of scene.json; files {absent} have no array")
-        total = 0
+            raise InvalidArgument(
+                f"manifest: arrays {shown(extra)} are not files of scene.json; files {shown(absent)} have no array"
+            )
         for m in manifest.arrays:
             try:
                 check_array_manifest(m)
             except WireError as error:
                 raise InvalidArgument(f"manifest: {error}") from None
-            if m.byte_length > self.limits.max_array_bytes:
+            if m.byte_length > limits.max_array_bytes:
                 raise ResourceExhausted(
-                    f"array {m.name}: {m.byte_length} bytes exceed --max-array-bytes {self.limits.max_array_bytes}"
+                    f"array {m.name}: {m.byte_length} bytes exceed --max-array-bytes {limits.max_array_bytes}"
                 )
-            if any(d > self.limits.max_image_side for d in m.shape[:2]):
+            if any(d > limits.max_image_side for d in m.shape[:2]):
                 raise ResourceExhausted(
-                    f"array {m.name}: shape {list(m.shape)} exceeds --max-image-side {self.limits.max_image_side}"
+                    f"array {m.name}: shape {list(m.shape)} exceeds --max-image-side {limits.max_image_side}"
                 )
-            total += m.encoded_length
-        if total > self.limits.max_scene_bytes:
+        total = scene_disk_bytes(manifest)
+        if total > limits.max_scene_bytes:
             raise ResourceExhausted(
-                f"scene: {total} encoded bytes exceed --max-scene-bytes {self.limits.max_scene_bytes}"
+                f"scene: {total} bytes on disk (decoded arrays + encoded copies) exceed --max-scene-bytes "
+                f"{limits.max_scene_bytes}"
             )
         return info.id
 
-    def begin(self, rig: str, manifest: pb.SceneManifest) -> Upload | None:
-        """Start or resume an upload; None when the identical scene is already held."""
+    def _rig_bytes(self, rig: RigName, besides: SceneId) -> int:
+        """Disk the rig takes: its held scenes as stored, its other uploads as their manifests declare."""
+        total = _tree_bytes(self.root / "scenes" / rig)
+        uploads = self.root / "uploads" / rig
+        for stored in uploads.glob("*/manifest.pb") if uploads.is_dir() else ():
+            if stored.parent.name != besides:
+                try:
+                    total += scene_disk_bytes(pb.SceneManifest.FromString(stored.read_bytes()))
+                except (OSError, DecodeError):
+                    total += _tree_bytes(stored.parent)
+        return total
+
+    def _check_space(self, rig: RigName, scene_id: SceneId, manifest: pb.SceneManifest) -> None:
+        needed = scene_disk_bytes(manifest)
+        used = self._rig_bytes(rig, scene_id)
+        if used + needed > self.limits.max_rig_bytes:
+            raise ResourceExhausted(
+                f"rig {rig} holds {used} bytes; this scene's {needed} more exceed --max-rig-bytes "
+                f"{self.limits.max_rig_bytes} (ask the operator to remove old scenes)"
+            )
+        free = shutil.disk_usage(self.root).free
+        if free < needed + self.limits.min_free_bytes:
+            raise ResourceExhausted(
+                f"the server's data disk has {free >> 20} MiB free; this scene needs {needed >> 20} MiB "
+                f"and {self.limits.min_free_bytes >> 20} MiB stay free; retry when the operator has made room"
+            )
+
+    def begin(self, rig: RigName, manifest: pb.SceneManifest) -> Upload | None:
+        """Start or resume an upload; None when the identical scene is already held. The upload holds one of
+        --max-concurrent-uploads slots until it is closed (use it as a context manager)."""
         scene_id = self.check_manifest(manifest)
         held = self.held_manifest(rig, scene_id)
         if held is not None:
             if held.SerializeToString(deterministic=True) == manifest.SerializeToString(deterministic=True):
+                shutil.rmtree(self._upload_dir(rig, scene_id), ignore_errors=True)  # a crash's leftovers
                 return None
             raise AlreadyExists(f"scene {scene_id} is already held with other content; give the new scene a new id")
+        with self._slot(rig, scene_id):
+            folder = self._upload_dir(rig, scene_id)
+            stored = folder / "manifest.pb"
+            encoded = manifest.SerializeToString(deterministic=True)
+            if not stored.exists() or stored.read_bytes() != encoded:
+                self._check_space(rig, scene_id, manifest)
+                shutil.rmtree(folder, ignore_errors=True)  # a changed manifest restarts the (unacknowledged) upload
+                folder.mkdir(parents=True)
+                write_atomic(stored, encoded)
+            upload = Upload(self, rig, manifest, folder)
+            try:
+                upload.resume()
+            except BaseException:
+                upload.close()
+                raise
+        return upload
+
+    @contextlib.contextmanager
+    def _slot(self, rig: RigName, scene_id: SceneId) -> Iterator[None]:
+        """Take an upload slot; it is given back if the block fails, and kept (for :meth:`end`) if it succeeds."""
+        key = (str(rig), str(scene_id))
         with self._lock:
-            if (rig, scene_id) in self._active:
+            if key in self._active:
                 raise Aborted(f"scene {scene_id} is being uploaded by another call; retry when it ends")
             if len(self._active) >= self.limits.max_concurrent_uploads:
                 raise ResourceExhausted(
                     f"{len(self._active)} uploads are in progress (--max-concurrent-uploads); retry shortly"
                 )
-            self._active.add((rig, scene_id))
-        folder = self._upload_dir(rig, scene_id)
-        stored = folder / "manifest.pb"
-        encoded = manifest.SerializeToString(deterministic=True)
-        if not stored.exists() or stored.read_bytes() != encoded:
-            shutil.rmtree(folder, ignore_errors=True)  # a changed manifest restarts the (unacknowledged) upload
-            folder.mkdir(parents=True)
-            write_atomic(stored, encoded)
-        upload = Upload(self, rig, manifest, folder)
+            self._active.add(key)
         try:
-            upload.resume()
+            yield
         except BaseException:
-            self.end(upload)
+            with self._lock:
+                self._active.discard(key)
             raise
-        return upload
 
     def end(self, upload: Upload) -> None:
-        upload.close()
-        with self._lock:
-            self._active.discard((upload.rig, upload.scene_id))
+        try:
+            upload.close()
+        finally:
+            with self._lock:
+                self._active.discard((str(upload.rig), str(upload.scene_id)))
 
-    def query(self, rig: str, scene_id: str) -> tuple[bool, list[pb.ArrayProgress]]:
+    def query(self, rig: RigName, scene_id: SceneId) -> tuple[bool, list[pb.ArrayProgress]]:
         """(complete, per-array progress) of a scene."""
         held = self.held_manifest(rig, scene_id)
         if held is not None:
@@ -325,7 +425,7 @@ class SceneStore:
         upload = Upload(self, rig, pb.SceneManifest.FromString(stored.read_bytes()), stored.parent)
         return False, upload.progress()
 
-    def require_scene(self, rig: str, scene_id: str) -> Path:
+    def require_scene(self, rig: RigName, scene_id: SceneId) -> Path:
         folder = self.scene_dir(rig, scene_id)
         if not (folder / ".manifest.pb").exists():
             raise NotFound(f"scene {scene_id} is not held; upload it first")

@@ -7,7 +7,7 @@ import fcntl
 import logging
 import os
 import signal
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import grpc
@@ -17,6 +17,7 @@ from grpc_reflection.v1alpha import reflection
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from depth_server.service.auth import Authenticator, AuthInterceptor, load_tokens
+from depth_server.service.guard import DecodeGuard
 from depth_server.service.jobs import JobQueue
 from depth_server.service.scenes import Limits, SceneStore
 from depth_server.service.servicer import DepthServicer
@@ -38,6 +39,27 @@ class ServerConfig:
     client_ca: Path | None = None
     marigold: str | None = None
     grace_s: float = 30.0
+    stream_idle_s: float = 60.0  # an upload stream that sends nothing for this long is closed
+    max_attempts: int = 3  # runs of one job before a job that keeps stopping the server is failed
+    keepalive_s: float = 30.0  # ping each client this often; one that does not answer in keepalive_s/3 is dropped
+
+
+HEALTH_POLL_S = 0.5
+
+
+def check_config(config: ServerConfig) -> None:
+    """Every numeric setting in its bounds, or a ValueError naming its flag."""
+    positive = {
+        "--max-queue": config.max_queue,
+        "--grace-s": config.grace_s,
+        "--stream-idle-s": config.stream_idle_s,
+        "--max-attempts": config.max_attempts,
+        "--keepalive-s": config.keepalive_s,
+    }
+    positive |= {f"--{f.name.replace('_', '-')}": getattr(config.limits, f.name) for f in fields(config.limits)}
+    for flag, value in positive.items():
+        if value < 0 or (value == 0 and flag != "--min-free-bytes"):
+            raise ValueError(f"{flag} must be {'≥ 0' if flag == '--min-free-bytes' else '> 0'}, got {value}")
 
 
 _LOCKS: list = []  # open lock files, held for the life of the process
@@ -66,22 +88,37 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
         raise ValueError("--tls-cert and --tls-key go together")
     if config.client_ca is not None and config.tls_cert is None:
         raise ValueError("--client-ca needs --tls-cert and --tls-key")
+    check_config(config)
     data = Path(config.data_dir)
     data.mkdir(parents=True, exist_ok=True)
     lock_data_dir(data)
     scenes = SceneStore(data, config.limits)
-    jobs = JobQueue(data, scenes, list(config.devices), max_queue=config.max_queue, marigold=config.marigold)
+    jobs = JobQueue(
+        data,
+        scenes,
+        list(config.devices),
+        max_queue=config.max_queue,
+        marigold=config.marigold,
+        max_attempts=config.max_attempts,
+    )
     auth = Authenticator(load_tokens(config.token_file) if config.token_file else None)
     message_bytes = config.limits.max_chunk_bytes + (1 << 16)
     server = grpc.aio.server(
-        interceptors=[AuthInterceptor(auth)],
+        interceptors=[AuthInterceptor(auth), DecodeGuard()],
         options=[
             ("grpc.max_receive_message_length", message_bytes),
             ("grpc.max_send_message_length", message_bytes),
             ("grpc.so_reuseport", 0),  # a second server on a busy port must fail, not share it
+            # Find dead or frozen clients; let clients ping us as often as once a second (their own keepalive).
+            ("grpc.keepalive_time_ms", int(config.keepalive_s * 1000)),
+            ("grpc.keepalive_timeout_ms", int(max(config.keepalive_s / 3, 1.0) * 1000)),
+            ("grpc.keepalive_permit_without_calls", 1),
+            ("grpc.http2.min_recv_ping_interval_without_data_ms", 1000),
+            ("grpc.http2.max_ping_strikes", 0),
         ],
     )
-    pb_grpc.add_DepthServiceServicer_to_server(DepthServicer(scenes, jobs, auth), server)
+    servicer = DepthServicer(scenes, jobs, auth, stream_idle_s=config.stream_idle_s)
+    pb_grpc.add_DepthServiceServicer_to_server(servicer, server)
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection([SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME], server)
@@ -101,9 +138,33 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
         raise ValueError(f"--listen {config.listen}: cannot bind (address in use or not local)")
     await server.start()
     jobs.start()
-    for name in ("", SERVICE_NAME):
-        await health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    serving = await update_health(jobs, health_servicer, None)
+    monitor = asyncio.get_running_loop().create_task(watch_health(jobs, health_servicer, serving))
+    _TASKS.append(monitor)  # held: the loop keeps only a weak reference to a task
     return server, jobs, port
+
+
+_TASKS: list[asyncio.Task] = []
+
+
+async def update_health(jobs: JobQueue, health_servicer: health.aio.HealthServicer, serving: bool | None) -> bool:
+    """SERVING while the job queue can write its records and every worker lives, else NOT_SERVING (logged)."""
+    fault = jobs.fault or (None if jobs.workers_alive() else "a worker thread has stopped")
+    if (fault is None) != serving:
+        status = health_pb2.HealthCheckResponse.SERVING if fault is None else health_pb2.HealthCheckResponse.NOT_SERVING
+        for name in ("", SERVICE_NAME):
+            await health_servicer.set(name, status)
+        if fault is None:
+            log.info("health: serving")
+        else:
+            log.error("health: not serving (%s)", fault)
+    return fault is None
+
+
+async def watch_health(jobs: JobQueue, health_servicer: health.aio.HealthServicer, serving: bool) -> None:
+    while True:
+        await asyncio.sleep(HEALTH_POLL_S)
+        serving = await update_health(jobs, health_servicer, serving)
 
 
 async def serve(config: ServerConfig, *, announce=print) -> None:

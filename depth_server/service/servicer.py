@@ -3,20 +3,26 @@
 from __future__ import annotations
 
 import asyncio
+import functools
 import hashlib
+import inspect
 import json
 import logging
+import uuid
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import grpc
 
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
+from defocus_common.ids import IdError, RigName, SceneId
 from defocus_common.wire import CHUNK_BYTES
 from depth_server.service import errors
 from depth_server.service.auth import Authenticator
-from depth_server.service.jobs import DONE, JobEvent, JobQueue, JobRecord
+from depth_server.service.errors import redact
+from depth_server.service.jobs import DONE, JobEvent, JobQueue, JobRecord, disk_full
 from depth_server.service.scenes import SceneStore
 
 STATUS = {
@@ -27,6 +33,7 @@ STATUS = {
     errors.ResourceExhausted: grpc.StatusCode.RESOURCE_EXHAUSTED,
     errors.PermissionDenied: grpc.StatusCode.PERMISSION_DENIED,
     errors.Aborted: grpc.StatusCode.ABORTED,
+    errors.DeadlineExceeded: grpc.StatusCode.DEADLINE_EXCEEDED,
 }
 STATE = {
     "queued": pb.JOB_STATE_QUEUED,
@@ -35,7 +42,76 @@ STATE = {
     "failed": pb.JOB_STATE_FAILED,
     "cancelled": pb.JOB_STATE_CANCELLED,
 }
+MAX_DETAILS = 1000  # characters of a status message: far inside the client's metadata limit
 log = logging.getLogger("depth_server.service")
+
+
+def status_of(error: BaseException) -> tuple[grpc.StatusCode, str]:
+    """The status code and message a client gets for an exception escaping a call."""
+    if isinstance(error, errors.ServiceError):
+        return STATUS[type(error)], str(error)
+    if isinstance(error, IdError):
+        return grpc.StatusCode.INVALID_ARGUMENT, str(error)
+    if disk_full(error):
+        log.error("the data disk is full: %s", error)
+        return grpc.StatusCode.RESOURCE_EXHAUSTED, "the depth server's data disk is full; retry once room is made"
+    reference = uuid.uuid4().hex[:12]
+    log.error("internal error %s", reference, exc_info=error)
+    return grpc.StatusCode.INTERNAL, f"internal error (reference {reference} in the server's log)"
+
+
+def rpc(method):
+    """Run one servicer method; any exception becomes its status code with a bounded message, no traceback
+    and nothing of the server's file system."""
+
+    async def abort(self: DepthServicer, context: grpc.aio.ServicerContext, error: BaseException) -> None:
+        code, message = status_of(error)
+        message = redact(message, self.scenes.root)
+        if len(message) > MAX_DETAILS:
+            message = message[: MAX_DETAILS - 1] + "…"
+        if code != grpc.StatusCode.INTERNAL:
+            log.info(f"{method.__name__} refused", extra={"fields": {"code": code.name, "reason": message}})
+        await context.abort(code, message)
+
+    if inspect.isasyncgenfunction(method):
+
+        @functools.wraps(method)
+        async def stream(self, request, context):
+            try:
+                async for item in method(self, request, context):
+                    yield item
+            except (grpc.aio.AbortError, asyncio.CancelledError):
+                raise
+            except Exception as error:
+                await abort(self, context, error)
+
+        return stream
+
+    @functools.wraps(method)
+    async def unary(self, request, context):
+        try:
+            return await method(self, request, context)
+        except (grpc.aio.AbortError, asyncio.CancelledError):
+            raise
+        except Exception as error:
+            await abort(self, context, error)
+
+    return unary
+
+
+async def idle_bounded(iterator: AsyncIterator[Any], idle_s: float) -> AsyncIterator[Any]:
+    """The messages of a client stream; DeadlineExceeded if none arrives for ``idle_s`` seconds."""
+    iterator = aiter(iterator)
+    while True:
+        try:
+            message = await asyncio.wait_for(anext(iterator), idle_s)
+        except StopAsyncIteration:
+            return
+        except asyncio.TimeoutError:  # distinct from TimeoutError before Python 3.11
+            raise errors.DeadlineExceeded(
+                f"no message for {idle_s:g} s (--stream-idle-s): the upload was closed; what arrived is kept, resume it"
+            ) from None
+        yield message
 
 
 def result_files(folder: Path) -> list[Path]:
@@ -57,6 +133,8 @@ def status_message(record: JobRecord, queue_position: int) -> pb.JobStatus:
         iterations=record.iterations,
         created_at=record.created_at,
         finished_at=record.finished_at or 0.0,
+        attempts=record.attempts,
+        cancel_requested=record.cancel_requested,
     )
 
 
@@ -72,72 +150,81 @@ def event_message(event: JobEvent) -> pb.JobEvent:
     return message
 
 
-class DepthServicer(pb_grpc.DepthServiceServicer):
-    def __init__(self, scenes: SceneStore, jobs: JobQueue, auth: Authenticator) -> None:
-        self.scenes, self.jobs, self.auth = scenes, jobs, auth
+def _metadata(folder: Path) -> pb.ResultMetadata:
+    solve = json.loads((folder / "solve.json").read_text())
+    metadata = pb.ResultMetadata(
+        final_loss=solve["final_loss"],
+        iterations_run=solve["iterations_run"],
+        timings_json=json.dumps(solve["timings"]),
+    )
+    if solve["alpha"] is not None:
+        metadata.alpha, metadata.beta = solve["alpha"], solve["beta"]
+    if (folder / "metrics.json").exists():
+        metadata.metrics_json = (folder / "metrics.json").read_text()
+    return metadata
 
-    async def _rig(self, context: grpc.aio.ServicerContext) -> str:
+
+def _result_file(path: Path) -> list[pb.ResultChunk]:
+    data = path.read_bytes()
+    header = pb.ResultFile(name=path.name, byte_length=len(data), sha256=hashlib.sha256(data).hexdigest())
+    return [pb.ResultChunk(file=header)] + [
+        pb.ResultChunk(chunk=pb.ArrayChunk(name=path.name, offset=offset, data=data[offset : offset + CHUNK_BYTES]))
+        for offset in range(0, len(data), CHUNK_BYTES)
+    ]
+
+
+class DepthServicer(pb_grpc.DepthServiceServicer):
+    """Every method: the caller's rig, validated names, one domain call (off the event loop), a reply."""
+
+    def __init__(self, scenes: SceneStore, jobs: JobQueue, auth: Authenticator, *, stream_idle_s: float = 60.0) -> None:
+        self.scenes, self.jobs, self.auth, self.stream_idle_s = scenes, jobs, auth, stream_idle_s
+
+    async def _rig(self, context: grpc.aio.ServicerContext) -> RigName:
         rig = self.auth.rig(context.invocation_metadata())
         if rig is None:  # the interceptor refuses these first; kept for servers built without it
             await context.abort(grpc.StatusCode.UNAUTHENTICATED, "a valid bearer token is required")
-        return rig
+        return RigName(rig)
 
-    async def _fail(self, context: grpc.aio.ServicerContext, error: errors.ServiceError) -> None:
-        await context.abort(STATUS[type(error)], str(error))
-
+    @rpc
     async def UploadScene(self, request_iterator: AsyncIterator[pb.UploadChunk], context) -> pb.UploadReply:
         rig = await self._rig(context)
-        upload = None
-        try:
-            first = await anext(aiter(request_iterator), None)
-            if first is None or first.WhichOneof("kind") != "manifest":
-                raise errors.InvalidArgument("the first message of UploadScene must be the manifest")
-            upload = await asyncio.to_thread(self.scenes.begin, rig, first.manifest)
-            if upload is None:
-                scene_id = json.loads(first.manifest.scene_json)["id"]
-                async for _ in request_iterator:
-                    pass  # a scene already held: drain and acknowledge
-                return pb.UploadReply(scene_id=scene_id, already_held=True)
-            async for message in request_iterator:
+        messages = aiter(idle_bounded(request_iterator, self.stream_idle_s))
+        first = await anext(messages, None)
+        if first is None or first.WhichOneof("kind") != "manifest":
+            raise errors.InvalidArgument("the first message of UploadScene must be the manifest")
+        upload = await asyncio.to_thread(self.scenes.begin, rig, first.manifest)
+        if upload is None:
+            scene_id = self.scenes.check_manifest(first.manifest)
+            async for _ in messages:
+                pass  # a scene already held: drain and acknowledge
+            return pb.UploadReply(scene_id=scene_id, already_held=True)
+        with upload:
+            async for message in messages:
                 if message.WhichOneof("kind") != "chunk":
                     raise errors.InvalidArgument("only the first message of UploadScene may be a manifest")
                 upload.write(message.chunk)  # one append and an incremental decode: quick enough for the loop
             await asyncio.to_thread(upload.finish)
-            log.info(
-                "scene held", extra={"fields": {"rig": rig, "scene": upload.scene_id, "bytes": upload.bytes_written}}
-            )
-            return pb.UploadReply(scene_id=upload.scene_id, bytes_received=upload.bytes_written)
-        except errors.ServiceError as error:
-            log.info(
-                "upload refused", extra={"fields": {"rig": rig, "code": STATUS[type(error)].name, "reason": str(error)}}
-            )
-            await self._fail(context, error)
-        finally:
-            if upload is not None:
-                self.scenes.end(upload)
+        log.info("scene held", extra={"fields": {"rig": rig, "scene": upload.scene_id, "bytes": upload.bytes_written}})
+        return pb.UploadReply(scene_id=upload.scene_id, bytes_received=upload.bytes_written)
 
+    @rpc
     async def QueryUpload(self, request: pb.QueryUploadRequest, context) -> pb.QueryUploadReply:
         rig = await self._rig(context)
-        try:
-            complete, arrays = await asyncio.to_thread(self.scenes.query, rig, request.scene_id)
-        except errors.ServiceError as error:
-            await self._fail(context, error)
-        return pb.QueryUploadReply(scene_id=request.scene_id, complete=complete, arrays=arrays)
+        scene_id = SceneId(request.scene_id)
+        complete, arrays = await asyncio.to_thread(self.scenes.query, rig, scene_id)
+        return pb.QueryUploadReply(scene_id=scene_id, complete=complete, arrays=arrays)
 
+    @rpc
     async def SubmitJob(self, request: pb.SubmitJobRequest, context) -> pb.JobStatus:
         rig = await self._rig(context)
-        try:
-            record = await asyncio.to_thread(self.jobs.submit, rig, request.scene_id, request.options)
-        except errors.ServiceError as error:
-            await self._fail(context, error)
-        return status_message(record, self.jobs.queue_position(record.job_id))
+        scene_id = SceneId(request.scene_id)
+        record, position = await asyncio.to_thread(self.jobs.submit, rig, scene_id, request.options)
+        return status_message(record, position)
 
+    @rpc
     async def WatchJob(self, request: pb.WatchJobRequest, context) -> AsyncIterator[pb.JobEvent]:
         rig = await self._rig(context)
-        try:
-            record = self.jobs.get(rig, request.job_id)
-        except errors.ServiceError as error:
-            await self._fail(context, error)
+        record = self.jobs.get(rig, request.job_id)
         queue = self.jobs.subscribe(record.job_id)
         try:
             record = self.jobs.get(rig, request.job_id)  # again, now that no event can be missed
@@ -149,48 +236,33 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
         finally:
             self.jobs.unsubscribe(record.job_id, queue)
 
+    @rpc
     async def GetResult(self, request: pb.GetResultRequest, context) -> AsyncIterator[pb.ResultChunk]:
         rig = await self._rig(context)
-        try:
-            record = self.jobs.get(rig, request.job_id)
-            if record.state != "finished":
-                detail = f": {record.error}" if record.error else ""
-                raise errors.FailedPrecondition(f"job {record.job_id} is {record.state}, not finished{detail}")
-        except errors.ServiceError as error:
-            await self._fail(context, error)
+        record = self.jobs.get(rig, request.job_id)
+        if record.state != "finished":
+            detail = f": {record.error}" if record.error else ""
+            raise errors.FailedPrecondition(f"job {record.job_id} is {record.state}, not finished{detail}")
         folder = self.jobs.result_dir(record.job_id)
-        solve = json.loads((folder / "solve.json").read_text())
-        metadata = pb.ResultMetadata(
-            final_loss=solve["final_loss"],
-            iterations_run=solve["iterations_run"],
-            timings_json=json.dumps(solve["timings"]),
-        )
-        if solve["alpha"] is not None:
-            metadata.alpha, metadata.beta = solve["alpha"], solve["beta"]
-        if (folder / "metrics.json").exists():
-            metadata.metrics_json = (folder / "metrics.json").read_text()
-        yield pb.ResultChunk(metadata=metadata)
-        for path in result_files(folder):
-            name = path.name
-            data = path.read_bytes()
-            yield pb.ResultChunk(
-                file=pb.ResultFile(name=name, byte_length=len(data), sha256=hashlib.sha256(data).hexdigest())
-            )
-            for offset in range(0, len(data), CHUNK_BYTES):
-                yield pb.ResultChunk(
-                    chunk=pb.ArrayChunk(name=name, offset=offset, data=data[offset : offset + CHUNK_BYTES])
-                )
+        yield pb.ResultChunk(metadata=await asyncio.to_thread(_metadata, folder))
+        for path in await asyncio.to_thread(result_files, folder):
+            for chunk in await asyncio.to_thread(_result_file, path):
+                yield chunk
 
+    @rpc
     async def CancelJob(self, request: pb.CancelJobRequest, context) -> pb.JobStatus:
         rig = await self._rig(context)
-        try:
-            record = await asyncio.to_thread(self.jobs.cancel, rig, request.job_id)
-        except errors.ServiceError as error:
-            await self._fail(context, error)
+        record = await asyncio.to_thread(self.jobs.cancel, rig, request.job_id)
         return status_message(record, 0)
 
+    @rpc
+    async def GetJob(self, request: pb.GetJobRequest, context) -> pb.JobStatus:
+        rig = await self._rig(context)
+        record = self.jobs.get(rig, request.job_id)
+        return status_message(record, self.jobs.queue_position(record.job_id))
+
+    @rpc
     async def ListJobs(self, request: pb.ListJobsRequest, context) -> pb.ListJobsReply:
         rig = await self._rig(context)
-        return pb.ListJobsReply(
-            jobs=[status_message(r, self.jobs.queue_position(r.job_id)) for r in self.jobs.list(rig)]
-        )
+        page, token = await asyncio.to_thread(self.jobs.list, rig, request.page_size, request.page_token)
+        return pb.ListJobsReply(jobs=[status_message(r, n) for r, n in page], next_page_token=token)
