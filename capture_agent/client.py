@@ -108,6 +108,7 @@ class DepthClient:
             ("grpc.max_send_message_length", 8 << 20),
             ("grpc.keepalive_time_ms", int(keepalive_s * 1000)),
             ("grpc.keepalive_timeout_ms", int(keepalive_s * 1000)),
+            ("grpc.http2.ping_timeout_ms", int(keepalive_s * 1000)),  # else an unanswered ping waits a minute
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.max_pings_without_data", 0),
         ]
@@ -155,8 +156,9 @@ class DepthClient:
 
     # --- uploads ------------------------------------------------------------------------------
 
-    def held_bytes(self, scene_id: str) -> dict[str, int] | None:
-        """Encoded bytes the server holds per array; None when it knows nothing of the scene."""
+    def held_bytes(self, scene_id: str, manifest: pb.SceneManifest | None = None) -> dict[str, int] | None:
+        """Encoded bytes the server holds per array; None when it knows nothing of the scene, or (given
+        ``manifest``) holds bytes of another manifest, which an upload of this one starts over."""
         try:
             reply = self._call(
                 lambda: self.stub.QueryUpload(
@@ -167,6 +169,10 @@ class DepthClient:
             if error.code == grpc.StatusCode.NOT_FOUND:
                 return None
             raise
+        if manifest is not None:
+            ours = hashlib.sha256(manifest.SerializeToString(deterministic=True)).hexdigest()
+            if reply.manifest_sha256 != ours:
+                return None
         return {a.name: a.received for a in reply.arrays}
 
     def upload(self, scene: str | Path | EncodedScene, progress: Callable[[int, int], None] | None = None) -> str:
@@ -176,7 +182,7 @@ class DepthClient:
         total = sum(len(a.data) for a in encoded.arrays.values())
 
         def attempt() -> pb.UploadReply:
-            held = self.held_bytes(encoded.scene_id) or {}
+            held = self.held_bytes(encoded.scene_id, encoded.manifest) or {}
 
             def messages() -> Iterator[pb.UploadChunk]:
                 yield pb.UploadChunk(manifest=encoded.manifest)

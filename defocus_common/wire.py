@@ -15,6 +15,7 @@ import numpy as np
 import zstandard
 
 from defocus.v1 import depth_service_pb2 as pb
+from defocus_common.ids import shown
 from defocus_common.solve_options import SolveOptions, SolveRequest
 
 ARRAY_DTYPES = ("<f4",)
@@ -54,7 +55,7 @@ def encode_array(name: str, array: np.ndarray) -> EncodedArray:
 def check_array_manifest(m: pb.ArrayManifest) -> None:
     """Internal consistency of one array's manifest (dtype, shape, lengths, digest form)."""
     if m.dtype not in ARRAY_DTYPES:
-        raise WireError(f"array {m.name}: dtype must be one of {ARRAY_DTYPES}, got {m.dtype!r}")
+        raise WireError(f"array {m.name}: dtype must be one of {ARRAY_DTYPES}, got {shown(m.dtype)}")
     if not m.shape or any(d == 0 for d in m.shape):
         raise WireError(f"array {m.name}: shape must have positive dimensions, got {list(m.shape)}")
     expected = math.prod(m.shape) * np.dtype(m.dtype).itemsize

@@ -163,10 +163,10 @@ def test_unknown_ids_and_unfinished_results(stub, server, scene_dir):
     unknown = "0" * 32
     for job_id, expected in ((unknown, grpc.StatusCode.NOT_FOUND), ("nope", grpc.StatusCode.INVALID_ARGUMENT)):
         for call in (
-            lambda: stub.CancelJob(pb.CancelJobRequest(job_id=job_id)),
-            lambda: stub.GetJob(pb.GetJobRequest(job_id=job_id)),
-            lambda: list(stub.WatchJob(pb.WatchJobRequest(job_id=job_id))),
-            lambda: list(stub.GetResult(pb.GetResultRequest(job_id=job_id))),
+            lambda j=job_id: stub.CancelJob(pb.CancelJobRequest(job_id=j)),
+            lambda j=job_id: stub.GetJob(pb.GetJobRequest(job_id=j)),
+            lambda j=job_id: list(stub.WatchJob(pb.WatchJobRequest(job_id=j))),
+            lambda j=job_id: list(stub.GetResult(pb.GetResultRequest(job_id=j))),
         ):
             assert _code(call)[0] == expected
     for call in (

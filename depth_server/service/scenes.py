@@ -12,6 +12,7 @@ from validated names (:mod:`defocus_common.ids`) and checked again to stay under
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import shutil
@@ -58,6 +59,10 @@ class Limits:
 def scene_disk_bytes(manifest: pb.SceneManifest) -> int:
     """The most disk a scene's upload takes: every array decoded, plus its encoded bytes until published."""
     return sum(a.byte_length + a.encoded_length for a in manifest.arrays)
+
+
+def manifest_digest(manifest: pb.SceneManifest) -> str:
+    return hashlib.sha256(manifest.SerializeToString(deterministic=True)).hexdigest()
 
 
 def _tree_bytes(folder: Path) -> int:
@@ -193,7 +198,7 @@ class Upload:
         """Append a chunk; bytes already held are skipped, a gap is refused."""
         m = self.arrays.get(chunk.name)
         if m is None:
-            raise InvalidArgument(f"chunk for array {chunk.name!r}, which the manifest does not declare")
+            raise InvalidArgument(f"chunk for array {shown(chunk.name)}, which the manifest does not declare")
         if len(chunk.data) > self.store.limits.max_chunk_bytes:
             limit = self.store.limits.max_chunk_bytes
             raise ResourceExhausted(f"chunk of {chunk.name}: {len(chunk.data)} bytes exceed --max-chunk-bytes {limit}")
@@ -261,6 +266,7 @@ class Upload:
 class SceneStore:
     def __init__(self, root: Path, limits: Limits = Limits()) -> None:
         self.root, self.limits = Path(root).absolute(), limits
+        self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         self._active: set[tuple[str, str]] = set()
         self.sweep()
@@ -411,19 +417,25 @@ class SceneStore:
             with self._lock:
                 self._active.discard((str(upload.rig), str(upload.scene_id)))
 
-    def query(self, rig: RigName, scene_id: SceneId) -> tuple[bool, list[pb.ArrayProgress]]:
-        """(complete, per-array progress) of a scene."""
+    def query(self, rig: RigName, scene_id: SceneId) -> pb.QueryUploadReply:
+        """Whether the scene is complete, the bytes held of each array, and which manifest they belong to."""
         held = self.held_manifest(rig, scene_id)
         if held is not None:
-            return True, [
+            arrays = [
                 pb.ArrayProgress(name=a.name, received=a.encoded_length, encoded_length=a.encoded_length)
                 for a in held.arrays
             ]
+            return pb.QueryUploadReply(
+                scene_id=scene_id, complete=True, arrays=arrays, manifest_sha256=manifest_digest(held)
+            )
         stored = self._upload_dir(rig, scene_id) / "manifest.pb"
         if not stored.exists():
             raise NotFound(f"scene {scene_id} is neither held nor being uploaded")
-        upload = Upload(self, rig, pb.SceneManifest.FromString(stored.read_bytes()), stored.parent)
-        return False, upload.progress()
+        manifest = pb.SceneManifest.FromString(stored.read_bytes())
+        upload = Upload(self, rig, manifest, stored.parent)
+        return pb.QueryUploadReply(
+            scene_id=scene_id, complete=False, arrays=upload.progress(), manifest_sha256=manifest_digest(manifest)
+        )
 
     def require_scene(self, rig: RigName, scene_id: SceneId) -> Path:
         folder = self.scene_dir(rig, scene_id)

@@ -112,6 +112,7 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
             # Find dead or frozen clients; let clients ping us as often as once a second (their own keepalive).
             ("grpc.keepalive_time_ms", int(config.keepalive_s * 1000)),
             ("grpc.keepalive_timeout_ms", int(max(config.keepalive_s / 3, 1.0) * 1000)),
+            ("grpc.http2.ping_timeout_ms", int(max(config.keepalive_s / 3, 1.0) * 1000)),
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.min_recv_ping_interval_without_data_ms", 1000),
             ("grpc.http2.max_ping_strikes", 0),

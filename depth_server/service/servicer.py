@@ -211,8 +211,7 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
     async def QueryUpload(self, request: pb.QueryUploadRequest, context) -> pb.QueryUploadReply:
         rig = await self._rig(context)
         scene_id = SceneId(request.scene_id)
-        complete, arrays = await asyncio.to_thread(self.scenes.query, rig, scene_id)
-        return pb.QueryUploadReply(scene_id=scene_id, complete=complete, arrays=arrays)
+        return await asyncio.to_thread(self.scenes.query, rig, scene_id)
 
     @rpc
     async def SubmitJob(self, request: pb.SubmitJobRequest, context) -> pb.JobStatus:
