@@ -66,7 +66,14 @@ def history(root: Path, records: int) -> None:
         if label.startswith("second"):
             break
         server.kill()
-    with server, grpc.insecure_channel(server.target) as channel:
+    try:
+        _page_and_probe(server)
+    finally:
+        server.kill()
+
+
+def _page_and_probe(server: ServerProcess) -> None:
+    with grpc.insecure_channel(server.target) as channel:
         stub = pb_grpc.DepthServiceStub(channel)
         start = time.perf_counter()
         stub.ListJobs(pb.ListJobsRequest(page_size=1000), timeout=60)
