@@ -23,6 +23,15 @@ def _deterministic():
     torch.manual_seed(0)
 
 
+@pytest.fixture(scope="session")
+def scene_dir(tmp_path_factory):
+    """A small scene directory (48×64, a slanted plane 1.6–2.4 m, AIF + f/8) for service tests."""
+    from tests.scenes import slanted_plane, texture, write_test_scene
+
+    root = tmp_path_factory.mktemp("scene")
+    return write_test_scene(root / "scene", texture(48, 64), slanted_plane(48, 64, 1.6, 2.4), f_numbers=(8.0,))
+
+
 def depth_for_coc(coc_px: np.ndarray, lens: ThinLens = PAPER_LENS, side: str = "near") -> np.ndarray:
     """Depths (m) at which ``lens`` has the given CoC diameters, on the near or far side of focus."""
     k = lens.coc_scale_px

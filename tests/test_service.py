@@ -17,16 +17,9 @@ from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from defocus_common.wire import encode_array
 from depth_server.cli import main as depth_server_main
-from tests.scenes import slanted_plane, texture, write_test_scene
 from tests.server_process import ServerProcess, free_port
 
 REQUEST = SolveRequest(SolveOptions(iterations=25))
-
-
-@pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scene")
-    return write_test_scene(root / "scene", texture(48, 64), slanted_plane(48, 64, 1.6, 2.4), f_numbers=(8.0,))
 
 
 @pytest.fixture(scope="module")

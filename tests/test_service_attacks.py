@@ -39,12 +39,6 @@ LONG = SolveRequest(SolveOptions(iterations=5000))
 
 
 @pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("attack-scene")
-    return write_test_scene(root / "scene", texture(48, 64), slanted_plane(48, 64, 1.6, 2.4), f_numbers=(8.0,))
-
-
-@pytest.fixture(scope="module")
 def two_rigs(tmp_path_factory):
     """One server for two rigs; rig-b holds a secret scene and a partial upload."""
     root = tmp_path_factory.mktemp("two-rigs")
