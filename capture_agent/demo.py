@@ -88,7 +88,8 @@ def run_demo(
                 lambda path: client.upload(path, None if progress is None else lambda d, t: progress("upload", d, t)),
             )
             done, scene_id = sent[-1]
-            say(f"uploaded {done.name} (server scene {scene_id}); solving {iterations} iterations …")
+            method = f"{iterations} iterations" if marigold else "the defocus cost volume (prior none)"
+            say(f"uploaded {done.name} (server scene {scene_id}); solving with {method} …")
             job = client.submit(scene_id, request)
             for event in client.watch(job):
                 if progress is not None and event.HasField("progress"):

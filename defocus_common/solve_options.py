@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 PRIORS = ("none", "marigold-lcm")
 PSF_NAMES = ("disc", "gaussian")
 SIDES = ("far", "near")
+AIF_BLUR = ("model", "ignore")
+AGGREGATIONS = ("box", "guided")
 
 
 @dataclass(frozen=True)
@@ -36,6 +38,14 @@ class SolveOptions:
             1/8 of the frame's shorter side.
         seed: seeds z_T's initialisation; runs are deterministic on the CPU.
         confidence_ref_m: depth uncertainty at which the confidence is 0.5.
+        aif_blur: ``"model"`` — the AIF's own defocus is in the forward model (each blurred frame is the
+            AIF blurred by the relative PSF); ``"ignore"`` — the AIF is a pinhole image (the paper).
+        dfd_near_m, dfd_far_m: depth range of the weight-free estimator (prior ``none``); None = from the
+            focus distance to infinity on the ``side`` chosen.
+        dfd_aggregation: how the cost volume aggregates matching costs: ``"box"`` or ``"guided"``.
+        dfd_refine: prior ``none``: after the cost volume, run ``iterations`` steps of the exact scatter
+            model on a smooth correction (best iterate kept, early stop on by default). Off by default: on
+            the benchmark frames it lowered the loss but not the depth error (bench/dfd_bench.py).
     """
 
     iterations: int = 200
@@ -52,6 +62,11 @@ class SolveOptions:
     border_px: int | None = None
     seed: int = 0
     confidence_ref_m: float = 0.05
+    aif_blur: str = "model"
+    dfd_near_m: float | None = None
+    dfd_far_m: float | None = None
+    dfd_aggregation: str = "box"
+    dfd_refine: bool = False
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -77,6 +92,17 @@ class SolveOptions:
             raise ValueError(f"SolveOptions.early_stop_patience must be ≥ 1, got {self.early_stop_patience!r}")
         if self.border_px is not None and self.border_px < 0:
             raise ValueError(f"SolveOptions.border_px must be ≥ 0 or None, got {self.border_px!r}")
+        if self.aif_blur not in AIF_BLUR:
+            raise ValueError(f"SolveOptions.aif_blur must be one of {AIF_BLUR}, got {self.aif_blur!r}")
+        if self.dfd_aggregation not in AGGREGATIONS:
+            raise ValueError(
+                f"SolveOptions.dfd_aggregation must be one of {AGGREGATIONS}, got {self.dfd_aggregation!r}"
+            )
+        for name in ("dfd_near_m", "dfd_far_m"):
+            if getattr(self, name) is not None:
+                positive(name)
+        if self.dfd_near_m is not None and self.dfd_far_m is not None and self.dfd_near_m >= self.dfd_far_m:
+            raise ValueError(f"SolveOptions.dfd_near_m must be < dfd_far_m, got {self.dfd_near_m} ≥ {self.dfd_far_m}")
 
 
 @dataclass(frozen=True)
@@ -154,6 +180,20 @@ def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool 
     group.add_argument("--fix-latent", action="store_true", help="optimise a and b only (the paper's ablation)")
     group.add_argument("--side", choices=SIDES, default=defaults.side, help="side of focus, prior none")
     group.add_argument("--early-stop", type=float, metavar="REL", help="stop on a relative-loss plateau below REL")
+    group.add_argument(
+        "--aif-blur",
+        choices=AIF_BLUR,
+        default=defaults.aif_blur,
+        help="model: the AIF's own defocus is in the forward model (default); ignore: the paper's pinhole AIF",
+    )
+    group.add_argument("--dfd-near-m", type=float, help="prior none: nearest depth (default: the focus distance)")
+    group.add_argument("--dfd-far-m", type=float, help="prior none: farthest depth (default: infinity)")
+    group.add_argument(
+        "--dfd-aggregation", choices=AGGREGATIONS, default=defaults.dfd_aggregation, help="cost aggregation, prior none"
+    )
+    group.add_argument(
+        "--dfd-refine", action="store_true", help="prior none: refine the cost volume's depth through the scatter model"
+    )
     group.add_argument("--seed", type=int, default=defaults.seed)
     group.add_argument("--eval-min-m", type=float, default=1e-3, help="metrics: nearest valid reference depth")
     group.add_argument("--eval-max-m", type=float, default=math.inf, help="metrics: farthest valid reference depth")
@@ -173,6 +213,11 @@ def solve_request_from_args(args: argparse.Namespace) -> SolveRequest:
         side=args.side,
         early_stop_rel=args.early_stop,
         seed=args.seed,
+        aif_blur=args.aif_blur,
+        dfd_near_m=args.dfd_near_m,
+        dfd_far_m=args.dfd_far_m,
+        dfd_aggregation=args.dfd_aggregation,
+        dfd_refine=args.dfd_refine,
     )
     blurred: Sequence[float | str] | str | None = args.blurred
     if blurred is not None and "all" in blurred:

@@ -146,11 +146,15 @@ def request_to_proto(request: SolveRequest) -> pb.SolveOptions:
         fix_latent=o.fix_latent,
         side=o.side,
         seed=o.seed,
+        aif_blur=o.aif_blur,
+        dfd_aggregation=o.dfd_aggregation,
+        dfd_refine=o.dfd_refine,
         eval_min_m=request.eval_range_m[0],
         eval_max_m=request.eval_range_m[1],
     )
-    if o.early_stop_rel is not None:
-        message.early_stop_rel = o.early_stop_rel
+    for name in ("early_stop_rel", "dfd_near_m", "dfd_far_m"):
+        if getattr(o, name) is not None:
+            setattr(message, name, getattr(o, name))
     if request.processing_resolution is not None:
         message.processing_resolution = request.processing_resolution
     if request.blurred == "all":
@@ -177,6 +181,11 @@ def request_from_proto(message: pb.SolveOptions, marigold: str | None = None) ->
         "side",
         "early_stop_rel",
         "seed",
+        "aif_blur",
+        "dfd_near_m",
+        "dfd_far_m",
+        "dfd_aggregation",
+        "dfd_refine",
     )
     values = {f: getattr(message, f) if message.HasField(f) else getattr(defaults, f) for f in fields}
     if message.blurred_all and message.blurred_f_numbers:

@@ -89,7 +89,9 @@ def _write_curves(path: Path, series: list[tuple[str, list[float]]], title: str,
 
 def report_files(scene: Scene, solved: SceneSolve) -> list[str]:
     """The names :func:`write_report` will write (for overwrite checks before any work is done)."""
-    names = ["report.html", "report_aif.png", "report_depth.png", "report_loss.png", "report_confidence.png"]
+    names = ["report.html", "report_aif.png", "report_depth.png", "report_confidence.png"]
+    if solved.result.loss_history:
+        names.append("report_loss.png")
     names += [f"report_blurred_f{f.f_number:g}.png" for f in solved.frames]
     if solved.result.alpha_history:
         names.append("report_scale.png")
@@ -162,8 +164,10 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     write_map_png(out / "report_confidence.png", result.confidence, "confidence", "confidence (0–1)", cmap="viridis",
                   vmin=0.0, vmax=1.0)  # fmt: skip
     figures.append(_figure("report_confidence.png", "confidence: 1 / (1 + σ_d / 5 cm)"))
-    _write_curves(out / "report_loss.png", [("loss", result.loss_history)], "defocus loss", log=True)
-    curves = [_figure("report_loss.png", "loss over the iterations")]
+    curves = []
+    if result.loss_history:  # none when the weight-free estimate is not refined
+        _write_curves(out / "report_loss.png", [("loss", result.loss_history)], "defocus loss", log=True)
+        curves.append(_figure("report_loss.png", "loss over the iterations"))
     if result.alpha_history:
         _write_curves(out / "report_scale.png", [("α (m)", result.alpha_history), ("β (m)", result.beta_history)],
                       "affine depth scale", log=False)  # fmt: skip
@@ -173,9 +177,12 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     rows = []
     if solved.metrics is not None:
         m = solved.metrics
-        rows.append([f"this scene ({m.valid_pixels} px, {solved.metrics_view} view)"]
-                    + [f"{v:.3f}" for v in (m.rmse_m, m.abs_rel, m.log10, m.delta1, m.delta2, m.delta3)])  # fmt: skip
-    rows += [[name] + [f"{v:.3f}" for v in values] for name, *values in PAPER_TABLE1]
+        scored = [(f"this scene ({m.valid_pixels} px, {solved.metrics_view} view)", m)]
+        scored += [(f"{name} (this scene)", b) for name, b in solved.baselines.items()]
+        for label, b in scored:
+            rows.append([label] + [f"{v:.3f}" for v in (b.rmse_m, b.abs_rel, b.log10, b.delta1, b.delta2, b.delta3)])
+    rows += [[f"{name} — paper's captures, not this scene"] + [f"{v:.3f}" for v in values]
+             for name, *values in PAPER_TABLE1]  # fmt: skip
     metrics_note = ""
     if solved.metrics is None:
         reason = solved.unscored_reason or "it carries no RealSense depth"
@@ -211,7 +218,10 @@ table.metrics tbody tr:first-child {{ font-weight: bold; }}
 <h2>Inputs and depth</h2><div class="grid">{"".join(figures)}</div>
 <h2>Optimisation</h2><div class="grid">{"".join(curves)}</div>
 <h2>Metrics</h2>{metrics_note}{_table(rows, header, "metrics")}
-<p>Reference rows: the paper's Table 1 (7 real indoor scenes at f/8, against the RealSense D435).</p>
+<p>The first rows are this scene: the prediction, then the baselines on the same pixels (a flat plane at the
+reference's median depth; for prior none, the cost volume's depth before any refinement). The rows marked
+"paper's captures" are the paper's Table 1, measured on its 7 real indoor scenes at f/8 against the RealSense
+D435, not on this scene: they are not comparable with a simulated score.</p>
 <h2>Solve options</h2>{_table(options, ["option", "value"])}
 <h2>Timings (s)</h2>{_table(timings, ["stage", "seconds"])}
 <h2>Files</h2><p><code>depth.npy</code> (float32 metres), <code>depth_mm.png</code> (16-bit millimetres),

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +15,7 @@ import torch
 from defocus_common.files import refuse_overwrite
 from defocus_common.scene import FrameInfo, Scene, SceneInfo, read_scene
 from defocus_common.solve_options import SolveRequest
-from depth_server.evaluation.metrics import DepthMetrics, depth_metrics
+from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
 from depth_server.evaluation.reproject import AlignedDepth, align_for_metrics
 from depth_server.prior.base import DepthPrior
 from depth_server.solve import BlurredFrame, Progress, SolveResult, solve
@@ -40,6 +40,8 @@ class SceneSolve:
     unscored_reason: str | None = None
     aligned: AlignedDepth | None = None
     """Prediction and reference in the view the metrics were computed in."""
+    baselines: dict[str, DepthMetrics] = field(default_factory=dict)
+    """The same metrics for the baselines (:func:`baseline_metrics`), on the same pixels."""
 
 
 def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> list[FrameInfo]:
@@ -117,7 +119,8 @@ def solve_scene(
         for f, w in zip(frames, weights, strict=True)
     ]
     prior = build_prior(request, aif, empty_text_embedding)
-    result = solve(aif, observations, prior, request.options, progress)
+    aif_lens = scene.info.lens.at(scene.info.aif.f_number)
+    result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens)
     solved = SceneSolve(result=result, frames=frames, metrics=None, prior=request.prior)
     if scene.realsense_depth_m is not None:
         aligned = align_for_metrics(result.depth_m, scene.info, scene.realsense_depth_m)
@@ -128,7 +131,29 @@ def solve_scene(
             solved.metrics = depth_metrics(aligned.pred_m, aligned.reference_m, min_depth_m=lo, max_depth_m=hi)
             solved.metrics_view = aligned.view
             solved.aligned = aligned
+            solved.baselines = baseline_metrics(aligned, result, scene, lo, hi)
     return solved
+
+
+FLAT_BASELINE = "flat plane at the reference's median depth"
+COST_VOLUME_BASELINE = "the cost volume alone"
+
+
+def baseline_metrics(
+    aligned: AlignedDepth, result: SolveResult, scene: Scene, lo: float, hi: float
+) -> dict[str, DepthMetrics]:
+    """What a sceptic compares the prediction with, on the same pixels and in the same view: a flat plane at
+    the reference's median depth, and (for prior none) the cost volume's depth before any refinement."""
+    valid = valid_mask(aligned.pred_m, aligned.reference_m, lo, hi)
+    if not valid.any():
+        return {}
+    flat = np.where(aligned.pred_m > 0, np.float32(np.median(aligned.reference_m[valid])), 0.0).astype(np.float32)
+    out = {FLAT_BASELINE: depth_metrics(flat, aligned.reference_m, min_depth_m=lo, max_depth_m=hi)}
+    if result.initial_depth_m is not None:
+        start = align_for_metrics(result.initial_depth_m, scene.info, scene.realsense_depth_m)
+        if start is not None:
+            out[COST_VOLUME_BASELINE] = depth_metrics(start.pred_m, start.reference_m, min_depth_m=lo, max_depth_m=hi)
+    return out
 
 
 def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
@@ -168,7 +193,11 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
     if solved.metrics is not None:
-        doc = {**solved.metrics.to_json(), "view": solved.metrics_view}
+        doc = {
+            **solved.metrics.to_json(),
+            "view": solved.metrics_view,
+            "baselines": {name: m.to_json() for name, m in solved.baselines.items()},
+        }
         (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
     h, w = result.depth_m.shape
     write_ply(out_dir / "points.ply", result.depth_m, scene.aif_image, dslr_camera(scene.info, (w, h)))

@@ -3,8 +3,11 @@
     min over a, b, z_T of  Σ_k w_k ‖x_b,k − g(x, d_m, f, F, N_k)‖²   s.t. ‖z_T‖ = √M
     d_m = s_max·σ(a)·d + s_min·σ(b),   d = prior(z_T) ∈ [0, 1]
 
-Read top to bottom: parameters, optimiser, loss, projection, as in the paper. Priors without a
-learned relative depth (``none``) are mapped linearly onto the scene bounds instead of the affine.
+Read top to bottom: parameters, optimiser, loss, projection, as in the paper. The weight-free prior
+(``none``) starts from the defocus cost volume's depth (:mod:`depth_server.cost_volume`) and refines it
+through the exact scatter model; its best iterate is returned and it stops on a loss plateau by default.
+With ``aif_blur="model"`` every blurred frame is rendered from the AIF through the relative PSF
+(:mod:`depth_server.optics.relative`): the AIF is itself slightly defocused.
 """
 
 from __future__ import annotations
@@ -21,9 +24,11 @@ import torch.nn.functional as F
 
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
+from depth_server.cost_volume import FAR_LIMIT_M, CostVolumeResult, cost_volume, cost_volume_depth
 from depth_server.optics import coc_diameter_px, plan_window, render_defocus
 from depth_server.optics.coc import coc_ddepth_px_per_m
 from depth_server.optics.psf import get_psf
+from depth_server.optics.relative import RelativeBlur, relative_depth_for_render
 from depth_server.prior.base import DepthPrior
 
 
@@ -65,6 +70,9 @@ class SolveResult:
     alpha_history: list[float] = field(default_factory=list)
     """α and β after each iteration (empty for priors without the affine scale)."""
     beta_history: list[float] = field(default_factory=list)
+    initial_depth_m: np.ndarray | None = None
+    """The weight-free path's start: the cost volume's depth alone (unconfident pixels filled) [H, W];
+    None for other priors."""
 
 
 class AffineDepth:
@@ -87,6 +95,25 @@ class AffineDepth:
 
     def depth_range(self) -> tuple[float, float]:
         return 0.0, self.s_min + self.s_max
+
+
+class MetricDepth:
+    """The identity, for a prior whose field is already depth in metres within [lo, hi]."""
+
+    def __init__(self, lo: float, hi: float) -> None:
+        self.lo, self.hi = lo, hi
+
+    def param_groups(self) -> list[dict[str, Any]]:
+        return []
+
+    def __call__(self, depth_m: torch.Tensor) -> torch.Tensor:
+        return depth_m
+
+    def alpha_beta(self) -> tuple[None, None]:
+        return None, None
+
+    def depth_range(self) -> tuple[float, float]:
+        return self.lo, self.hi
 
 
 class BoundedDepth:
@@ -172,12 +199,107 @@ def confidence_map(
     return 1.0 / (1.0 + sigma_m / options.confidence_ref_m)
 
 
+DFD_EARLY_STOP_REL = 1e-3  # prior none stops on this plateau unless the options give another
+REFINE_COC_PX = 6.0  # the weight-free refinement fits where the largest CoC is about this many pixels
+REFINE_MAX_FACTOR = 4
+
+
+class _Fit:
+    """The data term at one resolution: AIF, blurred frames and lenses, border mask, forward model."""
+
+    def __init__(
+        self,
+        aif: torch.Tensor,
+        frames: Sequence[BlurredFrame],
+        options: SolveOptions,
+        border: int,
+        aif_lens: ThinLens | None,
+        depth_range: tuple[float, float],
+        factor: int = 1,
+    ) -> None:
+        self.aif, self.frames, self.options, self.border, self.factor = aif, list(frames), options, border, factor
+        self.aif_lens, self.depth_range = aif_lens, depth_range
+        shape = (aif.shape[-2], aif.shape[-1])
+        self.mask = _border_mask(shape, border, aif.device)
+        self.normaliser = sum(f.weight for f in frames) * float(self.mask.sum()) * aif.shape[1]
+        ends = [torch.tensor(max(e, 1e-3), dtype=torch.float64) for e in depth_range]
+        # The forward model clamps CoCs to its window, so no relative PSF beyond it is ever needed.
+        self.max_coc_px = min(max(float(coc_diameter_px(e, f.lens)) for f in frames for e in ends), options.max_window)
+        self.relatives = None
+        if aif_lens is not None:
+            self.relatives = [
+                RelativeBlur(options.psf, f.lens.f_number / aif_lens.f_number, self.max_coc_px + 1) for f in frames
+            ]
+
+    def coarser(self, factor: int) -> _Fit:
+        """The same fit on pixels ``factor`` times larger (area-averaged images, pitch × factor)."""
+        h, w = (self.aif.shape[-2] // factor) * factor, (self.aif.shape[-1] // factor) * factor
+
+        def down(image: torch.Tensor) -> torch.Tensor:
+            return F.avg_pool2d(image[..., :h, :w], factor)
+
+        frames = [
+            BlurredFrame(down(f.image), f.lens.with_pixel_pitch(f.lens.pixel_pitch_m * factor), f.weight, f.name)
+            for f in self.frames
+        ]
+        aif_lens = self.aif_lens
+        if aif_lens is not None:
+            aif_lens = aif_lens.with_pixel_pitch(aif_lens.pixel_pitch_m * factor)
+        border = max(1, -(-self.border // factor))
+        return _Fit(down(self.aif), frames, self.options, border, aif_lens, self.depth_range, factor)
+
+    def depth(self, depth_m: torch.Tensor) -> torch.Tensor:
+        """A full-resolution depth map at this fit's resolution (the mean of inverse depth per cell)."""
+        if self.factor == 1:
+            return depth_m
+        h, w = self.aif.shape[-2] * self.factor, self.aif.shape[-1] * self.factor
+        return 1.0 / F.avg_pool2d(1.0 / depth_m[..., :h, :w], self.factor)
+
+    def render(self, depth_m: torch.Tensor) -> list[torch.Tensor]:
+        out = []
+        for k, f in enumerate(self.frames):
+            seen = depth_m if self.relatives is None else relative_depth_for_render(depth_m, f.lens, self.relatives[k])
+            out.append(render_defocus(self.aif, seen, f.lens, psf=self.options.psf, max_window=self.options.max_window))
+        return out
+
+    def data_loss(self, rendered: Sequence[torch.Tensor]) -> torch.Tensor:
+        total = sum(
+            f.weight * (((r - f.image) ** 2) * self.mask).sum() for f, r in zip(self.frames, rendered, strict=True)
+        )
+        return total / self.normaliser
+
+
+def start_from_cost_volume(
+    aif: torch.Tensor, frames: Sequence[BlurredFrame], prior: DepthPrior, options: SolveOptions, aif_lens
+) -> tuple[MetricDepth, CostVolumeResult, torch.Tensor]:
+    """Estimate depth with the cost volume, fill its unconfident pixels, and hand it to a metric prior as its
+    start; returns the mapping, the estimate and the start's depth (m)."""
+    estimate = cost_volume(
+        aif,
+        [f.image for f in frames],
+        [f.lens for f in frames],
+        [f.weight for f in frames],
+        aif_lens=aif_lens,
+        side=options.side,
+        near_m=options.dfd_near_m,
+        far_m=options.dfd_far_m,
+        psf=options.psf,
+        aggregation=options.dfd_aggregation,
+    )
+    lo, hi = estimate.bounds_m
+    hi = min(hi, FAR_LIMIT_M)
+    start = cost_volume_depth(estimate).clamp(1.0 / hi, 1.0 / lo)
+    prior.initialise(start, (1.0 / hi, 1.0 / lo))
+    return MetricDepth(lo, hi), estimate, 1.0 / start
+
+
 def solve(
     aif: torch.Tensor,
     frames: Sequence[BlurredFrame],
     prior: DepthPrior,
     options: SolveOptions = SolveOptions(),
     progress: Callable[[Progress], None] | None = None,
+    aif_lens: ThinLens | None = None,
 ) -> SolveResult:
     """Optimise the prior and the depth map so the forward model reproduces every blurred frame.
 
@@ -187,6 +309,8 @@ def solve(
         prior: the depth prior, built for this image (see :mod:`depth_server.prior`).
         options: solver settings.
         progress: called after every iteration.
+        aif_lens: the AIF frame's lens (its f-number); with ``options.aif_blur == "model"`` its own defocus
+            is modelled. None treats the AIF as a pinhole image.
     """
     start = time.perf_counter()
     if aif.dim() != 4 or aif.shape[0] != 1:
@@ -204,10 +328,18 @@ def solve(
     if any(frame.lens.focus_distance_m != focus for frame in frames):
         raise ValueError("all blurred frames must share one focus distance")
     device = aif.device
+    modelled_aif = aif_lens if options.aif_blur == "model" else None
+    if modelled_aif is not None and any(f.lens.f_number >= modelled_aif.f_number for f in frames):
+        raise ValueError("every blurred frame needs a lower f-number than the AIF's (or aif_blur='ignore')")
 
-    # Parameters: the prior's (z_T, or the smooth grid) and the depth map's (a, b).
+    # Parameters: the prior's (z_T, or the correction grid over the cost volume's start) and (a, b).
+    estimate = start_depth = None
     if prior.affine:
-        mapping: AffineDepth | BoundedDepth = AffineDepth(options.s_min, options.s_max, options.lr_scale, device)
+        mapping: AffineDepth | BoundedDepth | MetricDepth = AffineDepth(
+            options.s_min, options.s_max, options.lr_scale, device
+        )
+    elif getattr(prior, "metric", False):
+        mapping, estimate, start_depth = start_from_cost_volume(aif, frames, prior, options, modelled_aif)
     else:
         mapping = BoundedDepth(*side_bounds(options.s_min, options.s_max, focus, options.side))
     groups = prior.param_groups(options.fix_latent) + mapping.param_groups()
@@ -221,27 +353,33 @@ def solve(
 
     shape = (aif.shape[-2], aif.shape[-1])
     border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
-    mask = _border_mask(shape, border, device)
-    normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
-
-    def render(depth_m: torch.Tensor) -> list[torch.Tensor]:
-        return [render_defocus(aif, depth_m, f.lens, psf=options.psf, max_window=options.max_window) for f in frames]
-
-    def data_loss(rendered: Sequence[torch.Tensor]) -> torch.Tensor:
-        total = sum(f.weight * (((r - f.image) ** 2) * mask).sum() for f, r in zip(frames, rendered, strict=True))
-        return total / normaliser
-
+    full = _Fit(aif, frames, options, border, modelled_aif, mapping.depth_range())
+    # The weight-free refinement corrects low spatial frequencies only: it fits at a resolution where the
+    # largest CoC is a few pixels (same optics, coarser pixels), which makes an iteration many times cheaper.
+    factor = 1
+    if estimate is not None:
+        factor = max(1, min(REFINE_MAX_FACTOR, int(full.max_coc_px // REFINE_COC_PX)))
+    fit = full if factor == 1 else full.coarser(factor)
     setup_s = time.perf_counter() - start
     history: list[float] = []
     alphas: list[float] = []
     betas: list[float] = []
     stopped_early = False
+    keep_best = estimate is not None  # the weight-free path returns its best iterate
+    early_stop_rel = options.early_stop_rel
+    if keep_best and early_stop_rel is None:
+        early_stop_rel = DFD_EARLY_STOP_REL
+    best: tuple[float, torch.Tensor] | None = None
+    iterations = 0 if estimate is not None and not options.dfd_refine else options.iterations
     loop_start = time.perf_counter()
-    for iteration in range(options.iterations):
+    for iteration in range(iterations):
         optimiser.zero_grad(set_to_none=True)
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
-        loss = data_loss(render(mapping(relative))) + prior.regulariser()
+        depth = mapping(relative)
+        loss = fit.data_loss(fit.render(fit.depth(depth))) + prior.regulariser()
+        if keep_best and (best is None or float(loss.detach()) < best[0]):
+            best = (float(loss.detach()), depth.detach().clone())
         loss.backward()
         optimiser.step()
         # Projection: ‖z_T‖ = √M for Marigold; nothing for the others.
@@ -254,9 +392,9 @@ def solve(
         if progress is not None:
             progress(Progress(iteration + 1, options.iterations, history[-1], alpha, beta, time.perf_counter() - start))
         patience = options.early_stop_patience
-        if options.early_stop_rel is not None and len(history) > patience:
+        if early_stop_rel is not None and len(history) > patience:
             past = history[-patience - 1]
-            if past - history[-1] < options.early_stop_rel * abs(past):
+            if past - history[-1] < early_stop_rel * abs(past):
                 stopped_early = True
                 break
     solve_s = time.perf_counter() - loop_start
@@ -264,9 +402,14 @@ def solve(
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
-        rendered = render(depth)
-        final_loss = float(data_loss(rendered) + prior.regulariser())
+        if best is not None and best[0] < float(fit.data_loss(fit.render(fit.depth(depth))) + prior.regulariser()):
+            depth = best[1]
+        rendered = full.render(depth)
+        final_loss = float(full.data_loss(rendered) + prior.regulariser())
         confidence = confidence_map(depth, frames, rendered, options)
+        if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless
+            curve = estimate.confidence / torch.quantile(estimate.confidence.flatten().float(), 0.95).clamp_min(1e-12)
+            confidence = torch.sqrt(confidence * curve.clamp(0.0, 1.0))
     alpha, beta = mapping.alpha_beta()
     return SolveResult(
         depth_m=depth[0, 0].float().cpu().numpy(),
@@ -285,6 +428,14 @@ def solve(
             "per_iteration_s": solve_s / max(len(history), 1),
             "total_s": time.perf_counter() - start,
         },
-        prior=dict(prior.describe(), border_px=border, depth_range_m=list(mapping.depth_range())),
+        prior=dict(
+            prior.describe(),
+            border_px=border,
+            depth_range_m=list(mapping.depth_range()),
+            refine_pixel_factor=factor,
+            aif_blur=options.aif_blur if aif_lens is not None else "ignore (no AIF lens given)",
+            **({} if estimate is None else {"cost_volume": estimate.describe()}),
+        ),
+        initial_depth_m=None if start_depth is None else start_depth[0, 0].float().cpu().numpy(),
         options=asdict(options),
     )

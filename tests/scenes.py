@@ -1,17 +1,18 @@
-"""Synthetic scenes for solver tests: a real texture (the TUM frame) on a known depth, blurred by the model."""
+"""Synthetic scenes for solver tests: a real texture (the TUM frame) on a known depth, blurred by the numpy
+simulator (an implementation independent of the solver's forward model), the AIF at f/22 included."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.energy import energy_factor
 from defocus_common.lens import PAPER_LENS
 from defocus_common.sample import load_sample_scene
 from defocus_common.scene import FrameInfo, LensInfo, RealSenseInfo, Scene, SceneInfo, write_scene
-from depth_server.optics import render_defocus
+from defocus_common.solve_options import SolveOptions, SolveRequest
 
 LENS = LensInfo(PAPER_LENS.focal_length_m, PAPER_LENS.focus_distance_m, PAPER_LENS.pixel_pitch_m)
 AIF_F, AIF_T = 22.0, 0.5
@@ -29,18 +30,17 @@ def slanted_plane(height: int, width: int, near_m: float, far_m: float) -> np.nd
     return np.tile(np.linspace(near_m, far_m, width, dtype=np.float32), (height, 1))
 
 
-def blur(aif: np.ndarray, depth_m: np.ndarray, f_number: float) -> np.ndarray:
-    image = torch.from_numpy(aif).permute(2, 0, 1)[None]
-    depth = torch.from_numpy(depth_m)[None, None]
-    with torch.no_grad():
-        out = render_defocus(image, depth, LENS.at(f_number))
-    return out[0].permute(1, 2, 0).numpy().astype(np.float32)
+def blur(sharp: np.ndarray, depth_m: np.ndarray, f_number: float) -> np.ndarray:
+    """``sharp`` [H, W, 3] as the scene's lens at ``f_number`` sees it at ``depth_m`` (the simulator's scatter)."""
+    return sim_render(sharp, depth_m, LENS.at(f_number)).astype(np.float32)
 
 
-def make_scene(aif: np.ndarray, depth_m: np.ndarray, f_numbers=(8.0,), *, realsense: bool = True) -> Scene:
-    """A scene whose blurred frames are rendered from ``aif`` at ``depth_m``; RealSense depth = the truth."""
+def make_scene(sharp: np.ndarray, depth_m: np.ndarray, f_numbers=(8.0,), *, realsense: bool = True) -> Scene:
+    """A scene whose frames, the f/22 AIF and the blurred ones, are rendered from the radiance ``sharp`` at
+    ``depth_m``; RealSense depth = the truth."""
     frames = [FrameInfo("aif.npy", AIF_F, AIF_T, 100.0, "aif", 1.0)]
-    arrays = {"aif.npy": aif}
+    arrays = {"aif.npy": blur(sharp, depth_m, AIF_F)}
+    aif = sharp
     for n in f_numbers:
         exposure = AIF_T * (n / AIF_F) ** 2
         name = f"f{n:g}.npy"
@@ -64,3 +64,8 @@ def make_scene(aif: np.ndarray, depth_m: np.ndarray, f_numbers=(8.0,), *, realse
 
 def write_test_scene(root: Path, aif: np.ndarray, depth_m: np.ndarray, f_numbers=(8.0,), **kwargs) -> Path:
     return write_scene(root, make_scene(aif, depth_m, f_numbers, **kwargs))
+
+
+def refined(iterations: int) -> SolveRequest:
+    """A weight-free solve that runs ``iterations`` refinement steps, no early stop: a job that takes a while."""
+    return SolveRequest(SolveOptions(iterations=iterations, dfd_refine=True, early_stop_patience=10**6))

@@ -16,7 +16,7 @@ def scene_dir(tmp_path):
 
 def test_solve_writes_every_result_file(tmp_path, scene_dir, capsys):
     out = tmp_path / "out"
-    assert main(["solve", str(scene_dir), "-o", str(out), "--iterations", "60", "--blurred", "8"]) == 0
+    assert main(["solve", str(scene_dir), "-o", str(out), "--iterations", "60", "--blurred", "8", "--dfd-refine"]) == 0
     depth = np.load(out / "depth.npy")
     assert depth.shape == (64, 96) and depth.dtype == np.float32
     millimetres = np.asarray(Image.open(out / "depth_mm.png"))
@@ -25,14 +25,19 @@ def test_solve_writes_every_result_file(tmp_path, scene_dir, capsys):
     assert np.load(out / "confidence.npy").shape == (64, 96)
     record = json.loads((out / "solve.json").read_text())
     assert record["frames"] == [{"file": "f8.npy", "f_number": 8.0}]
-    assert record["options"]["iterations"] == 60 and len(record["loss_history"]) == 60
+    assert record["options"]["iterations"] == 60 and 0 < len(record["loss_history"]) <= 60  # early stop on
+    assert record["iterations_run"] == len(record["loss_history"]) and record["options"]["dfd_refine"]
     assert record["prior"]["prior"] == "none" and record["alpha"] is None
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics) == {"abs_rel", "rmse_m", "log10", "delta1", "delta2", "delta3", "valid_pixels", "view"}
+    keys = {"abs_rel", "rmse_m", "log10", "delta1", "delta2", "delta3", "valid_pixels", "view", "baselines"}
+    assert set(metrics) == keys
     assert metrics["view"] == "aif"
     assert metrics["rmse_m"] < 0.2 and metrics["valid_pixels"] == 64 * 96
+    flat = metrics["baselines"]["flat plane at the reference's median depth"]
+    assert set(metrics["baselines"]) == {"flat plane at the reference's median depth", "the cost volume alone"}
+    assert metrics["abs_rel"] < flat["abs_rel"] and metrics["rmse_m"] < flat["rmse_m"]
     printed = capsys.readouterr().out
-    assert "60 iterations" in printed and "vs RealSense: RMSE" in printed
+    assert f"{record['iterations_run']} iterations" in printed and "vs RealSense: RMSE" in printed
 
     assert main(["solve", str(scene_dir), "-o", str(out), "--iterations", "1"]) == 2
     assert "already holds depth.npy" in capsys.readouterr().err

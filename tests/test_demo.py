@@ -17,7 +17,9 @@ def test_demo_runs_the_whole_workflow(tmp_path):
     metrics = json.loads(run.metrics_json)
     assert metrics["view"] == "realsense" and metrics["valid_pixels"] > 1000
     solve = json.loads((run.result / "solve.json").read_text())
-    assert [f["f_number"] for f in solve["frames"]] == [8.0, 4.0] and solve["iterations_run"] == 10
+    assert [f["f_number"] for f in solve["frames"]] == [8.0, 4.0]
+    assert solve["iterations_run"] == 0 and solve["prior"]["cost_volume"]["hypotheses"] >= 16  # prior none
+    assert set(metrics["baselines"]) == {"flat plane at the reference's median depth", "the cost volume alone"}
     assert any("server stopped" in line for line in lines)
 
 

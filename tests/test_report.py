@@ -1,5 +1,6 @@
 """The report and the exports: files, a point cloud that reads back, and the page in headless Chromium."""
 
+import html
 import re
 import shutil
 import subprocess
@@ -22,7 +23,7 @@ def solved(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
     camera, depth, settings = simulated_rig(sample_sim_scene((160, 120)), 0.05, 0.8, BRACKET)
     capture_into(root / "scene", camera, depth, settings, "desk", "desk-1")
-    request = SolveRequest(options=SolveOptions(iterations=15))
+    request = SolveRequest(options=SolveOptions(iterations=15, dfd_refine=True))
     return root, solve_scene_dir(root / "scene", root / "out", request)
 
 
@@ -37,6 +38,9 @@ def test_result_folder_holds_report_and_exports(solved):
     for src in re.findall(r'<img src="([^"]+)"', page):
         assert (out / src).is_file(), src
     assert "paper, disc PSF" in page and "this scene (" in page and "http" not in page.replace("http-equiv", "")
+    for row in ("flat plane at the reference's median depth (this scene)", "the cost volume alone (this scene)",
+                "paper, disc PSF — paper's captures, not this scene"):  # fmt: skip
+        assert html.escape(row) in page, row
     with pytest.raises(FileExistsError):
         solve_scene_dir(root / "scene", out, SolveRequest(options=SolveOptions(iterations=2)))
 

@@ -17,9 +17,10 @@ from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from defocus_common.wire import encode_array
 from depth_server.cli import main as depth_server_main
+from tests.scenes import refined
 from tests.server_process import ServerProcess, free_port
 
-REQUEST = SolveRequest(SolveOptions(iterations=25))
+REQUEST = SolveRequest(SolveOptions(iterations=25, dfd_refine=True))  # the same as the local CLI below
 
 
 @pytest.fixture(scope="module")
@@ -74,7 +75,8 @@ def test_solve_through_the_service_equals_the_offline_solve(server, scene_dir, t
         assert client.bytes_sent == sent
     assert any(e.HasField("progress") for e in events)
     assert events[-1].status.state == pb.JOB_STATE_FINISHED
-    assert depth_server_main(["solve", str(scene_dir), "-o", str(tmp_path / "local"), "--iterations", "25"]) == 0
+    local = ["solve", str(scene_dir), "-o", str(tmp_path / "local"), "--iterations", "25", "--dfd-refine"]
+    assert depth_server_main(local) == 0
     for name in ("depth.npy", "confidence.npy", "metrics.json"):
         assert (tmp_path / "remote" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
     remote = json.loads((tmp_path / "remote" / "solve.json").read_text())
@@ -228,7 +230,10 @@ def test_job_survives_a_killed_server_and_client_waits_for_a_late_one(tmp_path, 
     port = free_port()
     first = ServerProcess(tmp_path / "data", port=port).start()
     with DepthClient(first.target) as client:
-        job = client.submit(client.upload(scene_dir), SolveRequest(SolveOptions(iterations=400)))
+        job = client.submit(
+            client.upload(scene_dir),
+            refined(400),
+        )
         for event in client.watch(job):
             if event.progress.iteration >= 3:
                 break
@@ -257,7 +262,10 @@ def test_job_survives_a_killed_server_and_client_waits_for_a_late_one(tmp_path, 
 def test_sigterm_stops_gracefully_and_the_job_resumes(tmp_path, scene_dir):
     server = ServerProcess(tmp_path / "data").start()
     with DepthClient(server.target) as client:
-        job = client.submit(client.upload(scene_dir), SolveRequest(SolveOptions(iterations=400)))
+        job = client.submit(
+            client.upload(scene_dir),
+            refined(400),
+        )
         for event in client.watch(job):
             if event.progress.iteration >= 2:
                 break
@@ -339,7 +347,7 @@ def test_reflection_lists_the_services(server):
 def test_full_queue_and_cancelling_a_running_job(tmp_path, scene_dir):
     with ServerProcess(tmp_path / "data", "--max-queue", "1") as server, DepthClient(server.target) as client:
         scene_id = client.upload(scene_dir)
-        long = SolveRequest(SolveOptions(iterations=5000))
+        long = refined(5000)
         running = client.submit(scene_id, long)
         for event in client.watch(running):
             if event.status.state == pb.JOB_STATE_RUNNING:

@@ -17,8 +17,7 @@ import zstandard
 from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.ids import IdError, check_name
-from defocus_common.solve_options import SolveOptions, SolveRequest
-from tests.scenes import slanted_plane, texture, write_test_scene
+from tests.scenes import refined, slanted_plane, texture, write_test_scene
 from tests.server_process import ServerProcess, free_port
 from tests.service_attack import (
     TOKENS,
@@ -34,8 +33,8 @@ from tests.service_attack import (
     write_tokens,
 )
 
-SHORT = SolveRequest(SolveOptions(iterations=12))
-LONG = SolveRequest(SolveOptions(iterations=5000))
+SHORT = refined(12)
+LONG = refined(5000)
 
 
 @pytest.fixture(scope="module")
@@ -247,7 +246,10 @@ def test_a_full_disk_is_resource_exhausted_and_the_server_recovers_by_itself(tmp
             filler.unlink()
             with DepthClient(server.target) as client:  # the slot came back: one upload at a time is allowed
                 assert client.upload(scene_dir) == "synthetic-1"
-                job = client.submit("synthetic-1", SolveRequest(SolveOptions(iterations=400)))
+                job = client.submit(
+                    "synthetic-1",
+                    refined(400),
+                )
                 _running(client, job)
                 filler = fill_disk(disk)  # the job cannot write its result, nor its record
                 deadline = time.monotonic() + 120

@@ -50,9 +50,10 @@ def test_textured_fronto_parallel_plane_is_recovered_by_defocus_alone():
     depth = np.full((240, 320), 1.6, dtype=np.float32)
     frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0))]
     result = solve(_tensor(aif), frames, SmoothDepthPrior(240, 320), SolveOptions())
-    rmse = float(np.sqrt(np.mean((result.depth_m - 1.6) ** 2)))
-    assert rmse <= 0.005, rmse
-    assert result.alpha is None and result.iterations_run == 200
+    rmse = float(np.sqrt(np.mean((result.depth_m[8:-8, 8:-8] - 1.6) ** 2)))
+    assert rmse <= 0.002, rmse
+    assert result.alpha is None and result.iterations_run == 0  # the cost volume alone, unless dfd_refine
+    assert result.prior["cost_volume"]["hypotheses"] >= 16
     assert result.depth_m.shape == (240, 320) and result.depth_m.dtype == np.float32
 
 
@@ -126,7 +127,12 @@ def test_joint_loss_over_several_apertures_and_confidence():
     request = SolveRequest(SolveOptions(iterations=150), blurred="all", blurred_weights=(1.0, 1.0, 0.5))
     solved = solve_scene(scene, request)
     assert [f.f_number for f in solved.frames] == [4.0, 8.0, 16.0]
-    assert float(np.sqrt(np.mean((solved.result.depth_m - 2.0) ** 2))) < 0.02
+    inner = solved.result.depth_m[12:-12, 12:-12]  # the frame's edges lose light beyond it (zero flux)
+    assert float(np.sqrt(np.mean((inner - 2.0) ** 2))) < 0.03
+    assert float(np.median(inner)) == pytest.approx(2.0, rel=0.02)
+    # The AIF (f/22) is itself blurred: the paper's pinhole model puts the plane ~5 % too near.
+    pinhole = solve_scene(scene, SolveRequest(SolveOptions(aif_blur="ignore"), blurred="all")).result.depth_m
+    assert abs(float(np.median(pinhole[12:-12, 12:-12])) - 2.0) > 2 * abs(float(np.median(inner)) - 2.0)
     assert solved.metrics is not None and solved.metrics.delta1 == 1.0
     conf = solved.result.confidence
     assert conf.shape == (96, 128) and 0.0 <= conf.min() and conf.max() <= 1.0
@@ -142,8 +148,11 @@ def test_early_stop_on_a_plateau():
     aif = texture(48, 64)
     depth = np.full((48, 64), 1.8, dtype=np.float32)
     scene = make_scene(aif, depth)
-    solved = solve_scene(scene, SolveRequest(SolveOptions(iterations=400, early_stop_rel=1e-2, early_stop_patience=10)))
+    options = SolveOptions(iterations=400, early_stop_rel=1e-2, early_stop_patience=10, dfd_refine=True)
+    solved = solve_scene(scene, SolveRequest(options))
     assert solved.result.stopped_early and solved.result.iterations_run < 400
+    # The refinement returns its best iterate: never a higher loss than where it started.
+    assert solved.result.final_loss <= solved.result.loss_history[0] * (1 + 1e-6)
 
 
 def test_frame_selection():
@@ -171,8 +180,12 @@ def test_bad_solver_inputs():
         SolveOptions(iterations=0)
     with pytest.raises(ValueError, match="lr_latent must be finite and > 0"):
         SolveOptions(lr_latent=-1.0)
-    with pytest.raises(ValueError, match="side='near' leaves no depth"):
-        solve(aif, [frame], SmoothDepthPrior(16, 16), SolveOptions(side="near"))
+    with pytest.raises(ValueError, match="holds nothing beyond the focus distance"):
+        solve(aif, [frame], SmoothDepthPrior(16, 16), SolveOptions(dfd_far_m=0.5))
+    with pytest.raises(ValueError, match="dfd_near_m must be < dfd_far_m"):
+        SolveOptions(dfd_near_m=2.0, dfd_far_m=1.0)
+    with pytest.raises(ValueError, match="aif_blur must be one of"):
+        SolveOptions(aif_blur="maybe")
     with pytest.raises(ValueError, match="fix_latent leaves prior 'none' with nothing to optimise"):
         solve(aif, [frame], SmoothDepthPrior(16, 16), SolveOptions(fix_latent=True))
     with pytest.raises(ValueError, match="border_px=8 leaves no pixel"):
@@ -190,7 +203,7 @@ def test_near_side_prior_none():
     aif = texture(64, 64)
     depth = np.full((64, 64), 0.6, dtype=np.float32)
     frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0))]
-    options = SolveOptions(side="near", s_min=0.4, s_max=3.0, iterations=150)
+    options = SolveOptions(side="near", dfd_near_m=0.4)
     result = solve(_tensor(aif), frames, SmoothDepthPrior(64, 64), options)
     assert result.prior["depth_range_m"] == [0.4, 0.8]
     assert float(np.abs(result.depth_m - 0.6).mean()) < 0.01

@@ -1,0 +1,96 @@
+"""The defocus cost volume against independent references: numpy loops and the simulator's renders."""
+
+import numpy as np
+import pytest
+import torch
+
+from capture_agent.sim.optics import render_defocus as sim_render
+from defocus_common.lens import PAPER_LENS
+from depth_server.cost_volume import (
+    box_filter,
+    cost_volume,
+    fill_unconfident,
+    inverse_depth_hypotheses,
+)
+from depth_server.optics import coc_diameter_px
+from tests.scenes import slanted_plane, texture
+
+
+def _tensor(image: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32)).permute(2, 0, 1)[None]
+
+
+def test_box_filter_matches_a_brute_force_loop():
+    x = torch.rand(1, 2, 13, 17, dtype=torch.float64)
+    for window in (1, 3, 7, 41):
+        r = window // 2
+        expected = np.zeros((1, 2, 13, 17))
+        for i in range(13):
+            for j in range(17):
+                block = x[..., max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1].numpy()
+                expected[..., i, j] = block.mean(axis=(-2, -1))
+        np.testing.assert_allclose(box_filter(x, window).numpy(), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_fill_keeps_trusted_pixels_and_gives_the_rest_the_weighted_mean_of_their_neighbours():
+    u = torch.full((1, 1, 20, 20), 0.5, dtype=torch.float64)
+    u[..., :, 10:] = 0.25
+    confidence = torch.ones_like(u)
+    confidence[..., 9:11, 8:12] = 0.0  # the least confident pixels, across the step
+    u[..., 9:11, 8:12] = 7.0  # an arbitrary minimum: to be replaced
+    filled = fill_unconfident(u, confidence, quantile=0.02)
+    assert torch.equal(filled[confidence > 0], u[confidence > 0])
+    window = 15  # the first window holds trusted pixels: each hole gets their mean in a 15×15 box
+    for i, j in ((9, 8), (10, 11)):
+        r = window // 2
+        block_u = u[0, 0, max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1]
+        block_c = confidence[0, 0, max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1]
+        assert float(filled[0, 0, i, j]) == pytest.approx(float((block_u * block_c).sum() / block_c.sum()))
+
+
+def test_hypotheses_are_uniform_in_inverse_depth_fine_enough_and_bounded():
+    lenses = [PAPER_LENS.with_f_number(8.0), PAPER_LENS.with_f_number(4.0)]
+    u = inverse_depth_hypotheses(lenses, "far", None, None, step_px=0.5)
+    assert float(u[0]) == 0.0 and float(u[-1]) == pytest.approx(1 / PAPER_LENS.focus_distance_m)
+    steps = torch.diff(u)
+    assert torch.allclose(steps, steps[0])
+    coc = coc_diameter_px(1.0 / u[1:], lenses[1])
+    assert float(torch.diff(coc).abs().max()) <= 0.5 + 1e-9
+    with pytest.raises(ValueError, match=r"holds nothing beyond the focus distance 0.8 m"):
+        inverse_depth_hypotheses(lenses, "far", 0.3, 0.6)
+    with pytest.raises(ValueError, match=r"holds nothing before the focus distance 0.8 m"):
+        inverse_depth_hypotheses(lenses, "near", 1.0, 2.0)
+
+
+@pytest.mark.parametrize("aif_blur", ["model", "pinhole"])
+def test_a_textured_plane_is_found_from_the_simulators_renders(aif_blur):
+    image = texture(64, 80).astype(np.float64)
+    depth = np.full((64, 80), 2.2)
+    lenses = [PAPER_LENS.with_f_number(8.0), PAPER_LENS.with_f_number(4.0)]
+    aif_lens = PAPER_LENS.with_f_number(22.0)
+    aif = sim_render(image, depth, aif_lens) if aif_blur == "model" else image.astype(np.float32)
+    blurred = [_tensor(sim_render(image, depth, lens)) for lens in lenses]
+    result = cost_volume(_tensor(aif), blurred, lenses, [1.0, 1.0], aif_lens=aif_lens if aif_blur == "model" else None)
+    inner = result.depth_m[0, 0, 16:-16, 16:-16].numpy()
+    assert np.median(inner) == pytest.approx(2.2, rel=0.01)
+    assert np.mean(np.abs(inner - 2.2) / 2.2 < 0.03) > 0.9  # the raw per-pixel minimum, before any filtering
+    assert result.depth_m.shape == (1, 1, 64, 80) and result.confidence.shape == (1, 1, 64, 80)
+    assert 0.0 <= float(result.confidence.min()) and float(result.confidence.max()) <= 1.0
+
+
+def test_a_slanted_plane_and_the_confidence_of_a_textureless_patch():
+    image = texture(64, 96).astype(np.float64)
+    image[:, :24] = 0.3  # no texture: no defocus cue
+    depth = slanted_plane(64, 96, 1.4, 3.0).astype(np.float64)
+    lens, aif_lens = PAPER_LENS.with_f_number(4.0), PAPER_LENS.with_f_number(22.0)
+    result = cost_volume(
+        _tensor(sim_render(image, depth, aif_lens)), [_tensor(sim_render(image, depth, lens))], [lens], [1.0],
+        aif_lens=aif_lens,
+    )  # fmt: skip
+    estimate = result.depth_m[0, 0].numpy()
+    textured = (slice(12, -12), slice(36, -12))
+    ratio = estimate[textured] / depth[textured]
+    assert np.median(ratio) == pytest.approx(1.0, abs=0.02)
+    assert np.mean(np.abs(ratio - 1) < 0.05) > 0.8  # the raw per-pixel minimum, one blurred frame
+    confidence = result.confidence[0, 0].numpy()
+    assert confidence[12:-12, 2:12].mean() < 0.5 * confidence[textured].mean()
