@@ -7,11 +7,12 @@ RAW decoding) at f/22 + f/8 + f/4, focus 0.8 m, 50 mm, and solved as `depth-serv
 border left out), in one run:
 
     flat plane at the ground truth's median depth     (the trivial baseline)
-    cost volume alone, AIF blur ignored                (the simplest classic method: the paper's model)
-    cost volume alone, AIF blur modelled
-    the whole solve (cost volume, then refinement through the exact scatter model)
+    cost volume, AIF blur ignored                      (the simplest classic method, the paper's model)
+    cost volume, AIF blur modelled                     (the default solve of prior none)
+    cost volume, then --dfd-refine                     (refinement through the exact scatter model)
 
-and the time of the whole solve and its peak memory (RSS above the start).
+and the time of each solve and its peak memory (RSS above the start). Then the time of the default
+solve against image size and largest CoC (the TUM frame resampled, simulated at a pitch that gives it).
 
     python -m bench.dfd_bench [--pitch-um 40] [--iterations 200]      # from the repository root
 """
@@ -83,7 +84,10 @@ def row(name: str, values: dict[str, float]) -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--pitch-um", type=float, help="working pixel pitch in µm (default f / fx, as the demo)")
-    parser.add_argument("--iterations", type=int, default=200)
+    parser.add_argument(
+        "--iterations", type=int, default=200, help="refinement iterations of the --dfd-refine row (0: no such row)"
+    )
+    parser.add_argument("--skip-timing", action="store_true", help="leave out the time against image size")
     args = parser.parse_args()
     pitch = None if args.pitch_um is None else args.pitch_um * 1e-6
     with tempfile.TemporaryDirectory() as tmp:
@@ -93,20 +97,24 @@ def main() -> None:
             valid = scene.measured
             flat = np.full(scene.depth_m.shape, float(np.median(scene.depth_m[valid])), np.float32)
             results = {"flat plane at the ground truth's median": score(flat, scene)}
-            for aif_blur in ("ignore", "model"):
-                options = SolveOptions(iterations=args.iterations, aif_blur=aif_blur)
+            variants = {
+                "cost volume, AIF blur ignore": SolveOptions(aif_blur="ignore"),
+                "cost volume, AIF blur model (default)": SolveOptions(),
+            }
+            if args.iterations > 0:
+                variants["cost volume, then --dfd-refine"] = SolveOptions(iterations=args.iterations, dfd_refine=True)
+            for label, options in variants.items():
                 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
                 start = time.perf_counter()
                 solved = solve_scene(data, SolveRequest(options, prior="none", blurred="all"))
                 seconds = time.perf_counter() - start
                 peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
                 result = solved.result
-                results[f"cost volume alone, AIF blur {aif_blur}"] = score(result.initial_depth_m, scene)
-                results[f"whole solve, AIF blur {aif_blur}"] = score(result.depth_m, scene)
+                results[label] = score(result.depth_m, scene)
                 cv = result.prior["cost_volume"]
                 print(
-                    f"{name} aif_blur={aif_blur}: {seconds:.1f} s ({cv['seconds']:.1f} s cost volume, "
-                    f"{cv['hypotheses']} hypotheses; {result.iterations_run} refinement iterations), "
+                    f"{name}, {label}: {seconds:.1f} s ({cv['seconds']:.1f} s cost volume, {cv['hypotheses']} "
+                    f"hypotheses; {result.iterations_run} refinement iterations), "
                     f"peak RSS growth {max(peak_mb, 0):.0f} MB"
                 )
             h, w = scene.depth_m.shape
@@ -116,6 +124,40 @@ def main() -> None:
             for label, values in results.items():
                 print(row(label, values))
             print()
+    if not args.skip_timing:
+        timing([(640, 480), (1126, 750)], 15.0)
+
+
+def timing(sizes: list[tuple[int, int]], max_coc_px: float) -> None:
+    """Time and peak RSS of the default solve (two blurred frames) against image size."""
+    import torch
+    import torch.nn.functional as F
+
+    from capture_agent.sim.optics import render_defocus as sim_render
+    from defocus_common.lens import ThinLens
+    from depth_server.prior import SmoothDepthPrior
+    from depth_server.solve import BlurredFrame, solve
+
+    base = sample_sim_scene()
+    print("| size | largest CoC (px) | hypotheses | seconds | peak RSS growth (MB) |\n| --- | --- | --- | --- | --- |")
+    for w, h in sizes:
+        rgb = torch.from_numpy(base.radiance).permute(2, 0, 1)[None]
+        rgb = F.interpolate(rgb, (h, w), mode="bilinear", align_corners=False)[0].permute(1, 2, 0).numpy()
+        depth = F.interpolate(torch.from_numpy(base.depth_m)[None, None], (h, w), mode="nearest")[0, 0].numpy()
+        far = float(depth.max())
+        # the pitch at which f/4's CoC at the farthest depth is max_coc_px
+        pitch = 0.05**2 / (4.0 * (0.8 - 0.05)) * (far - 0.8) / far / max_coc_px
+        lens = lambda n, p=pitch: ThinLens(0.05, 0.8, n, p)  # noqa: E731
+        tensor = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32)).permute(2, 0, 1)[None]  # noqa: E731
+        aif = tensor(sim_render(rgb, depth, lens(22.0)))
+        frames = [BlurredFrame(tensor(sim_render(rgb, depth, lens(n))), lens(n)) for n in (8.0, 4.0)]
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        start = time.perf_counter()
+        result = solve(aif, frames, SmoothDepthPrior(h, w), SolveOptions(), aif_lens=lens(22.0))
+        seconds = time.perf_counter() - start
+        peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+        print(f"| {w}×{h} | {max_coc_px:g} | {result.prior['cost_volume']['hypotheses']} | {seconds:.1f} | "
+              f"{max(peak_mb, 0):.0f} |")  # fmt: skip
 
 
 if __name__ == "__main__":
