@@ -38,10 +38,6 @@ class ThinLens:
         """The same lens and focus stopped to another aperture."""
         return dataclasses.replace(self, f_number=f_number)
 
-    def with_pixel_pitch(self, pixel_pitch_m: float) -> ThinLens:
-        """The same lens imaged at another working pitch (another resolution of the same frame)."""
-        return dataclasses.replace(self, pixel_pitch_m=pixel_pitch_m)
-
     @property
     def coc_scale_px(self) -> float:
         """f² / (N (F − f) s): the CoC in pixels is this times |d − F| / d."""

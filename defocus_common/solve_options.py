@@ -15,6 +15,7 @@ PSF_NAMES = ("disc", "gaussian")
 SIDES = ("far", "near")
 AIF_BLUR = ("model", "ignore")
 AGGREGATIONS = ("box", "guided")
+INITS = ("dfd", "paper")
 
 
 @dataclass(frozen=True)
@@ -46,6 +47,8 @@ class SolveOptions:
         dfd_refine: prior ``none``: after the cost volume, run ``iterations`` steps of the exact scatter
             model on a smooth correction (best iterate kept, early stop on by default). Off by default: on
             the benchmark frames it lowered the loss but not the depth error (bench/dfd_bench.py).
+        init: the affine map's start (prior ``marigold-lcm``): ``"dfd"`` — a, b from a least-squares fit of
+            the prior's first depth to the cost volume's on its confident pixels; ``"paper"`` — a = b = 0.
     """
 
     iterations: int = 200
@@ -67,6 +70,7 @@ class SolveOptions:
     dfd_far_m: float | None = None
     dfd_aggregation: str = "box"
     dfd_refine: bool = False
+    init: str = "dfd"
 
     def __post_init__(self) -> None:
         def positive(name: str) -> None:
@@ -94,6 +98,8 @@ class SolveOptions:
             raise ValueError(f"SolveOptions.border_px must be ≥ 0 or None, got {self.border_px!r}")
         if self.aif_blur not in AIF_BLUR:
             raise ValueError(f"SolveOptions.aif_blur must be one of {AIF_BLUR}, got {self.aif_blur!r}")
+        if self.init not in INITS:
+            raise ValueError(f"SolveOptions.init must be one of {INITS}, got {self.init!r}")
         if self.dfd_aggregation not in AGGREGATIONS:
             raise ValueError(
                 f"SolveOptions.dfd_aggregation must be one of {AGGREGATIONS}, got {self.dfd_aggregation!r}"
@@ -194,6 +200,12 @@ def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool 
     group.add_argument(
         "--dfd-refine", action="store_true", help="prior none: refine the cost volume's depth through the scatter model"
     )
+    group.add_argument(
+        "--init",
+        choices=INITS,
+        default=defaults.init,
+        help="marigold-lcm: start a, b from the cost volume's depth (dfd, default) or at 0 (paper)",
+    )
     group.add_argument("--seed", type=int, default=defaults.seed)
     group.add_argument("--eval-min-m", type=float, default=1e-3, help="metrics: nearest valid reference depth")
     group.add_argument("--eval-max-m", type=float, default=math.inf, help="metrics: farthest valid reference depth")
@@ -218,6 +230,7 @@ def solve_request_from_args(args: argparse.Namespace) -> SolveRequest:
         dfd_far_m=args.dfd_far_m,
         dfd_aggregation=args.dfd_aggregation,
         dfd_refine=args.dfd_refine,
+        init=args.init,
     )
     blurred: Sequence[float | str] | str | None = args.blurred
     if blurred is not None and "all" in blurred:

@@ -149,6 +149,7 @@ def request_to_proto(request: SolveRequest) -> pb.SolveOptions:
         aif_blur=o.aif_blur,
         dfd_aggregation=o.dfd_aggregation,
         dfd_refine=o.dfd_refine,
+        init=o.init,
         eval_min_m=request.eval_range_m[0],
         eval_max_m=request.eval_range_m[1],
     )
@@ -186,6 +187,7 @@ def request_from_proto(message: pb.SolveOptions, marigold: str | None = None) ->
         "dfd_far_m",
         "dfd_aggregation",
         "dfd_refine",
+        "init",
     )
     values = {f: getattr(message, f) if message.HasField(f) else getattr(defaults, f) for f in fields}
     if message.blurred_all and message.blurred_f_numbers:

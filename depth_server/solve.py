@@ -71,8 +71,8 @@ class SolveResult:
     """α and β after each iteration (empty for priors without the affine scale)."""
     beta_history: list[float] = field(default_factory=list)
     initial_depth_m: np.ndarray | None = None
-    """The weight-free path's start: the cost volume's depth alone (unconfident pixels filled) [H, W];
-    None for other priors."""
+    """The cost volume's depth alone (unconfident pixels filled) [H, W]: the weight-free path's start, and
+    what Marigold's α, β are fitted to with ``init="dfd"``; None when no cost volume ran."""
 
 
 class AffineDepth:
@@ -97,25 +97,6 @@ class AffineDepth:
         return 0.0, self.s_min + self.s_max
 
 
-class MetricDepth:
-    """The identity, for a prior whose field is already depth in metres within [lo, hi]."""
-
-    def __init__(self, lo: float, hi: float) -> None:
-        self.lo, self.hi = lo, hi
-
-    def param_groups(self) -> list[dict[str, Any]]:
-        return []
-
-    def __call__(self, depth_m: torch.Tensor) -> torch.Tensor:
-        return depth_m
-
-    def alpha_beta(self) -> tuple[None, None]:
-        return None, None
-
-    def depth_range(self) -> tuple[float, float]:
-        return self.lo, self.hi
-
-
 class BoundedDepth:
     """d_m = lo + (hi − lo)·d for a prior that is already a bounded field."""
 
@@ -133,6 +114,13 @@ class BoundedDepth:
 
     def depth_range(self) -> tuple[float, float]:
         return self.lo, self.hi
+
+
+class MetricDepth(BoundedDepth):
+    """The identity, for a prior whose field is already depth in metres within [lo, hi]."""
+
+    def __call__(self, depth_m: torch.Tensor) -> torch.Tensor:
+        return depth_m
 
 
 def side_bounds(s_min: float, s_max: float, focus_distance_m: float, side: str) -> tuple[float, float]:
@@ -200,8 +188,6 @@ def confidence_map(
 
 
 DFD_EARLY_STOP_REL = 1e-3  # prior none stops on this plateau unless the options give another
-REFINE_COC_PX = 6.0  # the weight-free refinement fits where the largest CoC is about this many pixels
-REFINE_MAX_FACTOR = 4
 
 
 class _Fit:
@@ -215,10 +201,8 @@ class _Fit:
         border: int,
         aif_lens: ThinLens | None,
         depth_range: tuple[float, float],
-        factor: int = 1,
     ) -> None:
-        self.aif, self.frames, self.options, self.border, self.factor = aif, list(frames), options, border, factor
-        self.aif_lens, self.depth_range = aif_lens, depth_range
+        self.aif, self.frames, self.options = aif, list(frames), options
         shape = (aif.shape[-2], aif.shape[-1])
         self.mask = _border_mask(shape, border, aif.device)
         self.normaliser = sum(f.weight for f in frames) * float(self.mask.sum()) * aif.shape[1]
@@ -230,30 +214,6 @@ class _Fit:
             self.relatives = [
                 RelativeBlur(options.psf, f.lens.f_number / aif_lens.f_number, self.max_coc_px + 1) for f in frames
             ]
-
-    def coarser(self, factor: int) -> _Fit:
-        """The same fit on pixels ``factor`` times larger (area-averaged images, pitch × factor)."""
-        h, w = (self.aif.shape[-2] // factor) * factor, (self.aif.shape[-1] // factor) * factor
-
-        def down(image: torch.Tensor) -> torch.Tensor:
-            return F.avg_pool2d(image[..., :h, :w], factor)
-
-        frames = [
-            BlurredFrame(down(f.image), f.lens.with_pixel_pitch(f.lens.pixel_pitch_m * factor), f.weight, f.name)
-            for f in self.frames
-        ]
-        aif_lens = self.aif_lens
-        if aif_lens is not None:
-            aif_lens = aif_lens.with_pixel_pitch(aif_lens.pixel_pitch_m * factor)
-        border = max(1, -(-self.border // factor))
-        return _Fit(down(self.aif), frames, self.options, border, aif_lens, self.depth_range, factor)
-
-    def depth(self, depth_m: torch.Tensor) -> torch.Tensor:
-        """A full-resolution depth map at this fit's resolution (the mean of inverse depth per cell)."""
-        if self.factor == 1:
-            return depth_m
-        h, w = self.aif.shape[-2] * self.factor, self.aif.shape[-1] * self.factor
-        return 1.0 / F.avg_pool2d(1.0 / depth_m[..., :h, :w], self.factor)
 
     def render(self, depth_m: torch.Tensor) -> list[torch.Tensor]:
         out = []
@@ -269,11 +229,11 @@ class _Fit:
         return total / self.normaliser
 
 
-def start_from_cost_volume(
-    aif: torch.Tensor, frames: Sequence[BlurredFrame], prior: DepthPrior, options: SolveOptions, aif_lens
-) -> tuple[MetricDepth, CostVolumeResult, torch.Tensor]:
-    """Estimate depth with the cost volume, fill its unconfident pixels, and hand it to a metric prior as its
-    start; returns the mapping, the estimate and the start's depth (m)."""
+def estimate_depth(
+    aif: torch.Tensor, frames: Sequence[BlurredFrame], options: SolveOptions, aif_lens: ThinLens | None
+) -> tuple[CostVolumeResult, torch.Tensor, tuple[float, float]]:
+    """The cost volume's estimate, its start depth (m; unconfident pixels filled, median filtered) and the
+    depth bounds [near, far] (far capped at FAR_LIMIT_M)."""
     estimate = cost_volume(
         aif,
         [f.image for f in frames],
@@ -288,9 +248,22 @@ def start_from_cost_volume(
     )
     lo, hi = estimate.bounds_m
     hi = min(hi, FAR_LIMIT_M)
-    start = cost_volume_depth(estimate).clamp(1.0 / hi, 1.0 / lo)
-    prior.initialise(start, (1.0 / hi, 1.0 / lo))
-    return MetricDepth(lo, hi), estimate, 1.0 / start
+    return estimate, 1.0 / cost_volume_depth(estimate).clamp(1.0 / hi, 1.0 / lo), (lo, hi)
+
+
+def fit_affine(mapping: AffineDepth, relative: torch.Tensor, depth_m: torch.Tensor, confidence: torch.Tensor) -> None:
+    """Start a, b from the least-squares fit depth_m ≈ α·relative + β on the more confident half of the
+    pixels (α, β kept inside the affine map's open ranges (0, s_max) and (0, s_min))."""
+    mask = (confidence >= torch.quantile(confidence.flatten().float(), 0.5).to(confidence.dtype)).flatten()
+    x, y = relative.flatten()[mask].double(), depth_m.flatten()[mask].double()
+    design = torch.stack([x, torch.ones_like(x)], dim=1)
+    alpha, beta = torch.linalg.lstsq(design, y[:, None]).solution[:, 0].tolist()
+    eps = 1e-3
+    alpha = min(max(alpha, eps * mapping.s_max), (1 - eps) * mapping.s_max)
+    beta = min(max(beta, eps * mapping.s_min), (1 - eps) * mapping.s_min)
+    with torch.no_grad():
+        mapping.a.fill_(math.log(alpha / (mapping.s_max - alpha)))
+        mapping.b.fill_(math.log(beta / (mapping.s_min - beta)))
 
 
 def solve(
@@ -334,12 +307,19 @@ def solve(
 
     # Parameters: the prior's (z_T, or the correction grid over the cost volume's start) and (a, b).
     estimate = start_depth = None
+    weight_free = not prior.affine and getattr(prior, "metric", False)
+    if weight_free or (prior.affine and options.init == "dfd"):
+        estimate, start_depth, bounds = estimate_depth(aif, frames, options, modelled_aif)
     if prior.affine:
         mapping: AffineDepth | BoundedDepth | MetricDepth = AffineDepth(
             options.s_min, options.s_max, options.lr_scale, device
         )
-    elif getattr(prior, "metric", False):
-        mapping, estimate, start_depth = start_from_cost_volume(aif, frames, prior, options, modelled_aif)
+        if estimate is not None:
+            with torch.no_grad():
+                fit_affine(mapping, prior.relative_depth(), start_depth, estimate.confidence)
+    elif weight_free:
+        prior.initialise(1.0 / start_depth, (1.0 / bounds[1], 1.0 / bounds[0]))
+        mapping = MetricDepth(*bounds)
     else:
         mapping = BoundedDepth(*side_bounds(options.s_min, options.s_max, focus, options.side))
     groups = prior.param_groups(options.fix_latent) + mapping.param_groups()
@@ -353,31 +333,25 @@ def solve(
 
     shape = (aif.shape[-2], aif.shape[-1])
     border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
-    full = _Fit(aif, frames, options, border, modelled_aif, mapping.depth_range())
-    # The weight-free refinement corrects low spatial frequencies only: it fits at a resolution where the
-    # largest CoC is a few pixels (same optics, coarser pixels), which makes an iteration many times cheaper.
-    factor = 1
-    if estimate is not None:
-        factor = max(1, min(REFINE_MAX_FACTOR, int(full.max_coc_px // REFINE_COC_PX)))
-    fit = full if factor == 1 else full.coarser(factor)
+    fit = _Fit(aif, frames, options, border, modelled_aif, mapping.depth_range())
     setup_s = time.perf_counter() - start
     history: list[float] = []
     alphas: list[float] = []
     betas: list[float] = []
     stopped_early = False
-    keep_best = estimate is not None  # the weight-free path returns its best iterate
+    keep_best = weight_free  # the weight-free path returns its best iterate
     early_stop_rel = options.early_stop_rel
     if keep_best and early_stop_rel is None:
         early_stop_rel = DFD_EARLY_STOP_REL
     best: tuple[float, torch.Tensor] | None = None
-    iterations = 0 if estimate is not None and not options.dfd_refine else options.iterations
+    iterations = 0 if weight_free and not options.dfd_refine else options.iterations
     loop_start = time.perf_counter()
     for iteration in range(iterations):
         optimiser.zero_grad(set_to_none=True)
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
         depth = mapping(relative)
-        loss = fit.data_loss(fit.render(fit.depth(depth))) + prior.regulariser()
+        loss = fit.data_loss(fit.render(depth)) + prior.regulariser()
         if keep_best and (best is None or float(loss.detach()) < best[0]):
             best = (float(loss.detach()), depth.detach().clone())
         loss.backward()
@@ -402,10 +376,12 @@ def solve(
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
-        if best is not None and best[0] < float(fit.data_loss(fit.render(fit.depth(depth))) + prior.regulariser()):
+        rendered = fit.render(depth)
+        final_loss = float(fit.data_loss(rendered) + prior.regulariser())
+        if best is not None and best[0] < final_loss:
             depth = best[1]
-        rendered = full.render(depth)
-        final_loss = float(full.data_loss(rendered) + prior.regulariser())
+            rendered = fit.render(depth)
+            final_loss = float(fit.data_loss(rendered) + prior.regulariser())
         confidence = confidence_map(depth, frames, rendered, options)
         if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless
             curve = estimate.confidence / torch.quantile(estimate.confidence.flatten().float(), 0.95).clamp_min(1e-12)
@@ -432,7 +408,6 @@ def solve(
             prior.describe(),
             border_px=border,
             depth_range_m=list(mapping.depth_range()),
-            refine_pixel_factor=factor,
             aif_blur=options.aif_blur if aif_lens is not None else "ignore (no AIF lens given)",
             **({} if estimate is None else {"cost_volume": estimate.describe()}),
         ),

@@ -63,10 +63,28 @@ def test_affine_scale_is_recovered_with_an_oracle_relative_depth():
     aif = texture(96, 128)
     depth = slanted_plane(96, 128, 1.0, 2.2)
     frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0))]
-    result = solve(_tensor(aif), frames, OraclePrior(depth), SolveOptions(fix_latent=True, iterations=600))
+    result = solve(
+        _tensor(aif), frames, OraclePrior(depth), SolveOptions(fix_latent=True, iterations=600, init="paper")
+    )
     assert result.alpha == pytest.approx(1.2, rel=0.01)
     assert result.beta == pytest.approx(1.0, rel=0.01)
     assert result.loss_history[-1] < 1e-3 * result.loss_history[0]
+
+
+def test_a_and_b_start_from_the_cost_volume_and_settle_many_times_sooner():
+    aif = texture(96, 128)
+    depth = slanted_plane(96, 128, 1.0, 2.2)
+    frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0))]
+
+    def iterations_to_settle(init: str) -> int:
+        scales = []
+        options = SolveOptions(fix_latent=True, iterations=600, init=init)
+        solve(_tensor(aif), frames, OraclePrior(depth), options, progress=lambda p: scales.append((p.alpha, p.beta)))
+        off = [abs(a / 1.2 - 1) > 0.01 or abs(b / 1.0 - 1) > 0.01 for a, b in scales]
+        return max((i + 1 for i, bad in enumerate(off) if bad), default=0)
+
+    paper, dfd = iterations_to_settle("paper"), iterations_to_settle("dfd")
+    assert paper > 300 and dfd < paper / 5, (paper, dfd)
 
 
 def test_marigold_path_runs_decreases_the_loss_and_keeps_the_latent_on_its_sphere(tmp_path):
