@@ -139,7 +139,8 @@ def timing(sizes: list[tuple[int, int]], max_coc_px: float) -> None:
     from depth_server.solve import BlurredFrame, solve
 
     base = sample_sim_scene()
-    print("| size | largest CoC (px) | hypotheses | seconds | peak RSS growth (MB) |\n| --- | --- | --- | --- | --- |")
+    print("| size | largest CoC (px) | hypotheses | seconds | peak RSS growth (MB) | process peak RSS (MB) |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for w, h in sizes:
         rgb = torch.from_numpy(base.radiance).permute(2, 0, 1)[None]
         rgb = F.interpolate(rgb, (h, w), mode="bilinear", align_corners=False)[0].permute(1, 2, 0).numpy()
@@ -156,8 +157,9 @@ def timing(sizes: list[tuple[int, int]], max_coc_px: float) -> None:
         result = solve(aif, frames, SmoothDepthPrior(h, w), SolveOptions(), aif_lens=lens(22.0))
         seconds = time.perf_counter() - start
         peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+        peak_total = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(f"| {w}×{h} | {max_coc_px:g} | {result.prior['cost_volume']['hypotheses']} | {seconds:.1f} | "
-              f"{max(peak_mb, 0):.0f} |")  # fmt: skip
+              f"{max(peak_mb, 0):.0f} | {peak_total:.0f} |")  # fmt: skip
 
 
 if __name__ == "__main__":
