@@ -398,7 +398,8 @@ def _remote(args: argparse.Namespace) -> int:
         metadata = client.solve(args.scene, args.out, request, progress)
         bar.close()
         scale = "" if not metadata.HasField("alpha") else f", alpha {metadata.alpha:.4f} m, beta {metadata.beta:.4f} m"
-        print(f"{metadata.iterations_run} iterations, final loss {metadata.final_loss:.3e}{scale}")
+        steps = f"{metadata.iterations_run} iterations" if metadata.iterations_run else "the cost volume, no iterations"
+        print(f"{steps}, final loss {metadata.final_loss:.3e}{scale}")
         print(f"wrote {args.out}/")
     return 0
 

@@ -171,10 +171,16 @@ def _run_solve(args: argparse.Namespace) -> int:
         return 2
     bar.close()
     result = solved.result
-    print(
-        f"{result.iterations_run} iterations in {result.timings['solve_s']:.1f} s "
-        f"({result.timings['per_iteration_s']:.3f} s/it), final loss {result.final_loss:.3e}"
-    )
+    volume = result.prior.get("cost_volume")
+    if volume is not None:
+        print(f"cost volume: {volume['hypotheses']} inverse-depth hypotheses in {volume['seconds']:.1f} s")
+    if result.iterations_run:
+        print(
+            f"{result.iterations_run} iterations in {result.timings['solve_s']:.1f} s "
+            f"({result.timings['per_iteration_s']:.3f} s/it), final loss {result.final_loss:.3e}"
+        )
+    else:
+        print(f"no iterations (--dfd-refine adds them), loss {result.final_loss:.3e}")
     print(
         f"depth {result.depth_m.min():.3f}–{result.depth_m.max():.3f} m; frames "
         + ", ".join(f"f/{f.f_number:g}" for f in solved.frames)
