@@ -24,7 +24,7 @@ from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.files import refuse_overwrite
 from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveRequest
-from defocus_common.wire import CHUNK_BYTES, EncodedArray, encode_array, request_to_proto
+from defocus_common.wire import CHUNK_BYTES, EncodedArray, encode_array, manifest_digest, request_to_proto
 
 RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
 _RESULT_NAME = re.compile(r"[A-Za-z0-9._-]{1,128}")  # a result file is a plain name inside the output folder
@@ -170,8 +170,7 @@ class DepthClient:
                 return None
             raise
         if manifest is not None:
-            ours = hashlib.sha256(manifest.SerializeToString(deterministic=True)).hexdigest()
-            if reply.manifest_sha256 != ours:
+            if reply.manifest_sha256 != manifest_digest(manifest):
                 return None
         return {a.name: a.received for a in reply.arrays}
 

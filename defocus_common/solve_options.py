@@ -27,7 +27,7 @@ class SolveOptions:
         lr_latent: learning rate of z_T (paper: 1.5e-3).
         lr_scale: learning rate of a and b (paper: 5e-3).
         s_min, s_max: scene bounds in metres (paper: 1.49, 3.5). For the affine map they bound the
-            offset and the scale; for prior ``none`` they are the depth range itself.
+            offset and the scale (prior ``none`` takes its range from ``dfd_near_m`` and ``dfd_far_m``).
         psf: ``"disc"`` or ``"gaussian"``.
         max_window: largest PSF window in pixels (odd; paper: 63).
         fix_latent: optimise a and b only, z_T fixed (the paper's ablation).

@@ -52,6 +52,11 @@ def encode_array(name: str, array: np.ndarray) -> EncodedArray:
     return EncodedArray(manifest, data)
 
 
+def manifest_digest(manifest: pb.SceneManifest) -> str:
+    """sha256 of a scene manifest serialised deterministically: which upload a server's bytes belong to."""
+    return hashlib.sha256(manifest.SerializeToString(deterministic=True)).hexdigest()
+
+
 def check_array_manifest(m: pb.ArrayManifest) -> None:
     """Internal consistency of one array's manifest (dtype, shape, lengths, digest form)."""
     if m.dtype not in ARRAY_DTYPES:

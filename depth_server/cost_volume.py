@@ -4,7 +4,7 @@ For each hypothesis u = 1/d (uniform in u: the CoC is linear in 1/d), every blur
 predicted from the AIF by one shift-invariant blur (the relative PSF when the AIF's own defocus is
 modelled, :mod:`depth_server.optics.relative`), computed by FFT with zero padding — exactly the scatter
 model for a constant depth, borders included. The matching cost is the weighted squared residual,
-aggregated edge-aware with a guided filter whose guide is the AIF (or a box filter). The minimum is
+aggregated over a box (or edge-aware, by a guided filter whose guide is the AIF). The minimum is
 streamed over the hypotheses, so memory is O(H·W) whatever their number, and refined to sub-hypothesis
 precision by a parabola through the best cost and its neighbours.
 
@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from defocus_common.lens import ThinLens
 from depth_server.optics.coc import coc_diameter_px
 from depth_server.optics.psf import get_psf
-from depth_server.optics.relative import RelativeBlur
+from depth_server.optics.relative import RelativeBlur, psf_kernel
 
 AGGREGATIONS = ("guided", "box")
 FAR_LIMIT_M = 60.0  # the depth written for "at infinity": beyond it the CoC moves by < F/60 of its range
@@ -90,12 +90,9 @@ def _fast_size(n: int) -> int:
 
 def _kernel_spectrum(coc_px: float, psf, shape: tuple[int, int], reach: int, device, dtype) -> torch.Tensor:
     """rfft2 of the normalised PSF of diameter ``coc_px`` centred at (0, 0) of an array of ``shape``."""
-    offsets = torch.arange(-reach, reach + 1, device=device, dtype=torch.float64)
-    dist = torch.sqrt(offsets[:, None] ** 2 + offsets[None, :] ** 2)
-    weight = psf.weight(dist, torch.full_like(dist, coc_px))
-    full = torch.zeros(shape, device=device, dtype=torch.float64)
-    full[: 2 * reach + 1, : 2 * reach + 1] = weight / weight.sum()
-    return torch.fft.rfft2(torch.roll(full, (-reach, -reach), (0, 1)).to(dtype))
+    full = torch.zeros(shape, dtype=torch.float64)
+    full[: 2 * reach + 1, : 2 * reach + 1] = psf_kernel(psf, torch.tensor(coc_px), reach)
+    return torch.fft.rfft2(torch.roll(full, (-reach, -reach), (0, 1)).to(device, dtype))
 
 
 def box_filter(x: torch.Tensor, window: int) -> torch.Tensor:
@@ -153,14 +150,13 @@ def cost_volume_depth(estimate: CostVolumeResult, median_px: int = MEDIAN_PX) ->
     return median_blur(filled, median_px) if median_px > 1 else filled
 
 
-def _aggregate(
-    cost: torch.Tensor, guide: torch.Tensor, method: str, window: int, eps: float, subsample: int = 2
-) -> torch.Tensor:
-    if method == "box":
+def _aggregate(cost: torch.Tensor, guide: torch.Tensor | None, window: int, eps: float) -> torch.Tensor:
+    """A box mean, or with a guide kornia's (fast, subsampled) guided filter."""
+    if guide is None:
         return box_filter(cost, window)
     from kornia.filters import guided_blur
 
-    return guided_blur(guide, cost, window, eps, subsample=subsample)
+    return guided_blur(guide, cost, window, eps, subsample=2)
 
 
 def cost_volume(
@@ -205,8 +201,10 @@ def cost_volume(
     h, w = aif.shape[-2:]
     shape = (_fast_size(h + 2 * reach), _fast_size(w + 2 * reach))  # ≥ the linear convolution's extent
     spectrum = torch.fft.rfft2(F.pad(aif, (reach, shape[1] - w - reach, reach, shape[0] - h - reach)))
-    guide = aif.mean(dim=1, keepdim=True)
-    guide = guide / guide.amax().clamp_min(1e-12)
+    guide = None
+    if aggregation == "guided":
+        guide = aif.mean(dim=1, keepdim=True)
+        guide = guide / guide.amax().clamp_min(1e-12)
     total_weight = float(sum(weights))
 
     best = torch.full((1, 1, h, w), math.inf, device=device, dtype=dtype)
@@ -219,7 +217,7 @@ def cost_volume(
             predicted = torch.fft.irfft2(spectrum * _kernel_spectrum(float(c[k]), kernel, shape, reach, device, dtype),
                                          s=shape)[..., reach : reach + h, reach : reach + w]  # fmt: skip
             cost += (weight / total_weight) * ((predicted - image) ** 2).mean(dim=1, keepdim=True)
-        cost = _aggregate(cost, guide, aggregation, window, guided_eps)
+        cost = _aggregate(cost, guide, window, guided_eps)
         right = torch.where(best_index == k - 1, cost, right)
         far_from_best = (best_index - k).abs() >= 2
         second = torch.where(far_from_best, torch.minimum(second, cost), second)
@@ -244,13 +242,13 @@ def cost_volume(
     sharpness = torch.where(finite, curvature / (best + 1e-12), torch.zeros_like(best))
     uniqueness = torch.where(torch.isfinite(second), 1.0 - best / second.clamp_min(1e-20), torch.ones_like(best))
     confidence = (sharpness / (1.0 + sharpness)) * uniqueness.clamp(0.0, 1.0)
-    bounds = (float(depths[-1]) if math.isfinite(float(depths[-1])) else math.inf, float(depths[0]))
+    bounds = sorted((float(depths[0]), float(depths[-1])))
     return CostVolumeResult(
         depth_m=depth.to(dtype),
         inverse_depth=inverse.to(dtype),
         confidence=confidence.to(dtype),
         hypotheses=len(u),
-        bounds_m=(min(bounds), max(bounds)),
+        bounds_m=(bounds[0], bounds[1]),
         seconds=time.perf_counter() - start,
         aggregation=aggregation,
     )

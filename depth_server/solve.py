@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
-from depth_server.cost_volume import FAR_LIMIT_M, CostVolumeResult, cost_volume, cost_volume_depth
+from depth_server.cost_volume import FAR_LIMIT_M, CostVolumeResult, box_filter, cost_volume, cost_volume_depth
 from depth_server.optics import coc_diameter_px, plan_window, render_defocus
 from depth_server.optics.coc import coc_ddepth_px_per_m
 from depth_server.optics.psf import get_psf
@@ -97,8 +97,8 @@ class AffineDepth:
         return 0.0, self.s_min + self.s_max
 
 
-class BoundedDepth:
-    """d_m = lo + (hi − lo)·d for a prior that is already a bounded field."""
+class MetricDepth:
+    """The identity, for a prior whose field is already depth in metres within [lo, hi] (prior ``none``)."""
 
     def __init__(self, lo: float, hi: float) -> None:
         self.lo, self.hi = lo, hi
@@ -106,32 +106,14 @@ class BoundedDepth:
     def param_groups(self) -> list[dict[str, Any]]:
         return []
 
-    def __call__(self, relative: torch.Tensor) -> torch.Tensor:
-        return self.lo + (self.hi - self.lo) * relative
+    def __call__(self, depth_m: torch.Tensor) -> torch.Tensor:
+        return depth_m
 
     def alpha_beta(self) -> tuple[None, None]:
         return None, None
 
     def depth_range(self) -> tuple[float, float]:
         return self.lo, self.hi
-
-
-class MetricDepth(BoundedDepth):
-    """The identity, for a prior whose field is already depth in metres within [lo, hi]."""
-
-    def __call__(self, depth_m: torch.Tensor) -> torch.Tensor:
-        return depth_m
-
-
-def side_bounds(s_min: float, s_max: float, focus_distance_m: float, side: str) -> tuple[float, float]:
-    """The part of [s_min, s_max] on one side of the focus distance; ValueError if it is empty."""
-    lo, hi = (max(s_min, focus_distance_m), s_max) if side == "far" else (s_min, min(s_max, focus_distance_m))
-    if lo >= hi:
-        raise ValueError(
-            f"side={side!r} leaves no depth: the scene bounds [s_min, s_max] = [{s_min}, {s_max}] m lie "
-            f"{'in front of' if side == 'far' else 'beyond'} the focus distance {focus_distance_m} m"
-        )
-    return lo, hi
 
 
 def _border_mask(shape: tuple[int, int], border: int, device: torch.device) -> torch.Tensor:
@@ -144,7 +126,7 @@ def _border_mask(shape: tuple[int, int], border: int, device: torch.device) -> t
 
 
 def _auto_border(
-    mapping: AffineDepth | BoundedDepth, frames: Sequence[BlurredFrame], options: SolveOptions, shape: tuple[int, int]
+    mapping: AffineDepth | MetricDepth, frames: Sequence[BlurredFrame], options: SolveOptions, shape: tuple[int, int]
 ) -> int:
     lo, hi = mapping.depth_range()
     psf = get_psf(options.psf)
@@ -153,10 +135,6 @@ def _auto_border(
         ends = torch.tensor([max(lo, 1e-6), hi], dtype=torch.float64)
         worst = max(worst, plan_window(float(coc_diameter_px(ends, frame.lens).max()), psf, options.max_window).half_px)
     return min(worst, min(shape) // 8)
-
-
-def _box(x: torch.Tensor, size: int) -> torch.Tensor:
-    return F.avg_pool2d(x, size, stride=1, padding=size // 2, count_include_pad=False)
 
 
 def confidence_map(
@@ -183,50 +161,11 @@ def confidence_map(
         gradient2 = (gx**2 + gy**2).mean(dim=1, keepdim=True)
         sensitivity = coc_ddepth_px_per_m(depth_m, frame.lens).abs()
         signal += frame.weight * 0.25 * gradient2 * sensitivity**2
-    sigma_m = torch.sqrt(_box(residual, window) / (_box(signal, window) + 1e-20))
+    sigma_m = torch.sqrt(box_filter(residual, window) / (box_filter(signal, window) + 1e-20))
     return 1.0 / (1.0 + sigma_m / options.confidence_ref_m)
 
 
 DFD_EARLY_STOP_REL = 1e-3  # prior none stops on this plateau unless the options give another
-
-
-class _Fit:
-    """The data term at one resolution: AIF, blurred frames and lenses, border mask, forward model."""
-
-    def __init__(
-        self,
-        aif: torch.Tensor,
-        frames: Sequence[BlurredFrame],
-        options: SolveOptions,
-        border: int,
-        aif_lens: ThinLens | None,
-        depth_range: tuple[float, float],
-    ) -> None:
-        self.aif, self.frames, self.options = aif, list(frames), options
-        shape = (aif.shape[-2], aif.shape[-1])
-        self.mask = _border_mask(shape, border, aif.device)
-        self.normaliser = sum(f.weight for f in frames) * float(self.mask.sum()) * aif.shape[1]
-        ends = [torch.tensor(max(e, 1e-3), dtype=torch.float64) for e in depth_range]
-        # The forward model clamps CoCs to its window, so no relative PSF beyond it is ever needed.
-        self.max_coc_px = min(max(float(coc_diameter_px(e, f.lens)) for f in frames for e in ends), options.max_window)
-        self.relatives = None
-        if aif_lens is not None:
-            self.relatives = [
-                RelativeBlur(options.psf, f.lens.f_number / aif_lens.f_number, self.max_coc_px + 1) for f in frames
-            ]
-
-    def render(self, depth_m: torch.Tensor) -> list[torch.Tensor]:
-        out = []
-        for k, f in enumerate(self.frames):
-            seen = depth_m if self.relatives is None else relative_depth_for_render(depth_m, f.lens, self.relatives[k])
-            out.append(render_defocus(self.aif, seen, f.lens, psf=self.options.psf, max_window=self.options.max_window))
-        return out
-
-    def data_loss(self, rendered: Sequence[torch.Tensor]) -> torch.Tensor:
-        total = sum(
-            f.weight * (((r - f.image) ** 2) * self.mask).sum() for f, r in zip(self.frames, rendered, strict=True)
-        )
-        return total / self.normaliser
 
 
 def estimate_depth(
@@ -307,21 +246,17 @@ def solve(
 
     # Parameters: the prior's (z_T, or the correction grid over the cost volume's start) and (a, b).
     estimate = start_depth = None
-    weight_free = not prior.affine and getattr(prior, "metric", False)
-    if weight_free or (prior.affine and options.init == "dfd"):
+    weight_free = not prior.affine
+    if weight_free or options.init == "dfd":
         estimate, start_depth, bounds = estimate_depth(aif, frames, options, modelled_aif)
     if prior.affine:
-        mapping: AffineDepth | BoundedDepth | MetricDepth = AffineDepth(
-            options.s_min, options.s_max, options.lr_scale, device
-        )
+        mapping: AffineDepth | MetricDepth = AffineDepth(options.s_min, options.s_max, options.lr_scale, device)
         if estimate is not None:
             with torch.no_grad():
                 fit_affine(mapping, prior.relative_depth(), start_depth, estimate.confidence)
-    elif weight_free:
+    else:
         prior.initialise(1.0 / start_depth, (1.0 / bounds[1], 1.0 / bounds[0]))
         mapping = MetricDepth(*bounds)
-    else:
-        mapping = BoundedDepth(*side_bounds(options.s_min, options.s_max, focus, options.side))
     groups = prior.param_groups(options.fix_latent) + mapping.param_groups()
     if not groups:
         raise ValueError(f"fix_latent leaves prior {prior.name!r} with nothing to optimise")
@@ -333,7 +268,26 @@ def solve(
 
     shape = (aif.shape[-2], aif.shape[-1])
     border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
-    fit = _Fit(aif, frames, options, border, modelled_aif, mapping.depth_range())
+    mask = _border_mask(shape, border, device)
+    normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
+    relatives = None
+    if modelled_aif is not None:
+        ends = [torch.tensor(max(e, 1e-3), dtype=torch.float64) for e in mapping.depth_range()]
+        # The forward model clamps CoCs to its window, so no relative PSF beyond it is ever needed.
+        top = min(max(float(coc_diameter_px(e, f.lens)) for f in frames for e in ends), options.max_window)
+        relatives = [RelativeBlur(options.psf, f.lens.f_number / modelled_aif.f_number, top + 1) for f in frames]
+
+    def render(depth_m: torch.Tensor) -> list[torch.Tensor]:
+        out = []
+        for k, f in enumerate(frames):
+            seen = depth_m if relatives is None else relative_depth_for_render(depth_m, f.lens, relatives[k])
+            out.append(render_defocus(aif, seen, f.lens, psf=options.psf, max_window=options.max_window))
+        return out
+
+    def data_loss(rendered: Sequence[torch.Tensor]) -> torch.Tensor:
+        total = sum(f.weight * (((r - f.image) ** 2) * mask).sum() for f, r in zip(frames, rendered, strict=True))
+        return total / normaliser
+
     setup_s = time.perf_counter() - start
     history: list[float] = []
     alphas: list[float] = []
@@ -351,7 +305,7 @@ def solve(
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
         depth = mapping(relative)
-        loss = fit.data_loss(fit.render(depth)) + prior.regulariser()
+        loss = data_loss(render(depth)) + prior.regulariser()
         if keep_best and (best is None or float(loss.detach()) < best[0]):
             best = (float(loss.detach()), depth.detach().clone())
         loss.backward()
@@ -376,12 +330,12 @@ def solve(
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
-        rendered = fit.render(depth)
-        final_loss = float(fit.data_loss(rendered) + prior.regulariser())
+        rendered = render(depth)
+        final_loss = float(data_loss(rendered) + prior.regulariser())
         if best is not None and best[0] < final_loss:
             depth = best[1]
-            rendered = fit.render(depth)
-            final_loss = float(fit.data_loss(rendered) + prior.regulariser())
+            rendered = render(depth)
+            final_loss = float(data_loss(rendered) + prior.regulariser())
         confidence = confidence_map(depth, frames, rendered, options)
         if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless
             curve = estimate.confidence / torch.quantile(estimate.confidence.flatten().float(), 0.95).clamp_min(1e-12)

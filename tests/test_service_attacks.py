@@ -283,7 +283,8 @@ def test_slots_and_workers_survive_injected_write_errors(tmp_path, scene_dir, mo
         store.begin("default", manifest)
     assert info.value is full
     monkeypatch.setattr(scenes_module, "write_atomic", real_write)
-    with store.begin("default", manifest) as upload:  # the failed begin gave its slot back
+    _, upload = store.begin("default", manifest)
+    with upload:  # the failed begin gave its slot back
         assert upload.scene_id == "synthetic-1"
 
     calls = {"n": 0}

@@ -8,11 +8,11 @@ import torch
 
 
 class DepthPrior(Protocol):
-    """A parameterised depth field in [0, 1] at the AIF frame's resolution.
+    """A parameterised depth field at the AIF frame's resolution.
 
     ``affine`` says how the solver turns it into metres: ``True`` — a relative depth, mapped by the
-    paper's d_m = s_max·σ(a)·d + s_min·σ(b); ``False`` — already bounded, mapped linearly onto the
-    scene's depth bounds.
+    paper's d_m = s_max·σ(a)·d + s_min·σ(b); ``False`` — already depth in metres: the solver first hands
+    it the cost volume's inverse depth and bounds through ``initialise(inverse_depth, inverse_bounds)``.
     """
 
     name: str
@@ -23,7 +23,7 @@ class DepthPrior(Protocol):
         ...
 
     def relative_depth(self) -> torch.Tensor:
-        """[1, 1, H, W] in [0, 1], differentiable in the prior's parameters."""
+        """[1, 1, H, W], differentiable in the prior's parameters: in [0, 1] (affine), or metres (not)."""
         ...
 
     def regulariser(self) -> torch.Tensor:

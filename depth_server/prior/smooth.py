@@ -20,8 +20,7 @@ import torch.nn.functional as F
 
 class SmoothDepthPrior:
     name = "none"
-    affine = False
-    metric = True  # relative_depth() is already in metres, within the bounds given to initialise()
+    affine = False  # metric: relative_depth() is already in metres, within the bounds given to initialise()
 
     def __init__(
         self,

@@ -260,6 +260,10 @@ class JobQueue:
             self._path(record.job_id).unlink()
         fsync_dir(self.root / "jobs")
 
+    def _places(self) -> dict[str, int]:
+        """Queue position of every queued job (1 = next); called holding the lock."""
+        return {j: i + 1 for i, j in enumerate(self._queue)}
+
     def queue_position(self, job_id: str) -> int:
         with self._cond:
             return self._queue.index(job_id) + 1 if job_id in self._queue else 0
@@ -319,7 +323,7 @@ class JobQueue:
             if page_token and not (page_token.isdigit() and len(page_token) <= 12 and int(page_token) <= len(ids)):
                 raise InvalidArgument(f"page_token {shown(page_token)} is not one this server gave")
             start = int(page_token or 0)
-            place = {j: i + 1 for i, j in enumerate(self._queue)}
+            place = self._places()
             page = [(self._jobs[j], place.get(j, 0)) for j in ids[start : start + size]]
             following = start + size if start + size < len(ids) else None
         return page, "" if following is None else str(following)
@@ -361,7 +365,7 @@ class JobQueue:
             if progress is not None:  # per iteration: the job is running, nobody else moves
                 targets = [(record.job_id, JobEvent(record, 0, progress))]
             else:
-                place = {j: i + 1 for i, j in enumerate(self._queue)}
+                place = self._places()
                 targets = [(record.job_id, JobEvent(record, place.get(record.job_id, 0)))]
                 targets += [
                     (j, JobEvent(self._jobs[j], n))

@@ -12,7 +12,6 @@ from validated names (:mod:`defocus_common.ids`) and checked again to stay under
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import shutil
@@ -30,7 +29,7 @@ from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.files import fsync_dir, write_atomic
 from defocus_common.ids import RigName, SceneId, path_under, shown
 from defocus_common.scene import SceneError, check_depth_values, check_frame_values, parse_scene_info, read_scene
-from defocus_common.wire import CHUNK_BYTES, ArrayDecoder, WireError, check_array_manifest
+from defocus_common.wire import CHUNK_BYTES, ArrayDecoder, WireError, check_array_manifest, manifest_digest
 from depth_server.service.errors import (
     Aborted,
     AlreadyExists,
@@ -59,10 +58,6 @@ class Limits:
 def scene_disk_bytes(manifest: pb.SceneManifest) -> int:
     """The most disk a scene's upload takes: every array decoded, plus its encoded bytes until published."""
     return sum(a.byte_length + a.encoded_length for a in manifest.arrays)
-
-
-def manifest_digest(manifest: pb.SceneManifest) -> str:
-    return hashlib.sha256(manifest.SerializeToString(deterministic=True)).hexdigest()
 
 
 def _tree_bytes(folder: Path) -> int:
@@ -364,15 +359,16 @@ class SceneStore:
                 f"and {self.limits.min_free_bytes >> 20} MiB stay free; retry when the operator has made room"
             )
 
-    def begin(self, rig: RigName, manifest: pb.SceneManifest) -> Upload | None:
-        """Start or resume an upload; None when the identical scene is already held. The upload holds one of
-        --max-concurrent-uploads slots until it is closed (use it as a context manager)."""
+    def begin(self, rig: RigName, manifest: pb.SceneManifest) -> tuple[SceneId, Upload | None]:
+        """Validate the manifest and start or resume its upload: (scene id, the upload), the upload None when
+        the identical scene is already held. It holds one of --max-concurrent-uploads slots until it is
+        closed (use it as a context manager)."""
         scene_id = self.check_manifest(manifest)
         held = self.held_manifest(rig, scene_id)
         if held is not None:
             if held.SerializeToString(deterministic=True) == manifest.SerializeToString(deterministic=True):
                 shutil.rmtree(self._upload_dir(rig, scene_id), ignore_errors=True)  # a crash's leftovers
-                return None
+                return scene_id, None
             raise AlreadyExists(f"scene {scene_id} is already held with other content; give the new scene a new id")
         with self._slot(rig, scene_id):
             folder = self._upload_dir(rig, scene_id)
@@ -389,7 +385,7 @@ class SceneStore:
             except BaseException:
                 upload.close()
                 raise
-        return upload
+        return scene_id, upload
 
     @contextlib.contextmanager
     def _slot(self, rig: RigName, scene_id: SceneId) -> Iterator[None]:

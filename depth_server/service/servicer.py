@@ -192,9 +192,8 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
         first = await anext(messages, None)
         if first is None or first.WhichOneof("kind") != "manifest":
             raise errors.InvalidArgument("the first message of UploadScene must be the manifest")
-        upload = await asyncio.to_thread(self.scenes.begin, rig, first.manifest)
+        scene_id, upload = await asyncio.to_thread(self.scenes.begin, rig, first.manifest)
         if upload is None:
-            scene_id = self.scenes.check_manifest(first.manifest)
             async for _ in messages:
                 pass  # a scene already held: drain and acknowledge
             return pb.UploadReply(scene_id=scene_id, already_held=True)
