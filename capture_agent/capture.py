@@ -12,32 +12,25 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from PIL import Image
-
-from capture_agent import __version__
 from capture_agent.bracket import PlannedFrame, plan_bracket, run_bracket
-from capture_agent.camera.base import Camera, Exposure, Shot
-from capture_agent.exif import ShotExif, read_exif
-from capture_agent.raw import LinearFrame, as_shot_white_balance, decode_raw
+from capture_agent.camera.base import Camera
+from capture_agent.frames import (
+    Frame,
+    Notes,
+    SceneSettings,
+    Stated,
+    Taken,
+    assemble_scene,
+    process_frame,
+    write_scene_folder,
+)
 from capture_agent.realsense import DepthCamera, DepthCapture, capture_depth
 from capture_agent.rig import BracketConfig, Rig
 from capture_agent.spool import Spool
-from defocus_common.energy import energy_factor, energy_normalise
 from defocus_common.files import write_atomic
-from defocus_common.scene import (
-    FrameInfo,
-    LensInfo,
-    RealSenseInfo,
-    Scene,
-    SceneInfo,
-    check_frame_values,
-    write_scene,
-)
 
 SATURATED_LIMIT = 0.005
 """A frame with more than this fraction of saturated pixels is flagged."""
@@ -58,6 +51,16 @@ class CaptureSettings:
     realsense_frames: int = 60
     realsense_filters: tuple[str, ...] = ()
     calibration: dict[str, Any] | None = None
+
+    def scene_settings(self) -> SceneSettings:
+        return SceneSettings(
+            focal_length_m=self.focal_length_m,
+            focus_distance_m=self.focus_distance_m,
+            sensor_pixel_pitch_m=self.sensor_pixel_pitch_m,
+            working_resolution=self.bracket.working_resolution,
+            calibration=self.calibration,
+            source="rig.toml",
+        )
 
     @classmethod
     def from_rig(cls, rig: Rig) -> CaptureSettings:
@@ -82,24 +85,8 @@ class CaptureReport:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
-class _Taken:
-    planned: PlannedFrame
-    reported: Exposure
-    shot: Shot
-    raw_file: str
-
-
 Progress = Callable[[str, int, int], None]
 """progress(stage, done, total): stage is 'capture', 'decode' or 'realsense'."""
-
-
-def _exposure_json(e: Exposure) -> dict[str, Any]:
-    return {"f_number": e.f_number, "exposure_s": e.exposure_s, "iso": e.iso}
-
-
-def _frame_file(role: str, f_number: float) -> str:
-    return f"{role}_f{f_number:g}.npy"
 
 
 def capture_scene(
@@ -169,10 +156,10 @@ def capture_into(
         depth_thread = threading.Thread(target=depth_job, name="realsense", daemon=True)
         depth_thread.start()
 
-    shots: queue.Queue[_Taken | BaseException | None] = queue.Queue(maxsize=1)
+    shots: queue.Queue[Taken | BaseException | None] = queue.Queue(maxsize=1)
     stop = threading.Event()  # set when decoding failed: the camera stops after the frame it is taking
 
-    def hand_over(item: _Taken | BaseException | None) -> None:
+    def hand_over(item: Taken | BaseException | None) -> None:
         while not stop.is_set():
             try:
                 shots.put(item, timeout=0.1)
@@ -187,7 +174,9 @@ def capture_into(
                 raw_file = f"raw/{i + 1:02d}_f{planned.f_number:g}{suffix}"
                 write_atomic(folder / raw_file, shot.data)
                 notify("capture", i + 1, len(plan))
-                hand_over(_Taken(planned, reported, shot, raw_file))
+                stated = Stated(reported.f_number, reported.exposure_s, reported.iso, "the camera",
+                                record_key="reported_by_camera")  # fmt: skip
+                hand_over(Taken(planned.role, shot.data, raw_file, shot.filename, stated, asdict(planned)))
                 if stop.is_set():
                     return
                 if check_space is not None and i + 1 < len(plan):
@@ -199,15 +188,15 @@ def capture_into(
     camera_thread = threading.Thread(target=camera_job, name="camera", daemon=True)
     camera_thread.start()
 
-    frames: list[_Frame] = []
-    white_balance = None
+    frames: list[Frame] = []
+    notes = Notes(report.warnings)
     try:
         while (item := shots.get()) is not None:
             if isinstance(item, BaseException):
                 raise item
-            if white_balance is None:  # the all-in-focus frame comes first; its as-shot balance is the scene's
-                white_balance = as_shot_white_balance(item.shot.data)
-            frames.append(_process(item, frames[0].exif if frames else None, white_balance, settings, report))
+            frames.append(
+                process_frame(item, frames[0] if frames else None, settings.bracket.working_resolution, notes)
+            )
             notify("decode", len(frames), len(plan))
     finally:
         stop.set()
@@ -221,139 +210,7 @@ def capture_into(
             raise depth_result["error"]
         depth = depth_result["capture"]
 
-    scene = _assemble(scene_id, name, settings, frames, white_balance, depth, report)
-    write_scene(folder, scene, values=False)  # every frame was checked while it was decoded
-    if depth is not None:
-        write_atomic(folder / "raw/realsense_valid_count.npy", lambda h: np.save(h, depth.valid_count))
-        if depth.color is not None:
-            write_atomic(folder / "raw/realsense_color.png", lambda h: Image.fromarray(depth.color).save(h, "PNG"))
+    scene = assemble_scene(scene_id, name, settings.scene_settings(), frames, depth, notes)
+    write_scene_folder(folder, scene, depth)
     report.timings["total_s"] = time.monotonic() - t0
     return report
-
-
-@dataclass(frozen=True)
-class _Frame:
-    """One decoded, energy-normalised frame and what the scene records about it."""
-
-    taken: _Taken
-    exif: ShotExif
-    linear: LinearFrame
-    rgb: np.ndarray
-    energy_factor: float
-    record: dict[str, Any]
-
-
-def _process(
-    item: _Taken, aif: ShotExif | None, white_balance: tuple[float, float, float], settings: CaptureSettings,
-    report: CaptureReport,
-) -> _Frame:  # fmt: skip
-    """Decode one RAW file, normalise it to the all-in-focus exposure (``aif``; None for the AIF itself)."""
-    exif = read_exif(item.shot.data)
-    linear = decode_raw(item.shot.data, white_balance, settings.bracket.working_resolution)
-    check_frame_values(linear.rgb, f"frame {item.raw_file}")
-    if aif is None:
-        rgb, factor = linear.rgb, 1.0
-    else:
-        rgb = energy_normalise(linear.rgb, exif.exposure_s, exif.f_number, aif.exposure_s, aif.f_number)
-        factor = energy_factor(exif.exposure_s, exif.f_number, aif.exposure_s, aif.f_number)
-    saturated = float(linear.saturated.mean())
-    level = float(np.percentile(linear.rgb[::2, ::2], 99))
-    flags = []
-    if saturated > SATURATED_LIMIT:
-        flags.append("saturated")
-        report.warnings.append(
-            f"f/{exif.f_number:g}: {100 * saturated:.1f} % of pixels saturated; shorten bracket.base_exposure_s"
-        )
-    if level < UNDEREXPOSED_LEVEL:
-        flags.append("underexposed")
-        report.warnings.append(
-            f"f/{exif.f_number:g}: badly underexposed (99th percentile {level:.3f} of white); "
-            "lengthen bracket.base_exposure_s"
-        )
-    said = item.reported
-    if abs(exif.f_number - said.f_number) > 1e-3 * exif.f_number or abs(exif.exposure_s - said.exposure_s) > (
-        1e-3 * exif.exposure_s
-    ):
-        report.warnings.append(
-            f"frame {item.raw_file}: EXIF says f/{exif.f_number:g}, {exif.exposure_s:.4g} s but the camera "
-            f"reported f/{said.f_number:g}, {said.exposure_s:.4g} s; the EXIF values are used"
-        )
-    record = {
-        "file": _frame_file(item.planned.role, exif.f_number),
-        "raw_file": item.raw_file,
-        "camera_file": item.shot.filename,
-        "planned": asdict(item.planned),
-        "reported_by_camera": _exposure_json(said),
-        "exif": asdict(exif),
-        "saturated_fraction": saturated,
-        "level_p99": level,
-        "flags": flags,
-    }
-    return _Frame(item, exif, linear, rgb, factor, record)
-
-
-def _assemble(
-    scene_id: str,
-    name: str,
-    settings: CaptureSettings,
-    frames: list[_Frame],
-    white_balance: tuple[float, float, float] | None,
-    depth: DepthCapture | None,
-    report: CaptureReport,
-) -> Scene:
-    aif = frames[0]
-    focus = aif.exif.focus_distance_m
-    focus_source = "exif"
-    if focus is None:
-        focus, focus_source = settings.focus_distance_m, "rig"
-    elif abs(focus - settings.focus_distance_m) > 0.05 * settings.focus_distance_m:
-        report.warnings.append(
-            f"the lens reports focus at {focus:.3f} m, rig.toml says {settings.focus_distance_m:.3f} m; "
-            "using the lens's"
-        )
-    infos = [
-        FrameInfo(
-            f.record["file"], f.exif.f_number, f.exif.exposure_s, f.exif.iso, f.taken.planned.role, f.energy_factor
-        )
-        for f in frames
-    ]
-    h, w = aif.rgb.shape[:2]
-    realsense, depth_array = None, None
-    capture: dict[str, Any] = {
-        "agent": f"defocus-rig capture-agent {__version__}",
-        "camera": aif.exif.camera,
-        "white_balance": list(white_balance or (1.0, 1.0, 1.0)),
-        "focus_distance_source": focus_source,
-        "sensor_size": list(aif.linear.sensor_size),
-        "working_resolution": [w, h],
-        "downsample": aif.linear.downsample,
-        "sensor_pixel_pitch_m": settings.sensor_pixel_pitch_m,
-        "frames": [f.record for f in frames],
-        "warnings": report.warnings,
-    }
-    if depth is not None:
-        d = depth.stream.depth
-        view = "aif" if depth.stream.registered_to_dslr else "realsense"
-        realsense = RealSenseInfo("realsense_depth.npy", {"fx": d.fx, "fy": d.fy, "cx": d.cx, "cy": d.cy}, "m", view)
-        depth_array = depth.depth_m
-        capture["realsense"] = {
-            **depth.metadata(),
-            "valid_count_file": "raw/realsense_valid_count.npy",
-            "color_file": None if depth.color is None else "raw/realsense_color.png",
-        }
-        if view == "realsense" and settings.calibration is None:
-            report.warnings.append(
-                "RealSense depth is in its own view and rig.toml names no calibration: the server cannot score "
-                "this scene until a rig-calib file is added"
-            )
-    info = SceneInfo(
-        id=scene_id,
-        name=name,
-        captured_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        lens=LensInfo(settings.focal_length_m, focus, settings.sensor_pixel_pitch_m * aif.linear.downsample),
-        frames=tuple(infos),
-        realsense=realsense,
-        calibration=settings.calibration,
-        extra={"capture": capture},
-    )
-    return Scene(info=info, frames={f.record["file"]: f.rgb for f in frames}, realsense_depth_m=depth_array)

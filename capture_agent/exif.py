@@ -1,32 +1,52 @@
-"""The exposure a RAW file says it was taken with, read from its EXIF (exifread).
+"""The exposure a RAW file says it was taken with, read from its EXIF (exifread), with LibRaw's reading
+of the maker notes for what the EXIF lacks.
 
-These values — not the planned ones — drive energy normalisation and go into the scene.
+These values — not the planned ones — drive energy normalisation and go into the scene. Bodies differ:
+CRW files carry no EXIF block at all (LibRaw reads their CIFF records), Magic Lantern DNGs write
+zeros, Panasonic RW2 keeps ISO in its own tag and Nikon in the maker note. Every value is read where
+it exists and is None otherwise; the caller fills gaps from what the camera reported or the user said.
 """
 
 from __future__ import annotations
 
 import io
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import exifread
 
 
 class RawFileError(ValueError):
-    """A RAW file could not be decoded, or its EXIF lacks or breaks a field; the message names it."""
+    """A RAW file could not be decoded, or its EXIF lacks or breaks a field; the message names the file."""
 
 
 @dataclass(frozen=True)
 class ShotExif:
-    """What a RAW file's EXIF reports. Distances in metres, time in seconds."""
+    """What a RAW file reports. Distances in metres, time in seconds; None where the file does not say.
 
-    f_number: float
-    exposure_s: float
-    iso: float
-    focal_length_m: float
+    ``sources`` names where each value came from: ``"exif"``, ``"maker note"`` or ``"libraw"``.
+    """
+
+    f_number: float | None
+    exposure_s: float | None
+    iso: float | None
+    focal_length_m: float | None
     focus_distance_m: float | None
     taken_at: str | None
     camera: str
+    pixel_pitch_m: float | None = None
+    sources: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class LibRawReading:
+    """The values LibRaw parsed from the file's own records (maker notes, CIFF); 0 where it has none."""
+
+    f_number: float = 0.0
+    exposure_s: float = 0.0
+    iso: float = 0.0
+    focal_length_mm: float = 0.0
+    camera: str = ""
 
 
 # Standard EXIF lives in the EXIF sub-IFD of camera files and in IFD 0 of TIFF/EP-style DNGs.
@@ -41,22 +61,19 @@ def _tag(tags: dict, name: str):
     return None
 
 
-def _number(tags: dict, name: str, *, required: bool = True) -> float | None:
+def _number(tags: dict, name: str, where: str) -> float | None:
+    """The tag's value if it is a finite number > 0; None if missing or 0 (unknown); raises if not a number."""
     tag = _tag(tags, name)
     if tag is None:
-        if required:
-            raise RawFileError(f"RAW EXIF: {name} is missing")
         return None
     try:
         value = tag.values[0] if isinstance(tag.values, (list, tuple)) else tag.values
         number = float(value.num) / float(value.den) if hasattr(value, "den") else float(value)
-    except (IndexError, ValueError, TypeError, ZeroDivisionError):
-        raise RawFileError(f"RAW EXIF: {name} is not a number ({tag.printable!r})") from None
-    if not math.isfinite(number) or number <= 0:
-        if required:
-            raise RawFileError(f"RAW EXIF: {name} must be > 0, got {number}")
-        return None
-    return number
+    except ZeroDivisionError:
+        return None  # 0/0: the body did not know
+    except (IndexError, ValueError, TypeError):
+        raise RawFileError(f"{where}: EXIF {name} is not a number ({tag.printable!r})") from None
+    return number if math.isfinite(number) and number > 0 else None
 
 
 def _canon_focus_distance_m(tags: dict) -> float | None:
@@ -72,24 +89,82 @@ def _canon_focus_distance_m(tags: dict) -> float | None:
     return value / 100.0 if 0 < value < 65535 else None
 
 
-def read_exif(data: bytes) -> ShotExif:
-    """Read the exposure of a RAW file's bytes. Raises :class:`RawFileError` naming a missing or bad field."""
+_FOCAL_PLANE_UNITS_M = {1: 0.0254, 2: 0.0254, 3: 0.01, 4: 0.001, 5: 1e-6}
+
+
+def _focal_plane_pitch_m(tags: dict, where: str) -> float | None:
+    """Pixel pitch from FocalPlaneXResolution (pixels per unit of FocalPlaneResolutionUnit), where written."""
+    resolution = _number(tags, "FocalPlaneXResolution", where)
+    unit = _tag(tags, "FocalPlaneResolutionUnit")
     try:
-        tags = exifread.process_file(io.BytesIO(data), details=True)
-    except Exception as error:  # exifread raises a variety of types on damaged files
-        raise RawFileError(f"RAW EXIF could not be parsed: {error}") from None
-    if not tags:
-        raise RawFileError("RAW file holds no EXIF (is it a RAW/DNG file?)")
-    focal_mm = _number(tags, "FocalLength")
-    focus = _number(tags, "SubjectDistance", required=False) or _canon_focus_distance_m(tags)
+        metres = _FOCAL_PLANE_UNITS_M.get(int(unit.values[0]) if unit is not None else 2)
+    except (TypeError, ValueError, IndexError):
+        metres = None
+    if resolution is None or metres is None:
+        return None
+    pitch = metres / resolution
+    return pitch if 0.3e-6 < pitch < 50e-6 else None
+
+
+def _camera_name(make, model) -> str:
+    make_s = "" if make is None else str(make.printable).strip()
+    model_s = "" if model is None else str(model.printable).strip()
+    if make_s and model_s.lower().startswith(make_s.lower()):
+        return model_s  # "Canon" + "Canon EOS Kiss X4"
+    return " ".join(v for v in (make_s, model_s) if v)
+
+
+def _apex_default(libraw: LibRawReading) -> bool:
+    """LibRaw derives f-number and shutter from APEX values; APEX 0 gives exactly f/1 and 1 s — no reading."""
+    return libraw.f_number == 1.0 and libraw.exposure_s == 1.0
+
+
+def read_exif(data: bytes, *, name: str = "RAW file", libraw: LibRawReading | None = None) -> ShotExif:
+    """Read the exposure of a RAW file's bytes, EXIF first, then ``libraw`` for what EXIF lacks.
+
+    Raises :class:`RawFileError` naming the file (``name``) when it holds no EXIF and LibRaw read nothing
+    from it, or a tag holds something that is not a number.
+    """
+    libraw = libraw or LibRawReading()
+    try:
+        tags = exifread.process_file(io.BytesIO(data), details=True) or {}
+    except Exception:  # exifread raises a variety of types on damaged or EXIF-less files
+        tags = {}
+    if not tags and libraw == LibRawReading():
+        raise RawFileError(f"{name}: holds no EXIF and LibRaw found no exposure in it (is it a RAW file?)")
+    sources: dict[str, str] = {}
+
+    def pick(key: str, exif_value: float | None, fallback: float) -> float | None:
+        if exif_value is not None:
+            sources[key] = "exif"
+            return exif_value
+        if fallback > 0 and math.isfinite(fallback):
+            sources[key] = "libraw"
+            return fallback
+        return None
+
+    trusted = not _apex_default(libraw)
+    f_number = pick("f_number", _number(tags, "FNumber", name), libraw.f_number if trusted else 0.0)
+    exposure = pick("exposure_s", _number(tags, "ExposureTime", name), libraw.exposure_s if trusted else 0.0)
+    iso = pick("iso", _number(tags, "ISOSpeedRatings", name), libraw.iso)
+    focal_mm = pick("focal_length_m", _number(tags, "FocalLength", name), libraw.focal_length_mm)
+    focus = _number(tags, "SubjectDistance", name)
+    if focus is not None:
+        sources["focus_distance_m"] = "exif"
+    elif (focus := _canon_focus_distance_m(tags)) is not None:
+        sources["focus_distance_m"] = "maker note"
     taken = _tag(tags, "DateTimeOriginal")
+    taken_at = None if taken is None or not str(taken.printable).strip() else str(taken.printable).strip()
     make, model = tags.get("Image Make"), tags.get("Image Model")
+    camera = _camera_name(make, model) or libraw.camera
     return ShotExif(
-        f_number=_number(tags, "FNumber"),
-        exposure_s=_number(tags, "ExposureTime"),
-        iso=_number(tags, "ISOSpeedRatings"),
-        focal_length_m=focal_mm / 1000.0,
+        f_number=f_number,
+        exposure_s=exposure,
+        iso=iso,
+        focal_length_m=None if focal_mm is None else focal_mm / 1000.0,
         focus_distance_m=focus,
-        taken_at=None if taken is None else str(taken.printable),
-        camera=" ".join(str(t.printable).strip() for t in (make, model) if t is not None),
+        taken_at=taken_at,
+        camera=camera,
+        pixel_pitch_m=_focal_plane_pitch_m(tags, name),
+        sources=sources,
     )

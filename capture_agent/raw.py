@@ -4,21 +4,37 @@ Per channel: subtract the black level, divide by (white − black), multiply by 
 each 2×2 Bayer quad becomes one RGB pixel (half size: R, mean of the two greens, B), then an area
 average (OpenCV's INTER_AREA) brings the image to the working resolution. Both steps preserve the mean, so the
 energy-balance arithmetic stays exact. Pixels at the white level are tracked as saturated.
+
+Every entry point raises :class:`RawFileError` naming the file: for LibRaw's own exceptions, for files
+whose image data runs past their end (truncated copies, headers without pixels), for data LibRaw
+reports as corrupted (its stderr chatter is caught and turned into that one line, never shown), and
+for mosaics that hold no picture (every value at or far below the black level).
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
+import os
+import sys
+import tempfile
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 import rawpy
+import tifffile
 
-from capture_agent.exif import RawFileError
+from capture_agent.exif import LibRawReading, RawFileError, ShotExif, read_exif
 
 SATURATION_FRACTION = 0.98
 """A raw value above black + this × (white − black) counts as saturated."""
+FAR_BELOW_BLACK = 0.02
+"""A raw value more than this × (white − black) below the black level is not sensor noise."""
+FAR_BELOW_LIMIT = 0.25
+"""A mosaic with more than this fraction of its values far below the black level is damaged."""
 
 
 @dataclass(frozen=True)
@@ -40,20 +56,158 @@ class LinearFrame:
     sensor_size: tuple[int, int]
 
 
-def as_shot_white_balance(data: bytes) -> tuple[float, float, float]:
-    """The camera's as-shot white balance gains (R, G, B) of a RAW file, normalised to green = 1."""
-    with _open(data) as raw:
-        gains = [float(g) for g in raw.camera_whitebalance[:3]]
-    if not all(np.isfinite(gains)) or min(gains) <= 0:
-        raise RawFileError(f"RAW file's as-shot white balance is unusable: {gains}")
-    return (gains[0] / gains[1], 1.0, gains[2] / gains[1])
+@dataclass(frozen=True)
+class RawHeader:
+    """What a RAW file says about itself before its pixels are unpacked.
+
+    Attributes:
+        exif: the exposure (EXIF, then LibRaw's reading of the maker notes).
+        white_balance: (R, G, B) gains, green = 1: the as-shot balance, or the body's daylight balance
+            where the as-shot one is unusable (some CRW bodies write [-1, …]).
+        white_balance_source: ``"as shot"`` or ``"daylight"``.
+        sensor_size: (width, height) of the visible raw image in pixels.
+    """
+
+    exif: ShotExif
+    white_balance: tuple[float, float, float]
+    white_balance_source: str
+    sensor_size: tuple[int, int]
 
 
-def _open(data: bytes):
+_STDERR = threading.Lock()
+_LIBRAW_PREFIX = "unknown file: "
+
+
+@contextlib.contextmanager
+def _libraw_quiet(said: list[str]) -> Iterator[None]:
+    """Route file descriptor 2 to a scratch file while LibRaw runs: LibRaw reports damaged data with
+    fprintf(stderr, "…: data corrupted at …"). Its lines are appended to ``said``; anything else that
+    reached stderr meanwhile (another thread's progress bar) is written back."""
+    with _STDERR, tempfile.TemporaryFile() as sink:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            text = sink.read().decode("utf-8", "replace")
+            others = []
+            for line in text.splitlines(keepends=True):
+                if line.startswith(_LIBRAW_PREFIX):  # LibRaw names a buffer "unknown file"
+                    said.append(line.strip())
+                else:
+                    others.append(line)
+            if others:
+                sys.stderr.write("".join(others))
+                sys.stderr.flush()
+
+
+def _libraw_complaint(said: list[str]) -> str:
+    return "; ".join(line.removeprefix(_LIBRAW_PREFIX) for line in said)
+
+
+def _check_extent(data: bytes, name: str) -> None:
+    """Refuse a TIFF-based RAW (DNG, CR2, NEF, ARW, …) whose image strips or tiles end past the file's end:
+    LibRaw would fill the missing part with whatever memory held. Files tifffile cannot parse are left to
+    LibRaw."""
     try:
-        return rawpy.imread(io.BytesIO(data))
-    except (rawpy.LibRawError, ValueError, OSError) as error:
-        raise RawFileError(f"not a readable RAW file: {error}") from None
+        with tifffile.TiffFile(io.BytesIO(data)) as tif:
+            pages = list(tif.pages)
+            while pages:
+                page = pages.pop()
+                if not isinstance(page, tifffile.TiffPage):
+                    continue
+                ends = [o + c for o, c in zip(page.dataoffsets, page.databytecounts, strict=False) if c > 0]
+                if ends and max(ends) > len(data):
+                    raise RawFileError(
+                        f"{name}: truncated: its image data runs to byte {max(ends)} but the file has "
+                        f"{len(data)} bytes (copy it again from the card)"
+                    )
+                pages.extend(page.pages or ())
+    except RawFileError:
+        raise
+    except Exception:  # not TIFF-based (CRW, CR3, RAF, RW2 …) or a header tifffile cannot walk
+        return
+
+
+@contextlib.contextmanager
+def _open(data: bytes, name: str) -> Iterator[rawpy.RawPy]:
+    said: list[str] = []
+    try:
+        with _libraw_quiet(said):
+            raw = rawpy.imread(io.BytesIO(data))
+    except Exception as error:  # LibRawError subclasses, and ValueError/OSError from the buffer
+        raise RawFileError(f"{name}: not a RAW file LibRaw can read ({_reason(error, said)})") from None
+    with raw:
+        yield raw
+
+
+def _reason(error: BaseException, said: list[str]) -> str:
+    text = error.args[0] if error.args else type(error).__name__
+    text = text.decode("utf-8", "replace") if isinstance(text, bytes) else str(text)
+    return "; ".join(v for v in (text, _libraw_complaint(said)) if v)
+
+
+def _gains(values) -> list[float] | None:
+    gains = [float(g) for g in list(values)[:3]]
+    if len(gains) < 3 or not all(np.isfinite(gains)) or min(gains) <= 0:
+        return None
+    return gains
+
+
+def read_header(data: bytes, name: str = "RAW file") -> RawHeader:
+    """Read a RAW file's exposure, white balance and size without unpacking its pixels.
+
+    Raises :class:`RawFileError` naming ``name`` if LibRaw cannot open it, it is truncated, or no
+    usable white balance or exposure is recorded.
+    """
+    _check_extent(data, name)
+    with _open(data, name) as raw:
+        other = raw.other
+        reading = LibRawReading(
+            f_number=float(other.aperture),
+            exposure_s=float(other.shutter_speed),
+            iso=float(other.iso_speed),
+            focal_length_mm=float(other.focal_length),
+        )
+        recorded = list(raw.camera_whitebalance)[:3]
+        as_shot, daylight = _gains(recorded), _gains(raw.daylight_whitebalance)
+        sizes = raw.sizes
+    gains, source = (as_shot, "as shot") if as_shot is not None else (daylight, "daylight")
+    if gains is None:
+        raise RawFileError(
+            f"{name}: neither the as-shot white balance {recorded} nor the body's daylight balance is usable"
+        )
+    return RawHeader(
+        exif=read_exif(data, name=name, libraw=reading),
+        white_balance=(gains[0] / gains[1], 1.0, gains[2] / gains[1]),
+        white_balance_source=source,
+        sensor_size=(int(sizes.width), int(sizes.height)),
+    )
+
+
+def _check_picture(mosaic: np.ndarray, black: np.ndarray, white: float, name: str) -> None:
+    """Refuse a mosaic without a picture: all at or below black (pixels never written), or mostly far below
+    it (a truncated compressed stream decoded as garbage). Read noise around black is normal."""
+    if mosaic.size == 0:
+        raise RawFileError(f"{name}: holds no image data (0 pixels)")
+    level = float(black.min())
+    if float(mosaic.max()) <= level:
+        raise RawFileError(
+            f"{name}: holds no image data: every raw value is at or below the black level {level:g} "
+            "(truncated, or written without pixels)"
+        )
+    margin = max(16.0, FAR_BELOW_BLACK * (white - level))
+    far = float(np.mean(mosaic[::4, ::4].astype(np.float32) < level - margin))
+    if far > FAR_BELOW_LIMIT:
+        raise RawFileError(
+            f"{name}: {100 * far:.0f} % of raw values lie far below the black level {level:g}: the image data "
+            "is damaged or truncated"
+        )
 
 
 def area_resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -63,20 +217,37 @@ def area_resize(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 
 def decode_raw(
-    data: bytes, white_balance: tuple[float, float, float], working_size: tuple[int, int] | None = None
+    data: bytes,
+    white_balance: tuple[float, float, float],
+    working_size: tuple[int, int] | None = None,
+    *,
+    name: str = "RAW file",
 ) -> LinearFrame:
-    """Decode RAW bytes to a :class:`LinearFrame`; ``working_size`` is (width, height), default half size."""
-    with _open(data) as raw:
+    """Decode RAW bytes to a :class:`LinearFrame`; ``working_size`` is (width, height), default half size.
+
+    Raises :class:`RawFileError` naming ``name`` for a file LibRaw cannot unpack, reports as corrupted, or
+    whose mosaic holds no picture; ValueError for a working size above half the sensor.
+    """
+    _check_extent(data, name)
+    with _open(data, name) as raw:
+        said: list[str] = []
         try:
-            mosaic = raw.raw_image_visible
-        except rawpy.LibRawError as error:
-            raise RawFileError(f"RAW image data could not be unpacked: {error}") from None
+            with _libraw_quiet(said):
+                mosaic = np.array(raw.raw_image_visible, copy=True)
+        except Exception as error:
+            raise RawFileError(f"{name}: its image data could not be unpacked ({_reason(error, said)})") from None
+        if said:
+            raise RawFileError(f"{name}: LibRaw reports damaged image data ({_libraw_complaint(said)})")
         pattern = np.asarray(raw.raw_pattern)
         colours = raw.color_desc.decode("ascii", "replace")
         black = np.asarray(raw.black_level_per_channel, dtype=np.float32)
         white = float(raw.white_level)
         if pattern.shape != (2, 2) or sorted(colours[int(i)] for i in pattern.ravel()) != ["B", "G", "G", "R"]:
-            raise RawFileError(f"RAW file has an unsupported colour filter ({colours}, pattern {pattern.tolist()})")
+            raise RawFileError(
+                f"{name}: unsupported colour filter ({colours}, pattern {pattern.tolist()}); a 2×2 RGGB-type "
+                "Bayer mosaic is needed"
+            )
+        _check_picture(mosaic, black, white, name)
         h, w = (mosaic.shape[0] // 2) * 2, (mosaic.shape[1] // 2) * 2
         planes: dict[str, list[np.ndarray]] = {"R": [], "G": [], "B": []}
         saturated = np.zeros((h // 2, w // 2), dtype=bool)
@@ -86,7 +257,7 @@ def decode_raw(
                 sub = mosaic[i:h:2, j:w:2]
                 level = black[index]
                 if white <= level:
-                    raise RawFileError(f"RAW white level {white} is not above the black level {level}")
+                    raise RawFileError(f"{name}: white level {white:g} is not above the black level {level:g}")
                 saturated |= sub >= level + SATURATION_FRACTION * (white - level)
                 planes[colours[index]].append((sub.astype(np.float32) - level) / np.float32(white - level))
     gains = np.asarray(white_balance, dtype=np.float32)

@@ -6,7 +6,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from capture_agent.exif import RawFileError, read_exif
-from capture_agent.raw import as_shot_white_balance, decode_raw
+from capture_agent.raw import decode_raw, read_header
 from capture_agent.sim.sensor import SensorModel
 from defocus_common.energy import energy_normalise
 from tests.agent_helpers import dng_bytes
@@ -17,7 +17,7 @@ def test_decode_matches_a_hand_computed_half_size_image():
     rng = np.random.default_rng(0)
     mosaic = rng.integers(sensor.black_level, sensor.white_level - 500, (24, 36)).astype(np.uint16)
     data = dng_bytes(mosaic, sensor)
-    wb = as_shot_white_balance(data)
+    wb = read_header(data).white_balance
     r, _, b = sensor.channel_response
     assert wb == pytest.approx((1.0 / r, 1.0, 1.0 / b), rel=1e-4)
     frame = decode_raw(data, wb)
@@ -47,7 +47,7 @@ def test_area_downsampling_keeps_the_mean_and_saturation_is_tracked():
 def _flat_frame(sensor, t, n, rng, level=0.4, size=(64, 64)):
     mosaic = sensor.expose(np.full((*size, 3), level), t, n, 100, rng)
     data = dng_bytes(mosaic, sensor, f_number=n, exposure_s=t)
-    return data, decode_raw(data, as_shot_white_balance(data))
+    return data, decode_raw(data, read_header(data).white_balance)
 
 
 def test_decoding_is_linear_in_exposure():
@@ -79,8 +79,7 @@ def test_exif_is_read_back_and_missing_fields_are_named():
     data = bytearray(dng_bytes(mosaic))
     at = data.find((33437).to_bytes(2, "little"))  # the FNumber tag's id in IFD 0 → an unknown private tag
     data[at : at + 2] = (65000).to_bytes(2, "little")
-    with pytest.raises(RawFileError, match="FNumber is missing"):
-        read_exif(bytes(data))
+    assert read_exif(bytes(data)).f_number is None  # read what exists; the caller fills the gap
 
 
 @pytest.mark.parametrize(

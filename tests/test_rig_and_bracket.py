@@ -152,7 +152,7 @@ def test_recorded_values_are_the_files_not_the_plan(tmp_path):
     blurred = scene.info.blurred[0]
     assert blurred.exposure_s == pytest.approx(1 / 25)
     assert blurred.energy_factor == pytest.approx((0.25 / (1 / 25)) * 64 / 484)
-    assert any("EXIF says f/8, 0.04 s but the camera reported f/8, 0.03333 s" in w for w in report.warnings)
+    assert any("the camera disagrees with the file: exposure time 0.04 (file) vs 0.03333" in w for w in report.warnings)
     record = scene.info.extra["capture"]["frames"][1]
     assert record["planned"]["exposure_s"] == pytest.approx(1 / 30) and record["exif"]["exposure_s"] == 0.04
     a, b = scene.image(scene.info.aif)[4:-4, 4:-4], scene.image(blurred)[4:-4, 4:-4]
@@ -163,13 +163,14 @@ def test_focus_distance_from_exif_else_the_rig(tmp_path):
     camera, _, settings = simulated_rig(flat_scene(), 0.05, 0.8, BRACKET, report_focus=False)
     capture_into(tmp_path / "a", camera, None, settings, "a", "a")
     scene = read_scene(tmp_path / "a")
-    assert scene.info.lens.focus_distance_m == 0.8 and scene.info.extra["capture"]["focus_distance_source"] == "rig"
+    assert scene.info.lens.focus_distance_m == 0.8
+    assert scene.info.extra["capture"]["focus_distance_source"] == "rig.toml"
     camera, _, settings = simulated_rig(flat_scene(), 0.05, 1.2, BRACKET)
     settings = settings.__class__(**{**vars(settings), "focus_distance_m": 0.8})
     report = capture_into(tmp_path / "b", camera, None, settings, "b", "b")
     scene = read_scene(tmp_path / "b")
     assert scene.info.lens.focus_distance_m == 1.2 and scene.info.extra["capture"]["focus_distance_source"] == "exif"
-    assert any("lens reports focus at 1.200 m" in w for w in report.warnings)
+    assert any("the files record focus distance 1.2 m, rig.toml says 0.8 m" in w for w in report.warnings)
 
 
 def test_saturated_and_underexposed_frames_are_flagged(tmp_path):
