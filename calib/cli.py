@@ -4,23 +4,27 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from defocus_common import cli_args
+from defocus_common.cli_args import positive, size
+
+PROG = "rig-calib"
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rig-calib", description="Calibrate the DSLR + RealSense rig (ChArUco).")
-    commands = parser.add_subparsers(dest="command", required=True)
+    parser = cli_args.parser(PROG, "Calibrate the DSLR + RealSense rig (ChArUco).")
+    commands = cli_args.subcommands(parser)
     board = commands.add_parser("board", help="write a ChArUco board at true scale (PDF or PNG) and BOARD.json")
     board.add_argument("-o", "--out", type=Path, required=True, help="board.pdf or board.png")
-    board.add_argument("--squares", default="7x5", help="squares across x down (default 7x5, the paper's)")
-    board.add_argument("--square-mm", type=float, default=40.0)
-    board.add_argument("--marker-mm", type=float, default=30.0)
-    board.add_argument("--dict", default="DICT_5X5_100", help="ArUco dictionary (default DICT_5X5_100)")
-    board.add_argument("--dpi", type=int, default=300)
+    board.add_argument("--squares", type=size, default="7x5", help="squares across x down (the paper's)")
+    board.add_argument("--square-mm", type=positive, default=40.0, help="square side")
+    board.add_argument("--marker-mm", type=positive, default=30.0, help="ArUco marker side")
+    board.add_argument("--dict", default="DICT_5X5_100", help="ArUco dictionary")
+    board.add_argument("--dpi", type=int, default=300, help="PNG resolution, dots per inch")
 
     solve = commands.add_parser("solve", help="intrinsics of both cameras and the DSLR→RealSense pose")
     solve.add_argument("--dslr", type=Path, required=True, help="folder of full-resolution DSLR views")
@@ -31,19 +35,17 @@ def build_parser() -> argparse.ArgumentParser:
         "RealSense colour intrinsics, to compare",
     )  # fmt: skip
     solve.add_argument("-o", "--out", type=Path, required=True, help="rig.json to write (never overwritten)")
+    solve.add_argument("--json", action="store_true", help="print the calibration and report (or the error) as JSON")
 
     check = commands.add_parser("check", help="validate a rig calibration file and print a summary")
-    check.add_argument("file", type=Path)
+    check.add_argument("file", type=Path, help="rig.json")
     return parser
 
 
 def _board(args: argparse.Namespace) -> int:
-    from calib.board import BoardError, BoardSpec, write_board
+    from calib.board import BoardSpec, write_board
 
-    try:
-        squares_x, squares_y = (int(v) for v in args.squares.lower().split("x"))
-    except ValueError:
-        raise BoardError(f"--squares must be like 7x5, got {args.squares!r}") from None
+    squares_x, squares_y = args.squares
     spec = BoardSpec(squares_x, squares_y, args.square_mm / 1000.0, args.marker_mm / 1000.0, args.dict)
     page, board_json = write_board(spec, args.out, args.dpi)
     print(f"wrote {page} (print at 100 %: squares must measure {args.square_mm:.1f} mm) and {board_json}")
@@ -71,10 +73,13 @@ def _solve(args: argparse.Namespace) -> int:
     spec = BoardSpec.read(args.board) if args.board else BoardSpec()
     sdk = _sdk_intrinsics(args.realsense_sdk) if args.realsense_sdk else None
     doc, report = solve_rig(spec, args.dslr, args.realsense, sdk)
-    for line in report:
-        print(line)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(args.out, (json.dumps(doc, indent=2) + "\n").encode())
+    if args.json:
+        print(json.dumps({"out": str(args.out), "calibration": doc, "report": report}, indent=2))
+        return 0
+    for line in report:
+        print(line)
     print(f'wrote {args.out}; reference it from rig.toml: [calibration] file = "{args.out.name}"')
     return 0
 
@@ -104,19 +109,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     from calib.solve import CalibrationFailed
     from defocus_common.calibration import CalibrationError
 
+    as_json = getattr(args, "json", False)
     try:
         return {"board": _board, "solve": _solve, "check": _check}[args.command](args)
-    except (
-        BoardError,
-        ViewRejected,
-        CalibrationFailed,
-        CalibrationError,
-        ValueError,
-        FileExistsError,
-        OSError,
-    ) as error:
-        print(f"rig-calib {args.command}: {error}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        return cli_args.fail(PROG, args.command, "interrupted; nothing was written", as_json, code=130)
+    except (BoardError, ViewRejected, CalibrationFailed, CalibrationError, ValueError, OSError) as error:
+        return cli_args.fail(PROG, args.command, error, as_json)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -122,8 +122,10 @@ def capture_into(
     plan: list[PlannedFrame] | None = None,
     check_space: Callable[[int], None] | None = None,
     progress: Progress | None = None,
+    warnings: Sequence[str] = (),
 ) -> CaptureReport:
-    """Capture one scene into ``folder`` (new or empty; RAW files go to ``folder/raw/`` as they arrive)."""
+    """Capture one scene into ``folder`` (new or empty; RAW files go to ``folder/raw/`` as they arrive);
+    ``warnings`` start the report's (and the scene's) list."""
     notify = progress or (lambda stage, done, total: None)
     t0 = time.monotonic()
     plan = plan if plan is not None else plan_bracket(settings.bracket, camera.choices())
@@ -131,7 +133,7 @@ def capture_into(
     if any(p.name != "raw" or any(p.iterdir()) for p in folder.iterdir()):
         raise FileExistsError(f"{folder} is not empty; a capture never overwrites anything")
     (folder / "raw").mkdir(exist_ok=True)
-    report = CaptureReport(scene_dir=folder, scene_id=scene_id)
+    report = CaptureReport(scene_dir=folder, scene_id=scene_id, warnings=list(warnings))
     for frame in plan:
         if abs(frame.snap_error_stops) > 1 / 6 + 1e-9:
             report.warnings.append(

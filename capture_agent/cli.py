@@ -1,179 +1,293 @@
-"""``capture-agent``: the rig's command line. Thin: parse, call one library function, print."""
+"""``capture-agent``: the rig's command line. Thin: parse, call one library function, print.
+
+Every failure is one line on stderr and exit status 2 (with ``--json``, also a JSON object on stdout);
+Ctrl-C is one line and exit status 130, and nothing captured is lost.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
-import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from defocus_common import cli_args
+from defocus_common.cli_args import host_port, numbers, positive, size
+from defocus_common.progress import Bars
 from defocus_common.scene import SceneError
 from defocus_common.solve_options import add_solve_arguments, solve_request_from_args
 
+PROG = "capture-agent"
+TOKEN_MIN_CHARS = 16
+"""The depth server refuses shorter tokens in its --token-file."""
 
-def _connection(parser: argparse.ArgumentParser, required: bool = True) -> None:
-    parser.add_argument("--server", required=required, help="depth server HOST:PORT")
-    parser.add_argument("--token-file", type=Path, help="file holding this rig's bearer token (or $DEFOCUS_TOKEN)")
-    parser.add_argument("--tls-ca", type=Path, help="PEM CA bundle: talk TLS and verify the server")
-    parser.add_argument("--tls-cert", type=Path, help="PEM client certificate chain, for mutual TLS")
-    parser.add_argument("--tls-key", type=Path, help="PEM client key, for mutual TLS")
-    parser.add_argument("--timeout-s", type=float, default=60.0, help="deadline of each call (default 60)")
-    parser.add_argument(
-        "--keepalive-s", type=float, default=10.0, help="give up on a server silent this long twice over (default 10)"
+
+class Interrupted(Exception):
+    """Ctrl-C, after the command tidied up; the message says what became of the work."""
+
+
+def _connection(parser: argparse.ArgumentParser, *, rig: bool = True) -> None:
+    """The depth server flags; ``rig=False`` for commands whose own --rig also gives the [server] table."""
+    group = parser.add_argument_group("depth server")
+    group.add_argument("--server", type=host_port, help="depth server HOST:PORT (default: rig.toml's [server] target)")
+    if rig:
+        group.add_argument("--rig", type=Path, help="rig.toml: its [server] target and token_file, where not given")
+    group.add_argument(
+        "--token-file", type=Path,
+        help=f"file holding this rig's bearer token, ≥ {TOKEN_MIN_CHARS} characters (default: $DEFOCUS_TOKEN)",
+    )  # fmt: skip
+    group.add_argument("--tls-ca", type=Path, help="PEM CA bundle: talk TLS and verify the server")
+    group.add_argument("--tls-cert", type=Path, help="PEM client certificate chain, for mutual TLS")
+    group.add_argument("--tls-key", type=Path, help="PEM client key, for mutual TLS")
+    group.add_argument("--timeout-s", type=positive, default=60.0, help="deadline of each call, seconds")
+    group.add_argument(
+        "--keepalive-s", type=positive, default=10.0, help="give up on a server silent this long twice over, seconds"
     )
 
 
-def _numbers(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    return values
+def _json_flag(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the outcome (or the error) as JSON on stdout")
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 640x480, got {text!r}") from None
-    return w, h
+def _lens_flags(parser: argparse.ArgumentParser, *, defaults: bool) -> None:
+    """Lens, sensor and bracket values, the same flags on simulate and import."""
+    parser.add_argument("--focal-length-mm", type=positive, default=50.0 if defaults else None, help="focal length")
+    parser.add_argument("--focus-m", type=positive, default=0.8 if defaults else None, help="focus distance, metres")
+    parser.add_argument("--iso", type=positive, default=100.0 if defaults else None, help="ISO of every frame")
+    parser.add_argument("--resolution", type=size, help="working resolution WIDTHxHEIGHT (default: half the sensor)")
+
+
+def _depth_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--depth", type=Path, help="depth map: .npy in metres, or 16-bit PNG with --depth-scale")
+    parser.add_argument("--depth-scale", type=positive, help="PNG depth units per metre (TUM 5000, RealSense 1000)")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="capture-agent", description="Capture aperture brackets on the rig and get metric depth."
-    )
-    commands = parser.add_subparsers(dest="command", required=True)
+    parser = cli_args.parser(PROG, "Capture aperture brackets on the rig and get metric depth.")
+    commands = cli_args.subcommands(parser)
 
     capture = commands.add_parser("capture", help="bracket one scene into the spool (DSLR + RealSense)")
-    capture.add_argument("--rig", type=Path, required=True, help="rig.toml")
+    capture.add_argument("--rig", type=Path, required=True, help="rig.toml (capture-agent init-rig writes one)")
     capture.add_argument("--scene", required=True, help="scene name (the id adds the time)")
     capture.add_argument(
         "--simulate", action="store_true", help="use the simulated rig on the shipped RGB-D frame instead of hardware"
     )
-    capture.add_argument("--upload", action="store_true", help="then upload pending scenes to [server] / --server")
-    _connection(capture, required=False)
-    capture.add_argument("--json", action="store_true", help="print the report as JSON")
+    capture.add_argument("--upload", action="store_true", help="then upload pending scenes to the depth server")
+    _connection(capture, rig=False)
+    _json_flag(capture)
+
+    imp = commands.add_parser(
+        "import", help="a scene from RAW files shot elsewhere (grouped by f-number; the largest is the AIF)"
+    )
+    imp.add_argument("files", type=Path, nargs="+", metavar="FILE_OR_DIR", help="RAW files, or folders of them")
+    where = imp.add_mutually_exclusive_group(required=True)
+    where.add_argument("-o", "--out", type=Path, help="scene folder to create (must not exist)")
+    where.add_argument("--spool", type=Path, help="spool folder: queue the scene in pending/ for upload")
+    imp.add_argument("--name", help="scene name (default: the -o folder's name, or 'imported')")
+    imp.add_argument("--rig", type=Path, help="rig.toml: lens, sensor and calibration where the flags leave them out")
+    imp.add_argument("--f-numbers", type=numbers, help="f-number of each file, in order, where its EXIF has none")
+    imp.add_argument("--exposures-s", type=numbers, help="exposure time of each file, seconds, where EXIF has none")
+    _lens_flags(imp, defaults=False)
+    imp.add_argument("--pixel-pitch-um", type=positive, help="sensor pixel pitch, µm (default: EXIF, or the rig's)")
+    imp.add_argument("--srgb", action="store_true", help="the files are 8-bit sRGB JPEG/PNG/TIFF (approximate)")
+    _depth_flags(imp)
+    imp.add_argument("--depth-intrinsics", type=numbers, metavar="FX,FY,CX,CY", help="pinhole of the depth map, px")
+    imp.add_argument(
+        "--depth-in-dslr-view", action="store_true", help="the depth map is registered to the all-in-focus frame"
+    )
+    imp.add_argument("--calibration", type=Path, help="rig-calib's rig.json (depth in its own view needs it)")
+    imp.add_argument("--upload", action="store_true", help="with --spool: then upload pending scenes")
+    _connection(imp, rig=False)
+    _json_flag(imp)
 
     simulate = commands.add_parser("simulate", help="simulate a capture of an RGB-D pair into a scene directory")
     simulate.add_argument("--color", type=Path, help="colour image (sRGB PNG/JPEG); default the shipped TUM frame")
-    simulate.add_argument("--depth", type=Path, help="depth: .npy in metres, or 16-bit PNG with --depth-scale")
-    simulate.add_argument("--depth-scale", type=float, help="PNG depth units per metre (TUM: 5000)")
-    simulate.add_argument("--fx", type=float, help="focal length in pixels of the colour image")
-    simulate.add_argument("--fy", type=float)
-    simulate.add_argument("--cx", type=float)
-    simulate.add_argument("--cy", type=float)
-    simulate.add_argument("--focal-length-mm", type=float, default=50.0)
-    simulate.add_argument("--focus-m", type=float, default=0.8, help="focus distance, metres")
-    simulate.add_argument("--f-numbers", type=_numbers, default=(22.0, 8.0), help="bracket, e.g. 22,8 (default)")
-    simulate.add_argument("--iso", type=float, default=100.0)
-    simulate.add_argument("--base-exposure-s", type=float, default=0.25, help="exposure at the largest f-number")
-    simulate.add_argument("--resolution", type=_size, help="working resolution WIDTHxHEIGHT (default the image's)")
+    _depth_flags(simulate)
+    simulate.add_argument("--fx", type=positive, help="focal length in pixels of the colour image")
+    simulate.add_argument("--fy", type=positive, help="default: fx")
+    simulate.add_argument("--cx", type=float, help="default: the image centre")
+    simulate.add_argument("--cy", type=float, help="default: the image centre")
+    _lens_flags(simulate, defaults=True)
+    simulate.add_argument("--f-numbers", type=numbers, default=(22.0, 8.0), help="the bracket")
+    simulate.add_argument("--base-exposure-s", type=positive, default=0.25, help="exposure at the largest f-number")
     simulate.add_argument(
-        "--pixel-pitch-um", type=float, help="pixel pitch at the working resolution, µm (default focal length / fx)"
+        "--pixel-pitch-um", type=positive, help="pixel pitch at the working resolution, µm (default: focal length / fx)"
     )
     simulate.add_argument("--no-realsense", action="store_true", help="leave the simulated RealSense depth out")
     simulate.add_argument(
-        "--realsense-at", type=_numbers, default=(0.03, -0.07, 0.0),
-        help="RealSense centre in DSLR coordinates X,Y,Z metres (x right, y down, z forward; default 0.03,-0.07,0)",
+        "--realsense-at", type=numbers, default=(0.03, -0.07, 0.0),
+        help="RealSense centre in DSLR coordinates X,Y,Z metres (x right, y down, z forward)",
     )  # fmt: skip
     simulate.add_argument(
-        "--realsense-rotation-deg", type=_numbers, default=(1.0, -1.5, 0.5), help="RealSense rotation vector, degrees"
+        "--realsense-rotation-deg", type=numbers, default=(1.0, -1.5, 0.5), help="RealSense rotation vector, degrees"
     )
     simulate.add_argument(
         "--realsense-in-dslr-view", action="store_true", help="register the RealSense depth to the DSLR (no pose)"
     )
-    simulate.add_argument("--seed", type=int, default=0)
+    simulate.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     simulate.add_argument("--name", default="simulated", help="scene name")
     simulate.add_argument("-o", "--out", type=Path, required=True, help="scene directory to create (must not exist)")
-    simulate.add_argument("--json", action="store_true", help="print the report as JSON")
+    _json_flag(simulate)
 
     upload = commands.add_parser("upload", help="upload a scene directory, or every pending scene of a spool")
     target = upload.add_mutually_exclusive_group(required=True)
     target.add_argument("scene", type=Path, nargs="?", help="scene directory")
     target.add_argument("--spool", type=Path, help="spool folder: upload pending/ scenes, move each to done/")
     upload.add_argument(
-        "--watch", type=float, metavar="SECONDS",
+        "--watch", type=positive, metavar="SECONDS",
         help="with --spool: keep running beside capture, looking for pending scenes every SECONDS (stop: Ctrl-C)",
     )  # fmt: skip
     _connection(upload)
+    _json_flag(upload)
 
     solve = commands.add_parser("solve", help="upload a scene, solve it on the server and fetch the result files")
     solve.add_argument("scene", type=Path, help="scene directory")
     solve.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")
+    solve.add_argument(
+        "--detach", action="store_true", help="submit, print the job id and exit (fetch later with 'jobs result')"
+    )
     _connection(solve)
     add_solve_arguments(solve, marigold_path=False)
+    _json_flag(solve)
+
+    jobs = commands.add_parser("jobs", help="this rig's jobs on the server: list, watch, cancel, fetch results")
+    actions = jobs.add_subparsers(dest="action", required=True, metavar="ACTION")
+    listing = actions.add_parser("list", help="every job, oldest first", formatter_class=cli_args.HelpFormatter)
+    watch = actions.add_parser("watch", help="follow a job until it ends", formatter_class=cli_args.HelpFormatter)
+    cancel = actions.add_parser("cancel", help="cancel a queued or running job", formatter_class=cli_args.HelpFormatter)
+    result = actions.add_parser("result", help="fetch a finished job's files", formatter_class=cli_args.HelpFormatter)
+    for sub in (watch, cancel, result):
+        sub.add_argument("job", help="job id (32 hex digits, as solve or jobs list print it)")
+    result.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")
+    for sub in (listing, watch, cancel, result):
+        _connection(sub)
+        _json_flag(sub)
 
     status = commands.add_parser("status", help="spool contents; camera and RealSense detected?")
     status.add_argument("--rig", type=Path, help="rig.toml (for its spool folder)")
     status.add_argument("--spool", type=Path, help="spool folder (default: the rig's)")
-    status.add_argument("--json", action="store_true")
+    _json_flag(status)
 
     check = commands.add_parser("check-camera", help="list the camera's settings and the values it offers")
-    check.add_argument("--json", action="store_true")
+    _json_flag(check)
+
+    init = commands.add_parser("init-rig", help="write an example rig.toml to edit (every key, commented)")
+    init.add_argument("-o", "--out", type=Path, default=Path("rig.toml"), help="file to write (never overwritten)")
 
     demo = commands.add_parser("demo", help="the whole workflow on this machine: server, simulated rig, report")
     demo.add_argument("-o", "--out", type=Path, default=Path("demo-out"), help="runs go to OUT/DATE-TIME/")
-    demo.add_argument("--resolution", type=_size, help="working resolution WIDTHxHEIGHT (default the frame's 640x480)")
-    demo.add_argument("--iterations", type=int, default=200)
+    demo.add_argument("--resolution", type=size, help="working resolution WIDTHxHEIGHT (default: the frame's 640x480)")
+    demo.add_argument("--iterations", type=int, default=200, help="solver iterations (prior marigold-lcm)")
     demo.add_argument("--marigold", type=Path, help="local Marigold-LCM checkpoint folder: the paper's prior")
     demo.add_argument("--device", default="cpu", help="the server's device: cpu, cuda:0 or auto")
+    _json_flag(demo)
     return parser
 
 
-def _client(args: argparse.Namespace):
+# --- connection ---------------------------------------------------------------------------------
+
+
+def _server_settings(args: argparse.Namespace) -> tuple[str, Path | None]:
+    """(HOST:PORT, token file) from the flags, then rig.toml's [server] table."""
+    server, token_file = args.server, args.token_file
+    rig_path = getattr(args, "rig", None)
+    if (server is None or token_file is None) and rig_path is not None:
+        from capture_agent.rig import read_rig
+
+        rig = read_rig(rig_path)
+        server = server or rig.server_target
+        token_file = token_file or rig.token_file
+    if server is None:
+        raise ValueError("no depth server: pass --server HOST:PORT, or --rig with a [server] target")
+    return host_port(server), token_file
+
+
+def _read_token(token_file: Path | None) -> str | None:
+    import os
+
+    if token_file is None:
+        return os.environ.get("DEFOCUS_TOKEN") or None
+    try:
+        token = token_file.read_text(encoding="utf-8").strip()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{token_file}: no such file (--token-file)") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{token_file}: not a text file (--token-file holds the rig's token)") from None
+    if len(token) < TOKEN_MIN_CHARS or any(c.isspace() for c in token):
+        raise ValueError(
+            f"{token_file}: a token is one word of at least {TOKEN_MIN_CHARS} characters; this one has {len(token)}"
+        )
+    return token
+
+
+def _check_resolvable(server: str) -> None:
+    import socket
+
+    if server.startswith("unix:"):
+        return
+    host, _, port = server.rpartition(":")
+    try:
+        socket.getaddrinfo(host.strip("[]"), int(port), type=socket.SOCK_STREAM)
+    except socket.gaierror:
+        raise ValueError(f"--server {server}: cannot resolve host {host!r} (a typo, or no network?)") from None
+
+
+def _client(args: argparse.Namespace, bars: Bars | None = None):
+    cli_args.quiet_grpc_core()
     from capture_agent.client import DepthClient
 
-    token = args.token_file.read_text().strip() if args.token_file else os.environ.get("DEFOCUS_TOKEN")
-    client_certificate = None
+    server, token_file = _server_settings(args)
+    args.server, args.token_file = server, token_file  # for the messages of main
+    token = _read_token(token_file)
+    args.token_sent = token is not None
+    _check_resolvable(server)
     if (args.tls_cert is None) != (args.tls_key is None):
         raise ValueError("--tls-cert and --tls-key go together")
+    client_certificate = None
     if args.tls_cert is not None:
         client_certificate = (args.tls_key.read_bytes(), args.tls_cert.read_bytes())
     roots = args.tls_ca.read_bytes() if args.tls_ca else None
+    say = bars.say if bars is not None else (lambda line: print(line, file=sys.stderr))
 
     def tell(code, attempt: int, delay_s: float) -> None:
         if attempt == 1:
-            print(f"depth server at {args.server} not answering ({code.name}); retrying for a while …", file=sys.stderr)
+            say(f"depth server at {server} not answering ({code.name}); retrying for a while …")
 
     return DepthClient(
-        args.server,
-        token=token,
-        root_certificates=roots,
-        client_certificate=client_certificate,
-        timeout_s=args.timeout_s,
-        keepalive_s=args.keepalive_s,
-        on_retry=tell,
-    )
+        server, token=token, root_certificates=roots, client_certificate=client_certificate,
+        timeout_s=args.timeout_s, keepalive_s=args.keepalive_s, on_retry=tell,
+    )  # fmt: skip
 
 
-class _Bars:
-    """One progress bar per stage, on a terminal only."""
-
-    def __init__(self) -> None:
-        from tqdm import tqdm
-
-        self._tqdm, self._bars = tqdm, {}
-
-    def __call__(self, stage: str, done: int, total: int) -> None:
-        bar = self._bars.get(stage)
-        if bar is None:
-            unit = {"unit": "B", "unit_scale": True} if stage.startswith("upload") else {}
-            bar = self._bars[stage] = self._tqdm(
-                total=total, desc=stage, disable=not sys.stderr.isatty(), leave=False, **unit
-            )
-        bar.update(done - bar.n)
-
-    def close(self) -> None:
-        for bar in self._bars.values():
-            bar.close()
+# --- paths ----------------------------------------------------------------------------------------
 
 
-def _print_report(report, as_json: bool) -> None:
+def _scene_dir(path: Path) -> Path:
+    """A scene folder as the user named it, or a one-line error saying what they named instead."""
+    if path.is_file():
+        if path.name == "scene.json":
+            raise ValueError(f"{path}: pass the scene's folder, {path.parent}, not its scene.json")
+        raise ValueError(f"{path}: is a file; pass the scene folder (the one holding scene.json)")
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such folder")
+    if not (path / "scene.json").is_file():
+        raise ValueError(f"{path}: holds no scene.json; not a scene folder")
+    return path
+
+
+def _out_dir(path: Path) -> Path:
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{path}: is a file; -o names an output folder")
+    return path
+
+
+# --- output ---------------------------------------------------------------------------------------
+
+
+def _print_report(report, as_json: bool, verb: str = "captured") -> None:
     if as_json:
         doc = {"scene_id": report.scene_id, "scene_dir": str(report.scene_dir), "warnings": report.warnings,
                "timings": report.timings}  # fmt: skip
@@ -181,7 +295,14 @@ def _print_report(report, as_json: bool) -> None:
         return
     for warning in report.warnings:
         print(f"warning: {warning}", file=sys.stderr)
-    print(f"captured scene {report.scene_id} in {report.timings.get('total_s', 0):.1f} s → {report.scene_dir}/")
+    print(f"{verb} scene {report.scene_id} in {report.timings.get('total_s', 0):.1f} s → {report.scene_dir}/")
+
+
+def _print_json(doc: Any) -> None:
+    print(json.dumps(doc, indent=2))
+
+
+# --- commands -------------------------------------------------------------------------------------
 
 
 def _capture(args: argparse.Namespace) -> int:
@@ -191,6 +312,7 @@ def _capture(args: argparse.Namespace) -> int:
 
     rig = read_rig(args.rig)
     spool = Spool(rig.spool_dir)
+    bars = Bars()
     if args.simulate:
         from capture_agent.sim.rig import simulated_rig
         from capture_agent.sim.scene import sample_frame_size, sample_sim_scene
@@ -198,8 +320,8 @@ def _capture(args: argparse.Namespace) -> int:
         resolution = rig.bracket.working_resolution
         native = sample_frame_size()
         if resolution is not None and (resolution[0] > native[0] or resolution[1] > native[1]):
-            print(f"note: the simulated rig's frame is {native[0]}×{native[1]}; capturing at that instead of "
-                  f"bracket.working_resolution {resolution[0]}×{resolution[1]}", file=sys.stderr)  # fmt: skip
+            bars.say(f"note: the simulated rig's frame is {native[0]}×{native[1]}; capturing at that instead of "
+                     f"bracket.working_resolution {resolution[0]}×{resolution[1]}")  # fmt: skip
             resolution = None
         scene = sample_sim_scene(resolution)
         camera, depth, settings = simulated_rig(
@@ -222,38 +344,175 @@ def _capture(args: argparse.Namespace) -> int:
             except BaseException:
                 camera.close()
                 raise
-    bars = _Bars()
     try:
         report = capture_scene(camera, depth, settings, spool, args.scene, progress=bars)
+    except KeyboardInterrupt:
+        raise Interrupted(f"stopped; what was captured is kept in {spool.root}/.partial/") from None
     finally:
         bars.close()
         camera.close()
     _print_report(report, args.json)
     if args.upload:
-        args.server = args.server or rig.server_target
-        args.token_file = args.token_file or rig.token_file
-        if args.server is None:
-            raise ValueError("--upload needs --server HOST:PORT or [server] target in rig.toml")
+        args.rig_for_server = rig
         return _upload_spool(args, spool)
+    return 0
+
+
+def _import(args: argparse.Namespace) -> int:
+    from capture_agent.depth_file import depth_capture_from_file
+    from capture_agent.importer import ImportOptions, find_files, import_to_folder, import_to_spool
+    from capture_agent.spool import Spool
+
+    rig = None
+    if args.rig is not None:
+        from capture_agent.rig import read_rig
+
+        rig = read_rig(args.rig)
+    calibration = None
+    if args.calibration is not None:
+        from defocus_common.calibration import read_calibration
+
+        calibration = read_calibration(args.calibration).doc
+    elif rig is not None:
+        calibration = rig.calibration()
+    files = find_files(args.files, srgb=args.srgb)
+    options = ImportOptions(
+        f_numbers=args.f_numbers,
+        exposures_s=args.exposures_s,
+        iso=args.iso,
+        focal_length_m=_first(args.focal_length_mm and args.focal_length_mm / 1000, rig and rig.focal_length_m),
+        focus_distance_m=_first(args.focus_m, rig and rig.focus_distance_m),
+        pixel_pitch_m=_first(args.pixel_pitch_um and args.pixel_pitch_um * 1e-6, rig and rig.sensor_pixel_pitch_m),
+        working_resolution=args.resolution or (rig.bracket.working_resolution if rig else None),
+        srgb=args.srgb,
+        calibration=calibration,
+    )
+    depth = None
+    if args.depth is not None:
+        if args.depth_intrinsics is None or len(args.depth_intrinsics) != 4:
+            raise ValueError("--depth needs --depth-intrinsics FX,FY,CX,CY (pixels of the depth map)")
+        depth = depth_capture_from_file(
+            args.depth, args.depth_scale, args.depth_intrinsics, in_dslr_view=args.depth_in_dslr_view
+        )
+    if args.upload and args.spool is None:
+        raise ValueError("--upload goes with --spool (a scene folder made with -o uploads with 'upload SCENE')")
+    bars = Bars()
+    try:
+        if args.out is not None:
+            report = import_to_folder(args.out, files, options, args.name or args.out.name, depth=depth, progress=bars)
+        else:
+            spool = Spool(args.spool)
+            report = import_to_spool(spool, files, options, args.name or "imported", depth=depth, progress=bars)
+    except KeyboardInterrupt:
+        raise Interrupted("stopped; nothing was written (the files you named are untouched)") from None
+    finally:
+        bars.close()
+    _print_report(report, args.json, "imported")
+    if args.upload:
+        args.rig_for_server = rig
+        return _upload_spool(args, spool)
+    return 0
+
+
+def _first(*values):
+    return next((v for v in values if v), None)
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from capture_agent.capture import capture_into
+    from capture_agent.rig import BracketConfig
+    from capture_agent.sim.realsense import RealSensePose, default_pose
+    from capture_agent.sim.rig import simulated_rig
+    from capture_agent.sim.scene import load_rgbd, make_sim_scene, sample_sim_scene
+
+    if args.out.exists():
+        raise FileExistsError(f"{args.out}: already exists; -o names a new scene folder")
+    if (args.color is None) != (args.depth is None):
+        raise ValueError("--color and --depth go together (leave both out for the shipped TUM frame)")
+    notes = []
+    if args.color is None:
+        scene = sample_sim_scene(args.resolution)
+    else:
+        if args.fx is None:
+            raise ValueError("--fx (focal length of the colour image in pixels) is required with --color")
+        rgb, depth_m = load_rgbd(args.color, args.depth, args.depth_scale)
+        scene = make_sim_scene(rgb, depth_m, args.fx, args.fy, args.cx, args.cy, args.resolution)
+        h, w = rgb.shape[:2] if args.resolution is None else args.resolution[::-1]
+        if scene.size != (w, h):
+            notes.append(
+                f"the image is {w}×{h}; cropped to {scene.size[0]}×{scene.size[1]} (the Bayer mosaic needs even "
+                "sizes): ground truth from the uncropped depth no longer lines up on the last row/column"
+            )
+    if len(args.f_numbers) < 2:
+        raise ValueError("--f-numbers needs at least two apertures, e.g. 22,8")
+    bracket = BracketConfig(args.iso, args.f_numbers, max(args.f_numbers), args.base_exposure_s, None)
+    if len(args.realsense_at) != 3 or len(args.realsense_rotation_deg) != 3:
+        raise ValueError("--realsense-at and --realsense-rotation-deg take three numbers each")
+    base = default_pose(scene)
+    pose = RealSensePose.mounted(args.realsense_at, args.realsense_rotation_deg, base.intrinsics)
+    camera, depth, settings = simulated_rig(
+        scene, args.focal_length_mm / 1000.0, args.focus_m, bracket, realsense=not args.no_realsense,
+        realsense_pose=pose, realsense_in_dslr_view=args.realsense_in_dslr_view, seed=args.seed,
+        pixel_pitch_m=None if args.pixel_pitch_um is None else args.pixel_pitch_um * 1e-6,
+    )  # fmt: skip
+    bars = Bars()
+    try:
+        report = capture_into(
+            args.out, camera, depth, settings, args.name, args.out.name, progress=bars, warnings=notes
+        )
+    finally:
+        bars.close()
+    _print_report(report, args.json)
+    return 0
+
+
+def _upload(args: argparse.Namespace) -> int:
+    from capture_agent.spool import Spool
+
+    if args.spool is not None:
+        return _upload_spool(args, Spool(args.spool, create=False))
+    if args.watch is not None:
+        raise ValueError("--watch goes with --spool")
+    scene = _scene_dir(args.scene)
+    bars = Bars()
+    with _client(args, bars) as client:
+        try:
+            scene_id = client.upload(scene, lambda done, total: bars("upload", done, total))
+        finally:
+            bars.close()
+    if args.json:
+        _print_json({"scene_dir": str(scene), "scene_id": scene_id, "bytes_sent": client.bytes_sent})
+    else:
+        print(f"uploaded {scene} as scene {scene_id} ({client.bytes_sent} bytes sent)")
     return 0
 
 
 def _upload_spool(args: argparse.Namespace, spool) -> int:
     from capture_agent.spool import upload_pending
 
+    rig = getattr(args, "rig_for_server", None)
+    if rig is not None:  # capture/import --upload: the rig file's [server] where the flags say nothing
+        args.server = args.server or rig.server_target
+        args.token_file = args.token_file or rig.token_file
     if getattr(args, "watch", None) is not None:
         return _watch_spool(args, spool)
-    bars = _Bars()
-    with _client(args) as client:
+    bars = Bars()
+    uploaded = []
+    with _client(args, bars) as client:
         try:
-            sent = upload_pending(
+            upload_pending(
                 spool,
                 lambda path: client.upload(path, lambda done, total: bars(f"upload {path.name}", done, total)),
-                lambda path, sid: print(f"uploaded {path.name} as scene {sid}"),
-            )
+                lambda path, sid: (uploaded.append({"scene": path.name, "scene_id": sid}),
+                                   None if args.json else print(f"uploaded {path.name} as scene {sid}", flush=True)),
+            )  # fmt: skip
         finally:
             bars.close()
-    print(f"{len(sent)} scene(s) uploaded; {len(spool.state().pending)} pending")
+    pending = len(spool.state().pending)
+    if args.json:
+        _print_json({"uploaded": uploaded, "pending": pending})
+    else:
+        print(f"{len(uploaded)} scene(s) uploaded; {pending} pending")
     return 0
 
 
@@ -263,8 +522,6 @@ def _watch_spool(args: argparse.Namespace, spool) -> int:
 
     from capture_agent.spool import watch_spool
 
-    if args.watch <= 0:
-        raise ValueError(f"--watch must be > 0 seconds, got {args.watch}")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
@@ -282,43 +539,161 @@ def _watch_spool(args: argparse.Namespace, spool) -> int:
     return 0
 
 
-def _simulate(args: argparse.Namespace) -> int:
-    from capture_agent.capture import capture_into
-    from capture_agent.rig import BracketConfig
-    from capture_agent.sim.realsense import RealSensePose, default_pose
-    from capture_agent.sim.rig import simulated_rig
-    from capture_agent.sim.scene import load_rgbd, make_sim_scene, sample_sim_scene
+def _follow(client, job_id: str, bars: Bars, iterations: int | None):
+    """Watch a job to its end with progress; returns its final status. Ctrl-C propagates."""
+    from defocus.v1 import depth_service_pb2 as pb
 
-    if (args.color is None) != (args.depth is None):
-        raise ValueError("--color and --depth go together (leave both out for the shipped TUM frame)")
-    if args.color is None:
-        scene = sample_sim_scene(args.resolution)
-    else:
-        if args.fx is None:
-            raise ValueError("--fx (focal length of the colour image in pixels) is required with --color")
-        rgb, depth_m = load_rgbd(args.color, args.depth, args.depth_scale)
-        scene = make_sim_scene(rgb, depth_m, args.fx, args.fy, args.cx, args.cy, args.resolution)
-    if len(args.f_numbers) < 2:
-        raise ValueError("--f-numbers needs at least two apertures, e.g. 22,8")
-    bracket = BracketConfig(args.iso, args.f_numbers, max(args.f_numbers), args.base_exposure_s, None)
-    if len(args.realsense_at) != 3 or len(args.realsense_rotation_deg) != 3:
-        raise ValueError("--realsense-at and --realsense-rotation-deg take three numbers each")
-    base = default_pose(scene)
-    pose = RealSensePose.mounted(args.realsense_at, args.realsense_rotation_deg, base.intrinsics)
-    camera, depth, settings = simulated_rig(
-        scene, args.focal_length_mm / 1000.0, args.focus_m, bracket, realsense=not args.no_realsense,
-        realsense_pose=pose, realsense_in_dslr_view=args.realsense_in_dslr_view, seed=args.seed,
-        pixel_pitch_m=None if args.pixel_pitch_um is None else args.pixel_pitch_um * 1e-6,
-    )  # fmt: skip
-    if args.out.exists():
-        raise FileExistsError(f"{args.out} already exists; choose a new scene directory")
-    bars = _Bars()
-    try:
-        report = capture_into(args.out, camera, depth, settings, args.name, args.out.name, progress=bars)
-    finally:
-        bars.close()
-    _print_report(report, args.json)
+    final = None
+    running = False
+    for event in client.watch(job_id):
+        final = event.status
+        if event.HasField("progress"):
+            if not running:
+                bars.start("solve")
+                running = True
+            p = event.progress
+            bars("solve", p.iteration, p.iterations or iterations or p.iteration, f"loss {p.loss:.3e}")
+        elif event.status.state == pb.JOB_STATE_QUEUED and event.status.queue_position:
+            bars.describe("solve", f"queued #{event.status.queue_position}")
+        elif event.status.state == pb.JOB_STATE_RUNNING and not running:
+            bars.start("solve")
+            bars.describe("solve", "running")
+            running = True
+    return final
+
+
+def _job_doc(status) -> dict[str, Any]:
+    from defocus.v1 import depth_service_pb2 as pb
+
+    return {"job_id": status.job_id, "scene_id": status.scene_id,
+            "state": pb.JobState.Name(status.state).removeprefix("JOB_STATE_").lower(),
+            "queue_position": status.queue_position, "attempts": status.attempts, "error": status.error,
+            "iteration": status.iteration, "iterations": status.iterations, "created_at": status.created_at,
+            "finished_at": status.finished_at, "cancel_requested": status.cancel_requested}  # fmt: skip
+
+
+def _finished_or_raise(status, job_id: str) -> None:
+    from capture_agent.client import DepthServiceError
+    from defocus.v1 import depth_service_pb2 as pb
+
+    if status is None or status.state != pb.JOB_STATE_FINISHED:
+        import grpc
+
+        state = _job_doc(status)["state"] if status is not None else "unknown"
+        reason = f": {status.error}" if status is not None and status.error else ""
+        raise DepthServiceError(grpc.StatusCode.ABORTED, f"job {job_id} ended {state}{reason}")
+
+
+def _print_result(args: argparse.Namespace, job_id: str, metadata) -> None:
+    if args.json:
+        doc = {"job_id": job_id, "out": str(args.out), "iterations_run": metadata.iterations_run,
+               "final_loss": metadata.final_loss,
+               "alpha_m": metadata.alpha if metadata.HasField("alpha") else None,
+               "beta_m": metadata.beta if metadata.HasField("beta") else None,
+               "metrics": json.loads(metadata.metrics_json) if metadata.metrics_json else None}  # fmt: skip
+        _print_json(doc)
+        return
+    scale = "" if not metadata.HasField("alpha") else f", alpha {metadata.alpha:.4f} m, beta {metadata.beta:.4f} m"
+    steps = f"{metadata.iterations_run} iterations" if metadata.iterations_run else "the cost volume, no iterations"
+    print(f"{steps}, final loss {metadata.final_loss:.3e}{scale}")
+    print(f"wrote {args.out}/")
+
+
+def _solve(args: argparse.Namespace) -> int:
+    from defocus_common.files import refuse_overwrite
+    from defocus_common.scene import read_scene
+
+    scene = _scene_dir(args.scene)
+    out = _out_dir(args.out)
+    refuse_overwrite(out, ("depth.npy", "solve.json"))
+    request = solve_request_from_args(args)
+    request.frames_of(read_scene(scene, mmap=True, values=False).info)  # the scene has what the options ask for
+    bars = Bars()
+    job_id = None
+    with _client(args, bars) as client:
+        try:
+            scene_id = client.upload(scene, lambda done, total: bars("upload", done, total))
+            job_id = client.submit(scene_id, request)
+            if args.detach:
+                bars.close()
+                if args.json:
+                    _print_json({"job_id": job_id, "scene_id": scene_id})
+                else:
+                    print(job_id)
+                    print(f"submitted; follow it with 'capture-agent jobs watch {job_id}'", file=sys.stderr)
+                return 0
+            bars.say(f"job {job_id}")
+            final = _follow(client, job_id, bars, request.options.iterations)
+        except KeyboardInterrupt:
+            bars.close()
+            if job_id is None:
+                raise Interrupted("stopped before the job was submitted; nothing runs on the server") from None
+            try:
+                client.cancel(job_id)
+            except Exception as error:  # the server away: say so, the job id lets the user cancel later
+                raise Interrupted(
+                    f"stopped; could not cancel job {job_id} ({cli_args.describe(error)}): "
+                    f"'capture-agent jobs cancel {job_id}'"
+                ) from None
+            raise Interrupted(f"stopped; job {job_id} cancelled on the server") from None
+        finally:
+            bars.close()
+        _finished_or_raise(final, job_id)
+        metadata = client.result(job_id, out)
+    _print_result(args, job_id, metadata)
     return 0
+
+
+def _jobs(args: argparse.Namespace) -> int:
+    bars = Bars()
+    with _client(args, bars) as client:
+        if args.action == "list":
+            statuses = list(client.jobs())
+            if args.json:
+                _print_json([_job_doc(s) for s in statuses])
+                return 0
+            from datetime import datetime
+
+            for s in statuses:
+                doc = _job_doc(s)
+                when = datetime.fromtimestamp(s.created_at).strftime("%Y-%m-%d %H:%M:%S") if s.created_at else "?"
+                extra = f" #{s.queue_position}" if s.queue_position else ""
+                extra += f" {s.iteration}/{s.iterations}" if doc["state"] == "running" and s.iterations else ""
+                extra += f" — {s.error}" if s.error else ""
+                print(f"{s.job_id}  {when}  {doc['state']:<9}{extra}  scene {s.scene_id}  attempts {s.attempts}")
+            if not statuses:
+                print("no jobs", file=sys.stderr)
+            return 0
+        if args.action == "cancel":
+            status = client.cancel(args.job)
+            if args.json:
+                _print_json(_job_doc(status))
+            else:
+                print(f"job {args.job}: {_job_doc(status)['state']}")
+            return 0
+        if args.action == "watch":
+            try:
+                final = _follow(client, args.job, bars, None)
+            except KeyboardInterrupt:
+                raise Interrupted(f"stopped watching; job {args.job} goes on on the server") from None
+            finally:
+                bars.close()
+            if args.json:
+                _print_json(_job_doc(final))
+            else:
+                print(f"job {args.job}: {_job_doc(final)['state']}" + (f": {final.error}" if final.error else ""))
+            return 0 if final.state == _job_state("FINISHED") else 2
+        out = _out_dir(args.out)
+        _finished_or_raise(client.status(args.job), args.job)
+        metadata = client.result(args.job, out)
+    _print_result(args, args.job, metadata)
+    return 0
+
+
+def _job_state(name: str) -> int:
+    from defocus.v1 import depth_service_pb2 as pb
+
+    return pb.JobState.Value(f"JOB_STATE_{name}")
 
 
 def _status(args: argparse.Namespace) -> int:
@@ -329,10 +704,10 @@ def _status(args: argparse.Namespace) -> int:
     doc: dict[str, Any] = {}
     spool_dir = args.spool or (read_rig(args.rig).spool_dir if args.rig else None)
     if spool_dir is not None:
-        doc["spool"] = {"dir": str(spool_dir), **Spool(spool_dir).state().to_json()}
+        doc["spool"] = {"dir": str(spool_dir), **Spool(spool_dir, create=False).state().to_json()}
     doc.update(detect_devices())
     if args.json:
-        print(json.dumps(doc, indent=2))
+        _print_json(doc)
         return 0
     if "spool" in doc:
         s = doc["spool"]
@@ -359,7 +734,7 @@ def _check_camera(args: argparse.Namespace) -> int:
     finally:
         camera.close()
     if args.json:
-        print(json.dumps(doc, indent=2))
+        _print_json(doc)
         return 0
     print(doc["camera"])
     for name, value in settings.items():
@@ -369,49 +744,46 @@ def _check_camera(args: argparse.Namespace) -> int:
     return 0
 
 
-def _remote(args: argparse.Namespace) -> int:
-    if args.command == "upload" and args.spool is not None:
-        from capture_agent.spool import Spool
+def _init_rig(args: argparse.Namespace) -> int:
+    from capture_agent.rig import EXAMPLE_RIG_TOML
+    from defocus_common.files import write_atomic
 
-        return _upload_spool(args, Spool(args.spool))
-    with _client(args) as client:
-        if args.command == "upload":
-            bars = _Bars()
-            try:
-                scene_id = client.upload(args.scene, lambda done, total: bars("upload", done, total))
-            finally:
-                bars.close()
-            print(f"uploaded {args.scene} as scene {scene_id} ({client.bytes_sent} bytes sent)")
-            return 0
-        request = solve_request_from_args(args)
-        from tqdm import tqdm
-
-        bar = tqdm(total=request.options.iterations, desc="solve", unit="it", disable=not sys.stderr.isatty())
-
-        def progress(event) -> None:
-            if event.HasField("progress"):
-                bar.update(event.progress.iteration - bar.n)
-                bar.set_postfix_str(f"loss={event.progress.loss:.3e}", refresh=False)
-            elif event.status.queue_position:
-                bar.set_description(f"queued #{event.status.queue_position}")
-
-        metadata = client.solve(args.scene, args.out, request, progress)
-        bar.close()
-        scale = "" if not metadata.HasField("alpha") else f", alpha {metadata.alpha:.4f} m, beta {metadata.beta:.4f} m"
-        steps = f"{metadata.iterations_run} iterations" if metadata.iterations_run else "the cost volume, no iterations"
-        print(f"{steps}, final loss {metadata.final_loss:.3e}{scale}")
-        print(f"wrote {args.out}/")
+    if args.out.exists():
+        raise FileExistsError(f"{args.out}: already exists; a rig file is never overwritten")
+    write_atomic(args.out, EXAMPLE_RIG_TOML.encode())
+    print(f"wrote {args.out}: edit the lens, sensor and bracket to your rig, then 'capture-agent capture --rig "
+          f"{args.out} --scene NAME'")  # fmt: skip
     return 0
 
 
 def _demo(args: argparse.Namespace) -> int:
     from capture_agent.demo import main_demo
 
-    return main_demo(args)
+    try:
+        return main_demo(args)
+    except KeyboardInterrupt:
+        raise Interrupted("stopped; the demo's server was shut down") from None
 
 
-COMMANDS = {"capture": _capture, "simulate": _simulate, "status": _status, "check-camera": _check_camera,
-            "upload": _remote, "solve": _remote, "demo": _demo}  # fmt: skip
+COMMANDS = {"capture": _capture, "import": _import, "simulate": _simulate, "status": _status,
+            "check-camera": _check_camera, "upload": _upload, "solve": _solve, "jobs": _jobs, "init-rig": _init_rig,
+            "demo": _demo}  # fmt: skip
+
+
+def _server_message(args: argparse.Namespace, error) -> str:
+    """A refused or failed call in the user's words."""
+    code = error.code.name
+    server = getattr(args, "server", None) or "the server"
+    if code == "UNAVAILABLE":
+        return (f"cannot reach the depth server at {server}: is 'depth-server serve' running there, and is --server "
+                f"right? ({error})")  # fmt: skip
+    if code == "UNAUTHENTICATED":
+        if not getattr(args, "token_sent", False):
+            return (f"the depth server at {server} wants a token and none was sent: pass --token-file FILE "
+                    "(or set DEFOCUS_TOKEN, or [server] token_file in rig.toml)")  # fmt: skip
+        source = args.token_file or "$DEFOCUS_TOKEN"
+        return f"the depth server at {server} refused the token from {source}: it is not in the server's --token-file"
+    return str(error)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -420,27 +792,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     from capture_agent.exif import RawFileError
     from capture_agent.realsense import RealSenseError
     from capture_agent.rig import RigFileError
+    from defocus_common.calibration import CalibrationError
 
     errors: tuple[type[BaseException], ...] = (
-        CameraError, RealSenseError, RigFileError, RawFileError, SceneError, ValueError, FileExistsError, OSError,
-        RuntimeError, TimeoutError,
+        CameraError, RealSenseError, RigFileError, RawFileError, SceneError, CalibrationError, ValueError, OSError,
+        RuntimeError,
     )  # fmt: skip
-    if args.command in ("upload", "solve", "demo") or getattr(args, "upload", False):
-        from capture_agent.client import DepthServiceError
-
-        errors = (DepthServiceError, *errors)
+    as_json = getattr(args, "json", False)
+    command = args.command + (f" {args.action}" if args.command == "jobs" else "")
     try:
         return COMMANDS[args.command](args)
+    except (KeyboardInterrupt, Interrupted) as stop:
+        return cli_args.fail(PROG, command, str(stop) or "interrupted", as_json, code=130)
     except errors as error:
-        message = str(error)
-        if getattr(error, "code", None) is not None and error.code.name == "UNAVAILABLE":
-            server = getattr(args, "server", None) or "the server"
-            message = (
-                f"cannot reach the depth server at {server}: is 'depth-server serve' running there, and is "
-                f"--server right? ({error})"
-            )
-        print(f"capture-agent {args.command}: {message}", file=sys.stderr)
-        return 2
+        if getattr(error, "code", None) is not None and hasattr(error.code, "name"):
+            return cli_args.fail(PROG, command, _server_message(args, error), as_json)
+        return cli_args.fail(PROG, command, error, as_json)
 
 
 if __name__ == "__main__":

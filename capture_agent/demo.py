@@ -13,7 +13,6 @@ point cloud, report.html) and stops the server. Every run writes a new folder::
 from __future__ import annotations
 
 import signal
-import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
@@ -56,7 +55,7 @@ def run_demo(
     if marigold is not None and not (Path(marigold) / "model_index.json").is_file():
         raise ValueError(
             f"no Marigold-LCM checkpoint at {marigold} (model_index.json missing): download it once with "
-            f"'huggingface-cli download prs-eth/marigold-depth-lcm-v1-0 --local-dir {marigold}', "
+            f"'hf download prs-eth/marigold-depth-lcm-v1-0 --local-dir {marigold}', "
             "or leave MARIGOLD unset"
         )
     folder = Path(out) / datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -105,16 +104,21 @@ def main_demo(args) -> int:
     """``capture-agent demo``: run, print the metrics and where the report is."""
     import json
 
-    from capture_agent.cli import _Bars
+    from defocus_common.progress import Bars
 
-    bars = _Bars()
+    bars = Bars()
     try:
         run = run_demo(
             args.out, resolution=args.resolution, iterations=args.iterations, marigold=args.marigold,
-            device=args.device, say=lambda line: print(line, file=sys.stderr), progress=bars,
+            device=args.device, say=bars.say, progress=bars,
         )  # fmt: skip
     finally:
         bars.close()
+    if getattr(args, "json", False):
+        doc = {"run_dir": str(run.folder), "result_dir": str(run.result), "report": str(run.report),
+               "metrics": json.loads(run.metrics_json) if run.metrics_json else None}  # fmt: skip
+        print(json.dumps(doc, indent=2))
+        return 0
     if run.metrics_json:
         m = json.loads(run.metrics_json)
         print(f"vs the simulated RealSense ({m['view']} view, {m['valid_pixels']} px): RMSE {m['rmse_m']:.3f} m, "

@@ -10,10 +10,15 @@ it exists and is None otherwise; the caller fills gaps from what the camera repo
 from __future__ import annotations
 
 import io
+import logging
 import math
 from dataclasses import dataclass, field
 
 import exifread
+
+# exifread reports what it cannot parse through logging ("PNG file does not have exif data."); the
+# reader below turns what matters into one message of its own.
+logging.getLogger("exifread").setLevel(logging.CRITICAL)
 
 
 class RawFileError(ValueError):

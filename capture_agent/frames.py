@@ -20,6 +20,7 @@ from capture_agent import __version__
 from capture_agent.exif import RawFileError, ShotExif
 from capture_agent.raw import LinearFrame, RawHeader, decode_raw, read_header
 from capture_agent.realsense import DepthCapture
+from capture_agent.srgb import decode_srgb, read_srgb_header
 from defocus_common.energy import energy_factor, energy_normalise
 from defocus_common.files import write_atomic
 from defocus_common.scene import FrameInfo, LensInfo, RealSenseInfo, Scene, SceneInfo, check_frame_values, write_scene
@@ -60,6 +61,8 @@ class Taken:
         source_file: where it came from (the camera's file name, or the imported file's path).
         planned: the bracket's plan for it (JSON-ready), None for imported files.
         header: its header when already read (import reads every header to group the files).
+        kind: ``"raw"``, or ``"srgb"`` for an 8-bit sRGB image (``capture_agent.srgb``).
+        label: what messages call it, where not ``raw_file``.
     """
 
     role: str
@@ -69,6 +72,13 @@ class Taken:
     stated: Stated
     planned: dict[str, Any] | None = None
     header: RawHeader | None = None
+    kind: str = "raw"
+    label: str = ""
+
+    @property
+    def shown(self) -> str:
+        """What messages call the file: ``label`` (the user's path, for imports), else ``raw_file``."""
+        return self.label or self.raw_file
 
 
 @dataclass(frozen=True)
@@ -140,11 +150,11 @@ def settle_exposure(exif: ShotExif, stated: Stated, where: str, warnings: list[s
 def _same_shoot(header: RawHeader, aif: Frame, where: str) -> None:
     first, exif = aif.exif, header.exif
     if exif.camera and first.camera and exif.camera != first.camera:
-        raise RawFileError(f"{where}: taken with {exif.camera}, but {aif.taken.raw_file} with {first.camera}")
+        raise RawFileError(f"{where}: taken with {exif.camera}, but {aif.taken.shown} with {first.camera}")
     if header.sensor_size != aif.linear.sensor_size:
         w, h = header.sensor_size
         raise RawFileError(
-            f"{where}: is {w}×{h} pixels, {aif.taken.raw_file} is "
+            f"{where}: is {w}×{h} pixels, {aif.taken.shown} is "
             f"{aif.linear.sensor_size[0]}×{aif.linear.sensor_size[1]}: the frames must come from one body and mode"
         )
     for key, label, rel in (("focal_length_m", "focal length", FOCAL_TOLERANCE),
@@ -152,22 +162,22 @@ def _same_shoot(header: RawHeader, aif: Frame, where: str) -> None:
         a, b = getattr(exif, key), getattr(first, key)
         if a is not None and b is not None and not _close(a, b, rel):
             raise RawFileError(
-                f"{where}: {label} {a:.4g} m, {aif.taken.raw_file} {b:.4g} m: a bracket is taken without touching "
-                "the lens"
+                f"{where}: {label} {a:.4g} m, {aif.taken.shown} {b:.4g} m: a bracket is taken without touching the lens"
             )
 
 
 def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int, int] | None, notes: Notes) -> Frame:
     """Decode one RAW file and normalise it to the all-in-focus frame ``aif`` (None for the AIF itself,
     whose white balance then becomes the scene's)."""
-    where = taken.raw_file
-    header = taken.header or read_header(taken.data, where)
+    where = taken.shown
+    srgb = taken.kind == "srgb"
+    header = taken.header or (read_srgb_header if srgb else read_header)(taken.data, where)
     if aif is not None:
         _same_shoot(header, aif, where)
     exposure = settle_exposure(header.exif, taken.stated, where, notes.warnings)
     if aif is not None and not _close(exposure["iso"], aif.iso, 1e-3):
         raise RawFileError(
-            f"{where}: ISO {exposure['iso']:g}, {aif.taken.raw_file} ISO {aif.iso:g}: a bracket keeps one ISO "
+            f"{where}: ISO {exposure['iso']:g}, {aif.taken.shown} ISO {aif.iso:g}: a bracket keeps one ISO "
             "(energy balance compares exposure time and aperture only)"
         )
     white_balance = header.white_balance if aif is None else aif.white_balance
@@ -175,7 +185,10 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
         notes.warnings.append(
             f"{where}: its as-shot white balance is unusable; using the body's {header.white_balance_source} balance"
         )
-    linear = decode_raw(taken.data, white_balance, working_resolution, name=where)
+    if srgb:
+        linear = decode_srgb(taken.data, working_resolution, where)
+    else:
+        linear = decode_raw(taken.data, white_balance, working_resolution, name=where)
     check_frame_values(linear.rgb, f"frame {where}")
     f_number, exposure_s = exposure["f_number"], exposure["exposure_s"]
     if aif is None:

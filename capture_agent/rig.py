@@ -1,35 +1,7 @@
 """``rig.toml``: the rig's lens, sensor, bracket, RealSense, calibration and spool settings.
 
-Example (every key; ``[realsense]``, ``[calibration]`` and ``[server]`` are optional)::
-
-    [lens]
-    focal_length_mm = 50
-    focus_distance_m = 0.80        # used when the body does not report it in EXIF
-
-    [sensor]
-    pixel_pitch_um = 6.41          # Canon EOS 5D Mark II
-
-    [bracket]
-    iso = 100
-    f_numbers = [22, 8]            # the largest is the all-in-focus frame
-    base_f_number = 22             # the exposure below is right at this f-number
-    base_exposure_s = 0.25
-    working_resolution = [1126, 750]   # width, height; default half the sensor
-
-    [realsense]
-    enabled = true
-    frames = 60
-    filters = []                   # "spatial", "temporal" (SDK post-processing)
-
-    [calibration]
-    file = "rig.json"              # from rig-calib; relative to this file
-
-    [spool]
-    dir = "spool"                  # relative to this file
-
-    [server]
-    target = "127.0.0.1:50051"
-    token_file = "rig.token"
+Every key is shown, commented, in :data:`EXAMPLE_RIG_TOML` (``capture-agent init-rig`` writes it);
+``[realsense]``, ``[calibration]`` and ``[server]`` are optional.
 """
 
 from __future__ import annotations
@@ -47,6 +19,39 @@ if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
+
+
+EXAMPLE_RIG_TOML = """\
+# rig.toml: the rig's lens, sensor, bracket, RealSense, calibration and spool (capture-agent init-rig).
+[lens]
+focal_length_mm = 50
+focus_distance_m = 0.80        # used when the body does not report it in EXIF
+
+[sensor]
+pixel_pitch_um = 6.41          # Canon EOS 5D Mark II
+
+[bracket]
+iso = 100
+f_numbers = [22, 8]            # the largest is the all-in-focus frame
+base_f_number = 22             # the exposure below is right at this f-number
+base_exposure_s = 0.25
+# working_resolution = [1126, 750]   # width, height in pixels; default half the sensor
+
+[realsense]
+enabled = false                # true with a RealSense on USB 3
+frames = 60                    # depth frames averaged
+filters = []                   # "spatial", "temporal" (SDK post-processing)
+
+# [calibration]
+# file = "rig.json"            # from rig-calib; relative to this file
+
+[spool]
+dir = "spool"                  # relative to this file
+
+[server]
+target = "127.0.0.1:50051"     # the depth server, HOST:PORT
+# token_file = "rig.token"     # this rig's token, when the server runs with --token-file
+"""
 
 
 class RigFileError(ValueError):

@@ -51,13 +51,21 @@ class SpoolState:
 
 
 class Spool:
-    def __init__(self, root: str | os.PathLike[str]) -> None:
+    """The spool at ``root``; ``create`` makes its folders (a capture), otherwise a missing spool is an error
+    (``status`` and ``upload`` never create one from a typo)."""
+
+    def __init__(self, root: str | os.PathLike[str], *, create: bool = True) -> None:
         self.root = Path(root)
+        if not create:
+            if not (self.root / "pending").is_dir():
+                raise FileNotFoundError(f"{self.root}: no spool there (no pending/ folder); check the path")
+            return
         for sub in (".partial", "pending", "done"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
 
     def _list(self, sub: str) -> list[Path]:
-        return sorted(p for p in (self.root / sub).iterdir() if p.is_dir())
+        folder = self.root / sub
+        return sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
 
     def state(self) -> SpoolState:
         return SpoolState(
@@ -95,6 +103,7 @@ class Spool:
     def _move(self, folder: Path, sub: str) -> Path:
         """Move a scene folder into ``sub``/ by one rename, durably; never over an existing one."""
         target = self.root / sub / folder.name
+        target.parent.mkdir(exist_ok=True)  # a spool opened without create= may lack done/
         if target.exists():
             raise FileExistsError(f"{target} already exists; a scene is never overwritten")
         os.rename(folder, target)

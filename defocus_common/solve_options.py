@@ -10,6 +10,9 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from defocus_common.cli_args import numbers
+from defocus_common.scene import FrameInfo, SceneInfo
+
 PRIORS = ("none", "marigold-lcm")
 PSF_NAMES = ("disc", "gaussian")
 SIDES = ("far", "near")
@@ -144,6 +147,38 @@ class SolveRequest:
         if not (0 <= lo < hi):
             raise ValueError(f"eval range must satisfy 0 ≤ min < max, got {lo} and {hi}")
 
+    def frames_of(self, info: SceneInfo) -> tuple[list[FrameInfo], list[float]]:
+        """The blurred frames of ``info`` this request fits, and their loss weights. ValueError names what
+        the scene lacks — checked by the client before it uploads, and by the server before it solves."""
+        frames = select_blurred(info, self.blurred)
+        weights = self.blurred_weights
+        if weights is not None and len(weights) != len(frames):
+            raise ValueError(f"blurred_weights has {len(weights)} weights for {len(frames)} blurred frames")
+        return frames, list(weights) if weights is not None else [1.0] * len(frames)
+
+
+PAPER_BEST_F_NUMBER = 8.0
+"""The blurred frame fitted by default is the one nearest this f-number (in stops)."""
+
+
+def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> list[FrameInfo]:
+    """The blurred frames to fit: ``None`` — the one nearest f/8 (the paper's best); ``"all"``; or by f-number."""
+    blurred = list(info.blurred)
+    if not blurred:
+        raise ValueError("the scene has no blurred frame: it needs one besides the aif frame")
+    have = ", ".join(f"f/{f.f_number:g}" for f in blurred)
+    if f_numbers is None:
+        return [min(blurred, key=lambda f: (abs(math.log(f.f_number / PAPER_BEST_F_NUMBER)), f.f_number))]
+    if f_numbers == "all":
+        return blurred
+    chosen = []
+    for n in f_numbers:
+        match = [f for f in blurred if math.isclose(f.f_number, float(n), rel_tol=1e-6)]
+        if not match:
+            raise ValueError(f"blurred: the scene has no blurred frame at f/{float(n):g}; it has {have}")
+        chosen.append(match[0])
+    return chosen
+
 
 def _odd_window(text: str) -> int:
     value = int(text)
@@ -152,37 +187,33 @@ def _odd_window(text: str) -> int:
     return value
 
 
-def _blurred(text: str) -> str | float:
-    if text == "all":
-        return text
-    try:
-        return float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an f-number or 'all', got {text!r}") from None
+def _blurred(text: str) -> str | tuple[float, ...]:
+    return "all" if text == "all" else numbers(text)
 
 
 def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool = True) -> None:
     """The solve options, the same on every command that solves or submits a solve."""
     defaults = SolveOptions()
     group = parser.add_argument_group("solve options (defaults: the paper's)")
-    group.add_argument("--prior", choices=PRIORS, default="none", help="depth prior (default none: defocus alone)")
+    group.add_argument("--prior", choices=PRIORS, default="none", help="depth prior (none: defocus alone)")
     if marigold_path:
         group.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights: local folder or hub id")
     group.add_argument("--processing-resolution", type=int, help="Marigold's long edge (default: the checkpoint's)")
     group.add_argument(
         "--blurred",
         type=_blurred,
-        nargs="+",
-        help="f-numbers of the blurred frames to fit, or 'all' (default: nearest f/8)",
+        help="f-numbers of the blurred frames to fit, e.g. 8,4, or 'all' (default: nearest f/8)",
     )
-    group.add_argument("--blurred-weights", type=float, nargs="+", help="loss weight per blurred frame")
-    group.add_argument("--iterations", type=int, default=defaults.iterations)
-    group.add_argument("--lr-latent", type=float, default=defaults.lr_latent)
-    group.add_argument("--lr-scale", type=float, default=defaults.lr_scale)
-    group.add_argument("--s-min", type=float, default=defaults.s_min, help="scene bound s_min in m")
-    group.add_argument("--s-max", type=float, default=defaults.s_max, help="scene bound s_max in m")
-    group.add_argument("--psf", choices=PSF_NAMES, default=defaults.psf)
-    group.add_argument("--max-window", type=_odd_window, default=defaults.max_window)
+    group.add_argument("--blurred-weights", type=numbers, help="loss weight per blurred frame, e.g. 1,0.5")
+    group.add_argument("--iterations", type=int, default=defaults.iterations, help="Adam steps")
+    group.add_argument("--lr-latent", type=float, default=defaults.lr_latent, help="learning rate of the latent")
+    group.add_argument("--lr-scale", type=float, default=defaults.lr_scale, help="learning rate of a and b")
+    group.add_argument("--s-min", type=float, default=defaults.s_min, help="scene bound s_min, m")
+    group.add_argument("--s-max", type=float, default=defaults.s_max, help="scene bound s_max, m")
+    group.add_argument("--psf", choices=PSF_NAMES, default=defaults.psf, help="point spread function")
+    group.add_argument(
+        "--max-window", type=_odd_window, default=defaults.max_window, help="largest PSF window, odd, px"
+    )
     group.add_argument("--fix-latent", action="store_true", help="optimise a and b only (the paper's ablation)")
     group.add_argument("--side", choices=SIDES, default=defaults.side, help="side of focus, prior none")
     group.add_argument("--early-stop", type=float, metavar="REL", help="stop on a relative-loss plateau below REL")
@@ -190,7 +221,7 @@ def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool 
         "--aif-blur",
         choices=AIF_BLUR,
         default=defaults.aif_blur,
-        help="model: the AIF's own defocus is in the forward model (default); ignore: the paper's pinhole AIF",
+        help="model: the AIF's own defocus is in the forward model; ignore: the paper's pinhole AIF",
     )
     group.add_argument("--dfd-near-m", type=float, help="prior none: nearest depth (default: the focus distance)")
     group.add_argument("--dfd-far-m", type=float, help="prior none: farthest depth (default: infinity)")
@@ -204,11 +235,11 @@ def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool 
         "--init",
         choices=INITS,
         default=defaults.init,
-        help="marigold-lcm: start a, b from the cost volume's depth (dfd, default) or at 0 (paper)",
+        help="marigold-lcm: start a, b from the cost volume's depth (dfd) or at 0 (paper)",
     )
-    group.add_argument("--seed", type=int, default=defaults.seed)
-    group.add_argument("--eval-min-m", type=float, default=1e-3, help="metrics: nearest valid reference depth")
-    group.add_argument("--eval-max-m", type=float, default=math.inf, help="metrics: farthest valid reference depth")
+    group.add_argument("--seed", type=int, default=defaults.seed, help="seed of the initial latent")
+    group.add_argument("--eval-min-m", type=float, default=1e-3, help="metrics: nearest valid reference depth, m")
+    group.add_argument("--eval-max-m", type=float, default=math.inf, help="metrics: farthest valid reference depth, m")
 
 
 def solve_request_from_args(args: argparse.Namespace) -> SolveRequest:
@@ -232,17 +263,13 @@ def solve_request_from_args(args: argparse.Namespace) -> SolveRequest:
         dfd_refine=args.dfd_refine,
         init=args.init,
     )
-    blurred: Sequence[float | str] | str | None = args.blurred
-    if blurred is not None and "all" in blurred:
-        if len(blurred) > 1:
-            raise ValueError("--blurred: 'all' stands alone")
-        blurred = "all"
+    blurred = args.blurred
     return SolveRequest(
         options=options,
         prior=args.prior,
         marigold=getattr(args, "marigold", None),
         processing_resolution=args.processing_resolution,
-        blurred=blurred if blurred in (None, "all") else tuple(float(n) for n in blurred),
+        blurred=blurred,
         blurred_weights=None if args.blurred_weights is None else tuple(args.blurred_weights),
         eval_range_m=(args.eval_min_m, args.eval_max_m),
     )

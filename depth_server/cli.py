@@ -3,18 +3,23 @@
 from __future__ import annotations
 
 import argparse
-import sys
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
+from defocus_common import cli_args
+from defocus_common.cli_args import numbers, positive
 from defocus_common.lens import PAPER_LENS, ThinLens
+from defocus_common.progress import Bars
 from defocus_common.solve_options import add_solve_arguments, solve_request_from_args
 from depth_server.service.scenes import Limits
 
+PROG = "depth-server"
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="depth-server", description="Metric depth from two apertures.")
-    commands = parser.add_subparsers(dest="command", required=True)
+    parser = cli_args.parser(PROG, "Metric depth from two apertures.")
+    commands = cli_args.subcommands(parser)
 
     render = commands.add_parser(
         "render-sample",
@@ -23,15 +28,18 @@ def build_parser() -> argparse.ArgumentParser:
         "at each f-number, and write viewable PNGs plus render.json.",
     )
     render.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")
+    render.add_argument("--f-numbers", type=numbers, default=(4.0, 8.0, 16.0), help="apertures")
+    render.add_argument("--focus-m", type=positive, default=PAPER_LENS.focus_distance_m, help="focus distance F, m")
     render.add_argument(
-        "--f-number", type=float, nargs="+", default=[4.0, 8.0, 16.0], help="apertures (default 4 8 16)"
+        "--focal-length-mm", type=positive, default=PAPER_LENS.focal_length_m * 1e3, help="focal length f"
     )
-    render.add_argument("--focus-distance-m", type=float, default=PAPER_LENS.focus_distance_m, help="focus distance F")
-    render.add_argument("--focal-length-m", type=float, default=PAPER_LENS.focal_length_m, help="focal length f")
-    render.add_argument("--pixel-pitch-m", type=float, default=PAPER_LENS.pixel_pitch_m, help="pixel pitch s")
-    render.add_argument("--psf", choices=["disc", "gaussian"], default="disc")
-    render.add_argument("--max-window", type=int, default=63, help="largest gather window, odd (default 63)")
+    render.add_argument(
+        "--pixel-pitch-um", type=positive, default=PAPER_LENS.pixel_pitch_m * 1e6, help="pixel pitch s, µm"
+    )
+    render.add_argument("--psf", choices=["disc", "gaussian"], default="disc", help="point spread function")
+    render.add_argument("--max-window", type=int, default=63, help="largest gather window, odd, pixels")
     render.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda:0")
+    render.add_argument("--json", action="store_true", help="print render.json's summary (or the error) on stdout")
 
     solve = commands.add_parser(
         "solve",
@@ -43,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     solve.add_argument("scene", type=Path, help="scene directory (scene.json + .npy arrays)")
     solve.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")
     add_solve_arguments(solve)
-    solve.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (default cpu)")
+    solve.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    solve.add_argument("--json", action="store_true", help="print the outcome (or the error) as JSON on stdout")
 
     limits = Limits()
     serve = commands.add_parser(
@@ -52,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Serve DepthService: resumable scene uploads, a durable job queue with one worker per device, "
         "results. State lives in --data-dir and survives restarts.",
     )
-    serve.add_argument("--listen", default="127.0.0.1:50051", help="HOST:PORT (default 127.0.0.1:50051; port 0 = any)")
+    serve.add_argument("--listen", default="127.0.0.1:50051", help="HOST:PORT (port 0 = any free port)")
     serve.add_argument("--data-dir", type=Path, default=Path("depth-server-data"), help="scenes, jobs and results")
     serve.add_argument(
         "--device",
@@ -80,18 +89,23 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument(
         "--min-free-bytes", type=int, default=limits.min_free_bytes, help="free bytes always left on the data disk"
     )
-    serve.add_argument("--max-concurrent-uploads", type=int, default=limits.max_concurrent_uploads)
-    serve.add_argument("--max-chunk-bytes", type=int, default=limits.max_chunk_bytes)
     serve.add_argument(
-        "--stream-idle-s", type=float, default=60.0, help="close an upload stream silent this long (default 60)"
+        "--max-concurrent-uploads", type=int, default=limits.max_concurrent_uploads, help="upload streams at once"
+    )
+    serve.add_argument("--max-chunk-bytes", type=int, default=limits.max_chunk_bytes, help="bytes per upload chunk")
+    serve.add_argument(
+        "--stream-idle-s", type=float, default=60.0, help="close an upload stream silent this long, seconds"
     )
     serve.add_argument(
-        "--keepalive-s", type=float, default=30.0, help="ping clients this often; drop those silent a third as long"
+        "--keepalive-s",
+        type=float,
+        default=30.0,
+        help="ping clients this often, seconds; drop those silent a third as long",
     )
     serve.add_argument(
-        "--max-attempts", type=int, default=3, help="runs of a job the server keeps stopping before it fails (3)"
+        "--max-attempts", type=int, default=3, help="runs of a job the server keeps stopping before it fails"
     )
-    serve.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    serve.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"], help="log level")
     serve.add_argument("--log-format", default="text", choices=["text", "json"], help="json: one object a line")
     return parser
 
@@ -139,38 +153,33 @@ def _run_serve(args: argparse.Namespace) -> int:
         )
         asyncio.run(serve(config, announce=lambda line: print(line, flush=True)))
     except (ValueError, OSError) as error:
-        print(f"depth-server serve: {error}", file=sys.stderr)
-        return 2
+        return cli_args.fail(PROG, "serve", error, False)
     return 0
 
 
 def _run_solve(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from defocus_common.scene import SceneError
-    from depth_server.prior.marigold import MarigoldWeightsError
     from depth_server.scene_solve import solve_scene_dir
 
-    try:
-        request = solve_request_from_args(args)
-    except ValueError as error:
-        print(f"depth-server solve: {error}", file=sys.stderr)
-        return 2
-    bar = tqdm(total=request.options.iterations, desc="solve", unit="it", disable=not sys.stderr.isatty())
+    request = solve_request_from_args(args)
+    bars = Bars()
 
     def progress(p) -> None:
-        scale = "" if p.alpha is None else f" α={p.alpha:.3f} β={p.beta:.3f}"
-        bar.set_postfix_str(f"loss={p.loss:.3e}{scale}", refresh=False)
-        bar.update(1)
+        scale = "" if p.alpha is None else f", α {p.alpha:.3f} β {p.beta:.3f}"
+        bars("solve", p.iteration, p.iterations, f"loss {p.loss:.3e}{scale}")
 
     try:
         solved = solve_scene_dir(args.scene, args.out, request, device=args.device, progress=progress)
-    except (SceneError, MarigoldWeightsError, ValueError, FileExistsError) as error:
-        bar.close()
-        print(f"depth-server solve: {error}", file=sys.stderr)
-        return 2
-    bar.close()
+    finally:
+        bars.close()
     result = solved.result
+    if args.json:
+        doc = {"out": str(args.out), "iterations_run": result.iterations_run, "final_loss": result.final_loss,
+               "alpha_m": result.alpha, "beta_m": result.beta, "frames": [f.f_number for f in solved.frames],
+               "metrics": None if solved.metrics is None else vars(solved.metrics),
+               "metrics_view": solved.metrics_view, "unscored_reason": solved.unscored_reason,
+               "timings": result.timings}  # fmt: skip
+        print(json.dumps(doc, indent=2, default=float))
+        return 0
     volume = result.prior.get("cost_volume")
     if volume is not None:
         print(f"cost volume: {volume['hypotheses']} inverse-depth hypotheses in {volume['seconds']:.1f} s")
@@ -200,32 +209,38 @@ def _run_solve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run_render(args: argparse.Namespace) -> int:
+    from depth_server.optics.sample_render import render_sample
+
+    lens = ThinLens(args.focal_length_mm / 1e3, args.focus_m, args.f_numbers[0], args.pixel_pitch_um * 1e-6)
+    summary = render_sample(
+        args.out, lens, args.f_numbers, psf=args.psf, max_window=args.max_window, device=args.device
+    )
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    lo, hi = summary["depth_range_m"]
+    print(f"sample depth {lo:.2f}–{hi:.2f} m, focus {args.focus_m:g} m, {args.psf} PSF")
+    for item in summary["renders"]:
+        print(
+            f"  f/{item['f_number']:g}: CoC {item['coc_px'][0]:.1f}–{item['coc_px'][1]:.1f} px, {item['seconds']:.2f} s"
+        )
+    print(f"wrote {args.out}/")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.command == "render-sample":
-        from depth_server.optics.sample_render import render_sample
+    from defocus_common.scene import SceneError
+    from depth_server.prior.marigold import MarigoldWeightsError
 
-        try:
-            lens = ThinLens(args.focal_length_m, args.focus_distance_m, args.f_number[0], args.pixel_pitch_m)
-            summary = render_sample(
-                args.out, lens, args.f_number, psf=args.psf, max_window=args.max_window, device=args.device
-            )
-        except (ValueError, TypeError, FileExistsError) as error:
-            print(f"depth-server: {error}", file=sys.stderr)
-            return 2
-        lo, hi = summary["depth_range_m"]
-        print(f"sample depth {lo:.2f}–{hi:.2f} m, focus {args.focus_distance_m} m, {args.psf} PSF")
-        for item in summary["renders"]:
-            print(
-                f"  f/{item['f_number']:g}: CoC {item['coc_px'][0]:.1f}–{item['coc_px'][1]:.1f} px, "
-                f"{item['seconds']:.2f} s"
-            )
-        print(f"wrote {args.out}/")
-    elif args.command == "solve":
-        return _run_solve(args)
-    elif args.command == "serve":
-        return _run_serve(args)
-    return 0
+    as_json = getattr(args, "json", False)
+    try:
+        return {"render-sample": _run_render, "solve": _run_solve, "serve": _run_serve}[args.command](args)
+    except KeyboardInterrupt:
+        return cli_args.fail(PROG, args.command, "interrupted", as_json, code=130)
+    except (SceneError, MarigoldWeightsError, ValueError, TypeError, OSError) as error:
+        return cli_args.fail(PROG, args.command, error, as_json)
 
 
 if __name__ == "__main__":

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import json
-import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -13,14 +12,13 @@ import numpy as np
 import torch
 
 from defocus_common.files import refuse_overwrite
-from defocus_common.scene import FrameInfo, Scene, SceneInfo, read_scene
+from defocus_common.scene import FrameInfo, Scene, read_scene
 from defocus_common.solve_options import SolveRequest
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
 from depth_server.evaluation.reproject import AlignedDepth, align_for_metrics
 from depth_server.prior.base import DepthPrior
 from depth_server.solve import BlurredFrame, Progress, SolveResult, solve
 
-PAPER_BEST_F_NUMBER = 8.0
 OUTPUT_FILES = (
     "depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "solve.json", "metrics.json", "points.ply",
     "report.html",
@@ -42,25 +40,6 @@ class SceneSolve:
     """Prediction and reference in the view the metrics were computed in."""
     baselines: dict[str, DepthMetrics] = field(default_factory=dict)
     """The same metrics for the baselines (:func:`baseline_metrics`), on the same pixels."""
-
-
-def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> list[FrameInfo]:
-    """The blurred frames to fit: ``None`` — the one nearest f/8 (the paper's best); ``"all"``; or by f-number."""
-    blurred = list(info.blurred)
-    if not blurred:
-        raise ValueError("the scene has no blurred frame: it needs one besides the aif frame")
-    have = ", ".join(f"f/{f.f_number:g}" for f in blurred)
-    if f_numbers is None:
-        return [min(blurred, key=lambda f: (abs(math.log(f.f_number / PAPER_BEST_F_NUMBER)), f.f_number))]
-    if f_numbers == "all":
-        return blurred
-    chosen = []
-    for n in f_numbers:
-        match = [f for f in blurred if math.isclose(f.f_number, float(n), rel_tol=1e-6)]
-        if not match:
-            raise ValueError(f"blurred: the scene has no blurred frame at f/{float(n):g}; it has {have}")
-        chosen.append(match[0])
-    return chosen
 
 
 def _tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -107,11 +86,7 @@ def solve_scene(
 ) -> SceneSolve:
     """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view, or in the
     RealSense's own view together with a rig calibration (:mod:`depth_server.evaluation.reproject`)."""
-    frames = select_blurred(scene.info, request.blurred)
-    weights = request.blurred_weights
-    if weights is not None and len(weights) != len(frames):
-        raise ValueError(f"blurred_weights has {len(weights)} weights for {len(frames)} blurred frames")
-    weights = list(weights) if weights is not None else [1.0] * len(frames)
+    frames, weights = request.frames_of(scene.info)
     torch_device = resolve_device(device)
     aif = _tensor(scene.aif_image, torch_device)
     observations = [

@@ -63,8 +63,7 @@ def test_solve_with_marigold_weights_from_a_directory(tmp_path, scene_dir, capsy
         (["--prior", "marigold-lcm", "--marigold", "/nonexistent/weights"], "no Marigold-LCM checkpoint at"),
         (["--s-min", "3", "--s-max", "2"], "s_min must be < s_max"),
         (["--blurred", "5.6"], "no blurred frame at f/5.6; it has f/8, f/16"),
-        (["--blurred", "all", "8"], "'all' stands alone"),
-        (["--blurred", "8", "16", "--blurred-weights", "1"], "1 weights for 2 blurred frames"),
+        (["--blurred", "8,16", "--blurred-weights", "1"], "1 weights for 2 blurred frames"),
         (["--device", "cuda"], "sees no CUDA GPU"),
     ],
 )
@@ -80,7 +79,7 @@ def test_incomplete_marigold_directory_is_named(tmp_path, scene_dir, capsys):
     args = ["solve", str(scene_dir), "-o", str(tmp_path / "o"), "--prior", "marigold-lcm", "--marigold", str(weights)]
     assert main(args) == 2
     err = capsys.readouterr().err
-    assert "missing ['text_encoder', 'tokenizer']" in err and "huggingface-cli download" in err
+    assert "missing ['text_encoder', 'tokenizer']" in err and "hf download" in err
 
 
 def test_solve_reports_a_broken_scene(tmp_path, capsys):

@@ -36,7 +36,7 @@ def test_demo_cli_prints_the_metrics_and_the_report(tmp_path, capsys):
 def test_demo_names_missing_weights_before_any_work(tmp_path, capsys):
     assert main(["demo", "-o", str(tmp_path), "--marigold", str(tmp_path / "nothing-here")]) == 2
     err = capsys.readouterr().err
-    assert "no Marigold-LCM checkpoint" in err and "huggingface-cli download" in err and err.count("\n") == 1
+    assert "no Marigold-LCM checkpoint" in err and "hf download" in err and err.count("\n") == 1
     assert not any(tmp_path.iterdir())
 
 

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from defocus_common.solve_options import SolveOptions, SolveRequest
+from defocus_common.solve_options import SolveOptions, SolveRequest, select_blurred
 from depth_server.prior import SmoothDepthPrior
 from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold
-from depth_server.scene_solve import select_blurred, solve_scene
+from depth_server.scene_solve import solve_scene
 from depth_server.solve import BlurredFrame, solve
 from tests.scenes import LENS, blur, make_scene, slanted_plane, texture
 from tests.tiny_marigold import build_tiny_marigold

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from capture_agent.depth_file import load_depth_map, load_srgb
 from capture_agent.raw import area_resize
 from defocus_common.reproject import pinhole_matrix
-from defocus_common.sample import fill_invalid_nearest, load_sample_scene, sample_dir, srgb_to_linear
+from defocus_common.sample import fill_invalid_nearest, load_sample_scene, sample_dir
 
 
 @dataclass(frozen=True)
@@ -100,25 +101,9 @@ def make_sim_scene(
 
 
 def load_rgbd(color: Path, depth: Path, depth_scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Read a colour image (8/16-bit, sRGB-encoded → linear) and a depth map (.npy metres, or a 16-bit PNG
-    with ``depth_scale`` units per metre). Returns (rgb_linear [H, W, 3] float32, depth_m [H, W] float32)."""
-    with Image.open(color) as img:
-        if img.mode in ("I;16", "I;16B", "I"):
-            raise ValueError(f"{color}: colour image must be RGB, got mode {img.mode}")
-        rgb = srgb_to_linear(np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0)
-    if depth.suffix.lower() == ".npy":
-        if depth_scale is not None:
-            raise ValueError("--depth-scale applies to PNG depth only; .npy depth is in metres")
-        depth_m = np.load(depth, allow_pickle=False).astype(np.float32)
-    else:
-        if depth_scale is None or depth_scale <= 0:
-            raise ValueError(f"{depth}: a PNG depth map needs --depth-scale (units per metre, e.g. 5000 for TUM)")
-        with Image.open(depth) as img:
-            raw = np.asarray(img)
-        if raw.dtype not in (np.uint16, np.int32) or raw.ndim != 2:
-            raise ValueError(f"{depth}: depth PNG must be single-channel 16-bit, got {raw.dtype} {list(raw.shape)}")
-        depth_m = raw.astype(np.float32) / np.float32(depth_scale)
-    return rgb, depth_m
+    """Read a colour image (8-bit sRGB-encoded → linear) and a depth map (.npy metres, or a 16-bit PNG with
+    ``depth_scale`` units per metre). Returns (rgb_linear [H, W, 3] float32, depth_m [H, W] float32)."""
+    return load_srgb(color), load_depth_map(depth, depth_scale)
 
 
 def sample_frame_size() -> tuple[int, int]:

@@ -26,7 +26,7 @@ import torch
 LAYOUT = ("model_index.json", "unet", "vae", "scheduler")
 WEIGHTS_HELP = (
     "Marigold-LCM weights are needed for --prior marigold-lcm: download them once on a machine with network "
-    "access (`huggingface-cli download prs-eth/marigold-depth-lcm-v1-0 --local-dir marigold-depth-lcm-v1-0`) "
+    "access (`hf download prs-eth/marigold-depth-lcm-v1-0 --local-dir marigold-depth-lcm-v1-0`) "
     "and pass that folder with --marigold PATH, or run with --prior none."
 )
 

@@ -1,0 +1,114 @@
+"""Depth and colour images from files a user brings: a depth map as ``.npy`` (metres) or a 16-bit PNG (with its
+units per metre), and an sRGB colour image. Shared by ``simulate`` and ``import``.
+
+Mistakes that would otherwise surface only as absurd metrics are refused here: depth in millimetres
+passed as metres, colour images with transparent pixels.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from capture_agent.realsense import DepthCapture, Intrinsics, StreamInfo
+from defocus_common.sample import srgb_to_linear
+
+MAX_PLAUSIBLE_DEPTH_M = 100.0
+"""A depth map whose median valid value exceeds this is not in metres (millimetres, most likely)."""
+
+
+def open_image(path: Path | BinaryIO, name: str | None = None) -> Image.Image:
+    """PIL's image of ``path`` (or a binary handle, called ``name``); a missing or unreadable file gets a
+    one-line error naming it."""
+    name = name or str(path)
+    try:
+        return Image.open(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{name}: no such file") from None
+    except (UnidentifiedImageError, OSError) as error:
+        raise ValueError(f"{name}: not an image this tool can read ({error})") from None
+
+
+def load_srgb(path: Path | BinaryIO, name: str | None = None) -> np.ndarray:
+    """An 8-bit sRGB image as linear RGB [H, W, 3] float32 in [0, 1]. Refuses 16-bit greyscale and images with
+    transparent pixels (what is behind them is unknown)."""
+    path_name = name or str(path)
+    with open_image(path, path_name) as img:
+        if img.mode in ("I;16", "I;16B", "I", "F"):
+            raise ValueError(f"{path_name}: colour image must be RGB, got mode {img.mode} (a depth map?)")
+        if "A" in img.getbands() or (img.mode == "P" and "transparency" in img.info):
+            alpha = np.asarray(img.convert("RGBA"))[..., 3]
+            clear = float(np.mean(alpha < 255))
+            if clear > 0:
+                raise ValueError(
+                    f"{path_name}: {100 * clear:.1f} % of its pixels are transparent; flatten it onto its background "
+                    "first (what is behind a transparent pixel is unknown)"
+                )
+        rgb8 = np.asarray(img.convert("RGB"))
+    return srgb_to_linear(rgb8.astype(np.float32) / 255.0)
+
+
+def check_metres(depth_m: np.ndarray, where: str) -> None:
+    """Refuse a depth map that is not in metres (finite, ≥ 0, a plausible median)."""
+    if not np.isfinite(depth_m).all() or (depth_m < 0).any():
+        raise ValueError(f"{where}: depth must hold finite values ≥ 0 m (0 = no measurement)")
+    valid = depth_m[depth_m > 0]
+    if valid.size == 0:
+        raise ValueError(f"{where}: depth map holds no measurement (all 0)")
+    median = float(np.median(valid))
+    if median > MAX_PLAUSIBLE_DEPTH_M:
+        raise ValueError(
+            f"{where}: median depth {median:g} is not plausible in metres (millimetres?); .npy depth must be in "
+            "metres (divide by 1000), a PNG needs --depth-scale, its units per metre (1000 for millimetres)"
+        )
+
+
+def load_depth_map(path: Path, depth_scale: float | None) -> np.ndarray:
+    """Depth in metres [h, w] float32, 0 = no measurement: ``.npy`` in metres, or a single-channel 16-bit PNG
+    with ``depth_scale`` units per metre (TUM: 5000, RealSense: 1000)."""
+    if path.suffix.lower() == ".npy":
+        if depth_scale is not None:
+            raise ValueError("--depth-scale applies to PNG depth only; .npy depth is in metres")
+        try:
+            depth = np.load(path, allow_pickle=False)
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: no such file") from None
+        except (ValueError, OSError) as error:
+            raise ValueError(f"{path}: not a .npy array ({error})") from None
+        if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
+            raise ValueError(f"{path}: depth must be a 2-D numeric array, got {depth.dtype} {list(depth.shape)}")
+        depth_m = depth.astype(np.float32)
+    else:
+        if depth_scale is None or not depth_scale > 0:
+            raise ValueError(f"{path}: a PNG depth map needs --depth-scale (units per metre, e.g. 5000 for TUM)")
+        with open_image(path) as img:
+            raw = np.asarray(img)
+        if raw.dtype not in (np.uint16, np.int32) or raw.ndim != 2:
+            raise ValueError(f"{path}: depth PNG must be single-channel 16-bit, got {raw.dtype} {list(raw.shape)}")
+        depth_m = raw.astype(np.float32) / np.float32(depth_scale)
+    check_metres(depth_m, str(path))
+    return depth_m
+
+
+def depth_capture_from_file(
+    path: Path, depth_scale: float | None, intrinsics: tuple[float, float, float, float], *, in_dslr_view: bool
+) -> DepthCapture:
+    """A depth map on disk as the scene's depth: one "frame", ``intrinsics`` (fx, fy, cx, cy) in pixels of the
+    map; ``in_dslr_view`` when it is already registered to the DSLR's all-in-focus frame."""
+    depth = load_depth_map(path, depth_scale)
+    fx, fy, cx, cy = intrinsics
+    if not (fx > 0 and fy > 0):
+        raise ValueError(f"--depth-intrinsics: fx and fy must be > 0 pixels, got {fx:g}, {fy:g}")
+    h, w = depth.shape
+    stream = StreamInfo(
+        description=f"depth map {path.name}",
+        depth_scale_m=1.0 if depth_scale is None else 1.0 / depth_scale,
+        depth=Intrinsics(w, h, fx, fy, cx, cy),
+        color=None,
+        depth_to_color=None,
+        registered_to_dslr=in_dslr_view,
+    )
+    return DepthCapture(depth, (depth > 0).astype(np.uint16), 1, stream, ())

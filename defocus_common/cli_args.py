@@ -1,0 +1,140 @@
+"""What the three command-line tools (``capture-agent``, ``depth-server``, ``rig-calib``) share: one help format
+that shows every default, ``--version``, one syntax for lists (``22,8``) and sizes (``640x480``), the
+server address rule, and errors in the user's words.
+
+Naming: a quantity's flag carries its unit — ``--focus-m``, ``--focal-length-mm``, ``--pixel-pitch-um``,
+``--timeout-s`` — and is spelled the same in every tool.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import json
+import os
+import sys
+from importlib import metadata
+from typing import Any
+
+
+def version() -> str:
+    try:
+        return metadata.version("defocus-rig")
+    except metadata.PackageNotFoundError:  # a source tree that was never installed
+        return "unknown"
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help, with ``(default: X)`` after every option that has a default worth showing."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "%(default)" in text or default in (None, False, argparse.SUPPRESS) or not action.option_strings:
+            return text
+        if isinstance(default, (tuple, list)):
+            shown = ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in default)
+        elif isinstance(default, float):
+            shown = f"{default:g}"
+        else:
+            shown = str(default)
+        return f"{text} (default: {shown})" if text else f"(default: {shown})"
+
+
+def parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """A tool's top-level parser: the shared help format and ``--version``."""
+    top = argparse.ArgumentParser(prog=prog, description=description, formatter_class=HelpFormatter)
+    top.add_argument("--version", action="version", version=f"{prog} {version()}")
+    return top
+
+
+def subcommands(top: argparse.ArgumentParser) -> Any:
+    """``add_subparsers`` whose parsers use the shared help format."""
+    commands = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    original = commands.add_parser
+
+    def add_parser(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        if "help" in kwargs:
+            kwargs.setdefault("description", kwargs["help"])
+        return original(name, **kwargs)
+
+    commands.add_parser = add_parser
+    return commands
+
+
+def numbers(text: str) -> tuple[float, ...]:
+    """``22,8`` → (22.0, 8.0): the one list syntax of every tool."""
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, e.g. 22,8; got {text!r}") from None
+
+
+def size(text: str) -> tuple[int, int]:
+    """``640x480`` → (640, 480)."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT, e.g. 640x480; got {text!r}") from None
+    if w < 2 or h < 2:
+        raise argparse.ArgumentTypeError(f"width and height must be ≥ 2 pixels, got {text!r}")
+    return w, h
+
+
+def positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return value
+
+
+def host_port(text: str) -> str:
+    """A server address ``HOST:PORT`` (``[::1]:50051`` for IPv6, ``unix:PATH`` for a socket); a bare host is
+    refused rather than silently taking port 443."""
+    if text.startswith("unix:"):
+        return text
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or (":" in host and not host.startswith("[")):
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, e.g. 192.168.1.20:50051; got {text!r}")
+    try:
+        number = int(port)
+    except ValueError:
+        number = -1
+    if not 1 <= number <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 1–65535, got {port!r} in {text!r}")
+    return text
+
+
+def describe(error: BaseException) -> str:
+    """An exception as one line a user can act on: ``c.png: no such file``, not ``[Errno 2] …``."""
+    if isinstance(error, OSError) and error.errno is not None and error.strerror:
+        name = error.filename
+        reason = {
+            errno.ENOENT: "no such file or folder",
+            errno.EACCES: "permission denied",
+            errno.EISDIR: "is a folder, not a file",
+            errno.ENOTDIR: "a part of the path is not a folder",
+            errno.ENOSPC: "the disk is full",
+            errno.EEXIST: "already exists",
+        }.get(error.errno, (error.strerror or str(error)).lower())
+        return f"{name}: {reason}" if name else reason
+    return str(error) or type(error).__name__
+
+
+def fail(prog: str, command: str, error: BaseException | str, as_json: bool, code: int = 2) -> int:
+    """Report a failure: one line on stderr, and with ``--json`` a JSON object on stdout as well."""
+    message = error if isinstance(error, str) else describe(error)
+    if as_json:
+        print(json.dumps({"error": message, "command": command, "exit_code": code}))
+    print(f"{prog} {command}: {message}", file=sys.stderr)
+    return code
+
+
+def quiet_grpc_core() -> None:
+    """gRPC's C core logs to stderr on its own (connection failures); our messages say it better. Takes effect
+    when set before grpc is first imported; a GRPC_VERBOSITY the user set wins."""
+    os.environ.setdefault("GRPC_VERBOSITY", "NONE")

@@ -1,0 +1,181 @@
+"""``capture-agent import``: brackets of real and simulated RAW files, sRGB pairs and depth maps, run as a user
+types them (a subprocess), with the one-line refusals a user meets."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from defocus_common.scene import read_scene
+from tests.raw_files import canon_bytes, damaged_copies, with_exif
+
+ROOT = Path(__file__).parents[1]
+LENS = ["--focal-length-mm", "50", "--focus-m", "1.2", "--pixel-pitch-um", "4.3"]
+
+
+def agent(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "capture_agent.cli", *args], cwd=cwd, capture_output=True, text=True, timeout=300
+    )
+
+
+def one_line_error(result: subprocess.CompletedProcess, command: str = "import") -> str:
+    assert result.returncode == 2, (result.stdout, result.stderr)
+    assert result.stderr.count("\n") == 1 and result.stderr.startswith(f"capture-agent {command}: "), result.stderr
+    assert "Traceback" not in result.stderr
+    return result.stderr
+
+
+@pytest.fixture()
+def canon_bracket(tmp_path):
+    """Two copies of the real Canon crop, as a body that records its EXIF would have written them."""
+    aif = tmp_path / "IMG_0001.dng"
+    blurred = tmp_path / "IMG_0002.dng"
+    blurred.write_bytes(with_exif(canon_bytes(), f_number=8, exposure_s=1 / 30, iso=100))
+    aif.write_bytes(with_exif(canon_bytes(), f_number=22, exposure_s=1 / 4, iso=100))
+    return [aif, blurred]
+
+
+def test_a_real_canon_bracket_becomes_a_scene(tmp_path, canon_bracket):
+    before = [p.read_bytes() for p in canon_bracket]
+    out = tmp_path / "desk"
+    # the blurred file first: the order given does not matter, the f-numbers do
+    result = agent("import", str(canon_bracket[1]), str(canon_bracket[0]), "-o", str(out), *LENS, "--json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["scene_dir"] == str(out)
+    scene = read_scene(out)
+    assert [(f.role, f.f_number, f.exposure_s, f.iso) for f in scene.info.frames] == [
+        ("aif", 22.0, 0.25, 100.0), ("blurred", 8.0, pytest.approx(1 / 30), 100.0)]  # fmt: skip
+    lens = scene.info.lens
+    assert (lens.focal_length_m, lens.focus_distance_m) == (0.05, 1.2)
+    assert lens.pixel_pitch_m == pytest.approx(4.3e-6 * 2)  # half size: one pixel per Bayer quad
+    capture = scene.info.extra["capture"]
+    assert capture["radiometry"] == "raw" and capture["camera"] == "Canon EOS Kiss X4" and capture["imported"]
+    assert capture["focus_distance_source"] == "the command line"
+    # identical pixels, so the blurred frame is the AIF times (t_aif / t) · (N² / N_aif²)
+    factor = (0.25 * 30) * 64 / 484
+    assert scene.info.blurred[0].energy_factor == pytest.approx(factor)
+    np.testing.assert_allclose(scene.image(scene.info.blurred[0]), scene.aif_image * factor, rtol=1e-6)
+    assert (out / "raw" / "01_f22.dng").read_bytes() == before[0]  # copies, byte for byte
+    assert [p.read_bytes() for p in canon_bracket] == before  # the originals are only read
+    assert not any(p.name.startswith(".") for p in tmp_path.iterdir())
+
+
+def test_values_the_files_lack_come_from_the_flags_or_are_asked_for(tmp_path):
+    bare = [tmp_path / "a.dng", tmp_path / "b.dng"]
+    for path in bare:
+        path.write_bytes(canon_bytes())  # Magic Lantern wrote zeros for the exposure and the lens
+    err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s"), *LENS))
+    assert "a.dng: records no f-number" in err and "--f-numbers" in err
+    err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s"), *LENS, "--f-numbers", "22,8"))
+    assert "records no exposure time" in err and "--exposures-s" in err
+    err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s"), "--f-numbers", "22,8,4"))
+    assert "--f-numbers needs one value per file, 2 in this order: a.dng, b.dng; got 3" in err
+    exposure = ["--f-numbers", "22,8", "--exposures-s", "0.25,0.0333", "--iso", "200"]
+    err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s"), *exposure, "--focus-m", "1"))
+    assert "record no focal length" in err and "pass --focal-length-mm" in err
+    assert agent("import", str(tmp_path), "-o", str(tmp_path / "s"), *exposure, *LENS).returncode == 0
+    frames = read_scene(tmp_path / "s").info.extra["capture"]["frames"]
+    assert frames[0]["exposure_sources"] == {"f_number": "the command line", "exposure_s": "the command line",
+                                             "iso": "the command line"}  # fmt: skip
+    assert frames[1]["given_on_command_line"] == {"f_number": 8.0, "exposure_s": 0.0333, "iso": 200.0}
+
+
+def test_brackets_that_are_not_one_bracket_are_refused(tmp_path, canon_bracket):
+    same = tmp_path / "IMG_0003.dng"
+    same.write_bytes(with_exif(canon_bytes(), f_number=8, exposure_s=1 / 60, iso=100))
+    err = one_line_error(agent("import", str(canon_bracket[1]), str(same), "-o", str(tmp_path / "s"), *LENS))
+    assert "were both taken at f/8: import one file per aperture" in err
+    iso = tmp_path / "IMG_0004.dng"
+    iso.write_bytes(with_exif(canon_bytes(), f_number=4, exposure_s=1 / 60, iso=400))
+    err = one_line_error(agent("import", str(canon_bracket[0]), str(iso), "-o", str(tmp_path / "s"), *LENS))
+    assert "ISO 400" in err and "a bracket keeps one ISO" in err
+    sim = _simulated_raw(tmp_path / "sim")[1]
+    err = one_line_error(agent("import", str(canon_bracket[0]), str(sim), "-o", str(tmp_path / "s"), *LENS))
+    assert f"taken with defocus-rig Simulated DSLR, but {canon_bracket[0]} with Canon EOS Kiss X4" in err
+    assert not (tmp_path / "s").exists() and not (tmp_path / ".s.importing").exists()
+
+
+@pytest.mark.parametrize("damage", ["cut at 50 %", "header without pixels", "pixels zeroed"])
+def test_a_damaged_file_in_the_bracket_is_named_and_nothing_is_left(tmp_path, canon_bracket, damage):
+    canon_bracket[1].write_bytes(damaged_copies(canon_bracket[1].read_bytes())[damage])
+    err = one_line_error(agent("import", *map(str, canon_bracket), "-o", str(tmp_path / "s"), *LENS))
+    assert f"capture-agent import: {canon_bracket[1]}: " in err
+    assert ("truncated:" in err) == (damage != "pixels zeroed")
+    assert not (tmp_path / "s").exists() and not (tmp_path / ".s.importing").exists()
+
+
+def _simulated_raw(folder: Path) -> list[Path]:
+    assert agent("simulate", "-o", str(folder), "--resolution", "96x72", "--f-numbers", "22,8,4").returncode == 0
+    return sorted((folder / "raw").glob("*.dng"))
+
+
+def test_the_simulators_raw_files_import_to_the_same_scene(tmp_path):
+    captured = tmp_path / "captured"
+    _simulated_raw(captured)
+    original = read_scene(captured)
+    pitch_um = original.info.extra["capture"]["sensor_pixel_pitch_m"] * 1e6
+    result = agent("import", str(captured / "raw"), "--spool", str(tmp_path / "spool"), "--name", "again",
+                   "--pixel-pitch-um", f"{pitch_um!r}")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    (imported_dir,) = (tmp_path / "spool" / "pending").iterdir()
+    imported = read_scene(imported_dir)
+    assert imported_dir.name.startswith("again-")
+    assert [f.f_number for f in imported.info.frames] == [22.0, 8.0, 4.0]
+    assert imported.info.lens == original.info.lens  # focal length and focus from the simulator's EXIF
+    for a, b in zip(original.info.frames, imported.info.frames, strict=True):
+        np.testing.assert_array_equal(original.image(a), imported.image(b))
+        assert (a.exposure_s, a.energy_factor) == (b.exposure_s, b.energy_factor)
+
+
+def test_depth_maps_are_checked_for_metres(tmp_path, canon_bracket):
+    depth = np.full((578, 867), 1500.0, np.float32)  # millimetres
+    np.save(tmp_path / "depth_mm.npy", depth)
+    flags = ["--depth-intrinsics", "700,700,433,289", "--depth-in-dslr-view"]
+    err = one_line_error(agent("import", *map(str, canon_bracket), "-o", str(tmp_path / "s"), *LENS,
+                               "--depth", str(tmp_path / "depth_mm.npy"), *flags))  # fmt: skip
+    assert "median depth 1500 is not plausible in metres (millimetres?)" in err
+    np.save(tmp_path / "depth.npy", depth / 1000)
+    result = agent("import", *map(str, canon_bracket), "-o", str(tmp_path / "s"), *LENS,
+                   "--depth", str(tmp_path / "depth.npy"), *flags)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    scene = read_scene(tmp_path / "s")
+    assert scene.info.realsense.view == "aif" and scene.info.realsense.intrinsics["fx"] == 700
+    np.testing.assert_allclose(scene.realsense_depth_m, 1.5)
+
+
+def test_srgb_pairs_are_linearised_and_marked_approximate(tmp_path):
+    rng = np.random.default_rng(0)
+    base = rng.integers(20, 200, (40, 60, 3)).astype(np.uint8)
+    Image.fromarray(base).save(tmp_path / "f22.png")
+    Image.fromarray(base).save(tmp_path / "f8.png")
+    flags = ["--srgb", "--f-numbers", "22,8", "--exposures-s", "0.25,0.25", "--iso", "100", *LENS]
+    result = agent("import", str(tmp_path / "f22.png"), str(tmp_path / "f8.png"), "-o", str(tmp_path / "s"), *flags)
+    assert result.returncode == 0, result.stderr
+    assert "approximate" in result.stderr
+    scene = read_scene(tmp_path / "s")
+    assert scene.info.extra["capture"]["radiometry"] == "srgb-approximate"
+    v = base / 255.0
+    linear = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+    np.testing.assert_allclose(scene.aif_image, linear, rtol=1e-5)
+    np.testing.assert_allclose(scene.image(scene.info.blurred[0]), linear * 64 / 484, rtol=1e-5)
+    rgba = np.dstack([base, np.full(base.shape[:2], 255, np.uint8)])
+    rgba[:10, :, 3] = 0
+    Image.fromarray(rgba).save(tmp_path / "f8.png")
+    err = one_line_error(agent("import", str(tmp_path / "f22.png"), str(tmp_path / "f8.png"), "-o",
+                               str(tmp_path / "t"), *flags))  # fmt: skip
+    assert "25.0 % of its pixels are transparent" in err
+
+
+def test_paths_that_are_not_there_are_named(tmp_path, canon_bracket):
+    err = one_line_error(agent("import", str(canon_bracket[0]), str(tmp_path / "nope.CR2"), "-o", str(tmp_path / "s")))
+    assert f"{tmp_path / 'nope.CR2'}: no such file or folder" in err
+    (tmp_path / "taken").mkdir()
+    err = one_line_error(agent("import", *map(str, canon_bracket), "-o", str(tmp_path / "taken"), *LENS))
+    assert "already exists; -o names a new scene folder" in err
+    err = one_line_error(agent("import", str(tmp_path / "taken"), "-o", str(tmp_path / "s")))
+    assert "holds no RAW files" in err
