@@ -81,10 +81,30 @@ def calibrate_camera(detections: dict[str, Detection], what: str) -> CameraResul
     return CameraResult(k, dist.reshape(-1)[:5], size, float(np.sqrt(squared / count)), per_view, outliers)
 
 
+def _views_rms(detections: dict[str, Detection], names: list[str], k: np.ndarray, dist: np.ndarray):
+    """(overall RMS, per-view RMS) of ``names``' corners under the intrinsics ``k``, ``dist`` (each view's pose by
+    PnP): the statistics of a camera after its intrinsics were refined jointly with the other camera."""
+    per_view, squared, count = {}, 0.0, 0
+    for name in names:
+        view = detections[name]
+        _, r, t = cv2.solvePnP(view.object_points, view.image_points, k, dist)
+        r, t = cv2.solvePnPRefineLM(view.object_points, view.image_points, k, dist, r, t)
+        projected, _ = cv2.projectPoints(view.object_points, r, t, k, dist)
+        errors = projected.reshape(-1, 2) - view.image_points.reshape(-1, 2)
+        per_view[name] = _rms(errors)
+        squared += float(np.sum(errors**2))
+        count += len(errors)
+    return float(np.sqrt(squared / count)), per_view
+
+
 def calibrate_pose(
-    dslr_views: dict[str, Detection], rs_views: dict[str, Detection], dslr: CameraResult, rs: CameraResult
-) -> PoseResult:
-    """The rigid transform between the cameras by stereo calibration on the corner ids both saw per view."""
+    dslr_views: dict[str, Detection], rs_views: dict[str, Detection], dslr: CameraResult, rs: CameraResult,
+    *, refine_intrinsics: bool = True,
+) -> tuple[PoseResult, CameraResult, CameraResult]:  # fmt: skip
+    """The rigid transform between the cameras by stereo calibration on the corner ids both saw per view: first
+    with each camera's own intrinsics fixed, then refining both cameras' intrinsics and the pose jointly (one
+    bundle adjustment over both cameras' corners, which pins the pose far better than fixed intrinsics do).
+    Returns the pose and both cameras as refined (``refine_intrinsics=False`` stops after the first step)."""
     objects, dslr_points, rs_points, names = [], [], [], []
     for name in sorted(set(dslr_views) & set(rs_views)):
         a, b = dslr_views[name], rs_views[name]
@@ -100,17 +120,36 @@ def calibrate_pose(
             f"only {len(names)} views show at least {MIN_CORNERS} corners to both cameras (same file stem in "
             "both folders); at least 3 are needed for the DSLR→RealSense pose"
         )
-    rms, *_, rotation, translation, _, _ = cv2.stereoCalibrate(
+    rms, k_a, dist_a, k_b, dist_b, rotation, translation, _, _ = cv2.stereoCalibrate(
         objects, dslr_points, rs_points, dslr.K, dslr.dist, rs.K, rs.dist, dslr.size,
         flags=cv2.CALIB_FIX_INTRINSIC, criteria=CRITERIA,
     )  # fmt: skip
+    if refine_intrinsics and len(names) >= MIN_VIEWS:
+        joint = cv2.stereoCalibrate(
+            objects, dslr_points, rs_points, k_a.copy(), dist_a.copy(), k_b.copy(), dist_b.copy(), dslr.size,
+            flags=cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3, criteria=CRITERIA,
+        )  # fmt: skip
+        if np.isfinite(joint[0]) and joint[0] <= rms * 1.05:  # a joint fit that did not converge is not used
+            rms, k_a, dist_a, k_b, dist_b, rotation, translation = joint[:7]
+            dslr, rs = (
+                _refined(cam, views, k, d)
+                for cam, views, k, d in ((dslr, dslr_views, k_a, dist_a), (rs, rs_views, k_b, dist_b))
+            )
     per_view = {}
     for name, obj, img_a, img_b in zip(names, objects, dslr_points, rs_points, strict=True):
         _, r, t = cv2.solvePnP(obj, img_a, dslr.K, dslr.dist)
         r_board = rotation @ cv2.Rodrigues(r)[0]
         projected, _ = cv2.projectPoints(obj, cv2.Rodrigues(r_board)[0], rotation @ t + translation, rs.K, rs.dist)
         per_view[name] = _rms(projected.reshape(-1, 2) - img_b)
-    return PoseResult(rotation, translation.reshape(3), float(rms), per_view)
+    return PoseResult(rotation, translation.reshape(3), float(rms), per_view), dslr, rs
+
+
+def _refined(camera: CameraResult, detections: dict[str, Detection], k: np.ndarray, dist: np.ndarray) -> CameraResult:
+    dist = dist.reshape(-1)[:5]
+    rms, per_view = _views_rms(detections, sorted(camera.per_view_rms_px), k, dist)
+    median = float(np.median(list(per_view.values())))
+    outliers = [n for n, e in per_view.items() if e > OUTLIER_FACTOR * median and e > OUTLIER_FLOOR_PX]
+    return CameraResult(k, dist, camera.size, rms, per_view, outliers)
 
 
 def _sdk_comparison(sdk: dict[str, Any], rs: CameraResult) -> dict[str, Any]:
@@ -136,7 +175,7 @@ def solve_rig(
     report = [f"rejected view {reason}" for reason in {**dslr_rejected, **rs_rejected}.values()]
     dslr = calibrate_camera(dslr_views, "DSLR")
     rs = calibrate_camera(rs_views, "RealSense colour")
-    pose = calibrate_pose(dslr_views, rs_views, dslr, rs)
+    pose, dslr, rs = calibrate_pose(dslr_views, rs_views, dslr, rs)
     for what, cam in (("DSLR", dslr), ("RealSense colour", rs)):
         report.append(f"{what}: {len(cam.per_view_rms_px)} views, RMS {cam.rms_px:.3f} px, fx {cam.K[0, 0]:.2f} px")
         report.extend(f"{what}: view {n} is an outlier (RMS {cam.per_view_rms_px[n]:.2f} px)" for n in cam.outliers)

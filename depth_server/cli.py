@@ -231,6 +231,7 @@ def _run_render(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    cli_args.quiet_grpc_core()
     from defocus_common.scene import SceneError
     from depth_server.prior.marigold import MarigoldWeightsError
 

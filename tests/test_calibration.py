@@ -51,18 +51,23 @@ def views(n=15, seed=0):
         yield rotation, position - rotation @ centre
 
 
-@pytest.fixture(scope="module")
-def view_folders(tmp_path_factory):
-    root = tmp_path_factory.mktemp("views")
+def write_views(root, count=15, seed=0):
+    """The board at ``count`` poses, rendered into root/dslr and root/realsense (same file stems)."""
     (root / "dslr").mkdir()
     (root / "realsense").mkdir()
     board = SPEC.image(PX_PER_M)
-    for i, (rotation, translation) in enumerate(views()):
+    for i, (rotation, translation) in enumerate(views(count, seed)):
         cv2.imwrite(str(root / "dslr" / f"view{i:02d}.png"), render(board, DSLR_K, DSLR_SIZE, rotation, translation))
         rs_rotation, rs_translation = RIG.R @ rotation, RIG.R @ translation + RIG.t
         cv2.imwrite(
             str(root / "realsense" / f"view{i:02d}.png"), render(board, RS_K, RS_SIZE, rs_rotation, rs_translation)
         )
+    return root
+
+
+@pytest.fixture(scope="module")
+def view_folders(tmp_path_factory):
+    root = write_views(tmp_path_factory.mktemp("views"))
     # a view where the board is behind the photographer's back: nothing to find
     cv2.imwrite(str(root / "dslr" / "view99.png"), np.full(DSLR_SIZE[::-1], 200, np.uint8))
     return root
@@ -85,8 +90,8 @@ def test_solve_recovers_intrinsics_and_pose(view_folders, tmp_path, capsys):
         edge = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [w / 2, 0], [0, h / 2]], np.float64)
         ideal = cv2.undistortPoints(edge.reshape(-1, 1, 2), got.K, got.dist, P=got.K).reshape(-1, 2)
         assert np.abs(ideal - edge).max() < 0.0015 * np.hypot(w, h)  # ≤ 3 px at the very corners of 1800×1200
-    assert np.linalg.norm(cal.t - RIG.t) < 0.001  # 1 mm
-    assert rotation_angle_deg(cal.R @ RIG.R.T) < 0.1  # 0.1°
+    assert np.linalg.norm(cal.t - RIG.t) < 0.0005  # 0.5 mm
+    assert rotation_angle_deg(cal.R @ RIG.R.T) < 0.08
     doc = json.loads(out.read_text())
     assert doc["dslr"]["rms_px"] < 0.5 and set(doc["dslr"]["per_view_rms_px"]) == {f"view{i:02d}" for i in range(15)}
     assert doc["board"] == SPEC.to_json() and "dslr/view99" in doc["rejected_views"]
@@ -95,6 +100,18 @@ def test_solve_recovers_intrinsics_and_pose(view_folders, tmp_path, capsys):
     assert main(["solve", "--dslr", str(view_folders / "dslr"), "--realsense", str(view_folders / "realsense"),
                  "-o", str(out)]) == 2  # fmt: skip
     assert "never overwritten" in capsys.readouterr().err
+
+
+def test_the_joint_refinement_pins_the_pose(tmp_path, capsys):
+    """24 other views, where each camera's own intrinsics leave the pose 0.8 mm off (bench/calib_accuracy.py):
+    refining both cameras' intrinsics with the pose brings it within 0.5 mm and 0.08°."""
+    root = write_views(tmp_path, count=24, seed=2)
+    out = tmp_path / "rig.json"
+    assert main(["solve", "--dslr", str(root / "dslr"), "--realsense", str(root / "realsense"), "-o", str(out)]) == 0
+    cal = read_calibration(out)
+    assert np.linalg.norm(cal.t - RIG.t) < 0.0005 and rotation_angle_deg(cal.R @ RIG.R.T) < 0.08
+    for got, want in ((cal.dslr.K, DSLR_K), (cal.realsense_color.K, RS_K)):
+        assert abs(got[0, 0] / want[0, 0] - 1) < 0.001 and abs(got[1, 1] / want[1, 1] - 1) < 0.001
 
 
 def test_too_few_views_and_hidden_boards(view_folders):

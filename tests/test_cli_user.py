@@ -19,9 +19,10 @@ TOOLS = {"capture-agent": "capture_agent.cli", "depth-server": "depth_server.cli
 TOKEN = "rig-token-0123456789abcdef"
 
 
-def run(tool: str, *args: str, timeout: float = 300, **kwargs) -> subprocess.CompletedProcess:
+def run(tool: str, *args: str, cwd: Path = ROOT, timeout: float = 300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     return subprocess.run(
-        [sys.executable, "-m", TOOLS[tool], *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, **kwargs
+        [sys.executable, "-m", TOOLS[tool], *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
     )
 
 
@@ -193,3 +194,16 @@ def test_ctrl_c_cancels_the_servers_job(tmp_path, scene, server):
             break
         time.sleep(0.5)
     assert state == "cancelled"
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--token-file", "nope.txt"], "nope.txt: no such file or folder"),
+        (["--listen", "999.1.1.1:5"], "--listen 999.1.1.1:5: cannot bind"),
+    ],
+)
+def test_a_serve_that_fails_leaves_no_folders_and_one_line(tmp_path, flags, message):
+    result = run("depth-server", "serve", "--data-dir", str(tmp_path / "new" / "data"), *flags, cwd=tmp_path)
+    assert message in one_line(result, "depth-server serve: ")
+    assert not (tmp_path / "new").exists()

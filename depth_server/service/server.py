@@ -6,6 +6,7 @@ import asyncio
 import fcntl
 import logging
 import os
+import shutil
 import signal
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -65,9 +66,12 @@ def check_config(config: ServerConfig) -> None:
 _LOCKS: list = []  # open lock files, held for the life of the process
 
 
+LOCK_NAME = ".lock"
+
+
 def lock_data_dir(data: Path) -> None:
     """Hold an exclusive lock on ``data``: two servers must never share one data directory."""
-    handle = open(data / ".lock", "a+")
+    handle = open(data / LOCK_NAME, "a+")
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -89,8 +93,29 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
     if config.client_ca is not None and config.tls_cert is None:
         raise ValueError("--client-ca needs --tls-cert and --tls-key")
     check_config(config)
+    # Everything that can be refused is read before the data folder is touched: a serve that fails leaves none.
+    tokens = load_tokens(config.token_file) if config.token_file else None
+    credentials = None
+    if config.tls_cert is not None:
+        credentials = grpc.ssl_server_credentials(
+            [(Path(config.tls_key).read_bytes(), Path(config.tls_cert).read_bytes())],
+            root_certificates=Path(config.client_ca).read_bytes() if config.client_ca else None,
+            require_client_auth=config.client_ca is not None,
+        )
     data = Path(config.data_dir)
+    created = [p for p in (data, *data.parents) if not p.exists()]
     data.mkdir(parents=True, exist_ok=True)
+    try:
+        return await _start_in(config, data, tokens, credentials)
+    except BaseException:
+        if created:  # only folders this call made, and only while they hold nothing but the empty skeleton
+            top = created[-1]
+            if all(p.is_dir() or p.name == LOCK_NAME for p in top.rglob("*")):
+                shutil.rmtree(top, ignore_errors=True)
+        raise
+
+
+async def _start_in(config: ServerConfig, data: Path, tokens, credentials) -> tuple[grpc.aio.Server, JobQueue, int]:
     lock_data_dir(data)
     scenes = SceneStore(data, config.limits)
     jobs = JobQueue(
@@ -101,7 +126,7 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
         marigold=config.marigold,
         max_attempts=config.max_attempts,
     )
-    auth = Authenticator(load_tokens(config.token_file) if config.token_file else None)
+    auth = Authenticator(tokens)
     message_bytes = config.limits.max_chunk_bytes + (1 << 16)
     server = grpc.aio.server(
         interceptors=[AuthInterceptor(auth), DecodeGuard()],
@@ -124,12 +149,7 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection([SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME], server)
     try:
-        if config.tls_cert is not None:
-            credentials = grpc.ssl_server_credentials(
-                [(Path(config.tls_key).read_bytes(), Path(config.tls_cert).read_bytes())],
-                root_certificates=Path(config.client_ca).read_bytes() if config.client_ca else None,
-                require_client_auth=config.client_ca is not None,
-            )
+        if credentials is not None:
             port = server.add_secure_port(config.listen, credentials)
         else:
             port = server.add_insecure_port(config.listen)
