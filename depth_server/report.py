@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import html
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -97,9 +98,72 @@ def report_files(scene: Scene, solved: SceneSolve) -> list[str]:
         names.append("report_scale.png")
     if scene.realsense_depth_m is not None:
         names.append("report_realsense.png")
-    if solved.aligned is not None:
+    if solved.aligned is not None and scene.realsense_depth_m is not None:
         names.append("report_error.png")
     return names
+
+
+def robust_range(depth_m: np.ndarray) -> tuple[float, float]:
+    """The 1st–99th percentile of a depth map's valid values (m): the colour range of every depth picture, so a
+    few outliers do not wash out the rest."""
+    valid = np.asarray(depth_m)[np.asarray(depth_m) > 0]
+    if valid.size == 0:
+        return 0.0, 1.0
+    lo, hi = float(np.percentile(valid, 1)), float(np.percentile(valid, 99))
+    return (lo, hi) if hi > lo else (lo, lo + 1e-3)
+
+
+@dataclass(frozen=True)
+class RealSensePanel:
+    """The RealSense depth for the report's panel at the prediction's size.
+
+    Attributes:
+        raw: [H, W] metres, 0 = no measurement: as registered or splatted into the DSLR view.
+        shown: ``raw`` with the cracks between splatted RealSense pixels closed (the picture).
+        where: how it got there, for captions.
+        in_dslr_view: False when it is in the RealSense's own view (no calibration).
+    """
+
+    raw: np.ndarray
+    shown: np.ndarray
+    where: str
+    in_dslr_view: bool
+
+
+def close_cracks(depth_m: np.ndarray, footprint_px: float) -> np.ndarray:
+    """Fill the gaps a coarser camera leaves when splatted into a finer one: each empty pixel takes the nearest
+    surface (smallest depth) within a ``footprint_px`` square; larger empty areas stay empty."""
+    k = max(1, int(np.ceil(footprint_px))) | 1
+    if k == 1:
+        return depth_m
+    import cv2
+
+    far = np.where(depth_m > 0, depth_m, np.inf).astype(np.float32)
+    near = cv2.erode(far, np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    return np.where(depth_m > 0, depth_m, np.where(np.isfinite(near), near, 0.0)).astype(np.float32)
+
+
+def realsense_panel(scene: Scene, size_hw: tuple[int, int]) -> RealSensePanel | None:
+    """The scene's RealSense depth in the DSLR view at ``size_hw`` (H, W), or None without RealSense depth."""
+    from defocus_common.calibration import parse_calibration
+    from depth_server.evaluation.reproject import realsense_in_dslr, realsense_view
+
+    info, rs = scene.info, scene.realsense_depth_m
+    if rs is None:
+        return None
+    h, w = size_hw
+    if info.realsense.view == "aif":
+        return RealSensePanel(rs, rs, "registered to the AIF frame", True)
+    if info.calibration is None:
+        return RealSensePanel(rs, rs, "in its own view (no rig calibration)", False)
+    calibration = parse_calibration(info.calibration)
+    view = realsense_view(info, calibration, rs.shape)
+    raw = realsense_in_dslr(rs, calibration, view, (w, h))
+    footprint = calibration.dslr.scaled_to((w, h)).K[0, 0] / view.camera.K[0, 0]
+    where = "reprojected into the DSLR view through the rig calibration"
+    if footprint > 1:
+        where += f", gaps between its pixels closed over {max(1, int(np.ceil(footprint))) | 1} px"
+    return RealSensePanel(raw, close_cracks(raw, footprint), where, True)
 
 
 def _table(rows: list[list[str]], header: list[str], cls: str = "") -> str:
@@ -116,9 +180,6 @@ def _figure(name: str, caption: str) -> str:
 def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     """Write report.html and its PNGs into ``out_dir`` (depth.png, metrics.json and solve.json are the
     solve's own files, referenced from the page). Returns the names written."""
-    from defocus_common.calibration import parse_calibration
-    from depth_server.evaluation.reproject import realsense_in_dslr, realsense_view
-
     out = Path(out_dir)
     result, info = solved.result, scene.info
     depth = result.depth_m
@@ -132,35 +193,29 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
         name = f"report_blurred_f{frame.f_number:g}.png"
         _write_image_png(out / name, scene.image(frame), white)
         figures.append(_figure(name, f"blurred input, f/{frame.f_number:g} (energy-normalised to the AIF)"))
-    lo, hi = float(np.min(depth)), float(np.max(depth))
-    in_dslr = None
-    if scene.realsense_depth_m is not None:
-        rs = scene.realsense_depth_m
-        h, w = depth.shape
-        if info.realsense.view == "aif":
-            in_dslr, where = rs, "registered to the AIF frame"
-        elif info.calibration is not None:
-            calibration = parse_calibration(info.calibration)
-            in_dslr = realsense_in_dslr(rs, calibration, realsense_view(info, calibration, rs.shape), (w, h))
-            where = "reprojected into the DSLR view through the rig calibration"
-        else:
-            in_dslr, where = rs, "in its own view (no rig calibration)"
-        valid = in_dslr[in_dslr > 0]
+    lo, hi = robust_range(depth)
+    panel = realsense_panel(scene, depth.shape)
+    if panel is not None:
+        valid = panel.raw[panel.raw > 0]
         if valid.size:
             lo, hi = min(lo, float(np.percentile(valid, 1))), max(hi, float(np.percentile(valid, 99)))
+    scale_note = "on the RealSense's colour scale" if panel is not None else "colour range: 1st–99th percentile"
     write_map_png(out / "report_depth.png", depth, "predicted metric depth", "depth (m)", vmin=lo, vmax=hi)
-    figures.append(_figure("report_depth.png", "predicted metric depth (m), on the RealSense's colour scale"))
-    if in_dslr is not None:
-        write_map_png(out / "report_realsense.png", in_dslr, f"RealSense depth, {where}", "depth (m)",
+    figures.append(_figure("report_depth.png", f"predicted metric depth (m), {scale_note}: {lo:.2f}–{hi:.2f} m"))
+    if panel is not None:
+        title = "RealSense depth, DSLR view" if panel.in_dslr_view else "RealSense depth, its own view"
+        write_map_png(out / "report_realsense.png", panel.shown, title, "depth (m)",
                       vmin=lo, vmax=hi, hide_zero=True)  # fmt: skip
-        figures.append(_figure("report_realsense.png", f"RealSense depth ({where}; blank: no measurement)"))
-    if solved.aligned is not None:
-        a = solved.aligned
-        error = np.where((a.pred_m > 0) & (a.reference_m > 0), np.abs(a.pred_m - a.reference_m), 0.0)
+        figures.append(_figure("report_realsense.png", f"RealSense depth ({panel.where}; blank: no measurement)"))
+    if solved.aligned is not None and panel is not None and panel.in_dslr_view:
+        # In the DSLR view, beside the depth maps (the metrics themselves are computed in the aligned view).
+        error = np.where((depth > 0) & (panel.shown > 0), np.abs(depth - panel.shown), 0.0)
         top = float(np.percentile(error[error > 0], 99)) if np.any(error > 0) else 1.0
-        write_map_png(out / "report_error.png", error, f"|predicted − RealSense| in the {a.view} view", "error (m)",
+        write_map_png(out / "report_error.png", error, "|predicted − RealSense| in the DSLR view", "error (m)",
                       cmap="magma", vmin=0.0, vmax=top, hide_zero=True)  # fmt: skip
-        figures.append(_figure("report_error.png", f"absolute error (m), {a.view} view, pixels valid in both"))
+        figures.append(_figure(
+            "report_error.png", f"absolute error (m) in the DSLR view against the RealSense panel (metrics are "
+            f"computed in the {solved.aligned.view} view)"))  # fmt: skip
     write_map_png(out / "report_confidence.png", result.confidence, "confidence", "confidence (0–1)", cmap="viridis",
                   vmin=0.0, vmax=1.0)  # fmt: skip
     figures.append(_figure("report_confidence.png", "confidence: 1 / (1 + σ_d / 5 cm)"))
@@ -172,6 +227,12 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
         _write_curves(out / "report_scale.png", [("α (m)", result.alpha_history), ("β (m)", result.beta_history)],
                       "affine depth scale", log=False)  # fmt: skip
         curves.append(_figure("report_scale.png", "α = s_max·σ(a) and β = s_min·σ(b) over the iterations"))
+    curves_note = ""
+    if not result.alpha_history:
+        curves_note = ("<p>No α/β plot: prior none takes metric depth from the defocus cost volume directly, with no "
+                       "affine scale to fit.</p>")  # fmt: skip
+    if not result.loss_history:
+        curves_note += "<p>No loss curve: the cost volume's depth was not refined (<code>--dfd-refine</code> does).</p>"
 
     header = ["", "RMSE (m) ↓", "AbsRel ↓", "log10 ↓", "δ1 ↑", "δ2 ↑", "δ3 ↑"]
     rows = []
@@ -216,7 +277,7 @@ table.metrics tbody tr:first-child {{ font-weight: bold; }}
 <p>{lens_line}</p>
 <p id="image-status"></p>
 <h2>Inputs and depth</h2><div class="grid">{"".join(figures)}</div>
-<h2>Optimisation</h2><div class="grid">{"".join(curves)}</div>
+<h2>Optimisation</h2>{curves_note}<div class="grid">{"".join(curves)}</div>
 <h2>Metrics</h2>{metrics_note}{_table(rows, header, "metrics")}
 <p>The first rows are this scene: the prediction, then the baselines on the same pixels (a flat plane at the
 reference's median depth; for prior none, the cost volume's depth before any refinement). The rows marked
@@ -227,7 +288,7 @@ D435, not on this scene: they are not comparable with a simulated score.</p>
 <h2>Files</h2><p><code>depth.npy</code> (float32 metres), <code>depth_mm.png</code> (16-bit millimetres),
 <code>depth.png</code> (colour map),
 <code>points.ply</code> (coloured point cloud, DSLR camera coordinates), <code>confidence.npy</code>,
-<code>solve.json</code>, <code>metrics.json</code>.</p>
+<code>solve.json</code>{", <code>metrics.json</code>" if solved.metrics is not None else ""}.</p>
 <script>
 // Say so when the PNGs did not travel with this page.
 window.addEventListener("load", function () {{

@@ -137,7 +137,7 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     from PIL import Image
 
     from depth_server.export import dslr_camera, write_ply
-    from depth_server.report import report_files, write_map_png, write_report
+    from depth_server.report import report_files, robust_range, write_map_png, write_report
 
     out_dir = Path(out_dir)
     refuse_overwrite(out_dir, [*OUTPUT_FILES, *report_files(scene, solved)])
@@ -149,8 +149,9 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     if millimetres.max() > np.iinfo(np.uint16).max:
         raise ValueError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
     Image.fromarray(millimetres.astype(np.uint16)).save(out_dir / "depth_mm.png")
-    title = f"{scene.info.name or scene.info.id} — prior {solved.prior}"
-    write_map_png(out_dir / "depth.png", result.depth_m, title, "depth (m)")
+    lo, hi = robust_range(result.depth_m)
+    title = f"{scene.info.name or scene.info.id} — prior {solved.prior}; colours span the 1st–99th percentile"
+    write_map_png(out_dir / "depth.png", result.depth_m, title, f"depth (m), {lo:.2f}–{hi:.2f}", vmin=lo, vmax=hi)
     record: dict[str, Any] = {
         "scene": {"id": scene.info.id, "name": scene.info.name},  # no path: results travel to other machines
         "frames": [{"file": f.file, "f_number": f.f_number} for f in solved.frames],

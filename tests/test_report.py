@@ -82,3 +82,47 @@ def test_report_renders_in_headless_chromium(solved, tmp_path):
     shutil.copy(root / "out" / "report.html", tmp_path / "report.html")
     alone = _dom(tmp_path / "report.html")
     assert f'data-broken="{images}"' in alone and "images are missing" in alone
+
+
+def test_cracks_of_a_coarser_camera_are_closed_and_holes_kept():
+    from depth_server.report import close_cracks
+
+    plane = np.linspace(1.0, 2.0, 60, dtype=np.float32)[None].repeat(40, 0)
+    splatted = np.zeros_like(plane)
+    splatted[::2, ::2] = plane[::2, ::2]  # a camera half as fine: every other pixel hit
+    splatted[10:30, 20:40] = 0.0  # and a region it did not measure
+    closed = close_cracks(splatted, 2.0)
+    hit = splatted > 0
+    np.testing.assert_array_equal(closed[hit], splatted[hit])
+    inside = np.ones_like(hit)
+    inside[9:31, 19:41] = False
+    assert (closed[inside & ~hit] > 0).all()  # every crack filled from a neighbour
+    np.testing.assert_allclose(closed[inside & ~hit], plane[inside & ~hit], atol=2 * (1.0 / 59) + 1e-6)
+    assert (closed[12:28, 22:38] == 0).all()  # the unmeasured region stays blank
+    assert close_cracks(splatted, 1.0) is splatted
+
+
+def test_a_report_without_realsense_claims_nothing_of_it(tmp_path):
+    camera, _, settings = simulated_rig(sample_sim_scene((96, 72)), 0.05, 0.8, BRACKET)
+    capture_into(tmp_path / "scene", camera, None, settings, "desk", "desk-2")
+    solve_scene_dir(tmp_path / "scene", tmp_path / "out", SolveRequest())
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert "RealSense&#x27;s colour scale" not in page and "RealSense's colour scale" not in page
+    assert "colour range: 1st–99th percentile" in page and "metrics.json" not in page
+    assert "No α/β plot: prior none" in page and "report_error.png" not in page
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+def test_the_realsense_panel_is_in_the_dslr_view(solved):
+    from defocus_common.scene import read_scene
+    from depth_server.report import realsense_panel
+
+    root, result = solved
+    scene = read_scene(root / "scene")
+    panel = realsense_panel(scene, result.result.depth_m.shape)
+    assert panel.in_dslr_view and panel.raw.shape == result.result.depth_m.shape
+    assert "reprojected into the DSLR view" in panel.where
+    hit = panel.raw > 0
+    np.testing.assert_array_equal(panel.shown[hit], panel.raw[hit])
+    # the simulated RealSense is coarser than this DSLR view: its splat is a grid of cracks until closed
+    assert np.mean(hit) < 0.5 < np.mean(panel.shown > 0)
