@@ -60,8 +60,9 @@ def _lens_flags(parser: argparse.ArgumentParser, *, defaults: bool) -> None:
     parser.add_argument("--resolution", type=size, help="working resolution WIDTHxHEIGHT (default: half the sensor)")
 
 
-def _depth_flags(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--depth", type=Path, help="depth map: .npy in metres, or 16-bit PNG with --depth-scale")
+def _depth_flags(parser: argparse.ArgumentParser, recording: bool = False) -> None:
+    also = "; or a RealSense recording (.bag, .db3)" if recording else ""
+    parser.add_argument("--depth", type=Path, help=f"depth map: .npy in metres, or 16-bit PNG with --depth-scale{also}")
     parser.add_argument("--depth-scale", type=positive, help="PNG depth units per metre (TUM 5000, RealSense 1000)")
 
 
@@ -93,8 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
     _lens_flags(imp, defaults=False)
     imp.add_argument("--pixel-pitch-um", type=positive, help="sensor pixel pitch, µm (default: EXIF, or the rig's)")
     imp.add_argument("--srgb", action="store_true", help="the files are 8-bit sRGB JPEG/PNG/TIFF (approximate)")
-    _depth_flags(imp)
-    imp.add_argument("--depth-intrinsics", type=numbers, metavar="FX,FY,CX,CY", help="pinhole of the depth map, px")
+    _depth_flags(imp, recording=True)
+    imp.add_argument(
+        "--depth-intrinsics",
+        type=numbers,
+        metavar="FX,FY,CX,CY",
+        help="pinhole of a depth map, px (a recording has its own)",
+    )
     imp.add_argument(
         "--depth-in-dslr-view", action="store_true", help="the depth map is registered to the all-in-focus frame"
     )
@@ -359,7 +365,7 @@ def _capture(args: argparse.Namespace) -> int:
 
 
 def _import(args: argparse.Namespace) -> int:
-    from capture_agent.depth_file import depth_capture_from_file
+    from capture_agent.depth_file import RECORDING_SUFFIXES, depth_capture_from_file, depth_capture_from_recording
     from capture_agent.importer import ImportOptions, find_files, import_to_folder, import_to_spool
     from capture_agent.spool import Spool
 
@@ -388,7 +394,10 @@ def _import(args: argparse.Namespace) -> int:
         calibration=calibration,
     )
     depth = None
-    if args.depth is not None:
+    if args.depth is not None and args.depth.suffix.lower() in RECORDING_SUFFIXES:
+        frames = rig.realsense_frames if rig is not None else 60
+        depth = depth_capture_from_recording(args.depth, frames, rig.realsense_filters if rig is not None else ())
+    elif args.depth is not None:
         if args.depth_intrinsics is None or len(args.depth_intrinsics) != 4:
             raise ValueError("--depth needs --depth-intrinsics FX,FY,CX,CY (pixels of the depth map)")
         depth = depth_capture_from_file(

@@ -112,3 +112,57 @@ def depth_capture_from_file(
         registered_to_dslr=in_dslr_view,
     )
     return DepthCapture(depth, (depth > 0).astype(np.uint16), 1, stream, ())
+
+
+RECORDING_SUFFIXES = (".bag", ".db3")
+"""RealSense SDK recordings: rosbag (older SDKs) and rosbag2 SQLite (SDK 2.57 and later)."""
+
+
+def depth_capture_from_recording(path: Path, frames: int = 60, filters: tuple[str, ...] = ()) -> DepthCapture:
+    """Average up to ``frames`` depth frames of a RealSense recording (all it holds, if fewer), played through the
+    SDK not in real time, so none is dropped, and averaged as a live capture is; intrinsics and depth units from
+    the recording."""
+    from capture_agent.realsense import RealSenseCamera, RealSenseError, average_depth
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        import pyrealsense2 as rs
+    except ImportError as error:
+        raise RealSenseError(f"pyrealsense2 cannot be loaded ({error}); it plays RealSense recordings") from None
+    try:
+        device = rs.context().load_device(str(path))
+    except RuntimeError as error:
+        raise RealSenseError(f"{path}: not a RealSense recording this SDK can play ({error})") from None
+    playback = device.as_playback()
+    playback.set_real_time(False)
+    mode = None
+    for sensor in device.query_sensors():
+        for profile in sensor.get_stream_profiles():
+            if profile.stream_type() == rs.stream.depth and profile.format() == rs.format.z16:
+                video = profile.as_video_stream_profile()
+                mode = (video.width(), video.height(), profile.fps())
+                break
+    if mode is None:
+        raise RealSenseError(f"{path}: the recording holds no z16 depth stream")
+    camera = RealSenseCamera(device, width=mode[0], height=mode[1], fps=mode[2], filters=filters, timeout_s=1.0)
+    info = camera.start()
+    try:
+        depth, count, n = average_depth(_until_the_end(camera.depth_frames(frames), path), info.depth_scale_m)
+    finally:
+        camera.stop()
+    return DepthCapture(depth_m=depth, valid_count=count, frames=n, stream=info, filters=tuple(filters))
+
+
+def _until_the_end(frames, path: Path):
+    """A recording's frames until ``frames`` were read or the recording ends (no frame within the timeout)."""
+    from capture_agent.realsense import RealSenseError
+
+    n = 0
+    try:
+        for frame in frames:
+            n += 1
+            yield frame
+    except RealSenseError:
+        if n == 0:
+            raise RealSenseError(f"{path}: the recording holds no depth frame") from None

@@ -179,3 +179,37 @@ def test_paths_that_are_not_there_are_named(tmp_path, canon_bracket):
     assert "already exists; -o names a new scene folder" in err
     err = one_line_error(agent("import", str(tmp_path / "taken"), "-o", str(tmp_path / "s")))
     assert "holds no RAW files" in err
+
+
+def test_a_realsense_recording_is_averaged_like_a_live_capture(tmp_path, canon_bracket):
+    import gc
+    import time
+
+    import pyrealsense2 as rs
+
+    from tests.test_realsense import H, SoftwareRealSense, W
+
+    device = SoftwareRealSense()
+    recording = tmp_path / "desk.db3"
+    recorder = rs.recorder(str(recording), device.device)
+    sensor = recorder.query_sensors()[0]
+    sensor.open(device.depth_profile)
+    sensor.start(lambda frame: None)
+    device.inject([np.full((H, W), 1000 + 10 * k, np.uint16) for k in range(8)])
+    time.sleep(0.5)
+    sensor.stop()
+    sensor.close()
+    del sensor, recorder
+    gc.collect()
+    result = agent("import", *map(str, canon_bracket), "-o", str(tmp_path / "s"), *LENS, "--depth", str(recording))
+    assert result.returncode == 0, result.stderr
+    assert "the depth is in the RealSense's own view and the command line names no calibration" in result.stderr
+    scene = read_scene(tmp_path / "s")
+    assert scene.info.realsense.view == "realsense" and scene.info.realsense.intrinsics["fx"] == pytest.approx(50.0)
+    np.testing.assert_allclose(scene.realsense_depth_m, 1.035, rtol=1e-5)  # the mean of 1000, 1010, … 1070 mm
+    meta = scene.info.extra["capture"]["realsense"]
+    assert meta["frames_averaged"] == 8 and meta["device"].startswith("Intel RealSense D435 (software)")
+    (tmp_path / "not.db3").write_bytes(b"not a recording")
+    err = one_line_error(agent("import", *map(str, canon_bracket), "-o", str(tmp_path / "t"), *LENS, "--depth",
+                               str(tmp_path / "not.db3")))  # fmt: skip
+    assert "not.db3: not a RealSense recording this SDK can play" in err
