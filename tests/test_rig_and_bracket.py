@@ -186,3 +186,16 @@ def test_saturated_and_underexposed_frames_are_flagged(tmp_path):
     report = capture_into(tmp_path / "dark", camera, None, settings, "dark", "dark")
     flags = [f["flags"] for f in read_scene(tmp_path / "dark").info.extra["capture"]["frames"]]
     assert flags == [["underexposed"], ["underexposed"]] and any("lengthen" in w for w in report.warnings)
+
+
+def test_the_readme_shows_the_rig_file_init_rig_writes(tmp_path):
+    import re
+    from pathlib import Path
+
+    from capture_agent.rig import EXAMPLE_RIG_TOML, parse_rig, tomllib
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    blocks = re.findall(r"```toml\n(.*?)```", readme, re.S)
+    assert EXAMPLE_RIG_TOML in blocks
+    rig = parse_rig(tomllib.loads(EXAMPLE_RIG_TOML), tmp_path / "rig.toml")
+    assert rig.server_target == "127.0.0.1:50051" and rig.calibration() is None and rig.token_file is None
