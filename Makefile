@@ -41,8 +41,13 @@ lint: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/capture-agent demo -o demo-out $(if $(MARIGOLD),--marigold "$(MARIGOLD)" --device auto)
 
+# The optics benchmark against the unfold baseline: about 3 min on 2 cores and up to 20 GB of memory (the
+# baseline's, at 750×1126; each child is capped at 85 % of RAM and a size that cannot fit is skipped).
+# `make bench BENCH_ARGS=--quick` takes seconds and under 1 GB.
+BENCH_ARGS ?=
 bench: $(STAMP)
-	$(BIN)/python bench/optics_bench.py
+	@echo "make bench: bench/optics_bench.py $(BENCH_ARGS) — about 3 min and up to 20 GB of memory without --quick"
+	$(BIN)/python bench/optics_bench.py $(BENCH_ARGS)
 
 clean:
 	rm -rf $(VENV) demo-out bench-out .pytest_cache .ruff_cache
