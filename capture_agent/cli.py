@@ -366,7 +366,8 @@ def _capture(args: argparse.Namespace) -> int:
 
 def _import(args: argparse.Namespace) -> int:
     from capture_agent.depth_file import RECORDING_SUFFIXES, depth_capture_from_file, depth_capture_from_recording
-    from capture_agent.importer import ImportOptions, find_files, import_to_folder, import_to_spool
+    from capture_agent.frames import SceneSettings
+    from capture_agent.importer import SRGB_RADIOMETRY, ImportOptions, find_files, import_to_folder, import_to_spool
     from capture_agent.spool import Spool
 
     rig = None
@@ -382,17 +383,18 @@ def _import(args: argparse.Namespace) -> int:
     elif rig is not None:
         calibration = rig.calibration()
     files = find_files(args.files, srgb=args.srgb)
-    options = ImportOptions(
-        f_numbers=args.f_numbers,
-        exposures_s=args.exposures_s,
-        iso=args.iso,
+    settings = SceneSettings(
         focal_length_m=_first(args.focal_length_mm and args.focal_length_mm / 1000, rig and rig.focal_length_m),
         focus_distance_m=_first(args.focus_m, rig and rig.focus_distance_m),
-        pixel_pitch_m=_first(args.pixel_pitch_um and args.pixel_pitch_um * 1e-6, rig and rig.sensor_pixel_pitch_m),
+        sensor_pixel_pitch_m=_first(
+            args.pixel_pitch_um and args.pixel_pitch_um * 1e-6, rig and rig.sensor_pixel_pitch_m
+        ),
         working_resolution=args.resolution or (rig.bracket.working_resolution if rig else None),
-        srgb=args.srgb,
         calibration=calibration,
+        source="the command line",
+        radiometry=SRGB_RADIOMETRY if args.srgb else "raw",
     )
+    options = ImportOptions(settings, f_numbers=args.f_numbers, exposures_s=args.exposures_s, iso=args.iso)
     depth = None
     if args.depth is not None and args.depth.suffix.lower() in RECORDING_SUFFIXES:
         frames = rig.realsense_frames if rig is not None else 60

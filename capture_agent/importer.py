@@ -16,7 +16,6 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from capture_agent.capture import CaptureReport, Progress
 from capture_agent.exif import RawFileError
@@ -35,38 +34,30 @@ RAW_SUFFIXES = frozenset(
 SRGB_SUFFIXES = frozenset(".jpg .jpeg .png .tif .tiff".split())
 
 
+SRGB_RADIOMETRY = "srgb-approximate"
+
+
 @dataclass(frozen=True)
 class ImportOptions:
     """What the command line adds to the files. Per-file lists follow the order of :func:`find_files`; every
     value fills a gap only (a value the file records wins, and a disagreement is warned about), except the
-    focal length and pixel pitch, which replace the EXIF's nominal values when given.
+    settings' focal length and pixel pitch, which replace the EXIF's nominal values when given.
 
     Attributes:
+        settings: lens, sensor, working resolution and calibration (``radiometry`` ``"srgb-approximate"``
+            for 8-bit sRGB JPEG/PNG/TIFF files instead of RAW).
         f_numbers, exposures_s: one per file, None to leave to the files.
-        iso: one ISO for all files. Lengths in metres.
-        srgb: the files are 8-bit sRGB images (JPEG/PNG/TIFF), not RAW.
+        iso: one ISO for all files.
     """
 
+    settings: SceneSettings
     f_numbers: tuple[float, ...] | None = None
     exposures_s: tuple[float, ...] | None = None
     iso: float | None = None
-    focal_length_m: float | None = None
-    focus_distance_m: float | None = None
-    pixel_pitch_m: float | None = None
-    working_resolution: tuple[int, int] | None = None
-    srgb: bool = False
-    calibration: dict[str, Any] | None = None
 
-    def scene_settings(self) -> SceneSettings:
-        return SceneSettings(
-            focal_length_m=self.focal_length_m,
-            focus_distance_m=self.focus_distance_m,
-            sensor_pixel_pitch_m=self.pixel_pitch_m,
-            working_resolution=self.working_resolution,
-            calibration=self.calibration,
-            source="the command line",
-            radiometry="srgb-approximate" if self.srgb else "raw",
-        )
+    @property
+    def srgb(self) -> bool:
+        return self.settings.radiometry == SRGB_RADIOMETRY
 
 
 def find_files(paths: Sequence[Path], srgb: bool = False) -> list[Path]:
@@ -170,11 +161,9 @@ def import_into(
     frames = []
     for taken in bracket:
         write_atomic(folder / taken.raw_file, taken.data)
-        frames.append(process_frame(taken, frames[0] if frames else None, options.working_resolution, notes))
+        frames.append(process_frame(taken, frames[0] if frames else None, options.settings.working_resolution, notes))
         notify("decode", len(frames), len(bracket))
-    scene = assemble_scene(
-        scene_id, name, options.scene_settings(), frames, depth, notes, agent_record={"imported": True}
-    )
+    scene = assemble_scene(scene_id, name, options.settings, frames, depth, notes, agent_record={"imported": True})
     write_scene_folder(folder, scene, depth)
     report.timings["total_s"] = time.monotonic() - t0
     return report
