@@ -612,11 +612,12 @@ def _print_result(args: argparse.Namespace, job_id: str, metadata) -> None:
 
 def _solve(args: argparse.Namespace) -> int:
     from defocus_common.files import refuse_overwrite
+    from defocus_common.results import EARLIER_RESULTS
     from defocus_common.scene import read_scene
 
     scene = _scene_dir(args.scene)
     out = _out_dir(args.out)
-    refuse_overwrite(out, ("depth.npy", "solve.json"))
+    refuse_overwrite(out, EARLIER_RESULTS)
     request = solve_request_from_args(args)
     request.frames_of(read_scene(scene, mmap=True, values=False).info)  # the scene has what the options ask for
     bars = Bars()

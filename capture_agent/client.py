@@ -9,7 +9,7 @@ reports holding, so nothing acknowledged is sent twice.
 from __future__ import annotations
 
 import hashlib
-import re
+import os
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -22,12 +22,12 @@ import numpy as np
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.files import refuse_overwrite
+from defocus_common.results import EARLIER_RESULTS, is_result_name
 from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveRequest
 from defocus_common.wire import CHUNK_BYTES, EncodedArray, encode_array, manifest_digest, request_to_proto
 
 RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
-_RESULT_NAME = re.compile(r"[A-Za-z0-9._-]{1,128}")  # a result file is a plain name inside the output folder
 T = TypeVar("T")
 
 
@@ -65,6 +65,58 @@ def encode_scene(scene_dir: str | Path) -> EncodedScene:
     scene_json = (Path(scene_dir) / "scene.json").read_text(encoding="utf-8")
     manifest = pb.SceneManifest(scene_json=scene_json, arrays=[e.manifest for e in encoded.values()])
     return EncodedScene(scene.info.id, manifest, encoded)
+
+
+class _ResultParts:
+    """Result files being received into ``out``: one open part file at a time, hashed as it is written."""
+
+    def __init__(self, out: Path) -> None:
+        self.out, self.done, self.current = out, [], None
+        out.mkdir(parents=True, exist_ok=True)
+
+    def begin(self, file: pb.ResultFile) -> None:
+        self._finish()
+        if not is_result_name(file.name):
+            raise DepthServiceError(grpc.StatusCode.DATA_LOSS, f"result file name {file.name!r} refused")
+        refuse_overwrite(self.out, [file.name])
+        part = self.out / f".{file.name}.part"
+        self.current = (file, part, part.open("wb"), hashlib.sha256(), [0])
+
+    def write(self, name: str, data: bytes) -> None:
+        if self.current is None or self.current[0].name != name:
+            raise DepthServiceError(grpc.StatusCode.DATA_LOSS, f"result chunk for {name!r} outside its file")
+        _, _, handle, digest, size = self.current
+        handle.write(data)
+        digest.update(data)
+        size[0] += len(data)
+
+    def _finish(self) -> None:
+        if self.current is None:
+            return
+        file, part, handle, digest, size = self.current
+        handle.close()
+        self.current = None
+        if size[0] != file.byte_length or digest.hexdigest() != file.sha256:
+            part.unlink()
+            raise DepthServiceError(grpc.StatusCode.DATA_LOSS, f"result file {file.name} arrived damaged")
+        self.done.append((part, self.out / file.name))
+
+    def publish(self) -> None:
+        """Every file arrived whole: rename the parts to their names."""
+        self._finish()
+        refuse_overwrite(self.out, [final.name for _, final in self.done])
+        for part, final in self.done:
+            os.replace(part, final)
+        self.done = []
+
+    def discard(self) -> None:
+        if self.current is not None:
+            self.current[2].close()
+            self.current[1].unlink(missing_ok=True)
+            self.current = None
+        for part, _ in self.done:
+            part.unlink(missing_ok=True)
+        self.done = []
 
 
 class DepthClient:
@@ -254,35 +306,31 @@ class DepthClient:
         )
 
     def result(self, job_id: str, out_dir: str | Path) -> pb.ResultMetadata:
-        """Write the job's result files (the same as ``depth-server solve``) into ``out_dir``; never overwrites."""
+        """Write the job's result files (the same as ``depth-server solve``) into ``out_dir``, streamed to disk
+        as they arrive: each goes to a hidden part file, is checked (length and sha256) and renamed once the
+        whole result arrived. Never overwrites; a broken stream leaves no part behind and is retried."""
         out = Path(out_dir)
+        refuse_overwrite(out, EARLIER_RESULTS)
 
-        def fetch() -> tuple[pb.ResultMetadata, dict[str, bytes]]:
-            metadata, files, current, expected = None, {}, None, {}
-            request = pb.GetResultRequest(job_id=job_id)
-            for chunk in self.stub.GetResult(request, timeout=self.watch_s, metadata=self.metadata):
-                kind = chunk.WhichOneof("kind")
-                if kind == "metadata":
-                    metadata = chunk.metadata
-                elif kind == "file":
-                    current = chunk.file.name
-                    if not _RESULT_NAME.fullmatch(current) or current.startswith("."):
-                        raise DepthServiceError(grpc.StatusCode.DATA_LOSS, f"result file name {current!r} refused")
-                    expected[current] = chunk.file
-                    files[current] = bytearray()
-                elif kind == "chunk" and current == chunk.chunk.name:
-                    files[current] += chunk.chunk.data
-            for name, data in files.items():
-                if len(data) != expected[name].byte_length or hashlib.sha256(data).hexdigest() != expected[name].sha256:
-                    raise DepthServiceError(grpc.StatusCode.DATA_LOSS, f"result file {name} arrived damaged")
-            return metadata, {n: bytes(d) for n, d in files.items()}
+        def fetch() -> pb.ResultMetadata:
+            parts = _ResultParts(out)
+            try:
+                metadata = None
+                request = pb.GetResultRequest(job_id=job_id)
+                for chunk in self.stub.GetResult(request, timeout=self.watch_s, metadata=self.metadata):
+                    kind = chunk.WhichOneof("kind")
+                    if kind == "metadata":
+                        metadata = chunk.metadata
+                    elif kind == "file":
+                        parts.begin(chunk.file)
+                    elif kind == "chunk":
+                        parts.write(chunk.chunk.name, chunk.chunk.data)
+                parts.publish()
+                return metadata
+            finally:
+                parts.discard()
 
-        metadata, files = self._call(fetch)
-        refuse_overwrite(out, files)
-        out.mkdir(parents=True, exist_ok=True)
-        for name, data in files.items():
-            (out / name).write_bytes(data)
-        return metadata
+        return self._call(fetch)
 
     def solve(
         self,
@@ -292,7 +340,7 @@ class DepthClient:
         progress: Callable[[pb.JobEvent], None] | None = None,
     ) -> pb.ResultMetadata:
         """Upload, submit, watch and fetch: the result files land in ``out_dir``."""
-        refuse_overwrite(Path(out_dir), ("depth.npy", "solve.json"))
+        refuse_overwrite(Path(out_dir), EARLIER_RESULTS)
         job_id = self.submit(self.upload(scene_dir), request)
         final = None
         for event in self.watch(job_id):

@@ -8,7 +8,8 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 from defocus_common.cli_args import numbers
 from defocus_common.scene import FrameInfo, SceneInfo
@@ -21,97 +22,132 @@ AGGREGATIONS = ("box", "guided")
 INITS = ("dfd", "paper")
 
 
+EVAL_RANGE_M = (1e-3, math.inf)
+"""The reference depths (m) the metrics count by default: every measured one."""
+
+
 @dataclass(frozen=True)
-class SolveOptions:
-    """Solver settings; the defaults are the paper's.
+class Spec:
+    """What a solve option is, beside its default: its help (with the paper's value), unit and bounds. The CLI
+    flags, the wire mapping and the validation all follow from these (:func:`add_solve_arguments`,
+    :func:`defocus_common.wire.request_to_proto`, :meth:`SolveOptions.__post_init__`).
 
     Attributes:
-        iterations: Adam steps (paper: 200).
-        lr_latent: learning rate of z_T (paper: 1.5e-3).
-        lr_scale: learning rate of a and b (paper: 5e-3).
-        s_min, s_max: scene bounds in metres (paper: 1.49, 3.5). For the affine map they bound the
-            offset and the scale (prior ``none`` takes its range from ``dfd_near_m`` and ``dfd_far_m``).
-        psf: ``"disc"`` or ``"gaussian"``.
-        max_window: largest PSF window in pixels (odd; paper: 63).
-        fix_latent: optimise a and b only, z_T fixed (the paper's ablation).
-        side: ``"far"`` or ``"near"`` of the focus distance, for prior ``none``.
-        early_stop_rel: stop when the loss improved by less than this fraction over
-            ``early_stop_patience`` iterations; None runs every iteration.
-        border_px: frame margin left out of the loss (zero-flux borders of the model); None = the
-            support radius of the largest CoC the depth bounds allow, capped by the window and by
-            1/8 of the frame's shorter side.
-        seed: seeds z_T's initialisation; runs are deterministic on the CPU.
-        confidence_ref_m: depth uncertainty at which the confidence is 0.5.
-        aif_blur: ``"model"`` — the AIF's own defocus is in the forward model (each blurred frame is the
-            AIF blurred by the relative PSF); ``"ignore"`` — the AIF is a pinhole image (the paper).
-        dfd_near_m, dfd_far_m: depth range of the weight-free estimator (prior ``none``); None = from the
-            focus distance to infinity on the ``side`` chosen.
-        dfd_aggregation: how the cost volume aggregates matching costs: ``"box"`` or ``"guided"``.
-        dfd_refine: prior ``none``: after the cost volume, run ``iterations`` steps of the exact scatter
-            model on a smooth correction (best iterate kept, early stop on by default). Off by default: on
-            the benchmark frames it lowered the loss but not the depth error (bench/dfd_bench.py).
-        init: the affine map's start (prior ``marigold-lcm``): ``"dfd"`` — a, b from a least-squares fit of
-            the prior's first depth to the cost volume's on its confident pixels; ``"paper"`` — a = b = 0.
+        kind: bool, int, float or str. None is allowed when the default is None.
+        minimum, maximum: bounds, inclusive unless ``open_min``/``open_max``.
+        choices: the allowed strings.
+        odd: an odd integer.
+        flag: the command-line flag where it is not ``--`` + the name with dashes.
     """
 
-    iterations: int = 200
-    lr_latent: float = 1.5e-3
-    lr_scale: float = 5e-3
-    s_min: float = 1.49
-    s_max: float = 3.5
-    psf: str = "disc"
-    max_window: int = 63
-    fix_latent: bool = False
-    side: str = "far"
-    early_stop_rel: float | None = None
-    early_stop_patience: int = 20
-    border_px: int | None = None
-    seed: int = 0
-    confidence_ref_m: float = 0.05
-    aif_blur: str = "model"
-    dfd_near_m: float | None = None
-    dfd_far_m: float | None = None
-    dfd_aggregation: str = "box"
-    dfd_refine: bool = False
-    init: str = "dfd"
+    help: str
+    kind: type
+    optional: bool = False
+    unit: str = ""
+    minimum: float | None = None
+    maximum: float | None = None
+    open_min: bool = False
+    open_max: bool = False
+    choices: tuple[str, ...] | None = None
+    odd: bool = False
+    flag: str | None = None
+
+    def check(self, name: str, value: Any) -> None:
+        """Raise ValueError naming ``SolveOptions.name`` and the bound it breaks."""
+        where = f"SolveOptions.{name}"
+        if value is None:
+            if not self.optional:
+                raise ValueError(f"{where} must be set, got None")
+            return
+        if self.kind is bool:
+            if not isinstance(value, bool):
+                raise ValueError(f"{where} must be true or false, got {value!r}")
+            return
+        if self.kind is str:
+            if value not in (self.choices or ()):
+                raise ValueError(f"{where} must be one of {self.choices}, got {value!r}")
+            return
+        numeric = (int,) if self.kind is int else (int, float)
+        if isinstance(value, bool) or not isinstance(value, numeric) or not math.isfinite(value):
+            what = "an integer" if self.kind is int else "a finite number"
+            raise ValueError(f"{where} must be {what}, got {value!r}")
+        if self.odd and value % 2 == 0:
+            raise ValueError(f"{where} must be an odd integer ≥ {self.minimum:g}, got {value!r}")
+        low_bad = self.minimum is not None and (value <= self.minimum if self.open_min else value < self.minimum)
+        high_bad = self.maximum is not None and (value >= self.maximum if self.open_max else value > self.maximum)
+        if low_bad or high_bad:
+            raise ValueError(f"{where} must be {self.bounds()}, got {value!r}")
+
+    def bounds(self) -> str:
+        low = None if self.minimum is None else f"{'>' if self.open_min else '≥'} {self.minimum:g}"
+        high = None if self.maximum is None else f"{'<' if self.open_max else '≤'} {self.maximum:g}"
+        return " and ".join(v for v in (low, high) if v) or "any value"
+
+
+def option(default: Any, help: str, *, kind: type | None = None, **spec: Any) -> Any:
+    """A SolveOptions field: its default and its :class:`Spec` (``kind`` from the default unless it is None)."""
+    kind = kind or type(default)
+    return field(default=default, metadata={"spec": Spec(help, kind, optional=default is None, **spec)})
+
+
+POSITIVE = {"minimum": 0.0, "open_min": True}
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Solver settings; the defaults are the paper's. Each field's meaning, unit and bounds are its
+    :class:`Spec` (``SolveOptions.spec(name)``), from which the CLI, the wire form and the checks follow."""
+
+    iterations: int = option(200, "Adam steps (paper: 200)", minimum=1)
+    lr_latent: float = option(1.5e-3, "learning rate of the latent z_T (paper: 1.5e-3)", **POSITIVE)
+    lr_scale: float = option(5e-3, "learning rate of a and b (paper: 5e-3)", **POSITIVE)
+    s_min: float = option(1.49, "scene bound s_min: bounds the affine map's offset (paper: 1.49)", unit="m",
+                          **POSITIVE)  # fmt: skip
+    s_max: float = option(3.5, "scene bound s_max: bounds the affine map's scale (paper: 3.5)", unit="m", **POSITIVE)
+    psf: str = option("disc", "point spread function", choices=PSF_NAMES)
+    max_window: int = option(63, "largest PSF window, odd (paper: 63)", unit="px", minimum=1, odd=True)
+    fix_latent: bool = option(False, "optimise a and b only, z_T fixed (the paper's ablation)")
+    side: str = option("far", "prior none: the side of the focus distance the scene lies on", choices=SIDES)
+    early_stop_rel: float | None = option(
+        None, "stop when the loss improved by less than this fraction over --early-stop-patience iterations",
+        kind=float, minimum=0.0, maximum=1.0, open_min=True, open_max=True, flag="--early-stop",
+    )  # fmt: skip
+    early_stop_patience: int = option(20, "iterations an early-stop plateau is measured over", minimum=1)
+    border_px: int | None = option(
+        None, "frame margin left out of the loss (default: the support of the largest CoC the depth bounds allow, "
+        "at most the window and 1/8 of the shorter side)", kind=int, unit="px", minimum=0,
+    )  # fmt: skip
+    seed: int = option(0, "seed of z_T's initialisation (CPU runs are deterministic)")
+    confidence_ref_m: float = option(0.05, "depth uncertainty at which the confidence is 0.5", unit="m", **POSITIVE)
+    aif_blur: str = option(
+        "model", "model: the AIF's own defocus is in the forward model; ignore: the paper's pinhole AIF",
+        choices=AIF_BLUR,
+    )  # fmt: skip
+    dfd_near_m: float | None = option(
+        None, "prior none: nearest depth (default: the focus distance)", kind=float, unit="m", **POSITIVE
+    )
+    dfd_far_m: float | None = option(
+        None, "prior none: farthest depth (default: infinity)", kind=float, unit="m", **POSITIVE
+    )
+    dfd_aggregation: str = option("box", "prior none: how the cost volume aggregates costs", choices=AGGREGATIONS)
+    dfd_refine: bool = option(
+        False, "prior none: refine the cost volume's depth through the scatter model (iterations steps)"
+    )
+    init: str = option(
+        "dfd", "marigold-lcm: start a, b from a fit to the cost volume's depth (dfd) or at 0 (paper)", choices=INITS
+    )
 
     def __post_init__(self) -> None:
-        def positive(name: str) -> None:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-                raise ValueError(f"SolveOptions.{name} must be finite and > 0, got {value!r}")
-
-        for name in ("lr_latent", "lr_scale", "s_min", "s_max", "confidence_ref_m"):
-            positive(name)
+        for f in fields(self):
+            f.metadata["spec"].check(f.name, getattr(self, f.name))
         if self.s_min >= self.s_max:
             raise ValueError(f"SolveOptions.s_min must be < s_max, got s_min={self.s_min} ≥ s_max={self.s_max}")
-        if not isinstance(self.iterations, int) or self.iterations < 1:
-            raise ValueError(f"SolveOptions.iterations must be an integer ≥ 1, got {self.iterations!r}")
-        if not isinstance(self.max_window, int) or self.max_window < 1 or self.max_window % 2 == 0:
-            raise ValueError(f"SolveOptions.max_window must be an odd integer ≥ 1, got {self.max_window!r}")
-        if self.psf not in PSF_NAMES:
-            raise ValueError(f"SolveOptions.psf must be one of {PSF_NAMES}, got {self.psf!r}")
-        if self.side not in SIDES:
-            raise ValueError(f"SolveOptions.side must be one of {SIDES}, got {self.side!r}")
-        if self.early_stop_rel is not None and not (0 < self.early_stop_rel < 1):
-            raise ValueError(f"SolveOptions.early_stop_rel must be in (0, 1) or None, got {self.early_stop_rel!r}")
-        if self.early_stop_patience < 1:
-            raise ValueError(f"SolveOptions.early_stop_patience must be ≥ 1, got {self.early_stop_patience!r}")
-        if self.border_px is not None and self.border_px < 0:
-            raise ValueError(f"SolveOptions.border_px must be ≥ 0 or None, got {self.border_px!r}")
-        if self.aif_blur not in AIF_BLUR:
-            raise ValueError(f"SolveOptions.aif_blur must be one of {AIF_BLUR}, got {self.aif_blur!r}")
-        if self.init not in INITS:
-            raise ValueError(f"SolveOptions.init must be one of {INITS}, got {self.init!r}")
-        if self.dfd_aggregation not in AGGREGATIONS:
-            raise ValueError(
-                f"SolveOptions.dfd_aggregation must be one of {AGGREGATIONS}, got {self.dfd_aggregation!r}"
-            )
-        for name in ("dfd_near_m", "dfd_far_m"):
-            if getattr(self, name) is not None:
-                positive(name)
         if self.dfd_near_m is not None and self.dfd_far_m is not None and self.dfd_near_m >= self.dfd_far_m:
             raise ValueError(f"SolveOptions.dfd_near_m must be < dfd_far_m, got {self.dfd_near_m} ≥ {self.dfd_far_m}")
+
+    @staticmethod
+    def spec(name: str) -> Spec:
+        return next(f.metadata["spec"] for f in fields(SolveOptions) if f.name == name)
 
 
 @dataclass(frozen=True)
@@ -134,7 +170,7 @@ class SolveRequest:
     processing_resolution: int | None = None
     blurred: tuple[float, ...] | str | None = None
     blurred_weights: tuple[float, ...] | None = None
-    eval_range_m: tuple[float, float] = (1e-3, math.inf)
+    eval_range_m: tuple[float, float] = EVAL_RANGE_M
 
     def __post_init__(self) -> None:
         if self.prior not in PRIORS:
@@ -180,20 +216,13 @@ def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> 
     return chosen
 
 
-def _odd_window(text: str) -> int:
-    value = int(text)
-    if value < 1 or value % 2 == 0:
-        raise argparse.ArgumentTypeError(f"must be an odd integer ≥ 1, got {value}")
-    return value
-
-
 def _blurred(text: str) -> str | tuple[float, ...]:
     return "all" if text == "all" else numbers(text)
 
 
 def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool = True) -> None:
-    """The solve options, the same on every command that solves or submits a solve."""
-    defaults = SolveOptions()
+    """The solve options, the same on every command that solves or submits a solve: one flag per
+    :class:`SolveOptions` field (from its :class:`Spec`), then the request's own."""
     group = parser.add_argument_group("solve options (defaults: the paper's)")
     group.add_argument("--prior", choices=PRIORS, default="none", help="depth prior (none: defocus alone)")
     if marigold_path:
@@ -202,74 +231,30 @@ def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool 
     group.add_argument(
         "--blurred",
         type=_blurred,
-        help="f-numbers of the blurred frames to fit, e.g. 8,4, or 'all' (default: nearest f/8)",
+        help="f-numbers of the blurred frames to fit, e.g. 8,4, or all (default: nearest f/8)",
     )
     group.add_argument("--blurred-weights", type=numbers, help="loss weight per blurred frame, e.g. 1,0.5")
-    group.add_argument("--iterations", type=int, default=defaults.iterations, help="Adam steps")
-    group.add_argument("--lr-latent", type=float, default=defaults.lr_latent, help="learning rate of the latent")
-    group.add_argument("--lr-scale", type=float, default=defaults.lr_scale, help="learning rate of a and b")
-    group.add_argument("--s-min", type=float, default=defaults.s_min, help="scene bound s_min, m")
-    group.add_argument("--s-max", type=float, default=defaults.s_max, help="scene bound s_max, m")
-    group.add_argument("--psf", choices=PSF_NAMES, default=defaults.psf, help="point spread function")
-    group.add_argument(
-        "--max-window", type=_odd_window, default=defaults.max_window, help="largest PSF window, odd, px"
-    )
-    group.add_argument("--fix-latent", action="store_true", help="optimise a and b only (the paper's ablation)")
-    group.add_argument("--side", choices=SIDES, default=defaults.side, help="side of focus, prior none")
-    group.add_argument("--early-stop", type=float, metavar="REL", help="stop on a relative-loss plateau below REL")
-    group.add_argument(
-        "--aif-blur",
-        choices=AIF_BLUR,
-        default=defaults.aif_blur,
-        help="model: the AIF's own defocus is in the forward model; ignore: the paper's pinhole AIF",
-    )
-    group.add_argument("--dfd-near-m", type=float, help="prior none: nearest depth (default: the focus distance)")
-    group.add_argument("--dfd-far-m", type=float, help="prior none: farthest depth (default: infinity)")
-    group.add_argument(
-        "--dfd-aggregation", choices=AGGREGATIONS, default=defaults.dfd_aggregation, help="cost aggregation, prior none"
-    )
-    group.add_argument(
-        "--dfd-refine", action="store_true", help="prior none: refine the cost volume's depth through the scatter model"
-    )
-    group.add_argument(
-        "--init",
-        choices=INITS,
-        default=defaults.init,
-        help="marigold-lcm: start a, b from the cost volume's depth (dfd) or at 0 (paper)",
-    )
-    group.add_argument("--seed", type=int, default=defaults.seed, help="seed of the initial latent")
-    group.add_argument("--eval-min-m", type=float, default=1e-3, help="metrics: nearest valid reference depth, m")
-    group.add_argument("--eval-max-m", type=float, default=math.inf, help="metrics: farthest valid reference depth, m")
+    for f in fields(SolveOptions):
+        spec: Spec = f.metadata["spec"]
+        flag = spec.flag or "--" + f.name.replace("_", "-")
+        text = spec.help + (f"; {spec.unit}" if spec.unit else "")
+        if spec.kind is bool:
+            group.add_argument(flag, dest=f.name, action="store_true", help=text)
+        else:
+            group.add_argument(flag, dest=f.name, type=spec.kind, default=f.default, choices=spec.choices, help=text)
+    lo, hi = EVAL_RANGE_M
+    group.add_argument("--eval-min-m", type=float, default=lo, help="metrics: nearest valid reference depth; m")
+    group.add_argument("--eval-max-m", type=float, default=hi, help="metrics: farthest valid reference depth; m")
 
 
 def solve_request_from_args(args: argparse.Namespace) -> SolveRequest:
     """A SolveRequest from arguments declared by :func:`add_solve_arguments`; ValueError names a bad one."""
-    options = SolveOptions(
-        iterations=args.iterations,
-        lr_latent=args.lr_latent,
-        lr_scale=args.lr_scale,
-        s_min=args.s_min,
-        s_max=args.s_max,
-        psf=args.psf,
-        max_window=args.max_window,
-        fix_latent=args.fix_latent,
-        side=args.side,
-        early_stop_rel=args.early_stop,
-        seed=args.seed,
-        aif_blur=args.aif_blur,
-        dfd_near_m=args.dfd_near_m,
-        dfd_far_m=args.dfd_far_m,
-        dfd_aggregation=args.dfd_aggregation,
-        dfd_refine=args.dfd_refine,
-        init=args.init,
-    )
-    blurred = args.blurred
     return SolveRequest(
-        options=options,
+        options=SolveOptions(**{f.name: getattr(args, f.name) for f in fields(SolveOptions)}),
         prior=args.prior,
         marigold=getattr(args, "marigold", None),
         processing_resolution=args.processing_resolution,
-        blurred=blurred,
+        blurred=args.blurred,
         blurred_weights=None if args.blurred_weights is None else tuple(args.blurred_weights),
         eval_range_m=(args.eval_min_m, args.eval_max_m),
     )

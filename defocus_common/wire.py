@@ -9,14 +9,14 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import zstandard
 
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.ids import shown
-from defocus_common.solve_options import SolveOptions, SolveRequest
+from defocus_common.solve_options import EVAL_RANGE_M, SolveOptions, SolveRequest
 
 ARRAY_DTYPES = ("<f4",)
 CHUNK_BYTES = 1 << 20
@@ -137,30 +137,15 @@ class ArrayDecoder:
 
 
 def request_to_proto(request: SolveRequest) -> pb.SolveOptions:
-    """The wire form of a solve request (the server's own Marigold weights are used, never a path)."""
-    o = request.options
+    """The wire form of a solve request (the server's own Marigold weights are used, never a path): every
+    :class:`SolveOptions` field that is set, under its own name."""
     message = pb.SolveOptions(
-        prior=request.prior,
-        iterations=o.iterations,
-        lr_latent=o.lr_latent,
-        lr_scale=o.lr_scale,
-        s_min=o.s_min,
-        s_max=o.s_max,
-        psf=o.psf,
-        max_window=o.max_window,
-        fix_latent=o.fix_latent,
-        side=o.side,
-        seed=o.seed,
-        aif_blur=o.aif_blur,
-        dfd_aggregation=o.dfd_aggregation,
-        dfd_refine=o.dfd_refine,
-        init=o.init,
-        eval_min_m=request.eval_range_m[0],
-        eval_max_m=request.eval_range_m[1],
+        prior=request.prior, eval_min_m=request.eval_range_m[0], eval_max_m=request.eval_range_m[1]
     )
-    for name in ("early_stop_rel", "dfd_near_m", "dfd_far_m"):
-        if getattr(o, name) is not None:
-            setattr(message, name, getattr(o, name))
+    for f in fields(SolveOptions):
+        value = getattr(request.options, f.name)
+        if value is not None:
+            setattr(message, f.name, value)
     if request.processing_resolution is not None:
         message.processing_resolution = request.processing_resolution
     if request.blurred == "all":
@@ -174,30 +159,11 @@ def request_to_proto(request: SolveRequest) -> pb.SolveOptions:
 
 def request_from_proto(message: pb.SolveOptions, marigold: str | None = None) -> SolveRequest:
     """A SolveRequest from the wire; unset fields take the defaults. ValueError names a bad field."""
-    defaults = SolveOptions()
-    fields = (
-        "iterations",
-        "lr_latent",
-        "lr_scale",
-        "s_min",
-        "s_max",
-        "psf",
-        "max_window",
-        "fix_latent",
-        "side",
-        "early_stop_rel",
-        "seed",
-        "aif_blur",
-        "dfd_near_m",
-        "dfd_far_m",
-        "dfd_aggregation",
-        "dfd_refine",
-        "init",
-    )
-    values = {f: getattr(message, f) if message.HasField(f) else getattr(defaults, f) for f in fields}
+    values = {f.name: getattr(message, f.name) for f in fields(SolveOptions) if message.HasField(f.name)}
     if message.blurred_all and message.blurred_f_numbers:
         raise ValueError("options: blurred_all and blurred_f_numbers exclude each other")
     blurred = "all" if message.blurred_all else (tuple(message.blurred_f_numbers) or None)
+    lo, hi = EVAL_RANGE_M
     return SolveRequest(
         options=SolveOptions(**values),
         prior=message.prior if message.HasField("prior") else "none",
@@ -206,7 +172,7 @@ def request_from_proto(message: pb.SolveOptions, marigold: str | None = None) ->
         blurred=blurred,
         blurred_weights=tuple(message.blurred_weights) or None,
         eval_range_m=(
-            message.eval_min_m if message.HasField("eval_min_m") else 1e-3,
-            message.eval_max_m if message.HasField("eval_max_m") else math.inf,
+            message.eval_min_m if message.HasField("eval_min_m") else lo,
+            message.eval_max_m if message.HasField("eval_max_m") else hi,
         ),
     )

@@ -158,7 +158,7 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 
 def _run_solve(args: argparse.Namespace) -> int:
-    from depth_server.scene_solve import solve_scene_dir
+    from depth_server.results import solve_scene_dir
 
     request = solve_request_from_args(args)
     bars = Bars()

@@ -218,7 +218,8 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
             f"computed in the {solved.aligned.view} view)"))  # fmt: skip
     write_map_png(out / "report_confidence.png", result.confidence, "confidence", "confidence (0–1)", cmap="viridis",
                   vmin=0.0, vmax=1.0)  # fmt: skip
-    figures.append(_figure("report_confidence.png", "confidence: 1 / (1 + σ_d / 5 cm)"))
+    reference_cm = result.options["confidence_ref_m"] * 100
+    figures.append(_figure("report_confidence.png", f"confidence: 1 / (1 + σ_d / {reference_cm:g} cm)"))
     curves = []
     if result.loss_history:  # none when the weight-free estimate is not refined
         _write_curves(out / "report_loss.png", [("loss", result.loss_history)], "defocus loss", log=True)

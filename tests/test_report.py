@@ -14,7 +14,7 @@ from capture_agent.sim.scene import sample_sim_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.evaluation.reproject import undistorted_rays
 from depth_server.export import dslr_camera, read_ply
-from depth_server.scene_solve import solve_scene_dir
+from depth_server.results import solve_scene_dir
 from tests.agent_helpers import BRACKET
 
 

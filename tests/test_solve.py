@@ -194,9 +194,9 @@ def test_bad_solver_inputs():
         SolveOptions(s_min=2.0, s_max=2.0)
     with pytest.raises(ValueError, match="max_window must be an odd integer"):
         SolveOptions(max_window=64)
-    with pytest.raises(ValueError, match="iterations must be an integer ≥ 1"):
+    with pytest.raises(ValueError, match="iterations must be ≥ 1, got 0"):
         SolveOptions(iterations=0)
-    with pytest.raises(ValueError, match="lr_latent must be finite and > 0"):
+    with pytest.raises(ValueError, match="lr_latent must be > 0, got -1.0"):
         SolveOptions(lr_latent=-1.0)
     with pytest.raises(ValueError, match="holds nothing beyond the focus distance"):
         solve(aif, [frame], SmoothDepthPrior(16, 16), SolveOptions(dfd_far_m=0.5))

@@ -98,7 +98,7 @@ Runner = Callable[[Path, Path, SolveRequest, str, Callable[[Any], None]], None]
 def run_solve(
     scene_dir: Path, out_dir: Path, request: SolveRequest, device: str, progress: Callable[[Any], None]
 ) -> None:
-    from depth_server.scene_solve import solve_scene_dir
+    from depth_server.results import solve_scene_dir
 
     solve_scene_dir(scene_dir, out_dir, request, device=device, progress=progress)
 

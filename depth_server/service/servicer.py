@@ -18,6 +18,7 @@ import grpc
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.ids import IdError, RigName, SceneId
+from defocus_common.results import result_paths
 from defocus_common.wire import CHUNK_BYTES
 from depth_server.service import errors
 from depth_server.service.auth import Authenticator
@@ -112,14 +113,6 @@ async def idle_bounded(iterator: AsyncIterator[Any], idle_s: float) -> AsyncIter
                 f"no message for {idle_s:g} s (--stream-idle-s): the upload was closed; what arrived is kept, resume it"
             ) from None
         yield message
-
-
-def result_files(folder: Path) -> list[Path]:
-    """A finished job's files in the order they travel: the fixed ones, then the report's PNGs."""
-    from depth_server.scene_solve import OUTPUT_FILES
-
-    fixed = [folder / name for name in OUTPUT_FILES if (folder / name).is_file()]
-    return fixed + sorted(p for p in folder.glob("report_*.png") if p.is_file())
 
 
 def status_message(record: JobRecord, queue_position: int) -> pb.JobStatus:
@@ -243,7 +236,7 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
             raise errors.FailedPrecondition(f"job {record.job_id} is {record.state}, not finished{detail}")
         folder = self.jobs.result_dir(record.job_id)
         yield pb.ResultChunk(metadata=await asyncio.to_thread(_metadata, folder))
-        for path in await asyncio.to_thread(result_files, folder):
+        for path in await asyncio.to_thread(result_paths, folder):
             for chunk in await asyncio.to_thread(_result_file, path):
                 yield chunk
 

@@ -1,0 +1,30 @@
+"""The files of a solve's result folder, by name: written by ``depth_server.results``, sent by the service in
+this order, fetched by the client. Torch-free, so the servicer and the agent need nothing else to know them.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+RESULT_FILES = (
+    "depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "solve.json", "metrics.json", "points.ply",
+    "report.html",
+)  # fmt: skip
+"""The fixed files, in the order results travel (``metrics.json`` only when the scene was scored)."""
+REPORT_IMAGES = "report_*.png"
+"""report.html's pictures, beside it."""
+EARLIER_RESULTS = ("depth.npy", "solve.json")
+"""A folder holding these holds an earlier result: a new one is never written over it."""
+_NAME = re.compile(r"(?!\.)[A-Za-z0-9._-]{1,128}")
+
+
+def result_paths(folder: Path) -> list[Path]:
+    """A result folder's files in the order they travel: the fixed ones, then the report's pictures by name."""
+    fixed = [folder / name for name in RESULT_FILES if (folder / name).is_file()]
+    return fixed + sorted(p for p in folder.glob(REPORT_IMAGES) if p.is_file())
+
+
+def is_result_name(name: str) -> bool:
+    """A plain file name a result may carry (no folder, not hidden)."""
+    return bool(_NAME.fullmatch(name))

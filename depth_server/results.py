@@ -1,0 +1,78 @@
+"""A solve's result folder: :func:`write_outputs` writes every file ``defocus_common.results`` names;
+:func:`solve_scene_dir` reads a scene, solves it and writes them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from defocus_common.files import refuse_overwrite
+from defocus_common.results import RESULT_FILES
+from defocus_common.scene import Scene, read_scene
+from defocus_common.solve_options import SolveRequest
+from depth_server.export import dslr_camera, write_ply
+from depth_server.report import report_files, robust_range, write_map_png, write_report
+from depth_server.scene_solve import SceneSolve, solve_scene
+
+
+def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
+    """Write depth.npy, depth_mm.png, depth.png, confidence.npy, solve.json, points.ply, report.html and its
+    PNGs (and metrics.json). Never overwrites."""
+    from PIL import Image
+
+    out_dir = Path(out_dir)
+    refuse_overwrite(out_dir, [*RESULT_FILES, *report_files(scene, solved)])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    result = solved.result
+    np.save(out_dir / "depth.npy", result.depth_m.astype(np.float32))
+    np.save(out_dir / "confidence.npy", result.confidence.astype(np.float32))
+    millimetres = np.round(result.depth_m.astype(np.float64) * 1000.0)
+    if millimetres.max() > np.iinfo(np.uint16).max:
+        raise ValueError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
+    Image.fromarray(millimetres.astype(np.uint16)).save(out_dir / "depth_mm.png")
+    lo, hi = robust_range(result.depth_m)
+    title = f"{scene.info.name or scene.info.id} — prior {solved.prior}; colours span the 1st–99th percentile"
+    write_map_png(out_dir / "depth.png", result.depth_m, title, f"depth (m), {lo:.2f}–{hi:.2f}", vmin=lo, vmax=hi)
+    record: dict[str, Any] = {
+        "scene": {"id": scene.info.id, "name": scene.info.name},  # no path: results travel to other machines
+        "frames": [{"file": f.file, "f_number": f.f_number} for f in solved.frames],
+        "options": result.options,
+        "prior": result.prior,
+        "alpha": result.alpha,
+        "beta": result.beta,
+        "final_loss": result.final_loss,
+        "iterations_run": result.iterations_run,
+        "stopped_early": result.stopped_early,
+        "loss_history": result.loss_history,
+        "alpha_history": result.alpha_history,
+        "beta_history": result.beta_history,
+        "timings": result.timings,
+    }
+    (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
+    if solved.metrics is not None:
+        doc = {
+            **solved.metrics.to_json(),
+            "view": solved.metrics_view,
+            "baselines": {name: m.to_json() for name, m in solved.baselines.items()},
+        }
+        (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
+    h, w = result.depth_m.shape
+    write_ply(out_dir / "points.ply", result.depth_m, scene.aif_image, dslr_camera(scene.info, (w, h)))
+    write_report(out_dir, scene, solved)
+
+
+def solve_scene_dir(
+    scene_dir: Path,
+    out_dir: Path,
+    request: SolveRequest = SolveRequest(),
+    **kwargs: Any,
+) -> SceneSolve:
+    """Read a scene directory, solve it and write the result files into ``out_dir``."""
+    scene = read_scene(scene_dir)
+    refuse_overwrite(Path(out_dir), RESULT_FILES)  # before minutes of work, and again when writing
+    solved = solve_scene(scene, request, **kwargs)
+    write_outputs(out_dir, scene, solved)
+    return solved

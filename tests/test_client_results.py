@@ -1,0 +1,90 @@
+"""The client writes result files to disk as they stream in, publishes them only when all arrived whole, and
+leaves nothing behind when a stream is damaged, hostile or cut."""
+
+import hashlib
+
+import grpc
+import pytest
+
+from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy
+from defocus.v1 import depth_service_pb2 as pb
+
+
+def _file(name: str, data: bytes, chunk: int = 3) -> list[pb.ResultChunk]:
+    head = pb.ResultChunk(file=pb.ResultFile(name=name, byte_length=len(data), sha256=hashlib.sha256(data).hexdigest()))
+    pieces = [
+        pb.ResultChunk(chunk=pb.ArrayChunk(name=name, data=data[i : i + chunk])) for i in range(0, len(data), chunk)
+    ]
+    return [head, *pieces]
+
+
+class _Stub:
+    def __init__(self, *streams):
+        self.streams = list(streams)
+
+    def GetResult(self, request, timeout=None, metadata=None):
+        yield from self.streams.pop(0)()
+
+
+class _Cut(grpc.RpcError):
+    def code(self):
+        return grpc.StatusCode.UNAVAILABLE
+
+    def details(self):
+        return "connection reset"
+
+
+def _client(*streams) -> DepthClient:
+    client = DepthClient("127.0.0.1:9", retry=RetryPolicy(attempts=3, first_delay_s=0.01, max_delay_s=0.01))
+    client.stub = _Stub(*streams)
+    return client
+
+
+def _chunk(name: str, data: bytes) -> pb.ResultChunk:
+    return pb.ResultChunk(chunk=pb.ArrayChunk(name=name, data=data))
+
+
+META = pb.ResultChunk(metadata=pb.ResultMetadata(final_loss=0.5, iterations_run=3))
+
+
+def test_files_arrive_whole_after_a_cut_stream_is_retried(tmp_path):
+    def cut():
+        yield META
+        yield from _file("depth.npy", b"0123456789")[:2]
+        raise _Cut()
+
+    def whole():
+        yield META
+        yield from _file("depth.npy", b"0123456789")
+        yield from _file("solve.json", b"{}")
+
+    with _client(cut, whole) as client:
+        metadata = client.result("a" * 32, tmp_path / "out")
+    assert metadata.iterations_run == 3
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["depth.npy", "solve.json"]  # no part files
+    assert (tmp_path / "out" / "depth.npy").read_bytes() == b"0123456789"
+
+
+@pytest.mark.parametrize(
+    ("stream", "message"),
+    [
+        (lambda: [META, *_file("depth.npy", b"abc")[:1], _chunk("depth.npy", b"abd")], "depth.npy arrived damaged"),
+        (lambda: [META, *_file("../escape", b"x")], "result file name '../escape' refused"),
+        (lambda: [META, *_file(".hidden", b"x")], "result file name '.hidden' refused"),
+        (lambda: [META, _chunk("depth.npy", b"x")], "outside its file"),
+    ],
+)  # fmt: skip
+def test_damaged_or_hostile_results_leave_nothing(tmp_path, stream, message):
+    with _client(lambda: iter(stream())) as client, pytest.raises(DepthServiceError, match=message) as caught:
+        client.result("a" * 32, tmp_path / "out")
+    assert caught.value.code == grpc.StatusCode.DATA_LOSS
+    assert list((tmp_path / "out").iterdir()) == [] and not (tmp_path / "escape").exists()
+
+
+def test_an_earlier_result_is_never_overwritten(tmp_path):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "report.html").write_text("mine")
+    with _client(lambda: iter([META, *_file("report.html", b"theirs")])) as client, pytest.raises(FileExistsError):
+        client.result("a" * 32, tmp_path / "out")
+    assert (tmp_path / "out" / "report.html").read_text() == "mine"
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.html"]
