@@ -290,7 +290,14 @@ def assemble_scene(
                 f"depth map is {depth.depth_m.shape[1]}×{depth.depth_m.shape[0]} but the frames are {w}×{h}: depth in "
                 "the DSLR's view must match the working resolution"
             )
-        realsense = RealSenseInfo("realsense_depth.npy", {"fx": d.fx, "fy": d.fy, "cx": d.cx, "cy": d.cy}, "m", view)
+        extrinsics = depth.stream.depth_to_color
+        realsense = RealSenseInfo(
+            "realsense_depth.npy", {"fx": d.fx, "fy": d.fy, "cx": d.cx, "cy": d.cy}, "m", view,
+            distortion={"model": d.model, "coeffs": [float(c) for c in d.coeffs]},
+            depth_to_color=None if extrinsics is None else {
+                "rotation": [list(map(float, r)) for r in extrinsics.rotation],
+                "translation_m": [float(v) for v in extrinsics.translation_m]},
+        )  # fmt: skip
         depth_array = depth.depth_m
         capture["realsense"] = {
             **depth.metadata(),

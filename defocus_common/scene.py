@@ -1,6 +1,6 @@
 """The scene directory: ``scene.json`` plus ``.npy`` arrays. One reader and one writer, used by both sides.
 
-Layout (schema 1)::
+Layout (schema 2; schema-1 scenes still read)::
 
     scene.json            metadata, below
     <frame>.npy           float32 [H, W, 3] linear RGB, energy-normalised to the AIF frame
@@ -8,14 +8,20 @@ Layout (schema 1)::
 
 ``scene.json`` keys (other tools rely on these names; new fields may be added, none renamed):
 
-- ``schema`` (int, 1), ``id`` (a :class:`~defocus_common.ids.SceneId`), ``name`` (str), ``captured_at`` (ISO 8601)
+- ``schema`` (int, 2), ``id`` (a :class:`~defocus_common.ids.SceneId`), ``name`` (str), ``captured_at`` (ISO 8601)
 - ``lens``: ``focal_length_m``, ``focus_distance_m``, ``pixel_pitch_m`` (pitch at the stored resolution)
 - ``frames``: list of ``{file, f_number, exposure_s, iso, role, energy_factor}``; ``role`` is ``aif``
   (exactly one, ``energy_factor`` 1) or ``blurred``; ``energy_factor`` is the factor already applied
   to bring the frame to the AIF exposure, (t_aif / t) · (N² / N_aif²)
-- ``realsense`` (optional): ``{file, intrinsics: {fx, fy, cx, cy}, depth_units: "m", view}``; ``view``
-  is ``"aif"`` when the depth is already registered to the AIF frame (same H×W), ``"realsense"`` when
-  it is in the RealSense's own camera and needs the rig calibration
+- ``realsense`` (optional): ``{file, intrinsics: {fx, fy, cx, cy}, depth_units: "m", view, distortion,
+  depth_to_color}``; ``view`` is ``"aif"`` when the depth is already registered to the AIF frame (same
+  H×W), ``"realsense"`` when it is in the RealSense's own camera and needs the rig calibration.
+  ``distortion``: ``{model, coeffs}`` of the depth camera as the SDK reports it (model one of
+  :data:`DISTORTION_MODELS`, five coefficients); ``depth_to_color``: ``{rotation (3×3, row-major),
+  translation_m}`` with X_color = R · X_depth + t, or null when the depth is in the colour camera's
+  frame. In view ``"realsense"`` both are required: a scene never falls back silently to no distortion
+  and an identity pose. Schema 1 kept them in ``capture.realsense`` (``depth_intrinsics``,
+  ``depth_to_color``), where the reader still finds them.
 - ``calibration`` (optional): the rig calibration object, or null
 """
 
@@ -37,7 +43,17 @@ from defocus_common.files import refuse_overwrite, write_atomic
 from defocus_common.ids import IdError, SceneId
 from defocus_common.lens import ThinLens
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_SCHEMAS = (1, 2)
+DISTORTION_MODELS = (
+    "none",
+    "brown_conrady",
+    "inverse_brown_conrady",
+    "modified_brown_conrady",
+    "kannala_brandt4",
+    "ftheta",
+)  # the SDK's rs2_distortion
+NO_DISTORTION = {"model": "none", "coeffs": [0.0] * 5}
 ROLES = ("aif", "blurred")
 REALSENSE_VIEWS = ("aif", "realsense")
 _SAFE_FILE = re.compile(r"[A-Za-z0-9._-]{1,128}\.npy")
@@ -70,10 +86,15 @@ class FrameInfo:
 
 @dataclass(frozen=True)
 class RealSenseInfo:
+    """The scene's RealSense section (see the module docstring): ``distortion`` ``{model, coeffs}``,
+    ``depth_to_color`` ``{rotation, translation_m}`` or None."""
+
     file: str
     intrinsics: dict[str, float]
     depth_units: str = "m"
     view: str = "aif"
+    distortion: dict[str, Any] = field(default_factory=lambda: dict(NO_DISTORTION))
+    depth_to_color: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -107,7 +128,7 @@ class SceneInfo:
             captured_at=self.captured_at,
             lens=vars(self.lens).copy(),
             frames=[vars(f).copy() for f in self.frames],
-            realsense=None if self.realsense is None else vars(self.realsense).copy(),
+            realsense=None if self.realsense is None else json.loads(json.dumps(vars(self.realsense))),
             calibration=self.calibration,
         )
         return doc
@@ -167,12 +188,48 @@ def _object(value: Any, where: str) -> dict[str, Any]:
     return value
 
 
+def _distortion(value: Any, where: str) -> dict[str, Any]:
+    value = _object(value, where)
+    model = _string(_require(value, "model", where + "."), where + ".model")
+    if model not in DISTORTION_MODELS:
+        raise SceneError(f"scene.json: {where}.model must be one of {DISTORTION_MODELS}, got {model!r}")
+    coeffs = _require(value, "coeffs", where + ".")
+    if not isinstance(coeffs, list) or len(coeffs) != 5:
+        raise SceneError(f"scene.json: {where}.coeffs must list 5 numbers, got {coeffs!r}")
+    return {
+        "model": model,
+        "coeffs": [_number(c, f"{where}.coeffs[{i}]", positive=False) for i, c in enumerate(coeffs)],
+    }
+
+
+def _extrinsics(value: Any, where: str) -> dict[str, Any] | None:
+    if value is None:
+        return None
+    value = _object(value, where)
+    rows = _require(value, "rotation", where + ".")
+    if not isinstance(rows, list) or len(rows) != 3 or not all(isinstance(r, list) and len(r) == 3 for r in rows):
+        raise SceneError(f"scene.json: {where}.rotation must be 3×3 (a list of three rows of three), got {rows!r}")
+    rotation = [[_number(v, f"{where}.rotation[{i}][{j}]", positive=False) for j, v in enumerate(r)]
+                for i, r in enumerate(rows)]  # fmt: skip
+    r = np.asarray(rotation)
+    if not (np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0):
+        raise SceneError(f"scene.json: {where}.rotation must be a rotation (orthonormal, determinant 1)")
+    t = _require(value, "translation_m", where + ".")
+    if not isinstance(t, list) or len(t) != 3:
+        raise SceneError(f"scene.json: {where}.translation_m must list 3 numbers, got {t!r}")
+    translation = [_number(v, f"{where}.translation_m[{i}]", positive=False) for i, v in enumerate(t)]
+    if np.linalg.norm(translation) > 1.0:
+        raise SceneError(f"scene.json: {where}.translation_m must be in metres (under 1 m between two lenses of one "
+                         f"device), got {translation}")  # fmt: skip
+    return {"rotation": rotation, "translation_m": translation}
+
+
 def parse_scene_info(doc: Any) -> SceneInfo:
     """Validate a decoded ``scene.json`` document (without touching arrays) and return its SceneInfo."""
     doc = _object(doc, "the top level")
     schema = _require(doc, "schema", "")
-    if schema != SCHEMA_VERSION or isinstance(schema, bool):
-        raise SceneError(f"scene.json: unknown schema version {schema!r} (this reader knows {SCHEMA_VERSION})")
+    if schema not in READABLE_SCHEMAS or isinstance(schema, bool):
+        raise SceneError(f"scene.json: unknown schema version {schema!r} (this reader knows {READABLE_SCHEMAS})")
     try:
         scene_id = SceneId(_require(doc, "id", ""), "id")
     except IdError as error:
@@ -249,11 +306,30 @@ def parse_scene_info(doc: Any) -> SceneInfo:
         view = _string(rs_doc.get("view", "aif"), "realsense.view")
         if view not in REALSENSE_VIEWS:
             raise SceneError(f"scene.json: realsense.view must be one of {REALSENSE_VIEWS}, got {view!r}")
+        if schema == 1:  # the agent kept the SDK's record beside the section, unvalidated
+            sdk = doc.get("capture", {}).get("realsense") if isinstance(doc.get("capture"), dict) else None
+            sdk = sdk if isinstance(sdk, dict) else {}
+            depth_intr = sdk.get("depth_intrinsics") if isinstance(sdk.get("depth_intrinsics"), dict) else {}
+            legacy = {"model": depth_intr.get("model", "none"), "coeffs": depth_intr.get("coeffs", [0.0] * 5)}
+            distortion = _distortion(legacy, "capture.realsense.depth_intrinsics")
+            extrinsics = _extrinsics(sdk.get("depth_to_color"), "capture.realsense.depth_to_color")
+        else:
+            if view == "realsense":  # never scored silently without them
+                for key, note in (("distortion", ""), ("depth_to_color", "; null when the depth is in the colour "
+                                                      "camera's frame")):  # fmt: skip
+                    if key not in rs_doc:
+                        raise SceneError(
+                            f"scene.json: realsense.{key} is missing (required when view is 'realsense'{note})"
+                        )
+            distortion = _distortion(rs_doc.get("distortion", NO_DISTORTION), "realsense.distortion")
+            extrinsics = _extrinsics(rs_doc.get("depth_to_color"), "realsense.depth_to_color")
         realsense = RealSenseInfo(
             file=_file_name(_require(rs_doc, "file", "realsense."), "realsense.file"),
             intrinsics=intrinsics,
             depth_units=units,
             view=view,
+            distortion=distortion,
+            depth_to_color=extrinsics,
         )
         if realsense.file in names:
             raise SceneError(f"scene.json: realsense.file {realsense.file!r} is also a frame's file")

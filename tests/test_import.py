@@ -206,6 +206,7 @@ def test_a_realsense_recording_is_averaged_like_a_live_capture(tmp_path, canon_b
     assert "the depth is in the RealSense's own view and the command line names no calibration" in result.stderr
     scene = read_scene(tmp_path / "s")
     assert scene.info.realsense.view == "realsense" and scene.info.realsense.intrinsics["fx"] == pytest.approx(50.0)
+    assert scene.info.realsense.distortion["model"] == "brown_conrady"  # the recording's, in the validated section
     np.testing.assert_allclose(scene.realsense_depth_m, 1.035, rtol=1e-5)  # the mean of 1000, 1010, … 1070 mm
     meta = scene.info.extra["capture"]["realsense"]
     assert meta["frames_averaged"] == 8 and meta["device"].startswith("Intel RealSense D435 (software)")

@@ -57,7 +57,7 @@ def test_never_overwrites(tmp_path, scene):
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        (lambda d: d.update(schema=2), "unknown schema version 2 \\(this reader knows 1\\)"),
+        (lambda d: d.update(schema=3), "unknown schema version 3 \\(this reader knows \\(1, 2\\)\\)"),
         (lambda d: d.pop("schema"), "schema is missing"),
         (lambda d: d.update(id="../etc"), "id must be 1–64 characters"),
         (lambda d: d.update(captured_at="yesterday"), "captured_at must be an ISO 8601 time"),
@@ -78,8 +78,19 @@ def test_never_overwrites(tmp_path, scene):
         (lambda d: d["realsense"].update(view="side"), "realsense.view must be one of"),
         (lambda d: d["realsense"]["intrinsics"].pop("fx"), "realsense.intrinsics.fx is missing"),
         (lambda d: d.update(calibration=[1, 2]), "calibration must be an object"),
+        (lambda d: d["realsense"].update(view="realsense") or d["realsense"].pop("distortion"),
+         "realsense.distortion is missing \\(required when view is 'realsense'\\)"),
+        (lambda d: d["realsense"].update(view="realsense") or d["realsense"].pop("depth_to_color"),
+         "realsense.depth_to_color is missing"),
+        (lambda d: d["realsense"].update(distortion={"model": "fisheye", "coeffs": [0] * 5}),
+         "realsense.distortion.model must be one of"),
+        (lambda d: d["realsense"].update(distortion={"model": "none", "coeffs": [0] * 4}), "coeffs must list 5"),
+        (lambda d: d["realsense"].update(depth_to_color={"rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 2]],
+                                                          "translation_m": [0, 0, 0]}), "must be a rotation"),
+        (lambda d: d["realsense"].update(depth_to_color={"rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+                                                          "translation_m": [15, 0, 0]}), "must be in metres"),
     ],
-)
+)  # fmt: skip
 def test_bad_metadata_is_named(tmp_path, scene, change, message):
     root = _write(tmp_path, scene)
     _edit(root, change)
@@ -176,10 +187,13 @@ def test_fuzzed_metadata_parses_or_raises_scene_error(scene, path, value):
         target[path[-1]] = value
     except (TypeError, IndexError):
         return
+    doc = json.loads(json.dumps(doc))  # as a scene.json file holds it (keys are strings)
     try:
-        parse_scene_info(doc)
+        info = parse_scene_info(doc)
     except SceneError:
-        pass
+        return
+    again = parse_scene_info(info.to_json())  # what it accepts, it writes back as it read it
+    assert json.dumps(again.to_json(), sort_keys=True) == json.dumps(info.to_json(), sort_keys=True)
 
 
 def test_atomic_writes_get_ordinary_file_modes(tmp_path):
@@ -191,3 +205,25 @@ def test_atomic_writes_get_ordinary_file_modes(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert (tmp_path / "x.bin").stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_schema_1_scenes_read_their_realsense_record_from_the_capture_section(scene):
+    doc = scene.info.to_json()
+    doc["schema"] = 1
+    rs = doc["realsense"]
+    rs["view"] = "realsense"
+    del rs["distortion"], rs["depth_to_color"]
+    rotation = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    lens = {"model": "brown_conrady", "coeffs": [0.1, -0.05, 0, 0, 0]}
+    pose = {"rotation": rotation, "translation_m": [0.015, 0, 0]}
+    doc["capture"] = {"realsense": {"depth_intrinsics": lens, "depth_to_color": pose}}
+    info = parse_scene_info(doc)
+    assert info.schema == 2 and info.realsense.distortion == lens and info.realsense.depth_to_color == pose
+    assert parse_scene_info(info.to_json()) == info  # written as schema 2, with the section complete
+    del doc["capture"]
+    bare = parse_scene_info(doc)  # a schema-1 scene without the record: what it said, explicitly
+    assert bare.realsense.distortion["model"] == "none" and bare.realsense.depth_to_color is None
+    doc["capture"] = {"realsense": {"depth_to_color": {"rotation": [[2, 0, 0], [0, 1, 0], [0, 0, 1]],
+                                                       "translation_m": [0, 0, 0]}}}  # fmt: skip
+    with pytest.raises(SceneError, match="capture.realsense.depth_to_color.rotation must be a rotation"):
+        parse_scene_info(doc)

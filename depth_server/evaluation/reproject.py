@@ -11,7 +11,6 @@ extrinsics (identity where the scene has none: depth registered to the colour ca
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import cv2
 import numpy as np
@@ -51,20 +50,19 @@ def undistort_depth(depth_m: np.ndarray, camera: CameraModel) -> np.ndarray:
 
 
 def realsense_view(info: SceneInfo, calibration: RigCalibration, depth_shape: tuple[int, int]) -> RealSenseView:
-    """The RealSense depth camera of ``info`` (intrinsics from the scene, distortion and depth → colour
-    extrinsics from the SDK record the agent wrote), posed by ``calibration``."""
+    """The RealSense depth camera of ``info`` (intrinsics, distortion and depth → colour extrinsics from the
+    scene's validated RealSense section), posed by ``calibration``. OpenCV's model is Brown–Conrady: the
+    coefficients of other SDK models are not applied (the D4xx depth streams report zeros)."""
     if info.realsense is None:
         raise ValueError("the scene carries no RealSense depth")
-    intr = info.realsense.intrinsics
-    k = pinhole_matrix(intr["fx"], intr["fy"], intr["cx"], intr["cy"])
-    sdk: dict[str, Any] = info.extra.get("capture", {}).get("realsense", {}) or {}
-    depth_intr = sdk.get("depth_intrinsics") or {}
-    coeffs = depth_intr.get("coeffs") if depth_intr.get("model") == "brown_conrady" else None
-    dist = np.asarray(coeffs if coeffs else [0.0] * 5, np.float64)
+    rs = info.realsense
+    k = pinhole_matrix(rs.intrinsics["fx"], rs.intrinsics["fy"], rs.intrinsics["cx"], rs.intrinsics["cy"])
+    brown = rs.distortion["model"] == "brown_conrady"
+    dist = np.asarray(rs.distortion["coeffs"] if brown else [0.0] * 5, np.float64)
     r_cd, t_cd = np.eye(3), np.zeros(3)  # X_color = r_cd · X_depth + t_cd
-    if sdk.get("depth_to_color"):
-        r_cd = np.asarray(sdk["depth_to_color"]["rotation"], np.float64)
-        t_cd = np.asarray(sdk["depth_to_color"]["translation_m"], np.float64)
+    if rs.depth_to_color is not None:
+        r_cd = np.asarray(rs.depth_to_color["rotation"], np.float64)
+        t_cd = np.asarray(rs.depth_to_color["translation_m"], np.float64)
     rotation = r_cd.T @ calibration.R
     translation = r_cd.T @ (calibration.t - t_cd)
     h, w = depth_shape
