@@ -11,12 +11,13 @@ import cv2
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite, write_atomic
 
 MM_PER_INCH = 25.4
 
 
-class BoardError(ValueError):
+class BoardError(InputError):
     """Board parameters or BOARD.json broke a rule; the message names the field."""
 
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from defocus_common import cli_args
 from defocus_common.cli_args import positive, size
+from defocus_common.errors import InputError
 
 PROG = "rig-calib"
 
@@ -57,10 +58,10 @@ def _sdk_intrinsics(path: Path) -> dict:
     if "capture" in doc:  # a scene.json written by the capture agent
         doc = (doc["capture"].get("realsense") or {}).get("color_intrinsics")
         if not doc:
-            raise ValueError(f"{path}: the scene records no RealSense colour intrinsics")
+            raise InputError(f"{path}: the scene records no RealSense colour intrinsics")
     missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in doc]
     if missing:
-        raise ValueError(f"{path}: RealSense intrinsics lack {missing}")
+        raise InputError(f"{path}: RealSense intrinsics lack {missing}")
     return doc
 
 

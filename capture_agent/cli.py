@@ -7,22 +7,28 @@ Ctrl-C is one line and exit status 130, and nothing captured is lost.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from defocus_common import cli_args
 from defocus_common.cli_args import host_port, numbers, positive, size
+from defocus_common.errors import InputError
 from defocus_common.progress import Bars
-from defocus_common.scene import SceneError
 from defocus_common.solve_options import add_solve_arguments, solve_request_from_args
 
 PROG = "capture-agent"
 TOKEN_MIN_CHARS = 16
 """The depth server refuses shorter tokens in its --token-file."""
+
+
+class CommandError(Exception):
+    """A command failed for a reason its message states in the user's words (a refused call, say)."""
 
 
 class Interrupted(Exception):
@@ -196,19 +202,27 @@ def build_parser() -> argparse.ArgumentParser:
 # --- connection ---------------------------------------------------------------------------------
 
 
-def _server_settings(args: argparse.Namespace) -> tuple[str, Path | None]:
-    """(HOST:PORT, token file) from the flags, then rig.toml's [server] table."""
-    server, token_file = args.server, args.token_file
-    rig_path = getattr(args, "rig", None)
-    if (server is None or token_file is None) and rig_path is not None:
+@dataclass(frozen=True)
+class _Server:
+    """Where a command talks to, and with which token (for its messages too)."""
+
+    target: str
+    token_file: Path | None
+    token: str | None
+
+
+def _server(args: argparse.Namespace, rig=None) -> _Server:
+    """The depth server from the flags, then rig.toml's [server] table (``rig``, or the command's --rig)."""
+    target, token_file = args.server, args.token_file
+    if rig is None and (target is None or token_file is None) and getattr(args, "rig", None) is not None:
         from capture_agent.rig import read_rig
 
-        rig = read_rig(rig_path)
-        server = server or rig.server_target
-        token_file = token_file or rig.token_file
-    if server is None:
-        raise ValueError("no depth server: pass --server HOST:PORT, or --rig with a [server] target")
-    return host_port(server), token_file
+        rig = read_rig(args.rig)
+    if rig is not None:
+        target, token_file = target or rig.server_target, token_file or rig.token_file
+    if target is None:
+        raise InputError("no depth server: pass --server HOST:PORT, or --rig with a [server] target")
+    return _Server(host_port(target), token_file, _read_token(token_file))
 
 
 def _read_token(token_file: Path | None) -> str | None:
@@ -221,9 +235,9 @@ def _read_token(token_file: Path | None) -> str | None:
     except FileNotFoundError:
         raise FileNotFoundError(f"{token_file}: no such file (--token-file)") from None
     except UnicodeDecodeError:
-        raise ValueError(f"{token_file}: not a text file (--token-file holds the rig's token)") from None
+        raise InputError(f"{token_file}: not a text file (--token-file holds the rig's token)") from None
     if len(token) < TOKEN_MIN_CHARS or any(c.isspace() for c in token):
-        raise ValueError(
+        raise InputError(
             f"{token_file}: a token is one word of at least {TOKEN_MIN_CHARS} characters; this one has {len(token)}"
         )
     return token
@@ -238,20 +252,20 @@ def _check_resolvable(server: str) -> None:
     try:
         socket.getaddrinfo(host.strip("[]"), int(port), type=socket.SOCK_STREAM)
     except socket.gaierror:
-        raise ValueError(f"--server {server}: cannot resolve host {host!r} (a typo, or no network?)") from None
+        raise InputError(f"--server {server}: cannot resolve host {host!r} (a typo, or no network?)") from None
 
 
-def _client(args: argparse.Namespace, bars: Bars | None = None):
+@contextlib.contextmanager
+def _connected(args: argparse.Namespace, bars: Bars | None = None, rig=None) -> Iterator[Any]:
+    """A DepthClient for the command's server; a refused call leaves as a :class:`CommandError` in the
+    user's words (which server, which token)."""
     cli_args.quiet_grpc_core()
-    from capture_agent.client import DepthClient
+    from capture_agent.client import DepthClient, DepthServiceError
 
-    server, token_file = _server_settings(args)
-    args.server, args.token_file = server, token_file  # for the messages of main
-    token = _read_token(token_file)
-    args.token_sent = token is not None
-    _check_resolvable(server)
+    server = _server(args, rig)
+    _check_resolvable(server.target)
     if (args.tls_cert is None) != (args.tls_key is None):
-        raise ValueError("--tls-cert and --tls-key go together")
+        raise InputError("--tls-cert and --tls-key go together")
     client_certificate = None
     if args.tls_cert is not None:
         client_certificate = (args.tls_key.read_bytes(), args.tls_cert.read_bytes())
@@ -260,12 +274,17 @@ def _client(args: argparse.Namespace, bars: Bars | None = None):
 
     def tell(code, attempt: int, delay_s: float) -> None:
         if attempt == 1:
-            say(f"depth server at {server} not answering ({code.name}); retrying for a while …")
+            say(f"depth server at {server.target} not answering ({code.name}); retrying for a while …")
 
-    return DepthClient(
-        server, token=token, root_certificates=roots, client_certificate=client_certificate,
+    client = DepthClient(
+        server.target, token=server.token, root_certificates=roots, client_certificate=client_certificate,
         timeout_s=args.timeout_s, keepalive_s=args.keepalive_s, on_retry=tell,
     )  # fmt: skip
+    try:
+        with client:
+            yield client
+    except DepthServiceError as error:
+        raise CommandError(_server_message(server, error)) from None
 
 
 # --- paths ----------------------------------------------------------------------------------------
@@ -275,18 +294,18 @@ def _scene_dir(path: Path) -> Path:
     """A scene folder as the user named it, or a one-line error saying what they named instead."""
     if path.is_file():
         if path.name == "scene.json":
-            raise ValueError(f"{path}: pass the scene's folder, {path.parent}, not its scene.json")
-        raise ValueError(f"{path}: is a file; pass the scene folder (the one holding scene.json)")
+            raise InputError(f"{path}: pass the scene's folder, {path.parent}, not its scene.json")
+        raise InputError(f"{path}: is a file; pass the scene folder (the one holding scene.json)")
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such folder")
     if not (path / "scene.json").is_file():
-        raise ValueError(f"{path}: holds no scene.json; not a scene folder")
+        raise InputError(f"{path}: holds no scene.json; not a scene folder")
     return path
 
 
 def _out_dir(path: Path) -> Path:
     if path.exists() and not path.is_dir():
-        raise ValueError(f"{path}: is a file; -o names an output folder")
+        raise InputError(f"{path}: is a file; -o names an output folder")
     return path
 
 
@@ -359,8 +378,7 @@ def _capture(args: argparse.Namespace) -> int:
         camera.close()
     _print_report(report, args.json)
     if args.upload:
-        args.rig_for_server = rig
-        return _upload_spool(args, spool)
+        return _upload_spool(args, spool, rig)
     return 0
 
 
@@ -401,12 +419,12 @@ def _import(args: argparse.Namespace) -> int:
         depth = depth_capture_from_recording(args.depth, frames, rig.realsense_filters if rig is not None else ())
     elif args.depth is not None:
         if args.depth_intrinsics is None or len(args.depth_intrinsics) != 4:
-            raise ValueError("--depth needs --depth-intrinsics FX,FY,CX,CY (pixels of the depth map)")
+            raise InputError("--depth needs --depth-intrinsics FX,FY,CX,CY (pixels of the depth map)")
         depth = depth_capture_from_file(
             args.depth, args.depth_scale, args.depth_intrinsics, in_dslr_view=args.depth_in_dslr_view
         )
     if args.upload and args.spool is None:
-        raise ValueError("--upload goes with --spool (a scene folder made with -o uploads with 'upload SCENE')")
+        raise InputError("--upload goes with --spool (a scene folder made with -o uploads with 'upload SCENE')")
     bars = Bars()
     try:
         if args.out is not None:
@@ -420,8 +438,7 @@ def _import(args: argparse.Namespace) -> int:
         bars.close()
     _print_report(report, args.json, "imported")
     if args.upload:
-        args.rig_for_server = rig
-        return _upload_spool(args, spool)
+        return _upload_spool(args, spool, rig)
     return 0
 
 
@@ -439,13 +456,13 @@ def _simulate(args: argparse.Namespace) -> int:
     if args.out.exists():
         raise FileExistsError(f"{args.out}: already exists; -o names a new scene folder")
     if (args.color is None) != (args.depth is None):
-        raise ValueError("--color and --depth go together (leave both out for the shipped TUM frame)")
+        raise InputError("--color and --depth go together (leave both out for the shipped TUM frame)")
     notes = []
     if args.color is None:
         scene = sample_sim_scene(args.resolution)
     else:
         if args.fx is None:
-            raise ValueError("--fx (focal length of the colour image in pixels) is required with --color")
+            raise InputError("--fx (focal length of the colour image in pixels) is required with --color")
         rgb, depth_m = load_rgbd(args.color, args.depth, args.depth_scale)
         scene = make_sim_scene(rgb, depth_m, args.fx, args.fy, args.cx, args.cy, args.resolution)
         h, w = rgb.shape[:2] if args.resolution is None else args.resolution[::-1]
@@ -455,10 +472,10 @@ def _simulate(args: argparse.Namespace) -> int:
                 "sizes): ground truth from the uncropped depth no longer lines up on the last row/column"
             )
     if len(args.f_numbers) < 2:
-        raise ValueError("--f-numbers needs at least two apertures, e.g. 22,8")
+        raise InputError("--f-numbers needs at least two apertures, e.g. 22,8")
     bracket = BracketConfig(args.iso, args.f_numbers, max(args.f_numbers), args.base_exposure_s, None)
     if len(args.realsense_at) != 3 or len(args.realsense_rotation_deg) != 3:
-        raise ValueError("--realsense-at and --realsense-rotation-deg take three numbers each")
+        raise InputError("--realsense-at and --realsense-rotation-deg take three numbers each")
     base = default_pose(scene)
     pose = RealSensePose.mounted(args.realsense_at, args.realsense_rotation_deg, base.intrinsics)
     camera, depth, settings = simulated_rig(
@@ -483,10 +500,10 @@ def _upload(args: argparse.Namespace) -> int:
     if args.spool is not None:
         return _upload_spool(args, Spool(args.spool, create=False))
     if args.watch is not None:
-        raise ValueError("--watch goes with --spool")
+        raise InputError("--watch goes with --spool")
     scene = _scene_dir(args.scene)
     bars = Bars()
-    with _client(args, bars) as client:
+    with _connected(args, bars) as client:
         try:
             scene_id = client.upload(scene, lambda done, total: bars("upload", done, total))
         finally:
@@ -498,18 +515,15 @@ def _upload(args: argparse.Namespace) -> int:
     return 0
 
 
-def _upload_spool(args: argparse.Namespace, spool) -> int:
+def _upload_spool(args: argparse.Namespace, spool, rig=None) -> int:
+    """Upload a spool's pending scenes; ``rig`` (capture/import --upload) gives the server where flags do not."""
     from capture_agent.spool import upload_pending
 
-    rig = getattr(args, "rig_for_server", None)
-    if rig is not None:  # capture/import --upload: the rig file's [server] where the flags say nothing
-        args.server = args.server or rig.server_target
-        args.token_file = args.token_file or rig.token_file
     if getattr(args, "watch", None) is not None:
         return _watch_spool(args, spool)
     bars = Bars()
     uploaded = []
-    with _client(args, bars) as client:
+    with _connected(args, bars, rig) as client:
         try:
             upload_pending(
                 spool,
@@ -541,7 +555,7 @@ def _watch_spool(args: argparse.Namespace, spool) -> int:
         print(f"not yet uploaded {path.name}: {error}; trying again in {args.watch:g} s", file=sys.stderr)
 
     print(f"watching {spool.root}/pending every {args.watch:g} s (Ctrl-C stops)", file=sys.stderr)
-    with _client(args) as client:
+    with _connected(args) as client:
         count = watch_spool(
             spool, client.upload, stop, interval_s=args.watch,
             on_done=lambda path, sid: print(f"uploaded {path.name} as scene {sid}", flush=True), on_error=failed,
@@ -622,7 +636,7 @@ def _solve(args: argparse.Namespace) -> int:
     request.frames_of(read_scene(scene, mmap=True, values=False).info)  # the scene has what the options ask for
     bars = Bars()
     job_id = None
-    with _client(args, bars) as client:
+    with _connected(args, bars) as client:
         try:
             scene_id = client.upload(scene, lambda done, total: bars("upload", done, total))
             job_id = client.submit(scene_id, request)
@@ -658,7 +672,7 @@ def _solve(args: argparse.Namespace) -> int:
 
 def _jobs(args: argparse.Namespace) -> int:
     bars = Bars()
-    with _client(args, bars) as client:
+    with _connected(args, bars) as client:
         if args.action == "list":
             statuses = list(client.jobs())
             if args.json:
@@ -782,34 +796,31 @@ COMMANDS = {"capture": _capture, "import": _import, "simulate": _simulate, "stat
             "demo": _demo}  # fmt: skip
 
 
-def _server_message(args: argparse.Namespace, error) -> str:
+def _server_message(server: _Server, error) -> str:
     """A refused or failed call in the user's words."""
     code = error.code.name
-    server = getattr(args, "server", None) or "the server"
     if code == "UNAVAILABLE":
-        return (f"cannot reach the depth server at {server}: is 'depth-server serve' running there, and is --server "
-                f"right? ({error})")  # fmt: skip
+        return (f"cannot reach the depth server at {server.target}: is 'depth-server serve' running there, and is "
+                f"--server right? ({error})")  # fmt: skip
     if code == "UNAUTHENTICATED":
-        if not getattr(args, "token_sent", False):
-            return (f"the depth server at {server} wants a token and none was sent: pass --token-file FILE "
+        if server.token is None:
+            return (f"the depth server at {server.target} wants a token and none was sent: pass --token-file FILE "
                     "(or set DEFOCUS_TOKEN, or [server] token_file in rig.toml)")  # fmt: skip
-        source = args.token_file or "$DEFOCUS_TOKEN"
-        return f"the depth server at {server} refused the token from {source}: it is not in the server's --token-file"
+        source = server.token_file or "$DEFOCUS_TOKEN"
+        return f"the depth server at {server.target} refused the token from {source}: it is not in its --token-file"
     return str(error)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from capture_agent.camera.base import CameraError
-    from capture_agent.exif import RawFileError
+    from capture_agent.client import DepthServiceError
+    from capture_agent.local_server import LocalServerError
     from capture_agent.realsense import RealSenseError
-    from capture_agent.rig import RigFileError
-    from defocus_common.calibration import CalibrationError
 
-    errors: tuple[type[BaseException], ...] = (
-        CameraError, RealSenseError, RigFileError, RawFileError, SceneError, CalibrationError, ValueError, OSError,
-        RuntimeError,
-    )  # fmt: skip
+    # The project's own errors (InputError covers scene, RAW, rig, calibration and option errors), files and
+    # disks, devices and the service: one line each. Anything else is a bug and keeps its traceback.
+    errors = (InputError, OSError, CameraError, RealSenseError, LocalServerError, DepthServiceError, CommandError)
     as_json = getattr(args, "json", False)
     command = args.command + (f" {args.action}" if args.command == "jobs" else "")
     try:
@@ -817,8 +828,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (KeyboardInterrupt, Interrupted) as stop:
         return cli_args.fail(PROG, command, str(stop) or "interrupted", as_json, code=130)
     except errors as error:
-        if getattr(error, "code", None) is not None and hasattr(error.code, "name"):
-            return cli_args.fail(PROG, command, _server_message(args, error), as_json)
         return cli_args.fail(PROG, command, error, as_json)
 
 

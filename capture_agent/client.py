@@ -21,6 +21,7 @@ import numpy as np
 
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
+from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite
 from defocus_common.results import EARLIER_RESULTS, is_result_name
 from defocus_common.scene import read_scene
@@ -154,7 +155,7 @@ class DepthClient:
         for name, value in (("timeout_s", timeout_s), ("min_rate_bytes_s", min_rate_bytes_s), ("watch_s", watch_s),
                             ("keepalive_s", keepalive_s)):  # fmt: skip
             if not value > 0:
-                raise ValueError(f"{name} must be > 0, got {value}")
+                raise InputError(f"{name} must be > 0, got {value}")
         options = [
             ("grpc.max_receive_message_length", 8 << 20),
             ("grpc.max_send_message_length", 8 << 20),

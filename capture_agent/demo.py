@@ -24,6 +24,7 @@ from capture_agent.rig import BracketConfig
 from capture_agent.sim.rig import simulated_rig
 from capture_agent.sim.scene import sample_sim_scene
 from capture_agent.spool import Spool, upload_pending
+from defocus_common.errors import InputError
 from defocus_common.solve_options import SolveOptions, SolveRequest
 
 DEMO_BRACKET = BracketConfig(iso=100.0, f_numbers=(22.0, 8.0, 4.0), base_f_number=22.0, base_exposure_s=0.25,
@@ -53,7 +54,7 @@ def run_demo(
     from capture_agent.client import DepthClient
 
     if marigold is not None and not (Path(marigold) / "model_index.json").is_file():
-        raise ValueError(
+        raise InputError(
             f"no Marigold-LCM checkpoint at {marigold} (model_index.json missing): download it once with "
             f"'hf download prs-eth/marigold-depth-lcm-v1-0 --local-dir {marigold}', "
             "or leave MARIGOLD unset"

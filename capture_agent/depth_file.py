@@ -14,6 +14,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from capture_agent.realsense import DepthCapture, Intrinsics, StreamInfo
+from defocus_common.errors import InputError
 from defocus_common.sample import srgb_to_linear
 
 MAX_PLAUSIBLE_DEPTH_M = 100.0
@@ -29,7 +30,7 @@ def open_image(path: Path | BinaryIO, name: str | None = None) -> Image.Image:
     except FileNotFoundError:
         raise FileNotFoundError(f"{name}: no such file") from None
     except (UnidentifiedImageError, OSError) as error:
-        raise ValueError(f"{name}: not an image this tool can read ({error})") from None
+        raise InputError(f"{name}: not an image this tool can read ({error})") from None
 
 
 def load_srgb(path: Path | BinaryIO, name: str | None = None) -> np.ndarray:
@@ -38,12 +39,12 @@ def load_srgb(path: Path | BinaryIO, name: str | None = None) -> np.ndarray:
     path_name = name or str(path)
     with open_image(path, path_name) as img:
         if img.mode in ("I;16", "I;16B", "I", "F"):
-            raise ValueError(f"{path_name}: colour image must be RGB, got mode {img.mode} (a depth map?)")
+            raise InputError(f"{path_name}: colour image must be RGB, got mode {img.mode} (a depth map?)")
         if "A" in img.getbands() or (img.mode == "P" and "transparency" in img.info):
             alpha = np.asarray(img.convert("RGBA"))[..., 3]
             clear = float(np.mean(alpha < 255))
             if clear > 0:
-                raise ValueError(
+                raise InputError(
                     f"{path_name}: {100 * clear:.1f} % of its pixels are transparent; flatten it onto its background "
                     "first (what is behind a transparent pixel is unknown)"
                 )
@@ -54,13 +55,13 @@ def load_srgb(path: Path | BinaryIO, name: str | None = None) -> np.ndarray:
 def check_metres(depth_m: np.ndarray, where: str) -> None:
     """Refuse a depth map that is not in metres (finite, ≥ 0, a plausible median)."""
     if not np.isfinite(depth_m).all() or (depth_m < 0).any():
-        raise ValueError(f"{where}: depth must hold finite values ≥ 0 m (0 = no measurement)")
+        raise InputError(f"{where}: depth must hold finite values ≥ 0 m (0 = no measurement)")
     valid = depth_m[depth_m > 0]
     if valid.size == 0:
-        raise ValueError(f"{where}: depth map holds no measurement (all 0)")
+        raise InputError(f"{where}: depth map holds no measurement (all 0)")
     median = float(np.median(valid))
     if median > MAX_PLAUSIBLE_DEPTH_M:
-        raise ValueError(
+        raise InputError(
             f"{where}: median depth {median:g} is not plausible in metres (millimetres?); .npy depth must be in "
             "metres (divide by 1000), a PNG needs --depth-scale, its units per metre (1000 for millimetres)"
         )
@@ -71,23 +72,23 @@ def load_depth_map(path: Path, depth_scale: float | None) -> np.ndarray:
     with ``depth_scale`` units per metre (TUM: 5000, RealSense: 1000)."""
     if path.suffix.lower() == ".npy":
         if depth_scale is not None:
-            raise ValueError("--depth-scale applies to PNG depth only; .npy depth is in metres")
+            raise InputError("--depth-scale applies to PNG depth only; .npy depth is in metres")
         try:
             depth = np.load(path, allow_pickle=False)
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: no such file") from None
         except (ValueError, OSError) as error:
-            raise ValueError(f"{path}: not a .npy array ({error})") from None
+            raise InputError(f"{path}: not a .npy array ({error})") from None
         if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
-            raise ValueError(f"{path}: depth must be a 2-D numeric array, got {depth.dtype} {list(depth.shape)}")
+            raise InputError(f"{path}: depth must be a 2-D numeric array, got {depth.dtype} {list(depth.shape)}")
         depth_m = depth.astype(np.float32)
     else:
         if depth_scale is None or not depth_scale > 0:
-            raise ValueError(f"{path}: a PNG depth map needs --depth-scale (units per metre, e.g. 5000 for TUM)")
+            raise InputError(f"{path}: a PNG depth map needs --depth-scale (units per metre, e.g. 5000 for TUM)")
         with open_image(path) as img:
             raw = np.asarray(img)
         if raw.dtype not in (np.uint16, np.int32) or raw.ndim != 2:
-            raise ValueError(f"{path}: depth PNG must be single-channel 16-bit, got {raw.dtype} {list(raw.shape)}")
+            raise InputError(f"{path}: depth PNG must be single-channel 16-bit, got {raw.dtype} {list(raw.shape)}")
         depth_m = raw.astype(np.float32) / np.float32(depth_scale)
     check_metres(depth_m, str(path))
     return depth_m
@@ -101,7 +102,7 @@ def depth_capture_from_file(
     depth = load_depth_map(path, depth_scale)
     fx, fy, cx, cy = intrinsics
     if not (fx > 0 and fy > 0):
-        raise ValueError(f"--depth-intrinsics: fx and fy must be > 0 pixels, got {fx:g}, {fy:g}")
+        raise InputError(f"--depth-intrinsics: fx and fy must be > 0 pixels, got {fx:g}, {fy:g}")
     h, w = depth.shape
     stream = StreamInfo(
         description=f"depth map {path.name}",
@@ -146,11 +147,16 @@ def depth_capture_from_recording(path: Path, frames: int = 60, filters: tuple[st
     if mode is None:
         raise RealSenseError(f"{path}: the recording holds no z16 depth stream")
     camera = RealSenseCamera(device, width=mode[0], height=mode[1], fps=mode[2], filters=filters, timeout_s=1.0)
-    info = camera.start()
     try:
-        depth, count, n = average_depth(_until_the_end(camera.depth_frames(frames), path), info.depth_scale_m)
-    finally:
-        camera.stop()
+        info = camera.start()
+        try:
+            depth, count, n = average_depth(_until_the_end(camera.depth_frames(frames), path), info.depth_scale_m)
+        finally:
+            camera.stop()
+    except RealSenseError:
+        raise
+    except RuntimeError as error:  # the SDK's own
+        raise RealSenseError(f"{path}: the SDK could not play it ({error})") from None
     return DepthCapture(depth_m=depth, valid_count=count, frames=n, stream=info, filters=tuple(filters))
 
 

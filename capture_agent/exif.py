@@ -16,12 +16,14 @@ from dataclasses import dataclass, field
 
 import exifread
 
+from defocus_common.errors import InputError
+
 # exifread reports what it cannot parse through logging ("PNG file does not have exif data."); the
 # reader below turns what matters into one message of its own.
 logging.getLogger("exifread").setLevel(logging.CRITICAL)
 
 
-class RawFileError(ValueError):
+class RawFileError(InputError):
     """A RAW file could not be decoded, or its EXIF lacks or breaks a field; the message names the file."""
 
 

@@ -22,6 +22,7 @@ from capture_agent.raw import LinearFrame, RawHeader, decode_raw, read_header
 from capture_agent.realsense import DepthCapture
 from capture_agent.srgb import decode_srgb, read_srgb_header
 from defocus_common.energy import energy_factor, energy_normalise
+from defocus_common.errors import InputError
 from defocus_common.files import write_atomic
 from defocus_common.scene import FrameInfo, LensInfo, RealSenseInfo, Scene, SceneInfo, check_frame_values, write_scene
 
@@ -286,7 +287,7 @@ def assemble_scene(
         d = depth.stream.depth
         view = "aif" if depth.stream.registered_to_dslr else "realsense"
         if view == "aif" and depth.depth_m.shape != (h, w):
-            raise ValueError(
+            raise InputError(
                 f"depth map is {depth.depth_m.shape[1]}×{depth.depth_m.shape[0]} but the frames are {w}×{h}: depth in "
                 "the DSLR's view must match the working resolution"
             )

@@ -24,6 +24,7 @@ from capture_agent.raw import read_header
 from capture_agent.realsense import DepthCapture
 from capture_agent.spool import Spool
 from capture_agent.srgb import read_srgb_header
+from defocus_common.errors import InputError
 from defocus_common.files import fsync_dir, write_atomic
 from defocus_common.ids import SceneId
 
@@ -76,9 +77,9 @@ def find_files(paths: Sequence[Path], srgb: bool = False) -> list[Path]:
         else:
             raise FileNotFoundError(f"{path}: no such file or folder")
     if len(found) < 2:
-        raise ValueError(f"a bracket needs at least two files (one per aperture); got {len(found)}")
+        raise InputError(f"a bracket needs at least two files (one per aperture); got {len(found)}")
     if len(set(p.resolve() for p in found)) != len(found):
-        raise ValueError("the same file was given twice")
+        raise InputError("the same file was given twice")
     return found
 
 
@@ -87,7 +88,7 @@ def _per_file(values: tuple[float, ...] | None, files: list[Path], flag: str) ->
         return [None] * len(files)
     if len(values) != len(files):
         order = ", ".join(p.name for p in files)
-        raise ValueError(f"{flag} needs one value per file, {len(files)} in this order: {order}; got {len(values)}")
+        raise InputError(f"{flag} needs one value per file, {len(files)} in this order: {order}; got {len(values)}")
     return list(values)
 
 
@@ -97,7 +98,7 @@ def _read(path: Path) -> bytes:
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: no such file") from None
     except IsADirectoryError:
-        raise ValueError(f"{path}: is a folder, not a file") from None
+        raise InputError(f"{path}: is a folder, not a file") from None
 
 
 def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:

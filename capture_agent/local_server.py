@@ -17,6 +17,10 @@ from pathlib import Path
 _ANNOUNCE = re.compile(r"listening on 127\.0\.0\.1:(\d+)")
 
 
+class LocalServerError(RuntimeError):
+    """The local depth-server did not start; the message names its log."""
+
+
 class LocalServer:
     """``depth-server serve --listen 127.0.0.1:PORT --data-dir DATA_DIR ARGS…``; its log goes to DATA_DIR.log.
 
@@ -49,7 +53,7 @@ class LocalServer:
                 self.port = int(match.group(1))
                 return self
             if self.proc.poll() is not None:
-                raise RuntimeError(f"depth-server exited with {self.proc.returncode}; see {self.log_path}")
+                raise LocalServerError(f"depth-server exited with {self.proc.returncode}; see {self.log_path}")
         self.kill(signal.SIGKILL)
         raise TimeoutError(f"depth-server did not start within {timeout_s:.0f} s; see {self.log_path}")
 

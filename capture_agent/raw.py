@@ -28,6 +28,7 @@ import rawpy
 import tifffile
 
 from capture_agent.exif import LibRawReading, RawFileError, ShotExif, read_exif
+from defocus_common.errors import InputError
 
 SATURATION_FRACTION = 0.98
 """A raw value above black + this × (white − black) counts as saturated."""
@@ -269,7 +270,7 @@ def decode_raw(
     half = (w // 2, h // 2)
     size = half if working_size is None else tuple(int(v) for v in working_size)
     if size[0] > half[0] or size[1] > half[1] or min(size) < 1:
-        raise ValueError(f"working resolution {size[0]}×{size[1]} must be at most half the sensor, {half[0]}×{half[1]}")
+        raise InputError(f"working resolution {size[0]}×{size[1]} must be at most half the sensor, {half[0]}×{half[1]}")
     if size != half:
         rgb_planes = [area_resize(p, size) for p in rgb_planes]
         saturated = area_resize(saturated.astype(np.float32), size) > 0

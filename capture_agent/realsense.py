@@ -14,6 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from defocus_common.errors import InputError
 from defocus_common.reproject import pinhole_matrix
 
 DEFAULT_FRAMES = 60
@@ -109,7 +110,7 @@ def average_depth(
 ) -> tuple[np.ndarray, np.ndarray, int]:
     """Mean of the non-zero samples of each pixel, in metres; (depth_m, valid_count, frames seen)."""
     if not 0.0 <= min_valid_fraction <= 1.0:
-        raise ValueError(f"min_valid_fraction must be in [0, 1], got {min_valid_fraction}")
+        raise InputError(f"min_valid_fraction must be in [0, 1], got {min_valid_fraction}")
     total = count = None
     n = 0
     for frame in frames:
@@ -136,7 +137,7 @@ def capture_depth(
 ) -> DepthCapture:
     """Start ``camera``, average ``frames`` depth frames, stop it."""
     if frames < 1:
-        raise ValueError(f"realsense frames must be ≥ 1, got {frames}")
+        raise InputError(f"realsense frames must be ≥ 1, got {frames}")
     info = camera.start()
     try:
         depth, count, n = average_depth(camera.depth_frames(frames), info.depth_scale_m, min_valid_fraction)
@@ -190,7 +191,7 @@ class RealSenseCamera:
             ) from None
         unknown = sorted(set(filters) - set(FILTERS))
         if unknown:
-            raise ValueError(f"realsense filters must be among {FILTERS}, got {unknown}")
+            raise InputError(f"realsense filters must be among {FILTERS}, got {unknown}")
         self._rs = rs
         if device is None:
             devices = rs.context().query_devices()

@@ -14,6 +14,7 @@ from typing import Any
 
 from capture_agent.realsense import DEFAULT_FRAMES, FILTERS
 from defocus_common.calibration import CalibrationError, read_calibration
+from defocus_common.errors import InputError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -54,7 +55,7 @@ target = "127.0.0.1:50051"     # the depth server, HOST:PORT
 """
 
 
-class RigFileError(ValueError):
+class RigFileError(InputError):
     """rig.toml broke a rule; the message names the key."""
 
 

@@ -12,6 +12,7 @@ import numpy as np
 from capture_agent.depth_file import load_srgb
 from capture_agent.exif import RawFileError, ShotExif, read_exif
 from capture_agent.raw import LinearFrame, RawHeader, area_resize
+from defocus_common.errors import InputError
 
 SATURATED_CODE = 254 / 255
 """An 8-bit code at or above this (after linearisation: its linear value) counts as clipped."""
@@ -37,7 +38,7 @@ def decode_srgb(data: bytes, working_size: tuple[int, int] | None, name: str) ->
     h, w = rgb.shape[:2]
     size = (w, h) if working_size is None else tuple(int(v) for v in working_size)
     if size[0] > w or size[1] > h or min(size) < 1:
-        raise ValueError(f"working resolution {size[0]}×{size[1]} must be at most the image's {w}×{h}")
+        raise InputError(f"working resolution {size[0]}×{size[1]} must be at most the image's {w}×{h}")
     if size != (w, h):
         rgb = area_resize(rgb, size)
         clipped = area_resize(clipped.astype(np.float32), size) > 0

@@ -24,11 +24,13 @@ from typing import Any
 
 import numpy as np
 
+from defocus_common.errors import InputError
+
 CALIBRATION_VERSION = 1
 ORTHONORMAL_TOLERANCE = 1e-6
 
 
-class CalibrationError(ValueError):
+class CalibrationError(InputError):
     """A rig calibration document broke the format; the message names the key."""
 
 

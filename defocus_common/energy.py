@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from defocus_common.errors import InputError
 from defocus_common.validate import positive_finite
 
 
@@ -32,5 +33,5 @@ def energy_normalise(
     if not np.issubdtype(data.dtype, np.number) or np.issubdtype(data.dtype, np.complexfloating):
         raise TypeError(f"frame must be a real numeric array, got dtype {data.dtype}")
     if not np.all(np.isfinite(data)):
-        raise ValueError("frame must hold only finite values")
+        raise InputError("frame must hold only finite values")
     return data.astype(np.float32) * np.float32(factor)

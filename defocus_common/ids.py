@@ -12,11 +12,13 @@ import os
 import re
 from pathlib import Path
 
+from defocus_common.errors import InputError
+
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,63}")
 _SHOWN_CHARACTERS = 48
 
 
-class IdError(ValueError):
+class IdError(InputError):
     """A scene id or rig name broke the rule; the message names the field and shows (a bounded part of) it."""
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from defocus_common.errors import InputError
 from defocus_common.validate import positive_finite
 
 
@@ -29,7 +30,7 @@ class ThinLens:
             value = positive_finite(f"ThinLens.{field.name}", getattr(self, field.name))
             object.__setattr__(self, field.name, value)
         if self.focus_distance_m <= self.focal_length_m:
-            raise ValueError(
+            raise InputError(
                 f"ThinLens.focus_distance_m must be > focal_length_m ({self.focal_length_m} m), "
                 f"got {self.focus_distance_m} m"
             )

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from defocus_common.errors import InputError
+
 
 def pinhole_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """The 3×3 intrinsic matrix K of a pinhole camera (pixels; no skew)."""
@@ -56,7 +58,7 @@ def reproject_depth(
     moved by X_t = R · X_s + t into a pinhole target camera: its depth map [H_t, W_t] (z-buffered)."""
     d = np.asarray(depth_m, dtype=np.float64)
     if rays.shape[:2] != d.shape:
-        raise ValueError(f"rays {list(rays.shape[:2])} and depth {list(d.shape)} must cover the same pixels")
+        raise InputError(f"rays {list(rays.shape[:2])} and depth {list(d.shape)} must cover the same pixels")
     valid = np.isfinite(d) & (d > 0)
     xyz = np.concatenate([rays[valid] * d[valid][:, None], d[valid][:, None]], axis=1)
     moved = xyz @ np.asarray(rotation, np.float64).T + np.asarray(translation_m, np.float64)

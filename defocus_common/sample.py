@@ -11,6 +11,8 @@ import numpy as np
 from PIL import Image
 from scipy import ndimage
 
+from defocus_common.errors import InputError
+
 TUM_DEPTH_UNITS_M = 1.0 / 5000.0
 """Metres per unit of the TUM 16-bit depth PNG."""
 
@@ -51,7 +53,7 @@ def load_sample_scene() -> SampleScene:
     with Image.open(folder / "depth.png") as img:
         raw = np.asarray(img)
     if raw.shape != rgb8.shape[:2]:
-        raise ValueError(f"sample depth shape {raw.shape} differs from colour shape {rgb8.shape[:2]}")
+        raise InputError(f"sample depth shape {raw.shape} differs from colour shape {rgb8.shape[:2]}")
     camera = json.loads((folder / "camera_primesense.json").read_text())
     # Open3D stores the matrix column-major.
     intrinsics = np.asarray(camera["intrinsic_matrix"], dtype=np.float64).reshape(3, 3).T
@@ -68,7 +70,7 @@ def fill_invalid_nearest(depth_m: np.ndarray) -> np.ndarray:
     depth = np.asarray(depth_m, dtype=np.float32)
     invalid = ~(depth > 0)
     if invalid.all():
-        raise ValueError("depth_m has no valid (> 0) pixel to fill from")
+        raise InputError("depth_m has no valid (> 0) pixel to fill from")
     if not invalid.any():
         return depth.copy()
     _, (rows, cols) = ndimage.distance_transform_edt(invalid, return_indices=True)

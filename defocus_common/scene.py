@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite, write_atomic
 from defocus_common.ids import IdError, SceneId
 from defocus_common.lens import ThinLens
@@ -59,7 +60,7 @@ REALSENSE_VIEWS = ("aif", "realsense")
 _SAFE_FILE = re.compile(r"[A-Za-z0-9._-]{1,128}\.npy")
 
 
-class SceneError(ValueError):
+class SceneError(InputError):
     """A scene directory or its ``scene.json`` broke the format; the message names the field."""
 
 

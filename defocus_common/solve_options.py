@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 from defocus_common.cli_args import numbers
+from defocus_common.errors import InputError
 from defocus_common.scene import FrameInfo, SceneInfo
 
 PRIORS = ("none", "marigold-lcm")
@@ -57,26 +58,26 @@ class Spec:
         where = f"SolveOptions.{name}"
         if value is None:
             if not self.optional:
-                raise ValueError(f"{where} must be set, got None")
+                raise InputError(f"{where} must be set, got None")
             return
         if self.kind is bool:
             if not isinstance(value, bool):
-                raise ValueError(f"{where} must be true or false, got {value!r}")
+                raise InputError(f"{where} must be true or false, got {value!r}")
             return
         if self.kind is str:
             if value not in (self.choices or ()):
-                raise ValueError(f"{where} must be one of {self.choices}, got {value!r}")
+                raise InputError(f"{where} must be one of {self.choices}, got {value!r}")
             return
         numeric = (int,) if self.kind is int else (int, float)
         if isinstance(value, bool) or not isinstance(value, numeric) or not math.isfinite(value):
             what = "an integer" if self.kind is int else "a finite number"
-            raise ValueError(f"{where} must be {what}, got {value!r}")
+            raise InputError(f"{where} must be {what}, got {value!r}")
         if self.odd and value % 2 == 0:
-            raise ValueError(f"{where} must be an odd integer ≥ {self.minimum:g}, got {value!r}")
+            raise InputError(f"{where} must be an odd integer ≥ {self.minimum:g}, got {value!r}")
         low_bad = self.minimum is not None and (value <= self.minimum if self.open_min else value < self.minimum)
         high_bad = self.maximum is not None and (value >= self.maximum if self.open_max else value > self.maximum)
         if low_bad or high_bad:
-            raise ValueError(f"{where} must be {self.bounds()}, got {value!r}")
+            raise InputError(f"{where} must be {self.bounds()}, got {value!r}")
 
     def bounds(self) -> str:
         low = None if self.minimum is None else f"{'>' if self.open_min else '≥'} {self.minimum:g}"
@@ -141,9 +142,9 @@ class SolveOptions:
         for f in fields(self):
             f.metadata["spec"].check(f.name, getattr(self, f.name))
         if self.s_min >= self.s_max:
-            raise ValueError(f"SolveOptions.s_min must be < s_max, got s_min={self.s_min} ≥ s_max={self.s_max}")
+            raise InputError(f"SolveOptions.s_min must be < s_max, got s_min={self.s_min} ≥ s_max={self.s_max}")
         if self.dfd_near_m is not None and self.dfd_far_m is not None and self.dfd_near_m >= self.dfd_far_m:
-            raise ValueError(f"SolveOptions.dfd_near_m must be < dfd_far_m, got {self.dfd_near_m} ≥ {self.dfd_far_m}")
+            raise InputError(f"SolveOptions.dfd_near_m must be < dfd_far_m, got {self.dfd_near_m} ≥ {self.dfd_far_m}")
 
     @staticmethod
     def spec(name: str) -> Spec:
@@ -174,14 +175,14 @@ class SolveRequest:
 
     def __post_init__(self) -> None:
         if self.prior not in PRIORS:
-            raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")
+            raise InputError(f"prior must be one of {PRIORS}, got {self.prior!r}")
         if isinstance(self.blurred, str) and self.blurred != "all":
-            raise ValueError(f"blurred must be f-numbers or 'all', got {self.blurred!r}")
+            raise InputError(f"blurred must be f-numbers or 'all', got {self.blurred!r}")
         if self.processing_resolution is not None and self.processing_resolution < 8:
-            raise ValueError(f"processing_resolution must be ≥ 8, got {self.processing_resolution}")
+            raise InputError(f"processing_resolution must be ≥ 8, got {self.processing_resolution}")
         lo, hi = self.eval_range_m
         if not (0 <= lo < hi):
-            raise ValueError(f"eval range must satisfy 0 ≤ min < max, got {lo} and {hi}")
+            raise InputError(f"eval range must satisfy 0 ≤ min < max, got {lo} and {hi}")
 
     def frames_of(self, info: SceneInfo) -> tuple[list[FrameInfo], list[float]]:
         """The blurred frames of ``info`` this request fits, and their loss weights. ValueError names what
@@ -189,7 +190,7 @@ class SolveRequest:
         frames = select_blurred(info, self.blurred)
         weights = self.blurred_weights
         if weights is not None and len(weights) != len(frames):
-            raise ValueError(f"blurred_weights has {len(weights)} weights for {len(frames)} blurred frames")
+            raise InputError(f"blurred_weights has {len(weights)} weights for {len(frames)} blurred frames")
         return frames, list(weights) if weights is not None else [1.0] * len(frames)
 
 
@@ -201,7 +202,7 @@ def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> 
     """The blurred frames to fit: ``None`` — the one nearest f/8 (the paper's best); ``"all"``; or by f-number."""
     blurred = list(info.blurred)
     if not blurred:
-        raise ValueError("the scene has no blurred frame: it needs one besides the aif frame")
+        raise InputError("the scene has no blurred frame: it needs one besides the aif frame")
     have = ", ".join(f"f/{f.f_number:g}" for f in blurred)
     if f_numbers is None:
         return [min(blurred, key=lambda f: (abs(math.log(f.f_number / PAPER_BEST_F_NUMBER)), f.f_number))]
@@ -211,7 +212,7 @@ def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> 
     for n in f_numbers:
         match = [f for f in blurred if math.isclose(f.f_number, float(n), rel_tol=1e-6)]
         if not match:
-            raise ValueError(f"blurred: the scene has no blurred frame at f/{float(n):g}; it has {have}")
+            raise InputError(f"blurred: the scene has no blurred frame at f/{float(n):g}; it has {have}")
         chosen.append(match[0])
     return chosen
 

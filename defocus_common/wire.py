@@ -15,6 +15,7 @@ import numpy as np
 import zstandard
 
 from defocus.v1 import depth_service_pb2 as pb
+from defocus_common.errors import InputError
 from defocus_common.ids import shown
 from defocus_common.solve_options import EVAL_RANGE_M, SolveOptions, SolveRequest
 
@@ -24,7 +25,7 @@ ZSTD_LEVEL = 3
 MAX_ZSTD_WINDOW = 1 << 25  # decoder refuses frames asking for larger windows (bounded memory)
 
 
-class WireError(ValueError):
+class WireError(InputError):
     """Bytes or a manifest that do not match what they claim; the message names the array."""
 
 

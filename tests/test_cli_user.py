@@ -207,3 +207,21 @@ def test_a_serve_that_fails_leaves_no_folders_and_one_line(tmp_path, flags, mess
     result = run("depth-server", "serve", "--data-dir", str(tmp_path / "new" / "data"), *flags, cwd=tmp_path)
     assert message in one_line(result, "depth-server serve: ")
     assert not (tmp_path / "new").exists()
+
+
+def test_a_bug_keeps_its_traceback_and_input_errors_are_one_line(monkeypatch, capsys):
+    from capture_agent import cli
+    from defocus_common.errors import InputError
+
+    def bug(args):
+        raise ValueError("an index went wrong")
+
+    def mistake(args):
+        raise InputError("--thing must be > 0, got -1")
+
+    monkeypatch.setitem(cli.COMMANDS, "status", bug)
+    with pytest.raises(ValueError, match="an index went wrong"):
+        cli.main(["status"])
+    monkeypatch.setitem(cli.COMMANDS, "status", mistake)
+    assert cli.main(["status"]) == 2
+    assert capsys.readouterr().err == "capture-agent status: --thing must be > 0, got -1\n"

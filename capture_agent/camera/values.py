@@ -6,6 +6,8 @@ import math
 import re
 from collections.abc import Sequence
 
+from defocus_common.errors import InputError
+
 _NUMBER = r"(\d+(?:\.\d+)?)"
 
 
@@ -38,5 +40,5 @@ def parse_iso(text: str) -> float | None:
 def nearest(value: float, available: Sequence[float]) -> float:
     """The available value closest to ``value`` in log scale (stops), ties to the longer/larger."""
     if not available:
-        raise ValueError("no values to choose from")
+        raise InputError("no values to choose from")
     return min(available, key=lambda v: (abs(math.log(v / value)), -v))

@@ -14,6 +14,7 @@ from capture_agent.sim.dng import DngExif, write_dng
 from capture_agent.sim.optics import render_defocus
 from capture_agent.sim.scene import SimScene
 from capture_agent.sim.sensor import SensorModel
+from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 
 # A Canon-like body in third stops.
@@ -98,7 +99,7 @@ class SimulatedCamera:
             (exposure.iso if exposure.iso is not None else ISOS[0], ISOS, "ISO"),
         ):
             if not any(abs(value - v) <= 1e-9 * v for v in offered):
-                raise ValueError(f"{name} {value:g} is not offered (nearest: {nearest(value, offered):g})")
+                raise InputError(f"{name} {value:g} is not offered (nearest: {nearest(value, offered):g})")
         self._exposure = Exposure(exposure.f_number, exposure.exposure_s, exposure.iso or ISOS[0])
         return self._exposure
 

@@ -15,6 +15,8 @@ from fractions import Fraction
 import numpy as np
 import tifffile
 
+from defocus_common.errors import InputError
+
 CFA_RGGB = (0, 1, 1, 2)
 
 
@@ -46,7 +48,7 @@ def write_dng(
     """Encode an RGGB mosaic [H, W] uint16 as uncompressed DNG bytes."""
     raw = np.asarray(mosaic)
     if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise ValueError(f"mosaic must be a 2-D uint16 array, got {raw.dtype} {list(raw.shape)}")
+        raise InputError(f"mosaic must be a 2-D uint16 array, got {raw.dtype} {list(raw.shape)}")
     neutral = [v for c in as_shot_neutral for v in _rational(c)]
     identity = [v for i in range(9) for v in ((10000, 10000) if i % 4 == 0 else (0, 10000))]
     tags = [

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 
+from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 
 
@@ -18,7 +19,7 @@ def coc_diameter_px(depth_m: np.ndarray, lens: ThinLens) -> np.ndarray:
     """Circle of confusion diameter c(d) = f²/N · |d − F| / (d (F − f) s) in pixels; float64, shape of ``depth_m``."""
     d = np.asarray(depth_m, dtype=np.float64)
     if not np.all(np.isfinite(d)) or np.any(d <= 0):
-        raise ValueError("depth_m must be finite and > 0 m everywhere (fill holes before rendering)")
+        raise InputError("depth_m must be finite and > 0 m everywhere (fill holes before rendering)")
     return lens.coc_scale_px * np.abs(d - lens.focus_distance_m) / d
 
 
@@ -36,10 +37,10 @@ def render_defocus(rgb: np.ndarray, depth_m: np.ndarray, lens: ThinLens) -> np.n
     """
     image = np.asarray(rgb, dtype=np.float64)
     if image.ndim != 3:
-        raise ValueError(f"rgb must have shape [H, W, C], got {list(image.shape)}")
+        raise InputError(f"rgb must have shape [H, W, C], got {list(image.shape)}")
     h, w, _ = image.shape
     if np.shape(depth_m) != (h, w):
-        raise ValueError(f"depth_m must have shape {[h, w]} (the image's), got {list(np.shape(depth_m))}")
+        raise InputError(f"depth_m must have shape {[h, w]} (the image's), got {list(np.shape(depth_m))}")
     coc = coc_diameter_px(depth_m, lens)
     reach = math.ceil((float(coc.max()) + 1.0) / 2.0)  # W = 0 from (c + 1)/2 on
     offsets = [

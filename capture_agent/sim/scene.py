@@ -10,6 +10,7 @@ from PIL import Image
 
 from capture_agent.depth_file import load_depth_map, load_srgb
 from capture_agent.raw import area_resize
+from defocus_common.errors import InputError
 from defocus_common.reproject import pinhole_matrix
 from defocus_common.sample import fill_invalid_nearest, load_sample_scene, sample_dir
 
@@ -66,13 +67,13 @@ def make_sim_scene(
     rgb = np.asarray(rgb_linear, dtype=np.float32)
     depth = np.asarray(depth_m, dtype=np.float32)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f"colour image must be [H, W, 3], got {list(rgb.shape)}")
+        raise InputError(f"colour image must be [H, W, 3], got {list(rgb.shape)}")
     if depth.shape != rgb.shape[:2]:
-        raise ValueError(f"depth shape {list(depth.shape)} must match the colour image's {list(rgb.shape[:2])}")
+        raise InputError(f"depth shape {list(depth.shape)} must match the colour image's {list(rgb.shape[:2])}")
     if not np.isfinite(depth).all() or (depth < 0).any():
-        raise ValueError("depth must hold finite values ≥ 0 m (0 = no measurement)")
+        raise InputError("depth must hold finite values ≥ 0 m (0 = no measurement)")
     if fx <= 0 or (fy is not None and fy <= 0):
-        raise ValueError(f"fx and fy must be > 0 pixels, got {fx}, {fy}")
+        raise InputError(f"fx and fy must be > 0 pixels, got {fx}, {fy}")
     h, w = depth.shape
     fy = fx if fy is None else fy
     cx = (w - 1) / 2.0 if cx is None else cx
@@ -82,7 +83,7 @@ def make_sim_scene(
     if resolution is not None and tuple(resolution) != (w, h):
         rw, rh = int(resolution[0]), int(resolution[1])
         if not (2 <= rw <= w and 2 <= rh <= h):
-            raise ValueError(f"working resolution {rw}×{rh} must be between 2×2 and the scene image's {w}×{h}")
+            raise InputError(f"working resolution {rw}×{rh} must be between 2×2 and the scene image's {w}×{h}")
         rgb = area_resize(rgb, (rw, rh))
         rows = ((np.arange(rh) + 0.5) * h / rh).astype(int)
         cols = ((np.arange(rw) + 0.5) * w / rw).astype(int)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from defocus_common.errors import InputError
 from defocus_common.validate import positive_finite
 
 
@@ -50,7 +51,7 @@ class SensorModel:
         rgb = np.asarray(radiance, dtype=np.float64)
         h, w = rgb.shape[:2]
         if rgb.ndim != 3 or rgb.shape[2] != 3 or h % 2 or w % 2:
-            raise ValueError(f"radiance must have shape [H, W, 3] with even H and W, got {list(rgb.shape)}")
+            raise InputError(f"radiance must have shape [H, W, 3] with even H and W, got {list(rgb.shape)}")
         mosaic = mosaic_rggb(rgb * np.asarray(self.channel_response))
         electrons = rng.poisson(np.clip(mosaic, 0.0, None) * (self.photons_per_unit * t / (n * n)))
         signal = electrons + rng.normal(0.0, self.read_noise_e, size=mosaic.shape)
