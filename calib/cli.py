@@ -105,17 +105,13 @@ def _check(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from calib.board import BoardError
-    from calib.detect import ViewRejected
-    from calib.solve import CalibrationFailed
-    from defocus_common.calibration import CalibrationError
 
     as_json = getattr(args, "json", False)
     try:
         return {"board": _board, "solve": _solve, "check": _check}[args.command](args)
     except KeyboardInterrupt:
         return cli_args.fail(PROG, args.command, "interrupted; nothing was written", as_json, code=130)
-    except (BoardError, ViewRejected, CalibrationFailed, CalibrationError, ValueError, OSError) as error:
+    except (InputError, OSError) as error:  # board, view, calibration errors are InputErrors; a bug keeps its traceback
         return cli_args.fail(PROG, args.command, error, as_json)
 
 

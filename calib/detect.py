@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from calib.board import BoardSpec
+from defocus_common.errors import InputError
 
 MIN_CORNERS = 8
 """A view with fewer ChArUco corners than this is rejected (too little to constrain a pose)."""
@@ -16,7 +17,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 RAW_SUFFIXES = (".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2")
 
 
-class ViewRejected(ValueError):
+class ViewRejected(InputError):
     """A view could not be used; the message names the file and the reason."""
 
 

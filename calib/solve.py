@@ -13,6 +13,7 @@ import numpy as np
 from calib.board import BoardSpec
 from calib.detect import MIN_CORNERS, Detection, detect_folder
 from defocus_common.calibration import CALIBRATION_VERSION, camera_json, parse_calibration
+from defocus_common.errors import InputError
 
 MIN_VIEWS = 4
 OUTLIER_FACTOR = 3.0
@@ -20,7 +21,7 @@ OUTLIER_FLOOR_PX = 0.5
 CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
 
 
-class CalibrationFailed(ValueError):
+class CalibrationFailed(InputError):
     """Too few usable views, or no view both cameras saw; the message says which and why."""
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from defocus_common import cli_args
 from defocus_common.cli_args import numbers, positive
+from defocus_common.errors import InputError
 from defocus_common.lens import PAPER_LENS, ThinLens
 from defocus_common.progress import Bars
 from defocus_common.solve_options import add_solve_arguments, solve_request_from_args
@@ -152,7 +153,7 @@ def _run_serve(args: argparse.Namespace) -> int:
             marigold=args.marigold,
         )
         asyncio.run(serve(config, announce=lambda line: print(line, flush=True)))
-    except (ValueError, OSError) as error:
+    except (InputError, OSError) as error:
         return cli_args.fail(PROG, "serve", error, False)
     return 0
 
@@ -232,15 +233,12 @@ def _run_render(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cli_args.quiet_grpc_core()
-    from defocus_common.scene import SceneError
-    from depth_server.prior.marigold import MarigoldWeightsError
-
     as_json = getattr(args, "json", False)
     try:
         return {"render-sample": _run_render, "solve": _run_solve, "serve": _run_serve}[args.command](args)
     except KeyboardInterrupt:
         return cli_args.fail(PROG, args.command, "interrupted", as_json, code=130)
-    except (SceneError, MarigoldWeightsError, ValueError, TypeError, OSError) as error:
+    except (InputError, OSError) as error:  # the project's own (weights errors are OSErrors); a bug keeps its traceback
         return cli_args.fail(PROG, args.command, error, as_json)
 
 

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from depth_server.optics.coc import coc_diameter_px
 from depth_server.optics.psf import get_psf
@@ -63,12 +64,12 @@ def inverse_depth_hypotheses(
         lo_d = focus if near_m is None else max(near_m, focus)
         hi_d = math.inf if far_m is None else far_m
         if hi_d <= lo_d:
-            raise ValueError(f"the depth range [{near_m}, {far_m}] m holds nothing beyond the focus distance {focus} m")
+            raise InputError(f"the depth range [{near_m}, {far_m}] m holds nothing beyond the focus distance {focus} m")
     else:
         hi_d = focus if far_m is None else min(far_m, focus)
         lo_d = near_m if near_m is not None else focus / 3.0
         if hi_d <= lo_d:
-            raise ValueError(f"the depth range [{near_m}, {far_m}] m holds nothing before the focus distance {focus} m")
+            raise InputError(f"the depth range [{near_m}, {far_m}] m holds nothing before the focus distance {focus} m")
     u_hi, u_lo = 1.0 / lo_d, (0.0 if math.isinf(hi_d) else 1.0 / hi_d)
     scale = max(lens.coc_scale_px for lens in lenses) * focus  # |dc/du| = k·F
     count = int(min(max(math.ceil((u_hi - u_lo) * scale / step_px) + 1, 16), 256))
@@ -185,7 +186,7 @@ def cost_volume(
         aggregation: ``"guided"`` (guided filter, the AIF's luminance as guide) or ``"box"``; ``window`` px.
     """
     if aggregation not in AGGREGATIONS:
-        raise ValueError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
+        raise InputError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
     start = time.perf_counter()
     kernel = get_psf(psf)
     device, dtype = aif.device, aif.dtype

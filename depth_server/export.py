@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from defocus_common.calibration import CameraModel, parse_calibration
+from defocus_common.errors import InputError
 from defocus_common.reproject import pinhole_matrix
 from defocus_common.sample import linear_to_srgb8
 from defocus_common.scene import SceneInfo
@@ -51,9 +52,9 @@ def read_ply(path: Path) -> np.ndarray:
     end = data.index(b"end_header\n") + len(b"end_header\n")
     header = data[:end].decode("ascii").splitlines()
     if header[:2] != ["ply", "format binary_little_endian 1.0"]:
-        raise ValueError(f"{path}: not a binary little-endian PLY")
+        raise InputError(f"{path}: not a binary little-endian PLY")
     count = int(next(line for line in header if line.startswith("element vertex")).split()[2])
     dtype = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
     if len(data) - end != count * dtype.itemsize:
-        raise ValueError(f"{path}: {len(data) - end} bytes of vertices, expected {count * dtype.itemsize}")
+        raise InputError(f"{path}: {len(data) - end} bytes of vertices, expected {count * dtype.itemsize}")
     return np.frombuffer(data, dtype=dtype, offset=end, count=count)

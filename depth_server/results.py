@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite
 from defocus_common.results import RESULT_FILES
 from defocus_common.scene import Scene, read_scene
@@ -31,7 +32,7 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     np.save(out_dir / "confidence.npy", result.confidence.astype(np.float32))
     millimetres = np.round(result.depth_m.astype(np.float64) * 1000.0)
     if millimetres.max() > np.iinfo(np.uint16).max:
-        raise ValueError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
+        raise InputError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
     Image.fromarray(millimetres.astype(np.uint16)).save(out_dir / "depth_mm.png")
     lo, hi = robust_range(result.depth_m)
     title = f"{scene.info.name or scene.info.id} — prior {solved.prior}; colours span the 1st–99th percentile"

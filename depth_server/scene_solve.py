@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from defocus_common.errors import InputError
 from defocus_common.scene import FrameInfo, Scene
 from defocus_common.solve_options import SolveRequest
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
@@ -41,9 +42,9 @@ def resolve_device(device: str) -> torch.device:
     try:
         resolved = torch.device(device)
     except RuntimeError:
-        raise ValueError(f"device must be cpu, cuda or cuda:N, got {device!r}") from None
+        raise InputError(f"device must be cpu, cuda or cuda:N, got {device!r}") from None
     if resolved.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} was asked for, but torch sees no CUDA GPU on this machine")
+        raise InputError(f"device {device!r} was asked for, but torch sees no CUDA GPU on this machine")
     return resolved
 
 

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
 from depth_server.cost_volume import FAR_LIMIT_M, CostVolumeResult, box_filter, cost_volume, cost_volume_depth
@@ -119,7 +120,7 @@ class MetricDepth:
 def _border_mask(shape: tuple[int, int], border: int, device: torch.device) -> torch.Tensor:
     h, w = shape
     if 2 * border >= min(h, w):
-        raise ValueError(f"border_px={border} leaves no pixel of a {h}×{w} frame for the loss; lower it")
+        raise InputError(f"border_px={border} leaves no pixel of a {h}×{w} frame for the loss; lower it")
     mask = torch.zeros((1, 1, h, w), device=device)
     mask[..., border : h - border, border : w - border] = 1.0
     return mask
@@ -226,23 +227,23 @@ def solve(
     """
     start = time.perf_counter()
     if aif.dim() != 4 or aif.shape[0] != 1:
-        raise ValueError(f"aif must have shape [1, C, H, W], got {tuple(aif.shape)}")
+        raise InputError(f"aif must have shape [1, C, H, W], got {tuple(aif.shape)}")
     if not frames:
-        raise ValueError("frames must hold at least one blurred frame")
+        raise InputError("frames must hold at least one blurred frame")
     for k, frame in enumerate(frames):
         if frame.image.shape != aif.shape:
-            raise ValueError(
+            raise InputError(
                 f"frames[{k}] has shape {tuple(frame.image.shape)}, the aif {tuple(aif.shape)}: they must match"
             )
         if not (frame.weight > 0 and math.isfinite(frame.weight)):
-            raise ValueError(f"frames[{k}].weight must be finite and > 0, got {frame.weight}")
+            raise InputError(f"frames[{k}].weight must be finite and > 0, got {frame.weight}")
     focus = frames[0].lens.focus_distance_m
     if any(frame.lens.focus_distance_m != focus for frame in frames):
-        raise ValueError("all blurred frames must share one focus distance")
+        raise InputError("all blurred frames must share one focus distance")
     device = aif.device
     modelled_aif = aif_lens if options.aif_blur == "model" else None
     if modelled_aif is not None and any(f.lens.f_number >= modelled_aif.f_number for f in frames):
-        raise ValueError("every blurred frame needs a lower f-number than the AIF's (or aif_blur='ignore')")
+        raise InputError("every blurred frame needs a lower f-number than the AIF's (or aif_blur='ignore')")
 
     # Parameters: the prior's (z_T, or the correction grid over the cost volume's start) and (a, b).
     estimate = start_depth = None
@@ -259,7 +260,7 @@ def solve(
         mapping = MetricDepth(*bounds)
     groups = prior.param_groups(options.fix_latent) + mapping.param_groups()
     if not groups:
-        raise ValueError(f"fix_latent leaves prior {prior.name!r} with nothing to optimise")
+        raise InputError(f"fix_latent leaves prior {prior.name!r} with nothing to optimise")
     optimiser = torch.optim.Adam(groups)
     fixed_relative = None
     if options.fix_latent:

@@ -96,3 +96,6 @@ def add_tiny_text_encoder(root: Path, *, seed: int = 0) -> None:
         pad_token_id=1,
     )
     CLIPTextModel(config).save_pretrained(root / "text_encoder")
+    index = json.loads((root / "model_index.json").read_text())
+    index.update(text_encoder=["transformers", "CLIPTextModel"], tokenizer=["transformers", "CLIPTokenizer"])
+    (root / "model_index.json").write_text(json.dumps(index))

@@ -7,6 +7,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from defocus_common.errors import InputError
+
 
 @dataclass(frozen=True)
 class DepthMetrics:
@@ -48,13 +50,13 @@ def depth_metrics(
     pred = np.asarray(pred_m, dtype=np.float64)
     gt = np.asarray(gt_m, dtype=np.float64)
     if pred.shape != gt.shape:
-        raise ValueError(f"pred_m and gt_m must have the same shape, got {pred.shape} and {gt.shape}")
+        raise InputError(f"pred_m and gt_m must have the same shape, got {pred.shape} and {gt.shape}")
     if not (0 <= min_depth_m < max_depth_m):
-        raise ValueError(f"need 0 ≤ min_depth_m < max_depth_m, got {min_depth_m} and {max_depth_m}")
+        raise InputError(f"need 0 ≤ min_depth_m < max_depth_m, got {min_depth_m} and {max_depth_m}")
     mask = valid_mask(pred, gt, min_depth_m, max_depth_m)
     count = int(mask.sum())
     if count == 0:
-        raise ValueError("no pixel is valid in both depth maps within the valid range")
+        raise InputError("no pixel is valid in both depth maps within the valid range")
     d, p = gt[mask], pred[mask]
     ratio = np.maximum(d / p, p / d)
     return DepthMetrics(

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from defocus_common.calibration import CameraModel, RigCalibration, parse_calibration
+from defocus_common.errors import InputError
 from defocus_common.reproject import pinhole_matrix, pixel_rays, reproject_depth, zbuffer
 from defocus_common.scene import SceneInfo
 
@@ -54,7 +55,7 @@ def realsense_view(info: SceneInfo, calibration: RigCalibration, depth_shape: tu
     scene's validated RealSense section), posed by ``calibration``. OpenCV's model is Brown–Conrady: the
     coefficients of other SDK models are not applied (the D4xx depth streams report zeros)."""
     if info.realsense is None:
-        raise ValueError("the scene carries no RealSense depth")
+        raise InputError("the scene carries no RealSense depth")
     rs = info.realsense
     k = pinhole_matrix(rs.intrinsics["fx"], rs.intrinsics["fy"], rs.intrinsics["cx"], rs.intrinsics["cy"])
     brown = rs.distortion["model"] == "brown_conrady"

@@ -14,6 +14,8 @@ from typing import Protocol
 
 import torch
 
+from defocus_common.errors import InputError
+
 
 class RadialPSF(Protocol):
     """What the defocus operator needs to know of a PSF."""
@@ -104,5 +106,5 @@ def get_psf(psf: str | RadialPSF) -> RadialPSF:
         try:
             return PSFS[psf]
         except KeyError:
-            raise ValueError(f"psf must be one of {sorted(PSFS)}, got {psf!r}") from None
+            raise InputError(f"psf must be one of {sorted(PSFS)}, got {psf!r}") from None
     return psf

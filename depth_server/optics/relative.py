@@ -21,6 +21,7 @@ import math
 
 import torch
 
+from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from depth_server.optics.coc import coc_diameter_px
 from depth_server.optics.psf import RadialPSF, get_psf
@@ -89,7 +90,7 @@ class RelativeBlur:
 
     def __init__(self, psf: RadialPSF | str, ratio: float, max_coc_px: float) -> None:
         if not 0.0 <= ratio < 1.0:
-            raise ValueError(f"the blurred frame's f-number must be below the AIF's (N_b/N_aif < 1), got {ratio:.3g}")
+            raise InputError(f"the blurred frame's f-number must be below the AIF's (N_b/N_aif < 1), got {ratio:.3g}")
         self.psf = get_psf(psf)
         self.ratio = ratio
         self.blurred, self.relative = _table(self.psf.name, round(ratio, 6), float(math.ceil(max_coc_px)))

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import torch
 
+from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from depth_server.optics.coc import coc_diameter_px
 from depth_server.optics.gather import defocus, offset_groups
@@ -67,36 +68,36 @@ def _check_inputs(aif: torch.Tensor, depth_m: torch.Tensor, lens: object, max_wi
         if not isinstance(value, torch.Tensor):
             raise TypeError(f"{name} must be a torch.Tensor, got {type(value).__name__}")
         if value.dim() != 4:
-            raise ValueError(f"{name} must have shape [B, C, H, W] (4 dims), got {tuple(value.shape)}")
+            raise InputError(f"{name} must have shape [B, C, H, W] (4 dims), got {tuple(value.shape)}")
         if not value.dtype.is_floating_point:
             raise TypeError(f"{name} must be a floating-point tensor, got {value.dtype}")
     b, _, h, w = aif.shape
     if tuple(depth_m.shape) != (b, 1, h, w):
-        raise ValueError(
+        raise InputError(
             f"depth_m must have shape [B, 1, H, W] = {(b, 1, h, w)} to match aif, got {tuple(depth_m.shape)}"
         )
     if aif.dtype != depth_m.dtype or aif.device != depth_m.device:
-        raise ValueError(
+        raise InputError(
             "aif and depth_m must share dtype and device, "
             f"got {aif.dtype}/{aif.device} and {depth_m.dtype}/{depth_m.device}"
         )
     if aif.numel() == 0:
-        raise ValueError(f"aif must not be empty, got shape {tuple(aif.shape)}")
+        raise InputError(f"aif must not be empty, got shape {tuple(aif.shape)}")
     if not bool(torch.isfinite(aif).all()):
-        raise ValueError("aif must hold only finite values")
+        raise InputError("aif must hold only finite values")
     bad = ~(torch.isfinite(depth_m) & (depth_m > 0))
     if bool(bad.any()):
         first = tuple(int(i) for i in bad.nonzero()[0])
-        raise ValueError(
+        raise InputError(
             f"depth_m must be finite and > 0 m everywhere; {int(bad.sum())} of {bad.numel()} pixels are not, "
             f"first at {list(first)} = {float(depth_m[first])}"
         )
     if not isinstance(lens, ThinLens):
         raise TypeError(f"lens must be a ThinLens, got {type(lens).__name__}")
     if isinstance(max_window, bool) or not isinstance(max_window, int) or max_window < 1 or max_window % 2 == 0:
-        raise ValueError(f"max_window must be an odd integer ≥ 1, got {max_window!r}")
+        raise InputError(f"max_window must be an odd integer ≥ 1, got {max_window!r}")
     if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        raise InputError(f"backend must be one of {BACKENDS}, got {backend!r}")
 
 
 def render_defocus(
@@ -148,6 +149,6 @@ def render_defocus(
         if reason is None:
             return triton_defocus.defocus_triton(aif, depth_m, lens, plan.coc_cap_px, kernel, plan.half_px)
         if backend == "triton":
-            raise ValueError(f"backend='triton' cannot run here: {reason}")
+            raise InputError(f"backend='triton' cannot run here: {reason}")
     groups = offset_groups(plan.half_px, plan.support_px)
     return defocus(aif, depth_m, lens, plan.coc_cap_px, kernel, groups)

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 from PIL import Image
 
+from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite
 from defocus_common.lens import ThinLens
 from defocus_common.sample import fill_invalid_nearest, linear_to_srgb8, load_sample_scene
@@ -35,7 +36,7 @@ def render_sample(
     Refuses to overwrite files that are already in ``out_dir``.
     """
     if not f_numbers:
-        raise ValueError("f_numbers must name at least one aperture")
+        raise InputError("f_numbers must name at least one aperture")
     lenses = [lens.with_f_number(n) for n in f_numbers]  # validates every f-number before writing
     out_dir = Path(out_dir)
     names = ["aif.png", "render.json"] + [f"{kind}_f{n:g}.png" for n in f_numbers for kind in ("blurred", "coc")]

@@ -23,6 +23,8 @@ from typing import Any
 
 import torch
 
+from defocus_common.errors import InputError
+
 LAYOUT = ("model_index.json", "unet", "vae", "scheduler")
 WEIGHTS_HELP = (
     "Marigold-LCM weights are needed for --prior marigold-lcm: download them once on a machine with network "
@@ -176,7 +178,7 @@ class MarigoldLCMPrior:
         self.resolution = processing_resolution or components.default_processing_resolution
         factor = components.vae_scale_factor
         if self.resolution % factor != 0:
-            raise ValueError(
+            raise InputError(
                 f"processing_resolution must be a multiple of the VAE factor {factor}, got {self.resolution}"
             )
         self.processor = MarigoldImageProcessor

@@ -17,6 +17,8 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from defocus_common.errors import InputError
+
 
 class SmoothDepthPrior:
     name = "none"
@@ -33,11 +35,11 @@ class SmoothDepthPrior:
         device: torch.device | str = "cpu",
     ) -> None:
         if grid_px < 1:
-            raise ValueError(f"grid_px must be ≥ 1, got {grid_px}")
+            raise InputError(f"grid_px must be ≥ 1, got {grid_px}")
         if tv_weight < 0 or not math.isfinite(tv_weight):
-            raise ValueError(f"tv_weight must be finite and ≥ 0, got {tv_weight}")
+            raise InputError(f"tv_weight must be finite and ≥ 0, got {tv_weight}")
         if lr <= 0 or not math.isfinite(lr):
-            raise ValueError(f"lr must be finite and > 0, got {lr}")
+            raise InputError(f"lr must be finite and > 0, got {lr}")
         self.size = (height, width)
         self.grid_px, self.tv_weight, self.lr = grid_px, tv_weight, lr
         grid_shape = (1, 1, max(2, math.ceil(height / grid_px) + 1), max(2, math.ceil(width / grid_px) + 1))
@@ -48,10 +50,10 @@ class SmoothDepthPrior:
     def initialise(self, inverse_depth: torch.Tensor, inverse_bounds: tuple[float, float]) -> None:
         """Start from ``inverse_depth`` [1, 1, H, W] (1/m), kept within ``inverse_bounds`` (1/far, 1/near)."""
         if tuple(inverse_depth.shape[-2:]) != self.size:
-            raise ValueError(f"inverse_depth must be {list(self.size)}, got {list(inverse_depth.shape[-2:])}")
+            raise InputError(f"inverse_depth must be {list(self.size)}, got {list(inverse_depth.shape[-2:])}")
         lo, hi = inverse_bounds
         if not 0.0 <= lo < hi:
-            raise ValueError(f"inverse depth bounds must satisfy 0 ≤ lo < hi, got {lo}, {hi}")
+            raise InputError(f"inverse depth bounds must satisfy 0 ≤ lo < hi, got {lo}, {hi}")
         self.inverse_bounds = (lo, hi)
         self.start = inverse_depth.detach().to(self.offsets.dtype).clamp(lo, hi)
 

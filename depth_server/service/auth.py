@@ -8,6 +8,7 @@ from pathlib import Path
 
 import grpc
 
+from defocus_common.errors import InputError
 from defocus_common.ids import IdError, RigName
 
 ANONYMOUS_RIG = "default"
@@ -23,16 +24,16 @@ def load_tokens(path: Path) -> dict[str, str]:
             continue
         parts = line.split()
         if len(parts) != 2 or len(parts[1]) < 16:
-            raise ValueError(f"{path}:{number}: expected 'RIG TOKEN' (a token of ≥ 16 characters)")
+            raise InputError(f"{path}:{number}: expected 'RIG TOKEN' (a token of ≥ 16 characters)")
         try:
             RigName(parts[0], "the rig")
         except IdError as error:
-            raise ValueError(f"{path}:{number}: {error}") from None
+            raise InputError(f"{path}:{number}: {error}") from None
         if parts[1] in tokens:
-            raise ValueError(f"{path}:{number}: this token is already given to rig {tokens[parts[1]]!r}")
+            raise InputError(f"{path}:{number}: this token is already given to rig {tokens[parts[1]]!r}")
         tokens[parts[1]] = parts[0]
     if not tokens:
-        raise ValueError(f"{path}: no token in the file")
+        raise InputError(f"{path}: no token in the file")
     return tokens
 
 

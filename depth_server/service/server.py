@@ -17,6 +17,7 @@ from grpc_reflection.v1alpha import reflection
 
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
+from defocus_common.errors import InputError
 from depth_server.service.auth import Authenticator, AuthInterceptor, load_tokens
 from depth_server.service.guard import DecodeGuard
 from depth_server.service.jobs import JobQueue
@@ -60,7 +61,7 @@ def check_config(config: ServerConfig) -> None:
     positive |= {f"--{f.name.replace('_', '-')}": getattr(config.limits, f.name) for f in fields(config.limits)}
     for flag, value in positive.items():
         if value < 0 or (value == 0 and flag != "--min-free-bytes"):
-            raise ValueError(f"{flag} must be {'≥ 0' if flag == '--min-free-bytes' else '> 0'}, got {value}")
+            raise InputError(f"{flag} must be {'≥ 0' if flag == '--min-free-bytes' else '> 0'}, got {value}")
 
 
 _LOCKS: list = []  # open lock files, held for the life of the process
@@ -78,7 +79,7 @@ def lock_data_dir(data: Path) -> None:
         handle.seek(0)
         owner = handle.read().strip() or "?"
         handle.close()
-        raise ValueError(f"--data-dir {data} is in use by another depth-server (pid {owner})") from None
+        raise InputError(f"--data-dir {data} is in use by another depth-server (pid {owner})") from None
     handle.seek(0)
     handle.truncate()
     handle.write(str(os.getpid()))
@@ -89,9 +90,9 @@ def lock_data_dir(data: Path) -> None:
 async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
     """Build, bind and start the server; returns it, its job queue and the bound port."""
     if (config.tls_cert is None) != (config.tls_key is None):
-        raise ValueError("--tls-cert and --tls-key go together")
+        raise InputError("--tls-cert and --tls-key go together")
     if config.client_ca is not None and config.tls_cert is None:
-        raise ValueError("--client-ca needs --tls-cert and --tls-key")
+        raise InputError("--client-ca needs --tls-cert and --tls-key")
     check_config(config)
     # Everything that can be refused is read before the data folder is touched: a serve that fails leaves none.
     tokens = load_tokens(config.token_file) if config.token_file else None
@@ -156,7 +157,7 @@ async def _start_in(config: ServerConfig, data: Path, tokens, credentials) -> tu
     except RuntimeError:
         port = 0
     if port == 0:
-        raise ValueError(f"--listen {config.listen}: cannot bind (address in use or not local)")
+        raise InputError(f"--listen {config.listen}: cannot bind (address in use or not local)")
     await server.start()
     jobs.start()
     serving = await update_health(jobs, health_servicer, None)
