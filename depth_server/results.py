@@ -71,9 +71,11 @@ def solve_scene_dir(
     request: SolveRequest = SolveRequest(),
     **kwargs: Any,
 ) -> SceneSolve:
-    """Read a scene directory, solve it and write the result files into ``out_dir``."""
+    """Read a scene directory, solve it and write the result files into ``out_dir`` — unless the solve was
+    stopped (``should_stop``), which writes nothing."""
     scene = read_scene(scene_dir)
     refuse_overwrite(Path(out_dir), RESULT_FILES)  # before minutes of work, and again when writing
     solved = solve_scene(scene, request, **kwargs)
-    write_outputs(out_dir, scene, solved)
+    if not solved.result.stopped:
+        write_outputs(out_dir, scene, solved)
     return solved

@@ -73,6 +73,7 @@ def solve_scene(
     *,
     device: str = "cpu",
     progress: Callable[[Progress], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
     empty_text_embedding: torch.Tensor | None = None,
 ) -> SceneSolve:
     """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view, or in the
@@ -86,9 +87,9 @@ def solve_scene(
     ]
     prior = build_prior(request, aif, empty_text_embedding)
     aif_lens = scene.info.lens.at(scene.info.aif.f_number)
-    result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens)
+    result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens, should_stop=should_stop)
     solved = SceneSolve(result=result, frames=frames, metrics=None, prior=request.prior)
-    if scene.realsense_depth_m is not None:
+    if scene.realsense_depth_m is not None and not result.stopped:
         aligned = align_for_metrics(result.depth_m, scene.info, scene.realsense_depth_m)
         if aligned is None:
             solved.unscored_reason = "the RealSense depth is in its own view and the scene carries no rig calibration"

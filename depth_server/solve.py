@@ -74,6 +74,8 @@ class SolveResult:
     initial_depth_m: np.ndarray | None = None
     """The cost volume's depth alone (unconfident pixels filled) [H, W]: the weight-free path's start, and
     what Marigold's α, β are fitted to with ``init="dfd"``; None when no cost volume ran."""
+    stopped: bool = False
+    """``should_stop`` asked the solve to stop: the result is the state it stopped in, not an answer."""
 
 
 class AffineDepth:
@@ -213,6 +215,7 @@ def solve(
     options: SolveOptions = SolveOptions(),
     progress: Callable[[Progress], None] | None = None,
     aif_lens: ThinLens | None = None,
+    should_stop: Callable[[], bool] | None = None,
 ) -> SolveResult:
     """Optimise the prior and the depth map so the forward model reproduces every blurred frame.
 
@@ -224,6 +227,8 @@ def solve(
         progress: called after every iteration.
         aif_lens: the AIF frame's lens (its f-number); with ``options.aif_blur == "model"`` its own defocus
             is modelled. None treats the AIF as a pinhole image.
+        should_stop: asked once the setup (the cost volume included) is done and before every iteration; True
+            ends the solve there with ``SolveResult.stopped`` set (a cancelled job, a server shutting down).
     """
     start = time.perf_counter()
     if aif.dim() != 4 or aif.shape[0] != 1:
@@ -301,7 +306,11 @@ def solve(
     best: tuple[float, torch.Tensor] | None = None
     iterations = 0 if weight_free and not options.dfd_refine else options.iterations
     loop_start = time.perf_counter()
-    for iteration in range(iterations):
+    stopped = should_stop is not None and should_stop()
+    for iteration in range(0 if stopped else iterations):
+        if should_stop is not None and should_stop():
+            stopped = True
+            break
         optimiser.zero_grad(set_to_none=True)
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
@@ -368,4 +377,5 @@ def solve(
         ),
         initial_depth_m=None if start_depth is None else start_depth[0, 0].float().cpu().numpy(),
         options=asdict(options),
+        stopped=stopped,
     )

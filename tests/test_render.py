@@ -195,3 +195,39 @@ def test_rejects_other_bad_arguments():
     bad[0, 1, 1, 1] = float("nan")
     with pytest.raises(ValueError, match="aif must hold only finite values"):
         render_defocus(bad, depth, PAPER_LENS)
+
+
+@pytest.mark.parametrize("backend", ["torch", "triton"])
+def test_non_contiguous_inputs_give_the_contiguous_result(backend):
+    """Views that are not laid out densely — a channels-last copy, a strided crop, a transposed image —
+    blur exactly as their dense copies do, on both backends, and so do their gradients."""
+    aif, depth = _scene(1, 3, 15, 19, 5.0, dtype=torch.float64, seed=7)
+    wide_aif = torch.zeros(1, 3, 19, 15 * 2, dtype=torch.float64)
+    wide_aif[..., ::2] = aif.transpose(-1, -2)  # stored transposed, every other column
+    strided = wide_aif[..., ::2].transpose(-1, -2)
+    channels_last = aif.contiguous(memory_format=torch.channels_last)
+    want = render_defocus(aif, depth, PAPER_LENS, backend=backend)
+    for view in (strided, channels_last):
+        assert not view.is_contiguous()
+        np.testing.assert_allclose(render_defocus(view, depth, PAPER_LENS, backend=backend).numpy(), want.numpy(),
+                                   rtol=1e-12, atol=1e-14)  # fmt: skip
+    crop_depth = torch.cat([depth, depth], dim=-1)[..., : depth.shape[-1]]
+    assert not crop_depth.is_contiguous()
+    a1, d1 = aif.clone().requires_grad_(True), depth.clone().requires_grad_(True)
+    a2, d2 = strided.detach().requires_grad_(True), crop_depth.detach().requires_grad_(True)  # strided leaves
+    assert not (a2.is_contiguous() or d2.is_contiguous())
+    render_defocus(a1, d1, PAPER_LENS, backend=backend).square().sum().backward()
+    render_defocus(a2, d2, PAPER_LENS, backend=backend).square().sum().backward()
+    torch.testing.assert_close(a2.grad, a1.grad)
+    torch.testing.assert_close(d2.grad, d1.grad)
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_on_the_torch_path_keeps_its_dtype_and_accuracy(dtype):
+    aif, depth = _scene(1, 3, 12, 16, 5.0, dtype=torch.float64, seed=9)
+    low_aif, low_depth = aif.to(dtype), depth.to(dtype)
+    reference_out = render_defocus(low_aif.double(), low_depth.double(), PAPER_LENS, backend="torch")  # same inputs
+    out = render_defocus(low_aif, low_depth, PAPER_LENS, backend="torch")
+    assert out.dtype == dtype
+    tolerance = 4e-3 if dtype == torch.bfloat16 else 1e-3  # the output's own rounding
+    assert float((out.double() - reference_out).norm() / reference_out.norm()) < tolerance

@@ -299,7 +299,7 @@ def test_slots_and_workers_survive_injected_write_errors(tmp_path, scene_dir, mo
     monkeypatch.setattr(jobs_module, "write_atomic", flaky)
     ran = []
     queue = JobQueue(
-        tmp_path / "data", store, ["cpu"], runner=lambda *a: ran.append(a[0]) or a[1].mkdir(), retry_wait_s=0.05
+        tmp_path / "data", store, ["cpu"], runner=lambda *a: ran.append(a[0]) or a[1].mkdir() or True, retry_wait_s=0.05
     )
     monkeypatch.setattr(store, "require_scene", lambda rig, scene_id: tmp_path)
     record, _ = queue.submit("default", "synthetic-1", pb.SolveOptions(iterations=1))

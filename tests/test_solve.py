@@ -173,6 +173,25 @@ def test_early_stop_on_a_plateau():
     assert solved.result.final_loss <= solved.result.loss_history[0] * (1 + 1e-6)
 
 
+def test_should_stop_ends_the_solve_at_an_iteration_and_nothing_is_written(tmp_path):
+    from depth_server.results import solve_scene_dir
+    from tests.scenes import write_test_scene
+
+    scene_dir = write_test_scene(tmp_path / "scene", texture(48, 64), np.full((48, 64), 1.8, np.float32))
+    asked = []
+
+    def should_stop() -> bool:  # asked after the setup, then before each iteration: stop before the third
+        asked.append(True)
+        return len(asked) >= 4
+
+    options = SolveOptions(iterations=50, dfd_refine=True, early_stop_patience=10**6)
+    solved = solve_scene_dir(scene_dir, tmp_path / "out", SolveRequest(options), should_stop=should_stop)
+    assert solved.result.stopped and solved.result.iterations_run == 2 and solved.metrics is None
+    assert not (tmp_path / "out").exists()
+    whole = solve_scene_dir(scene_dir, tmp_path / "whole", SolveRequest(SolveOptions(iterations=3, dfd_refine=True)))
+    assert not whole.result.stopped and (tmp_path / "whole" / "depth.npy").is_file()
+
+
 def test_frame_selection():
     scene = make_scene(texture(16, 16), np.full((16, 16), 1.6, np.float32), f_numbers=(4.0, 11.0, 16.0))
     assert [f.f_number for f in select_blurred(scene.info, None)] == [11.0]  # nearest f/8 in stops

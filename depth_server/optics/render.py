@@ -125,8 +125,10 @@ def render_defocus(
             installed, PyTorch otherwise.
 
     Returns:
-        [B, C, H, W] blurred image, differentiable with respect to ``aif`` and ``depth_m``. Borders are
-        zero-flux: light spread beyond the frame is lost and none enters from outside it.
+        [B, C, H, W] blurred image in the inputs' dtype, differentiable with respect to ``aif`` and
+        ``depth_m``. Half-precision inputs (float16, bfloat16) are accumulated in float32 on both backends;
+        inputs need not be contiguous. Borders are zero-flux: light spread beyond the frame is lost and none
+        enters from outside it.
     """
     _check_inputs(aif, depth_m, lens, max_window, backend)
     kernel = get_psf(psf)
@@ -151,4 +153,6 @@ def render_defocus(
         if backend == "triton":
             raise InputError(f"backend='triton' cannot run here: {reason}")
     groups = offset_groups(plan.half_px, plan.support_px)
+    if aif.dtype in (torch.float16, torch.bfloat16):  # accumulate in float32, as the Triton kernels do
+        return defocus(aif.float(), depth_m.float(), lens, plan.coc_cap_px, kernel, groups).to(aif.dtype)
     return defocus(aif, depth_m, lens, plan.coc_cap_px, kernel, groups)

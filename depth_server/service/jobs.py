@@ -84,23 +84,19 @@ class JobEvent:
     progress: Any = None  # depth_server.solve.Progress on per-iteration events
 
 
-class JobCancelled(Exception):
-    pass
-
-
-class JobInterrupted(Exception):
-    """The server is shutting down; the job goes back to the queue."""
-
-
-Runner = Callable[[Path, Path, SolveRequest, str, Callable[[Any], None]], None]
+Runner = Callable[[Path, Path, SolveRequest, str, Callable[[Any], None], Callable[[], bool]], bool]
+"""runner(scene_dir, out_dir, request, device, progress, should_stop) → True when it finished, False when
+``should_stop`` stopped it (nothing written)."""
 
 
 def run_solve(
-    scene_dir: Path, out_dir: Path, request: SolveRequest, device: str, progress: Callable[[Any], None]
-) -> None:
+    scene_dir: Path, out_dir: Path, request: SolveRequest, device: str, progress: Callable[[Any], None],
+    should_stop: Callable[[], bool],
+) -> bool:  # fmt: skip
     from depth_server.results import solve_scene_dir
 
-    solve_scene_dir(scene_dir, out_dir, request, device=device, progress=progress)
+    solved = solve_scene_dir(scene_dir, out_dir, request, device=device, progress=progress, should_stop=should_stop)
+    return not solved.result.stopped
 
 
 def disk_full(error: BaseException) -> bool:
@@ -435,24 +431,24 @@ class JobQueue:
 
         def progress(p: Any) -> None:
             with self._cond:
-                current = self._jobs[job_id]
-                if current.cancel_requested:
-                    raise JobCancelled
-                if self._stopping:
-                    raise JobInterrupted
-                current = replace(current, iteration=p.iteration)
+                current = replace(self._jobs[job_id], iteration=p.iteration)
                 self._jobs[job_id] = current
             self._publish(current, p)
+
+        def should_stop() -> bool:  # a cancel, or the server shutting down: the solve stops at its next iteration
+            with self._cond:
+                return self._jobs[job_id].cancel_requested or self._stopping
 
         outcome: dict[str, Any]
         try:
             request = request_from_proto(json_format.ParseDict(record.options, pb.SolveOptions()), self.marigold)
-            self.runner(self.scenes.require_scene(record.rig, SceneId(record.scene_id)), tmp, request, device, progress)
-            outcome = {"state": "finished"}
-        except JobInterrupted:
-            outcome = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}  # not the job's fault
-        except JobCancelled:
-            outcome = {"state": "cancelled"}
+            scene_dir = self.scenes.require_scene(record.rig, SceneId(record.scene_id))
+            if self.runner(scene_dir, tmp, request, device, progress, should_stop):
+                outcome = {"state": "finished"}
+            elif self._jobs[job_id].cancel_requested:
+                outcome = {"state": "cancelled"}
+            else:  # the server is stopping: back to the queue, not the job's fault
+                outcome = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}
         except Exception as error:
             if disk_full(error) and record.attempts < self.max_attempts:
                 log.error("job %s: the data disk is full; it goes back to the queue", job_id)
