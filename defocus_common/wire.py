@@ -10,9 +10,11 @@ import hashlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 import zstandard
+from google.protobuf import json_format
 
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.errors import InputError
@@ -162,7 +164,7 @@ def request_from_proto(message: pb.SolveOptions, marigold: str | None = None) ->
     """A SolveRequest from the wire; unset fields take the defaults. ValueError names a bad field."""
     values = {f.name: getattr(message, f.name) for f in fields(SolveOptions) if message.HasField(f.name)}
     if message.blurred_all and message.blurred_f_numbers:
-        raise ValueError("options: blurred_all and blurred_f_numbers exclude each other")
+        raise WireError("options: blurred_all and blurred_f_numbers exclude each other")
     blurred = "all" if message.blurred_all else (tuple(message.blurred_f_numbers) or None)
     lo, hi = EVAL_RANGE_M
     return SolveRequest(
@@ -177,3 +179,18 @@ def request_from_proto(message: pb.SolveOptions, marigold: str | None = None) ->
             message.eval_max_m if message.HasField("eval_max_m") else hi,
         ),
     )
+
+
+def request_to_json(request: SolveRequest) -> dict[str, Any]:
+    """A solve request as JSON (the wire message's JSON mapping, field names as in the .proto): how the job
+    queue records it, so a record reads the same whichever version wrote it."""
+    return json_format.MessageToDict(request_to_proto(request), preserving_proto_field_name=True)
+
+
+def request_from_json(doc: dict[str, Any], marigold: str | None = None) -> SolveRequest:
+    """:func:`request_to_json`'s inverse; ValueError names a bad field."""
+    try:
+        message = json_format.ParseDict(doc, pb.SolveOptions())
+    except json_format.ParseError as error:
+        raise WireError(f"options: {error}") from None
+    return request_from_proto(message, marigold)

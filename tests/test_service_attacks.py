@@ -17,6 +17,7 @@ import zstandard
 from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.ids import IdError, check_name
+from defocus_common.solve_options import SolveOptions, SolveRequest
 from tests.scenes import refined, slanted_plane, texture, write_test_scene
 from tests.server_process import ServerProcess, free_port
 from tests.service_attack import (
@@ -302,7 +303,7 @@ def test_slots_and_workers_survive_injected_write_errors(tmp_path, scene_dir, mo
         tmp_path / "data", store, ["cpu"], runner=lambda *a: ran.append(a[0]) or a[1].mkdir() or True, retry_wait_s=0.05
     )
     monkeypatch.setattr(store, "require_scene", lambda rig, scene_id: tmp_path)
-    record, _ = queue.submit("default", "synthetic-1", pb.SolveOptions(iterations=1))
+    record, _ = queue.submit("default", "synthetic-1", SolveRequest(SolveOptions(iterations=1)))
     queue.start()
     deadline = time.monotonic() + 30
     while queue.get("default", record.job_id).state != "finished" and time.monotonic() < deadline:

@@ -88,3 +88,16 @@ def test_every_field_has_a_flag_with_its_help_and_unit():
         spec = f.metadata["spec"]
         assert (spec.flag or "--" + f.name.replace("_", "-")) in text, f.name
         assert spec.help and (not spec.unit or spec.unit in text)
+
+
+def test_a_job_record_written_as_the_wire_json_reads_back():
+    """The job queue records a request as the wire message's JSON; records written before a field existed
+    (a subset of keys) read with the defaults, and a hostile record is an InputError."""
+    from defocus_common.errors import InputError
+    from defocus_common.wire import request_from_json, request_to_json
+
+    request = SolveRequest(SolveOptions(**CHANGED), prior="marigold-lcm", blurred="all", eval_range_m=(0.2, 9.0))
+    assert request_from_json(request_to_json(request)) == request
+    assert request_from_json({"iterations": 7, "seed": "3"}) == SolveRequest(SolveOptions(iterations=7, seed=3))
+    with pytest.raises(InputError, match="options"):
+        request_from_json({"iterations": "many"})

@@ -27,13 +27,10 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from google.protobuf import json_format
-
-from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.files import fsync_dir, write_atomic
 from defocus_common.ids import SceneId, shown
 from defocus_common.solve_options import SolveRequest
-from defocus_common.wire import request_from_proto
+from defocus_common.wire import request_from_json, request_to_json
 from depth_server.service.errors import (
     FailedPrecondition,
     InvalidArgument,
@@ -58,7 +55,7 @@ class JobRecord:
     job_id: str
     rig: str
     scene_id: str
-    options: dict[str, Any]  # the wire SolveOptions as JSON
+    options: dict[str, Any]  # the solve request as JSON (defocus_common.wire.request_to_json)
     state: str = "queued"
     created_at: float = field(default_factory=time.time)
     started_at: float | None = None
@@ -266,12 +263,8 @@ class JobQueue:
 
     # --- requests -----------------------------------------------------------------------------
 
-    def submit(self, rig: str, scene_id: SceneId, options: pb.SolveOptions) -> tuple[JobRecord, int]:
+    def submit(self, rig: str, scene_id: SceneId, request: SolveRequest) -> tuple[JobRecord, int]:
         """Queue a job; returns its record and queue position."""
-        try:
-            request = request_from_proto(options, self.marigold)
-        except ValueError as error:
-            raise InvalidArgument(f"options: {error}") from None
         if request.prior == "marigold-lcm" and not self.marigold:
             raise FailedPrecondition("this server has no Marigold-LCM weights (start it with --marigold PATH)")
         self.scenes.require_scene(rig, scene_id)
@@ -288,7 +281,7 @@ class JobQueue:
                 job_id=uuid.uuid4().hex,
                 rig=rig,
                 scene_id=str(scene_id),
-                options=json_format.MessageToDict(options, preserving_proto_field_name=True),
+                options=request_to_json(request),
                 iterations=request.options.iterations,
             )
             self._save(record)
@@ -441,7 +434,7 @@ class JobQueue:
 
         outcome: dict[str, Any]
         try:
-            request = request_from_proto(json_format.ParseDict(record.options, pb.SolveOptions()), self.marigold)
+            request = request_from_json(record.options, self.marigold)
             scene_dir = self.scenes.require_scene(record.rig, SceneId(record.scene_id))
             if self.runner(scene_dir, tmp, request, device, progress, should_stop):
                 outcome = {"state": "finished"}

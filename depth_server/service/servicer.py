@@ -17,9 +17,10 @@ import grpc
 
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
+from defocus_common.errors import InputError
 from defocus_common.ids import IdError, RigName, SceneId
 from defocus_common.results import result_paths
-from defocus_common.wire import CHUNK_BYTES
+from defocus_common.wire import CHUNK_BYTES, request_from_proto
 from depth_server.service import errors
 from depth_server.service.auth import Authenticator
 from depth_server.service.errors import redact
@@ -209,7 +210,11 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
     async def SubmitJob(self, request: pb.SubmitJobRequest, context) -> pb.JobStatus:
         rig = await self._rig(context)
         scene_id = SceneId(request.scene_id)
-        record, position = await asyncio.to_thread(self.jobs.submit, rig, scene_id, request.options)
+        try:
+            solve_request = request_from_proto(request.options)
+        except InputError as error:
+            raise errors.InvalidArgument(f"options: {error}") from None
+        record, position = await asyncio.to_thread(self.jobs.submit, rig, scene_id, solve_request)
         return status_message(record, position)
 
     @rpc
