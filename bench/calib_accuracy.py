@@ -15,12 +15,12 @@ import numpy as np
 
 from calib.detect import detect_folder
 from calib.solve import calibrate_camera, calibrate_pose
-from defocus_common.calibration import rotation_angle_deg
 from tests.test_calibration import DSLR_K, RIG, RS_K, SPEC, write_views
 
 
 def _errors(pose) -> str:
-    return f"{1000 * np.linalg.norm(pose.t - RIG.t):.2f} mm, {rotation_angle_deg(pose.R @ RIG.R.T):.3f}°"
+    got, want = pose.realsense_from_dslr, RIG.from_dslr
+    return f"{1000 * np.linalg.norm(got.t - want.t):.2f} mm, {want.inverse().then(got).angle_deg:.3f}°"
 
 
 def main() -> None:

@@ -86,7 +86,7 @@ def _solve(args: argparse.Namespace) -> int:
 
 
 def _check(args: argparse.Namespace) -> int:
-    from defocus_common.calibration import read_calibration, rotation_angle_deg
+    from defocus_common.calibration import read_calibration
 
     cal = read_calibration(args.file)
     for what, cam in (("dslr", cal.dslr), ("realsense_color", cal.realsense_color)):
@@ -95,10 +95,11 @@ def _check(args: argparse.Namespace) -> int:
         rms_text = "" if rms is None else f", RMS {rms:.3f} px"
         print(f"{what}: {cam.size[0]}×{cam.size[1]}, fx {k[0, 0]:.2f}, fy {k[1, 1]:.2f}, "
               f"c ({k[0, 2]:.1f}, {k[1, 2]:.1f}), k1 {cam.dist[0]:+.4f}{rms_text}")  # fmt: skip
-    centre = -cal.R.T @ cal.t
-    print(f"realsense_from_dslr: {rotation_angle_deg(cal.R):.2f}° rotation, RealSense centre at "
+    pose = cal.realsense_from_dslr
+    centre = pose.inverse().t
+    print(f"realsense_from_dslr: {pose.angle_deg:.2f}° rotation, RealSense centre at "
           f"({', '.join(f'{v * 1000:.1f}' for v in centre)}) mm in DSLR coordinates, baseline "
-          f"{np.linalg.norm(cal.t) * 1000:.1f} mm")  # fmt: skip
+          f"{np.linalg.norm(pose.t) * 1000:.1f} mm")  # fmt: skip
     print(f"{args.file}: valid (version {cal.doc['version']})")
     return 0
 

@@ -12,7 +12,8 @@ import numpy as np
 
 from calib.board import BoardSpec
 from calib.detect import MIN_CORNERS, Detection, detect_folder
-from defocus_common.calibration import CALIBRATION_VERSION, camera_json, parse_calibration
+from defocus_common.calibration import CALIBRATION_VERSION, parse_calibration
+from defocus_common.camera import PinholeCamera, RigidTransform
 from defocus_common.errors import InputError
 
 MIN_VIEWS = 4
@@ -38,18 +39,17 @@ class CameraResult:
     outliers: list[str] = field(default_factory=list)
 
     def to_json(self, **extra: Any) -> dict[str, Any]:
-        return camera_json(
-            self.K, self.dist, self.size, rms_px=self.rms_px, per_view_rms_px=self.per_view_rms_px,
-            outliers=self.outliers, **extra,
-        )  # fmt: skip
+        return PinholeCamera(self.K, self.dist, self.size).to_json(
+            rms_px=self.rms_px, per_view_rms_px=self.per_view_rms_px, outliers=self.outliers, **extra
+        )
 
 
 @dataclass
 class PoseResult:
-    """X_rs = R · X_dslr + t (metres), from ``views`` both cameras saw; RMS in the RealSense, pixels."""
+    """``realsense_from_dslr`` (X_rs = R · X_dslr + t, metres), from the views both cameras saw; RMS in the
+    RealSense, pixels."""
 
-    R: np.ndarray
-    t: np.ndarray
+    realsense_from_dslr: RigidTransform
     rms_px: float
     per_view_rms_px: dict[str, float]
 
@@ -142,7 +142,7 @@ def calibrate_pose(
         r_board = rotation @ cv2.Rodrigues(r)[0]
         projected, _ = cv2.projectPoints(obj, cv2.Rodrigues(r_board)[0], rotation @ t + translation, rs.K, rs.dist)
         per_view[name] = _rms(projected.reshape(-1, 2) - img_b)
-    return PoseResult(rotation, translation.reshape(3), float(rms), per_view), dslr, rs
+    return PoseResult(RigidTransform(rotation, translation.reshape(3)), float(rms), per_view), dslr, rs
 
 
 def _refined(camera: CameraResult, detections: dict[str, Detection], k: np.ndarray, dist: np.ndarray) -> CameraResult:
@@ -182,7 +182,7 @@ def solve_rig(
         report.extend(f"{what}: view {n} is an outlier (RMS {cam.per_view_rms_px[n]:.2f} px)" for n in cam.outliers)
     report.append(
         f"pose: {len(pose.per_view_rms_px)} common views, RMS {pose.rms_px:.3f} px, "
-        f"baseline {np.linalg.norm(pose.t) * 1000:.1f} mm"
+        f"baseline {np.linalg.norm(pose.realsense_from_dslr.t) * 1000:.1f} mm"
     )
     rs_extra = {} if sdk_color is None else {"compared_with_sdk": _sdk_comparison(sdk_color, rs)}
     if sdk_color is not None:
@@ -196,8 +196,8 @@ def solve_rig(
         "dslr": dslr.to_json(),
         "realsense_color": rs.to_json(**rs_extra),
         "realsense_from_dslr": {
-            "R": pose.R.tolist(),
-            "t": pose.t.tolist(),
+            "R": pose.realsense_from_dslr.R.tolist(),
+            "t": pose.realsense_from_dslr.t.tolist(),
             "rms_px": pose.rms_px,
             "per_view_rms_px": pose.per_view_rms_px,
         },

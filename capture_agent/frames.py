@@ -295,9 +295,7 @@ def assemble_scene(
         realsense = RealSenseInfo(
             "realsense_depth.npy", {"fx": d.fx, "fy": d.fy, "cx": d.cx, "cy": d.cy}, "m", view,
             distortion={"model": d.model, "coeffs": [float(c) for c in d.coeffs]},
-            depth_to_color=None if extrinsics is None else {
-                "rotation": [list(map(float, r)) for r in extrinsics.rotation],
-                "translation_m": [float(v) for v in extrinsics.translation_m]},
+            depth_to_color=None if extrinsics is None else extrinsics.to_json(),
         )  # fmt: skip
         depth_array = depth.depth_m
         capture["realsense"] = {

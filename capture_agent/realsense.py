@@ -14,8 +14,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from defocus_common.camera import PinholeCamera, RigidTransform
 from defocus_common.errors import InputError
-from defocus_common.reproject import pinhole_matrix
 
 DEFAULT_FRAMES = 60
 FILTERS = ("spatial", "temporal")
@@ -39,17 +39,10 @@ class Intrinsics:
     coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     @property
-    def matrix(self) -> np.ndarray:
-        """K, 3×3."""
-        return pinhole_matrix(self.fx, self.fy, self.cx, self.cy)
-
-
-@dataclass(frozen=True)
-class Extrinsics:
-    """A rigid transform p_to = R · p_from + t; R row-major 3×3, t in metres."""
-
-    rotation: tuple[tuple[float, float, float], ...]
-    translation_m: tuple[float, float, float]
+    def camera(self) -> PinholeCamera:
+        """As a :class:`PinholeCamera` (the coefficients applied where the model is OpenCV's Brown–Conrady)."""
+        dist = self.coeffs if self.model == "brown_conrady" else None
+        return PinholeCamera.from_intrinsics(self.fx, self.fy, self.cx, self.cy, (self.width, self.height), dist)
 
 
 @dataclass(frozen=True)
@@ -58,7 +51,7 @@ class StreamInfo:
     depth_scale_m: float
     depth: Intrinsics
     color: Intrinsics | None
-    depth_to_color: Extrinsics | None
+    depth_to_color: RigidTransform | None
     registered_to_dslr: bool = False
     """True when the frames are already in the DSLR's view (the simulator); a real RealSense is not."""
 
@@ -85,7 +78,7 @@ class DepthCapture:
             "valid_fraction": float((self.depth_m > 0).mean()),
             "depth_intrinsics": asdict(self.stream.depth),
             "color_intrinsics": None if self.stream.color is None else asdict(self.stream.color),
-            "depth_to_color": None if self.stream.depth_to_color is None else asdict(self.stream.depth_to_color),
+            "depth_to_color": None if self.stream.depth_to_color is None else self.stream.depth_to_color.to_json(),
         }
 
 
@@ -156,10 +149,10 @@ def _intrinsics(rs: Any, profile: Any) -> Intrinsics:
     return Intrinsics(i.width, i.height, i.fx, i.fy, i.ppx, i.ppy, model, tuple(float(c) for c in i.coeffs))
 
 
-def _extrinsics(e: Any) -> Extrinsics:
+def _extrinsics(e: Any) -> RigidTransform:
     r = [float(v) for v in e.rotation]  # the SDK stores R column-major
     rows = tuple(tuple(r[col * 3 + row] for col in range(3)) for row in range(3))
-    return Extrinsics(rotation=rows, translation_m=tuple(float(v) for v in e.translation))
+    return RigidTransform(np.asarray(rows, np.float64), np.asarray([float(v) for v in e.translation], np.float64))
 
 
 class RealSenseCamera:

@@ -17,13 +17,13 @@ Extra keys (per-view residuals, the SDK's intrinsics for comparison, ...) are al
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from defocus_common.camera import PinholeCamera, RigidTransform
 from defocus_common.errors import InputError
 
 CALIBRATION_VERSION = 1
@@ -35,28 +35,12 @@ class CalibrationError(InputError):
 
 
 @dataclass(frozen=True)
-class CameraModel:
-    """Pinhole intrinsics ``K`` (3×3), distortion ``dist`` (5,), at image ``size`` (width, height)."""
-
-    K: np.ndarray
-    dist: np.ndarray
-    size: tuple[int, int]
-
-    def scaled_to(self, size: tuple[int, int]) -> CameraModel:
-        """The same camera imaged at another resolution (a resampled image): x' = (x + ½) · s − ½."""
-        sx, sy = size[0] / self.size[0], size[1] / self.size[1]
-        k = self.K.copy()
-        k[0, 0], k[0, 1], k[0, 2] = k[0, 0] * sx, k[0, 1] * sx, (k[0, 2] + 0.5) * sx - 0.5
-        k[1, 1], k[1, 2] = k[1, 1] * sy, (k[1, 2] + 0.5) * sy - 0.5
-        return CameraModel(k, self.dist.copy(), (int(size[0]), int(size[1])))
-
-
-@dataclass(frozen=True)
 class RigCalibration:
-    dslr: CameraModel
-    realsense_color: CameraModel
-    R: np.ndarray
-    t: np.ndarray
+    """Both cameras and the pose between them (X_rs = R · X_dslr + t); ``doc`` the file as read."""
+
+    dslr: PinholeCamera
+    realsense_color: PinholeCamera
+    realsense_from_dslr: RigidTransform
     doc: dict[str, Any]
 
 
@@ -72,7 +56,7 @@ def _matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
     return array
 
 
-def _camera(doc: dict[str, Any], key: str) -> CameraModel:
+def _camera(doc: dict[str, Any], key: str) -> PinholeCamera:
     cam = doc.get(key)
     if not isinstance(cam, dict):
         raise CalibrationError(f"calibration: {key} is missing (an object with K, dist, size)")
@@ -89,7 +73,7 @@ def _camera(doc: dict[str, Any], key: str) -> CameraModel:
     size = cam["size"]
     if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
         raise CalibrationError(f"calibration: {key}.size must be [width, height] in pixels, got {size!r}")
-    return CameraModel(k, dist, (size[0], size[1]))
+    return PinholeCamera(k, dist, (size[0], size[1]))
 
 
 def parse_calibration(doc: Any) -> RigCalibration:
@@ -115,7 +99,7 @@ def parse_calibration(doc: Any) -> RigCalibration:
     t = _matrix(pose["t"], (3,), "realsense_from_dslr.t")
     if np.linalg.norm(t) > 10.0:
         raise CalibrationError(f"calibration: realsense_from_dslr.t is {np.linalg.norm(t):.1f} m long: metres expected")
-    return RigCalibration(dslr, rs, rotation, t, doc)
+    return RigCalibration(dslr, rs, RigidTransform(rotation, t), doc)
 
 
 def read_calibration(path: str | Path) -> RigCalibration:
@@ -127,14 +111,3 @@ def read_calibration(path: str | Path) -> RigCalibration:
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise CalibrationError(f"calibration file {path} is not JSON: {error}") from None
     return parse_calibration(doc)
-
-
-def camera_json(K: np.ndarray, dist: np.ndarray, size: tuple[int, int], **extra: Any) -> dict[str, Any]:
-    """A camera entry of the calibration document."""
-    return {"K": np.asarray(K, float).tolist(), "dist": np.asarray(dist, float).ravel().tolist(),
-            "size": [int(size[0]), int(size[1])], **extra}  # fmt: skip
-
-
-def rotation_angle_deg(r: np.ndarray) -> float:
-    """The angle of a rotation matrix, degrees."""
-    return math.degrees(math.acos(float(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))

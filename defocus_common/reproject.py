@@ -11,11 +11,6 @@ import numpy as np
 from defocus_common.errors import InputError
 
 
-def pinhole_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """The 3×3 intrinsic matrix K of a pinhole camera (pixels; no skew)."""
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-
-
 def pixel_rays(k: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Rays (x/z, y/z) of every pixel centre of a pinhole camera ``k`` at ``size`` (w, h): [h, w, 2]."""
     w, h = size

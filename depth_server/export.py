@@ -6,30 +6,29 @@ from pathlib import Path
 
 import numpy as np
 
-from defocus_common.calibration import CameraModel, parse_calibration
+from defocus_common.calibration import parse_calibration
+from defocus_common.camera import PinholeCamera
 from defocus_common.errors import InputError
-from defocus_common.reproject import pinhole_matrix
 from defocus_common.sample import linear_to_srgb8
 from defocus_common.scene import SceneInfo
-from depth_server.evaluation.reproject import undistorted_rays
 
 
-def dslr_camera(info: SceneInfo, size: tuple[int, int]) -> CameraModel:
+def dslr_camera(info: SceneInfo, size: tuple[int, int]) -> PinholeCamera:
     """The DSLR at the working resolution: from the rig calibration where the scene has one, else the thin
     lens's pinhole (fx = fy = f / s, principal point at the centre, no distortion)."""
     if info.calibration is not None:
         return parse_calibration(info.calibration).dslr.scaled_to(size)
     f = info.lens.focal_length_m / info.lens.pixel_pitch_m
     w, h = size
-    return CameraModel(pinhole_matrix(f, f, (w - 1) / 2.0, (h - 1) / 2.0), np.zeros(5), size)
+    return PinholeCamera.from_intrinsics(f, f, (w - 1) / 2.0, (h - 1) / 2.0, size)
 
 
-def write_ply(path: Path, depth_m: np.ndarray, aif_linear: np.ndarray, camera: CameraModel) -> int:
+def write_ply(path: Path, depth_m: np.ndarray, aif_linear: np.ndarray, camera: PinholeCamera) -> int:
     """Write every pixel with depth as a point (x right, y down, z forward, metres) coloured by the sRGB
     AIF image. Binary little-endian PLY: float x, y, z; uchar red, green, blue. Returns the point count."""
     depth = np.asarray(depth_m, np.float64)
     valid = np.isfinite(depth) & (depth > 0)
-    rays = undistorted_rays(camera)[valid]
+    rays = camera.rays()[valid]
     z = depth[valid]
     colour = linear_to_srgb8(np.asarray(aif_linear) / max(float(np.percentile(aif_linear, 99.5)), 1e-6))[valid]
     vertex = np.empty(len(z), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])

@@ -146,7 +146,7 @@ def close_cracks(depth_m: np.ndarray, footprint_px: float) -> np.ndarray:
 def realsense_panel(scene: Scene, size_hw: tuple[int, int]) -> RealSensePanel | None:
     """The scene's RealSense depth in the DSLR view at ``size_hw`` (H, W), or None without RealSense depth."""
     from defocus_common.calibration import parse_calibration
-    from depth_server.evaluation.reproject import realsense_in_dslr, realsense_view
+    from depth_server.evaluation.alignment import realsense_in_dslr, realsense_view
 
     info, rs = scene.info, scene.realsense_depth_m
     if rs is None:

@@ -11,8 +11,8 @@ import torch
 from defocus_common.errors import InputError
 from defocus_common.scene import FrameInfo, Scene
 from defocus_common.solve_options import SolveRequest
+from depth_server.evaluation.alignment import AlignedDepth, align_for_metrics
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
-from depth_server.evaluation.reproject import AlignedDepth, align_for_metrics
 from depth_server.prior.base import DepthPrior
 from depth_server.solve import BlurredFrame, Progress, SolveResult, solve
 
@@ -77,7 +77,7 @@ def solve_scene(
     empty_text_embedding: torch.Tensor | None = None,
 ) -> SceneSolve:
     """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view, or in the
-    RealSense's own view together with a rig calibration (:mod:`depth_server.evaluation.reproject`)."""
+    RealSense's own view together with a rig calibration (:mod:`depth_server.evaluation.alignment`)."""
     frames, weights = request.frames_of(scene.info)
     torch_device = resolve_device(device)
     aif = _tensor(scene.aif_image, torch_device)

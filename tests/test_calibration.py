@@ -12,7 +12,7 @@ from calib.cli import main
 from calib.detect import ViewRejected, detect, read_gray
 from calib.solve import CalibrationFailed, calibrate_camera
 from capture_agent.sim.realsense import RealSensePose
-from defocus_common.calibration import read_calibration, rotation_angle_deg
+from defocus_common.calibration import read_calibration
 
 SPEC = BoardSpec()
 PX_PER_M = 6000.0  # the board image: 1680×1200 px
@@ -58,7 +58,8 @@ def write_views(root, count=15, seed=0):
     board = SPEC.image(PX_PER_M)
     for i, (rotation, translation) in enumerate(views(count, seed)):
         cv2.imwrite(str(root / "dslr" / f"view{i:02d}.png"), render(board, DSLR_K, DSLR_SIZE, rotation, translation))
-        rs_rotation, rs_translation = RIG.R @ rotation, RIG.R @ translation + RIG.t
+        pose = RIG.from_dslr
+        rs_rotation, rs_translation = pose.R @ rotation, pose.R @ translation + pose.t
         cv2.imwrite(
             str(root / "realsense" / f"view{i:02d}.png"), render(board, RS_K, RS_SIZE, rs_rotation, rs_translation)
         )
@@ -90,8 +91,9 @@ def test_solve_recovers_intrinsics_and_pose(view_folders, tmp_path, capsys):
         edge = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [w / 2, 0], [0, h / 2]], np.float64)
         ideal = cv2.undistortPoints(edge.reshape(-1, 1, 2), got.K, got.dist, P=got.K).reshape(-1, 2)
         assert np.abs(ideal - edge).max() < 0.0015 * np.hypot(w, h)  # ≤ 3 px at the very corners of 1800×1200
-    assert np.linalg.norm(cal.t - RIG.t) < 0.0005  # 0.5 mm
-    assert rotation_angle_deg(cal.R @ RIG.R.T) < 0.08
+    error = RIG.from_dslr.inverse().then(cal.realsense_from_dslr)  # identity when exact
+    assert np.linalg.norm(cal.realsense_from_dslr.t - RIG.from_dslr.t) < 0.0005  # 0.5 mm
+    assert error.angle_deg < 0.08
     doc = json.loads(out.read_text())
     assert doc["dslr"]["rms_px"] < 0.5 and set(doc["dslr"]["per_view_rms_px"]) == {f"view{i:02d}" for i in range(15)}
     assert doc["board"] == SPEC.to_json() and "dslr/view99" in doc["rejected_views"]
@@ -109,7 +111,8 @@ def test_the_joint_refinement_pins_the_pose(tmp_path, capsys):
     out = tmp_path / "rig.json"
     assert main(["solve", "--dslr", str(root / "dslr"), "--realsense", str(root / "realsense"), "-o", str(out)]) == 0
     cal = read_calibration(out)
-    assert np.linalg.norm(cal.t - RIG.t) < 0.0005 and rotation_angle_deg(cal.R @ RIG.R.T) < 0.08
+    got, want = cal.realsense_from_dslr, RIG.from_dslr
+    assert np.linalg.norm(got.t - want.t) < 0.0005 and want.inverse().then(got).angle_deg < 0.08
     for got, want in ((cal.dslr.K, DSLR_K), (cal.realsense_color.K, RS_K)):
         assert abs(got[0, 0] / want[0, 0] - 1) < 0.001 and abs(got[1, 1] / want[1, 1] - 1) < 0.001
 

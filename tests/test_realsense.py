@@ -119,6 +119,10 @@ class Injecting:
         self.backend.stop()
 
 
+def meta_rotation(result):
+    return [[round(v) for v in row] for row in result.metadata()["depth_to_color"]["rotation"]]
+
+
 def test_software_device_averaging_and_calibration_export():
     from capture_agent.realsense import RealSenseCamera
 
@@ -141,8 +145,9 @@ def test_software_device_averaging_and_calibration_export():
     assert info.depth.model == "brown_conrady"
     assert info.depth.coeffs == pytest.approx((0.1, -0.05, 0.0, 0.0, 0.01), rel=1e-6)
     assert info.color.fx == pytest.approx(60.0)
-    np.testing.assert_allclose(info.depth_to_color.rotation, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-7)
-    assert info.depth_to_color.translation_m == pytest.approx((0.015, 0.0, 0.0))
+    np.testing.assert_allclose(info.depth_to_color.R, [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-7)
+    np.testing.assert_allclose(info.depth_to_color.t, [0.015, 0.0, 0.0], atol=1e-7)
+    assert meta_rotation(result) == [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
     meta = result.metadata()
     assert meta["frames_averaged"] == 20 and meta["depth_intrinsics"]["width"] == W
 

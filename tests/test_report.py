@@ -12,7 +12,6 @@ from capture_agent.capture import capture_into
 from capture_agent.sim.rig import simulated_rig
 from capture_agent.sim.scene import sample_sim_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
-from depth_server.evaluation.reproject import undistorted_rays
 from depth_server.export import dslr_camera, read_ply
 from depth_server.results import solve_scene_dir
 from tests.agent_helpers import BRACKET
@@ -54,7 +53,7 @@ def test_point_cloud_reads_back_on_the_camera_rays(solved):
     from defocus_common.scene import read_scene
 
     info = read_scene(root / "scene").info
-    rays = undistorted_rays(dslr_camera(info, (160, 120))).reshape(-1, 2)
+    rays = dslr_camera(info, (160, 120)).rays().reshape(-1, 2)
     np.testing.assert_allclose(points["x"] / points["z"], rays[:, 0], atol=1e-5)
     np.testing.assert_allclose(points["y"] / points["z"], rays[:, 1], atol=1e-5)
     assert points["r"].max() > 100  # coloured from the AIF, not black

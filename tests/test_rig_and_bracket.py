@@ -15,6 +15,7 @@ from capture_agent.rig import RigFileError, parse_rig, read_rig
 from capture_agent.sim.camera import EXPOSURES_S, F_NUMBERS, ISOS
 from capture_agent.sim.realsense import RealSensePose
 from capture_agent.sim.rig import simulated_rig
+from defocus_common.camera import PinholeCamera
 from defocus_common.scene import read_scene
 from tests.agent_helpers import BRACKET, flat_scene
 
@@ -57,7 +58,7 @@ def test_rig_file_round_trip(tmp_path):
         rig.calibration()  # a broken calibration is refused before anything is captured with it
     doc = RealSensePose.mounted(
         (0.03, -0.07, 0.0), (0.0, 0.0, 0.0), Intrinsics(64, 48, 50, 50, 31.5, 23.5)
-    ).calibration(np.diag([100.0, 100.0, 1.0]), (128, 96))
+    ).calibration(PinholeCamera(np.diag([100.0, 100.0, 1.0]), np.zeros(5), (128, 96)))
     (tmp_path / "rig.json").write_text(json.dumps(doc))
     assert rig.calibration() == doc
 

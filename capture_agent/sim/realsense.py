@@ -10,7 +10,8 @@ from scipy import ndimage
 
 from capture_agent.realsense import Intrinsics, StreamInfo
 from capture_agent.sim.scene import SimScene
-from defocus_common.reproject import pixel_rays, reproject_depth
+from defocus_common.camera import PinholeCamera, RigidTransform
+from defocus_common.reproject import reproject_depth
 from defocus_common.sample import linear_to_srgb8
 
 DEPTH_SCALE_M = 0.001
@@ -18,10 +19,9 @@ DEPTH_SCALE_M = 0.001
 
 @dataclass(frozen=True)
 class RealSensePose:
-    """Where the RealSense sits on the rig: X_rs = R · X_dslr + t (metres), and its pinhole intrinsics."""
+    """Where the RealSense sits on the rig (``from_dslr``: X_rs = R · X_dslr + t, metres) and its intrinsics."""
 
-    R: np.ndarray
-    t: np.ndarray
+    from_dslr: RigidTransform
     intrinsics: Intrinsics
 
     @classmethod
@@ -30,27 +30,20 @@ class RealSensePose:
     ) -> RealSensePose:
         """A RealSense whose centre is at ``position_m`` in DSLR coordinates (x right, y down, z forward),
         turned by the rotation vector ``rotation_deg`` (axis × angle, degrees)."""
-        vector = np.radians(np.asarray(rotation_deg, np.float64))
-        angle = float(np.linalg.norm(vector))
-        r = np.eye(3)
-        if angle > 0:
-            k = vector / angle
-            cross = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-            r = np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * cross @ cross
-        return cls(r, -r @ np.asarray(position_m, np.float64), intrinsics)
+        return cls(RigidTransform.mounted(position_m, rotation_deg), intrinsics)
 
-    def calibration(self, dslr_k: np.ndarray, dslr_size: tuple[int, int]) -> dict:
+    def calibration(self, dslr: PinholeCamera) -> dict:
         """The rig calibration file a perfect ``rig-calib`` run would write for this rig."""
-        from defocus_common.calibration import CALIBRATION_VERSION, camera_json
+        from defocus_common.calibration import CALIBRATION_VERSION
 
-        i = self.intrinsics
+        pose = self.from_dslr
         return {
             "version": CALIBRATION_VERSION,
             "units": "m",
             "source": "simulated rig (exact)",
-            "dslr": camera_json(dslr_k, np.zeros(5), dslr_size),
-            "realsense_color": camera_json(i.matrix, np.zeros(5), (i.width, i.height)),
-            "realsense_from_dslr": {"R": self.R.tolist(), "t": self.t.tolist()},
+            "dslr": dslr.to_json(),
+            "realsense_color": self.intrinsics.camera.to_json(),
+            "realsense_from_dslr": {"R": np.asarray(pose.R).tolist(), "t": np.asarray(pose.t).tolist()},
         }
 
 
@@ -78,8 +71,9 @@ class SimulatedRealSense:
             self.true_depth_m = measured.astype(np.float32)
         else:
             i = pose.intrinsics
-            rays = pixel_rays(scene.matrix, scene.size)
-            self.true_depth_m = reproject_depth(measured, rays, pose.R, pose.t, i.matrix, (i.width, i.height))
+            rays = scene.camera.rays()
+            to_rs = pose.from_dslr
+            self.true_depth_m = reproject_depth(measured, rays, to_rs.R, to_rs.t, i.camera.K, (i.width, i.height))
         depth = self.true_depth_m
         jump_y = np.abs(np.diff(depth, axis=0, append=depth[-1:]))
         jump_x = np.abs(np.diff(depth, axis=1, append=depth[:, -1:]))

@@ -4,14 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 
-import numpy as np
-
 from capture_agent.capture import CaptureSettings
 from capture_agent.rig import BracketConfig
 from capture_agent.sim.camera import SimulatedCamera
 from capture_agent.sim.realsense import RealSensePose, SimulatedRealSense, default_pose
 from capture_agent.sim.scene import SimScene
-from defocus_common.calibration import CameraModel
 
 
 def simulated_rig(
@@ -46,8 +43,8 @@ def simulated_rig(
         depth = SimulatedRealSense(scene, pose=pose, seed=seed + 1)
         if pose is not None:
             w, h = scene.size
-            sensor = CameraModel(scene.matrix, np.zeros(5), (w, h)).scaled_to((2 * w, 2 * h))
-            calibration = pose.calibration(sensor.K, sensor.size)
+            sensor = scene.camera.scaled_to((2 * w, 2 * h))
+            calibration = pose.calibration(sensor)
     settings = CaptureSettings(
         bracket=dataclasses.replace(bracket, working_resolution=None),
         focal_length_m=focal_length_m,

@@ -10,8 +10,8 @@ from PIL import Image
 
 from capture_agent.depth_file import load_depth_map, load_srgb
 from capture_agent.raw import area_resize
+from defocus_common.camera import PinholeCamera
 from defocus_common.errors import InputError
-from defocus_common.reproject import pinhole_matrix
 from defocus_common.sample import fill_invalid_nearest, load_sample_scene, sample_dir
 
 
@@ -35,9 +35,9 @@ class SimScene:
     cy: float
 
     @property
-    def matrix(self) -> np.ndarray:
-        """The DSLR's K at this resolution, 3×3."""
-        return pinhole_matrix(self.fx, self.fy, self.cx, self.cy)
+    def camera(self) -> PinholeCamera:
+        """The DSLR at this resolution (no distortion)."""
+        return PinholeCamera.from_intrinsics(self.fx, self.fy, self.cx, self.cy, self.size)
 
     @property
     def size(self) -> tuple[int, int]:

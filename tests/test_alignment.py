@@ -8,16 +8,11 @@ import pytest
 
 from capture_agent.realsense import Intrinsics
 from capture_agent.sim.realsense import RealSensePose
-from defocus_common.calibration import CalibrationError, CameraModel, parse_calibration, rotation_angle_deg
+from defocus_common.calibration import CalibrationError, parse_calibration
+from defocus_common.camera import PinholeCamera, RigidTransform
 from defocus_common.reproject import pixel_rays
+from depth_server.evaluation.alignment import RealSenseView, prediction_in_realsense, realsense_in_dslr
 from depth_server.evaluation.metrics import depth_metrics
-from depth_server.evaluation.reproject import (
-    RealSenseView,
-    prediction_in_realsense,
-    realsense_in_dslr,
-    undistort_depth,
-    undistorted_rays,
-)
 
 DSLR_K = np.array([[300.0, 0.0, 95.5], [0.0, 300.0, 63.5], [0.0, 0.0, 1.0]])
 DSLR_SIZE = (192, 128)
@@ -38,7 +33,8 @@ def plane_depth(k, size, rotation=None, translation=None):
 
 
 def calibration(dist=(0.0,) * 5):
-    doc = POSE.calibration(DSLR_K * [[2], [2], [1]] + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]], (384, 256))
+    full = DSLR_K * [[2], [2], [1]] + [[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]]
+    doc = POSE.calibration(PinholeCamera(full, np.zeros(5), (384, 256)))
     doc["dslr"]["dist"] = list(dist)
     return parse_calibration(doc)
 
@@ -48,8 +44,9 @@ def test_perfect_and_scaled_predictions_against_an_analytic_plane():
     # the stored DSLR model is at 2× (full resolution); the evaluation rescales it to the working size
     np.testing.assert_allclose(cal.dslr.scaled_to(DSLR_SIZE).K, DSLR_K, atol=1e-12)
     pred = plane_depth(DSLR_K, DSLR_SIZE).astype(np.float32)
-    view = RealSenseView(CameraModel(RS_K, np.zeros(5), (RS.width, RS.height)), cal.R, cal.t)
-    truth = plane_depth(RS_K, (RS.width, RS.height), cal.R, cal.t)
+    pose = cal.realsense_from_dslr
+    view = RealSenseView(PinholeCamera(RS_K, np.zeros(5), (RS.width, RS.height)), pose)
+    truth = plane_depth(RS_K, (RS.width, RS.height), pose.R, pose.t)
     seen = prediction_in_realsense(pred, cal, view)
     covered = seen > 0
     assert covered.mean() > 0.3  # the DSLR's narrower view covers the middle of the RealSense's
@@ -60,8 +57,8 @@ def test_perfect_and_scaled_predictions_against_an_analytic_plane():
 
 
 def test_distorted_dslr_rays_invert_opencv_projection():
-    camera = CameraModel(DSLR_K, np.array([-0.25, 0.08, 0.001, -0.002, 0.0]), DSLR_SIZE)
-    rays = undistorted_rays(camera).reshape(-1, 2)
+    camera = PinholeCamera(DSLR_K, np.array([-0.25, 0.08, 0.001, -0.002, 0.0]), DSLR_SIZE)
+    rays = camera.rays().reshape(-1, 2)
     pixels, _ = cv2.projectPoints(np.c_[rays, np.ones(len(rays))], np.zeros(3), np.zeros(3), camera.K, camera.dist)
     grid = np.stack(np.meshgrid(np.arange(192.0), np.arange(128.0)), -1).reshape(-1, 2)
     np.testing.assert_allclose(pixels.reshape(-1, 2), grid, atol=1e-6)
@@ -69,16 +66,16 @@ def test_distorted_dslr_rays_invert_opencv_projection():
 
 def test_undistorting_realsense_depth_recovers_the_pinhole_image():
     dist = np.array([0.12, -0.05, 0.0, 0.0, 0.0])
-    camera = CameraModel(RS_K, dist, (RS.width, RS.height))
+    camera = PinholeCamera(RS_K, dist, (RS.width, RS.height))
     pinhole = plane_depth(RS_K, camera.size).astype(np.float32)
     # the distorted image: each distorted pixel shows the pinhole pixel its undistorted ray hits
-    rays = undistorted_rays(camera)
+    rays = camera.rays()
     u = np.rint(RS_K[0, 0] * rays[..., 0] + RS_K[0, 2]).astype(int)
     v = np.rint(RS_K[1, 1] * rays[..., 1] + RS_K[1, 2]).astype(int)
     inside = (u >= 0) & (u < RS.width) & (v >= 0) & (v < RS.height)
     distorted = np.zeros_like(pinhole)
     distorted[inside] = pinhole[v[inside], u[inside]]
-    recovered = undistort_depth(distorted, camera)
+    recovered = camera.undistort_depth(distorted)
     both = (recovered > 0) & (pinhole > 0)
     assert both.mean() > 0.8
     np.testing.assert_allclose(recovered[both], pinhole[both], rtol=0.01)
@@ -86,17 +83,18 @@ def test_undistorting_realsense_depth_recovers_the_pinhole_image():
 
 def test_realsense_into_the_dslr_view_for_overlays():
     cal = calibration(dist=(-0.1, 0.02, 0.0, 0.0, 0.0))
-    view = RealSenseView(CameraModel(RS_K, np.zeros(5), (RS.width, RS.height)), cal.R, cal.t)
-    rs_depth = plane_depth(RS_K, (RS.width, RS.height), cal.R, cal.t).astype(np.float32)
+    pose = cal.realsense_from_dslr
+    view = RealSenseView(PinholeCamera(RS_K, np.zeros(5), (RS.width, RS.height)), pose)
+    rs_depth = plane_depth(RS_K, (RS.width, RS.height), pose.R, pose.t).astype(np.float32)
     in_dslr = realsense_in_dslr(rs_depth, cal, view, DSLR_SIZE)
-    rays = undistorted_rays(cal.dslr.scaled_to(DSLR_SIZE))
+    rays = cal.dslr.scaled_to(DSLR_SIZE).rays()
     truth = OFFSET / (np.concatenate([rays, np.ones((*rays.shape[:2], 1))], -1) @ NORMAL)
     hit = in_dslr > 0
     assert hit.mean() > 0.2  # the RealSense samples the scene 2× coarser: a sparse overlay
     np.testing.assert_allclose(in_dslr[hit], truth[hit], rtol=0.01)
 
 
-GOOD = POSE.calibration(DSLR_K, DSLR_SIZE)
+GOOD = POSE.calibration(PinholeCamera(DSLR_K, np.zeros(5), DSLR_SIZE))
 
 
 @pytest.mark.parametrize(
@@ -123,7 +121,21 @@ def test_bad_calibration_files_are_refused(edit, message):
 
 
 def test_pose_helpers():
-    cal = parse_calibration(GOOD)
-    assert rotation_angle_deg(cal.R) == pytest.approx(np.linalg.norm([2.0, -3.0, 1.0]), rel=1e-9)
+    pose = parse_calibration(GOOD).realsense_from_dslr
+    assert pose.angle_deg == pytest.approx(np.linalg.norm([2.0, -3.0, 1.0]), rel=1e-9)
     # the RealSense centre, −Rᵀ t, is where it was mounted
-    np.testing.assert_allclose(-cal.R.T @ cal.t, [0.03, -0.07, 0.01], atol=1e-12)
+    np.testing.assert_allclose(pose.inverse().t, [0.03, -0.07, 0.01], atol=1e-12)
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(20, 3))
+    np.testing.assert_allclose(pose.inverse().apply(pose.apply(points)), points, atol=1e-12)
+    other = RigidTransform.mounted((0.1, 0.0, -0.02), (0.0, 5.0, 0.0))
+    np.testing.assert_allclose(pose.then(other).apply(points), other.apply(pose.apply(points)), atol=1e-12)
+    np.testing.assert_allclose(RigidTransform.identity().apply(points), points)
+
+
+def test_a_camera_projects_its_own_rays_back_to_its_pixels_at_any_resolution():
+    camera = PinholeCamera(DSLR_K, np.array([-0.2, 0.05, 0.0, 0.001, 0.0]), DSLR_SIZE).scaled_to((96, 64))
+    rays = camera.rays().reshape(-1, 2)
+    pixels = camera.project(np.c_[rays * 2.5, np.full(len(rays), 2.5)])
+    grid = np.stack(np.meshgrid(np.arange(96.0), np.arange(64.0)), -1).reshape(-1, 2)
+    np.testing.assert_allclose(pixels, grid, atol=1e-6)
