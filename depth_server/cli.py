@@ -111,48 +111,53 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def serve_config(args: argparse.Namespace):
+    """The ServerConfig of parsed ``serve`` arguments (devices checked). InputError names a bad one."""
+    from depth_server.scene_solve import resolve_device
+    from depth_server.service.server import ServerConfig
+
+    devices = tuple(d.strip() for d in args.device.split(",") if d.strip())
+    if devices == ("auto",):
+        import torch
+
+        devices = ("cuda:0",) if torch.cuda.is_available() else ("cpu",)
+    for device in devices:
+        resolve_device(device)
+    return ServerConfig(
+        listen=args.listen,
+        data_dir=args.data_dir,
+        devices=devices,
+        max_queue=args.max_queue,
+        limits=Limits(
+            max_scene_bytes=args.max_scene_bytes,
+            max_array_bytes=args.max_array_bytes,
+            max_image_side=args.max_image_side,
+            max_concurrent_uploads=args.max_concurrent_uploads,
+            max_chunk_bytes=args.max_chunk_bytes,
+            max_arrays=args.max_arrays,
+            max_rig_bytes=args.max_rig_bytes,
+            min_free_bytes=args.min_free_bytes,
+        ),
+        stream_idle_s=args.stream_idle_s,
+        keepalive_s=args.keepalive_s,
+        max_attempts=args.max_attempts,
+        token_file=args.token_file,
+        tls_cert=args.tls_cert,
+        tls_key=args.tls_key,
+        client_ca=args.client_ca,
+        marigold=args.marigold,
+    )
+
+
 def _run_serve(args: argparse.Namespace) -> int:
     import asyncio
 
     from depth_server.service.logs import configure
-    from depth_server.service.server import ServerConfig, serve
+    from depth_server.service.server import serve
 
     configure(args.log_level, as_json=args.log_format == "json")
-    devices = tuple(d.strip() for d in args.device.split(",") if d.strip())
     try:
-        from depth_server.scene_solve import resolve_device
-
-        if devices == ("auto",):
-            import torch
-
-            devices = ("cuda:0",) if torch.cuda.is_available() else ("cpu",)
-        for device in devices:
-            resolve_device(device)
-        config = ServerConfig(
-            listen=args.listen,
-            data_dir=args.data_dir,
-            devices=devices,
-            max_queue=args.max_queue,
-            limits=Limits(
-                max_scene_bytes=args.max_scene_bytes,
-                max_array_bytes=args.max_array_bytes,
-                max_image_side=args.max_image_side,
-                max_concurrent_uploads=args.max_concurrent_uploads,
-                max_chunk_bytes=args.max_chunk_bytes,
-                max_arrays=args.max_arrays,
-                max_rig_bytes=args.max_rig_bytes,
-                min_free_bytes=args.min_free_bytes,
-            ),
-            stream_idle_s=args.stream_idle_s,
-            keepalive_s=args.keepalive_s,
-            max_attempts=args.max_attempts,
-            token_file=args.token_file,
-            tls_cert=args.tls_cert,
-            tls_key=args.tls_key,
-            client_ca=args.client_ca,
-            marigold=args.marigold,
-        )
-        asyncio.run(serve(config, announce=lambda line: print(line, flush=True)))
+        asyncio.run(serve(serve_config(args), announce=lambda line: print(line, flush=True)))
     except (InputError, OSError) as error:
         return cli_args.fail(PROG, "serve", error, False)
     return 0

@@ -13,7 +13,7 @@ from PIL import Image
 from capture_agent.cli import main
 from defocus_common.sample import sample_dir
 from defocus_common.scene import read_scene
-from tests.server_process import ServerProcess
+from tests.server_process import InProcessServer
 
 ROOT = Path(__file__).parents[1]
 
@@ -78,7 +78,7 @@ def test_capture_upload_and_status(tmp_path, capsys):
     assert main(["status", "--rig", str(rig), "--json"]) == 0
     status = json.loads(capsys.readouterr().out)
     assert status["spool"]["pending"] == [report["scene_id"]] and "camera" in status and "realsense" in status
-    with ServerProcess(tmp_path / "data") as server:
+    with InProcessServer(tmp_path / "data") as server:
         assert main(["upload", "--spool", str(tmp_path / "spool"), "--server", server.target]) == 0
         out = capsys.readouterr().out
         assert f"uploaded {report['scene_id']}" in out and "1 scene(s) uploaded; 0 pending" in out
@@ -149,7 +149,7 @@ def test_watching_uploader_waits_for_a_late_server(tmp_path):
     import signal
     import time
 
-    from tests.server_process import ServerProcess, free_port
+    from tests.server_process import free_port
 
     assert main(["simulate", "-o", str(tmp_path / "scene"), "--resolution", "96x72"]) == 0
     spool = tmp_path / "spool"
@@ -163,7 +163,7 @@ def test_watching_uploader_waits_for_a_late_server(tmp_path):
     )  # fmt: skip
     try:
         time.sleep(1.0)  # the server is not there yet
-        with ServerProcess(tmp_path / "data", port=port):
+        with InProcessServer(tmp_path / "data", port=port):
             deadline = time.monotonic() + 120
             while not (spool / "done" / "scene").exists() and time.monotonic() < deadline:
                 time.sleep(0.2)

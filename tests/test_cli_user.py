@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.server_process import ServerProcess
+from tests.server_process import InProcessServer
 
 ROOT = Path(__file__).parents[1]
 TOOLS = {"capture-agent": "capture_agent.cli", "depth-server": "depth_server.cli", "rig-calib": "calib.cli"}
@@ -127,7 +127,7 @@ def server(tmp_path_factory):
     folder = tmp_path_factory.mktemp("server")
     (folder / "tokens.txt").write_text(f"rig-a {TOKEN}\n")
     (folder / "rig.token").write_text(TOKEN + "\n")
-    with ServerProcess(folder / "data", "--token-file", str(folder / "tokens.txt")) as process:
+    with InProcessServer(folder / "data", "--token-file", str(folder / "tokens.txt")) as process:
         yield process, folder / "rig.token"
 
 

@@ -18,14 +18,14 @@ from defocus_common.solve_options import SolveOptions, SolveRequest
 from defocus_common.wire import encode_array
 from depth_server.cli import main as depth_server_main
 from tests.scenes import refined
-from tests.server_process import ServerProcess, free_port
+from tests.server_process import InProcessServer, ServerProcess, free_port
 
 REQUEST = SolveRequest(SolveOptions(iterations=25, dfd_refine=True))  # the same as the local CLI below
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    with ServerProcess(tmp_path_factory.mktemp("srv") / "data", "--max-array-bytes", "200000") as process:
+    with InProcessServer(tmp_path_factory.mktemp("srv") / "data", "--max-array-bytes", "200000") as process:
         yield process
 
 
@@ -183,7 +183,7 @@ def test_unknown_ids_and_unfinished_results(stub, server, scene_dir):
 def test_tokens_separate_rigs(tmp_path, scene_dir):
     tokens = tmp_path / "tokens.txt"
     tokens.write_text("# rig token\nrig-a aaaaaaaaaaaaaaaaaaaa\nrig-b bbbbbbbbbbbbbbbbbbbb\n")
-    with ServerProcess(tmp_path / "data", "--token-file", str(tokens)) as server:
+    with InProcessServer(tmp_path / "data", "--token-file", str(tokens)) as server:
         assert server.healthy()  # health checking needs no token
         with grpc.insecure_channel(server.target) as channel:
             stub = pb_grpc.DepthServiceStub(channel)
@@ -345,7 +345,7 @@ def test_reflection_lists_the_services(server):
 
 
 def test_full_queue_and_cancelling_a_running_job(tmp_path, scene_dir):
-    with ServerProcess(tmp_path / "data", "--max-queue", "1") as server, DepthClient(server.target) as client:
+    with InProcessServer(tmp_path / "data", "--max-queue", "1") as server, DepthClient(server.target) as client:
         scene_id = client.upload(scene_dir)
         long = refined(5000)
         running = client.submit(scene_id, long)
@@ -373,12 +373,12 @@ def test_tls_and_mutual_tls(tmp_path, scene_dir):
     ca = certs["ca"].read_bytes()
     tls = ("--tls-cert", str(certs["server"]), "--tls-key", str(certs["server_key"]))
     fast = RetryPolicy(attempts=1)
-    with ServerProcess(tmp_path / "tls", *tls) as server:
+    with InProcessServer(tmp_path / "tls", *tls) as server:
         with DepthClient(server.target, root_certificates=ca) as client:
             assert client.upload(scene_dir) == "synthetic-1"
         with DepthClient(server.target, retry=fast) as plain, pytest.raises(DepthServiceError):
             plain.held_bytes("synthetic-1")  # plaintext cannot talk to a TLS server
-    with ServerProcess(tmp_path / "mtls", *tls, "--client-ca", str(certs["ca"])) as server:
+    with InProcessServer(tmp_path / "mtls", *tls, "--client-ca", str(certs["ca"])) as server:
         pair = (certs["client_key"].read_bytes(), certs["client"].read_bytes())
         with DepthClient(server.target, root_certificates=ca, client_certificate=pair) as client:
             assert client.upload(scene_dir) == "synthetic-1"

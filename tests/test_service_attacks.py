@@ -19,7 +19,7 @@ from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.ids import IdError, check_name
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from tests.scenes import refined, slanted_plane, texture, write_test_scene
-from tests.server_process import ServerProcess, free_port
+from tests.server_process import InProcessServer, ServerProcess, free_port
 from tests.service_attack import (
     TOKENS,
     auth,
@@ -43,7 +43,7 @@ def two_rigs(tmp_path_factory):
     """One server for two rigs; rig-b holds a secret scene and a partial upload."""
     root = tmp_path_factory.mktemp("two-rigs")
     tokens = write_tokens(root / "tokens.txt")
-    with ServerProcess(root / "data", "--token-file", str(tokens), "--max-concurrent-uploads", "2") as server:
+    with InProcessServer(root / "data", "--token-file", str(tokens), "--max-concurrent-uploads", "2") as server:
         yield server
 
 
@@ -443,7 +443,7 @@ def _raw(target: str, method: str, payload: bytes, stream: bool = False):
 
 
 def test_hostile_strings_get_invalid_argument_with_short_messages(tmp_path, scene_dir):
-    with ServerProcess(tmp_path / "data") as server, raw_stub(server.target) as stub:
+    with InProcessServer(tmp_path / "data") as server, raw_stub(server.target) as stub:
         long = "x" * 10_000
         for call in (
             lambda: stub.QueryUpload(pb.QueryUploadRequest(scene_id=long), timeout=10),
@@ -495,7 +495,7 @@ def test_fuzzed_string_fields_of_every_request(tmp_path, scene_dir):
         grpc.StatusCode.UNAUTHENTICATED,
     }
     tried = []
-    with ServerProcess(tmp_path / "data", "--token-file", str(tokens)) as server, raw_stub(server.target) as stub:
+    with InProcessServer(tmp_path / "data", "--token-file", str(tokens)) as server, raw_stub(server.target) as stub:
         manifest, arrays = encoded_scene(scene_dir)
         assert upload(stub, manifest, chunks(arrays), metadata=auth("rig-a")).scene_id == "synthetic-1"
         hostile = st.one_of(
