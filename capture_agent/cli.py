@@ -728,14 +728,19 @@ def _status(args: argparse.Namespace) -> int:
     from capture_agent.spool import Spool
 
     doc: dict[str, Any] = {}
-    spool_dir = args.spool or (read_rig(args.rig).spool_dir if args.rig else None)
-    if spool_dir is not None:
-        doc["spool"] = {"dir": str(spool_dir), **Spool(spool_dir, create=False).state().to_json()}
+    rig_spool = read_rig(args.rig).spool_dir if args.rig and not args.spool else None
+    if rig_spool is not None and not rig_spool.exists():  # a rig that has not captured yet
+        doc["spool"] = {"dir": str(rig_spool), "exists": False}
+    elif args.spool or rig_spool:  # a --spool that is not there is a typo: refused, nothing created
+        spool_dir = args.spool or rig_spool
+        doc["spool"] = {"dir": str(spool_dir), "exists": True, **Spool(spool_dir, create=False).state().to_json()}
     doc.update(detect_devices())
     if args.json:
         _print_json(doc)
         return 0
-    if "spool" in doc:
+    if "spool" in doc and not doc["spool"]["exists"]:
+        print(f"spool {doc['spool']['dir']}: none yet (the first capture makes it)")
+    elif "spool" in doc:
         s = doc["spool"]
         print(f"spool {s['dir']}: {len(s['pending'])} pending, {len(s['done'])} uploaded, "
               f"{len(s['partial'])} interrupted, {s['free_bytes'] / 2**30:.1f} GiB free")  # fmt: skip

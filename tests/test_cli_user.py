@@ -225,3 +225,11 @@ def test_a_bug_keeps_its_traceback_and_input_errors_are_one_line(monkeypatch, ca
     monkeypatch.setitem(cli.COMMANDS, "status", mistake)
     assert cli.main(["status"]) == 2
     assert capsys.readouterr().err == "capture-agent status: --thing must be > 0, got -1\n"
+
+
+def test_status_of_a_rig_that_has_not_captured_yet_creates_nothing(tmp_path):
+    rig = tmp_path / "rig.toml"
+    assert run("capture-agent", "init-rig", "-o", str(rig)).returncode == 0
+    result = run("capture-agent", "status", "--rig", str(rig))
+    assert result.returncode == 0 and f"spool {tmp_path / 'spool'}: none yet" in result.stdout
+    assert not (tmp_path / "spool").exists()
