@@ -1,4 +1,5 @@
-"""Seconds per solver iteration with prior ``none`` on the CPU, against the forward model's own cost.
+"""Seconds per solver iteration with prior ``none`` (its ``--dfd-refine`` steps) on the CPU, against the forward
+model's own cost.
 
 The baseline, run in the same process on the same inputs, is one forward + backward of
 ``render_defocus`` alone (the floor an iteration cannot go below); the ratio shows what the
@@ -45,15 +46,16 @@ def main() -> None:
         times.append(time.perf_counter() - start)
     forward_backward = statistics.median(times)
 
-    result = solve(
-        aif, [BlurredFrame(blurred, PAPER_LENS)], SmoothDepthPrior(h, w), SolveOptions(iterations=args.iterations)
-    )
+    # prior none's iterations are its refinement of the cost volume's depth (--dfd-refine), run to the end
+    options = SolveOptions(iterations=args.iterations, dfd_refine=True, early_stop_patience=10**6)
+    result = solve(aif, [BlurredFrame(blurred, PAPER_LENS)], SmoothDepthPrior(h, w), options)
     per_iteration = result.timings["per_iteration_s"]
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
         f"torch {torch.__version__}, {torch.get_num_threads()} threads; {h}×{w}, f/8, prior none, {args.iterations} its"
     )
     print(f"render_defocus forward+backward : {forward_backward:.4f} s")
+    print(f"cost volume (the setup)         : {result.prior['cost_volume']['seconds']:.2f} s")
     ratio = per_iteration / forward_backward
     print(f"solver iteration                : {per_iteration:.4f} s  ({ratio:.2f}× the forward model)")
     print(f"200 iterations (paper's count)  : {200 * per_iteration:.1f} s")
