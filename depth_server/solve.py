@@ -26,7 +26,7 @@ from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
 from depth_server.cost_volume import FAR_LIMIT_M, CostVolumeResult, box_filter, cost_volume, cost_volume_depth
-from depth_server.optics import coc_diameter_px, plan_window, render_defocus
+from depth_server.optics import coc_diameter_px, plan_window, render_trusted
 from depth_server.optics.coc import coc_ddepth_px_per_m
 from depth_server.optics.psf import get_psf
 from depth_server.optics.relative import RelativeBlur, relative_depth_for_render
@@ -242,6 +242,10 @@ def solve(
             )
         if not (frame.weight > 0 and math.isfinite(frame.weight)):
             raise InputError(f"frames[{k}].weight must be finite and > 0, got {frame.weight}")
+    # Checked once here, not in every render of the loop: the depth the loop renders is bounded by construction.
+    for name, image in (("aif", aif), *((f"frames[{k}]", f.image) for k, f in enumerate(frames))):
+        if not image.dtype.is_floating_point or not bool(torch.isfinite(image).all()):
+            raise InputError(f"{name} must be a floating-point image holding only finite values")
     focus = frames[0].lens.focus_distance_m
     if any(frame.lens.focus_distance_m != focus for frame in frames):
         raise InputError("all blurred frames must share one focus distance")
@@ -287,7 +291,7 @@ def solve(
         out = []
         for k, f in enumerate(frames):
             seen = depth_m if relatives is None else relative_depth_for_render(depth_m, f.lens, relatives[k])
-            out.append(render_defocus(aif, seen, f.lens, psf=options.psf, max_window=options.max_window))
+            out.append(render_trusted(aif, seen, f.lens, psf=options.psf, max_window=options.max_window))
         return out
 
     def data_loss(rendered: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -315,7 +319,12 @@ def solve(
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
         depth = mapping(relative)
-        loss = data_loss(render(depth)) + prior.regulariser()
+        try:
+            loss = data_loss(render(depth)) + prior.regulariser()
+        except InputError as error:  # the one check left in the loop: a depth gone non-finite
+            raise InputError(
+                f"the solve diverged at iteration {iteration + 1} ({error}); lower lr_latent or lr_scale"
+            ) from None
         if keep_best and (best is None or float(loss.detach()) < best[0]):
             best = (float(loss.detach()), depth.detach().clone())
         loss.backward()
@@ -323,6 +332,11 @@ def solve(
         # Projection: ‖z_T‖ = √M for Marigold; nothing for the others.
         prior.project()
         history.append(float(loss.detach()))
+        if not math.isfinite(history[-1]):
+            raise InputError(
+                f"the solve diverged at iteration {iteration + 1} (the loss became {history[-1]}); lower lr_latent or "
+                "lr_scale"
+            )
         alpha, beta = mapping.alpha_beta()
         if alpha is not None:
             alphas.append(alpha)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from defocus_common.errors import InputError
 from defocus_common.solve_options import SolveOptions, SolveRequest, select_blurred
 from depth_server.prior import SmoothDepthPrior
 from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold
@@ -244,3 +245,24 @@ def test_near_side_prior_none():
     result = solve(_tensor(aif), frames, SmoothDepthPrior(64, 64), options)
     assert result.prior["depth_range_m"] == [0.4, 0.8]
     assert float(np.abs(result.depth_m - 0.6).mean()) < 0.01
+
+
+def test_a_diverging_solve_stops_with_a_clear_error():
+    """The loop renders without re-checking its inputs every iteration; a depth that turns non-finite still
+    ends the solve with a message, not with whatever the forward model would do with NaN."""
+
+    class Diverging(SmoothDepthPrior):
+        calls = 0
+
+        def relative_depth(self):
+            Diverging.calls += 1
+            field = super().relative_depth()
+            return field * float("nan") if Diverging.calls > 3 else field
+
+    aif = torch.rand(1, 3, 32, 32)
+    blurred = BlurredFrame(torch.rand(1, 3, 32, 32), LENS.at(8.0))
+    options = SolveOptions(iterations=10, dfd_refine=True, early_stop_patience=10**6)
+    with pytest.raises(InputError, match=r"the solve diverged at iteration \d+ \(depth_m holds non-finite values\)"):
+        solve(aif, [blurred], Diverging(32, 32), options)
+    with pytest.raises(InputError, match="frames\\[0\\] must be a floating-point image holding only finite values"):
+        solve(aif, [BlurredFrame(torch.full((1, 3, 32, 32), float("inf")), LENS.at(8.0))], SmoothDepthPrior(32, 32))

@@ -3,7 +3,7 @@
 from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.optics.coc import coc_diameter_px
 from depth_server.optics.psf import DiscPSF, GaussianPSF, RadialPSF, get_psf
-from depth_server.optics.render import CoCClampedWarning, WindowPlan, plan_window, render_defocus
+from depth_server.optics.render import CoCClampedWarning, WindowPlan, plan_window, render_defocus, render_trusted
 
 __all__ = [
     "PAPER_LENS",
@@ -17,4 +17,5 @@ __all__ = [
     "get_psf",
     "plan_window",
     "render_defocus",
+    "render_trusted",
 ]

@@ -131,9 +131,25 @@ def render_defocus(
         enters from outside it.
     """
     _check_inputs(aif, depth_m, lens, max_window, backend)
+    return render_trusted(aif, depth_m, lens, psf=psf, max_window=max_window, backend=backend)
+
+
+def render_trusted(
+    aif: torch.Tensor,
+    depth_m: torch.Tensor,
+    lens: ThinLens,
+    *,
+    psf: str | RadialPSF = "disc",
+    max_window: int = 63,
+    backend: str = "auto",
+) -> torch.Tensor:
+    """:func:`render_defocus` without its input checks, for a caller that guarantees them once for many calls
+    (the solver, every iteration): the checks scan both tensors and read the result on the host."""
     kernel = get_psf(psf)
     with torch.no_grad():
         max_coc = float(coc_diameter_px(depth_m.min(), lens).maximum(coc_diameter_px(depth_m.max(), lens)))
+    if not math.isfinite(max_coc):  # read anyway for the window: the one check a trusted caller still gets
+        raise InputError("depth_m holds non-finite values")
     plan = plan_window(max_coc, kernel, max_window)
     if plan.clamped:
         warnings.warn(
@@ -142,7 +158,7 @@ def render_defocus(
                 f"{plan.coc_cap_px:.3g} px there. Raise max_window (odd) or narrow the depth range.",
                 max_coc_px=plan.max_coc_px,
             ),
-            stacklevel=2,
+            stacklevel=3,
         )
     if backend == "triton" or (backend == "auto" and aif.is_cuda):
         from depth_server.optics import triton_defocus
