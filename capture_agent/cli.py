@@ -166,11 +166,11 @@ def build_parser() -> argparse.ArgumentParser:
     _json_flag(solve)
 
     jobs = commands.add_parser("jobs", help="this rig's jobs on the server: list, watch, cancel, fetch results")
-    actions = jobs.add_subparsers(dest="action", required=True, metavar="ACTION")
-    listing = actions.add_parser("list", help="every job, oldest first", formatter_class=cli_args.HelpFormatter)
-    watch = actions.add_parser("watch", help="follow a job until it ends", formatter_class=cli_args.HelpFormatter)
-    cancel = actions.add_parser("cancel", help="cancel a queued or running job", formatter_class=cli_args.HelpFormatter)
-    result = actions.add_parser("result", help="fetch a finished job's files", formatter_class=cli_args.HelpFormatter)
+    actions = cli_args.subcommands(jobs, dest="action")
+    listing = actions.add_parser("list", help="every job, oldest first")
+    watch = actions.add_parser("watch", help="follow a job until it ends")
+    cancel = actions.add_parser("cancel", help="cancel a queued or running job")
+    result = actions.add_parser("result", help="fetch a finished job's files")
     for sub in (watch, cancel, result):
         sub.add_argument("job", help="job id (32 hex digits, as solve or jobs list print it)")
     result.add_argument("-o", "--out", type=Path, required=True, help="output folder (must not hold earlier results)")

@@ -9,7 +9,7 @@ import io
 
 import numpy as np
 
-from capture_agent.depth_file import load_srgb
+from capture_agent.depth_file import load_srgb, open_image
 from capture_agent.exif import RawFileError, ShotExif, read_exif
 from capture_agent.raw import LinearFrame, RawHeader, area_resize
 from defocus_common.errors import InputError
@@ -24,8 +24,9 @@ def read_srgb_header(data: bytes, name: str) -> RawHeader:
         exif = read_exif(data, name=name)
     except RawFileError:  # a PNG without EXIF: every value must come from the command line
         exif = ShotExif(None, None, None, None, None, None, "")
-    rgb = decode_srgb(data, None, name).rgb
-    return RawHeader(exif, (1.0, 1.0, 1.0), "as shot", (rgb.shape[1], rgb.shape[0]))
+    with open_image(io.BytesIO(data), name) as img:  # the header only: the pixels are decoded once, later
+        size = img.size
+    return RawHeader(exif, (1.0, 1.0, 1.0), "as shot", (int(size[0]), int(size[1])))
 
 
 def decode_srgb(data: bytes, working_size: tuple[int, int] | None, name: str) -> LinearFrame:

@@ -48,9 +48,9 @@ def parser(prog: str, description: str) -> argparse.ArgumentParser:
     return top
 
 
-def subcommands(top: argparse.ArgumentParser) -> Any:
-    """``add_subparsers`` whose parsers use the shared help format."""
-    commands = top.add_subparsers(dest="command", required=True, metavar="COMMAND")
+def subcommands(top: argparse.ArgumentParser, dest: str = "command") -> Any:
+    """``add_subparsers`` (the chosen one in ``args.<dest>``) whose parsers use the shared help format."""
+    commands = top.add_subparsers(dest=dest, required=True, metavar=dest.upper())
     original = commands.add_parser
 
     def add_parser(name: str, **kwargs: Any) -> argparse.ArgumentParser:
