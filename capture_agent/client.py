@@ -26,7 +26,7 @@ from defocus_common.files import refuse_overwrite
 from defocus_common.results import EARLIER_RESULTS, is_result_name
 from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveRequest
-from defocus_common.wire import CHUNK_BYTES, EncodedArray, encode_array, manifest_digest, request_to_proto
+from defocus_common.wire import CHUNK_BYTES, EncodedArray, Manifest, encode_array, request_to_proto
 
 RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
 T = TypeVar("T")
@@ -52,7 +52,7 @@ class EncodedScene:
     """A scene directory ready to send: its manifest and each array's encoded bytes."""
 
     scene_id: str
-    manifest: pb.SceneManifest
+    manifest: Manifest
     arrays: dict[str, EncodedArray]
 
 
@@ -64,7 +64,7 @@ def encode_scene(scene_dir: str | Path) -> EncodedScene:
         arrays[scene.info.realsense.file] = scene.realsense_depth_m
     encoded = {name: encode_array(name, np.asarray(a)) for name, a in arrays.items()}
     scene_json = (Path(scene_dir) / "scene.json").read_text(encoding="utf-8")
-    manifest = pb.SceneManifest(scene_json=scene_json, arrays=[e.manifest for e in encoded.values()])
+    manifest = Manifest(scene_json, tuple(e.manifest for e in encoded.values()))
     return EncodedScene(scene.info.id, manifest, encoded)
 
 
@@ -209,7 +209,7 @@ class DepthClient:
 
     # --- uploads ------------------------------------------------------------------------------
 
-    def held_bytes(self, scene_id: str, manifest: pb.SceneManifest | None = None) -> dict[str, int] | None:
+    def held_bytes(self, scene_id: str, manifest: Manifest | None = None) -> dict[str, int] | None:
         """Encoded bytes the server holds per array; None when it knows nothing of the scene, or (given
         ``manifest``) holds bytes of another manifest, which an upload of this one starts over."""
         try:
@@ -223,7 +223,7 @@ class DepthClient:
                 return None
             raise
         if manifest is not None:
-            if reply.manifest_sha256 != manifest_digest(manifest):
+            if reply.manifest_sha256 != manifest.digest():
                 return None
         return {a.name: a.received for a in reply.arrays}
 
@@ -237,7 +237,7 @@ class DepthClient:
             held = self.held_bytes(encoded.scene_id, encoded.manifest) or {}
 
             def messages() -> Iterator[pb.UploadChunk]:
-                yield pb.UploadChunk(manifest=encoded.manifest)
+                yield pb.UploadChunk(manifest=encoded.manifest.to_proto())
                 done = sum(held.values())
                 for name, array in encoded.arrays.items():
                     for offset in range(held.get(name, 0), len(array.data), CHUNK_BYTES):

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import zstandard
 from google.protobuf import json_format
+from google.protobuf.message import DecodeError
 
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.errors import InputError
@@ -31,9 +32,79 @@ class WireError(InputError):
     """Bytes or a manifest that do not match what they claim; the message names the array."""
 
 
+_CODECS = {pb.CODEC_NONE: "none", pb.CODEC_ZSTD: "zstd"}
+CODECS = tuple(_CODECS.values())
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """What a scene's manifest says of one array: ``byte_length`` decoded bytes of ``dtype`` in ``shape``
+    (row-major) with their ``sha256``, sent as ``encoded_length`` bytes of ``codec`` ("none" or "zstd")."""
+
+    name: str
+    dtype: str
+    shape: tuple[int, ...]
+    byte_length: int
+    sha256: str
+    codec: str
+    encoded_length: int
+
+    @classmethod
+    def from_proto(cls, m: pb.ArrayManifest) -> ArraySpec:
+        codec = _CODECS.get(m.codec, f"unknown ({m.codec})")
+        return cls(m.name, m.dtype, tuple(m.shape), m.byte_length, m.sha256, codec, m.encoded_length)
+
+    def to_proto(self) -> pb.ArrayManifest:
+        codec = {name: value for value, name in _CODECS.items()}.get(self.codec, pb.CODEC_UNSPECIFIED)
+        return pb.ArrayManifest(
+            name=self.name,
+            dtype=self.dtype,
+            shape=list(self.shape),
+            byte_length=self.byte_length,
+            sha256=self.sha256,
+            codec=codec,
+            encoded_length=self.encoded_length,
+        )
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A scene's manifest: its scene.json document and every array's :class:`ArraySpec`."""
+
+    scene_json: str
+    arrays: tuple[ArraySpec, ...]
+
+    @classmethod
+    def from_proto(cls, m: pb.SceneManifest) -> Manifest:
+        return cls(m.scene_json, tuple(ArraySpec.from_proto(a) for a in m.arrays))
+
+    def to_proto(self) -> pb.SceneManifest:
+        return pb.SceneManifest(scene_json=self.scene_json, arrays=[a.to_proto() for a in self.arrays])
+
+    def to_bytes(self) -> bytes:
+        """The wire message serialised deterministically: how the server stores a manifest."""
+        return self.to_proto().SerializeToString(deterministic=True)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> Manifest:
+        """:meth:`to_bytes`'s inverse; WireError if the bytes are not a manifest."""
+        try:
+            return cls.from_proto(pb.SceneManifest.FromString(data))
+        except DecodeError as error:
+            raise WireError(f"manifest: not a SceneManifest message ({error})") from None
+
+    def digest(self) -> str:
+        """sha256 of :meth:`to_bytes`: which upload a server's bytes belong to (QueryUpload's manifest_sha256)."""
+        return hashlib.sha256(self.to_bytes()).hexdigest()
+
+    def disk_bytes(self) -> int:
+        """The most disk the scene's upload takes: every array decoded, plus its encoded bytes until published."""
+        return sum(a.byte_length + a.encoded_length for a in self.arrays)
+
+
 @dataclass(frozen=True)
 class EncodedArray:
-    manifest: pb.ArrayManifest
+    manifest: ArraySpec
     data: bytes
 
 
@@ -43,24 +114,11 @@ def encode_array(name: str, array: np.ndarray) -> EncodedArray:
         raise WireError(f"array {name}: only float32 arrays travel, got {array.dtype}")
     raw = np.ascontiguousarray(array, dtype="<f4").tobytes()
     data = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(raw)
-    manifest = pb.ArrayManifest(
-        name=name,
-        dtype="<f4",
-        shape=list(array.shape),
-        byte_length=len(raw),
-        sha256=hashlib.sha256(raw).hexdigest(),
-        codec=pb.CODEC_ZSTD,
-        encoded_length=len(data),
-    )
-    return EncodedArray(manifest, data)
+    spec = ArraySpec(name, "<f4", tuple(array.shape), len(raw), hashlib.sha256(raw).hexdigest(), "zstd", len(data))
+    return EncodedArray(spec, data)
 
 
-def manifest_digest(manifest: pb.SceneManifest) -> str:
-    """sha256 of a scene manifest serialised deterministically: which upload a server's bytes belong to."""
-    return hashlib.sha256(manifest.SerializeToString(deterministic=True)).hexdigest()
-
-
-def check_array_manifest(m: pb.ArrayManifest) -> None:
+def check_array_manifest(m: ArraySpec) -> None:
     """Internal consistency of one array's manifest (dtype, shape, lengths, digest form)."""
     if m.dtype not in ARRAY_DTYPES:
         raise WireError(f"array {m.name}: dtype must be one of {ARRAY_DTYPES}, got {shown(m.dtype)}")
@@ -71,10 +129,10 @@ def check_array_manifest(m: pb.ArrayManifest) -> None:
         raise WireError(f"array {m.name}: byte_length {m.byte_length} ≠ {expected} for shape {list(m.shape)} {m.dtype}")
     if len(m.sha256) != 64 or any(ch not in "0123456789abcdef" for ch in m.sha256):
         raise WireError(f"array {m.name}: sha256 must be 64 lowercase hex digits")
-    if m.codec not in (pb.CODEC_NONE, pb.CODEC_ZSTD):
-        raise WireError(f"array {m.name}: unknown codec {m.codec}")
-    if m.codec == pb.CODEC_NONE and m.encoded_length != m.byte_length:
-        raise WireError(f"array {m.name}: with codec NONE encoded_length must equal byte_length")
+    if m.codec not in CODECS:
+        raise WireError(f"array {m.name}: codec must be one of {CODECS}, got {m.codec}")
+    if m.codec == "none" and m.encoded_length != m.byte_length:
+        raise WireError(f"array {m.name}: with codec none encoded_length must equal byte_length")
     if m.encoded_length == 0:
         raise WireError(f"array {m.name}: encoded_length must be > 0")
 
@@ -89,7 +147,7 @@ class ArrayDecoder:
     """
 
     def __init__(
-        self, m: pb.ArrayManifest, sink: Callable[[bytes], object], check: Callable[[np.ndarray], None] | None = None
+        self, m: ArraySpec, sink: Callable[[bytes], object], check: Callable[[np.ndarray], None] | None = None
     ) -> None:
         self.m, self.sink, self.check = m, sink, check
         self.total = 0
@@ -97,7 +155,7 @@ class ArrayDecoder:
         self.itemsize = np.dtype(m.dtype).itemsize
         self.pending = b""
         self.writer = None
-        if m.codec == pb.CODEC_ZSTD:
+        if m.codec == "zstd":
             decoder = zstandard.ZstdDecompressor(max_window_size=MAX_ZSTD_WINDOW)
             self.writer = decoder.stream_writer(self, write_size=CHUNK_BYTES, closefd=False)
 

@@ -48,7 +48,7 @@ def encoded_scene(scene_dir: Path, **changes) -> tuple[pb.SceneManifest, dict[st
     doc.update(changes)
     names = [f["file"] for f in doc["frames"]] + ([doc["realsense"]["file"]] if doc.get("realsense") else [])
     arrays = {n: encode_array(n, np.load(scene_dir / n)) for n in names}
-    return pb.SceneManifest(scene_json=json.dumps(doc), arrays=[a.manifest for a in arrays.values()]), arrays
+    return pb.SceneManifest(scene_json=json.dumps(doc), arrays=[a.manifest.to_proto() for a in arrays.values()]), arrays
 
 
 def chunks(arrays: dict[str, EncodedArray], only: tuple[str, ...] | None = None) -> list[pb.UploadChunk]:

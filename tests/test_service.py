@@ -46,7 +46,7 @@ def _encoded(scene_dir):
 def _manifest(scene_json, arrays, **changes):
     doc = json.loads(scene_json)
     doc.update(changes)
-    return pb.SceneManifest(scene_json=json.dumps(doc), arrays=[a.manifest for a in arrays.values()])
+    return pb.SceneManifest(scene_json=json.dumps(doc), arrays=[a.manifest.to_proto() for a in arrays.values()])
 
 
 def _chunks(arrays, skip=()):
@@ -88,7 +88,7 @@ def test_bad_uploads_get_precise_codes_and_the_server_keeps_serving(server, stub
     scene_json, arrays = _encoded(scene_dir)
     bad = pb.UploadChunk(chunk=pb.ArrayChunk(name="aif.npy", offset=0, data=b"x"))
     assert _code(lambda: stub.UploadScene(iter([bad]), timeout=30))[0] == grpc.StatusCode.INVALID_ARGUMENT
-    broken = pb.SceneManifest(scene_json="{not json", arrays=[a.manifest for a in arrays.values()])
+    broken = pb.SceneManifest(scene_json="{not json", arrays=[a.manifest.to_proto() for a in arrays.values()])
     code, details = _code(lambda: _upload(stub, broken, []))
     assert code == grpc.StatusCode.INVALID_ARGUMENT and "scene_json is not valid JSON" in details
     wrong = _manifest(scene_json, arrays, id="wrong-dtype")
@@ -209,7 +209,7 @@ def test_tokens_separate_rigs(tmp_path, scene_dir):
 
 def test_upload_resumes_after_the_server_is_killed(tmp_path, scene_dir):
     scene_json, arrays = _encoded(scene_dir)
-    manifest = pb.SceneManifest(scene_json=scene_json, arrays=[a.manifest for a in arrays.values()])
+    manifest = pb.SceneManifest(scene_json=scene_json, arrays=[a.manifest.to_proto() for a in arrays.values()])
     port = free_port()
     first = ServerProcess(tmp_path / "data", port=port).start()
     with grpc.insecure_channel(first.target) as channel:

@@ -270,6 +270,7 @@ def test_slots_and_workers_survive_injected_write_errors(tmp_path, scene_dir, mo
     """Where a real full disk cannot reach (the manifest write, a worker's record write), inject the error."""
     import errno
 
+    from defocus_common.wire import Manifest
     from depth_server.service import jobs as jobs_module
     from depth_server.service import scenes as scenes_module
     from depth_server.service.jobs import JobQueue
@@ -277,7 +278,7 @@ def test_slots_and_workers_survive_injected_write_errors(tmp_path, scene_dir, mo
 
     full = OSError(errno.ENOSPC, "No space left on device")
     store = SceneStore(tmp_path / "data", Limits(max_concurrent_uploads=1, min_free_bytes=0))
-    manifest, _ = encoded_scene(scene_dir)
+    manifest = Manifest.from_proto(encoded_scene(scene_dir)[0])
     real_write = scenes_module.write_atomic
     monkeypatch.setattr(scenes_module, "write_atomic", lambda *a: (_ for _ in ()).throw(full))
     with pytest.raises(OSError) as info:

@@ -23,13 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from google.protobuf.message import DecodeError
 
-from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.files import fsync_dir, write_atomic
 from defocus_common.ids import RigName, SceneId, path_under, shown
 from defocus_common.scene import SceneError, check_depth_values, check_frame_values, parse_scene_info, read_scene
-from defocus_common.wire import CHUNK_BYTES, ArrayDecoder, WireError, check_array_manifest, manifest_digest
+from defocus_common.wire import CHUNK_BYTES, ArrayDecoder, ArraySpec, Manifest, WireError, check_array_manifest
 from depth_server.service.errors import (
     Aborted,
     AlreadyExists,
@@ -55,9 +53,23 @@ class Limits:
     max_scene_json_bytes: int = 1 << 20
 
 
-def scene_disk_bytes(manifest: pb.SceneManifest) -> int:
-    """The most disk a scene's upload takes: every array decoded, plus its encoded bytes until published."""
-    return sum(a.byte_length + a.encoded_length for a in manifest.arrays)
+@dataclass(frozen=True)
+class ArrayHeld:
+    """Encoded bytes of one array the server holds, of the ``encoded_length`` its manifest declares."""
+
+    name: str
+    received: int
+    encoded_length: int
+
+
+@dataclass(frozen=True)
+class UploadState:
+    """What the server holds of a scene: complete or not, each array's bytes, and the manifest's digest."""
+
+    scene_id: SceneId
+    complete: bool
+    arrays: tuple[ArrayHeld, ...]
+    manifest_sha256: str
 
 
 def _tree_bytes(folder: Path) -> int:
@@ -81,7 +93,7 @@ class _ArrayWriter:
 
     IN_FLIGHT = 4
 
-    def __init__(self, m: pb.ArrayManifest, folder: Path, check) -> None:
+    def __init__(self, m: ArraySpec, folder: Path, check) -> None:
         self.m = m
         self.part_path, self.npy_path = folder / f"{m.name}.part", folder / "scene" / m.name
         held = self.part_path.stat().st_size if self.part_path.exists() else 0
@@ -143,7 +155,7 @@ class Upload:
     """One scene's upload in progress (held by one call at a time). Arrays are decoded and checked
     while they arrive, so a bad array fails at its first bad byte and finishing is cheap."""
 
-    def __init__(self, store: SceneStore, rig: str, manifest: pb.SceneManifest, folder: Path) -> None:
+    def __init__(self, store: SceneStore, rig: str, manifest: Manifest, folder: Path) -> None:
         self.store, self.rig, self.manifest, self.folder = store, rig, manifest, folder
         self.arrays = {a.name: a for a in manifest.arrays}
         info = parse_scene_info(json.loads(manifest.scene_json))
@@ -189,33 +201,29 @@ class Upload:
         part = self.folder / f"{name}.part"
         return part.stat().st_size if part.exists() else 0
 
-    def write(self, chunk: pb.ArrayChunk) -> None:
-        """Append a chunk; bytes already held are skipped, a gap is refused."""
-        m = self.arrays.get(chunk.name)
+    def write(self, name: str, offset: int, data: bytes) -> None:
+        """Append ``data``, the encoded bytes of array ``name`` from byte ``offset``; bytes already held are
+        skipped, a gap is refused."""
+        m = self.arrays.get(name)
         if m is None:
-            raise InvalidArgument(f"chunk for array {shown(chunk.name)}, which the manifest does not declare")
-        if len(chunk.data) > self.store.limits.max_chunk_bytes:
+            raise InvalidArgument(f"chunk for array {shown(name)}, which the manifest does not declare")
+        if len(data) > self.store.limits.max_chunk_bytes:
             limit = self.store.limits.max_chunk_bytes
-            raise ResourceExhausted(f"chunk of {chunk.name}: {len(chunk.data)} bytes exceed --max-chunk-bytes {limit}")
-        end = chunk.offset + len(chunk.data)
+            raise ResourceExhausted(f"chunk of {name}: {len(data)} bytes exceed --max-chunk-bytes {limit}")
+        end = offset + len(data)
         if end > m.encoded_length:
-            raise InvalidArgument(f"chunk of {chunk.name} ends at {end}, past its encoded_length {m.encoded_length}")
-        writer = self._writer(chunk.name)
-        if chunk.offset > writer.held:
-            raise FailedPrecondition(
-                f"chunk of {chunk.name} starts at {chunk.offset}, but only {writer.held} bytes are held"
-            )
+            raise InvalidArgument(f"chunk of {name} ends at {end}, past its encoded_length {m.encoded_length}")
+        writer = self._writer(name)
+        if offset > writer.held:
+            raise FailedPrecondition(f"chunk of {name} starts at {offset}, but only {writer.held} bytes are held")
         if end <= writer.held:
             return
-        new = chunk.data[writer.held - chunk.offset :]
-        self._guard(chunk.name, lambda: writer.append(new))
+        new = data[writer.held - offset :]
+        self._guard(name, lambda: writer.append(new))
         self.bytes_written += len(new)
 
-    def progress(self) -> list[pb.ArrayProgress]:
-        return [
-            pb.ArrayProgress(name=n, received=self.received(n), encoded_length=m.encoded_length)
-            for n, m in self.arrays.items()
-        ]
+    def progress(self) -> tuple[ArrayHeld, ...]:
+        return tuple(ArrayHeld(n, self.received(n), m.encoded_length) for n, m in self.arrays.items())
 
     def close(self) -> None:
         """End this call's hold on the upload; what arrived stays for a later call."""
@@ -249,7 +257,7 @@ class Upload:
         except SceneError as error:
             shutil.rmtree(self.folder)
             raise InvalidArgument(f"scene {self.scene_id}: {error}") from None
-        write_atomic(staging / ".manifest.pb", self.manifest.SerializeToString(deterministic=True))
+        write_atomic(staging / ".manifest.pb", self.manifest.to_bytes())
         final = self.store.scene_dir(self.rig, self.scene_id)
         final.parent.mkdir(parents=True, exist_ok=True)
         os.replace(staging, final)
@@ -283,11 +291,11 @@ class SceneStore:
             if published or not (folder / "manifest.pb").exists():
                 shutil.rmtree(folder, ignore_errors=True)
 
-    def held_manifest(self, rig: RigName, scene_id: SceneId) -> pb.SceneManifest | None:
+    def held_manifest(self, rig: RigName, scene_id: SceneId) -> Manifest | None:
         path = self.scene_dir(rig, scene_id) / ".manifest.pb"
-        return pb.SceneManifest.FromString(path.read_bytes()) if path.exists() else None
+        return Manifest.from_bytes(path.read_bytes()) if path.exists() else None
 
-    def check_manifest(self, manifest: pb.SceneManifest) -> SceneId:
+    def check_manifest(self, manifest: Manifest) -> SceneId:
         """Validate a manifest against scene.json and the limits; return the scene id."""
         limits = self.limits
         if len(manifest.scene_json.encode("utf-8", "surrogatepass")) > limits.max_scene_json_bytes:
@@ -324,7 +332,7 @@ class SceneStore:
                 raise ResourceExhausted(
                     f"array {m.name}: shape {list(m.shape)} exceeds --max-image-side {limits.max_image_side}"
                 )
-        total = scene_disk_bytes(manifest)
+        total = manifest.disk_bytes()
         if total > limits.max_scene_bytes:
             raise ResourceExhausted(
                 f"scene: {total} bytes on disk (decoded arrays + encoded copies) exceed --max-scene-bytes "
@@ -339,13 +347,13 @@ class SceneStore:
         for stored in uploads.glob("*/manifest.pb") if uploads.is_dir() else ():
             if stored.parent.name != besides:
                 try:
-                    total += scene_disk_bytes(pb.SceneManifest.FromString(stored.read_bytes()))
-                except (OSError, DecodeError):
+                    total += Manifest.from_bytes(stored.read_bytes()).disk_bytes()
+                except (OSError, WireError):
                     total += _tree_bytes(stored.parent)
         return total
 
-    def _check_space(self, rig: RigName, scene_id: SceneId, manifest: pb.SceneManifest) -> None:
-        needed = scene_disk_bytes(manifest)
+    def _check_space(self, rig: RigName, scene_id: SceneId, manifest: Manifest) -> None:
+        needed = manifest.disk_bytes()
         used = self._rig_bytes(rig, scene_id)
         if used + needed > self.limits.max_rig_bytes:
             raise ResourceExhausted(
@@ -359,21 +367,21 @@ class SceneStore:
                 f"and {self.limits.min_free_bytes >> 20} MiB stay free; retry when the operator has made room"
             )
 
-    def begin(self, rig: RigName, manifest: pb.SceneManifest) -> tuple[SceneId, Upload | None]:
+    def begin(self, rig: RigName, manifest: Manifest) -> tuple[SceneId, Upload | None]:
         """Validate the manifest and start or resume its upload: (scene id, the upload), the upload None when
         the identical scene is already held. It holds one of --max-concurrent-uploads slots until it is
         closed (use it as a context manager)."""
         scene_id = self.check_manifest(manifest)
         held = self.held_manifest(rig, scene_id)
         if held is not None:
-            if held.SerializeToString(deterministic=True) == manifest.SerializeToString(deterministic=True):
+            if held == manifest:
                 shutil.rmtree(self._upload_dir(rig, scene_id), ignore_errors=True)  # a crash's leftovers
                 return scene_id, None
             raise AlreadyExists(f"scene {scene_id} is already held with other content; give the new scene a new id")
         with self._slot(rig, scene_id):
             folder = self._upload_dir(rig, scene_id)
             stored = folder / "manifest.pb"
-            encoded = manifest.SerializeToString(deterministic=True)
+            encoded = manifest.to_bytes()
             if not stored.exists() or stored.read_bytes() != encoded:
                 self._check_space(rig, scene_id, manifest)
                 shutil.rmtree(folder, ignore_errors=True)  # a changed manifest restarts the (unacknowledged) upload
@@ -413,25 +421,18 @@ class SceneStore:
             with self._lock:
                 self._active.discard((str(upload.rig), str(upload.scene_id)))
 
-    def query(self, rig: RigName, scene_id: SceneId) -> pb.QueryUploadReply:
+    def query(self, rig: RigName, scene_id: SceneId) -> UploadState:
         """Whether the scene is complete, the bytes held of each array, and which manifest they belong to."""
         held = self.held_manifest(rig, scene_id)
         if held is not None:
-            arrays = [
-                pb.ArrayProgress(name=a.name, received=a.encoded_length, encoded_length=a.encoded_length)
-                for a in held.arrays
-            ]
-            return pb.QueryUploadReply(
-                scene_id=scene_id, complete=True, arrays=arrays, manifest_sha256=manifest_digest(held)
-            )
+            arrays = tuple(ArrayHeld(a.name, a.encoded_length, a.encoded_length) for a in held.arrays)
+            return UploadState(scene_id, True, arrays, held.digest())
         stored = self._upload_dir(rig, scene_id) / "manifest.pb"
         if not stored.exists():
             raise NotFound(f"scene {scene_id} is neither held nor being uploaded")
-        manifest = pb.SceneManifest.FromString(stored.read_bytes())
+        manifest = Manifest.from_bytes(stored.read_bytes())
         upload = Upload(self, rig, manifest, stored.parent)
-        return pb.QueryUploadReply(
-            scene_id=scene_id, complete=False, arrays=upload.progress(), manifest_sha256=manifest_digest(manifest)
-        )
+        return UploadState(scene_id, False, upload.progress(), manifest.digest())
 
     def require_scene(self, rig: RigName, scene_id: SceneId) -> Path:
         folder = self.scene_dir(rig, scene_id)

@@ -20,7 +20,7 @@ from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.errors import InputError
 from defocus_common.ids import IdError, RigName, SceneId
 from defocus_common.results import result_paths
-from defocus_common.wire import CHUNK_BYTES, request_from_proto
+from defocus_common.wire import CHUNK_BYTES, Manifest, request_from_proto
 from depth_server.service import errors
 from depth_server.service.auth import Authenticator
 from depth_server.service.errors import redact
@@ -186,7 +186,7 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
         first = await anext(messages, None)
         if first is None or first.WhichOneof("kind") != "manifest":
             raise errors.InvalidArgument("the first message of UploadScene must be the manifest")
-        scene_id, upload = await asyncio.to_thread(self.scenes.begin, rig, first.manifest)
+        scene_id, upload = await asyncio.to_thread(self.scenes.begin, rig, Manifest.from_proto(first.manifest))
         if upload is None:
             async for _ in messages:
                 pass  # a scene already held: drain and acknowledge
@@ -195,7 +195,8 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
             async for message in messages:
                 if message.WhichOneof("kind") != "chunk":
                     raise errors.InvalidArgument("only the first message of UploadScene may be a manifest")
-                upload.write(message.chunk)  # one append and an incremental decode: quick enough for the loop
+                chunk = message.chunk
+                upload.write(chunk.name, chunk.offset, chunk.data)  # one append, an incremental decode: quick
             await asyncio.to_thread(upload.finish)
         log.info("scene held", extra={"fields": {"rig": rig, "scene": upload.scene_id, "bytes": upload.bytes_written}})
         return pb.UploadReply(scene_id=upload.scene_id, bytes_received=upload.bytes_written)
@@ -204,7 +205,16 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
     async def QueryUpload(self, request: pb.QueryUploadRequest, context) -> pb.QueryUploadReply:
         rig = await self._rig(context)
         scene_id = SceneId(request.scene_id)
-        return await asyncio.to_thread(self.scenes.query, rig, scene_id)
+        state = await asyncio.to_thread(self.scenes.query, rig, scene_id)
+        return pb.QueryUploadReply(
+            scene_id=state.scene_id,
+            complete=state.complete,
+            arrays=[
+                pb.ArrayProgress(name=a.name, received=a.received, encoded_length=a.encoded_length)
+                for a in state.arrays
+            ],
+            manifest_sha256=state.manifest_sha256,
+        )
 
     @rpc
     async def SubmitJob(self, request: pb.SubmitJobRequest, context) -> pb.JobStatus:
