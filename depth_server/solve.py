@@ -92,9 +92,14 @@ class AffineDepth:
     def __call__(self, relative: torch.Tensor) -> torch.Tensor:
         return self.s_max * torch.sigmoid(self.a) * relative + self.s_min * torch.sigmoid(self.b)
 
-    def alpha_beta(self) -> tuple[float, float]:
+    def scalars(self) -> torch.Tensor:
+        """[2] (α, β) in metres, on the device: read on the host only with other values (see :func:`solve`)."""
         with torch.no_grad():
-            return float(self.s_max * torch.sigmoid(self.a)), float(self.s_min * torch.sigmoid(self.b))
+            return torch.stack([self.s_max * torch.sigmoid(self.a), self.s_min * torch.sigmoid(self.b)])
+
+    def alpha_beta(self) -> tuple[float, float]:
+        alpha, beta = self.scalars().tolist()
+        return alpha, beta
 
     def depth_range(self) -> tuple[float, float]:
         return 0.0, self.s_min + self.s_max
@@ -111,6 +116,9 @@ class MetricDepth:
 
     def __call__(self, depth_m: torch.Tensor) -> torch.Tensor:
         return depth_m
+
+    def scalars(self) -> torch.Tensor:
+        return torch.zeros(0)
 
     def alpha_beta(self) -> tuple[None, None]:
         return None, None
@@ -287,12 +295,34 @@ def solve(
         top = min(max(float(coc_diameter_px(e, f.lens)) for f in frames for e in ends), options.max_window)
         relatives = [RelativeBlur(options.psf, f.lens.f_number / modelled_aif.f_number, top + 1) for f in frames]
 
-    def render(depth_m: torch.Tensor) -> list[torch.Tensor]:
-        out = []
-        for k, f in enumerate(frames):
-            seen = depth_m if relatives is None else relative_depth_for_render(depth_m, f.lens, relatives[k])
-            out.append(render_trusted(aif, seen, f.lens, psf=options.psf, max_window=options.max_window))
-        return out
+    def seen_and_windows(
+        depth_m: torch.Tensor, carried: torch.Tensor
+    ) -> tuple[list[torch.Tensor], list[float], list[float]]:
+        """The depth each frame is rendered from, each one's largest CoC in pixels (its window), and
+        ``carried``'s values: one read on the host for all of them."""
+        seen = [
+            depth_m if relatives is None else relative_depth_for_render(depth_m, f.lens, relatives[k])
+            for k, f in enumerate(frames)
+        ]
+        with torch.no_grad():
+            cocs = [
+                coc_diameter_px(d.min(), f.lens).maximum(coc_diameter_px(d.max(), f.lens))
+                for d, f in zip(seen, frames, strict=True)
+            ]
+            values = torch.cat([torch.stack(cocs).double(), carried.to(device, torch.float64)]).tolist()
+        return seen, values[: len(frames)], values[len(frames) :]
+
+    def render(depth_m: torch.Tensor, seen: list[torch.Tensor], max_cocs: list[float]) -> list[torch.Tensor]:
+        if not all(math.isfinite(c) for c in max_cocs):
+            raise InputError("depth_m holds non-finite values")
+        return [
+            render_trusted(aif, d, f.lens, psf=options.psf, max_window=options.max_window, max_coc_px=c)
+            for d, f, c in zip(seen, frames, max_cocs, strict=True)
+        ]
+
+    def render_now(depth_m: torch.Tensor) -> list[torch.Tensor]:
+        seen, max_cocs, _ = seen_and_windows(depth_m, torch.zeros(0))
+        return render(depth_m, seen, max_cocs)
 
     def data_loss(rendered: Sequence[torch.Tensor]) -> torch.Tensor:
         total = sum(f.weight * (((r - f.image) ** 2) * mask).sum() for f, r in zip(frames, rendered, strict=True))
@@ -308,9 +338,37 @@ def solve(
     if keep_best and early_stop_rel is None:
         early_stop_rel = DFD_EARLY_STOP_REL
     best: tuple[float, torch.Tensor] | None = None
+
+    def record(iteration: int, values: list[float], depth_m: torch.Tensor) -> bool:
+        """Take an iteration's loss and (α, β) read on the host; True when the loss has reached its plateau."""
+        nonlocal best
+        loss, alpha, beta = values[0], *(values[1:] or (None, None))
+        if not math.isfinite(loss):
+            raise InputError(
+                f"the solve diverged at iteration {iteration} (the loss became {loss}); lower lr_latent or lr_scale"
+            )
+        history.append(loss)
+        if keep_best and (best is None or loss < best[0]):
+            best = (loss, depth_m)
+        if alpha is not None:
+            alphas.append(alpha)
+            betas.append(beta)
+        if progress is not None:
+            progress(Progress(iteration, options.iterations, loss, alpha, beta, time.perf_counter() - start))
+        patience = options.early_stop_patience
+        if early_stop_rel is not None and len(history) > patience:
+            past = history[-patience - 1]
+            return past - history[-1] < early_stop_rel * abs(past)
+        return False
+
+    # Each iteration reads the host once: the windows its renders need, with the previous iteration's loss and
+    # (α, β) riding along, so the device never waits for the host in between. Decisions on a loss (progress,
+    # the plateau, divergence) therefore come one iteration late; a plateau stops before the next step, as if
+    # it were seen at once.
     iterations = 0 if weight_free and not options.dfd_refine else options.iterations
     loop_start = time.perf_counter()
     stopped = should_stop is not None and should_stop()
+    pending: tuple[int, torch.Tensor, torch.Tensor] | None = None  # (iteration, [loss, α, β] on the device, depth)
     for iteration in range(0 if stopped else iterations):
         if should_stop is not None and should_stop():
             stopped = True
@@ -319,46 +377,35 @@ def solve(
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
         depth = mapping(relative)
+        seen, max_cocs, carried = seen_and_windows(depth, torch.zeros(0) if pending is None else pending[1])
+        if pending is not None:
+            done, pending = record(pending[0], carried, pending[2]), None
+            if done:
+                stopped_early = True
+                break
         try:
-            loss = data_loss(render(depth)) + prior.regulariser()
+            loss = data_loss(render(depth, seen, max_cocs)) + prior.regulariser()
         except InputError as error:  # the one check left in the loop: a depth gone non-finite
             raise InputError(
                 f"the solve diverged at iteration {iteration + 1} ({error}); lower lr_latent or lr_scale"
             ) from None
-        if keep_best and (best is None or float(loss.detach()) < best[0]):
-            best = (float(loss.detach()), depth.detach().clone())
         loss.backward()
         optimiser.step()
         # Projection: ‖z_T‖ = √M for Marigold; nothing for the others.
         prior.project()
-        history.append(float(loss.detach()))
-        if not math.isfinite(history[-1]):
-            raise InputError(
-                f"the solve diverged at iteration {iteration + 1} (the loss became {history[-1]}); lower lr_latent or "
-                "lr_scale"
-            )
-        alpha, beta = mapping.alpha_beta()
-        if alpha is not None:
-            alphas.append(alpha)
-            betas.append(beta)
-        if progress is not None:
-            progress(Progress(iteration + 1, options.iterations, history[-1], alpha, beta, time.perf_counter() - start))
-        patience = options.early_stop_patience
-        if early_stop_rel is not None and len(history) > patience:
-            past = history[-patience - 1]
-            if past - history[-1] < early_stop_rel * abs(past):
-                stopped_early = True
-                break
+        pending = (iteration + 1, torch.cat([loss.detach().reshape(1), mapping.scalars().to(device)]), depth.detach())
+    if pending is not None:
+        stopped_early = record(pending[0], pending[1].tolist(), pending[2])
     solve_s = time.perf_counter() - loop_start
 
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
-        rendered = render(depth)
+        rendered = render_now(depth)
         final_loss = float(data_loss(rendered) + prior.regulariser())
         if best is not None and best[0] < final_loss:
             depth = best[1]
-            rendered = render(depth)
+            rendered = render_now(depth)
             final_loss = float(data_loss(rendered) + prior.regulariser())
         confidence = confidence_map(depth, frames, rendered, options)
         if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless

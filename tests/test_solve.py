@@ -1,4 +1,6 @@
 import math
+import os
+import sys
 
 import numpy as np
 import pytest
@@ -12,6 +14,8 @@ from depth_server.scene_solve import solve_scene
 from depth_server.solve import BlurredFrame, solve
 from tests.scenes import LENS, blur, make_scene, slanted_plane, texture
 from tests.tiny_marigold import build_tiny_marigold
+
+TORCH_DIR = os.path.dirname(torch.__file__)
 
 
 class OraclePrior:
@@ -266,3 +270,58 @@ def test_a_diverging_solve_stops_with_a_clear_error():
         solve(aif, [blurred], Diverging(32, 32), options)
     with pytest.raises(InputError, match="frames\\[0\\] must be a floating-point image holding only finite values"):
         solve(aif, [BlurredFrame(torch.full((1, 3, 32, 32), float("inf")), LENS.at(8.0))], SmoothDepthPrior(32, 32))
+
+
+@pytest.mark.parametrize("prior_kind", ["none", "oracle", "marigold"])
+def test_each_iteration_reads_the_host_once(monkeypatch, tmp_path, prior_kind):
+    """Every host read of a tensor (float(), .item(), .tolist(), bool(), .numpy()) made by the loop outside torch
+    itself (Adam reads its step counter, which lives on the host) is counted: N more iterations make N more reads,
+    and the losses, α and β read that way are those of each iteration."""
+    aif = texture(48, 64)
+    depth = slanted_plane(48, 64, 1.2, 2.0)
+    frames = [BlurredFrame(_tensor(blur(aif, depth, f)), LENS.at(f)) for f in (8.0, 5.6)]
+    components = None
+    if prior_kind == "marigold":
+        components = load_marigold(tmp_path, empty_text_embedding=build_tiny_marigold(tmp_path))
+    reads = {"n": 0}
+    for name in ("__float__", "__bool__", "__int__", "__index__", "item", "tolist", "numpy"):
+        real = getattr(torch.Tensor, name)
+
+        def counted(self, *args, _real=real, **kwargs):
+            reads["n"] += not sys._getframe(1).f_code.co_filename.startswith(TORCH_DIR)
+            return _real(self, *args, **kwargs)
+
+        monkeypatch.setattr(torch.Tensor, name, counted)
+
+    def run(iterations: int):
+        if prior_kind == "none":
+            prior = SmoothDepthPrior(48, 64)
+            options = SolveOptions(iterations=iterations, dfd_refine=True, early_stop_patience=10**6)
+        elif prior_kind == "oracle":
+            prior, options = OraclePrior(depth), SolveOptions(fix_latent=True, iterations=iterations, init="paper")
+        else:
+            prior, options = MarigoldLCMPrior(components, _tensor(aif)), SolveOptions(iterations=iterations)
+        seen = []
+        reads["n"] = 0
+        result = solve(_tensor(aif), frames, prior, options, progress=seen.append)
+        assert result.iterations_run == iterations and [p.iteration for p in seen] == list(range(1, iterations + 1))
+        assert [p.loss for p in seen] == result.loss_history
+        if prior_kind != "none":
+            assert [p.alpha for p in seen] == result.alpha_history and seen[-1].alpha == result.alpha
+        return reads["n"]
+
+    assert run(10) - run(5) == 5
+
+
+def test_priors_on_shared_components_keep_their_own_scheduler(tmp_path):
+    """A worker's jobs share the loaded components: a prior's denoising step must not change another's."""
+    components = load_marigold(tmp_path, empty_text_embedding=build_tiny_marigold(tmp_path))
+    shared_config = dict(components.scheduler.config)
+    first = MarigoldLCMPrior(components, torch.rand(1, 3, 40, 56), seed=1)
+    alone = first.relative_depth().detach()
+    second = MarigoldLCMPrior(components, torch.rand(1, 3, 32, 48), seed=2)
+    for _ in range(3):
+        second.relative_depth()
+        torch.testing.assert_close(first.relative_depth().detach(), alone, rtol=0, atol=0)
+    assert first.scheduler is not second.scheduler is not components.scheduler
+    assert components.scheduler.num_inference_steps is None and dict(components.scheduler.config) == shared_config

@@ -142,12 +142,19 @@ def render_trusted(
     psf: str | RadialPSF = "disc",
     max_window: int = 63,
     backend: str = "auto",
+    max_coc_px: float | None = None,
 ) -> torch.Tensor:
     """:func:`render_defocus` without its input checks, for a caller that guarantees them once for many calls
-    (the solver, every iteration): the checks scan both tensors and read the result on the host."""
+    (the solver, every iteration): the checks scan both tensors and read the result on the host.
+
+    ``max_coc_px``: depth_m's largest CoC diameter in pixels (it sizes the window), when the caller has read it
+    on the host already (with other values, in one read); None reads it here.
+    """
     kernel = get_psf(psf)
-    with torch.no_grad():
-        max_coc = float(coc_diameter_px(depth_m.min(), lens).maximum(coc_diameter_px(depth_m.max(), lens)))
+    max_coc = max_coc_px
+    if max_coc is None:
+        with torch.no_grad():
+            max_coc = float(coc_diameter_px(depth_m.min(), lens).maximum(coc_diameter_px(depth_m.max(), lens)))
     if not math.isfinite(max_coc):  # read anyway for the window: the one check a trusted caller still gets
         raise InputError("depth_m holds non-finite values")
     plan = plan_window(max_coc, kernel, max_window)

@@ -196,16 +196,19 @@ class MarigoldLCMPrior:
         )
         self.latent_norm = math.sqrt(z.numel())
         self.z_T = (z * (self.latent_norm / z.norm())).requires_grad_(True)
-        components.scheduler.set_timesteps(1, device=device)
-        self.timestep = components.scheduler.timesteps[0]
+        # A scheduler of its own: stepping one mutates it, and the components are shared by every job of a worker.
+        self.scheduler = type(components.scheduler).from_config(components.scheduler.config)
+        self.scheduler.set_timesteps(1, device=device)
+        self.timestep = int(self.scheduler.timesteps[0])  # a host int: stepping with it reads nothing back
 
     def param_groups(self, fix_latent: bool) -> list[dict[str, Any]]:
         return [] if fix_latent else [{"params": [self.z_T], "lr": self.lr}]
 
     def denoise(self, z_T: torch.Tensor) -> torch.Tensor:
         """z_0 from z_T: one LCM step of the UNet conditioned on the image latent and the empty text."""
-        scheduler = self.c.scheduler
+        scheduler = self.scheduler
         scheduler.set_timesteps(1, device=z_T.device)  # resets the step index: every call is the one final step
+        scheduler.set_begin_index(0)  # so that stepping does not look the timestep up on the device
         model_input = torch.cat([self.image_latent, z_T], dim=1)
         model_output = self.c.unet(model_input, self.timestep, encoder_hidden_states=self.c.empty_text_embedding).sample
         return scheduler.step(model_output, self.timestep, z_T).prev_sample
