@@ -216,6 +216,65 @@ def fit_affine(mapping: AffineDepth, relative: torch.Tensor, depth_m: torch.Tens
         mapping.b.fill_(math.log(beta / (mapping.s_min - beta)))
 
 
+class ForwardModel:
+    """The data term of one solve: every blurred frame rendered from the AIF and a depth map, compared inside the
+    border mask, weighted, normalised by the weights, the masked pixels and the channels.
+
+    :meth:`windows` reads the host (the window each render needs); :meth:`render` and :meth:`loss` do not, so that
+    ``loss(render(seen, max_cocs))`` is one graph for ``torch.compile``.
+    """
+
+    def __init__(
+        self,
+        aif: torch.Tensor,
+        frames: Sequence[BlurredFrame],
+        mask: torch.Tensor,
+        options: SolveOptions,
+        relatives: Sequence[RelativeBlur] | None = None,
+    ) -> None:
+        self.aif, self.frames, self.mask, self.options, self.relatives = aif, frames, mask, options, relatives
+        self.normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
+
+    def windows(
+        self, depth_m: torch.Tensor, carried: torch.Tensor | None = None
+    ) -> tuple[list[torch.Tensor], list[float], list[float]]:
+        """The depth [1, 1, H, W] each frame is rendered from, each one's largest CoC in pixels (its window), and
+        ``carried``'s values (a 1-D tensor of earlier scalars): one read on the host for all of them."""
+        seen = [
+            depth_m if self.relatives is None else relative_depth_for_render(depth_m, f.lens, self.relatives[k])
+            for k, f in enumerate(self.frames)
+        ]
+        with torch.no_grad():
+            cocs = [
+                coc_diameter_px(d.min(), f.lens).maximum(coc_diameter_px(d.max(), f.lens))
+                for d, f in zip(seen, self.frames, strict=True)
+            ]
+            read = [torch.stack(cocs).double()]
+            if carried is not None:
+                read.append(carried.to(depth_m.device, torch.float64))
+            values = torch.cat(read).tolist()
+        n = len(self.frames)
+        return seen, values[:n], values[n:]
+
+    def render(self, seen: Sequence[torch.Tensor], max_cocs: Sequence[float]) -> list[torch.Tensor]:
+        """Every frame [1, C, H, W] rendered from its depth in ``seen`` with its window; InputError for a depth
+        gone non-finite."""
+        if not all(math.isfinite(c) for c in max_cocs):
+            raise InputError("depth_m holds non-finite values")
+        o = self.options
+        return [
+            render_trusted(self.aif, d, f.lens, psf=o.psf, max_window=o.max_window, max_coc_px=c)
+            for d, f, c in zip(seen, self.frames, max_cocs, strict=True)
+        ]
+
+    def loss(self, rendered: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Σ_k w_k ‖mask · (rendered_k − x_b,k)‖² / normaliser, a 0-dim tensor."""
+        total = sum(
+            f.weight * (((r - f.image) ** 2) * self.mask).sum() for f, r in zip(self.frames, rendered, strict=True)
+        )
+        return total / self.normaliser
+
+
 def solve(
     aif: torch.Tensor,
     frames: Sequence[BlurredFrame],
@@ -286,47 +345,13 @@ def solve(
 
     shape = (aif.shape[-2], aif.shape[-1])
     border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
-    mask = _border_mask(shape, border, device)
-    normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
     relatives = None
     if modelled_aif is not None:
         ends = [torch.tensor(max(e, 1e-3), dtype=torch.float64) for e in mapping.depth_range()]
         # The forward model clamps CoCs to its window, so no relative PSF beyond it is ever needed.
         top = min(max(float(coc_diameter_px(e, f.lens)) for f in frames for e in ends), options.max_window)
         relatives = [RelativeBlur(options.psf, f.lens.f_number / modelled_aif.f_number, top + 1) for f in frames]
-
-    def seen_and_windows(
-        depth_m: torch.Tensor, carried: torch.Tensor
-    ) -> tuple[list[torch.Tensor], list[float], list[float]]:
-        """The depth each frame is rendered from, each one's largest CoC in pixels (its window), and
-        ``carried``'s values: one read on the host for all of them."""
-        seen = [
-            depth_m if relatives is None else relative_depth_for_render(depth_m, f.lens, relatives[k])
-            for k, f in enumerate(frames)
-        ]
-        with torch.no_grad():
-            cocs = [
-                coc_diameter_px(d.min(), f.lens).maximum(coc_diameter_px(d.max(), f.lens))
-                for d, f in zip(seen, frames, strict=True)
-            ]
-            values = torch.cat([torch.stack(cocs).double(), carried.to(device, torch.float64)]).tolist()
-        return seen, values[: len(frames)], values[len(frames) :]
-
-    def render(depth_m: torch.Tensor, seen: list[torch.Tensor], max_cocs: list[float]) -> list[torch.Tensor]:
-        if not all(math.isfinite(c) for c in max_cocs):
-            raise InputError("depth_m holds non-finite values")
-        return [
-            render_trusted(aif, d, f.lens, psf=options.psf, max_window=options.max_window, max_coc_px=c)
-            for d, f, c in zip(seen, frames, max_cocs, strict=True)
-        ]
-
-    def render_now(depth_m: torch.Tensor) -> list[torch.Tensor]:
-        seen, max_cocs, _ = seen_and_windows(depth_m, torch.zeros(0))
-        return render(depth_m, seen, max_cocs)
-
-    def data_loss(rendered: Sequence[torch.Tensor]) -> torch.Tensor:
-        total = sum(f.weight * (((r - f.image) ** 2) * mask).sum() for f, r in zip(frames, rendered, strict=True))
-        return total / normaliser
+    model = ForwardModel(aif, frames, _border_mask(shape, border, device), options, relatives)
 
     setup_s = time.perf_counter() - start
     history: list[float] = []
@@ -377,14 +402,14 @@ def solve(
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
         depth = mapping(relative)
-        seen, max_cocs, carried = seen_and_windows(depth, torch.zeros(0) if pending is None else pending[1])
+        seen, max_cocs, carried = model.windows(depth, torch.zeros(0) if pending is None else pending[1])
         if pending is not None:
             done, pending = record(pending[0], carried, pending[2]), None
             if done:
                 stopped_early = True
                 break
         try:
-            loss = data_loss(render(depth, seen, max_cocs)) + prior.regulariser()
+            loss = model.loss(model.render(seen, max_cocs)) + prior.regulariser()
         except InputError as error:  # the one check left in the loop: a depth gone non-finite
             raise InputError(
                 f"the solve diverged at iteration {iteration + 1} ({error}); lower lr_latent or lr_scale"
@@ -401,12 +426,12 @@ def solve(
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
-        rendered = render_now(depth)
-        final_loss = float(data_loss(rendered) + prior.regulariser())
+        rendered = model.render(*model.windows(depth)[:2])
+        final_loss = float(model.loss(rendered) + prior.regulariser())
         if best is not None and best[0] < final_loss:
             depth = best[1]
-            rendered = render_now(depth)
-            final_loss = float(data_loss(rendered) + prior.regulariser())
+            rendered = model.render(*model.windows(depth)[:2])
+            final_loss = float(model.loss(rendered) + prior.regulariser())
         confidence = confidence_map(depth, frames, rendered, options)
         if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless
             curve = estimate.confidence / torch.quantile(estimate.confidence.flatten().float(), 0.95).clamp_min(1e-12)

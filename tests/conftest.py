@@ -3,8 +3,12 @@ import os
 import shutil
 import tempfile
 
-# The Triton kernels run on CPU tensors only under the interpreter, chosen when they are defined.
-os.environ.setdefault("TRITON_INTERPRET", "1")
+import torch
+
+# Without a GPU the Triton kernels run on CPU tensors under the interpreter, chosen when they are defined; with
+# one, the tests run the compiled kernels on it.
+if not torch.cuda.is_available():
+    os.environ.setdefault("TRITON_INTERPRET", "1")
 # python-gphoto2 picks libgphoto2's virtual USB camera when this is set before its import; the gphoto2
 # backend tests put the files it serves there (tests/test_gphoto.py).
 if "VCAMERADIR" not in os.environ:
@@ -13,7 +17,6 @@ if "VCAMERADIR" not in os.environ:
 
 import numpy as np
 import pytest
-import torch
 
 from defocus_common.lens import PAPER_LENS, ThinLens
 

@@ -201,16 +201,17 @@ def test_rejects_other_bad_arguments():
 def test_non_contiguous_inputs_give_the_contiguous_result(backend):
     """Views that are not laid out densely — a channels-last copy, a strided crop, a transposed image —
     blur exactly as their dense copies do, on both backends, and so do their gradients."""
-    aif, depth = _scene(1, 3, 15, 19, 5.0, dtype=torch.float64, seed=7)
-    wide_aif = torch.zeros(1, 3, 19, 15 * 2, dtype=torch.float64)
+    device = "cuda" if backend == "triton" and torch.cuda.is_available() else "cpu"  # else interpreted on the CPU
+    aif, depth = (t.to(device) for t in _scene(1, 3, 15, 19, 5.0, dtype=torch.float64, seed=7))
+    wide_aif = torch.zeros(1, 3, 19, 15 * 2, dtype=torch.float64, device=device)
     wide_aif[..., ::2] = aif.transpose(-1, -2)  # stored transposed, every other column
     strided = wide_aif[..., ::2].transpose(-1, -2)
     channels_last = aif.contiguous(memory_format=torch.channels_last)
     want = render_defocus(aif, depth, PAPER_LENS, backend=backend)
     for view in (strided, channels_last):
         assert not view.is_contiguous()
-        np.testing.assert_allclose(render_defocus(view, depth, PAPER_LENS, backend=backend).numpy(), want.numpy(),
-                                   rtol=1e-12, atol=1e-14)  # fmt: skip
+        got = render_defocus(view, depth, PAPER_LENS, backend=backend)
+        np.testing.assert_allclose(got.cpu().numpy(), want.cpu().numpy(), rtol=1e-12, atol=1e-14)
     crop_depth = torch.cat([depth, depth], dim=-1)[..., : depth.shape[-1]]
     assert not crop_depth.is_contiguous()
     a1, d1 = aif.clone().requires_grad_(True), depth.clone().requires_grad_(True)
@@ -231,3 +232,19 @@ def test_half_precision_on_the_torch_path_keeps_its_dtype_and_accuracy(dtype):
     assert out.dtype == dtype
     tolerance = 4e-3 if dtype == torch.bfloat16 else 1e-3  # the output's own rounding
     assert float((out.double() - reference_out).norm() / reference_out.norm()) < tolerance
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU (bench/gpu_check.sh runs it on one)")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_on_the_gpu_auto_equals_the_cpu_path_with_gradients(dtype):
+    """On a CUDA device ``auto`` takes the compiled Triton kernels: forward and gradients as on the CPU."""
+    aif, depth = _scene(1, 3, 33, 47, 9.0, dtype=dtype, seed=11)
+    outs = []
+    for device in ("cpu", "cuda"):
+        a, d = aif.to(device).requires_grad_(True), depth.to(device).requires_grad_(True)
+        out = render_defocus(a, d, PAPER_LENS)
+        out.square().sum().backward()
+        outs.append([t.detach().cpu() for t in (out, a.grad, d.grad)])
+    tolerance = dict(rtol=1e-5, atol=1e-6) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-12)
+    for cpu, gpu in zip(*outs, strict=True):
+        torch.testing.assert_close(gpu, cpu, **tolerance)

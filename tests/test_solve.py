@@ -325,3 +325,37 @@ def test_priors_on_shared_components_keep_their_own_scheduler(tmp_path):
         torch.testing.assert_close(first.relative_depth().detach(), alone, rtol=0, atol=0)
     assert first.scheduler is not second.scheduler is not components.scheduler
     assert components.scheduler.num_inference_steps is None and dict(components.scheduler.config) == shared_config
+
+
+def test_the_solve_step_compiles_to_one_graph_with_the_eager_gradients():
+    """``torch.compile`` traces an iteration's differentiable part — the affine map, every frame's render, the
+    loss — as one graph (fullgraph: no break, no host read) whose loss and (a, b) gradients are the eager ones.
+    aot_eager runs AOT autograd's traced backward without generating code (the GPU bench compiles for real)."""
+    import warnings
+
+    from depth_server.solve import AffineDepth, ForwardModel, _border_mask
+
+    aif = texture(32, 48)
+    depth = slanted_plane(32, 48, 1.2, 2.0)
+    frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0), weight=0.5)]
+    model = ForwardModel(_tensor(aif), frames, _border_mask((32, 48), 3, torch.device("cpu")), SolveOptions())
+    mapping = AffineDepth(1.49, 3.5, 5e-3, torch.device("cpu"))
+    relative = OraclePrior(depth).relative
+    _, max_cocs, _ = model.windows(mapping(relative))
+
+    def step(relative: torch.Tensor) -> torch.Tensor:
+        seen = [mapping(relative)] * len(frames)
+        return model.loss(model.render(seen, max_cocs))
+
+    torch._dynamo.reset()
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*lru_cache.*")  # the offsets' cache, traced through
+        compiled = torch.compile(step, backend="aot_eager", fullgraph=True)
+        got = compiled(relative)
+    got_grads = torch.autograd.grad(got, [mapping.a, mapping.b])
+    want = step(relative)
+    want_grads = torch.autograd.grad(want, [mapping.a, mapping.b])
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=0)
+    for g, w in zip(got_grads, want_grads, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-9)
+    torch._dynamo.reset()

@@ -1,4 +1,5 @@
-"""The Triton kernels against the PyTorch path and the brute-force reference, under TRITON_INTERPRET=1."""
+"""The Triton kernels against the PyTorch path and the brute-force reference: compiled on a GPU when the run has
+one, else on the CPU under TRITON_INTERPRET=1 (conftest chooses)."""
 
 import warnings
 
@@ -15,14 +16,17 @@ from depth_server.optics.psf import DiscPSF, GaussianPSF, get_psf
 from tests import reference
 from tests.conftest import depth_for_coc
 
-pytestmark = pytest.mark.skipif(not td.INTERPRETED, reason="needs TRITON_INTERPRET=1 before import (conftest sets it)")
+DEVICE = "cpu" if td.INTERPRETED else "cuda"
+pytestmark = pytest.mark.skipif(
+    not (td.INTERPRETED or torch.cuda.is_available()), reason="needs a GPU or TRITON_INTERPRET=1 before import"
+)
 
 
 def _inputs(b, c, h, w, max_coc, dtype=torch.float32, seed=0):
     rng = np.random.default_rng(seed)
     coc = rng.uniform(0.0, max_coc, (b, 1, h, w))
-    depth = torch.tensor(depth_for_coc(coc), dtype=dtype)
-    return torch.tensor(rng.uniform(0, 1, (b, c, h, w)), dtype=dtype), depth
+    depth = torch.tensor(depth_for_coc(coc), dtype=dtype, device=DEVICE)
+    return torch.tensor(rng.uniform(0, 1, (b, c, h, w)), dtype=dtype, device=DEVICE), depth
 
 
 def _both(image, depth, psf, max_window, tile):
@@ -30,7 +34,7 @@ def _both(image, depth, psf, max_window, tile):
     kernel = get_psf(psf)
     coc = coc_diameter_px(depth.double(), PAPER_LENS)
     plan = plan_window(float(coc.max()), kernel, max_window)
-    grad = torch.rand(image.shape, generator=torch.Generator().manual_seed(1)).to(image.dtype)
+    grad = torch.rand(image.shape, generator=torch.Generator().manual_seed(1)).to(image.device, image.dtype)
     results = []
     for run in ("torch", "triton"):
         x, d = image.clone().requires_grad_(True), depth.clone().requires_grad_(True)
@@ -65,10 +69,12 @@ def test_forward_and_gradients_equal_the_pytorch_path(psf, batch, channels, size
 def test_matches_bruteforce_scatter_and_render_defocus_dispatch():
     image, depth = _inputs(1, 3, 8, 12, 5.0, dtype=torch.float64, seed=4)
     got = render_defocus(image, depth, PAPER_LENS, backend="triton")
-    want = reference.scatter_defocus(image.numpy(), coc_diameter_px(depth, PAPER_LENS).numpy(), "disc", 63)
-    np.testing.assert_allclose(got.numpy(), want, rtol=1e-6, atol=1e-9)
-    # auto keeps CPU tensors on the PyTorch path, even under the interpreter
-    torch.testing.assert_close(render_defocus(image, depth, PAPER_LENS), torch.from_numpy(want), rtol=1e-10, atol=1e-12)
+    want = reference.scatter_defocus(image.cpu().numpy(), coc_diameter_px(depth, PAPER_LENS).cpu().numpy(), "disc", 63)
+    np.testing.assert_allclose(got.cpu().numpy(), want, rtol=1e-6, atol=1e-9)
+    # auto takes Triton for CUDA tensors and keeps CPU tensors on the PyTorch path, even under the interpreter
+    auto = render_defocus(image, depth, PAPER_LENS)
+    tolerance = dict(rtol=1e-6, atol=1e-9) if image.is_cuda else dict(rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(auto.cpu(), torch.from_numpy(want), **tolerance)
 
 
 def test_tiles_loop_over_different_radii():
@@ -76,8 +82,8 @@ def test_tiles_loop_over_different_radii():
     h, w = 8, 32
     coc = np.zeros((1, 1, h, w))
     coc[..., 20:] = 7.0
-    depth = torch.tensor(depth_for_coc(coc), dtype=torch.float32)
-    image = torch.rand(1, 3, h, w)
+    depth = torch.tensor(depth_for_coc(coc), dtype=torch.float32, device=DEVICE)
+    image = torch.rand(1, 3, h, w, device=DEVICE)
     own, reach = td.tile_radii(coc_diameter_px(depth, PAPER_LENS), DiscPSF(), half_px=31, tile=(4, 8))
     assert own.tolist() == [[0, 0, 3, 3, 0, 0, 3, 3]]
     assert reach.tolist() == [[3, 3, 3, 3, 3, 3, 3, 3]]
@@ -113,6 +119,7 @@ def test_half_precision_inputs_accumulate_in_float32():
 
 def test_backend_triton_refuses_clearly(monkeypatch):
     image, depth = _inputs(1, 3, 4, 4, 2.0)
+    image, depth = image.cpu(), depth.cpu()  # the interpreter's refusal is about CPU tensors
 
     class Box:
         name = "box"
