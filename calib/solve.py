@@ -12,7 +12,7 @@ import numpy as np
 
 from calib.board import BoardSpec
 from calib.detect import MIN_CORNERS, Detection, detect_folder
-from defocus_common.calibration import CALIBRATION_VERSION, parse_calibration
+from defocus_common.calibration import calibration_document, parse_calibration
 from defocus_common.camera import PinholeCamera, RigidTransform
 from defocus_common.errors import InputError
 
@@ -188,23 +188,17 @@ def solve_rig(
     if sdk_color is not None:
         diff = rs_extra["compared_with_sdk"]["fx_difference"]
         report.append(f"RealSense colour fx differs from the SDK's by {100 * diff:+.2f} %")
-    doc = {
-        "version": CALIBRATION_VERSION,
-        "units": "m",
-        "created_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "board": spec.to_json(),
-        "dslr": dslr.to_json(),
-        "realsense_color": rs.to_json(**rs_extra),
-        "realsense_from_dslr": {
-            "R": pose.realsense_from_dslr.R.tolist(),
-            "t": pose.realsense_from_dslr.t.tolist(),
-            "rms_px": pose.rms_px,
-            "per_view_rms_px": pose.per_view_rms_px,
-        },
-        "rejected_views": {
+    doc = calibration_document(
+        dslr.to_json(),
+        rs.to_json(**rs_extra),
+        pose.realsense_from_dslr,
+        {"rms_px": pose.rms_px, "per_view_rms_px": pose.per_view_rms_px},
+        created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        board=spec.to_json(),
+        rejected_views={
             **{f"dslr/{k}": v for k, v in dslr_rejected.items()},
             **{f"realsense/{k}": v for k, v in rs_rejected.items()},
         },
-    }
+    )
     parse_calibration(doc)  # what we write, we can read
     return doc, report

@@ -23,11 +23,10 @@ from typing import Any
 
 import numpy as np
 
-from defocus_common.camera import PinholeCamera, RigidTransform
+from defocus_common.camera import PinholeCamera, RigidTransform, rotation_problem
 from defocus_common.errors import InputError
 
 CALIBRATION_VERSION = 1
-ORTHONORMAL_TOLERANCE = 1e-6
 
 
 class CalibrationError(InputError):
@@ -76,6 +75,30 @@ def _camera(doc: dict[str, Any], key: str) -> PinholeCamera:
     return PinholeCamera(k, dist, (size[0], size[1]))
 
 
+def calibration_document(
+    dslr: dict[str, Any],
+    realsense_color: dict[str, Any],
+    realsense_from_dslr: RigidTransform,
+    pose_extra: dict[str, Any] | None = None,
+    **extra: Any,
+) -> dict[str, Any]:
+    """The calibration document (what :func:`parse_calibration` reads): both cameras as
+    :meth:`PinholeCamera.to_json` gives them (with their own extra keys), the pose with ``pose_extra`` (its
+    residuals), and ``extra`` top-level keys (``source``, ``board``, ``created_at``, …)."""
+    pose = {
+        "R": np.asarray(realsense_from_dslr.R, float).tolist(),
+        "t": np.asarray(realsense_from_dslr.t, float).tolist(),
+    }
+    return {
+        "version": CALIBRATION_VERSION,
+        "units": "m",
+        **extra,
+        "dslr": dslr,
+        "realsense_color": realsense_color,
+        "realsense_from_dslr": {**pose, **(pose_extra or {})},
+    }
+
+
 def parse_calibration(doc: Any) -> RigCalibration:
     """Validate a decoded calibration document. Raises :class:`CalibrationError` naming the problem."""
     if not isinstance(doc, dict):
@@ -90,12 +113,9 @@ def parse_calibration(doc: Any) -> RigCalibration:
     if not isinstance(pose, dict) or "R" not in pose or "t" not in pose:
         raise CalibrationError("calibration: realsense_from_dslr must be an object with R (3×3) and t (metres)")
     rotation = _matrix(pose["R"], (3, 3), "realsense_from_dslr.R")
-    error = np.abs(rotation @ rotation.T - np.eye(3)).max()
-    if error > ORTHONORMAL_TOLERANCE or np.linalg.det(rotation) < 0:
-        det = np.linalg.det(rotation)
-        raise CalibrationError(
-            f"calibration: realsense_from_dslr.R is not a rotation (|R Rᵀ − I| = {error:.2g}, det {det:.3f})"
-        )
+    problem = rotation_problem(rotation)
+    if problem is not None:
+        raise CalibrationError(f"calibration: realsense_from_dslr.R is not a rotation ({problem})")
     t = _matrix(pose["t"], (3,), "realsense_from_dslr.t")
     if np.linalg.norm(t) > 10.0:
         raise CalibrationError(f"calibration: realsense_from_dslr.t is {np.linalg.norm(t):.1f} m long: metres expected")

@@ -119,6 +119,22 @@ class RigidTransform:
         return {"rotation": np.asarray(self.R, float).tolist(), "translation_m": np.asarray(self.t, float).tolist()}
 
 
+ROTATION_TOLERANCE = 1e-4
+"""Largest |R Rᵀ − I| of a rotation matrix: one written in float32 (the RealSense SDK's) or with five decimals."""
+
+
+def rotation_problem(r: Any) -> str | None:
+    """Why the 3×3 matrix ``r`` is not a rotation (|R Rᵀ − I| over :data:`ROTATION_TOLERANCE`, or a
+    reflection), or None if it is one."""
+    r = np.asarray(r, np.float64)
+    error = float(np.abs(r @ r.T - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE:
+        return f"|R Rᵀ − I| = {error:.2g} exceeds {ROTATION_TOLERANCE:g}"
+    if np.linalg.det(r) < 0:
+        return f"determinant {np.linalg.det(r):.3f}: a reflection"
+    return None
+
+
 def rotation_angle_deg(r: np.ndarray) -> float:
     """The angle of a rotation matrix, degrees."""
     return math.degrees(math.acos(float(np.clip((np.trace(np.asarray(r)) - 1.0) / 2.0, -1.0, 1.0))))

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from defocus_common.camera import rotation_problem
 from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite, write_atomic
 from defocus_common.ids import IdError, SceneId
@@ -212,9 +213,9 @@ def _extrinsics(value: Any, where: str) -> dict[str, Any] | None:
         raise SceneError(f"scene.json: {where}.rotation must be 3×3 (a list of three rows of three), got {rows!r}")
     rotation = [[_number(v, f"{where}.rotation[{i}][{j}]", positive=False) for j, v in enumerate(r)]
                 for i, r in enumerate(rows)]  # fmt: skip
-    r = np.asarray(rotation)
-    if not (np.allclose(r @ r.T, np.eye(3), atol=1e-4) and np.linalg.det(r) > 0):
-        raise SceneError(f"scene.json: {where}.rotation must be a rotation (orthonormal, determinant 1)")
+    problem = rotation_problem(rotation)
+    if problem is not None:
+        raise SceneError(f"scene.json: {where}.rotation must be a rotation (orthonormal, determinant 1): {problem}")
     t = _require(value, "translation_m", where + ".")
     if not isinstance(t, list) or len(t) != 3:
         raise SceneError(f"scene.json: {where}.translation_m must list 3 numbers, got {t!r}")

@@ -1,6 +1,7 @@
 """Ground-truth alignment: reprojection against analytic planes, and the calibration file's checks."""
 
 import copy
+import json
 
 import cv2
 import numpy as np
@@ -104,8 +105,8 @@ GOOD = POSE.calibration(PinholeCamera(DSLR_K, np.zeros(5), DSLR_SIZE))
         (lambda d: d["realsense_color"].pop("K"), r"realsense_color.K is missing"),
         (lambda d: d.update(version=2), "unknown version 2"),
         (lambda d: d.update(units="mm"), "units must be 'm'"),
-        (lambda d: d["realsense_from_dslr"].update(R=[[1, 0, 0], [0, 1, 0], [0, 0, 1.01]]), "not a rotation"),
-        (lambda d: d["realsense_from_dslr"].update(R=[[-1, 0, 0], [0, 1, 0], [0, 0, 1]]), "not a rotation"),
+        (lambda d: d["realsense_from_dslr"].update(R=[[1, 0, 0], [0, 1, 0], [0, 0, 1.01]]), r"not a rotation \(\|R"),
+        (lambda d: d["realsense_from_dslr"].update(R=[[-1, 0, 0], [0, 1, 0], [0, 0, 1]]), "not a rotation.*reflection"),
         (lambda d: d["realsense_from_dslr"].update(t=[30.0, 70.0, 0.0]), "metres expected"),
         (lambda d: d["dslr"].update(K=[[1, 0], [0, 1]]), r"dslr.K must have shape \[3, 3\]"),
         (lambda d: d["dslr"].update(dist=[0.1, 0.2, 0.3]), "dslr.dist must list"),
@@ -118,6 +119,30 @@ def test_bad_calibration_files_are_refused(edit, message):
     edit(doc)
     with pytest.raises(CalibrationError, match=message):
         parse_calibration(doc)
+
+
+def test_one_rotation_tolerance_for_calibration_and_scene():
+    """A rotation written with five decimals reads in both documents; 1e-3 off, or a reflection, in neither."""
+    from defocus_common.camera import ROTATION_TOLERANCE, rotation_problem
+    from defocus_common.scene import SceneError, _extrinsics
+
+    exact = np.asarray(GOOD["realsense_from_dslr"]["R"])
+    rounded = np.round(exact, 5)
+    assert 1e-6 < np.abs(rounded @ rounded.T - np.eye(3)).max() < ROTATION_TOLERANCE
+    for r, problem in ((rounded, None), (exact * 1.001, "exceeds"), (exact @ np.diag([1, 1, -1]), "reflection")):
+        doc = copy.deepcopy(GOOD)
+        doc["realsense_from_dslr"]["R"] = r.tolist()
+        scene_pose = {"rotation": r.tolist(), "translation_m": [0.01, 0.0, 0.0]}
+        if problem is None:
+            assert rotation_problem(r) is None
+            np.testing.assert_array_equal(parse_calibration(doc).realsense_from_dslr.R, r)
+            assert _extrinsics(scene_pose, "depth_to_color")["rotation"] == r.tolist()
+        else:
+            assert problem in rotation_problem(r)
+            with pytest.raises(CalibrationError, match=problem):
+                parse_calibration(doc)
+            with pytest.raises(SceneError, match=f"depth_to_color.rotation must be a rotation.*{problem}"):
+                _extrinsics(scene_pose, "depth_to_color")
 
 
 def test_pose_helpers():
@@ -139,3 +164,21 @@ def test_a_camera_projects_its_own_rays_back_to_its_pixels_at_any_resolution():
     pixels = camera.project(np.c_[rays * 2.5, np.full(len(rays), 2.5)])
     grid = np.stack(np.meshgrid(np.arange(96.0), np.arange(64.0)), -1).reshape(-1, 2)
     np.testing.assert_allclose(pixels, grid, atol=1e-6)
+
+
+def test_the_calibration_writer_round_trips():
+    from defocus_common.calibration import calibration_document
+
+    rs = PinholeCamera.from_intrinsics(610.0, 611.0, 318.5, 241.0, (640, 480), [0.1, -0.2, 0.001, 0.002, 0.05])
+    dslr = PinholeCamera(DSLR_K, np.array([0.01, 0.0, 0.0, 0.0, 0.0]), DSLR_SIZE)
+    pose = RigidTransform.mounted([0.06, -0.02, 0.01], [1.0, -2.0, 0.5])
+    doc = calibration_document(dslr.to_json(rms_px=0.2), rs.to_json(), pose, {"rms_px": 0.3}, source="test")
+    read = json.loads(json.dumps(doc))
+    cal = parse_calibration(read)
+    for got, want in ((cal.dslr, dslr), (cal.realsense_color, rs)):
+        np.testing.assert_array_equal(got.K, want.K)
+        np.testing.assert_array_equal(got.dist, want.dist)
+        assert got.size == want.size
+    np.testing.assert_array_equal(cal.realsense_from_dslr.R, pose.R)
+    np.testing.assert_array_equal(cal.realsense_from_dslr.t, pose.t)
+    assert read["source"] == "test" and read["realsense_from_dslr"]["rms_px"] == 0.3 and read["dslr"]["rms_px"] == 0.2

@@ -34,17 +34,11 @@ class RealSensePose:
 
     def calibration(self, dslr: PinholeCamera) -> dict:
         """The rig calibration file a perfect ``rig-calib`` run would write for this rig."""
-        from defocus_common.calibration import CALIBRATION_VERSION
+        from defocus_common.calibration import calibration_document
 
-        pose = self.from_dslr
-        return {
-            "version": CALIBRATION_VERSION,
-            "units": "m",
-            "source": "simulated rig (exact)",
-            "dslr": dslr.to_json(),
-            "realsense_color": self.intrinsics.camera.to_json(),
-            "realsense_from_dslr": {"R": np.asarray(pose.R).tolist(), "t": np.asarray(pose.t).tolist()},
-        }
+        return calibration_document(
+            dslr.to_json(), self.intrinsics.camera.to_json(), self.from_dslr, source="simulated rig (exact)"
+        )
 
 
 class SimulatedRealSense:
