@@ -594,7 +594,8 @@ def _job_doc(status) -> dict[str, Any]:
             "state": pb.JobState.Name(status.state).removeprefix("JOB_STATE_").lower(),
             "queue_position": status.queue_position, "attempts": status.attempts, "error": status.error,
             "iteration": status.iteration, "iterations": status.iterations, "created_at": status.created_at,
-            "finished_at": status.finished_at, "cancel_requested": status.cancel_requested}  # fmt: skip
+            "finished_at": status.finished_at, "cancel_requested": status.cancel_requested,
+            "worker": status.worker}  # fmt: skip
 
 
 def _finished_or_raise(status, job_id: str) -> None:
@@ -686,7 +687,8 @@ def _jobs(args: argparse.Namespace) -> int:
                 extra = f" #{s.queue_position}" if s.queue_position else ""
                 extra += f" {s.iteration}/{s.iterations}" if doc["state"] == "running" and s.iterations else ""
                 extra += f" — {s.error}" if s.error else ""
-                print(f"{s.job_id}  {when}  {doc['state']:<9}{extra}  scene {s.scene_id}  attempts {s.attempts}")
+                ran = f"  on {s.worker}" if s.worker else ""
+                print(f"{s.job_id}  {when}  {doc['state']:<9}{extra}  scene {s.scene_id}  attempts {s.attempts}{ran}")
             if not statuses:
                 print("no jobs", file=sys.stderr)
             return 0

@@ -69,6 +69,24 @@ def build_parser() -> argparse.ArgumentParser:
         default="cpu",
         help="comma-separated devices, one worker each: cpu or cuda:0,cuda:1; auto: the first GPU, else cpu",
     )
+    serve.add_argument(
+        "--executor",
+        default="local",
+        choices=["local", "ray"],
+        help="local: a worker thread per --device; ray: jobs on Ray actors, one device each (see README, Cluster)",
+    )
+    serve.add_argument(
+        "--ray-address",
+        metavar="HOST:PORT",
+        help="an existing Ray cluster's head (its GCS port, 6379 by default); without it the server starts a Ray "
+        "instance of its own on this machine",
+    )
+    serve.add_argument(
+        "--ray-workers",
+        type=int,
+        default=1,
+        help="Ray actors, each owning one device (a GPU where the cluster has them)",
+    )
     serve.add_argument("--max-queue", type=int, default=64, help="queued jobs before RESOURCE_EXHAUSTED")
     serve.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights for jobs with prior marigold-lcm")
     serve.add_argument("--token-file", type=Path, help="'RIG TOKEN' lines; without it every caller is rig 'default'")
@@ -123,7 +141,14 @@ def serve_config(args: argparse.Namespace):
         devices = ("cuda:0",) if torch.cuda.is_available() else ("cpu",)
     for device in devices:
         resolve_device(device)
+    if args.executor != "ray" and (args.ray_address or args.ray_workers != 1):
+        raise InputError("--ray-address and --ray-workers need --executor ray")
+    if args.ray_workers < 1:
+        raise InputError(f"--ray-workers must be ≥ 1, got {args.ray_workers}")
     return ServerConfig(
+        executor=args.executor,
+        ray_address=args.ray_address,
+        ray_workers=args.ray_workers,
         listen=args.listen,
         data_dir=args.data_dir,
         devices=devices,

@@ -14,6 +14,7 @@ from defocus_common.solve_options import SolveRequest
 from depth_server.evaluation.alignment import AlignedDepth, align_for_metrics
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
 from depth_server.prior.base import DepthPrior
+from depth_server.prior.models import ModelCache
 from depth_server.solve import BlurredFrame, Progress, SolveResult, solve
 
 
@@ -49,9 +50,13 @@ def resolve_device(device: str) -> torch.device:
 
 
 def build_prior(
-    request: SolveRequest, aif: torch.Tensor, empty_text_embedding: torch.Tensor | None = None
+    request: SolveRequest,
+    aif: torch.Tensor,
+    empty_text_embedding: torch.Tensor | None = None,
+    models: ModelCache | None = None,
 ) -> DepthPrior:
-    """The prior ``request`` names, built for this AIF image [1, 3, H, W]."""
+    """The prior ``request`` names, built for this AIF image [1, 3, H, W]; its model components from ``models``
+    (loaded there once per weights and device), or loaded for this call alone."""
     if request.prior == "none":
         from depth_server.prior.smooth import SmoothDepthPrior
 
@@ -60,7 +65,10 @@ def build_prior(
 
     if not request.marigold:
         raise MarigoldWeightsError(f"--prior marigold-lcm needs --marigold PATH_OR_ID. {WEIGHTS_HELP}")
-    components = load_marigold(request.marigold, device=aif.device, empty_text_embedding=empty_text_embedding)
+    if models is None:
+        components = load_marigold(request.marigold, device=aif.device, empty_text_embedding=empty_text_embedding)
+    else:
+        components = models.marigold(request.marigold, aif.device, empty_text_embedding=empty_text_embedding)
     options = request.options
     return MarigoldLCMPrior(
         components, aif, processing_resolution=request.processing_resolution, lr=options.lr_latent, seed=options.seed
@@ -75,6 +83,7 @@ def solve_scene(
     progress: Callable[[Progress], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
     empty_text_embedding: torch.Tensor | None = None,
+    models: ModelCache | None = None,
 ) -> SceneSolve:
     """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view, or in the
     RealSense's own view together with a rig calibration (:mod:`depth_server.evaluation.alignment`)."""
@@ -85,7 +94,7 @@ def solve_scene(
         BlurredFrame(_tensor(scene.image(f), torch_device), scene.info.lens.at(f.f_number), w, f.file)
         for f, w in zip(frames, weights, strict=True)
     ]
-    prior = build_prior(request, aif, empty_text_embedding)
+    prior = build_prior(request, aif, empty_text_embedding, models)
     aif_lens = scene.info.lens.at(scene.info.aif.f_number)
     result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens, should_stop=should_stop)
     solved = SceneSolve(result=result, frames=frames, metrics=None, prior=request.prior)

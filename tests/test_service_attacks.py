@@ -273,6 +273,7 @@ def test_slots_and_workers_survive_injected_write_errors(tmp_path, scene_dir, mo
     from defocus_common.wire import Manifest
     from depth_server.service import jobs as jobs_module
     from depth_server.service import scenes as scenes_module
+    from depth_server.service.executors import LocalExecutor
     from depth_server.service.jobs import JobQueue
     from depth_server.service.scenes import Limits, SceneStore
 
@@ -300,9 +301,8 @@ def test_slots_and_workers_survive_injected_write_errors(tmp_path, scene_dir, mo
 
     monkeypatch.setattr(jobs_module, "write_atomic", flaky)
     ran = []
-    queue = JobQueue(
-        tmp_path / "data", store, ["cpu"], runner=lambda *a: ran.append(a[0]) or a[1].mkdir() or True, retry_wait_s=0.05
-    )
+    runner = lambda *a: ran.append(a[0]) or a[1].mkdir() or True  # noqa: E731
+    queue = JobQueue(tmp_path / "data", store, LocalExecutor(["cpu"], runner), retry_wait_s=0.05)
     monkeypatch.setattr(store, "require_scene", lambda rig, scene_id: tmp_path)
     record, _ = queue.submit("default", "synthetic-1", SolveRequest(SolveOptions(iterations=1)))
     queue.start()

@@ -1,4 +1,4 @@
-"""A durable job queue: records on disk, one worker thread per device, restart-safe.
+"""A durable job queue: records on disk, one worker thread per executor slot (a device, a Ray actor), restart-safe.
 
     DATA/jobs/<job id>.json     the record, rewritten atomically at every change of state
     DATA/jobs/ended.jsonl       records of ended jobs, compacted into one file at start
@@ -22,7 +22,6 @@ import shutil
 import threading
 import time
 import uuid
-from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
@@ -39,6 +38,7 @@ from depth_server.service.errors import (
     ResourceExhausted,
     redact,
 )
+from depth_server.service.executors import Executor, WorkerLost
 from depth_server.service.scenes import SceneStore
 
 log = logging.getLogger("depth_server.jobs")
@@ -65,6 +65,7 @@ class JobRecord:
     iterations: int = 0
     attempts: int = 0
     cancel_requested: bool = False
+    worker: str = ""  # the worker (and node) of the latest attempt
 
     @classmethod
     def from_json(cls, doc: Any) -> JobRecord:
@@ -81,21 +82,6 @@ class JobEvent:
     progress: Any = None  # depth_server.solve.Progress on per-iteration events
 
 
-Runner = Callable[[Path, Path, SolveRequest, str, Callable[[Any], None], Callable[[], bool]], bool]
-"""runner(scene_dir, out_dir, request, device, progress, should_stop) → True when it finished, False when
-``should_stop`` stopped it (nothing written)."""
-
-
-def run_solve(
-    scene_dir: Path, out_dir: Path, request: SolveRequest, device: str, progress: Callable[[Any], None],
-    should_stop: Callable[[], bool],
-) -> bool:  # fmt: skip
-    from depth_server.results import solve_scene_dir
-
-    solved = solve_scene_dir(scene_dir, out_dir, request, device=device, progress=progress, should_stop=should_stop)
-    return not solved.result.stopped
-
-
 def disk_full(error: BaseException) -> bool:
     return isinstance(error, OSError) and error.errno in DISK_FULL
 
@@ -108,16 +94,15 @@ class JobQueue:
         self,
         root: Path,
         scenes: SceneStore,
-        devices: list[str],
+        executor: Executor,
         *,
         max_queue: int = 64,
         marigold: str | None = None,
-        runner: Runner = run_solve,
         max_attempts: int = 3,
         retry_wait_s: float = 2.0,
     ) -> None:
-        self.root, self.scenes, self.devices = Path(root).absolute(), scenes, devices
-        self.max_queue, self.marigold, self.runner = max_queue, marigold, runner
+        self.root, self.scenes, self.executor = Path(root).absolute(), scenes, executor
+        self.max_queue, self.marigold = max_queue, marigold
         self.max_attempts, self.retry_wait_s = max_attempts, retry_wait_s
         (self.root / "jobs").mkdir(parents=True, exist_ok=True)
         (self.root / "results").mkdir(parents=True, exist_ok=True)
@@ -274,7 +259,7 @@ class JobQueue:
                 if self.seconds_per_job is None:
                     hint = "retry when a job has ended"
                 else:
-                    ahead = (waiting - self.max_queue + 1) / max(len(self.devices), 1)
+                    ahead = (waiting - self.max_queue + 1) / max(len(self.executor.slots), 1)
                     hint = f"retry in ~{max(1, round(self.seconds_per_job * ahead))} s"
                 raise ResourceExhausted(f"the queue holds {waiting} jobs (--max-queue {self.max_queue}); {hint}")
             record = JobRecord(
@@ -371,8 +356,8 @@ class JobQueue:
     # --- workers ------------------------------------------------------------------------------
 
     def start(self) -> None:
-        for device in self.devices:
-            thread = threading.Thread(target=self._work, args=(device,), name=f"worker-{device}", daemon=True)
+        for slot in self.executor.slots:
+            thread = threading.Thread(target=self._work, args=(slot,), name=f"worker-{slot}", daemon=True)
             thread.start()
             self._threads.append(thread)
 
@@ -383,40 +368,46 @@ class JobQueue:
             self._cond.notify_all()
         for thread in self._threads:
             thread.join(timeout_s)
+        self.executor.close()
 
     def workers_alive(self) -> bool:
         return all(thread.is_alive() for thread in self._threads) or self._stopping
 
-    def _next(self) -> JobRecord | None:
+    def _next(self, worker: str) -> JobRecord | None:
         with self._cond:
             while not self._stopping:
                 if self._queue:
                     queued = self._jobs[self._queue[0]]
-                    record = replace(queued, state="running", started_at=time.time(), attempts=queued.attempts + 1)
+                    record = replace(
+                        queued, state="running", started_at=time.time(), attempts=queued.attempts + 1, worker=worker
+                    )
                     self._save(record)
                     return record
                 self._cond.wait()
         return None
 
-    def _work(self, device: str) -> None:
-        """Take jobs until the server stops. A failure of the queue's own bookkeeping (a record that cannot
-        be written) must not end the thread: it is logged, ``fault`` says why, and the worker tries again."""
+    def _work(self, slot: str) -> None:
+        """Take jobs until the server stops, each once the slot's worker is ready. A failure of the queue's own
+        bookkeeping (a record that cannot be written) or of a worker's start must not end the thread: it is
+        logged, and the thread tries again (``fault`` says why while records cannot be written)."""
         while True:
             try:
-                record = self._next()
+                self.executor.prepare(slot, lambda: self._stopping)
+                record = self._next(self.executor.where(slot))
                 if record is None:
                     return
-                log.info("job started", extra={"fields": {"job": record.job_id, "rig": record.rig, "device": device}})
+                fields_ = {"job": record.job_id, "rig": record.rig, "worker": record.worker}
+                log.info("job started", extra={"fields": fields_})
                 self._publish(record)
-                self._run(record, device)
+                self._run(record, slot)
             except Exception:
-                log.exception("worker %s: bookkeeping failed; trying again in %s s", device, self.retry_wait_s)
+                log.exception("worker %s: bookkeeping failed; trying again in %s s", slot, self.retry_wait_s)
                 with self._cond:
                     if self._stopping:
                         return
                     self._cond.wait(self.retry_wait_s)
 
-    def _run(self, record: JobRecord, device: str) -> None:
+    def _run(self, record: JobRecord, slot: str) -> None:
         job_id = record.job_id
         final, tmp = self.result_dir(job_id), self.root / "results" / f".{job_id}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)
@@ -436,12 +427,18 @@ class JobQueue:
         try:
             request = request_from_json(record.options, self.marigold)
             scene_dir = self.scenes.require_scene(record.rig, SceneId(record.scene_id))
-            if self.runner(scene_dir, tmp, request, device, progress, should_stop):
+            if self.executor.run(slot, scene_dir, tmp, request, progress, should_stop):
                 outcome = {"state": "finished"}
             elif self._jobs[job_id].cancel_requested:
                 outcome = {"state": "cancelled"}
             else:  # the server is stopping: back to the queue, not the job's fault
                 outcome = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}
+        except WorkerLost as error:
+            if record.attempts < self.max_attempts:
+                log.error("job %s: %s; it goes back to the queue", job_id, error)
+                outcome = {"state": "queued", "iteration": 0}
+            else:
+                outcome = {"state": "failed", "error": f"{error}, in each of its {record.attempts} attempts"}
         except Exception as error:
             if disk_full(error) and record.attempts < self.max_attempts:
                 log.error("job %s: the data disk is full; it goes back to the queue", job_id)
@@ -468,7 +465,7 @@ class JobQueue:
             record = replace(current, **outcome, finished_at=time.time() if done else None)
             self._save_until_stored(record)
         shutil.rmtree(tmp, ignore_errors=True)
-        fields_ = {"job": job_id, "rig": record.rig, "device": device, "seconds": round(time.time() - start, 2)}
+        fields_ = {"job": job_id, "rig": record.rig, "worker": record.worker, "seconds": round(time.time() - start, 2)}
         if record.error:
             fields_["error"] = record.error
         log.info(f"job {record.state}", extra={"fields": fields_})

@@ -19,6 +19,7 @@ from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.errors import InputError
 from depth_server.service.auth import Authenticator, AuthInterceptor, load_tokens
+from depth_server.service.executors import Executor, LocalExecutor
 from depth_server.service.guard import DecodeGuard
 from depth_server.service.jobs import JobQueue
 from depth_server.service.scenes import Limits, SceneStore
@@ -33,6 +34,9 @@ class ServerConfig:
     listen: str = "127.0.0.1:50051"
     data_dir: Path = Path("depth-server-data")
     devices: tuple[str, ...] = ("cpu",)
+    executor: str = "local"  # or "ray": jobs on Ray actors (depth_server.service.ray_executor)
+    ray_address: str | None = None  # an existing cluster's HOST:PORT; None starts a Ray instance of the front's own
+    ray_workers: int = 1  # actors, each owning one device (a GPU where the cluster has them)
     max_queue: int = 64
     limits: Limits = field(default_factory=Limits)
     token_file: Path | None = None
@@ -104,11 +108,13 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
             require_client_auth=config.client_ca is not None,
         )
     data = Path(config.data_dir)
+    executor = make_executor(config)  # a Ray cluster that does not answer is refused before the folder is made
     created = [p for p in (data, *data.parents) if not p.exists()]
     data.mkdir(parents=True, exist_ok=True)
     try:
-        return await _start_in(config, data, tokens, credentials)
+        return await _start_in(config, data, tokens, credentials, executor)
     except BaseException:
+        executor.close()
         if created:  # only folders this call made, and only while they hold nothing but the empty skeleton
             top = created[-1]
             if all(p.is_dir() or p.name == LOCK_NAME for p in top.rglob("*")):
@@ -116,13 +122,24 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
         raise
 
 
-async def _start_in(config: ServerConfig, data: Path, tokens, credentials) -> tuple[grpc.aio.Server, JobQueue, int]:
+def make_executor(config: ServerConfig) -> Executor:
+    """The configured executor; for ``ray``, connected to its cluster (InputError if none answers)."""
+    if config.executor == "ray":
+        from depth_server.service.ray_executor import RayExecutor
+
+        return RayExecutor(config.ray_workers, config.ray_address, config.marigold)
+    return LocalExecutor(list(config.devices))
+
+
+async def _start_in(
+    config: ServerConfig, data: Path, tokens, credentials, executor: Executor
+) -> tuple[grpc.aio.Server, JobQueue, int]:
     lock_data_dir(data)
     scenes = SceneStore(data, config.limits)
     jobs = JobQueue(
         data,
         scenes,
-        list(config.devices),
+        executor,
         max_queue=config.max_queue,
         marigold=config.marigold,
         max_attempts=config.max_attempts,
@@ -193,7 +210,8 @@ async def serve(config: ServerConfig, *, announce=print) -> None:
     """Run until SIGTERM or SIGINT, then stop accepting, let the running iteration end and persist state."""
     server, jobs, port = await start(config)
     host = config.listen.rsplit(":", 1)[0]
-    announce(f"depth-server listening on {host}:{port} (data {config.data_dir}, devices {', '.join(config.devices)})")
+    workers = ", ".join(jobs.executor.where(slot) for slot in jobs.executor.slots)
+    announce(f"depth-server listening on {host}:{port} (data {config.data_dir}, {config.executor} workers: {workers})")
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -129,6 +129,7 @@ def status_message(record: JobRecord, queue_position: int) -> pb.JobStatus:
         finished_at=record.finished_at or 0.0,
         attempts=record.attempts,
         cancel_requested=record.cancel_requested,
+        worker=record.worker,
     )
 
 

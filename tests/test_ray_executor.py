@@ -1,0 +1,150 @@
+"""The ``ray`` executor on a real local Ray instance (CPU actors): jobs of two rigs spread over two workers,
+models loaded once per worker, progress and cancel through the actor, a worker killed mid-job, a cluster
+that does not answer. The job queue runs in this process, as in the server; the servers' own Ray start-up
+and restarts are in tests/test_ray_service.py."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from defocus_common.solve_options import SolveOptions, SolveRequest  # noqa: E402
+from depth_server.results import solve_scene_dir  # noqa: E402
+from depth_server.service.jobs import JobQueue  # noqa: E402
+from depth_server.service.ray_executor import ClusterError, RayExecutor  # noqa: E402
+from tests.scenes import refined, slanted_plane, texture, write_test_scene  # noqa: E402
+from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # noqa: E402
+
+
+class Scenes:
+    """The scene store's one call the queue makes, over scene folders written by the test."""
+
+    def __init__(self, folders: dict[tuple[str, str], Path]) -> None:
+        self.folders = folders
+
+    def require_scene(self, rig: str, scene_id: str) -> Path:
+        return self.folders[(rig, scene_id)]
+
+
+@pytest.fixture(scope="module")
+def ray_instance():
+    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("marigold")
+    build_tiny_marigold(root)
+    add_tiny_text_encoder(root)
+    return root
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory) -> Scenes:
+    root = tmp_path_factory.mktemp("scenes")
+    folders = {}
+    for k, (rig, scene) in enumerate([("rig-a", "s1"), ("rig-a", "s2"), ("rig-b", "s1"), ("rig-b", "s2")]):
+        folders[(rig, scene)] = write_test_scene(
+            root / rig / scene, np.roll(texture(32, 48), 7 * k, axis=1), slanted_plane(32, 48, 1.3 + 0.1 * k, 2.2)
+        )
+    return Scenes(folders)
+
+
+def _wait(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def _queue(tmp_path: Path, scenes: Scenes, executor: RayExecutor, **kwargs) -> JobQueue:
+    queue = JobQueue(tmp_path / "data", scenes, executor, marigold=executor.marigold, retry_wait_s=0.1, **kwargs)
+    queue.start()
+    return queue
+
+
+def _offline(scene_dir: Path, out: Path, request: SolveRequest, marigold: Path | None = None) -> np.ndarray:
+    request = SolveRequest(**{**request.__dict__, "marigold": str(marigold) if marigold else None})
+    solve_scene_dir(scene_dir, out, request)
+    return np.load(out / "depth.npy")
+
+
+def test_jobs_of_two_rigs_spread_over_two_workers_each_loading_its_model_once(ray_instance, tmp_path, scenes, weights):
+    executor = RayExecutor(2, None, str(weights))
+    queue = _queue(tmp_path, scenes, executor)
+    request = SolveRequest(SolveOptions(iterations=4), prior="marigold-lcm")
+    try:
+        jobs = [queue.submit(rig, scene, request)[0].job_id for rig, scene in scenes.folders]
+        _wait(lambda: all(queue._jobs[j].state == "finished" for j in jobs), 120, "four jobs to finish")
+        records = [queue._jobs[j] for j in jobs]
+        assert {r.worker.split()[0] for r in records} == {"ray-0", "ray-1"}, [r.worker for r in records]
+        assert all(re.fullmatch(r"ray-\d pid \d+ on \S+ \(cpu\)", r.worker) for r in records)
+        assert executor.model_loads() == 2  # one per worker, not one per job
+        (rig, scene), record = next(iter(scenes.folders)), records[0]
+        want = _offline(scenes.folders[(rig, scene)], tmp_path / "offline", request, weights)
+        got = np.load(queue.result_dir(record.job_id) / "depth.npy")
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+        assert sorted(p.name for p in queue.result_dir(record.job_id).iterdir()) == sorted(
+            p.name for p in (tmp_path / "offline").iterdir()
+        )
+    finally:
+        queue.stop()
+
+
+def test_progress_reaches_the_front_and_a_cancel_stops_the_actor(ray_instance, tmp_path, scenes):
+    executor = RayExecutor(1, None, None)
+    queue = _queue(tmp_path, scenes, executor)
+    try:
+        job = queue.submit("rig-a", "s1", refined(100_000))[0].job_id
+        _wait(lambda: queue._jobs[job].iteration >= 5, 60, "iterations reported while the job runs")
+        queue.cancel("rig-a", job)
+        _wait(lambda: queue._jobs[job].state == "cancelled", 10, "the cancel to stop the actor's solve")
+        assert queue._jobs[job].iteration < 100_000 and not queue.result_dir(job).exists()
+    finally:
+        queue.stop()
+
+
+def test_a_worker_killed_mid_job_hands_the_job_to_another_with_the_offline_result(ray_instance, tmp_path, scenes):
+    executor = RayExecutor(2, None, None)
+    queue = _queue(tmp_path, scenes, executor)
+    request = refined(150)
+    try:
+        job = queue.submit("rig-b", "s2", request)[0].job_id
+        _wait(lambda: queue._jobs[job].iteration >= 3, 60, "the job to be running")
+        first = queue._jobs[job].worker
+        os.kill(int(re.search(r"pid (\d+)", first).group(1)), signal.SIGKILL)
+        _wait(lambda: queue._jobs[job].state == "finished", 120, "the job to finish on the other worker")
+        record = queue._jobs[job]
+        assert record.attempts == 2 and record.worker != first and not record.error
+        want = _offline(scenes.folders[("rig-b", "s2")], tmp_path / "offline", request)
+        np.testing.assert_allclose(np.load(queue.result_dir(job) / "depth.npy"), want, rtol=1e-4, atol=1e-5)
+        _wait(lambda: len(executor._actors) == 2, 60, "the killed slot to start a new actor")
+    finally:
+        queue.stop()
+
+
+def test_a_cluster_that_does_not_answer_is_one_clear_line(tmp_path):
+    with pytest.raises(ClusterError, match=r"--ray-address 127\.0\.0\.1:9: no Ray cluster answers there .*ray start"):
+        RayExecutor(1, "127.0.0.1:9", None)
+    data = tmp_path / "data"
+    done = subprocess.run(
+        [sys.executable, "-m", "depth_server.cli", "serve", "--executor", "ray", "--ray-address", "127.0.0.1:9",
+         "--data-dir", str(data)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode != 0 and not data.exists()
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no Ray cluster answers there" in lines[0] and "ray start --head" in lines[0], lines
