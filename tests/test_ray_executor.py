@@ -91,7 +91,7 @@ def test_jobs_of_two_rigs_spread_over_two_workers_each_loading_its_model_once(ra
         _wait(lambda: all(queue._jobs[j].state == "finished" for j in jobs), 120, "four jobs to finish")
         records = [queue._jobs[j] for j in jobs]
         assert {r.worker.split()[0] for r in records} == {"ray-0", "ray-1"}, [r.worker for r in records]
-        assert all(re.fullmatch(r"ray-\d pid \d+ on \S+ \(cpu\)", r.worker) for r in records)
+        assert all(re.fullmatch(r"ray-\d pid \d+ on node [0-9a-f]{8} \S+ \(cpu\)", r.worker) for r in records)
         assert executor.model_loads() == 2  # one per worker, not one per job
         (rig, scene), record = next(iter(scenes.folders)), records[0]
         want = _offline(scenes.folders[(rig, scene)], tmp_path / "offline", request, weights)

@@ -180,7 +180,8 @@ class RayExecutor:
                     raise WorkerLost(f"worker {slot} could not start ({type(error).__name__})") from None
                 with self._lock:
                     self._actors[slot] = actor
-                    self._where[slot] = f"{slot} pid {where['pid']} on {where['ip']} ({where['device']})"
+                    node = f"node {where['node'][:8]} {where['ip']}"
+                    self._where[slot] = f"{slot} pid {where['pid']} on {node} ({where['device']})"
                 log.info("worker ready", extra={"fields": {"worker": self._where[slot]}})
                 return
         ray.kill(actor)

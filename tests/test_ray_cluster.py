@@ -1,0 +1,67 @@
+"""A Ray node lost mid-job, on a real multi-node cluster on loopback (``ray.cluster_utils.Cluster``): the job
+goes back to the queue and finishes on a worker of another node, with the offline solve's result."""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from ray.cluster_utils import Cluster  # noqa: E402
+
+from depth_server.results import solve_scene_dir  # noqa: E402
+from depth_server.service.jobs import JobQueue  # noqa: E402
+from depth_server.service.ray_executor import RayExecutor  # noqa: E402
+from tests.scenes import refined, slanted_plane, texture, write_test_scene  # noqa: E402
+
+
+class OneScene:
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+
+    def require_scene(self, rig: str, scene_id: str) -> Path:
+        return self.folder
+
+
+def _wait(condition, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
+    scene_dir = write_test_scene(tmp_path / "scene", texture(32, 48), slanted_plane(32, 48, 1.4, 2.3))
+    cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
+    queue = None
+    try:
+        nodes = [cluster.add_node(num_cpus=1) for _ in range(2)]
+        ray.init(address=cluster.address, log_to_driver=False, configure_logging=False)
+        executor = RayExecutor(1, None, None)  # joins this driver's cluster
+        queue = JobQueue(tmp_path / "data", OneScene(scene_dir), executor, retry_wait_s=0.1)
+        queue.start()
+        request = refined(400)
+        job = queue.submit("rig-a", "s1", request)[0].job_id
+        _wait(lambda: queue._jobs[job].iteration >= 3, 90, "the job to run")
+        lost = queue._jobs[job].worker
+        node = re.search(r"node ([0-9a-f]{8})", lost).group(1)
+        cluster.remove_node(next(n for n in nodes if n.node_id.startswith(node)))
+        _wait(lambda: queue._jobs[job].state == "finished", 120, "the job to finish on the second node")
+        record = queue._jobs[job]
+        assert record.attempts == 2 and record.worker != lost and not record.error
+        solve_scene_dir(scene_dir, tmp_path / "offline", request)
+        np.testing.assert_allclose(
+            np.load(queue.result_dir(job) / "depth.npy"), np.load(tmp_path / "offline" / "depth.npy"),
+            rtol=1e-4, atol=1e-5,
+        )  # fmt: skip
+    finally:
+        if queue is not None:
+            queue.stop()
+        ray.shutdown()
+        cluster.shutdown()
