@@ -43,3 +43,14 @@ def depth_for_coc(coc_px: np.ndarray, lens: ThinLens = PAPER_LENS, side: str = "
         return focus / (1.0 + coc_px / k)
     assert np.all(coc_px < k), "the far side cannot reach this CoC"
     return focus / (1.0 - coc_px / k)
+
+
+def wait_until(condition, timeout_s: float, what: str) -> None:
+    """Poll ``condition`` every 50 ms; AssertionError naming ``what`` when ``timeout_s`` passes first."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)

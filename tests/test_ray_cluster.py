@@ -4,7 +4,6 @@ goes back to the queue and finishes on a worker of another node, with the offlin
 from __future__ import annotations
 
 import re
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ from ray.cluster_utils import Cluster  # noqa: E402
 from depth_server.results import solve_scene_dir  # noqa: E402
 from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import RayExecutor  # noqa: E402
+from tests.conftest import wait_until  # noqa: E402
 from tests.scenes import refined, slanted_plane, texture, write_test_scene  # noqa: E402
 
 
@@ -26,14 +26,6 @@ class OneScene:
 
     def require_scene(self, rig: str, scene_id: str) -> Path:
         return self.folder
-
-
-def _wait(condition, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
 
 
 def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
@@ -48,11 +40,11 @@ def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
         queue.start()
         request = refined(400)
         job = queue.submit("rig-a", "s1", request)[0].job_id
-        _wait(lambda: queue._jobs[job].iteration >= 3, 90, "the job to run")
+        wait_until(lambda: queue._jobs[job].iteration >= 3, 90, "the job to run")
         lost = queue._jobs[job].worker
         node = re.search(r"node ([0-9a-f]{8})", lost).group(1)
         cluster.remove_node(next(n for n in nodes if n.node_id.startswith(node)))
-        _wait(lambda: queue._jobs[job].state == "finished", 120, "the job to finish on the second node")
+        wait_until(lambda: queue._jobs[job].state == "finished", 120, "the job to finish on the second node")
         record = queue._jobs[job]
         assert record.attempts == 2 and record.worker != lost and not record.error
         solve_scene_dir(scene_dir, tmp_path / "offline", request)

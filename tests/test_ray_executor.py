@@ -10,7 +10,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +21,7 @@ from defocus_common.solve_options import SolveOptions, SolveRequest  # noqa: E40
 from depth_server.results import solve_scene_dir  # noqa: E402
 from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import ClusterError, RayExecutor  # noqa: E402
+from tests.conftest import wait_until  # noqa: E402
 from tests.scenes import refined, slanted_plane, texture, write_test_scene  # noqa: E402
 from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # noqa: E402
 
@@ -62,14 +62,6 @@ def scenes(tmp_path_factory) -> Scenes:
     return Scenes(folders)
 
 
-def _wait(condition, timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
-
-
 def _queue(tmp_path: Path, scenes: Scenes, executor: RayExecutor, **kwargs) -> JobQueue:
     queue = JobQueue(tmp_path / "data", scenes, executor, marigold=executor.marigold, retry_wait_s=0.1, **kwargs)
     queue.start()
@@ -88,7 +80,7 @@ def test_jobs_of_two_rigs_spread_over_two_workers_each_loading_its_model_once(ra
     request = SolveRequest(SolveOptions(iterations=4), prior="marigold-lcm")
     try:
         jobs = [queue.submit(rig, scene, request)[0].job_id for rig, scene in scenes.folders]
-        _wait(lambda: all(queue._jobs[j].state == "finished" for j in jobs), 120, "four jobs to finish")
+        wait_until(lambda: all(queue._jobs[j].state == "finished" for j in jobs), 120, "four jobs to finish")
         records = [queue._jobs[j] for j in jobs]
         assert {r.worker.split()[0] for r in records} == {"ray-0", "ray-1"}, [r.worker for r in records]
         assert all(re.fullmatch(r"ray-\d pid \d+ on node [0-9a-f]{8} \S+ \(cpu\)", r.worker) for r in records)
@@ -109,9 +101,9 @@ def test_progress_reaches_the_front_and_a_cancel_stops_the_actor(ray_instance, t
     queue = _queue(tmp_path, scenes, executor)
     try:
         job = queue.submit("rig-a", "s1", refined(100_000))[0].job_id
-        _wait(lambda: queue._jobs[job].iteration >= 5, 60, "iterations reported while the job runs")
+        wait_until(lambda: queue._jobs[job].iteration >= 5, 60, "iterations reported while the job runs")
         queue.cancel("rig-a", job)
-        _wait(lambda: queue._jobs[job].state == "cancelled", 10, "the cancel to stop the actor's solve")
+        wait_until(lambda: queue._jobs[job].state == "cancelled", 10, "the cancel to stop the actor's solve")
         assert queue._jobs[job].iteration < 100_000 and not queue.result_dir(job).exists()
     finally:
         queue.stop()
@@ -123,15 +115,15 @@ def test_a_worker_killed_mid_job_hands_the_job_to_another_with_the_offline_resul
     request = refined(150)
     try:
         job = queue.submit("rig-b", "s2", request)[0].job_id
-        _wait(lambda: queue._jobs[job].iteration >= 3, 60, "the job to be running")
+        wait_until(lambda: queue._jobs[job].iteration >= 3, 60, "the job to be running")
         first = queue._jobs[job].worker
         os.kill(int(re.search(r"pid (\d+)", first).group(1)), signal.SIGKILL)
-        _wait(lambda: queue._jobs[job].state == "finished", 120, "the job to finish on the other worker")
+        wait_until(lambda: queue._jobs[job].state == "finished", 120, "the job to finish on the other worker")
         record = queue._jobs[job]
         assert record.attempts == 2 and record.worker != first and not record.error
         want = _offline(scenes.folders[("rig-b", "s2")], tmp_path / "offline", request)
         np.testing.assert_allclose(np.load(queue.result_dir(job) / "depth.npy"), want, rtol=1e-4, atol=1e-5)
-        _wait(lambda: len(executor._actors) == 2, 60, "the killed slot to start a new actor")
+        wait_until(lambda: len(executor._actors) == 2, 60, "the killed slot to start a new actor")
     finally:
         queue.stop()
 
