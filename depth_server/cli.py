@@ -143,8 +143,6 @@ def serve_config(args: argparse.Namespace):
         resolve_device(device)
     if args.executor != "ray" and (args.ray_address or args.ray_workers != 1):
         raise InputError("--ray-address and --ray-workers need --executor ray")
-    if args.ray_workers < 1:
-        raise InputError(f"--ray-workers must be ≥ 1, got {args.ray_workers}")
     return ServerConfig(
         executor=args.executor,
         ray_address=args.ray_address,

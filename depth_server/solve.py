@@ -26,7 +26,7 @@ from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
 from depth_server.cost_volume import FAR_LIMIT_M, CostVolumeResult, box_filter, cost_volume, cost_volume_depth
-from depth_server.optics import coc_diameter_px, plan_window, render_trusted
+from depth_server.optics import coc_diameter_px, largest_coc_px, plan_window, render_trusted
 from depth_server.optics.coc import coc_ddepth_px_per_m
 from depth_server.optics.psf import get_psf
 from depth_server.optics.relative import RelativeBlur, relative_depth_for_render
@@ -244,23 +244,16 @@ class ForwardModel:
             depth_m if self.relatives is None else relative_depth_for_render(depth_m, f.lens, self.relatives[k])
             for k, f in enumerate(self.frames)
         ]
-        with torch.no_grad():
-            cocs = [
-                coc_diameter_px(d.min(), f.lens).maximum(coc_diameter_px(d.max(), f.lens))
-                for d, f in zip(seen, self.frames, strict=True)
-            ]
-            read = [torch.stack(cocs).double()]
-            if carried is not None:
-                read.append(carried.to(depth_m.device, torch.float64))
-            values = torch.cat(read).tolist()
+        read = [torch.stack([largest_coc_px(d, f.lens) for d, f in zip(seen, self.frames, strict=True)]).double()]
+        if carried is not None:
+            read.append(carried.to(depth_m.device, torch.float64))
+        values = torch.cat(read).tolist()
         n = len(self.frames)
         return seen, values[:n], values[n:]
 
     def render(self, seen: Sequence[torch.Tensor], max_cocs: Sequence[float]) -> list[torch.Tensor]:
-        """Every frame [1, C, H, W] rendered from its depth in ``seen`` with its window; InputError for a depth
-        gone non-finite."""
-        if not all(math.isfinite(c) for c in max_cocs):
-            raise InputError("depth_m holds non-finite values")
+        """Every frame [1, C, H, W] rendered from its depth in ``seen`` with its window; InputError (from
+        :func:`render_trusted`) for a depth gone non-finite."""
         o = self.options
         return [
             render_trusted(self.aif, d, f.lens, psf=o.psf, max_window=o.max_window, max_coc_px=c)
@@ -402,7 +395,7 @@ def solve(
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
         depth = mapping(relative)
-        seen, max_cocs, carried = model.windows(depth, torch.zeros(0) if pending is None else pending[1])
+        seen, max_cocs, carried = model.windows(depth, None if pending is None else pending[1])
         if pending is not None:
             done, pending = record(pending[0], carried, pending[2]), None
             if done:

@@ -134,6 +134,13 @@ def render_defocus(
     return render_trusted(aif, depth_m, lens, psf=psf, max_window=max_window, backend=backend)
 
 
+def largest_coc_px(depth_m: torch.Tensor, lens: ThinLens) -> torch.Tensor:
+    """The largest CoC diameter (pixels, a 0-dim tensor on depth_m's device) of any depth in ``depth_m``: CoC
+    grows monotonically away from focus on either side, so it is at the nearest or the farthest depth."""
+    with torch.no_grad():
+        return coc_diameter_px(depth_m.min(), lens).maximum(coc_diameter_px(depth_m.max(), lens))
+
+
 def render_trusted(
     aif: torch.Tensor,
     depth_m: torch.Tensor,
@@ -151,10 +158,7 @@ def render_trusted(
     on the host already (with other values, in one read); None reads it here.
     """
     kernel = get_psf(psf)
-    max_coc = max_coc_px
-    if max_coc is None:
-        with torch.no_grad():
-            max_coc = float(coc_diameter_px(depth_m.min(), lens).maximum(coc_diameter_px(depth_m.max(), lens)))
+    max_coc = float(largest_coc_px(depth_m, lens)) if max_coc_px is None else max_coc_px
     if not math.isfinite(max_coc):  # read anyway for the window: the one check a trusted caller still gets
         raise InputError("depth_m holds non-finite values")
     plan = plan_window(max_coc, kernel, max_window)

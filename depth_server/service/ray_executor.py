@@ -129,8 +129,6 @@ class RayExecutor:
     def __init__(self, workers: int, address: str | None, marigold: str | None, *, num_cpus: int | None = None):
         import ray
 
-        if workers < 1:
-            raise InputError(f"--ray-workers must be ≥ 1, got {workers}")
         self.marigold = marigold
         self.slots = [f"ray-{i}" for i in range(workers)]
         self._actors: dict[str, Any] = {}
@@ -228,8 +226,6 @@ class RayExecutor:
         except ray.exceptions.RayTaskError as error:  # the solve itself raised: the job's own failure
             cause = getattr(error, "cause", None)
             raise (cause if isinstance(cause, Exception) else RuntimeError(str(error))) from None
-        finally:
-            del scene
         if files is None:
             return False
         for name, data in files.items():

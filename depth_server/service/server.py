@@ -61,6 +61,7 @@ def check_config(config: ServerConfig) -> None:
         "--stream-idle-s": config.stream_idle_s,
         "--max-attempts": config.max_attempts,
         "--keepalive-s": config.keepalive_s,
+        "--ray-workers": config.ray_workers,
     }
     positive |= {f"--{f.name.replace('_', '-')}": getattr(config.limits, f.name) for f in fields(config.limits)}
     for flag, value in positive.items():
