@@ -81,8 +81,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--iterations", type=int, default=20, help="solver iterations per job")
     args = parser.parse_args()
-    import ray
-
     from depth_server.service.ray_executor import RayExecutor
 
     with tempfile.TemporaryDirectory(prefix="ray-bench-") as tmp:
@@ -99,13 +97,9 @@ def main() -> None:
             rows[("local", workers)] = run_jobs(
                 root / f"local{workers}", scenes, LocalExecutor(["cpu"] * workers), weights, args.iterations
             )
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-        try:
-            for workers in (1, 2):
-                executor = RayExecutor(workers, None, str(weights))
-                rows[("ray", workers)] = run_jobs(root / f"ray{workers}", scenes, executor, weights, args.iterations)
-        finally:
-            ray.shutdown()
+        for workers in (1, 2):  # each on a Ray instance of its own, as `serve --executor ray` starts one
+            executor = RayExecutor(workers, None, str(weights))
+            rows[("ray", workers)] = run_jobs(root / f"ray{workers}", scenes, executor, weights, args.iterations)
 
         start = time.perf_counter()
         load_marigold(weights)

@@ -34,8 +34,8 @@ def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
     queue = None
     try:
         nodes = [cluster.add_node(num_cpus=1) for _ in range(2)]
-        ray.init(address=cluster.address, log_to_driver=False, configure_logging=False)
-        executor = RayExecutor(1, None, None)  # joins this driver's cluster
+        cluster.wait_for_nodes()
+        executor = RayExecutor(1, cluster.address, None)
         queue = JobQueue(tmp_path / "data", OneScene(scene_dir), executor, retry_wait_s=0.1)
         queue.start()
         request = refined(400)
@@ -55,5 +55,4 @@ def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
     finally:
         if queue is not None:
             queue.stop()
-        ray.shutdown()
         cluster.shutdown()

@@ -1,7 +1,7 @@
 """The ``ray`` executor on a real local Ray instance (CPU actors): jobs of two rigs spread over two workers,
-models loaded once per worker, progress and cancel through the actor, a worker killed mid-job, a cluster
-that does not answer. The job queue runs in this process, as in the server; the servers' own Ray start-up
-and restarts are in tests/test_ray_service.py."""
+models loaded once per worker, progress and cancel through the actor, a worker killed mid-job, the front's
+driver process killed mid-job, a cluster that does not answer. The job queue runs in this process, as in the
+server; the server's own Ray start-up, its restarts and a lost cluster are in tests/test_ray_service.py."""
 
 from __future__ import annotations
 
@@ -37,9 +37,11 @@ class Scenes:
 
 
 @pytest.fixture(scope="module")
-def ray_instance():
-    ray.init(num_cpus=3, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    yield
+def address():
+    """One local Ray instance for this module's executors to join (each executor's driver is a process of its
+    own, as in the server)."""
+    ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray.get_runtime_context().gcs_address
     ray.shutdown()
 
 
@@ -74,8 +76,8 @@ def _offline(scene_dir: Path, out: Path, request: SolveRequest, marigold: Path |
     return np.load(out / "depth.npy")
 
 
-def test_jobs_of_two_rigs_spread_over_two_workers_each_loading_its_model_once(ray_instance, tmp_path, scenes, weights):
-    executor = RayExecutor(2, None, str(weights))
+def test_jobs_of_two_rigs_spread_over_two_workers_each_loading_its_model_once(address, tmp_path, scenes, weights):
+    executor = RayExecutor(2, address, str(weights))
     queue = _queue(tmp_path, scenes, executor)
     request = SolveRequest(SolveOptions(iterations=4), prior="marigold-lcm")
     try:
@@ -96,8 +98,8 @@ def test_jobs_of_two_rigs_spread_over_two_workers_each_loading_its_model_once(ra
         queue.stop()
 
 
-def test_progress_reaches_the_front_and_a_cancel_stops_the_actor(ray_instance, tmp_path, scenes):
-    executor = RayExecutor(1, None, None)
+def test_progress_reaches_the_front_and_a_cancel_stops_the_actor(address, tmp_path, scenes):
+    executor = RayExecutor(1, address, None)
     queue = _queue(tmp_path, scenes, executor)
     try:
         job = queue.submit("rig-a", "s1", refined(100_000))[0].job_id
@@ -109,21 +111,28 @@ def test_progress_reaches_the_front_and_a_cancel_stops_the_actor(ray_instance, t
         queue.stop()
 
 
-def test_a_worker_killed_mid_job_hands_the_job_to_another_with_the_offline_result(ray_instance, tmp_path, scenes):
-    executor = RayExecutor(2, None, None)
+@pytest.mark.parametrize("victim", ["worker", "driver"])
+def test_a_process_killed_mid_job_hands_the_job_on_with_the_offline_result(victim, address, tmp_path, scenes):
+    """SIGKILL of the actor's process (the job finishes on the other worker) or of the front's driver process
+    (a new driver and actor take the job)."""
+    executor = RayExecutor(2 if victim == "worker" else 1, address, None)
     queue = _queue(tmp_path, scenes, executor)
     request = refined(150)
     try:
         job = queue.submit("rig-b", "s2", request)[0].job_id
         wait_until(lambda: queue._jobs[job].iteration >= 3, 60, "the job to be running")
-        first = queue._jobs[job].worker
-        os.kill(int(re.search(r"pid (\d+)", first).group(1)), signal.SIGKILL)
-        wait_until(lambda: queue._jobs[job].state == "finished", 120, "the job to finish on the other worker")
+        first, driver = queue._jobs[job].worker, executor._driver
+        os.kill(
+            int(re.search(r"pid (\d+)", first).group(1)) if victim == "worker" else driver.process.pid, signal.SIGKILL
+        )
+        wait_until(lambda: queue._jobs[job].state == "finished", 120, "the job to finish after the kill")
         record = queue._jobs[job]
         assert record.attempts == 2 and record.worker != first and not record.error
+        assert (executor._driver is driver) == (victim == "worker")
         want = _offline(scenes.folders[("rig-b", "s2")], tmp_path / "offline", request)
         np.testing.assert_allclose(np.load(queue.result_dir(job) / "depth.npy"), want, rtol=1e-4, atol=1e-5)
-        wait_until(lambda: len(executor._actors) == 2, 60, "the killed slot to start a new actor")
+        wait_until(lambda: "(starting)" not in executor.where(first.split()[0]), 60, "the killed slot's new actor")
+        assert executor.where(first.split()[0]) != first
     finally:
         queue.stop()
 

@@ -1,15 +1,22 @@
-"""``depth-server serve --executor ray`` as a real process with a Ray instance of its own: WatchJob follows
+"""``depth-server serve --executor ray`` as a real process. With a Ray instance of its own: WatchJob follows
 a job on an actor, ListJobs names the worker; the front killed mid-job and restarted runs the job once more
-to one result; SIGTERM stops its Ray instance, and a SIGKILLed front's Ray processes do not outlive it."""
+to one result; SIGTERM stops its Ray instance, and a SIGKILLed front's Ray processes do not outlive it. With a
+cluster started by `ray start --head` (token authentication on): a front with the wrong token is refused
+in one error that says what to set; the cluster lost while the front runs puts
+the running job back in the queue, the front keeps serving, and the jobs run once the cluster is back."""
 
 from __future__ import annotations
 
 import contextlib
 import json
 import os
+import secrets
 import signal
 import subprocess
+import sys
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,19 +25,24 @@ pytest.importorskip("ray")
 
 from capture_agent.client import DepthClient
 from defocus.v1 import depth_service_pb2 as pb
-from tests.scenes import refined
+from defocus_common.scene import write_scene
+from depth_server.results import solve_scene_dir
+from depth_server.service.ray_executor import ClusterError, RayExecutor
+from tests.conftest import wait_until
+from tests.scenes import make_scene, refined, slanted_plane, texture
 from tests.server_process import ServerProcess, free_port
 
 AGENTS = ("ray::DashboardAgent", "ray::RuntimeEnvAgent")  # a raylet's helpers: they notice its end late
 
 
 def _ray_processes(agents: bool = True) -> list[str]:
-    """Ray's own processes on this machine: GCS, raylet, workers (and the raylet's agents)."""
+    """Ray's own processes on this machine: GCS, raylet, workers (and the raylet's agents), and the front's
+    driver process."""
     listing = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout.splitlines()
     return [
         line
         for line in listing
-        if ("raylet" in line or "gcs_server" in line or "ray::" in line)
+        if ("raylet" in line or "gcs_server" in line or "ray::" in line or "spawn_main" in line)
         and (agents or not any(a in line for a in AGENTS))
     ]
 
@@ -73,3 +85,83 @@ def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, sc
         client.result(job, tmp_path / "result")
     assert np.load(tmp_path / "result" / "depth.npy").shape == (48, 64)
     assert not _wait_gone(30, agents=False), "a front stopped by SIGTERM left Ray processes"
+
+
+class Head:
+    """A Ray head started as a user does (`ray start --head --block`), in a session of its own so that one
+    SIGKILL of its group takes the whole cluster down at once (GCS, raylet, workers): a crash, not a stop."""
+
+    def __init__(self, port: int, log: Path) -> None:
+        self.port, self.log = port, log
+
+    def start(self) -> Head:
+        ray = Path(sys.executable).parent / "ray"
+        args = [str(ray), "start", "--head", "--block", "--port", str(self.port), "--num-cpus", "1",
+                "--include-dashboard=false", "--disable-usage-stats"]  # fmt: skip
+        with self.log.open("a") as log:
+            self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+        wait_until(self._answers, 60, "the Ray head to listen")
+        return self
+
+    def _answers(self) -> bool:
+        from depth_server.service.ray_driver import tcp_refusal
+
+        assert self.proc.poll() is None, self.log.read_text()[-2000:]
+        return tcp_refusal("127.0.0.1", self.port, 1.0) is None
+
+    def crash(self) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(30)
+
+
+def test_a_wrong_token_is_one_error_and_a_cluster_lost_while_the_front_runs_comes_back_to_its_jobs(
+    tmp_path, scene_dir, no_ray_left, monkeypatch
+):
+    monkeypatch.setenv("RAY_AUTH_MODE", "token")  # the head and the front share one token, as the README says
+    token = secrets.token_hex(16)
+    monkeypatch.setenv("RAY_AUTH_TOKEN", token)
+    head = Head(free_port(), tmp_path / "head.log").start()
+    address = f"127.0.0.1:{head.port}"
+    with monkeypatch.context() as wrong:  # first a front with the wrong token (Ray's 20 tries cut to 3)
+        wrong.setenv("RAY_AUTH_TOKEN", secrets.token_hex(16))
+        wrong.setenv("RAY_gcs_server_port_wait_time_s", "3")
+        with pytest.raises(ClusterError, match=r"refused this front \(.*InvalidAuthToken.*RAY_AUTH_TOKEN="):
+            RayExecutor(1, address, None)
+    front = ServerProcess(tmp_path / "data", "--executor", "ray", "--ray-address", address, port=free_port()).start()
+    try:
+        with DepthClient(front.target) as client:
+            scene = client.upload(scene_dir)
+            done = client.submit(scene, refined(10))
+            assert [e.status.state for e in client.watch(done)][-1] == pb.JOB_STATE_FINISHED
+            running = client.submit(scene, refined(150))
+            for event in client.watch(running):
+                if event.progress.iteration >= 3:
+                    break
+            head.crash()
+            wait_until(lambda: client.status(running).state == pb.JOB_STATE_QUEUED, 30, "the job back in the queue")
+
+            # The front keeps serving: uploads, submits, records and finished results.
+            other_scene = make_scene(texture(48, 64), slanted_plane(48, 64, 1.5, 2.5))
+            other = write_scene(tmp_path / "other", replace(other_scene, info=replace(other_scene.info, id="other-1")))
+            late = client.submit(client.upload(other), refined(10))
+            client.result(done, tmp_path / "done")
+            assert (tmp_path / "done" / "depth.npy").exists()
+            time.sleep(3)
+            assert [client.status(j).state for j in (running, late)] == [pb.JOB_STATE_QUEUED] * 2
+
+            head = Head(head.port, head.log).start()  # the same address, a new cluster
+            for job in (running, late):
+                assert [e.status.state for e in client.watch(job)][-1] == pb.JOB_STATE_FINISHED
+            assert [client.status(j).attempts for j in (done, running, late)] == [1, 2, 1]
+            client.result(running, tmp_path / "running")
+        solve_scene_dir(scene_dir, tmp_path / "offline", refined(150))
+        np.testing.assert_allclose(
+            np.load(tmp_path / "running" / "depth.npy"), np.load(tmp_path / "offline" / "depth.npy"),
+            rtol=1e-4, atol=1e-5,
+        )  # fmt: skip
+        log = front.log_path.read_text()
+        assert "ray cluster lost" in log and "ray cluster back" in log, log[-3000:]
+    finally:
+        front.kill(signal.SIGTERM)
+        head.crash()

@@ -35,3 +35,10 @@ def configure(level: str = "info", as_json: bool = False) -> None:
     handler = logging.StreamHandler()
     handler.setFormatter(StructuredFormatter(as_json))
     logging.basicConfig(level=level.upper(), handlers=[handler], force=True)
+
+
+def settings() -> tuple[str, bool]:
+    """This process's (level, as_json), for a child process to log as it does."""
+    root = logging.getLogger()
+    as_json = any(isinstance(h.formatter, StructuredFormatter) and h.formatter.as_json for h in root.handlers)
+    return logging.getLevelName(root.level).lower(), as_json

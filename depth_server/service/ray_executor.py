@@ -1,13 +1,17 @@
 """The ``ray`` executor: each job runs on a Ray actor that owns one device and keeps its models loaded.
 
-The front (the gRPC server) stays the source of truth for scenes, jobs and results. For a job it puts the
-scene (metadata and arrays) into Ray's object store, calls its slot's :class:`SolveWorker` actor, and polls
-it while it runs: the poll brings the iterations done since the last one (for WatchJob) and carries a cancel
-(or the front's shutdown) to the actor, whose solve stops at its next iteration. The result files come back
-through the object store and the job queue publishes them atomically, as with the local executor.
+The front (the gRPC server) stays the source of truth for scenes, jobs and results, and it is never a Ray
+driver itself: a driver process of its own (:mod:`depth_server.service.ray_driver`) joins the cluster, owns
+one :class:`~depth_server.service.ray_driver.SolveWorker` actor per slot and runs the slots' jobs, relaying
+each iteration's progress (for WatchJob) and the front's cancel (or shutdown), which stops the solve at its
+next iteration. The result files come back through Ray's object store and the job queue publishes them
+atomically, as with the local executor.
 
-An actor whose process is killed or whose node is lost raises :class:`WorkerLost`: the job goes back to the
-queue and the slot starts a new actor (on whichever node has room) before it takes another job.
+Failures: an actor whose process is killed or whose node is lost raises :class:`WorkerLost`; the job goes
+back to the queue and the slot starts a new actor (on whichever node has room). A cluster lost while the
+front runs ends the driver process: its running jobs go back to the queue the same way, the front keeps
+serving uploads, records and results, and the slots wait until the cluster answers again, then start a new
+driver and take the queued jobs.
 
 Actors ask for ``num_gpus=1`` where the cluster has GPUs (the solve runs on ``cuda``), else one CPU each.
 Every node needs this project installed (``pip install .``) and, for prior marigold-lcm, the weights at the
@@ -17,172 +21,250 @@ path given to ``--marigold``.
 from __future__ import annotations
 
 import logging
-import os
-import socket
-import tempfile
+import multiprocessing
 import threading
+import time
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from defocus_common.errors import InputError
-from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveRequest
-from defocus_common.wire import request_from_json, request_to_json
+from defocus_common.wire import request_to_json
+from depth_server.service import logs, ray_driver
 from depth_server.service.executors import WorkerLost
 
 log = logging.getLogger("depth_server.ray")
 START_HINT = "start one with `ray start --head` (and `ray start --address HEAD:6379` on each GPU host)"
-POLL_S = 0.25  # how often the front asks a running actor for its progress (and tells it of a cancel)
-CONNECT_TIMEOUT_S = 3.0
+AUTH_HINT = (
+    "give this front the cluster's token: RAY_AUTH_MODE=token and RAY_AUTH_TOKEN=… (`ray get-auth-token` on the "
+    "head prints it) or the same ~/.ray/auth_token"
+)
+CONNECT_TIMEOUT_S = 3.0  # a TCP probe of the head's GCS port
+JOIN_TIMEOUT_S = 60.0  # the driver's ray.init, a fresh local instance included, on a slow machine
+RETRY_S = 2.0  # while the cluster is lost: how often the slots look for it again
+WAIT_S = 0.5  # how often a waiting slot looks at `stopping`
 
 
 class ClusterError(InputError):
     """No Ray cluster at the address given, or it cannot be joined."""
 
 
-class SolveWorker:
-    """A Ray actor (``max_concurrency=2``: :meth:`poll` answers while :meth:`solve` runs) solving one job at a
-    time on ``device`` with the models of its own process, loaded once."""
-
-    def __init__(self, device: str, marigold: str | None) -> None:
-        self.device, self.marigold = device, marigold
-        self._lock = threading.Lock()
-        self._events: list[dict[str, Any]] = []
-        self._stop = False
-
-    def where(self) -> dict[str, Any]:
-        import ray
-
-        context = ray.get_runtime_context()
-        return {"node": context.get_node_id(), "ip": ray.util.get_node_ip_address(), "pid": os.getpid(),
-                "device": self.device}  # fmt: skip
-
-    def model_loads(self) -> int:
-        from depth_server.prior.models import PROCESS_MODELS
-
-        return PROCESS_MODELS.loads
-
-    def solve(self, scene: Any, request_doc: dict[str, Any]) -> dict[str, bytes] | None:
-        """Solve ``scene`` (a :class:`~defocus_common.scene.Scene`); the result files by relative path, or None
-        when a poll asked it to stop."""
-        from depth_server.prior.models import PROCESS_MODELS
-        from depth_server.results import write_outputs
-        from depth_server.scene_solve import solve_scene
-
-        with self._lock:
-            self._events, self._stop = [], False
-        request = request_from_json(request_doc, self.marigold)
-        solved = solve_scene(
-            scene, request, device=self.device, progress=self._progress, should_stop=self._should_stop,
-            models=PROCESS_MODELS,
-        )  # fmt: skip
-        if solved.result.stopped:
-            return None
-        with tempfile.TemporaryDirectory(prefix="defocus-result-") as tmp:
-            out = Path(tmp) / "result"
-            write_outputs(out, scene, solved)
-            return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
-
-    def poll(self, stop: bool) -> list[dict[str, Any]]:
-        """The progress of the iterations since the last poll; ``stop`` asks the running solve to stop."""
-        with self._lock:
-            self._stop = self._stop or stop
-            events, self._events = self._events, []
-        return events
-
-    def _progress(self, progress: Any) -> None:
-        with self._lock:
-            self._events.append(asdict(progress))
-
-    def _should_stop(self) -> bool:
-        with self._lock:
-            return self._stop
-
-
 def _check_reachable(address: str) -> None:
-    host, _, port = address.rpartition(":")
-    if not host or not port.isdigit():
+    split = ray_driver.split_address(address)
+    if split is None:
         raise ClusterError(f"--ray-address must be HOST:PORT (the head's GCS port, 6379 by default), got {address!r}")
-    try:
-        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT_S).close()
-    except OSError as error:
-        reason = error.strerror or type(error).__name__
-        raise ClusterError(f"--ray-address {address}: no Ray cluster answers there ({reason}); {START_HINT}") from None
+    reason = ray_driver.tcp_refusal(*split, CONNECT_TIMEOUT_S)
+    if reason is not None:
+        raise ClusterError(f"--ray-address {address}: no Ray cluster answers there ({reason}); {START_HINT}")
 
 
-def _lost_errors() -> tuple[type[BaseException], ...]:
-    import ray.exceptions as rex
+class _Abandon(Exception):
+    """The front is stopping while a slot waits for its actor."""
 
-    return tuple(
-        getattr(rex, name)
-        for name in ("RayActorError", "ActorUnavailableError", "NodeDiedError", "ObjectLostError", "OwnerDiedError")
-        if hasattr(rex, name)
-    )
+
+class DriverGone(Exception):
+    """The driver process ended (the cluster lost, or the process killed)."""
+
+
+class Driver:
+    """The driver process and the front's ends of its pipes."""
+
+    def __init__(self, slots: list[str], address: str | None, num_cpus: int, marigold: str | None) -> None:
+        context = multiprocessing.get_context("spawn")
+        control, control_child = context.Pipe()
+        ends = {slot: context.Pipe() for slot in slots}
+        self.control, self.slots = control, {slot: mine for slot, (mine, _) in ends.items()}
+        self.process = context.Process(
+            target=ray_driver.main,
+            args=(control_child, {s: theirs for s, (_, theirs) in ends.items()}, address, num_cpus, marigold,
+                  logs.settings()),
+            name="ray-driver", daemon=True,
+        )  # fmt: skip
+        self.process.start()
+        for end in (control_child, *(theirs for _, theirs in ends.values())):
+            end.close()  # only the driver holds these: its end closes them, and the front sees EOF
+        self.control_lock = threading.Lock()
+        self.gpus, self.gcs = False, ""
+        self.lost = False
+
+    def join(self, address: str | None, stopping: Callable[[], bool]) -> None:
+        """Wait for the driver to join its cluster; ClusterError (the driver ended) if it does not, _Abandon
+        (the driver ended) if ``stopping`` comes first."""
+        where = f"--ray-address {address}" if address else "a Ray instance of the front's own"
+        deadline = time.monotonic() + JOIN_TIMEOUT_S
+        while not self.control.poll(WAIT_S):
+            if stopping():
+                self.end()
+                raise _Abandon()
+            if time.monotonic() > deadline:
+                self.end()
+                hint = f"; if the cluster uses token authentication, {AUTH_HINT}" if address else ""
+                raise ClusterError(f"{where}: the driver did not join within {JOIN_TIMEOUT_S:.0f} s{hint}")
+        try:
+            kind, detail = self.control.recv()
+        except (EOFError, OSError):
+            kind, detail = "error", f"the driver process ended (exit code {self.process.exitcode})"
+        if kind == "auth":
+            self.end()
+            raise ClusterError(f"{where}: the cluster refused this front ({detail}); {AUTH_HINT}")
+        if kind != "ready":
+            self.end()
+            raise ClusterError(f"{where}: cannot join the cluster ({detail}); {START_HINT}")
+        self.gpus, self.gcs = bool(detail["gpus"]), str(detail["gcs"])
+
+    def call(
+        self, slot: str, message: tuple, progress: Callable[[dict[str, Any]], None], idle: Callable[[], None]
+    ) -> tuple:
+        """Send ``message`` on the slot's pipe; hand each ``("progress", fields)`` reply to ``progress`` and
+        return the first other reply, running ``idle`` between them. DriverGone when the driver ends first."""
+        conn = self.slots[slot]
+        try:
+            conn.send(message)
+            while True:
+                if conn.poll(ray_driver.POLL_S):
+                    reply = conn.recv()
+                    if reply[0] != "progress":
+                        return reply
+                    progress(reply[1])
+                idle()
+        except (EOFError, OSError):
+            self.lost = True
+            raise DriverGone() from None
+
+    def ask(self, message: tuple) -> Any:
+        with self.control_lock:
+            try:
+                self.control.send(message)
+                return self.control.recv()[1]
+            except (EOFError, OSError):
+                self.lost = True
+                raise DriverGone() from None
+
+    def alive(self) -> bool:
+        return not self.lost and self.process.is_alive()
+
+    def end(self, timeout_s: float = ray_driver.SHUTDOWN_S + 5) -> None:
+        """Ask the driver to end its actors (and its own instance), then make sure it has ended."""
+        with self.control_lock:
+            try:
+                self.control.send(("close",))
+            except OSError:
+                pass
+        self.process.join(timeout_s)
+        if self.process.is_alive():
+            self.process.kill()
+            self.process.join()
 
 
 class RayExecutor:
-    """``workers`` slots, each served by a :class:`SolveWorker` actor created when its thread is about to take
-    a job. Without ``address`` the front starts a Ray instance of its own (stopped by :meth:`close`)."""
+    """``workers`` slots, each served by a :class:`~depth_server.service.ray_driver.SolveWorker` actor created
+    when its thread is about to take a job. Without ``address`` the driver starts a Ray instance of the front's
+    own (``num_cpus``, default one per worker), stopped by :meth:`close`."""
 
     def __init__(self, workers: int, address: str | None, marigold: str | None, *, num_cpus: int | None = None):
-        import ray
-
-        self.marigold = marigold
+        self.marigold, self.address = marigold, address
+        self.num_cpus = num_cpus or max(workers, 1)
         self.slots = [f"ray-{i}" for i in range(workers)]
-        self._actors: dict[str, Any] = {}
         self._where: dict[str, str] = {}
-        self._lock = threading.Lock()
-        self.owns_instance = address is None
+        self._ready: dict[str, Driver] = {}  # slot → the driver its actor belongs to
+        self._lock = threading.Lock()  # the slot tables and the current driver
+        self._start_lock = threading.Lock()  # one slot at a time (re)starts the driver
+        self._closed, self._told = False, False
+        self._lost_at: float | None = None
         if address is not None:
             _check_reachable(address)
-        if ray.is_initialized():  # this process is a driver already (the tests' shared instance)
-            self.owns_instance = False
-        elif address is not None:
-            try:
-                ray.init(address=address, log_to_driver=False, configure_logging=False)
-            except (ConnectionError, RuntimeError) as error:
-                raise ClusterError(
-                    f"--ray-address {address}: cannot join the cluster ({error}); {START_HINT}"
-                ) from None
-        else:
-            ray.init(
-                num_cpus=num_cpus or max(workers, 1), include_dashboard=False, log_to_driver=False,
-                configure_logging=False,
-            )  # fmt: skip
-        self.gpus = ray.cluster_resources().get("GPU", 0) >= 1
-        self._remote = ray.remote(SolveWorker)
-        log.info(
-            "ray executor",
-            extra={"fields": {"workers": workers, "gpus": self.gpus, "own_instance": self.owns_instance}},
-        )
+        self._driver: Driver | None = self._start_driver()
+        self.gpus = self._driver.gpus
+        fields = {"workers": workers, "gpus": self.gpus, "address": address or "own instance", "gcs": self._driver.gcs}
+        log.info("ray executor", extra={"fields": fields})
+
+    def _start_driver(self, stopping: Callable[[], bool] = lambda: False) -> Driver:
+        driver = Driver(self.slots, self.address, self.num_cpus, self.marigold)
+        driver.join(self.address, stopping)
+        return driver
+
+    def _current_driver(self, stopping: Callable[[], bool]) -> Driver | None:
+        """The live driver; after a loss, a new one once the cluster answers again (None if stopping first)."""
+        while not stopping() and not self._closed:
+            with self._start_lock:
+                driver = self._driver
+                if driver is not None and driver.alive():
+                    return driver
+                if driver is not None:
+                    self._forget(driver)
+                try:
+                    if self.address is not None:
+                        _check_reachable(self.address)
+                    driver = self._start_driver(lambda: stopping() or self._closed)
+                except _Abandon:
+                    return None
+                except ClusterError as error:
+                    if not self._told:
+                        log.error("ray cluster not answering; queued jobs wait for it: %s", error)
+                        self._told = True
+                else:
+                    with self._lock:
+                        closed = self._closed
+                        if not closed:
+                            self._driver = driver
+                    if closed:  # close() came while it started
+                        driver.end()
+                        return None
+                    waited = round(time.monotonic() - (self._lost_at or time.monotonic()), 1)
+                    what = "ray cluster back" if self._told else "ray driver started again"
+                    log.warning(f"{what}; queued jobs run again", extra={"fields": {"waited_s": waited}})
+                    self._lost_at, self._told = None, False
+                    return driver
+            deadline = time.monotonic() + RETRY_S
+            while time.monotonic() < deadline and not stopping() and not self._closed:
+                time.sleep(WAIT_S)
+        return None
+
+    def _forget(self, driver: Driver) -> None:
+        """The driver ended (the cluster lost, or its process killed): its slots' actors went with it."""
+        with self._lock:
+            if self._driver is driver:
+                self._driver = None
+            for slot in [s for s, d in self._ready.items() if d is driver]:
+                del self._ready[slot]
+                self._where.pop(slot, None)
+        code = driver.process.exitcode
+        what = "ray cluster lost (its GCS stopped answering)"
+        if code != ray_driver.EXIT_CLUSTER_LOST:
+            what = f"ray driver process ended (exit code {code})"
+        log.error(f"{what}; running jobs go back to the queue, the front keeps serving")
+        self._lost_at = time.monotonic()
+        driver.end(timeout_s=1.0)
 
     def prepare(self, slot: str, stopping: Callable[[], bool]) -> None:
-        """Create the slot's actor if it has none (again after a loss), waiting for the cluster to have room."""
-        import ray
-
-        if slot in self._actors:
-            return
-        options: dict[str, Any] = {"max_concurrency": 2, "num_cpus": 1, "max_restarts": 0}
-        if self.gpus:
-            options["num_gpus"] = 1
-        actor = self._remote.options(**options).remote("cuda" if self.gpus else "cpu", self.marigold)
-        ready = actor.where.remote()
-        while not stopping():
-            done, _ = ray.wait([ready], timeout=1.0)
-            if done:
-                try:
-                    where = ray.get(ready)
-                except _lost_errors() as error:
-                    raise WorkerLost(f"worker {slot} could not start ({type(error).__name__})") from None
-                with self._lock:
-                    self._actors[slot] = actor
-                    node = f"node {where['node'][:8]} {where['ip']}"
-                    self._where[slot] = f"{slot} pid {where['pid']} on {node} ({where['device']})"
-                log.info("worker ready", extra={"fields": {"worker": self._where[slot]}})
+        """Create the slot's actor if it has none (again after a loss), waiting for the cluster and its room."""
+        while True:
+            driver = self._current_driver(stopping)
+            if driver is None:
                 return
-        ray.kill(actor)
+            if self._ready.get(slot) is driver:
+                return
+
+            def idle() -> None:
+                if stopping():
+                    raise _Abandon()
+
+            try:
+                kind, detail = driver.call(slot, ("prepare",), lambda fields: None, idle)
+            except DriverGone:
+                continue
+            except _Abandon:
+                return  # close() ends the driver, and with it the actor being made
+            if kind == "lost":
+                raise WorkerLost(detail)
+            with self._lock:
+                self._ready[slot] = driver
+                if detail is not None:
+                    node = f"node {detail['node'][:8]} {detail['ip']}"
+                    self._where[slot] = f"{slot} pid {detail['pid']} on {node} ({detail['device']})"
+            log.info("worker ready", extra={"fields": {"worker": self.where(slot)}})
+            return
 
     def where(self, slot: str) -> str:
         with self._lock:
@@ -190,11 +272,8 @@ class RayExecutor:
 
     def model_loads(self) -> int:
         """Model loads of every live actor, summed."""
-        import ray
-
-        with self._lock:
-            actors = list(self._actors.values())
-        return sum(ray.get([a.model_loads.remote() for a in actors]))
+        driver = self._driver
+        return 0 if driver is None else driver.ask(("model_loads",))
 
     def run(
         self,
@@ -205,50 +284,38 @@ class RayExecutor:
         progress: Callable[[Any], None],
         should_stop: Callable[[], bool],
     ) -> bool:
-        import ray
-
         from depth_server.solve import Progress
 
-        actor = self._actors[slot]
-        scene = ray.put(read_scene(scene_dir))
-        job = actor.solve.remote(scene, request_to_json(request))
+        worker = self.where(slot)
+        driver = self._ready.get(slot)
+        if driver is None or not driver.alive():
+            raise WorkerLost(f"worker {worker}: the Ray cluster was lost before the job started")
+        stop_sent = False
+
+        def idle() -> None:
+            nonlocal stop_sent
+            if not stop_sent and should_stop():
+                driver.slots[slot].send(("stop",))
+                stop_sent = True
+
+        message = ("run", str(scene_dir), str(out_dir), request_to_json(request))
         try:
-            while True:
-                done, _ = ray.wait([job], timeout=POLL_S)
-                for event in ray.get(actor.poll.remote(should_stop())):
-                    progress(Progress(**event))
-                if done:
-                    break
-            files = ray.get(job)
-        except _lost_errors() as error:
-            self._lose(slot)
-            raise WorkerLost(f"worker {self.where(slot)} was lost mid-job ({type(error).__name__})") from None
-        except ray.exceptions.RayTaskError as error:  # the solve itself raised: the job's own failure
-            cause = getattr(error, "cause", None)
-            raise (cause if isinstance(cause, Exception) else RuntimeError(str(error))) from None
-        if files is None:
-            return False
-        for name, data in files.items():
-            path = out_dir / name
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(data)
-        return True
-
-    def _lose(self, slot: str) -> None:
-        import ray
-
-        with self._lock:
-            actor = self._actors.pop(slot, None)
-        if actor is not None:
-            try:
-                ray.kill(actor)
-            except Exception:  # already gone with its node
-                pass
+            kind, detail = driver.call(slot, message, lambda fields: progress(Progress(**fields)), idle)
+        except DriverGone:
+            raise WorkerLost(f"worker {worker}: the Ray cluster (or its driver) was lost mid-job") from None
+        if kind == "lost":
+            with self._lock:
+                self._ready.pop(slot, None)
+                self._where.pop(slot, None)
+            raise WorkerLost(f"worker {worker} {detail}")
+        if kind == "failed":
+            raise detail
+        return bool(detail)
 
     def close(self) -> None:
-        import ray
-
-        for slot in list(self._actors):
-            self._lose(slot)
-        if self.owns_instance and ray.is_initialized():
-            ray.shutdown()
+        self._closed = True
+        with self._lock:
+            driver, self._driver = self._driver, None
+            self._ready.clear()
+        if driver is not None:
+            driver.end()

@@ -1,0 +1,292 @@
+"""The Ray driver: a process of its own, started by the front's :class:`~depth_server.service.ray_executor.RayExecutor`.
+
+Ray ends a driver process whose cluster (its GCS) stays unreachable for a minute ("The program will
+terminate"), so the gRPC front is never a Ray driver itself: this child process is. It joins the cluster (or
+starts a Ray instance of its own), owns one :class:`SolveWorker` actor per slot and runs each slot's jobs on
+it, talking to the front over one pipe per slot plus a control pipe. It ends when the front says so, when the
+front is gone (its pipe closes, even after a SIGKILL) and when the cluster is lost (the GCS stops answering):
+the front sees the pipes close, puts running jobs back in its queue and starts a new driver once the cluster
+answers again.
+
+Slot pipe, front → driver: ``("prepare",)`` → ``("ready", where)`` or ``("lost", why)``;
+``("run", scene_dir, out_dir, request_doc)`` → ``("progress", fields)``…, then ``("done", finished)``,
+``("lost", why)`` or ``("failed", exception)``; ``("stop",)`` while it runs asks the solve to stop.
+Control pipe: ``("model_loads",)`` → ``("model_loads", n)``; ``("close",)`` (or the pipe closing) ends it.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import re
+import signal
+import socket
+import tempfile
+import threading
+import time
+from dataclasses import asdict
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from defocus_common.scene import read_scene
+from defocus_common.wire import request_from_json
+from depth_server.service import logs
+
+POLL_S = 0.25  # how often a running job's actor is asked for its progress (and told of a stop)
+GCS_PROBE_S = 1.0  # how often the driver checks that the cluster's GCS still answers
+GCS_LOST_AFTER_S = 3.0  # the GCS silent this long: the cluster is lost and this driver ends
+SHUTDOWN_S = 15.0  # ray.shutdown given this long before the driver exits regardless
+EXIT_CLUSTER_LOST = 3
+
+
+def tcp_refusal(host: str, port: int, timeout_s: float) -> str | None:
+    """Why nothing accepts a TCP connection at ``host:port`` (None when something does)."""
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as error:
+        return error.strerror or type(error).__name__
+    return None
+
+
+def split_address(address: str) -> tuple[str, int] | None:
+    """``HOST:PORT`` → (host, port); None when it is not of that form."""
+    host, _, port = address.rpartition(":")
+    return (host, int(port)) if host and port.isdigit() else None
+
+
+class SolveWorker:
+    """A Ray actor (``max_concurrency=2``: :meth:`poll` answers while :meth:`solve` runs) solving one job at a
+    time on ``device`` with the models of its own process, loaded once."""
+
+    def __init__(self, device: str, marigold: str | None) -> None:
+        self.device, self.marigold = device, marigold
+        self._lock = threading.Lock()
+        self._events: list[dict[str, Any]] = []
+        self._stop = False
+
+    def where(self) -> dict[str, Any]:
+        import ray
+
+        context = ray.get_runtime_context()
+        return {"node": context.get_node_id(), "ip": ray.util.get_node_ip_address(), "pid": os.getpid(),
+                "device": self.device}  # fmt: skip
+
+    def model_loads(self) -> int:
+        from depth_server.prior.models import PROCESS_MODELS
+
+        return PROCESS_MODELS.loads
+
+    def solve(self, scene: Any, request_doc: dict[str, Any]) -> dict[str, bytes] | None:
+        """Solve ``scene`` (a :class:`~defocus_common.scene.Scene`); the result files by relative path, or None
+        when a poll asked it to stop."""
+        from depth_server.prior.models import PROCESS_MODELS
+        from depth_server.results import write_outputs
+        from depth_server.scene_solve import solve_scene
+
+        with self._lock:
+            self._events, self._stop = [], False
+        request = request_from_json(request_doc, self.marigold)
+        solved = solve_scene(
+            scene, request, device=self.device, progress=self._progress, should_stop=self._should_stop,
+            models=PROCESS_MODELS,
+        )  # fmt: skip
+        if solved.result.stopped:
+            return None
+        with tempfile.TemporaryDirectory(prefix="defocus-result-") as tmp:
+            out = Path(tmp) / "result"
+            write_outputs(out, scene, solved)
+            return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+
+    def poll(self, stop: bool) -> list[dict[str, Any]]:
+        """The progress of the iterations since the last poll; ``stop`` asks the running solve to stop."""
+        with self._lock:
+            self._stop = self._stop or stop
+            events, self._events = self._events, []
+        return events
+
+    def _progress(self, progress: Any) -> None:
+        with self._lock:
+            self._events.append(asdict(progress))
+
+    def _should_stop(self) -> bool:
+        with self._lock:
+            return self._stop
+
+
+def _lost_errors() -> tuple[type[BaseException], ...]:
+    import ray.exceptions as rex
+
+    return tuple(
+        getattr(rex, name)
+        for name in ("RayActorError", "ActorUnavailableError", "NodeDiedError", "ObjectLostError", "OwnerDiedError")
+        if hasattr(rex, name)
+    )
+
+
+def _sendable(error: BaseException) -> BaseException:
+    """``error`` if it crosses a pipe intact, else a RuntimeError with its text."""
+    try:
+        pickle.loads(pickle.dumps(error))
+        return error
+    except Exception:
+        return RuntimeError(f"{type(error).__name__}: {error}")
+
+
+class Slot:
+    """One slot's actor and the loop serving the slot's pipe."""
+
+    def __init__(self, name: str, conn: Connection, gpus: bool, marigold: str | None) -> None:
+        import ray
+
+        self.name, self.conn, self.gpus, self.marigold = name, conn, gpus, marigold
+        self.actor: Any = None
+        self._remote = ray.remote(SolveWorker)
+
+    def serve(self) -> None:
+        try:
+            while True:
+                message = self.conn.recv()
+                if message[0] == "prepare":
+                    self.conn.send(self._prepare())
+                elif message[0] == "run":
+                    self.conn.send(self._run(*message[1:]))
+        except (EOFError, OSError):  # the front is gone or this driver is ending
+            return
+
+    def _prepare(self) -> tuple[str, Any]:
+        import ray
+
+        if self.actor is not None:
+            return ("ready", None)
+        options: dict[str, Any] = {"max_concurrency": 2, "num_cpus": 1, "max_restarts": 0}
+        if self.gpus:
+            options["num_gpus"] = 1
+        actor = self._remote.options(**options).remote("cuda" if self.gpus else "cpu", self.marigold)
+        try:
+            where = ray.get(actor.where.remote())
+        except _lost_errors() as error:
+            return ("lost", f"worker {self.name} could not start ({type(error).__name__})")
+        self.actor = actor
+        return ("ready", where)
+
+    def _run(self, scene_dir: str, out_dir: str, request_doc: dict[str, Any]) -> tuple[str, Any]:
+        import ray
+
+        if self.actor is None:
+            return ("lost", f"worker {self.name} has no actor")
+        try:
+            scene = ray.put(read_scene(Path(scene_dir)))
+            job = self.actor.solve.remote(scene, request_doc)
+            stop = False
+            while True:
+                done, _ = ray.wait([job], timeout=POLL_S)
+                while self.conn.poll():
+                    stop = stop or self.conn.recv()[0] == "stop"
+                for event in ray.get(self.actor.poll.remote(stop)):
+                    self.conn.send(("progress", event))
+                if done:
+                    break
+            files = ray.get(job)
+        except _lost_errors() as error:
+            self.discard()
+            return ("lost", f"was lost mid-job ({type(error).__name__})")
+        except ray.exceptions.RayTaskError as error:  # the solve itself raised: the job's own failure
+            cause = getattr(error, "cause", None)
+            return ("failed", _sendable(cause if isinstance(cause, Exception) else RuntimeError(str(error))))
+        except Exception as error:  # the scene could not be read, …
+            return ("failed", _sendable(error))
+        if files is None:
+            return ("done", False)
+        try:
+            for name, data in files.items():
+                path = Path(out_dir) / name
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_bytes(data)
+        except OSError as error:  # a full disk among them: the front's queue decides
+            return ("failed", _sendable(error))
+        return ("done", True)
+
+    def discard(self) -> None:
+        import ray
+
+        actor, self.actor = self.actor, None
+        if actor is not None:
+            try:
+                ray.kill(actor)
+            except Exception:  # already gone with its node
+                pass
+
+
+def _watch_gcs(address: str) -> None:
+    """End this process once the cluster's GCS has not answered for GCS_LOST_AFTER_S."""
+    host, port = split_address(address) or ("", 0)
+    silent_since: float | None = None
+    while True:
+        time.sleep(GCS_PROBE_S)
+        if tcp_refusal(host, port, GCS_PROBE_S) is None:
+            silent_since = None
+            continue
+        silent_since = silent_since or time.monotonic()
+        if time.monotonic() - silent_since >= GCS_LOST_AFTER_S:
+            os._exit(EXIT_CLUSTER_LOST)  # the front says why, from this exit code
+
+
+def _join_failure(error: BaseException) -> tuple[str, str]:
+    """``("auth", why)`` when ray.init failed on the cluster's token authentication, else ``("error", why)``.
+    Ray raises a ConnectionError from a RuntimeError whose text holds the AuthenticationError's traceback."""
+    cause: BaseException | None = error
+    while cause is not None:
+        found = re.search(r"AuthenticationError: ([^.\n]*)", str(cause))
+        if found:
+            return ("auth", found.group(1))
+        cause = cause.__cause__ or cause.__context__
+    return ("error", f"{type(error).__name__}: {error}")
+
+
+def main(
+    control: Connection,
+    slots: dict[str, Connection],
+    address: str | None,
+    num_cpus: int,
+    marigold: str | None,
+    log_settings: tuple[str, bool],
+) -> None:
+    """The driver process: join ``address`` (or start an instance with ``num_cpus``), then serve the pipes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C is the front's to handle: it says close
+    logs.configure(*log_settings)
+    import ray
+
+    try:
+        if address is not None:
+            ray.init(address=address, log_to_driver=False, configure_logging=False)
+        else:  # "local": a new instance, even where `ray start` left one that a bare ray.init() would join
+            ray.init(
+                address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
+                configure_logging=False,
+            )  # fmt: skip
+    except Exception as error:
+        control.send(_join_failure(error))
+        return
+    gpus = ray.cluster_resources().get("GPU", 0) >= 1
+    served = [Slot(name, conn, gpus, marigold) for name, conn in slots.items()]
+    for slot in served:
+        threading.Thread(target=slot.serve, name=f"driver-{slot.name}", daemon=True).start()
+    gcs = ray.get_runtime_context().gcs_address
+    threading.Thread(target=_watch_gcs, args=(gcs,), name="gcs-watch", daemon=True).start()
+    control.send(("ready", {"gpus": gpus, "gcs": gcs}))
+    try:
+        while True:
+            message = control.recv()
+            if message[0] == "model_loads":
+                live = [s.actor for s in served if s.actor is not None]
+                control.send(("model_loads", sum(ray.get([a.model_loads.remote() for a in live]))))
+            elif message[0] == "close":
+                break
+    except (EOFError, OSError):  # the front is gone (killed, even): end its actors and its instance too
+        pass
+    threading.Timer(SHUTDOWN_S, os._exit, args=(0,)).start()
+    for slot in served:
+        slot.discard()
+    ray.shutdown()
+    os._exit(0)
