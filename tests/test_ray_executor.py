@@ -149,3 +149,21 @@ def test_a_cluster_that_does_not_answer_is_one_clear_line(tmp_path):
     assert done.returncode != 0 and not data.exists()
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "no Ray cluster answers there" in lines[0] and "ray start --head" in lines[0], lines
+
+
+def test_a_token_refusal_is_told_apart_in_both_shapes_ray_raises_it():
+    from ray.exceptions import AuthenticationError
+
+    from depth_server.service.ray_driver import _join_failure
+
+    why = "RPC error: InvalidAuthToken: Authentication token is missing or incorrect"
+    assert _join_failure(AuthenticationError(f"{why}. To connect to a cluster …")) == ("auth", why)
+    try:  # ray.init's other shape: the traceback only in a RuntimeError's text
+        try:
+            trace = f"Traceback …\nray.exceptions.AuthenticationError: {why}. Ensure …"
+            raise RuntimeError(f"Failed to connect to GCS. Last connection error: {trace}")
+        except RuntimeError as inner:
+            raise ConnectionError("Failed to connect to Ray cluster at 10.0.0.1:6379") from inner
+    except ConnectionError as error:
+        assert _join_failure(error) == ("auth", why)
+    assert _join_failure(ConnectionError("refused")) == ("error", "ConnectionError: refused")

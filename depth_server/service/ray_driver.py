@@ -234,12 +234,16 @@ def _watch_gcs(address: str) -> None:
 
 def _join_failure(error: BaseException) -> tuple[str, str]:
     """``("auth", why)`` when ray.init failed on the cluster's token authentication, else ``("error", why)``.
-    Ray raises a ConnectionError from a RuntimeError whose text holds the AuthenticationError's traceback."""
+    Ray raises the AuthenticationError itself, or a ConnectionError from a RuntimeError whose text holds the
+    AuthenticationError's traceback."""
+    from ray.exceptions import AuthenticationError
+
     cause: BaseException | None = error
     while cause is not None:
-        found = re.search(r"AuthenticationError: ([^.\n]*)", str(cause))
-        if found:
-            return ("auth", found.group(1))
+        text = f"{type(cause).__name__}: {cause}"
+        found = re.search(r"AuthenticationError: ([^.\n]*)", text)
+        if isinstance(cause, AuthenticationError) or found:
+            return ("auth", found.group(1) if found else str(cause))
         cause = cause.__cause__ or cause.__context__
     return ("error", f"{type(error).__name__}: {error}")
 
