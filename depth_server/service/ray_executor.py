@@ -229,13 +229,15 @@ class RayExecutor:
             for slot in [s for s, d in self._ready.items() if d is driver]:
                 del self._ready[slot]
                 self._where.pop(slot, None)
+        driver.end(timeout_s=1.0)  # reaped: its pipes close a moment before its exit code is known
         code = driver.process.exitcode
-        what = "ray cluster lost (its GCS stopped answering)"
-        if code != ray_driver.EXIT_CLUSTER_LOST:
-            what = f"ray driver process ended (exit code {code})"
+        gcs = ray_driver.split_address(driver.gcs)
+        what = f"ray driver process ended (exit code {code})"
+        # Ray itself may end a driver whose node's raylet died before the driver's own GCS watch does.
+        if code == ray_driver.EXIT_CLUSTER_LOST or (gcs and ray_driver.tcp_refusal(*gcs, CONNECT_TIMEOUT_S)):
+            what = f"ray cluster lost (its GCS at {driver.gcs} stopped answering; driver exit code {code})"
         log.error(f"{what}; running jobs go back to the queue, the front keeps serving")
         self._lost_at = time.monotonic()
-        driver.end(timeout_s=1.0)
 
     def prepare(self, slot: str, stopping: Callable[[], bool]) -> None:
         """Create the slot's actor if it has none (again after a loss), waiting for the cluster and its room."""
