@@ -1,7 +1,8 @@
 """The ``ray`` executor on a real local Ray instance (CPU actors): jobs of two rigs spread over two workers,
 models loaded once per worker, progress and cancel through the actor, a worker killed mid-job, the front's
-driver process killed mid-job, a cluster that does not answer. The job queue runs in this process, as in the
-server; the server's own Ray start-up, its restarts and a lost cluster are in tests/test_ray_service.py."""
+driver process killed mid-job, a full disk under the result, a cluster that does not answer. The job queue
+runs in this process, as in the server; the server's own Ray start-up, its restarts and a lost cluster are
+in tests/test_ray_service.py."""
 
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import ClusterError, RayExecutor  # noqa: E402
 from tests.conftest import wait_until  # noqa: E402
 from tests.scenes import refined, slanted_plane, texture, write_test_scene  # noqa: E402
+from tests.service_attack import fill_disk, small_disk  # noqa: E402
 from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # noqa: E402
 
 
@@ -135,6 +137,26 @@ def test_a_process_killed_mid_job_hands_the_job_on_with_the_offline_result(victi
         assert executor.where(first.split()[0]) != first
     finally:
         queue.stop()
+
+
+def test_a_full_disk_under_the_driver_s_result_write_puts_the_job_back_until_there_is_room(address, tmp_path, scenes):
+    """The driver process writes the result files into the queue's folder: its ENOSPC crosses the pipe as an
+    OSError with its errno, so the queue treats it as the local executor's (queued again, not failed)."""
+    with small_disk(tmp_path / "disk", 8) as disk:
+        queue = _queue(disk, scenes, RayExecutor(1, address, None))
+        request = refined(60)
+        try:
+            job = queue.submit("rig-b", "s1", request)[0].job_id
+            wait_until(lambda: queue._jobs[job].iteration >= 3, 60, "the job to be running")
+            filler = fill_disk(disk)
+            wait_until(lambda: queue.fault is not None, 60, "the result and then the record to meet the full disk")
+            filler.unlink()
+            wait_until(lambda: queue._jobs[job].state == "finished", 120, "the job to finish once there is room")
+            assert queue._jobs[job].attempts == 2 and not queue._jobs[job].error and queue.fault is None
+            want = _offline(scenes.folders[("rig-b", "s1")], tmp_path / "offline", request)
+            np.testing.assert_allclose(np.load(queue.result_dir(job) / "depth.npy"), want, rtol=1e-4, atol=1e-5)
+        finally:
+            queue.stop()
 
 
 def test_a_cluster_that_does_not_answer_is_one_clear_line(tmp_path):
