@@ -2,7 +2,7 @@
 a job on an actor, ListJobs names the worker; the front killed mid-job and restarted runs the job once more
 to one result; SIGTERM stops its Ray instance, and a SIGKILLed front's Ray processes do not outlive it. With a
 cluster started by `ray start --head` (token authentication on): a front with the wrong token is refused
-in one error that says what to set; the cluster lost while the front runs puts
+in one error that says what to set; with two workers, the cluster lost while the front runs puts
 the running job back in the queue, the front keeps serving, and the jobs run once the cluster is back."""
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ class Head:
 
     def start(self) -> Head:
         ray = Path(sys.executable).parent / "ray"
-        args = [str(ray), "start", "--head", "--block", "--port", str(self.port), "--num-cpus", "1",
+        args = [str(ray), "start", "--head", "--block", "--port", str(self.port), "--num-cpus", "2",
                 "--include-dashboard=false", "--disable-usage-stats"]  # fmt: skip
         with self.log.open("a") as log:
             self.proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -128,7 +128,9 @@ def test_a_wrong_token_is_one_error_and_a_cluster_lost_while_the_front_runs_come
         wrong.setenv("RAY_gcs_server_port_wait_time_s", "3")
         with pytest.raises(ClusterError, match=r"refused this front \(.*InvalidAuthToken.*RAY_AUTH_TOKEN="):
             RayExecutor(1, address, None)
-    front = ServerProcess(tmp_path / "data", "--executor", "ray", "--ray-address", address, port=free_port()).start()
+    front = ServerProcess(
+        tmp_path / "data", "--executor", "ray", "--ray-address", address, "--ray-workers", "2", port=free_port()
+    ).start()
     try:
         with DepthClient(front.target) as client:
             scene = client.upload(scene_dir)

@@ -8,7 +8,8 @@ An executor has worker ``slots``, each served by one thread of the job queue, on
     close()                   end the workers (a Ray instance the front started stops here)
 
 The job queue stays the source of truth for jobs and results either way; a worker lost mid-job raises
-:class:`WorkerLost` and the job goes back to the queue.
+:class:`WorkerLost` and the job goes back to the queue (an attempt spent); a worker found unable to start
+the job raises :class:`WorkerUnavailable` and the job goes back with its attempts as they were.
 """
 
 from __future__ import annotations
@@ -26,6 +27,10 @@ Runner = Callable[[Path, Path, SolveRequest, str, Callable[[Any], None], Callabl
 
 class WorkerLost(Exception):
     """The worker running a job went away (its process killed, its node lost): not the job's fault."""
+
+
+class WorkerUnavailable(WorkerLost):
+    """The worker cannot start the job it was handed (its cluster is not answering): the job never ran."""
 
 
 class Executor(Protocol):

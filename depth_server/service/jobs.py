@@ -38,7 +38,7 @@ from depth_server.service.errors import (
     ResourceExhausted,
     redact,
 )
-from depth_server.service.executors import Executor, WorkerLost
+from depth_server.service.executors import Executor, WorkerLost, WorkerUnavailable
 from depth_server.service.scenes import SceneStore
 
 log = logging.getLogger("depth_server.jobs")
@@ -433,6 +433,9 @@ class JobQueue:
                 outcome = {"state": "cancelled"}
             else:  # the server is stopping: back to the queue, not the job's fault
                 outcome = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}
+        except WorkerUnavailable as error:  # it never ran: no attempt spent
+            log.warning("job %s: %s; it goes back to the queue", job_id, error)
+            outcome = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}
         except WorkerLost as error:
             if record.attempts < self.max_attempts:
                 log.error("job %s: %s; it goes back to the queue", job_id, error)

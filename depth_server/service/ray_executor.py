@@ -32,7 +32,7 @@ from defocus_common.errors import InputError
 from defocus_common.solve_options import SolveRequest
 from defocus_common.wire import request_to_json
 from depth_server.service import logs, ray_driver
-from depth_server.service.executors import WorkerLost
+from depth_server.service.executors import WorkerLost, WorkerUnavailable
 
 log = logging.getLogger("depth_server.ray")
 START_HINT = "start one with `ray start --head` (and `ray start --address HEAD:6379` on each GPU host)"
@@ -144,6 +144,11 @@ class Driver:
     def alive(self) -> bool:
         return not self.lost and self.process.is_alive()
 
+    def answering(self) -> bool:
+        """Its cluster's GCS accepts a connection (a lost cluster ends the driver a few seconds later)."""
+        gcs = ray_driver.split_address(self.gcs)
+        return gcs is not None and ray_driver.tcp_refusal(*gcs, ray_driver.GCS_PROBE_S) is None
+
     def end(self, timeout_s: float = ray_driver.SHUTDOWN_S + 5) -> None:
         """Ask the driver to end its actors (and its own instance), then make sure it has ended."""
         with self.control_lock:
@@ -187,39 +192,50 @@ class RayExecutor:
     def _current_driver(self, stopping: Callable[[], bool]) -> Driver | None:
         """The live driver; after a loss, a new one once the cluster answers again (None if stopping first)."""
         while not stopping() and not self._closed:
+            pause = RETRY_S
             with self._start_lock:
                 driver = self._driver
                 if driver is not None and driver.alive():
-                    return driver
-                if driver is not None:
-                    self._forget(driver)
-                try:
-                    if self.address is not None:
-                        _check_reachable(self.address)
-                    driver = self._start_driver(lambda: stopping() or self._closed)
-                except _Abandon:
-                    return None
-                except ClusterError as error:
-                    if not self._told:
-                        log.error("ray cluster not answering; queued jobs wait for it: %s", error)
-                        self._told = True
+                    if driver.answering():
+                        return driver
+                    pause = WAIT_S  # its cluster is going: the driver ends within seconds, or the GCS answers again
                 else:
-                    with self._lock:
-                        closed = self._closed
-                        if not closed:
-                            self._driver = driver
-                    if closed:  # close() came while it started
-                        driver.end()
+                    if driver is not None:
+                        self._forget(driver)
+                    try:
+                        started = self._restart(stopping)
+                    except _Abandon:
                         return None
-                    waited = round(time.monotonic() - (self._lost_at or time.monotonic()), 1)
-                    what = "ray cluster back" if self._told else "ray driver started again"
-                    log.warning(f"{what}; queued jobs run again", extra={"fields": {"waited_s": waited}})
-                    self._lost_at, self._told = None, False
-                    return driver
-            deadline = time.monotonic() + RETRY_S
+                    if started is not None:
+                        return started
+            deadline = time.monotonic() + pause
             while time.monotonic() < deadline and not stopping() and not self._closed:
                 time.sleep(WAIT_S)
         return None
+
+    def _restart(self, stopping: Callable[[], bool]) -> Driver | None:
+        """A new driver, once the cluster answers (None while it does not, or if close() came meanwhile)."""
+        try:
+            if self.address is not None:
+                _check_reachable(self.address)
+            driver = self._start_driver(lambda: stopping() or self._closed)
+        except ClusterError as error:
+            if not self._told:
+                log.error("ray cluster not answering; queued jobs wait for it: %s", error)
+                self._told = True
+            return None
+        with self._lock:
+            closed = self._closed
+            if not closed:
+                self._driver = driver
+        if closed:
+            driver.end()
+            return None
+        waited = round(time.monotonic() - (self._lost_at or time.monotonic()), 1)
+        what = "ray cluster back" if self._told else "ray driver started again"
+        log.warning(f"{what}; queued jobs run again", extra={"fields": {"waited_s": waited}})
+        self._lost_at, self._told = None, False
+        return driver
 
     def _forget(self, driver: Driver) -> None:
         """The driver ended (the cluster lost, or its process killed): its slots' actors went with it."""
@@ -290,8 +306,8 @@ class RayExecutor:
 
         worker = self.where(slot)
         driver = self._ready.get(slot)
-        if driver is None or not driver.alive():
-            raise WorkerLost(f"worker {worker}: the Ray cluster was lost before the job started")
+        if driver is None or not driver.alive() or not driver.answering():
+            raise WorkerUnavailable(f"worker {worker}: its Ray cluster is not answering")
         stop_sent = False
 
         def idle() -> None:
