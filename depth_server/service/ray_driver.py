@@ -55,6 +55,12 @@ def split_address(address: str) -> tuple[str, int] | None:
     return (host, int(port)) if host and port.isdigit() else None
 
 
+def gcs_answers(address: str, timeout_s: float = GCS_PROBE_S) -> bool:
+    """Whether the GCS at ``address`` (``HOST:PORT``) accepts a TCP connection within ``timeout_s``."""
+    split = split_address(address)
+    return split is not None and tcp_refusal(*split, timeout_s) is None
+
+
 class SolveWorker:
     """A Ray actor (``max_concurrency=2``: :meth:`poll` answers while :meth:`solve` runs) solving one job at a
     time on ``device`` with the models of its own process, loaded once."""
@@ -141,6 +147,7 @@ class Slot:
 
         self.name, self.conn, self.gpus, self.marigold = name, conn, gpus, marigold
         self.actor: Any = None
+        self.where: dict[str, Any] = {}  # the actor's node, IP, pid and device
         self._remote = ray.remote(SolveWorker)
 
     def serve(self) -> None:
@@ -158,17 +165,17 @@ class Slot:
         import ray
 
         if self.actor is not None:
-            return ("ready", None)
+            return ("ready", self.where)
         options: dict[str, Any] = {"max_concurrency": 2, "num_cpus": 1, "max_restarts": 0}
         if self.gpus:
             options["num_gpus"] = 1
         actor = self._remote.options(**options).remote("cuda" if self.gpus else "cpu", self.marigold)
         try:
-            where = ray.get(actor.where.remote())
+            self.where = ray.get(actor.where.remote())
         except _lost_errors() as error:
             return ("lost", f"worker {self.name} could not start ({type(error).__name__})")
         self.actor = actor
-        return ("ready", where)
+        return ("ready", self.where)
 
     def _run(self, scene_dir: str, out_dir: str, request_doc: dict[str, Any]) -> tuple[str, Any]:
         import ray
@@ -220,11 +227,10 @@ class Slot:
 
 def _watch_gcs(address: str) -> None:
     """End this process once the cluster's GCS has not answered for GCS_LOST_AFTER_S."""
-    host, port = split_address(address) or ("", 0)
     silent_since: float | None = None
     while True:
         time.sleep(GCS_PROBE_S)
-        if tcp_refusal(host, port, GCS_PROBE_S) is None:
+        if gcs_answers(address):
             silent_since = None
             continue
         silent_since = silent_since or time.monotonic()

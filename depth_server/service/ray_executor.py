@@ -89,16 +89,21 @@ class Driver:
         self.lost = False
 
     def join(self, address: str | None, stopping: Callable[[], bool]) -> None:
-        """Wait for the driver to join its cluster; ClusterError (the driver ended) if it does not, _Abandon
-        (the driver ended) if ``stopping`` comes first."""
+        """Wait for the driver to join its cluster; ClusterError if it does not, _Abandon if ``stopping`` comes
+        first (the driver ended, either way)."""
+        try:
+            self.gpus, self.gcs = self._await_ready(address, stopping)
+        except (ClusterError, _Abandon):
+            self.end()
+            raise
+
+    def _await_ready(self, address: str | None, stopping: Callable[[], bool]) -> tuple[bool, str]:
         where = f"--ray-address {address}" if address else "a Ray instance of the front's own"
         deadline = time.monotonic() + JOIN_TIMEOUT_S
         while not self.control.poll(WAIT_S):
             if stopping():
-                self.end()
                 raise _Abandon()
             if time.monotonic() > deadline:
-                self.end()
                 hint = f"; if the cluster uses token authentication, {AUTH_HINT}" if address else ""
                 raise ClusterError(f"{where}: the driver did not join within {JOIN_TIMEOUT_S:.0f} s{hint}")
         try:
@@ -106,12 +111,10 @@ class Driver:
         except (EOFError, OSError):
             kind, detail = "error", f"the driver process ended (exit code {self.process.exitcode})"
         if kind == "auth":
-            self.end()
             raise ClusterError(f"{where}: the cluster refused this front ({detail}); {AUTH_HINT}")
         if kind != "ready":
-            self.end()
             raise ClusterError(f"{where}: cannot join the cluster ({detail}); {START_HINT}")
-        self.gpus, self.gcs = bool(detail["gpus"]), str(detail["gcs"])
+        return bool(detail["gpus"]), str(detail["gcs"])
 
     def call(
         self, slot: str, message: tuple, progress: Callable[[dict[str, Any]], None], idle: Callable[[], None]
@@ -144,10 +147,9 @@ class Driver:
     def alive(self) -> bool:
         return not self.lost and self.process.is_alive()
 
-    def answering(self) -> bool:
+    def answering(self, timeout_s: float = ray_driver.GCS_PROBE_S) -> bool:
         """Its cluster's GCS accepts a connection (a lost cluster ends the driver a few seconds later)."""
-        gcs = ray_driver.split_address(self.gcs)
-        return gcs is not None and ray_driver.tcp_refusal(*gcs, ray_driver.GCS_PROBE_S) is None
+        return ray_driver.gcs_answers(self.gcs, timeout_s)
 
     def end(self, timeout_s: float = ray_driver.SHUTDOWN_S + 5) -> None:
         """Ask the driver to end its actors (and its own instance), then make sure it has ended."""
@@ -171,9 +173,8 @@ class RayExecutor:
         self.marigold, self.address = marigold, address
         self.num_cpus = num_cpus or max(workers, 1)
         self.slots = [f"ray-{i}" for i in range(workers)]
-        self._where: dict[str, str] = {}
-        self._ready: dict[str, Driver] = {}  # slot → the driver its actor belongs to
-        self._lock = threading.Lock()  # the slot tables and the current driver
+        self._ready: dict[str, tuple[Driver, str]] = {}  # slot → the driver its actor belongs to, where it runs
+        self._lock = threading.Lock()  # the slot table and the current driver
         self._start_lock = threading.Lock()  # one slot at a time (re)starts the driver
         self._closed, self._told = False, False
         self._lost_at: float | None = None
@@ -242,15 +243,13 @@ class RayExecutor:
         with self._lock:
             if self._driver is driver:
                 self._driver = None
-            for slot in [s for s, d in self._ready.items() if d is driver]:
+            for slot in [s for s, (d, _) in self._ready.items() if d is driver]:
                 del self._ready[slot]
-                self._where.pop(slot, None)
         driver.end(timeout_s=1.0)  # reaped: its pipes close a moment before its exit code is known
         code = driver.process.exitcode
-        gcs = ray_driver.split_address(driver.gcs)
         what = f"ray driver process ended (exit code {code})"
         # Ray itself may end a driver whose node's raylet died before the driver's own GCS watch does.
-        if code == ray_driver.EXIT_CLUSTER_LOST or (gcs and ray_driver.tcp_refusal(*gcs, CONNECT_TIMEOUT_S)):
+        if code == ray_driver.EXIT_CLUSTER_LOST or (driver.gcs and not driver.answering(CONNECT_TIMEOUT_S)):
             what = f"ray cluster lost (its GCS at {driver.gcs} stopped answering; driver exit code {code})"
         log.error(f"{what}; running jobs go back to the queue, the front keeps serving")
         self._lost_at = time.monotonic()
@@ -261,7 +260,7 @@ class RayExecutor:
             driver = self._current_driver(stopping)
             if driver is None:
                 return
-            if self._ready.get(slot) is driver:
+            if self._ready.get(slot, (None, ""))[0] is driver:
                 return
 
             def idle() -> None:
@@ -276,17 +275,15 @@ class RayExecutor:
                 return  # close() ends the driver, and with it the actor being made
             if kind == "lost":
                 raise WorkerLost(detail)
+            node = f"node {detail['node'][:8]} {detail['ip']}"
             with self._lock:
-                self._ready[slot] = driver
-                if detail is not None:
-                    node = f"node {detail['node'][:8]} {detail['ip']}"
-                    self._where[slot] = f"{slot} pid {detail['pid']} on {node} ({detail['device']})"
+                self._ready[slot] = (driver, f"{slot} pid {detail['pid']} on {node} ({detail['device']})")
             log.info("worker ready", extra={"fields": {"worker": self.where(slot)}})
             return
 
     def where(self, slot: str) -> str:
         with self._lock:
-            return self._where.get(slot, f"{slot} (starting)")
+            return self._ready[slot][1] if slot in self._ready else f"{slot} (starting)"
 
     def model_loads(self) -> int:
         """Model loads of every live actor, summed."""
@@ -305,7 +302,7 @@ class RayExecutor:
         from depth_server.solve import Progress
 
         worker = self.where(slot)
-        driver = self._ready.get(slot)
+        driver = self._ready.get(slot, (None, ""))[0]
         if driver is None or not driver.alive() or not driver.answering():
             raise WorkerUnavailable(f"worker {worker}: its Ray cluster is not answering")
         stop_sent = False
@@ -324,7 +321,6 @@ class RayExecutor:
         if kind == "lost":
             with self._lock:
                 self._ready.pop(slot, None)
-                self._where.pop(slot, None)
             raise WorkerLost(f"worker {worker} {detail}")
         if kind == "failed":
             raise detail
