@@ -424,6 +424,7 @@ class JobQueue:
                 return self._jobs[job_id].cancel_requested or self._stopping
 
         outcome: dict[str, Any]
+        unspent = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}  # back, this try not counted
         try:
             request = request_from_json(record.options, self.marigold)
             scene_dir = self.scenes.require_scene(record.rig, SceneId(record.scene_id))
@@ -431,11 +432,11 @@ class JobQueue:
                 outcome = {"state": "finished"}
             elif self._jobs[job_id].cancel_requested:
                 outcome = {"state": "cancelled"}
-            else:  # the server is stopping: back to the queue, not the job's fault
-                outcome = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}
-        except WorkerUnavailable as error:  # it never ran: no attempt spent
+            else:  # the server is stopping: not the job's fault
+                outcome = unspent
+        except WorkerUnavailable as error:  # it never ran
             log.warning("job %s: %s; it goes back to the queue", job_id, error)
-            outcome = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}
+            outcome = unspent
         except WorkerLost as error:
             if record.attempts < self.max_attempts:
                 log.error("job %s: %s; it goes back to the queue", job_id, error)
