@@ -37,11 +37,14 @@ AGENTS = ("ray::DashboardAgent", "ray::RuntimeEnvAgent")  # a raylet's helpers: 
 
 def _ray_processes(agents: bool = True) -> list[str]:
     """Ray's own processes on this machine: GCS, raylet, workers (and the raylet's agents), and the front's
-    driver process."""
-    listing = subprocess.run(["ps", "-eo", "pid,args"], capture_output=True, text=True).stdout.splitlines()
+    driver process, as "PID ARGS". Zombies are left out: they have exited, and one whose parent died waits for
+    the machine's init to reap it, which here can take seconds."""
+    listing = subprocess.run(["ps", "-eo", "pid=,stat=,args="], capture_output=True, text=True).stdout.splitlines()
+    fields = [line.split(None, 2) for line in listing]
+    running = [f"{f[0]} {f[2]}" for f in fields if len(f) == 3 and "Z" not in f[1]]
     return [
         line
-        for line in listing
+        for line in running
         if ("raylet" in line or "gcs_server" in line or "ray::" in line or "spawn_main" in line)
         and (agents or not any(a in line for a in AGENTS))
     ]
