@@ -260,6 +260,12 @@ class ForwardModel:
             for d, f, c in zip(seen, self.frames, max_cocs, strict=True)
         ]
 
+    def evaluate(self, depth_m: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """Every frame rendered from ``depth_m`` [1, 1, H, W] and their data term (one read on the host)."""
+        seen, max_cocs, _ = self.windows(depth_m)
+        rendered = self.render(seen, max_cocs)
+        return rendered, self.loss(rendered)
+
     def loss(self, rendered: Sequence[torch.Tensor]) -> torch.Tensor:
         """Σ_k w_k ‖mask · (rendered_k − x_b,k)‖² / normaliser, a 0-dim tensor."""
         total = sum(
@@ -419,12 +425,12 @@ def solve(
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
-        rendered = model.render(*model.windows(depth)[:2])
-        final_loss = float(model.loss(rendered) + prior.regulariser())
+        rendered, data = model.evaluate(depth)
+        final_loss = float(data + prior.regulariser())
         if best is not None and best[0] < final_loss:
             depth = best[1]
-            rendered = model.render(*model.windows(depth)[:2])
-            final_loss = float(model.loss(rendered) + prior.regulariser())
+            rendered, data = model.evaluate(depth)
+            final_loss = float(data + prior.regulariser())
         confidence = confidence_map(depth, frames, rendered, options)
         if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless
             curve = estimate.confidence / torch.quantile(estimate.confidence.flatten().float(), 0.95).clamp_min(1e-12)
