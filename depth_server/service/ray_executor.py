@@ -260,7 +260,7 @@ class RayExecutor:
             driver = self._current_driver(stopping)
             if driver is None:
                 return
-            if self._ready.get(slot, (None, ""))[0] is driver:
+            if self._slot(slot)[0] is driver:
                 return
 
             def idle() -> None:
@@ -281,9 +281,13 @@ class RayExecutor:
             log.info("worker ready", extra={"fields": {"worker": self.where(slot)}})
             return
 
-    def where(self, slot: str) -> str:
+    def _slot(self, slot: str) -> tuple[Driver | None, str]:
+        """The driver the slot's actor belongs to (None before it is ready) and where the actor runs."""
         with self._lock:
-            return self._ready[slot][1] if slot in self._ready else f"{slot} (starting)"
+            return self._ready.get(slot, (None, f"{slot} (starting)"))
+
+    def where(self, slot: str) -> str:
+        return self._slot(slot)[1]
 
     def model_loads(self) -> int:
         """Model loads of every live actor, summed."""
@@ -301,8 +305,7 @@ class RayExecutor:
     ) -> bool:
         from depth_server.solve import Progress
 
-        worker = self.where(slot)
-        driver = self._ready.get(slot, (None, ""))[0]
+        driver, worker = self._slot(slot)
         if driver is None or not driver.alive() or not driver.answering():
             raise WorkerUnavailable(f"worker {worker}: its Ray cluster is not answering")
         stop_sent = False
