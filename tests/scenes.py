@@ -66,6 +66,17 @@ def write_test_scene(root: Path, aif: np.ndarray, depth_m: np.ndarray, f_numbers
     return write_scene(root, make_scene(aif, depth_m, f_numbers, **kwargs))
 
 
+class SceneFolders:
+    """The one call the job queue makes of its scene store (``require_scene``), over folders the test wrote: by
+    (rig, scene id), or one folder for every job."""
+
+    def __init__(self, folders: dict[tuple[str, str], Path] | Path) -> None:
+        self.folders = folders
+
+    def require_scene(self, rig: str, scene_id: str) -> Path:
+        return self.folders if isinstance(self.folders, Path) else self.folders[(rig, scene_id)]
+
+
 def refined(iterations: int) -> SolveRequest:
     """A weight-free solve that runs ``iterations`` refinement steps, no early stop: a job that takes a while."""
     return SolveRequest(SolveOptions(iterations=iterations, dfd_refine=True, early_stop_patience=10**6))

@@ -9,11 +9,7 @@ from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.service.executors import LocalExecutor, WorkerLost, WorkerUnavailable
 from depth_server.service.jobs import JobQueue
 from tests.conftest import wait_until
-
-
-class AnyScene:
-    def require_scene(self, rig: str, scene_id: str) -> Path:
-        return Path(".")
+from tests.scenes import SceneFolders
 
 
 def _run(tmp_path: Path, failures: list[Exception], max_attempts: int = 3):
@@ -28,7 +24,9 @@ def _run(tmp_path: Path, failures: list[Exception], max_attempts: int = 3):
         (out_dir / "depth.npy").write_bytes(b"x")
         return True
 
-    queue = JobQueue(tmp_path, AnyScene(), LocalExecutor(["cpu"], runner), max_attempts=max_attempts, retry_wait_s=0.01)
+    queue = JobQueue(
+        tmp_path, SceneFolders(Path(".")), LocalExecutor(["cpu"], runner), max_attempts=max_attempts, retry_wait_s=0.01
+    )
     queue.start()
     try:
         job = queue.submit("rig", "s1", SolveRequest(SolveOptions(iterations=1)))[0].job_id

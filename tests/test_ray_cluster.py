@@ -4,7 +4,6 @@ goes back to the queue and finishes on a worker of another node, with the offlin
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,15 +16,7 @@ from depth_server.results import solve_scene_dir  # noqa: E402
 from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import RayExecutor  # noqa: E402
 from tests.conftest import wait_until  # noqa: E402
-from tests.scenes import refined, slanted_plane, texture, write_test_scene  # noqa: E402
-
-
-class OneScene:
-    def __init__(self, folder: Path) -> None:
-        self.folder = folder
-
-    def require_scene(self, rig: str, scene_id: str) -> Path:
-        return self.folder
+from tests.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
 
 
 def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
@@ -36,7 +27,7 @@ def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
         nodes = [cluster.add_node(num_cpus=1) for _ in range(2)]
         cluster.wait_for_nodes()
         executor = RayExecutor(1, cluster.address, None)
-        queue = JobQueue(tmp_path / "data", OneScene(scene_dir), executor, retry_wait_s=0.1)
+        queue = JobQueue(tmp_path / "data", SceneFolders(scene_dir), executor, retry_wait_s=0.1)
         queue.start()
         request = refined(400)
         job = queue.submit("rig-a", "s1", request)[0].job_id

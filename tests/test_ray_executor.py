@@ -23,19 +23,9 @@ from depth_server.results import solve_scene_dir  # noqa: E402
 from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import ClusterError, RayExecutor  # noqa: E402
 from tests.conftest import wait_until  # noqa: E402
-from tests.scenes import refined, slanted_plane, texture, write_test_scene  # noqa: E402
+from tests.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
 from tests.service_attack import fill_disk, small_disk  # noqa: E402
 from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # noqa: E402
-
-
-class Scenes:
-    """The scene store's one call the queue makes, over scene folders written by the test."""
-
-    def __init__(self, folders: dict[tuple[str, str], Path]) -> None:
-        self.folders = folders
-
-    def require_scene(self, rig: str, scene_id: str) -> Path:
-        return self.folders[(rig, scene_id)]
 
 
 @pytest.fixture(scope="module")
@@ -56,17 +46,17 @@ def weights(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def scenes(tmp_path_factory) -> Scenes:
+def scenes(tmp_path_factory) -> SceneFolders:
     root = tmp_path_factory.mktemp("scenes")
     folders = {}
     for k, (rig, scene) in enumerate([("rig-a", "s1"), ("rig-a", "s2"), ("rig-b", "s1"), ("rig-b", "s2")]):
         folders[(rig, scene)] = write_test_scene(
             root / rig / scene, np.roll(texture(32, 48), 7 * k, axis=1), slanted_plane(32, 48, 1.3 + 0.1 * k, 2.2)
         )
-    return Scenes(folders)
+    return SceneFolders(folders)
 
 
-def _queue(tmp_path: Path, scenes: Scenes, executor: RayExecutor, **kwargs) -> JobQueue:
+def _queue(tmp_path: Path, scenes: SceneFolders, executor: RayExecutor, **kwargs) -> JobQueue:
     queue = JobQueue(tmp_path / "data", scenes, executor, marigold=executor.marigold, retry_wait_s=0.1, **kwargs)
     queue.start()
     return queue
