@@ -1,7 +1,9 @@
 import atexit
+import contextlib
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
 
 import torch
 
@@ -45,6 +47,19 @@ def depth_for_coc(coc_px: np.ndarray, lens: ThinLens = PAPER_LENS, side: str = "
     return focus / (1.0 - coc_px / k)
 
 
+@contextlib.contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    """Run the block with ``count`` torch threads. A Ray actor that asks for one CPU runs torch on one thread
+    (Ray sets its OMP_NUM_THREADS): an offline reference computed on as many threads sums in the same order, so
+    the two agree to rounding (the thread count alone moves a 4-iteration Marigold solve by ~1e-4)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
 def wait_until(condition, timeout_s: float, what: str) -> None:
     """Poll ``condition`` every 50 ms; AssertionError naming ``what`` when ``timeout_s`` passes first."""
     import time
@@ -54,3 +69,24 @@ def wait_until(condition, timeout_s: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.05)
+
+
+def wait_progressing(condition, progress, stall_s: float, what: str) -> None:
+    """Poll ``condition`` every 50 ms for as long as ``progress()`` (any comparable value: job states, iterations)
+    keeps changing; AssertionError naming ``what`` once it has not changed for ``stall_s``. A machine busy with
+    other work makes the wait longer, not red; a job that stopped moving still fails."""
+    import time
+
+    seen, since = progress(), time.monotonic()
+    while not condition():
+        now = progress()
+        if now != seen:
+            seen, since = now, time.monotonic()
+        elif time.monotonic() - since > stall_s:
+            raise AssertionError(f"timed out waiting for {what}: no progress in {stall_s:.0f} s (at {seen!r})")
+        time.sleep(0.05)
+
+
+def headway(queue, *jobs: str):
+    """For :func:`wait_progressing`: what changes while a JobQueue's jobs move (state, attempts, iteration)."""
+    return lambda: [(queue._jobs[j].state, queue._jobs[j].attempts, queue._jobs[j].iteration) for j in jobs]

@@ -15,11 +15,19 @@ from ray.cluster_utils import Cluster  # noqa: E402
 from depth_server.results import solve_scene_dir  # noqa: E402
 from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import RayExecutor  # noqa: E402
-from tests.conftest import wait_until  # noqa: E402
+from tests.conftest import headway, torch_threads, wait_progressing  # noqa: E402
+from tests.processes import ray_temp_dir, started_here  # noqa: E402
 from tests.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
 
 
-def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
+@pytest.fixture
+def processes():
+    """The cluster in a temporary folder of its own, its processes followed from this one and ended after."""
+    with ray_temp_dir(), started_here() as tree:
+        yield tree
+
+
+def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path, processes):
     scene_dir = write_test_scene(tmp_path / "scene", texture(32, 48), slanted_plane(32, 48, 1.4, 2.3))
     cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 0, "include_dashboard": False})
     queue = None
@@ -31,14 +39,16 @@ def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
         queue.start()
         request = refined(400)
         job = queue.submit("rig-a", "s1", request)[0].job_id
-        wait_until(lambda: queue._jobs[job].iteration >= 3, 90, "the job to run")
+        wait_progressing(lambda: queue._jobs[job].iteration >= 3, headway(queue, job), 120, "the job to run")
         lost = queue._jobs[job].worker
         node = re.search(r"node ([0-9a-f]{8})", lost).group(1)
         cluster.remove_node(next(n for n in nodes if n.node_id.startswith(node)))
-        wait_until(lambda: queue._jobs[job].state == "finished", 120, "the job to finish on the second node")
+        finished = lambda: queue._jobs[job].state == "finished"  # noqa: E731
+        wait_progressing(finished, headway(queue, job), 120, "the job to finish on the second node")
         record = queue._jobs[job]
         assert record.attempts == 2 and record.worker != lost and not record.error
-        solve_scene_dir(scene_dir, tmp_path / "offline", request)
+        with torch_threads(1):  # as the actor, which asked for one CPU
+            solve_scene_dir(scene_dir, tmp_path / "offline", request)
         np.testing.assert_allclose(
             np.load(queue.result_dir(job) / "depth.npy"), np.load(tmp_path / "offline" / "depth.npy"),
             rtol=1e-4, atol=1e-5,
@@ -46,4 +56,5 @@ def test_a_lost_node_hands_its_job_to_a_worker_on_another_node(tmp_path):
     finally:
         if queue is not None:
             queue.stop()
+        processes.refresh()
         cluster.shutdown()

@@ -22,7 +22,8 @@ from defocus_common.solve_options import SolveOptions, SolveRequest  # noqa: E40
 from depth_server.results import solve_scene_dir  # noqa: E402
 from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import ClusterError, RayExecutor  # noqa: E402
-from tests.conftest import wait_until  # noqa: E402
+from tests.conftest import headway, torch_threads, wait_progressing, wait_until  # noqa: E402
+from tests.processes import ray_temp_dir, started_here  # noqa: E402
 from tests.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
 from tests.service_attack import fill_disk, small_disk  # noqa: E402
 from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # noqa: E402
@@ -31,10 +32,12 @@ from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # no
 @pytest.fixture(scope="module")
 def address():
     """One local Ray instance for this module's executors to join (each executor's driver is a process of its
-    own, as in the server)."""
-    ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    yield ray.get_runtime_context().gcs_address
-    ray.shutdown()
+    own, as in the server), in a temporary folder of its own; its processes ended before the next module."""
+    with ray_temp_dir(), started_here() as processes:
+        ray.init(address="local", num_cpus=3, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        yield ray.get_runtime_context().gcs_address
+        processes.refresh()
+        ray.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +66,10 @@ def _queue(tmp_path: Path, scenes: SceneFolders, executor: RayExecutor, **kwargs
 
 
 def _offline(scene_dir: Path, out: Path, request: SolveRequest, marigold: Path | None = None) -> np.ndarray:
+    """The offline solve's depth, on one torch thread as an actor with one CPU runs it."""
     request = SolveRequest(**{**request.__dict__, "marigold": str(marigold) if marigold else None})
-    solve_scene_dir(scene_dir, out, request)
+    with torch_threads(1):
+        solve_scene_dir(scene_dir, out, request)
     return np.load(out / "depth.npy")
 
 
@@ -74,7 +79,8 @@ def test_jobs_of_two_rigs_spread_over_two_workers_each_loading_its_model_once(ad
     request = SolveRequest(SolveOptions(iterations=4), prior="marigold-lcm")
     try:
         jobs = [queue.submit(rig, scene, request)[0].job_id for rig, scene in scenes.folders]
-        wait_until(lambda: all(queue._jobs[j].state == "finished" for j in jobs), 120, "four jobs to finish")
+        finished = lambda: all(queue._jobs[j].state == "finished" for j in jobs)  # noqa: E731
+        wait_progressing(finished, headway(queue, *jobs), 120, "four jobs to finish")
         records = [queue._jobs[j] for j in jobs]
         assert {r.worker.split()[0] for r in records} == {"ray-0", "ray-1"}, [r.worker for r in records]
         assert all(re.fullmatch(r"ray-\d pid \d+ on node [0-9a-f]{8} \S+ \(cpu\)", r.worker) for r in records)
@@ -95,7 +101,7 @@ def test_progress_reaches_the_front_and_a_cancel_stops_the_actor(address, tmp_pa
     queue = _queue(tmp_path, scenes, executor)
     try:
         job = queue.submit("rig-a", "s1", refined(100_000))[0].job_id
-        wait_until(lambda: queue._jobs[job].iteration >= 5, 60, "iterations reported while the job runs")
+        wait_progressing(lambda: queue._jobs[job].iteration >= 5, headway(queue, job), 120, "iterations reported")
         queue.cancel("rig-a", job)
         wait_until(lambda: queue._jobs[job].state == "cancelled", 10, "the cancel to stop the actor's solve")
         assert queue._jobs[job].iteration < 100_000 and not queue.result_dir(job).exists()
@@ -112,18 +118,19 @@ def test_a_process_killed_mid_job_hands_the_job_on_with_the_offline_result(victi
     request = refined(150)
     try:
         job = queue.submit("rig-b", "s2", request)[0].job_id
-        wait_until(lambda: queue._jobs[job].iteration >= 3, 60, "the job to be running")
+        wait_progressing(lambda: queue._jobs[job].iteration >= 3, headway(queue, job), 120, "the job to be running")
         first, driver = queue._jobs[job].worker, executor._driver
         os.kill(
             int(re.search(r"pid (\d+)", first).group(1)) if victim == "worker" else driver.process.pid, signal.SIGKILL
         )
-        wait_until(lambda: queue._jobs[job].state == "finished", 120, "the job to finish after the kill")
+        finished = lambda: queue._jobs[job].state == "finished"  # noqa: E731
+        wait_progressing(finished, headway(queue, job), 120, "the job to finish after the kill")
         record = queue._jobs[job]
         assert record.attempts == 2 and record.worker != first and not record.error
         assert (executor._driver is driver) == (victim == "worker")
         want = _offline(scenes.folders[("rig-b", "s2")], tmp_path / "offline", request)
         np.testing.assert_allclose(np.load(queue.result_dir(job) / "depth.npy"), want, rtol=1e-4, atol=1e-5)
-        wait_until(lambda: "(starting)" not in executor.where(first.split()[0]), 60, "the killed slot's new actor")
+        wait_until(lambda: "(starting)" not in executor.where(first.split()[0]), 120, "the killed slot's new actor")
         assert executor.where(first.split()[0]) != first
     finally:
         queue.stop()
@@ -137,11 +144,12 @@ def test_a_full_disk_under_the_driver_s_result_write_puts_the_job_back_until_the
         request = refined(60)
         try:
             job = queue.submit("rig-b", "s1", request)[0].job_id
-            wait_until(lambda: queue._jobs[job].iteration >= 3, 60, "the job to be running")
+            wait_progressing(lambda: queue._jobs[job].iteration >= 3, headway(queue, job), 120, "the job to be running")
             filler = fill_disk(disk)
             wait_until(lambda: queue.fault is not None, 60, "the result and then the record to meet the full disk")
             filler.unlink()
-            wait_until(lambda: queue._jobs[job].state == "finished", 120, "the job to finish once there is room")
+            finished = lambda: queue._jobs[job].state == "finished"  # noqa: E731
+            wait_progressing(finished, headway(queue, job), 120, "the job to finish once there is room")
             assert queue._jobs[job].attempts == 2 and not queue._jobs[job].error and queue.fault is None
             want = _offline(scenes.folders[("rig-b", "s1")], tmp_path / "offline", request)
             np.testing.assert_allclose(np.load(queue.result_dir(job) / "depth.npy"), want, rtol=1e-4, atol=1e-5)

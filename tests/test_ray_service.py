@@ -28,45 +28,24 @@ from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.scene import write_scene
 from depth_server.results import solve_scene_dir
 from depth_server.service.ray_executor import ClusterError, RayExecutor
-from tests.conftest import wait_until
+from tests.conftest import torch_threads, wait_until
+from tests.processes import ProcessTree, ray_temp_dir
 from tests.scenes import make_scene, refined, slanted_plane, texture
 from tests.server_process import ServerProcess, free_port
 
-AGENTS = ("ray::DashboardAgent", "ray::RuntimeEnvAgent")  # a raylet's helpers: they notice its end late
-
-
-def _ray_processes(agents: bool = True) -> list[str]:
-    """Ray's own processes on this machine: GCS, raylet, workers (and the raylet's agents), and the front's
-    driver process, as "PID ARGS". Zombies are left out: they have exited, and one whose parent died waits for
-    the machine's init to reap it, which here can take seconds."""
-    listing = subprocess.run(["ps", "-eo", "pid=,stat=,args="], capture_output=True, text=True).stdout.splitlines()
-    fields = [line.split(None, 2) for line in listing]
-    running = [f"{f[0]} {f[2]}" for f in fields if len(f) == 3 and "Z" not in f[1]]
-    return [
-        line
-        for line in running
-        if ("raylet" in line or "gcs_server" in line or "ray::" in line or "spawn_main" in line)
-        and (agents or not any(a in line for a in AGENTS))
-    ]
-
-
-def _wait_gone(timeout_s: float, agents: bool = True) -> list[str]:
-    deadline = time.monotonic() + timeout_s
-    while (left := _ray_processes(agents)) and time.monotonic() < deadline:
-        time.sleep(0.25)
-    return left
-
 
 @pytest.fixture
-def no_ray_left():
-    assert not _ray_processes(), "Ray processes of something else are running"
-    yield
-    for line in _ray_processes():  # a SIGKILLed front's agents exit on their own ~1 min later: not during the tests
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(int(line.split()[0]), signal.SIGKILL)
+def ray_processes():
+    """The Ray processes this test starts, followed by PID from the processes it starts them from (never by a look
+    over the whole machine: another test's Ray instance may still be winding down), in a Ray temporary folder of
+    their own; SIGKILLed at the end (a SIGKILLed front's raylet agents exit on their own ~1 min later)."""
+    with ray_temp_dir():
+        tree = ProcessTree()
+        yield tree
+        tree.kill()
 
 
-def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, scene_dir, no_ray_left):
+def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, scene_dir, ray_processes):
     port = free_port()
     args = ("--executor", "ray", "--ray-workers", "1")
     first = ServerProcess(tmp_path / "data", *args, port=port).start()
@@ -75,8 +54,10 @@ def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, sc
         for event in client.watch(job):
             if event.progress.iteration >= 3:
                 break
+    ray_processes.track(first.proc.pid)  # the front, its driver, the Ray instance and its workers
+    assert any("raylet" in line for line in ray_processes.left()), ray_processes.left()
     first.kill(signal.SIGKILL)
-    assert not _wait_gone(30, agents=False), "the killed front's Ray instance outlived it"
+    assert not ray_processes.wait_gone(60, agents=False), "the killed front's Ray instance outlived it"
     record = json.loads((tmp_path / "data" / "jobs" / f"{job}.json").read_text())
     assert record["state"] == "running" and record["worker"].startswith("ray-0 pid ")
 
@@ -86,8 +67,10 @@ def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, sc
         (listed,) = client._call(lambda: client.stub.ListJobs(pb.ListJobsRequest(), timeout=10)).jobs
         assert listed.job_id == job and listed.attempts == 2 and listed.worker.startswith("ray-0 pid ")
         client.result(job, tmp_path / "result")
+        ray_processes.track(second.proc.pid)
+        assert second.kill(signal.SIGTERM) == 0
     assert np.load(tmp_path / "result" / "depth.npy").shape == (48, 64)
-    assert not _wait_gone(30, agents=False), "a front stopped by SIGTERM left Ray processes"
+    assert not ray_processes.wait_gone(60, agents=False), "a front stopped by SIGTERM left Ray processes"
 
 
 class Head:
@@ -119,12 +102,13 @@ class Head:
 
 
 def test_a_wrong_token_is_one_error_and_a_cluster_lost_while_the_front_runs_comes_back_to_its_jobs(
-    tmp_path, scene_dir, no_ray_left, monkeypatch
+    tmp_path, scene_dir, ray_processes, monkeypatch
 ):
     monkeypatch.setenv("RAY_AUTH_MODE", "token")  # the head and the front share one token, as the README says
     token = secrets.token_hex(16)
     monkeypatch.setenv("RAY_AUTH_TOKEN", token)
     head = Head(free_port(), tmp_path / "head.log").start()
+    ray_processes.track(head.proc.pid)
     address = f"127.0.0.1:{head.port}"
     with monkeypatch.context() as wrong:  # first a front with the wrong token (Ray's 20 tries cut to 3)
         wrong.setenv("RAY_AUTH_TOKEN", secrets.token_hex(16))
@@ -134,6 +118,7 @@ def test_a_wrong_token_is_one_error_and_a_cluster_lost_while_the_front_runs_come
     front = ServerProcess(
         tmp_path / "data", "--executor", "ray", "--ray-address", address, "--ray-workers", "2", port=free_port()
     ).start()
+    ray_processes.track(front.proc.pid)
     try:
         with DepthClient(front.target) as client:
             scene = client.upload(scene_dir)
@@ -156,11 +141,13 @@ def test_a_wrong_token_is_one_error_and_a_cluster_lost_while_the_front_runs_come
             assert [client.status(j).state for j in (running, late)] == [pb.JOB_STATE_QUEUED] * 2
 
             head = Head(head.port, head.log).start()  # the same address, a new cluster
+            ray_processes.track(head.proc.pid)
             for job in (running, late):
                 assert [e.status.state for e in client.watch(job)][-1] == pb.JOB_STATE_FINISHED
             assert [client.status(j).attempts for j in (done, running, late)] == [1, 2, 1]
             client.result(running, tmp_path / "running")
-        solve_scene_dir(scene_dir, tmp_path / "offline", refined(150))
+        with torch_threads(1):  # as the actor, which asked for one CPU
+            solve_scene_dir(scene_dir, tmp_path / "offline", refined(150))
         np.testing.assert_allclose(
             np.load(tmp_path / "running" / "depth.npy"), np.load(tmp_path / "offline" / "depth.npy"),
             rtol=1e-4, atol=1e-5,
