@@ -68,3 +68,27 @@ def test_get_psf_by_name_and_unknown():
     with pytest.raises(ValueError, match=r"psf must be one of \['disc', 'gaussian'\], got 'box'"):
         get_psf("box")
     assert math.isfinite(GaussianPSF().support_px(0.0))
+
+
+@pytest.mark.parametrize("psf", [DiscPSF(), GaussianPSF()], ids=["disc", "gaussian"])
+def test_kinks_are_exactly_where_a_weight_on_the_pixel_grid_stops_being_smooth_in_the_coc(psf):
+    """Between two kinks every weight W(m; c) of the grid's distances is smooth in c (affine for the disc); at a
+    kink some weight bends (the disc) or jumps (the truncated Gaussian)."""
+    top = 9.0
+    kinks = psf.kinks_px(top)
+    assert kinks == sorted(kinks) and all(0 < c <= top for c in kinks) and len(set(kinks)) == len(kinks)
+    distances = torch.tensor([math.hypot(i, j) for i in range(8) for j in range(i, 8)], dtype=torch.float64)
+    coc = torch.linspace(0.01, top, 20000, dtype=torch.float64)
+    weight = torch.stack([psf.weight(float(m), coc) for m in distances])  # [distances, samples]
+    step = float(coc[1] - coc[0])
+    if isinstance(psf, DiscPSF):
+        rough = (weight[:, 2:] - 2 * weight[:, 1:-1] + weight[:, :-2]).abs().amax(0) > 1e-9  # a slope changes
+        where = coc[1:-1][rough]
+    else:
+        rough = (weight[:, 1:] - weight[:, :-1]).abs().amax(0) > 0.005  # a weight jumps in
+        where = coc[1:][rough]
+    near = lambda c: min(abs(c - k) for k in kinks) <= 1.5 * step  # noqa: E731
+    assert all(near(float(c)) for c in where)  # nothing bends away from a kink
+    assert all(
+        any(abs(float(c) - k) <= 1.5 * step for c in where) for k in kinks if 0.05 < k < top - 0.01
+    )  # each one bends

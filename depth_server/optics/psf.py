@@ -38,6 +38,12 @@ class RadialPSF(Protocol):
         """The largest CoC diameter whose support radius is at most ``radius_px`` (inverse of support_px)."""
         ...
 
+    def kinks_px(self, max_coc_px: float) -> list[float]:
+        """The CoC diameters in (0, ``max_coc_px``] at which the kernel on the pixel grid is not smooth in c (a
+        weight starts, stops or jumps at some pixel distance), ascending. Between two of them every weight is
+        smooth in c, so a residual sampled at them and between them is well interpolated."""
+        ...
+
 
 @dataclass(frozen=True)
 class DiscPSF:
@@ -62,6 +68,11 @@ class DiscPSF:
 
     def coc_at_support_px(self, radius_px: float) -> float:
         return 2.0 * radius_px - 1.0
+
+    def kinks_px(self, max_coc_px: float) -> list[float]:
+        # W = clamp((c + 1)/2 − m, 0, 1) bends where (c + 1)/2 − m is 0 or 1: c = 2m ∓ 1.
+        kinks = {2.0 * m + e for m in grid_distances((max_coc_px + 1.0) / 2.0) for e in (-1.0, 1.0)}
+        return sorted(c for c in kinks if 0.0 < c <= max_coc_px)
 
 
 @dataclass(frozen=True)
@@ -96,8 +107,36 @@ class GaussianPSF:
         sigma = radius_px / 3.0
         return 4.0 * math.sqrt(max(sigma * sigma - self.sigma_floor_px**2, 0.0))
 
+    def kinks_px(self, max_coc_px: float) -> list[float]:
+        # The truncation at 3σ: a weight jumps in where 3σ(c) passes a pixel distance.
+        kinks = {
+            self.coc_at_support_px(m)
+            for m in grid_distances(self.support_px(max_coc_px))
+            if m > 3 * self.sigma_floor_px
+        }
+        return sorted(c for c in kinks if 0.0 < c <= max_coc_px)
+
+
+def grid_distances(radius_px: float) -> list[float]:
+    """The distinct distances sqrt(i² + j²) ≤ ``radius_px`` between pixels of the integer grid, ascending."""
+    reach = math.floor(radius_px)
+    squares = {i * i + j * j for i in range(reach + 1) for j in range(i, reach + 1)}
+    return [math.sqrt(q) for q in sorted(squares) if q <= radius_px * radius_px]
+
 
 PSFS: dict[str, RadialPSF] = {"disc": DiscPSF(), "gaussian": GaussianPSF()}
+
+
+def psf_kernels(psf: str | RadialPSF, coc_px: torch.Tensor, reach: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The normalised kernels [*coc_px.shape, 2·reach+1, 2·reach+1] (float64) of the CoC diameters ``coc_px`` on the
+    pixel grid, centred, and their weights' sums ΣW [*coc_px.shape] (the normaliser of each source pixel)."""
+    kernel = get_psf(psf)
+    offsets = torch.arange(-reach, reach + 1, dtype=torch.float64)
+    dist = torch.sqrt(offsets[:, None] ** 2 + offsets[None, :] ** 2)
+    coc = coc_px.to(torch.float64)[..., None, None].expand(*coc_px.shape, *dist.shape).clone()
+    weight = kernel.weight(dist, coc)
+    total = weight.sum(dim=(-2, -1))
+    return weight / total[..., None, None], total
 
 
 def get_psf(psf: str | RadialPSF) -> RadialPSF:

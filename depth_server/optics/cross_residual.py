@@ -1,0 +1,113 @@
+"""The exact two-frame data term of depth from defocus: the cross-convolution residual.
+
+For a patch of constant depth, the AIF is I_aif = h_aif ⊛ x and a blurred frame I_b = h_b ⊛ x (x the sharp
+image, h the PSFs of the two apertures at that depth). Convolution commutes, so
+
+    r = h_b ⊛ I_aif − h_aif ⊛ I_b = h_b ⊛ h_aif ⊛ x − h_aif ⊛ h_b ⊛ x = 0
+
+at the true depth for *any* PSF — disc, Gaussian, the polygon of a real aperture — and for any blur the
+two frames share (demosaicing, the lens's own softness). With white noise of variance σ² in both images,
+r carries noise of variance σ²·(‖h_b‖² + ‖h_aif‖²) (:func:`noise_energy`): dividing r² by it makes the
+expected cost of pure noise the same for every pair of kernels.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
+
+
+def fast_size(n: int) -> int:
+    """The smallest m ≥ n whose prime factors are 2, 3 and 5 (fast FFT sizes)."""
+    m = n
+    while True:
+        k = m
+        for p in (2, 3, 5):
+            while k % p == 0:
+                k //= p
+        if k == 1:
+            return m
+        m += 1
+
+
+def noise_energy(kernel_blurred: torch.Tensor, kernel_aif: torch.Tensor) -> float:
+    """‖h_b‖² + ‖h_aif‖² of two normalised kernels: the residual's noise variance over the images' σ²."""
+    return float((kernel_blurred.double() ** 2).sum() + (kernel_aif.double() ** 2).sum())
+
+
+ENERGY_STEP_PX = 0.01
+
+
+@functools.lru_cache(maxsize=16)
+def _energy_table(psf_name: str, top_px: float) -> torch.Tensor:
+    coc = torch.arange(0.0, top_px + 2 * ENERGY_STEP_PX, ENERGY_STEP_PX, dtype=torch.float64)
+    reach = math.ceil(get_psf(psf_name).support_px(float(coc[-1])))
+    energies = [(psf_kernels(psf_name, chunk, reach)[0] ** 2).sum(dim=(-2, -1)) for chunk in coc.split(256)]
+    return torch.cat(energies)
+
+
+def kernel_energy(psf: str | RadialPSF, coc_px: torch.Tensor, top_px: float) -> torch.Tensor:
+    """‖h(c)‖² of the normalised kernel at every CoC diameter in ``coc_px`` (any shape, ≤ ``top_px``), from a table
+    every ENERGY_STEP_PX, interpolated linearly: differentiable in c."""
+    table = _energy_table(get_psf(psf).name, float(math.ceil(top_px))).to(coc_px.device, coc_px.dtype)
+    position = (coc_px / ENERGY_STEP_PX).clamp(0.0, len(table) - 1.0)
+    below = position.detach().floor().clamp(max=len(table) - 2).long()
+    t = position - below
+    return table[below] * (1.0 - t) + table[below + 1] * t
+
+
+class CrossResidual:
+    """h_b ⊛ I_aif − h_aif ⊛ I_b for each blurred frame, for any pair of centred kernels up to ``reach``.
+
+    Each image's spectrum is computed once (zero padding: the convolutions are linear, not circular, and a
+    source outside the frame contributes nothing, as in the scatter model); each call costs one inverse FFT.
+
+    Args:
+        aif: [1, C, H, W] all-in-focus image; images: the blurred frames, same shape.
+        reach: the largest kernel half-width any call will use (kernels are [2·r+1, 2·r+1], r ≤ reach).
+    """
+
+    def __init__(self, aif: torch.Tensor, images: Sequence[torch.Tensor], reach: int) -> None:
+        self.height, self.width = aif.shape[-2:]
+        self.reach = reach
+        self.shape = (fast_size(self.height + 2 * reach), fast_size(self.width + 2 * reach))
+        self.device, self.dtype = aif.device, aif.dtype
+        self.aif = self._spectrum(aif)
+        self.images = [self._spectrum(image) for image in images]
+
+    def _spectrum(self, image: torch.Tensor) -> torch.Tensor:
+        (sh, sw), r = self.shape, self.reach
+        return torch.fft.rfft2(F.pad(image, (r, sw - self.width - r, r, sh - self.height - r)))
+
+    def kernel_spectrum(self, kernel: torch.Tensor) -> torch.Tensor:
+        """rfft2 of a centred kernel [2·r+1, 2·r+1] placed with its centre at (0, 0) of the padded frame."""
+        r = kernel.shape[-1] // 2
+        if r > self.reach:
+            raise ValueError(f"a kernel of half-width {r} px is wider than this residual's reach {self.reach} px")
+        full = torch.zeros(self.shape, dtype=torch.float64)
+        full[: 2 * r + 1, : 2 * r + 1] = kernel
+        return torch.fft.rfft2(torch.roll(full, (-r, -r), (0, 1)).to(self.device, self.dtype))
+
+    def symmetric_spectra(self, kernels: torch.Tensor) -> torch.Tensor:
+        """The spectra [N, Hs, Ws/2+1] (real) of centred kernels [N, 2·r+1, 2·r+1] that are even in both axes
+        (radial PSFs on the pixel grid): then the DFT is Σ h(i, j)·cos(ω_y i)·cos(ω_x j), two small matrix
+        products instead of one FFT of the padded frame per kernel. Equal to :meth:`kernel_spectrum`'s real part."""
+        r = kernels.shape[-1] // 2
+        offsets = torch.arange(-r, r + 1, dtype=torch.float64)
+        (sh, sw), half = self.shape, self.shape[1] // 2 + 1
+        cos_y = torch.cos(2 * torch.pi * torch.outer(offsets, torch.arange(sh, dtype=torch.float64)) / sh)
+        cos_x = torch.cos(2 * torch.pi * torch.outer(offsets, torch.arange(half, dtype=torch.float64)) / sw)
+        return (cos_y.T @ kernels.to(torch.float64) @ cos_x).to(self.device, self.dtype)
+
+    def __call__(self, frame: int, blurred_spectrum: torch.Tensor, aif_spectrum: torch.Tensor) -> torch.Tensor:
+        """The residual [1, C, H, W] of blurred frame ``frame`` for two kernels given as spectra
+        (:meth:`kernel_spectrum`, or the real ones of :meth:`symmetric_spectra`)."""
+        crossed = self.aif * blurred_spectrum - self.images[frame] * aif_spectrum
+        r = self.reach
+        return torch.fft.irfft2(crossed, s=self.shape)[..., r : r + self.height, r : r + self.width]

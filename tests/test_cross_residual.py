@@ -1,0 +1,114 @@
+"""The exact two-frame data term h_b ⊛ I_aif − h_aif ⊛ I_b against brute-force numpy convolutions: equal to them
+for any kernels, zero at the true pair for the disc, the Gaussian and a polygonal aperture, and normalised so that
+pure noise costs the same for every pair of kernels."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from depth_server.optics.cross_residual import CrossResidual, noise_energy
+from depth_server.optics.psf import psf_kernels
+from tests.scenes import texture
+
+
+def convolve(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:
+    """[C, H, W] ⊛ a centred kernel, zero outside the frame, by summing shifted copies (every source pixel
+    spreads its light by the kernel, as the scatter model does for a constant depth)."""
+    r = kernel.shape[0] // 2
+    c, h, w = image.shape
+    out = np.zeros((c, h, w))
+    for i in range(-r, r + 1):
+        for j in range(-r, r + 1):
+            weight = kernel[i + r, j + r]
+            if weight == 0.0:
+                continue
+            ys, yd = slice(max(0, -i), min(h, h - i)), slice(max(0, i), min(h, h + i))
+            xs, xd = slice(max(0, -j), min(w, w - j)), slice(max(0, j), min(w, w + j))
+            out[:, yd, xd] += weight * image[:, ys, xs]
+    return out
+
+
+def polygon_kernel(diameter_px: float, sides: int = 8, rotation: float = 0.3, samples: int = 8) -> np.ndarray:
+    """A normalised kernel of a regular polygonal aperture (a real lens's blades), rotated so that it is not even
+    in either axis, rasterised by counting sub-pixel samples inside it."""
+    r = math.ceil(diameter_px / 2) + 1
+    offsets = (np.arange(samples) + 0.5) / samples - 0.5
+    kernel = np.zeros((2 * r + 1, 2 * r + 1))
+    apothem = diameter_px / 2 * math.cos(math.pi / sides)
+    normals = [(math.cos(rotation + 2 * math.pi * k / sides), math.sin(rotation + 2 * math.pi * k / sides))
+               for k in range(sides)]  # fmt: skip
+    for i in range(-r, r + 1):
+        for j in range(-r, r + 1):
+            y = i + offsets[:, None]
+            x = j + offsets[None, :]
+            inside = np.ones_like(y * x, dtype=bool)
+            for ny, nx in normals:
+                inside &= ny * y + nx * x <= apothem
+            kernel[i + r, j + r] = inside.mean()
+    return kernel / kernel.sum()
+
+
+def _tensor(image: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].to(torch.float64)
+
+
+def _residual(aif: np.ndarray, blurred: np.ndarray, kernel_b: np.ndarray, kernel_aif: np.ndarray) -> np.ndarray:
+    reach = max(kernel_b.shape[0], kernel_aif.shape[0]) // 2
+    cross = CrossResidual(_tensor(aif), [_tensor(blurred)], reach)
+    spectra = [cross.kernel_spectrum(torch.from_numpy(k)) for k in (kernel_b, kernel_aif)]
+    return cross(0, *spectra)[0].numpy()
+
+
+def test_the_residual_equals_brute_force_convolutions_for_any_kernels():
+    rng = np.random.default_rng(3)
+    aif, blurred = rng.random((21, 26, 3)), rng.random((21, 26, 3))
+    kernel_b, kernel_aif = rng.random((7, 7)), rng.random((3, 3))  # neither symmetric nor normalised
+    want = convolve(aif.transpose(2, 0, 1), kernel_b) - convolve(blurred.transpose(2, 0, 1), kernel_aif)
+    np.testing.assert_allclose(_residual(aif, blurred, kernel_b, kernel_aif), want, atol=1e-11)
+
+
+def test_symmetric_spectra_equal_the_fft_of_kernels_even_in_both_axes():
+    cross = CrossResidual(torch.zeros(1, 1, 17, 23), [torch.zeros(1, 1, 17, 23)], 6)
+    kernels = torch.stack([psf_kernels(psf, torch.tensor(c), 6)[0] for psf, c in (("disc", 7.3), ("gaussian", 4.1))])
+    fast = cross.symmetric_spectra(kernels)
+    for kernel, spectrum in zip(kernels, fast, strict=True):
+        full = cross.kernel_spectrum(kernel.float())
+        assert torch.allclose(spectrum, full.real, atol=1e-6) and float(full.imag.abs().max()) < 1e-6
+
+
+@pytest.mark.parametrize("aperture", ["disc", "gaussian", "octagon"])
+def test_the_residual_is_zero_at_the_true_pair_of_kernels_for_any_psf(aperture):
+    sharp = texture(40, 48).astype(np.float64)
+
+    def kernel(c: float) -> np.ndarray:
+        if aperture == "octagon":
+            return polygon_kernel(c)
+        return psf_kernels(aperture, torch.tensor(c), math.ceil(c / 2) + 2)[0].numpy()
+
+    c_b, c_aif = 5.2, 1.9  # f/8 and f/22 at one depth: the AIF's CoC is 8/22 of the blurred frame's
+    aif = convolve(sharp.transpose(2, 0, 1), kernel(c_aif)).transpose(1, 2, 0)
+    blurred = convolve(sharp.transpose(2, 0, 1), kernel(c_b)).transpose(1, 2, 0)
+    inner = (slice(None), slice(8, -8), slice(8, -8))  # beyond both kernels' reach from the frame's edge
+    exact = _residual(aif, blurred, kernel(c_b), kernel(c_aif))[inner]
+    wrong = _residual(aif, blurred, kernel(c_b + 0.5), kernel((c_b + 0.5) * c_aif / c_b))[inner]
+    scale = np.abs(blurred).mean()
+    assert np.abs(exact).max() < 1e-9 * scale
+    assert np.sqrt((wrong**2).mean()) > 1e-3 * scale
+
+
+def test_the_normalised_cost_of_pure_noise_is_the_same_for_every_pair_of_kernels():
+    rng = np.random.default_rng(0)
+    aif, blurred = rng.standard_normal((256, 256, 3)), rng.standard_normal((256, 256, 3))  # σ = 1, independent
+    raw, normalised = [], []
+    for c_b in (0.5, 1.5, 3.0, 6.0, 12.0):
+        kernel_b = psf_kernels("disc", torch.tensor(c_b), 7)[0]
+        kernel_aif = psf_kernels("disc", torch.tensor(c_b * 8.0 / 22.0), 7)[0]
+        r = _residual(aif, blurred, kernel_b.numpy(), kernel_aif.numpy())[:, 16:-16, 16:-16]
+        raw.append(float((r**2).mean()))
+        normalised.append(raw[-1] / noise_energy(kernel_b, kernel_aif))
+    np.testing.assert_allclose(normalised, 1.0, rtol=0.03)  # σ² whatever the blur
+    assert max(raw) > 1.9 * min(raw)  # without the normalisation, more blur would look better
