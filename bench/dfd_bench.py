@@ -2,9 +2,9 @@
 
 Each frame (the shipped TUM frame, ../shared/data/sun3d, ../shared/data/open3d_rgbd) is captured by the
 simulated rig exactly as `capture-agent simulate` does (thin-lens renders, sensor noise, DNG files,
-RAW decoding) at f/22 + f/8 + f/4, focus 0.8 m, 50 mm, and solved as `depth-server solve --prior none
---blurred all` would. Scored against the frame's own depth in the AIF view (measured pixels, a 16 px
-border left out), in one run:
+RAW decoding) at f/22 + f/8 + f/4 (or ``--f-numbers``), focus 0.8 m, 50 mm, and solved as
+`depth-server solve --prior none --blurred all` would. Scored against the frame's own depth in the AIF
+view (measured pixels, a 16 px border left out), in one run:
 
     flat plane at the ground truth's median depth     (the trivial baseline)
     cost volume, AIF blur ignored                      (the simplest classic method, the paper's model)
@@ -14,7 +14,7 @@ border left out), in one run:
 and the time of each solve and its peak memory (RSS above the start). Then the time of the default
 solve against image size and largest CoC (the TUM frame resampled, simulated at a pitch that gives it).
 
-    python -m bench.dfd_bench [--pitch-um 40] [--iterations 200]      # from the repository root
+    python -m bench.dfd_bench [--pitch-um 40] [--f-numbers 22,8] [--iterations 200]   # from the repository root
 """
 
 from __future__ import annotations
@@ -55,8 +55,8 @@ def frames() -> dict[str, SimScene]:
     return out
 
 
-def capture(scene: SimScene, out: Path, pitch_m: float | None) -> Path:
-    bracket = BracketConfig(100.0, (22.0, 8.0, 4.0), 22.0, 0.25, None)
+def capture(scene: SimScene, out: Path, pitch_m: float | None, f_numbers: tuple[float, ...] = (22.0, 8.0, 4.0)) -> Path:
+    bracket = BracketConfig(100.0, f_numbers, 22.0, 0.25, None)
     base = default_pose(scene)
     pose = RealSensePose.mounted((0.03, -0.07, 0.0), (1.0, -1.5, 0.5), base.intrinsics)
     camera, depth, settings = simulated_rig(
@@ -77,7 +77,9 @@ def score(pred: np.ndarray, scene: SimScene) -> dict[str, float]:
 
 
 def row(name: str, values: dict[str, float]) -> str:
-    cells = " | ".join(f"{values[key]:.3f}" for key in ("AbsRel", "RMSE", "δ1", "median ratio"))
+    cells = " | ".join(
+        f"{values[key]:.{4 if key == 'median ratio' else 3}f}" for key in ("AbsRel", "RMSE", "δ1", "median ratio")
+    )
     return f"| {name} | {cells} |"
 
 
@@ -88,11 +90,13 @@ def main() -> None:
         "--iterations", type=int, default=200, help="refinement iterations of the --dfd-refine row (0: no such row)"
     )
     parser.add_argument("--skip-timing", action="store_true", help="leave out the time against image size")
+    parser.add_argument("--f-numbers", default="22,8,4", help="the bracket, AIF first (default 22,8,4)")
     args = parser.parse_args()
     pitch = None if args.pitch_um is None else args.pitch_um * 1e-6
+    f_numbers = tuple(float(n) for n in args.f_numbers.split(","))
     with tempfile.TemporaryDirectory() as tmp:
         for name, scene in frames().items():
-            folder = capture(scene, Path(tmp) / name, pitch)
+            folder = capture(scene, Path(tmp) / name, pitch, f_numbers)
             data = read_scene(folder)
             valid = scene.measured
             flat = np.full(scene.depth_m.shape, float(np.median(scene.depth_m[valid])), np.float32)

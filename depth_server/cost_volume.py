@@ -1,22 +1,42 @@
 """Depth from defocus without a learned prior: a cost volume over inverse-depth hypotheses.
 
-For each hypothesis u = 1/d (uniform in u: the CoC is linear in 1/d), every blurred frame is
-predicted from the AIF by one shift-invariant blur (the relative PSF when the AIF's own defocus is
-modelled, :mod:`depth_server.optics.relative`), computed by FFT with zero padding — exactly the scatter
-model for a constant depth, borders included. The matching cost is the weighted squared residual,
-aggregated over a box (or edge-aware, by a guided filter whose guide is the AIF). The minimum is
-streamed over the hypotheses, so memory is O(H·W) whatever their number, and refined to sub-hypothesis
-precision by a parabola through the best cost and its neighbours.
+For each hypothesis u = 1/d (the CoC is linear in 1/d), every blurred frame is scored against the AIF by
+the cross-convolution residual (:mod:`depth_server.optics.cross_residual`)
 
-Confidence comes from the cost curve: its curvature at the minimum against the cost itself, and the
-uniqueness of the minimum (the best cost against the best one at least two hypotheses away).
+    r = h(c_b(d)) ⊛ I_aif − h(c_aif(d)) ⊛ I_b,
+
+zero at the true depth of a patch of constant depth for *any* PSF (both sides are h_b ⊛ h_aif ⊛ sharp):
+no fitted relative kernel, and the AIF's own defocus (its CoC is N_b/N_aif of the blurred frame's) is
+exact. r² is divided by ‖h_b‖² + ‖h_aif‖², the residual's noise variance over the images' (white noise
+in both), so that the expected cost of pure noise is the same at every hypothesis and more blur is not
+preferred for being smoother (Zhou, Lin & Nayar, ICCV 2009; Favaro & Soatto's orthogonal operators).
+With the AIF taken as a pinhole image (``aif_lens=None``, the paper's model) h_aif is a delta. The
+convolutions are FFTs with zero padding: exactly the scatter model for a constant depth, borders
+included. The cost is the channel mean of the normalised r², averaged over a box around each pixel (or
+edge-aware, by a guided filter whose guide is the AIF), summed over the frames by their weights.
+
+Sub-hypothesis depth without locking to the hypotheses: every kink of every kernel (a CoC at which a
+ring of pixels starts or stops gaining weight, :meth:`RadialPSF.kinks_px`) is a hypothesis, and between
+two kinks they are evenly spaced. There the disc's weights and their sum S are linear in c, so
+S_b·S_aif·r is exactly a quadratic in 1/d: three hypotheses of a piece interpolate it, and with it the
+aggregated cost anywhere between them (from the aggregated products of the three residuals), which is
+sampled finely with its exact noise normalisation; the lowest point of that curve over the whole range
+is each pixel's depth. (A parabola through three costs is not the curve's shape; the rim makes it
+piecewise.) Each pixel then takes the result of the best fitting window centred within SHIFT_PX of it,
+so that near a depth edge its window lies on its own side. Everything streams over the hypotheses:
+memory is O(H·W) whatever their number.
+
+Confidence comes from the cost curve: its curvature at the best hypothesis against the cost itself,
+and the uniqueness of the minimum (the best cost against the best one at least two hypotheses away).
+:func:`cost_volume_depth` fills the least confident pixels from their neighbours and median filters.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -25,8 +45,8 @@ import torch.nn.functional as F
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from depth_server.optics.coc import coc_diameter_px
-from depth_server.optics.psf import get_psf
-from depth_server.optics.relative import RelativeBlur, psf_kernel
+from depth_server.optics.cross_residual import CrossResidual
+from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
 
 AGGREGATIONS = ("guided", "box")
 FAR_LIMIT_M = 60.0  # the depth written for "at infinity": beyond it the CoC moves by < F/60 of its range
@@ -34,7 +54,7 @@ FAR_LIMIT_M = 60.0  # the depth written for "at infinity": beyond it the CoC mov
 
 @dataclass(frozen=True)
 class CostVolumeResult:
-    """depth_m, confidence: [1, 1, H, W]; inverse_depth in 1/m; bounds_m the hypotheses' depth range."""
+    """depth_m, inverse_depth (1/m), confidence: [1, 1, H, W]; bounds_m the hypotheses' depth range."""
 
     depth_m: torch.Tensor
     inverse_depth: torch.Tensor
@@ -53,12 +73,36 @@ class CostVolumeResult:
         }
 
 
+MAX_HYPOTHESES = 256
+KINK_LIMIT_PX = 8.0  # kinks of kernels up to this CoC are hypotheses; beyond, a kink moves a kernel little
+
+
+@dataclass(frozen=True)
+class Hypotheses:
+    """inverse_depth: [K] in 1/m, float64, ascending. breaks: the indices of the hypotheses that start a piece
+    (0 and every kink): between two breaks the hypotheses are evenly spaced, at least three to a piece."""
+
+    inverse_depth: torch.Tensor
+    breaks: frozenset[int]
+
+    def __len__(self) -> int:
+        return len(self.inverse_depth)
+
+
 def inverse_depth_hypotheses(
-    lenses: Sequence[ThinLens], side: str, near_m: float | None, far_m: float | None, step_px: float = 0.25
-) -> torch.Tensor:
-    """Inverse depths (1/m, float64, descending depth order irrelevant) spaced so that the widest-aperture
-    frame's CoC moves by at most ``step_px`` between neighbours; between the focus distance and infinity on
-    the far side (or the user's bounds), between the bounds and the focus distance on the near side."""
+    lenses: Sequence[ThinLens],
+    side: str,
+    near_m: float | None,
+    far_m: float | None,
+    step_px: float = 0.25,
+    psf: RadialPSF | None = None,
+) -> Hypotheses:
+    """Inverse depths between the focus distance and infinity on the far side (or the user's bounds), between
+    the bounds and the focus distance on the near side.
+
+    Every kink of ``psf`` (:meth:`RadialPSF.kinks_px`) for any of ``lenses`` (every kernel the residual uses) is a
+    hypothesis, so that between two breaks each kernel is smooth in 1/d; in between, hypotheses are evenly
+    spaced so that no lens's CoC moves by more than ``step_px`` from one to the next, two steps at least."""
     focus = lenses[0].focus_distance_m
     if side == "far":
         lo_d = focus if near_m is None else max(near_m, focus)
@@ -71,52 +115,54 @@ def inverse_depth_hypotheses(
         if hi_d <= lo_d:
             raise InputError(f"the depth range [{near_m}, {far_m}] m holds nothing before the focus distance {focus} m")
     u_hi, u_lo = 1.0 / lo_d, (0.0 if math.isinf(hi_d) else 1.0 / hi_d)
+    edges = {u_lo, u_hi}
+    if psf is not None:
+        for lens in lenses:
+            k = lens.coc_scale_px
+            for c in psf.kinks_px(min(max(k * abs(1.0 - focus * u) for u in (u_lo, u_hi)), KINK_LIMIT_PX)):
+                u = (1.0 - c / k if side == "far" else 1.0 + c / k) / focus
+                if u_lo < u < u_hi:
+                    edges.add(u)
+    ordered = sorted(edges)
     scale = max(lens.coc_scale_px for lens in lenses) * focus  # |dc/du| = k·F
-    count = int(min(max(math.ceil((u_hi - u_lo) * scale / step_px) + 1, 16), 256))
-    return torch.linspace(u_lo, u_hi, count, dtype=torch.float64)
+    steps = [max(math.ceil((b - a) * scale / step_px), 2) for a, b in itertools.pairwise(ordered)]
+    while sum(steps) < 15:  # at least 16 hypotheses: split the widest steps further
+        widest = max(range(len(steps)), key=lambda n: (ordered[n + 1] - ordered[n]) / steps[n])
+        steps[widest] += 1
+    if sum(steps) + 1 > MAX_HYPOTHESES:
+        raise InputError(
+            f"the depth range needs {sum(steps) + 1} hypotheses at {step_px} px of CoC, more than {MAX_HYPOTHESES}: "
+            "narrow it (dfd_near_m, dfd_far_m) or solve at a lower resolution"
+        )
+    pieces = [
+        torch.linspace(a, b, n + 1, dtype=torch.float64)[:-1]
+        for (a, b), n in zip(itertools.pairwise(ordered), steps, strict=True)
+    ]
+    starts = itertools.accumulate(steps[:-1], initial=0)
+    return Hypotheses(torch.cat([*pieces, torch.tensor([u_hi], dtype=torch.float64)]), frozenset(starts))
 
 
-def _fast_size(n: int) -> int:
-    """The smallest m ≥ n whose prime factors are 2, 3 and 5 (fast FFT sizes)."""
-    m = n
-    while True:
-        k = m
-        for p in (2, 3, 5):
-            while k % p == 0:
-                k //= p
-        if k == 1:
-            return m
-        m += 1
-
-
-def _kernel_spectrum(coc_px: float, psf, shape: tuple[int, int], reach: int, device, dtype) -> torch.Tensor:
-    """rfft2 of the normalised PSF of diameter ``coc_px`` centred at (0, 0) of an array of ``shape``."""
-    full = torch.zeros(shape, dtype=torch.float64)
-    full[: 2 * reach + 1, : 2 * reach + 1] = psf_kernel(psf, torch.tensor(coc_px), reach)
-    return torch.fft.rfft2(torch.roll(full, (-reach, -reach), (0, 1)).to(device, dtype))
+class Stopped(Exception):
+    """``should_stop`` answered True between two hypotheses: the cost volume was left unfinished."""
 
 
 def box_filter(x: torch.Tensor, window: int) -> torch.Tensor:
     """Mean over a ``window``×``window`` box (odd) of [B, C, H, W], clipped at the borders (the mean of the
-    pixels inside the frame); O(1) per pixel through an integral image, in float64."""
+    pixels inside the frame): separable sums over zero-padded windows, over the number of pixels inside."""
     r = window // 2
     h, w = x.shape[-2:]
+    sums = F.pad(x, (0, 0, r, r)).unfold(-2, window, 1).sum(dim=-1)
+    sums = F.pad(sums, (r, r, 0, 0)).unfold(-1, window, 1).sum(dim=-1)
 
-    def integral(t: torch.Tensor) -> torch.Tensor:
-        return F.pad(t.cumsum(-2).cumsum(-1), (1, 0, 1, 0))
+    def inside(n: int) -> torch.Tensor:
+        i = torch.arange(n, device=x.device, dtype=x.dtype)
+        return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
 
-    rows = torch.arange(h, device=x.device)
-    cols = torch.arange(w, device=x.device)
-    y0, y1 = (rows - r).clamp(0, h), (rows + r + 1).clamp(0, h)
-    x0, x1 = (cols - r).clamp(0, w), (cols + r + 1).clamp(0, w)
-    s = integral(x.to(torch.float64))
-    total = s[..., y1, :][..., x1] - s[..., y0, :][..., x1] - s[..., y1, :][..., x0] + s[..., y0, :][..., x0]
-    count = (y1 - y0)[:, None] * (x1 - x0)[None, :]
-    return (total / count).to(x.dtype)
+    return sums / (inside(h)[:, None] * inside(w)[None, :])
 
 
 FILL_QUANTILE = 0.1
-MEDIAN_PX = 9
+MEDIAN_PX = 41
 
 
 def fill_unconfident(
@@ -142,13 +188,22 @@ def fill_unconfident(
     return filled.to(inverse_depth.dtype)
 
 
-def cost_volume_depth(estimate: CostVolumeResult, median_px: int = MEDIAN_PX) -> torch.Tensor:
-    """The estimator's inverse depth (1/m, [1, 1, H, W]): unconfident pixels filled from their neighbours,
-    then a ``median_px`` median filter (kornia's), which removes isolated wrong minima and keeps edges."""
-    from kornia.filters import median_blur
+def separable_median(x: torch.Tensor, window: int) -> torch.Tensor:
+    """The median over ``window`` pixels (odd) along each column, then along each row, of [B, C, H, W] (borders
+    replicated): a robust smoother that keeps steps and, for a window's symmetric samples of a plane, the plane
+    (Narendra's separable median; O(window) per pixel and window·H·W memory, where the square median needs
+    window²·H·W)."""
+    r = window // 2
+    columns = F.pad(x, (0, 0, r, r), mode="replicate").unfold(-2, window, 1).median(dim=-1).values
+    return F.pad(columns, (r, r, 0, 0), mode="replicate").unfold(-1, window, 1).median(dim=-1).values
 
+
+def cost_volume_depth(estimate: CostVolumeResult, median_px: int = MEDIAN_PX) -> torch.Tensor:
+    """The estimator's inverse depth (1/m, [1, 1, H, W]): unconfident pixels filled from their neighbours, then
+    a ``median_px`` separable median, which removes wrong minima (isolated or in patches of a few pixels), averages
+    the noise of the rest and keeps edges."""
     filled = fill_unconfident(estimate.inverse_depth, estimate.confidence)
-    return median_blur(filled, median_px) if median_px > 1 else filled
+    return separable_median(filled, median_px) if median_px > 1 else filled
 
 
 def _aggregate(cost: torch.Tensor, guide: torch.Tensor | None, window: int, eps: float) -> torch.Tensor:
@@ -158,6 +213,40 @@ def _aggregate(cost: torch.Tensor, guide: torch.Tensor | None, window: int, eps:
     from kornia.filters import guided_blur
 
     return guided_blur(guide, cost, window, eps, subsample=2)
+
+
+# Three evenly spaced hypotheses t = 0, 1, 2 of one piece interpolate the scaled residual, a quadratic in t, by the
+# Lagrange basis L_0 = (t − 1)(t − 2)/2, L_1 = −t(t − 2), L_2 = t(t − 1)/2: its aggregated square at t is
+# Σ_(i,m) L_i(t)·L_m(t)·G_im, G the aggregated products of the three residuals (six, in the order of _PAIRS).
+_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+SAMPLES_PER_STEP = 8
+SHIFT_PX = 1  # each pixel takes the best fitting of the windows centred within this many pixels of it
+
+
+def _lagrange(t: torch.Tensor) -> torch.Tensor:
+    """[len(t), 3]: L_0, L_1, L_2 at ``t``."""
+    return torch.stack([(t - 1) * (t - 2) / 2, -t * (t - 2), t * (t - 1) / 2], dim=1)
+
+
+def _refine_sampled(values: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The minimum of a curve sampled at evenly spaced ``t`` ([S]) per pixel (``values`` [S, H·W]): the lowest
+    sample, moved by a parabola through it and its neighbours where both exist; its value and where it is."""
+    best, index = values.min(dim=0)
+    inner = index.clamp(1, len(t) - 2)
+    below, at, above = (values.gather(0, (inner + d)[None])[0] for d in (-1, 0, 1))
+    bend = below - 2 * at + above
+    usable = (index == inner) & (bend > 0)
+    shift = torch.where(usable, 0.5 * (below - above) / bend.where(usable, torch.ones_like(bend)), 0.0).clamp(-1, 1)
+    where = t.to(values.device)[index] + shift * float(t[1] - t[0])
+    return torch.where(usable, at - 0.25 * (below - above) * shift, best), where
+
+
+def _best_of_shifted_windows(lowest: torch.Tensor, *fields: torch.Tensor) -> list[torch.Tensor]:
+    """Each pixel's ``fields`` taken from the pixel within SHIFT_PX of it whose window fits best (lowest cost):
+    near a depth edge, a window wholly on the pixel's own side of it."""
+    _, pick = F.max_pool2d(-lowest.float(), 2 * SHIFT_PX + 1, 1, SHIFT_PX, return_indices=True)
+    index = pick.flatten()
+    return [x.flatten().gather(0, index).reshape(x.shape) for x in (lowest, *fields)]
 
 
 def cost_volume(
@@ -175,81 +264,147 @@ def cost_volume(
     window: int = 7,
     guided_eps: float = 1e-4,
     step_px: float = 0.25,
+    should_stop: Callable[[], bool] | None = None,
 ) -> CostVolumeResult:
     """Per-pixel depth from the blurred frames and the AIF (all [1, C, H, W], linear, energy-normalised).
 
     Args:
         lenses: each blurred frame's lens (one focus distance); ``aif_lens`` the AIF's, or None to treat
             the AIF as a pinhole image (the paper's model).
+        weights: each blurred frame's share of the cost.
         side: which side of the focus plane the scene lies on (blur alone cannot tell).
         near_m, far_m: depth bounds; None = from the focus distance to infinity (far side).
         aggregation: ``"guided"`` (guided filter, the AIF's luminance as guide) or ``"box"``; ``window`` px.
+        should_stop: asked before every hypothesis; True raises :class:`Stopped` (a cancelled job).
     """
     if aggregation not in AGGREGATIONS:
         raise InputError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
     start = time.perf_counter()
     kernel = get_psf(psf)
     device, dtype = aif.device, aif.dtype
-    u = inverse_depth_hypotheses(lenses, side, near_m, far_m, step_px)
-    depths = torch.where(u > 0, 1.0 / u.clamp_min(1e-300), torch.full_like(u, math.inf))
-    cocs = []
-    for lens in lenses:
-        c_b = coc_diameter_px(depths.clamp_max(FAR_LIMIT_M * 10), lens)
-        if aif_lens is not None:
-            c_b = RelativeBlur(kernel, lens.f_number / aif_lens.f_number, float(c_b.max())).relative_coc(c_b)
-        cocs.append(c_b)
-    reach = math.ceil(kernel.support_px(float(max(c.max() for c in cocs))))
     h, w = aif.shape[-2:]
-    shape = (_fast_size(h + 2 * reach), _fast_size(w + 2 * reach))  # ≥ the linear convolution's extent
-    spectrum = torch.fft.rfft2(F.pad(aif, (reach, shape[1] - w - reach, reach, shape[0] - h - reach)))
+
+    # 1. Hypotheses, and every kernel's reach.
+    hypotheses = inverse_depth_hypotheses([*lenses, *([aif_lens] if aif_lens else [])], side, near_m, far_m, step_px,
+                                          kernel)  # fmt: skip
+    u = hypotheses.inverse_depth
+    n = len(u)
+    depth_of = lambda inverse: 1.0 / inverse.clamp_min(1.0 / (10 * FAR_LIMIT_M))  # noqa: E731
+    coc_of = lambda lens, inverse: (  # noqa: E731
+        coc_diameter_px(depth_of(inverse), lens) if lens is not None else torch.zeros_like(inverse)
+    )
+    reach = math.ceil(kernel.support_px(float(max(coc_of(lens, u).max() for lens in [*lenses, aif_lens]))))
+    residual = CrossResidual(aif, images, reach)
+    total_weight = float(sum(weights))
+    shares = [weight / total_weight for weight in weights]
     guide = None
     if aggregation == "guided":
         guide = aif.mean(dim=1, keepdim=True)
         guide = guide / guide.amax().clamp_min(1e-12)
-    total_weight = float(sum(weights))
 
+    def aggregate(x: torch.Tensor) -> torch.Tensor:
+        return _aggregate(x, guide, window, guided_eps)
+
+    def noise_weights(inverse: torch.Tensor) -> torch.Tensor:
+        """[frames, S]: share_j / ((S_b·S_aif)²·(‖h_b‖² + ‖h_aif‖²)) at the inverse depths [S]: the factor that turns
+        the square of a frame's scaled residual (below) into its share of the noise-normalised cost."""
+        h_aif, s_aif = psf_kernels(kernel, coc_of(aif_lens, inverse), reach)
+        out = []
+        for lens, share in zip(lenses, shares, strict=True):
+            h_b, s_b = psf_kernels(kernel, coc_of(lens, inverse), reach)
+            energy = (h_b**2).sum(dim=(-2, -1)) + (h_aif**2).sum(dim=(-2, -1))
+            out.append(share / ((s_b * s_aif) ** 2 * energy))
+        return torch.stack(out)
+
+    def scaled_residuals(k: int) -> list[torch.Tensor]:
+        """Each frame's residual [1, C, H, W] at hypothesis ``k`` times both kernels' weight sums, S_b·S_aif·r
+        (float64): within a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c)."""
+        h_aif, s_aif = psf_kernels(kernel, coc_of(aif_lens, u[k : k + 1]), reach)
+        aif_spectrum = residual.symmetric_spectra(h_aif)[0]
+        out = []
+        for j, lens in enumerate(lenses):
+            h_b, s_b = psf_kernels(kernel, coc_of(lens, u[k : k + 1]), reach)
+            r = residual(j, residual.symmetric_spectra(h_b)[0], aif_spectrum)
+            out.append(r * float(s_b * s_aif))
+        return out
+
+    def combined(pairs: list[tuple[torch.Tensor, torch.Tensor]], inverse: float) -> torch.Tensor:
+        """Σ_j ρ_j·mean_c(a_j·b_j) [1, 1, H, W] over the frames j, ρ_j = frame j's noise weight over frame 0's at
+        ``inverse``. Every frame's CoC is a fixed multiple of frame 0's, so ρ_j barely changes along a piece: the
+        frames are summed before aggregation, and only frame 0's weight is followed exactly along the curve."""
+        weights = noise_weights(torch.tensor([inverse], dtype=torch.float64))[:, 0]
+        ratios = (weights / weights[0]).tolist()
+        return sum(ratio * (a * b).mean(dim=1, keepdim=True) for ratio, (a, b) in zip(ratios, pairs, strict=True))
+
+    # 2. Stream over the hypotheses. Per pixel: the best hypothesis and the costs beside it (for the confidence),
+    # and the lowest point of the interpolated cost curve (the depth) and its value.
     best = torch.full((1, 1, h, w), math.inf, device=device, dtype=dtype)
     best_index = torch.zeros((1, 1, h, w), device=device, dtype=torch.long)
     left, right, second = torch.full_like(best, math.inf), torch.full_like(best, math.inf), best.clone()
-    previous = None
-    for k in range(len(u)):
-        cost = torch.zeros((1, 1, h, w), device=device, dtype=dtype)
-        for image, c, weight in zip(images, cocs, weights, strict=True):
-            predicted = torch.fft.irfft2(spectrum * _kernel_spectrum(float(c[k]), kernel, shape, reach, device, dtype),
-                                         s=shape)[..., reach : reach + h, reach : reach + w]  # fmt: skip
-            cost += (weight / total_weight) * ((predicted - image) ** 2).mean(dim=1, keepdim=True)
-        cost = _aggregate(cost, guide, window, guided_eps)
+    lowest, position = torch.full_like(best, math.inf), torch.zeros_like(best)
+    recent: list[list[torch.Tensor]] = []  # the scaled residuals of the last two hypotheses, per frame
+    squares: list[torch.Tensor] = []  # the aggregated squares of the last three [1, 1, H, W], and the products of
+    crossed: list[torch.Tensor] = []  # neighbours one and two hypotheses apart (of the last two)
+    previous_cost = None
+    for k in range(n):
+        if should_stop is not None and should_stop():
+            raise Stopped(f"stopped at hypothesis {k} of {n}")
+        current = scaled_residuals(k)
+        products = [combined([(r, r) for r in current], float(u[k]))]
+        if recent:
+            products.append(combined(list(zip(recent[-1], current, strict=True)), float(u[k - 1] + u[k]) / 2))
+        if len(recent) == 2:
+            products.append(combined(list(zip(recent[-2], current, strict=True)), float(u[k - 1])))
+        aggregated = aggregate(torch.cat(products, dim=1))
+        recent = [*recent[-1:], current]
+        squares = [*squares[-2:], aggregated[:, :1]]
+        crossed = [*crossed[-1:], aggregated[:, 1:]]
+        cost = float(noise_weights(u[k : k + 1])[0, 0]) * squares[-1]
+
+        if k >= 2 and k - 1 not in hypotheses.breaks:
+            # (k−2, k−1, k) lie in one piece: they interpolate its segment [k−1, k], and [k−2, k−1] too when that is
+            # the piece's first. t counts hypotheses from k−2; the cost is sampled finely along it.
+            first = 0.0 if k - 2 in hypotheses.breaks else 1.0
+            t = torch.linspace(first, 2.0, round((2.0 - first) * SAMPLES_PER_STEP) + 1, dtype=torch.float64)
+            basis = _lagrange(t)  # [S, 3]
+            noise = noise_weights(u[k - 2] + t * (u[k - 1] - u[k - 2]))[0]  # [S]
+            gram = torch.cat([*squares, crossed[0][:, :1], crossed[1][:, 1:2], crossed[1][:, :1]], dim=1)  # _PAIRS
+            columns = torch.stack([(1.0 if i == m else 2.0) * basis[:, i] * basis[:, m] * noise for i, m in _PAIRS], 1)
+            samples = columns.to(device, dtype) @ gram[0].flatten(1)  # [S, H·W]
+            value, where = (x.reshape(1, 1, h, w) for x in _refine_sampled(samples, t))
+            lower = value < lowest
+            lowest = torch.where(lower, value, lowest)
+            position = torch.where(lower, (k - 2) + where, position)
+
         right = torch.where(best_index == k - 1, cost, right)
         far_from_best = (best_index - k).abs() >= 2
         second = torch.where(far_from_best, torch.minimum(second, cost), second)
         better = cost < best
-        moved_far = better & far_from_best
-        second = torch.where(moved_far, torch.minimum(second, best), second)
-        left = torch.where(better, previous if previous is not None else torch.full_like(cost, math.inf), left)
-        right = torch.where(better, torch.full_like(cost, math.inf), right)
-        best_index = torch.where(better, torch.full_like(best_index, k), best_index)
+        second = torch.where(better & far_from_best, torch.minimum(second, best), second)
+        left = torch.where(better, previous_cost if previous_cost is not None else math.inf, left)
+        right = torch.where(better, math.inf, right)
+        best_index = torch.where(better, k, best_index)
         best = torch.where(better, cost, best)
-        previous = cost
+        previous_cost = cost
 
-    # Sub-hypothesis minimum: a parabola through (k−1, k, k+1) where both neighbours exist.
+    # 3. Each pixel from its best fitting window nearby; depth and confidence.
+    lowest, position, best, left, right, second = _best_of_shifted_windows(lowest, position, best, left, right, second)
+    index = position.floor().long().clamp(0, n - 2)
+    nodes = u.to(device)
+    inverse = (nodes[index] + (position - index) * (nodes[index + 1] - nodes[index])).clamp(float(u[0]), float(u[-1]))
+    depth = torch.where(inverse > 1.0 / FAR_LIMIT_M, 1.0 / inverse.clamp_min(1e-300), FAR_LIMIT_M)
     curvature = left - 2.0 * best + right
     finite = torch.isfinite(curvature) & (curvature > 0)
-    offset = torch.where(finite, 0.5 * (left - right) / curvature.where(finite, torch.ones_like(curvature)), 0.0)
-    position = best_index.to(torch.float64) + offset.clamp(-0.5, 0.5).to(torch.float64)
-    step = (u[1] - u[0]).to(device)
-    inverse = (u[0].to(device) + position * step).clamp(min=float(u[0]), max=float(u[-1]))
-    depth = torch.where(inverse > 1.0 / FAR_LIMIT_M, 1.0 / inverse.clamp_min(1e-300), FAR_LIMIT_M)
-
     sharpness = torch.where(finite, curvature / (best + 1e-12), torch.zeros_like(best))
     uniqueness = torch.where(torch.isfinite(second), 1.0 - best / second.clamp_min(1e-20), torch.ones_like(best))
     confidence = (sharpness / (1.0 + sharpness)) * uniqueness.clamp(0.0, 1.0)
-    bounds = sorted((float(depths[0]), float(depths[-1])))
+    bounds = sorted((float(depth_of(u[0])), float(depth_of(u[-1]))))
     return CostVolumeResult(
         depth_m=depth.to(dtype),
         inverse_depth=inverse.to(dtype),
         confidence=confidence.to(dtype),
-        hypotheses=len(u),
-        bounds_m=(bounds[0], bounds[1]),
+        hypotheses=n,
+        bounds_m=(bounds[0], bounds[1] if float(u[0]) > 0 else math.inf),
         seconds=time.perf_counter() - start,
         aggregation=aggregation,
     )

@@ -6,8 +6,8 @@
 Read top to bottom: parameters, optimiser, loss, projection, as in the paper. The weight-free prior
 (``none``) starts from the defocus cost volume's depth (:mod:`depth_server.cost_volume`) and refines it
 through the exact scatter model; its best iterate is returned and it stops on a loss plateau by default.
-With ``aif_blur="model"`` every blurred frame is rendered from the AIF through the relative PSF
-(:mod:`depth_server.optics.relative`): the AIF is itself slightly defocused.
+With ``aif_blur="model"`` the AIF is itself defocused (its CoC is N_b/N_aif of each blurred frame's), and
+the data term is the cross-convolution residual of :class:`ForwardModel`, exact for either frame's blur.
 """
 
 from __future__ import annotations
@@ -25,11 +25,18 @@ import torch.nn.functional as F
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
-from depth_server.cost_volume import FAR_LIMIT_M, CostVolumeResult, box_filter, cost_volume, cost_volume_depth
+from depth_server.cost_volume import (
+    FAR_LIMIT_M,
+    CostVolumeResult,
+    Stopped,
+    box_filter,
+    cost_volume,
+    cost_volume_depth,
+)
 from depth_server.optics import coc_diameter_px, largest_coc_px, plan_window, render_trusted
 from depth_server.optics.coc import coc_ddepth_px_per_m
+from depth_server.optics.cross_residual import kernel_energy
 from depth_server.optics.psf import get_psf
-from depth_server.optics.relative import RelativeBlur, relative_depth_for_render
 from depth_server.prior.base import DepthPrior
 
 
@@ -151,24 +158,25 @@ def _auto_border(
 def confidence_map(
     depth_m: torch.Tensor,
     frames: Sequence[BlurredFrame],
-    rendered: Sequence[torch.Tensor],
+    residuals: Sequence[torch.Tensor],
     options: SolveOptions,
     window: int = 9,
 ) -> torch.Tensor:
     """Per-pixel confidence in [0, 1] from the local defocus residual and the depth sensitivity of the CoC.
 
-    A depth error δ changes the rendered blur by about ½·|∇x_b|·|∂c/∂d|·δ (intensity), so with R the
-    local mean squared residual and E the local mean of (½·|∇x_b|·|∂c/∂d|)², σ_d = sqrt(R / E) is a
-    depth uncertainty in metres; confidence = 1 / (1 + σ_d / confidence_ref_m). Low where the scene is
-    textureless (E → 0), where the model does not fit (occlusions, motion) and where the CoC barely
-    changes with depth. ``rendered`` holds the forward model of each frame at ``depth_m``.
+    A depth error δ changes the blur by about ½·|∇x_b|·|∂c/∂d|·δ (intensity), so with R the local mean squared
+    residual and E the local mean of (½·|∇x_b|·|∂c/∂d|)², σ_d = sqrt(R / E) is a depth uncertainty in metres;
+    confidence = 1 / (1 + σ_d / confidence_ref_m). Low where the scene is textureless (E → 0), where the model
+    does not fit (occlusions, motion) and where the CoC barely changes with depth. ``residuals`` are the forward
+    model's (:class:`ForwardModel`) at ``depth_m``; the gradient is the observed blurred frame's.
     """
     residual = torch.zeros_like(depth_m)
     signal = torch.zeros_like(depth_m)
-    for frame, blurred in zip(frames, rendered, strict=True):
-        residual += frame.weight * ((blurred - frame.image) ** 2).mean(dim=1, keepdim=True)
-        gy = F.pad(blurred[..., 1:, :] - blurred[..., :-1, :], (0, 0, 0, 1))
-        gx = F.pad(blurred[..., :, 1:] - blurred[..., :, :-1], (0, 1, 0, 0))
+    for frame, r in zip(frames, residuals, strict=True):
+        residual += frame.weight * (r**2).mean(dim=1, keepdim=True)
+        image = frame.image
+        gy = F.pad(image[..., 1:, :] - image[..., :-1, :], (0, 0, 0, 1))
+        gx = F.pad(image[..., :, 1:] - image[..., :, :-1], (0, 1, 0, 0))
         gradient2 = (gx**2 + gy**2).mean(dim=1, keepdim=True)
         sensitivity = coc_ddepth_px_per_m(depth_m, frame.lens).abs()
         signal += frame.weight * 0.25 * gradient2 * sensitivity**2
@@ -176,15 +184,46 @@ def confidence_map(
     return 1.0 / (1.0 + sigma_m / options.confidence_ref_m)
 
 
+IDENTIFIABLE_PX = 0.5
+
+
+def identifiable(depth_m: torch.Tensor, frames: Sequence[BlurredFrame]) -> torch.Tensor:
+    """[1, 1, H, W] in [0, 1]: whether blur can tell depth here at all. The disc PSF is a delta below a CoC of one
+    pixel, and beyond the focus distance the CoC tends to its value at infinity: with c the widest frame's CoC at
+    each depth, 0 where c ≤ 1 px or c is within 0 px of that limit, 1 from IDENTIFIABLE_PX beyond either, linear
+    in between."""
+    widest = max((f.lens for f in frames), key=lambda lens: lens.coc_scale_px)
+    coc = coc_diameter_px(depth_m, widest)
+    rising = ((coc - 1.0) / IDENTIFIABLE_PX).clamp(0.0, 1.0)
+    changing = torch.where(
+        depth_m > widest.focus_distance_m, ((widest.coc_scale_px - coc) / IDENTIFIABLE_PX).clamp(0.0, 1.0), 1.0
+    )
+    return rising * changing
+
+
 DFD_EARLY_STOP_REL = 1e-3  # prior none stops on this plateau unless the options give another
 
 
+@dataclass(frozen=True)
+class DefocusEstimate:
+    """The weight-free depth before any refinement: ``volume`` the cost volume's per-pixel result, ``depth_m`` its
+    depth (unconfident pixels filled, median filtered; [1, 1, H, W] in metres) within ``bounds_m`` (far capped at
+    FAR_LIMIT_M)."""
+
+    volume: CostVolumeResult
+    depth_m: torch.Tensor
+    bounds_m: tuple[float, float]
+
+
 def estimate_depth(
-    aif: torch.Tensor, frames: Sequence[BlurredFrame], options: SolveOptions, aif_lens: ThinLens | None
-) -> tuple[CostVolumeResult, torch.Tensor, tuple[float, float]]:
-    """The cost volume's estimate, its start depth (m; unconfident pixels filled, median filtered) and the
-    depth bounds [near, far] (far capped at FAR_LIMIT_M)."""
-    estimate = cost_volume(
+    aif: torch.Tensor,
+    frames: Sequence[BlurredFrame],
+    options: SolveOptions,
+    aif_lens: ThinLens | None,
+    should_stop: Callable[[], bool] | None = None,
+) -> DefocusEstimate:
+    """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so."""
+    volume = cost_volume(
         aif,
         [f.image for f in frames],
         [f.lens for f in frames],
@@ -195,10 +234,10 @@ def estimate_depth(
         far_m=options.dfd_far_m,
         psf=options.psf,
         aggregation=options.dfd_aggregation,
+        should_stop=should_stop,
     )
-    lo, hi = estimate.bounds_m
-    hi = min(hi, FAR_LIMIT_M)
-    return estimate, 1.0 / cost_volume_depth(estimate).clamp(1.0 / hi, 1.0 / lo), (lo, hi)
+    lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
+    return DefocusEstimate(volume, 1.0 / cost_volume_depth(volume).clamp(1.0 / hi, 1.0 / lo), (lo, hi))
 
 
 def fit_affine(mapping: AffineDepth, relative: torch.Tensor, depth_m: torch.Tensor, confidence: torch.Tensor) -> None:
@@ -217,11 +256,14 @@ def fit_affine(mapping: AffineDepth, relative: torch.Tensor, depth_m: torch.Tens
 
 
 class ForwardModel:
-    """The data term of one solve: every blurred frame rendered from the AIF and a depth map, compared inside the
-    border mask, weighted, normalised by the weights, the masked pixels and the channels.
+    """The data term of one solve, per blurred frame: with the AIF's own lens (``aif_blur="model"``) the
+    cross-convolution residual g(x_aif, d, N_b) − g(x_b, d, N_aif) (both scatter renders; zero at the true depth of
+    a patch of constant depth whatever the PSF), divided per pixel by sqrt(‖h_b‖² + ‖h_aif‖²) at its depth, the
+    residual's noise over the images'; with a pinhole AIF (the paper's model) g(x_aif, d, N_b) − x_b. Compared
+    inside the border mask, weighted, normalised by the weights, the masked pixels and the channels.
 
-    :meth:`windows` reads the host (the window each render needs); :meth:`render` and :meth:`loss` do not, so that
-    ``loss(render(seen, max_cocs))`` is one graph for ``torch.compile``.
+    :meth:`windows` reads the host (the window each render needs); :meth:`residuals` and :meth:`loss` do not, so
+    that ``loss(residuals(depth, max_cocs))`` is one graph for ``torch.compile``.
     """
 
     def __init__(
@@ -230,48 +272,71 @@ class ForwardModel:
         frames: Sequence[BlurredFrame],
         mask: torch.Tensor,
         options: SolveOptions,
-        relatives: Sequence[RelativeBlur] | None = None,
+        aif_lens: ThinLens | None = None,
     ) -> None:
-        self.aif, self.frames, self.mask, self.options, self.relatives = aif, frames, mask, options, relatives
+        self.aif, self.frames, self.mask, self.options, self.aif_lens = aif, frames, mask, options, aif_lens
         self.normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
+        self.lenses = [f.lens for f in frames] + ([aif_lens] if aif_lens is not None else [])
 
-    def windows(
-        self, depth_m: torch.Tensor, carried: torch.Tensor | None = None
-    ) -> tuple[list[torch.Tensor], list[float], list[float]]:
-        """The depth [1, 1, H, W] each frame is rendered from, each one's largest CoC in pixels (its window), and
-        ``carried``'s values (a 1-D tensor of earlier scalars): one read on the host for all of them."""
-        seen = [
-            depth_m if self.relatives is None else relative_depth_for_render(depth_m, f.lens, self.relatives[k])
-            for k, f in enumerate(self.frames)
-        ]
-        read = [torch.stack([largest_coc_px(d, f.lens) for d, f in zip(seen, self.frames, strict=True)]).double()]
+    def windows(self, depth_m: torch.Tensor, carried: torch.Tensor | None = None) -> tuple[list[float], list[float]]:
+        """The largest CoC in pixels (the render window) of each blurred frame's lens and then the AIF's, at the
+        depths [1, 1, H, W], and ``carried``'s values (a 1-D tensor of earlier scalars): one read on the host."""
+        read = [torch.stack([largest_coc_px(depth_m, lens) for lens in self.lenses]).double()]
         if carried is not None:
             read.append(carried.to(depth_m.device, torch.float64))
         values = torch.cat(read).tolist()
-        n = len(self.frames)
-        return seen, values[:n], values[n:]
+        n = len(self.lenses)
+        return values[:n], values[n:]
 
-    def render(self, seen: Sequence[torch.Tensor], max_cocs: Sequence[float]) -> list[torch.Tensor]:
-        """Every frame [1, C, H, W] rendered from its depth in ``seen`` with its window; InputError (from
-        :func:`render_trusted`) for a depth gone non-finite."""
+    def residuals(self, depth_m: torch.Tensor, max_cocs: Sequence[float]) -> list[torch.Tensor]:
+        """Every frame's residual [1, C, H, W] at the depths [1, 1, H, W], with the windows of :meth:`windows`;
+        InputError (from :func:`render_trusted`) for a depth gone non-finite."""
         o = self.options
-        return [
-            render_trusted(self.aif, d, f.lens, psf=o.psf, max_window=o.max_window, max_coc_px=c)
-            for d, f, c in zip(seen, self.frames, max_cocs, strict=True)
-        ]
+        out = []
+        for f, max_coc in zip(self.frames, max_cocs, strict=False):
+            rendered = render_trusted(self.aif, depth_m, f.lens, psf=o.psf, max_window=o.max_window, max_coc_px=max_coc)
+            if self.aif_lens is None:
+                out.append(rendered - f.image)
+                continue
+            aif_coc = max_cocs[-1]
+            seen = render_trusted(f.image, depth_m, self.aif_lens, psf=o.psf, max_window=o.max_window,
+                                  max_coc_px=aif_coc)  # fmt: skip
+            top = max(max_coc, aif_coc)
+            noise = kernel_energy(o.psf, coc_diameter_px(depth_m, f.lens), top) + kernel_energy(
+                o.psf, coc_diameter_px(depth_m, self.aif_lens), top
+            )
+            out.append((rendered - seen) / noise.sqrt())
+        return out
 
     def evaluate(self, depth_m: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """Every frame rendered from ``depth_m`` [1, 1, H, W] and their data term (one read on the host)."""
-        seen, max_cocs, _ = self.windows(depth_m)
-        rendered = self.render(seen, max_cocs)
-        return rendered, self.loss(rendered)
+        """Every frame's residual at ``depth_m`` [1, 1, H, W] and their data term (one read on the host)."""
+        max_cocs, _ = self.windows(depth_m)
+        residuals = self.residuals(depth_m, max_cocs)
+        return residuals, self.loss(residuals)
 
-    def loss(self, rendered: Sequence[torch.Tensor]) -> torch.Tensor:
-        """Σ_k w_k ‖mask · (rendered_k − x_b,k)‖² / normaliser, a 0-dim tensor."""
-        total = sum(
-            f.weight * (((r - f.image) ** 2) * self.mask).sum() for f, r in zip(self.frames, rendered, strict=True)
-        )
+    def loss(self, residuals: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Σ_k w_k ‖mask · residual_k‖² / normaliser, a 0-dim tensor."""
+        total = sum(f.weight * ((r**2) * self.mask).sum() for f, r in zip(self.frames, residuals, strict=True))
         return total / self.normaliser
+
+
+def _stopped(aif: torch.Tensor, options: SolveOptions, seconds: float) -> SolveResult:
+    """What a solve stopped before it had a depth returns: ``stopped`` set, nothing to write."""
+    empty = np.zeros(aif.shape[-2:], np.float32)
+    return SolveResult(
+        depth_m=empty,
+        confidence=empty,
+        alpha=None,
+        beta=None,
+        loss_history=[],
+        final_loss=math.nan,
+        iterations_run=0,
+        stopped_early=False,
+        timings={"setup_s": seconds, "solve_s": 0.0, "per_iteration_s": 0.0, "total_s": seconds},
+        prior={},
+        options=asdict(options),
+        stopped=True,
+    )
 
 
 def solve(
@@ -293,8 +358,9 @@ def solve(
         progress: called after every iteration.
         aif_lens: the AIF frame's lens (its f-number); with ``options.aif_blur == "model"`` its own defocus
             is modelled. None treats the AIF as a pinhole image.
-        should_stop: asked once the setup (the cost volume included) is done and before every iteration; True
-            ends the solve there with ``SolveResult.stopped`` set (a cancelled job, a server shutting down).
+        should_stop: asked before every hypothesis of the cost volume, once the setup is done and before every
+            iteration; True ends the solve there with ``SolveResult.stopped`` set (a cancelled job, a server
+            shutting down).
     """
     start = time.perf_counter()
     if aif.dim() != 4 or aif.shape[0] != 1:
@@ -321,18 +387,22 @@ def solve(
         raise InputError("every blurred frame needs a lower f-number than the AIF's (or aif_blur='ignore')")
 
     # Parameters: the prior's (z_T, or the correction grid over the cost volume's start) and (a, b).
-    estimate = start_depth = None
+    estimate = None
     weight_free = not prior.affine
     if weight_free or options.init == "dfd":
-        estimate, start_depth, bounds = estimate_depth(aif, frames, options, modelled_aif)
+        try:
+            estimate = estimate_depth(aif, frames, options, modelled_aif, should_stop)
+        except Stopped:
+            return _stopped(aif, options, time.perf_counter() - start)
     if prior.affine:
         mapping: AffineDepth | MetricDepth = AffineDepth(options.s_min, options.s_max, options.lr_scale, device)
         if estimate is not None:
             with torch.no_grad():
-                fit_affine(mapping, prior.relative_depth(), start_depth, estimate.confidence)
+                fit_affine(mapping, prior.relative_depth(), estimate.depth_m, estimate.volume.confidence)
     else:
-        prior.initialise(1.0 / start_depth, (1.0 / bounds[1], 1.0 / bounds[0]))
-        mapping = MetricDepth(*bounds)
+        lo, hi = estimate.bounds_m
+        prior.initialise(1.0 / estimate.depth_m, (1.0 / hi, 1.0 / lo))
+        mapping = MetricDepth(lo, hi)
     groups = prior.param_groups(options.fix_latent) + mapping.param_groups()
     if not groups:
         raise InputError(f"fix_latent leaves prior {prior.name!r} with nothing to optimise")
@@ -344,13 +414,7 @@ def solve(
 
     shape = (aif.shape[-2], aif.shape[-1])
     border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
-    relatives = None
-    if modelled_aif is not None:
-        ends = [torch.tensor(max(e, 1e-3), dtype=torch.float64) for e in mapping.depth_range()]
-        # The forward model clamps CoCs to its window, so no relative PSF beyond it is ever needed.
-        top = min(max(float(coc_diameter_px(e, f.lens)) for f in frames for e in ends), options.max_window)
-        relatives = [RelativeBlur(options.psf, f.lens.f_number / modelled_aif.f_number, top + 1) for f in frames]
-    model = ForwardModel(aif, frames, _border_mask(shape, border, device), options, relatives)
+    model = ForwardModel(aif, frames, _border_mask(shape, border, device), options, modelled_aif)
 
     setup_s = time.perf_counter() - start
     history: list[float] = []
@@ -401,14 +465,14 @@ def solve(
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
         depth = mapping(relative)
-        seen, max_cocs, carried = model.windows(depth, None if pending is None else pending[1])
+        max_cocs, carried = model.windows(depth, None if pending is None else pending[1])
         if pending is not None:
             done, pending = record(pending[0], carried, pending[2]), None
             if done:
                 stopped_early = True
                 break
         try:
-            loss = model.loss(model.render(seen, max_cocs)) + prior.regulariser()
+            loss = model.loss(model.residuals(depth, max_cocs)) + prior.regulariser()
         except InputError as error:  # the one check left in the loop: a depth gone non-finite
             raise InputError(
                 f"the solve diverged at iteration {iteration + 1} ({error}); lower lr_latent or lr_scale"
@@ -425,16 +489,18 @@ def solve(
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
-        rendered, data = model.evaluate(depth)
+        residuals, data = model.evaluate(depth)
         final_loss = float(data + prior.regulariser())
         if best is not None and best[0] < final_loss:
             depth = best[1]
-            rendered, data = model.evaluate(depth)
+            residuals, data = model.evaluate(depth)
             final_loss = float(data + prior.regulariser())
-        confidence = confidence_map(depth, frames, rendered, options)
+        confidence = confidence_map(depth, frames, residuals, options)
         if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless
-            curve = estimate.confidence / torch.quantile(estimate.confidence.flatten().float(), 0.95).clamp_min(1e-12)
+            cues = estimate.volume.confidence
+            curve = cues / torch.quantile(cues.flatten().float(), 0.95).clamp_min(1e-12)
             confidence = torch.sqrt(confidence * curve.clamp(0.0, 1.0))
+        confidence = confidence * identifiable(depth, frames)
     alpha, beta = mapping.alpha_beta()
     return SolveResult(
         depth_m=depth[0, 0].float().cpu().numpy(),
@@ -458,9 +524,9 @@ def solve(
             border_px=border,
             depth_range_m=list(mapping.depth_range()),
             aif_blur=options.aif_blur if aif_lens is not None else "ignore (no AIF lens given)",
-            **({} if estimate is None else {"cost_volume": estimate.describe()}),
+            **({} if estimate is None else {"cost_volume": estimate.volume.describe()}),
         ),
-        initial_depth_m=None if start_depth is None else start_depth[0, 0].float().cpu().numpy(),
+        initial_depth_m=None if estimate is None else estimate.depth_m[0, 0].float().cpu().numpy(),
         options=asdict(options),
         stopped=stopped,
     )

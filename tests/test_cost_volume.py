@@ -5,14 +5,16 @@ import pytest
 import torch
 
 from capture_agent.sim.optics import render_defocus as sim_render
-from defocus_common.lens import PAPER_LENS
+from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.cost_volume import (
+    KINK_LIMIT_PX,
+    Stopped,
     box_filter,
     cost_volume,
     fill_unconfident,
     inverse_depth_hypotheses,
 )
-from depth_server.optics import coc_diameter_px
+from depth_server.optics import DiscPSF, coc_diameter_px
 from tests.scenes import slanted_plane, texture
 
 
@@ -48,18 +50,28 @@ def test_fill_keeps_trusted_pixels_and_gives_the_rest_the_weighted_mean_of_their
         assert float(filled[0, 0, i, j]) == pytest.approx(float((block_u * block_c).sum() / block_c.sum()))
 
 
-def test_hypotheses_are_uniform_in_inverse_depth_fine_enough_and_bounded():
-    lenses = [PAPER_LENS.with_f_number(8.0), PAPER_LENS.with_f_number(4.0)]
-    u = inverse_depth_hypotheses(lenses, "far", None, None, step_px=0.5)
+def test_hypotheses_hold_every_kink_are_even_between_them_fine_enough_and_bounded():
+    lenses = [PAPER_LENS.with_f_number(8.0), PAPER_LENS.with_f_number(4.0), PAPER_LENS.with_f_number(22.0)]
+    hypotheses = inverse_depth_hypotheses(lenses, "far", None, None, step_px=0.5, psf=DiscPSF())
+    u, breaks = hypotheses.inverse_depth, sorted(hypotheses.breaks)
     assert float(u[0]) == 0.0 and float(u[-1]) == pytest.approx(1 / PAPER_LENS.focus_distance_m)
-    steps = torch.diff(u)
-    assert torch.allclose(steps, steps[0])
-    coc = coc_diameter_px(1.0 / u[1:], lenses[1])
+    assert bool((torch.diff(u) > 0).all()) and breaks[0] == 0
+    for lens in lenses:  # every kink of every kernel the residual uses (up to the limit) starts a piece
+        k = lens.coc_scale_px
+        for c in DiscPSF().kinks_px(min(k, KINK_LIMIT_PX)):
+            kink = (1.0 - c / k) / PAPER_LENS.focus_distance_m
+            assert any(abs(float(u[b]) - kink) < 1e-12 for b in breaks), (lens.f_number, c)
+    for a, b in zip(breaks, [*breaks[1:], len(u) - 1], strict=True):
+        assert b - a >= 2  # three hypotheses at least to a piece, evenly spaced
+        assert torch.allclose(torch.diff(u[a : b + 1]), torch.full((b - a,), float(u[a + 1] - u[a]), dtype=u.dtype))
+    coc = coc_diameter_px(1.0 / u[1:], lenses[1])  # the widest aperture's CoC moves by at most the step
     assert float(torch.diff(coc).abs().max()) <= 0.5 + 1e-9
     with pytest.raises(ValueError, match=r"holds nothing beyond the focus distance 0.8 m"):
         inverse_depth_hypotheses(lenses, "far", 0.3, 0.6)
     with pytest.raises(ValueError, match=r"holds nothing before the focus distance 0.8 m"):
         inverse_depth_hypotheses(lenses, "near", 1.0, 2.0)
+    with pytest.raises(ValueError, match=r"more than 256: narrow it \(dfd_near_m, dfd_far_m\)"):
+        inverse_depth_hypotheses(lenses, "far", None, None, step_px=0.01)
 
 
 @pytest.mark.parametrize("aif_blur", ["model", "pinhole"])
@@ -72,10 +84,56 @@ def test_a_textured_plane_is_found_from_the_simulators_renders(aif_blur):
     blurred = [_tensor(sim_render(image, depth, lens)) for lens in lenses]
     result = cost_volume(_tensor(aif), blurred, lenses, [1.0, 1.0], aif_lens=aif_lens if aif_blur == "model" else None)
     inner = result.depth_m[0, 0, 16:-16, 16:-16].numpy()
-    assert np.median(inner) == pytest.approx(2.2, rel=0.01)
-    assert np.mean(np.abs(inner - 2.2) / 2.2 < 0.03) > 0.9  # the raw per-pixel minimum, before any filtering
+    # The exact two-frame residual and its interpolation between hypotheses: no bias, no locking to a hypothesis.
+    assert np.median(inner) == pytest.approx(2.2, rel=1e-3)
+    assert np.mean(np.abs(inner - 2.2) / 2.2 < 1e-3) > 0.95  # the raw per-pixel minimum, before any filtering
     assert result.depth_m.shape == (1, 1, 64, 80) and result.confidence.shape == (1, 1, 64, 80)
     assert 0.0 <= float(result.confidence.min()) and float(result.confidence.max()) <= 1.0
+
+
+# A small sweep of the bias at the demo's pitch (f / fx = 50 mm / 525) and at the paper's 32 µm, on both sides of the
+# focus distance, for the two brackets: where the widest frame's CoC is ≥ 1.5 px and differs from its value at
+# infinity by ≥ 0.5 px (elsewhere depth is not identifiable), the median is within 0.3 % of the truth.
+SWEEP = [
+    (0.05 / 525, 0.8, "far", (1.3, 2.5, 4.0)),
+    (32e-6, 0.8, "far", (0.95, 1.6, 3.0, 6.0)),
+    (32e-6, 3.0, "near", (1.0, 1.6, 2.4)),
+]
+
+
+@pytest.mark.parametrize("bracket", [(8.0,), (8.0, 4.0)], ids=["f22+f8", "f22+f8+f4"])
+@pytest.mark.parametrize(("pitch", "focus", "side", "depths"), SWEEP, ids=["demo-far", "32um-far", "32um-near"])
+def test_fronto_parallel_planes_are_unbiased_wherever_depth_is_identifiable(bracket, pitch, focus, side, depths):
+    image = texture(40, 56).astype(np.float64)
+    lens = lambda n: ThinLens(0.05, focus, n, pitch)  # noqa: E731
+    checked = 0
+    for d in depths:
+        widest = lens(min(bracket))
+        c, c_infinity = float(coc_diameter_px(torch.tensor(d), widest)), widest.coc_scale_px
+        if c < 1.5 or (side == "far" and c_infinity - c < 0.5):
+            continue
+        depth = np.full(image.shape[:2], d)
+        aif = _tensor(sim_render(image, depth, lens(22.0)))
+        frames = [_tensor(sim_render(image, depth, lens(n))) for n in bracket]
+        result = cost_volume(aif, frames, [lens(n) for n in bracket], [1.0] * len(bracket), aif_lens=lens(22.0),
+                             side=side)  # fmt: skip
+        ratio = float(result.depth_m[0, 0, 12:-12, 12:-12].median()) / d
+        assert ratio == pytest.approx(1.0, abs=3e-3), (d, c)
+        checked += 1
+    assert checked >= 2
+
+
+def test_should_stop_is_asked_before_every_hypothesis_and_stops_the_volume():
+    image = texture(24, 32).astype(np.float64)
+    depth = np.full((24, 32), 2.0)
+    lens, aif_lens = PAPER_LENS.with_f_number(8.0), PAPER_LENS.with_f_number(22.0)
+    args = (_tensor(sim_render(image, depth, aif_lens)), [_tensor(sim_render(image, depth, lens))], [lens], [1.0])
+    asked = []
+    finished = cost_volume(*args, aif_lens=aif_lens, should_stop=lambda: asked.append(1) and False)
+    assert len(asked) == finished.hypotheses
+    asked.clear()
+    with pytest.raises(Stopped, match=r"stopped at hypothesis 3 of"):
+        cost_volume(*args, aif_lens=aif_lens, should_stop=lambda: asked.append(1) or len(asked) > 3)
 
 
 def test_a_slanted_plane_and_the_confidence_of_a_textureless_patch():

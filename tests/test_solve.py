@@ -178,23 +178,27 @@ def test_early_stop_on_a_plateau():
     assert solved.result.final_loss <= solved.result.loss_history[0] * (1 + 1e-6)
 
 
-def test_should_stop_ends_the_solve_at_an_iteration_and_nothing_is_written(tmp_path):
+def test_should_stop_ends_the_solve_in_the_cost_volume_or_at_an_iteration_and_nothing_is_written(tmp_path):
     from depth_server.results import solve_scene_dir
     from tests.scenes import write_test_scene
 
     scene_dir = write_test_scene(tmp_path / "scene", texture(48, 64), np.full((48, 64), 1.8, np.float32))
-    asked = []
-
-    def should_stop() -> bool:  # asked after the setup, then before each iteration: stop before the third
-        asked.append(True)
-        return len(asked) >= 4
-
-    options = SolveOptions(iterations=50, dfd_refine=True, early_stop_patience=10**6)
-    solved = solve_scene_dir(scene_dir, tmp_path / "out", SolveRequest(options), should_stop=should_stop)
-    assert solved.result.stopped and solved.result.iterations_run == 2 and solved.metrics is None
-    assert not (tmp_path / "out").exists()
     whole = solve_scene_dir(scene_dir, tmp_path / "whole", SolveRequest(SolveOptions(iterations=3, dfd_refine=True)))
     assert not whole.result.stopped and (tmp_path / "whole" / "depth.npy").is_file()
+    hypotheses = whole.result.prior["cost_volume"]["hypotheses"]
+    options = SolveOptions(iterations=50, dfd_refine=True, early_stop_patience=10**6)
+    # Asked before every hypothesis of the cost volume, once after the setup, then before each iteration.
+    for stop_at, iterations_run in ((5, 0), (hypotheses + 4, 2)):
+        asked: list[bool] = []
+
+        def should_stop(stop_at: int = stop_at, asked: list[bool] = asked) -> bool:
+            asked.append(True)
+            return len(asked) >= stop_at
+
+        out = tmp_path / f"out-{stop_at}"
+        solved = solve_scene_dir(scene_dir, out, SolveRequest(options), should_stop=should_stop)
+        assert solved.result.stopped and solved.result.iterations_run == iterations_run and solved.metrics is None
+        assert len(asked) == stop_at and not out.exists()
 
 
 def test_frame_selection():
@@ -327,10 +331,12 @@ def test_priors_on_shared_components_keep_their_own_scheduler(tmp_path):
     assert components.scheduler.num_inference_steps is None and dict(components.scheduler.config) == shared_config
 
 
-def test_the_solve_step_compiles_to_one_graph_with_the_eager_gradients():
-    """``torch.compile`` traces an iteration's differentiable part — the affine map, every frame's render, the
-    loss — as one graph (fullgraph: no break, no host read) whose loss and (a, b) gradients are the eager ones.
-    aot_eager runs AOT autograd's traced backward without generating code (the GPU bench compiles for real)."""
+@pytest.mark.parametrize("aif_blur", ["pinhole", "model"])
+def test_the_solve_step_compiles_to_one_graph_with_the_eager_gradients(aif_blur):
+    """``torch.compile`` traces an iteration's differentiable part — the affine map, every frame's residual (the
+    cross-convolution one when the AIF's blur is modelled), the loss — as one graph (fullgraph: no break, no host
+    read) whose loss and (a, b) gradients are the eager ones. aot_eager runs AOT autograd's traced backward without
+    generating code (the GPU bench compiles for real)."""
     import warnings
 
     from depth_server.solve import AffineDepth, ForwardModel, _border_mask
@@ -338,14 +344,14 @@ def test_the_solve_step_compiles_to_one_graph_with_the_eager_gradients():
     aif = texture(32, 48)
     depth = slanted_plane(32, 48, 1.2, 2.0)
     frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0), weight=0.5)]
-    model = ForwardModel(_tensor(aif), frames, _border_mask((32, 48), 3, torch.device("cpu")), SolveOptions())
+    mask = _border_mask((32, 48), 3, torch.device("cpu"))
+    model = ForwardModel(_tensor(aif), frames, mask, SolveOptions(), LENS.at(22.0) if aif_blur == "model" else None)
     mapping = AffineDepth(1.49, 3.5, 5e-3, torch.device("cpu"))
     relative = OraclePrior(depth).relative
-    _, max_cocs, _ = model.windows(mapping(relative))
+    max_cocs, _ = model.windows(mapping(relative))
 
     def step(relative: torch.Tensor) -> torch.Tensor:
-        seen = [mapping(relative)] * len(frames)
-        return model.loss(model.render(seen, max_cocs))
+        return model.loss(model.residuals(mapping(relative), max_cocs))
 
     torch._dynamo.reset()
     with warnings.catch_warnings():
@@ -359,3 +365,44 @@ def test_the_solve_step_compiles_to_one_graph_with_the_eager_gradients():
     for g, w in zip(got_grads, want_grads, strict=True):
         torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-9)
     torch._dynamo.reset()
+
+
+def test_the_cross_convolution_data_term_vanishes_at_the_true_depth_and_has_float64_gradients():
+    """With the AIF's own blur modelled, the data term of a plane rendered by the simulator (AIF at f/22 and f/8,
+    both defocused) is zero at its depth inside the border, larger away from it; its gradient in depth passes a
+    float64 gradcheck, and so does the kernel energy that normalises it."""
+    from depth_server.optics.cross_residual import kernel_energy
+    from depth_server.solve import ForwardModel, _border_mask
+
+    aif_lens, lens = LENS.at(22.0), LENS.at(8.0)
+    sharp = texture(40, 48).astype(np.float64)
+    plane = np.full((40, 48), 2.1)
+    image = lambda n: _tensor(blur(sharp, plane, n).astype(np.float64))  # noqa: E731
+    frames = [BlurredFrame(image(8.0), lens)]
+    mask = _border_mask((40, 48), 10, torch.device("cpu"))
+    model = ForwardModel(image(22.0), frames, mask, SolveOptions(), aif_lens)
+    losses = {d: float(model.evaluate(torch.full((1, 1, 40, 48), d, dtype=torch.float64))[1]) for d in (1.9, 2.1, 2.3)}
+    scale = float((frames[0].image ** 2).mean())
+    assert losses[2.1] < 1e-12 * scale < losses[1.9] and losses[2.1] < losses[2.3]
+
+    depth = (2.1 + 0.2 * torch.rand(1, 1, 12, 14, dtype=torch.float64)).requires_grad_()
+    small = ForwardModel(image(22.0)[..., :12, :14], [BlurredFrame(image(8.0)[..., :12, :14], lens)],
+                         torch.ones(1, 1, 12, 14, dtype=torch.float64), SolveOptions(), aif_lens)  # fmt: skip
+    max_cocs, _ = small.windows(depth.detach())
+    assert torch.autograd.gradcheck(lambda d: small.residuals(d, max_cocs)[0], (depth,), atol=1e-6)
+    coc = (0.3 + 7 * torch.rand(20, dtype=torch.float64)).requires_grad_()
+    assert torch.autograd.gradcheck(lambda c: kernel_energy("disc", c, 8.0), (coc,))
+
+
+def test_confidence_is_zero_where_blur_cannot_tell_depth():
+    """The widest frame's CoC below a pixel (a delta PSF) or within a hair of its value at infinity: no depth cue,
+    whatever the cost curve says; from half a pixel beyond either, full."""
+    from depth_server.solve import identifiable
+
+    lens = LENS.at(8.0)  # 32 µm: CoC 13 px at infinity
+    frames = [BlurredFrame(torch.zeros(1, 3, 1, 5), lens), BlurredFrame(torch.zeros(1, 3, 1, 5), LENS.at(11.0))]
+    k, focus = lens.coc_scale_px, lens.focus_distance_m
+    coc = torch.tensor([0.5, 1.0, 1.25, 3.0, k - 0.1], dtype=torch.float64)
+    depth = focus / (1.0 - coc / k)  # far side
+    got = identifiable(depth.reshape(1, 1, 1, 5), frames)[0, 0, 0]
+    torch.testing.assert_close(got, torch.tensor([0.0, 0.0, 0.5, 1.0, 0.2], dtype=torch.float64))
