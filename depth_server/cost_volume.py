@@ -201,7 +201,8 @@ def separable_median(x: torch.Tensor, window: int) -> torch.Tensor:
 def cost_volume_depth(estimate: CostVolumeResult, median_px: int = MEDIAN_PX) -> torch.Tensor:
     """The estimator's inverse depth (1/m, [1, 1, H, W]): unconfident pixels filled from their neighbours, then
     a ``median_px`` separable median, which removes wrong minima (isolated or in patches of a few pixels), averages
-    the noise of the rest and keeps edges."""
+    the noise of the rest and keeps edges (the default: the best window on the benchmark frames; a larger one
+    quiets smooth surfaces further)."""
     filled = fill_unconfident(estimate.inverse_depth, estimate.confidence)
     return separable_median(filled, median_px) if median_px > 1 else filled
 
@@ -317,8 +318,8 @@ def cost_volume(
         return torch.stack(out)
 
     def scaled_residuals(k: int) -> list[torch.Tensor]:
-        """Each frame's residual [1, C, H, W] at hypothesis ``k`` times both kernels' weight sums, S_b·S_aif·r
-        (float64): within a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c)."""
+        """Each frame's residual [1, C, H, W] at hypothesis ``k`` times both kernels' weight sums, S_b·S_aif·r: within
+        a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c)."""
         h_aif, s_aif = psf_kernels(kernel, coc_of(aif_lens, u[k : k + 1]), reach)
         aif_spectrum = residual.symmetric_spectra(h_aif)[0]
         out = []

@@ -237,7 +237,8 @@ def estimate_depth(
         should_stop=should_stop,
     )
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
-    return DefocusEstimate(volume, 1.0 / cost_volume_depth(volume).clamp(1.0 / hi, 1.0 / lo), (lo, hi))
+    depth = 1.0 / cost_volume_depth(volume, options.dfd_median_px).clamp(1.0 / hi, 1.0 / lo)
+    return DefocusEstimate(volume, depth, (lo, hi))
 
 
 def fit_affine(mapping: AffineDepth, relative: torch.Tensor, depth_m: torch.Tensor, confidence: torch.Tensor) -> None:
