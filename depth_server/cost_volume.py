@@ -100,9 +100,10 @@ def inverse_depth_hypotheses(
     """Inverse depths between the focus distance and infinity on the far side (or the user's bounds), between
     the bounds and the focus distance on the near side.
 
-    Every kink of ``psf`` (:meth:`RadialPSF.kinks_px`) for any of ``lenses`` (every kernel the residual uses) is a
-    hypothesis, so that between two breaks each kernel is smooth in 1/d; in between, hypotheses are evenly
-    spaced so that no lens's CoC moves by more than ``step_px`` from one to the next, two steps at least."""
+    Every kink of ``psf`` (:meth:`RadialPSF.kinks_px`, up to KINK_LIMIT_PX) for any of ``lenses`` (every kernel the
+    residual uses) is a hypothesis, so that between two breaks each kernel is smooth in 1/d; in between,
+    hypotheses are evenly spaced so that no lens's CoC moves by more than ``step_px`` from one to the next, two
+    steps at least — ``step_px`` grown by quarters where that would take more than MAX_HYPOTHESES."""
     focus = lenses[0].focus_distance_m
     if side == "far":
         lo_d = focus if near_m is None else max(near_m, focus)
@@ -125,15 +126,22 @@ def inverse_depth_hypotheses(
                     edges.add(u)
     ordered = sorted(edges)
     scale = max(lens.coc_scale_px for lens in lenses) * focus  # |dc/du| = k·F
-    steps = [max(math.ceil((b - a) * scale / step_px), 2) for a, b in itertools.pairwise(ordered)]
+
+    def split(step: float) -> list[int]:
+        return [max(math.ceil((b - a) * scale / step), 2) for a, b in itertools.pairwise(ordered)]
+
+    steps = split(step_px)
+    while sum(steps) + 1 > MAX_HYPOTHESES and 2 * len(steps) + 1 <= MAX_HYPOTHESES:
+        step_px *= 1.25  # wide CoCs: coarser between kinks (the interpolation there is exact for the disc)
+        steps = split(step_px)
+    if sum(steps) + 1 > MAX_HYPOTHESES:
+        raise InputError(
+            f"the depth range holds {len(steps) - 1} kinks of the PSF, more than {MAX_HYPOTHESES // 2 - 1} hypotheses "
+            "can follow: narrow it (dfd_near_m, dfd_far_m) or solve at a lower resolution"
+        )
     while sum(steps) < 15:  # at least 16 hypotheses: split the widest steps further
         widest = max(range(len(steps)), key=lambda n: (ordered[n + 1] - ordered[n]) / steps[n])
         steps[widest] += 1
-    if sum(steps) + 1 > MAX_HYPOTHESES:
-        raise InputError(
-            f"the depth range needs {sum(steps) + 1} hypotheses at {step_px} px of CoC, more than {MAX_HYPOTHESES}: "
-            "narrow it (dfd_near_m, dfd_far_m) or solve at a lower resolution"
-        )
     pieces = [
         torch.linspace(a, b, n + 1, dtype=torch.float64)[:-1]
         for (a, b), n in zip(itertools.pairwise(ordered), steps, strict=True)

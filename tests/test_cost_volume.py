@@ -70,8 +70,9 @@ def test_hypotheses_hold_every_kink_are_even_between_them_fine_enough_and_bounde
         inverse_depth_hypotheses(lenses, "far", 0.3, 0.6)
     with pytest.raises(ValueError, match=r"holds nothing before the focus distance 0.8 m"):
         inverse_depth_hypotheses(lenses, "near", 1.0, 2.0)
-    with pytest.raises(ValueError, match=r"more than 256: narrow it \(dfd_near_m, dfd_far_m\)"):
-        inverse_depth_hypotheses(lenses, "far", None, None, step_px=0.01)
+    fine = inverse_depth_hypotheses(lenses, "far", None, None, step_px=0.01, psf=DiscPSF())  # too many: coarser,
+    assert 200 < len(fine) <= 256  # every kink kept
+    torch.testing.assert_close(fine.inverse_depth[sorted(fine.breaks)], u[breaks], rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("aif_blur", ["model", "pinhole"])
