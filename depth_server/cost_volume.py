@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from depth_server.optics.coc import coc_diameter_px
-from depth_server.optics.cross_residual import CrossResidual
+from depth_server.optics.cross_residual import CrossResidual, noise_energy
 from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
 
 AGGREGATIONS = ("guided", "box")
@@ -321,8 +321,7 @@ def cost_volume(
         out = []
         for lens, share in zip(lenses, shares, strict=True):
             h_b, s_b = psf_kernels(kernel, coc_of(lens, inverse), reach)
-            energy = (h_b**2).sum(dim=(-2, -1)) + (h_aif**2).sum(dim=(-2, -1))
-            out.append(share / ((s_b * s_aif) ** 2 * energy))
+            out.append(share / ((s_b * s_aif) ** 2 * noise_energy(h_b, h_aif)))
         return torch.stack(out)
 
     def scaled_residuals(k: int) -> list[torch.Tensor]:
@@ -337,11 +336,11 @@ def cost_volume(
             out.append(r * float(s_b * s_aif))
         return out
 
-    def combined(pairs: list[tuple[torch.Tensor, torch.Tensor]], inverse: float) -> torch.Tensor:
-        """Σ_j ρ_j·mean_c(a_j·b_j) [1, 1, H, W] over the frames j, ρ_j = frame j's noise weight over frame 0's at
-        ``inverse``. Every frame's CoC is a fixed multiple of frame 0's, so ρ_j barely changes along a piece: the
-        frames are summed before aggregation, and only frame 0's weight is followed exactly along the curve."""
-        weights = noise_weights(torch.tensor([inverse], dtype=torch.float64))[:, 0]
+    def combined(pairs: list[tuple[torch.Tensor, torch.Tensor]], weights: torch.Tensor) -> torch.Tensor:
+        """Σ_j ρ_j·mean_c(a_j·b_j) [1, 1, H, W] over the frames j, ρ_j = frame j's noise weight (``weights`` [F], of
+        :func:`noise_weights` where a and b lie) over frame 0's. Every frame's CoC is a fixed multiple of frame 0's,
+        so ρ_j barely changes along a piece: the frames are summed before aggregation, and only frame 0's weight is
+        followed exactly along the curve."""
         ratios = (weights / weights[0]).tolist()
         return sum(ratio * (a * b).mean(dim=1, keepdim=True) for ratio, (a, b) in zip(ratios, pairs, strict=True))
 
@@ -354,21 +353,24 @@ def cost_volume(
     recent: list[list[torch.Tensor]] = []  # the scaled residuals of the last two hypotheses, per frame
     squares: list[torch.Tensor] = []  # the aggregated squares of the last three [1, 1, H, W], and the products of
     crossed: list[torch.Tensor] = []  # neighbours one and two hypotheses apart (of the last two)
-    previous_cost = None
+    previous_cost = previous_weights = None
     for k in range(n):
         if should_stop is not None and should_stop():
             raise Stopped(f"stopped at hypothesis {k} of {n}")
         current = scaled_residuals(k)
-        products = [combined([(r, r) for r in current], float(u[k]))]
+        weights_k = noise_weights(u[k : k + 1])[:, 0]
+        products = [combined([(r, r) for r in current], weights_k)]
         if recent:
-            products.append(combined(list(zip(recent[-1], current, strict=True)), float(u[k - 1] + u[k]) / 2))
+            midway = noise_weights((u[k - 1 : k] + u[k : k + 1]) / 2)[:, 0]
+            products.append(combined(list(zip(recent[-1], current, strict=True)), midway))
         if len(recent) == 2:
-            products.append(combined(list(zip(recent[-2], current, strict=True)), float(u[k - 1])))
+            products.append(combined(list(zip(recent[-2], current, strict=True)), previous_weights))
         aggregated = aggregate(torch.cat(products, dim=1))
         recent = [*recent[-1:], current]
         squares = [*squares[-2:], aggregated[:, :1]]
         crossed = [*crossed[-1:], aggregated[:, 1:]]
-        cost = float(noise_weights(u[k : k + 1])[0, 0]) * squares[-1]
+        cost = float(weights_k[0]) * squares[-1]
+        previous_weights = weights_k
 
         if k >= 2 and k - 1 not in hypotheses.breaks:
             # (k−2, k−1, k) lie in one piece: they interpolate its segment [k−1, k], and [k−2, k−1] too when that is

@@ -190,8 +190,8 @@ IDENTIFIABLE_PX = 0.5
 def identifiable(depth_m: torch.Tensor, frames: Sequence[BlurredFrame]) -> torch.Tensor:
     """[1, 1, H, W] in [0, 1]: whether blur can tell depth here at all. The disc PSF is a delta below a CoC of one
     pixel, and beyond the focus distance the CoC tends to its value at infinity: with c the widest frame's CoC at
-    each depth, 0 where c ≤ 1 px or c is within 0 px of that limit, 1 from IDENTIFIABLE_PX beyond either, linear
-    in between."""
+    each depth, 0 where c ≤ 1 px or c has reached that limit, 1 from IDENTIFIABLE_PX away from either, linear in
+    between."""
     widest = max((f.lens for f in frames), key=lambda lens: lens.coc_scale_px)
     coc = coc_diameter_px(depth_m, widest)
     rising = ((coc - 1.0) / IDENTIFIABLE_PX).clamp(0.0, 1.0)
@@ -293,19 +293,19 @@ class ForwardModel:
         """Every frame's residual [1, C, H, W] at the depths [1, 1, H, W], with the windows of :meth:`windows`;
         InputError (from :func:`render_trusted`) for a depth gone non-finite."""
         o = self.options
+        frame_cocs = max_cocs[: len(self.frames)]
+        if self.aif_lens is not None:
+            aif_coc, top = max_cocs[-1], max(max_cocs)
+            aif_energy = kernel_energy(o.psf, coc_diameter_px(depth_m, self.aif_lens), top)
         out = []
-        for f, max_coc in zip(self.frames, max_cocs, strict=False):
+        for f, max_coc in zip(self.frames, frame_cocs, strict=True):
             rendered = render_trusted(self.aif, depth_m, f.lens, psf=o.psf, max_window=o.max_window, max_coc_px=max_coc)
             if self.aif_lens is None:
                 out.append(rendered - f.image)
                 continue
-            aif_coc = max_cocs[-1]
             seen = render_trusted(f.image, depth_m, self.aif_lens, psf=o.psf, max_window=o.max_window,
                                   max_coc_px=aif_coc)  # fmt: skip
-            top = max(max_coc, aif_coc)
-            noise = kernel_energy(o.psf, coc_diameter_px(depth_m, f.lens), top) + kernel_energy(
-                o.psf, coc_diameter_px(depth_m, self.aif_lens), top
-            )
+            noise = kernel_energy(o.psf, coc_diameter_px(depth_m, f.lens), top) + aif_energy
             out.append((rendered - seen) / noise.sqrt())
         return out
 

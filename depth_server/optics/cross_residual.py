@@ -36,9 +36,10 @@ def fast_size(n: int) -> int:
         m += 1
 
 
-def noise_energy(kernel_blurred: torch.Tensor, kernel_aif: torch.Tensor) -> float:
-    """‖h_b‖² + ‖h_aif‖² of two normalised kernels: the residual's noise variance over the images' σ²."""
-    return float((kernel_blurred.double() ** 2).sum() + (kernel_aif.double() ** 2).sum())
+def noise_energy(kernel_blurred: torch.Tensor, kernel_aif: torch.Tensor) -> torch.Tensor:
+    """‖h_b‖² + ‖h_aif‖² of normalised kernels [..., K, K] (float64, one per leading index): the residual's noise
+    variance over the images' σ²."""
+    return (kernel_blurred.double() ** 2).sum(dim=(-2, -1)) + (kernel_aif.double() ** 2).sum(dim=(-2, -1))
 
 
 ENERGY_STEP_PX = 0.01
