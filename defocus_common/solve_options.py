@@ -133,7 +133,7 @@ class SolveOptions:
     dfd_aggregation: str = option("box", "prior none: how the cost volume aggregates costs", choices=AGGREGATIONS)
     dfd_median_px: int = option(
         41, "prior none: the separable median over the cost volume's depth, odd (larger: quieter surfaces, softer "
-        "depth edges; 121 on a plane)", unit="px", minimum=1, odd=True,
+        "depth edges; 121 on a plane)", unit="px", minimum=1, maximum=161, odd=True,
     )  # fmt: skip
     dfd_refine: bool = option(
         False, "prior none: refine the cost volume's depth through the scatter model (iterations steps)"
