@@ -2,19 +2,18 @@
 
 Each frame (the shipped TUM frame, ../shared/data/sun3d, ../shared/data/open3d_rgbd) is captured by the
 simulated rig exactly as `capture-agent simulate` does (thin-lens renders, sensor noise, DNG files,
-RAW decoding) at f/22 + f/8 + f/4 (or ``--f-numbers``), focus 0.8 m, 50 mm, and solved as
-`depth-server solve --prior none --blurred all` would. Scored against the frame's own depth in the AIF
-view (measured pixels, a 16 px border left out), in one run:
+RAW decoding) at f/22 + f/8 + f/4 (simulate's default; or ``--f-numbers``), focus 0.8 m, 50 mm, and solved as
+`depth-server solve` would with no flags and with the alternatives (:data:`VARIANTS`: the classic cost volume
+with the AIF taken as sharp, one frame, a wider median, refinement). Scored against the frame's own depth in
+the AIF view (measured pixels, a 16 px border left out), in one run, beside the flat plane at the ground truth's
+median depth (the trivial baseline); then how far the default is from the best configuration, and the time of
+each solve and its peak memory (RSS above the start). Then the time of the default solve against image size
+and largest CoC (the TUM frame resampled, simulated at a pitch that gives it).
 
-    flat plane at the ground truth's median depth     (the trivial baseline)
-    cost volume, AIF blur ignored                      (the simplest classic method, the paper's model)
-    cost volume, AIF blur modelled                     (the default solve of prior none)
-    cost volume, then --dfd-refine                     (refinement through the exact scatter model)
-
-and the time of each solve and its peak memory (RSS above the start). Then the time of the default
-solve against image size and largest CoC (the TUM frame resampled, simulated at a pitch that gives it).
+``--brackets`` compares brackets instead (the default solve of each): which to shoot at a working pitch.
 
     python -m bench.dfd_bench [--pitch-um 40] [--f-numbers 22,8] [--iterations 200]   # from the repository root
+    python -m bench.dfd_bench --pitch-um 12.82 --brackets '22,8;22,16;22,11,8'   # init-rig's rig at half its sensor
 """
 
 from __future__ import annotations
@@ -36,7 +35,7 @@ from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_
 from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.evaluation.metrics import depth_metrics
-from depth_server.scene_solve import solve_scene
+from depth_server.scene_solve import classic_options, solve_scene
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BORDER = 16
@@ -83,37 +82,50 @@ def row(name: str, values: dict[str, float]) -> str:
     return f"| {name} | {cells} |"
 
 
+VARIANTS = {
+    "the default (no flags)": SolveRequest(),
+    "classic DfD (the report's baseline)": SolveRequest(classic_options(SolveOptions())),
+    "--aif-blur ignore": SolveRequest(SolveOptions(aif_blur="ignore")),
+    "--blurred 8 (one frame)": SolveRequest(blurred=(8.0,)),
+    "--dfd-median-px 121": SolveRequest(SolveOptions(dfd_median_px=121)),
+}
+"""The configurations solved on every frame: what a user gets with no flags, and the alternatives."""
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--pitch-um", type=float, help="working pixel pitch in µm (default f / fx, as the demo)")
+    parser.add_argument("--pitch-um", type=float, help="working pixel pitch in µm (default f / fx, as simulate's)")
     parser.add_argument(
         "--iterations", type=int, default=200, help="refinement iterations of the --dfd-refine row (0: no such row)"
     )
     parser.add_argument("--skip-timing", action="store_true", help="leave out the time against image size")
-    parser.add_argument("--f-numbers", default="22,8,4", help="the bracket, AIF first (default 22,8,4)")
+    parser.add_argument(
+        "--f-numbers", default="22,8,4", help="the bracket, AIF first (default 22,8,4: simulate's, at its pitch)"
+    )
+    parser.add_argument(
+        "--brackets", help="instead: the default solve of each bracket, e.g. '22,8;22,16' (which bracket to shoot)"
+    )
     args = parser.parse_args()
     pitch = None if args.pitch_um is None else args.pitch_um * 1e-6
+    if args.brackets:
+        brackets([tuple(float(n) for n in b.split(",")) for b in args.brackets.split(";")], pitch)
+        return
     f_numbers = tuple(float(n) for n in args.f_numbers.split(","))
+    variants = dict(VARIANTS)
+    if 8.0 not in f_numbers[1:]:
+        del variants["--blurred 8 (one frame)"]
+    if args.iterations > 0:
+        variants["--dfd-refine"] = SolveRequest(SolveOptions(iterations=args.iterations, dfd_refine=True))
     with tempfile.TemporaryDirectory() as tmp:
         for name, scene in frames().items():
-            folder = capture(scene, Path(tmp) / name, pitch, f_numbers)
-            data = read_scene(folder)
-            valid = scene.measured
-            flat = np.full(scene.depth_m.shape, float(np.median(scene.depth_m[valid])), np.float32)
-            results = {"flat plane at the ground truth's median": score(flat, scene)}
-            variants = {
-                "cost volume, AIF blur ignore": SolveOptions(aif_blur="ignore"),
-                "cost volume, AIF blur model (default)": SolveOptions(),
-            }
-            if args.iterations > 0:
-                variants["cost volume, then --dfd-refine"] = SolveOptions(iterations=args.iterations, dfd_refine=True)
-            for label, options in variants.items():
+            data = read_scene(capture(scene, Path(tmp) / name, pitch, f_numbers))
+            results = {"flat plane at the ground truth's median": score(flat_plane(scene), scene)}
+            for label, request in variants.items():
                 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
                 start = time.perf_counter()
-                solved = solve_scene(data, SolveRequest(options, prior="none", blurred="all"))
+                result = solve_scene(data, request).result
                 seconds = time.perf_counter() - start
                 peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
-                result = solved.result
                 results[label] = score(result.depth_m, scene)
                 cv = result.prior["cost_volume"]
                 print(
@@ -122,14 +134,44 @@ def main() -> None:
                     f"peak RSS growth {max(peak_mb, 0):.0f} MB"
                 )
             h, w = scene.depth_m.shape
+            valid = scene.measured
             print(f"\n{name} ({w}×{h}, depth {np.percentile(scene.depth_m[valid], 1):.2f}–"
                   f"{np.percentile(scene.depth_m[valid], 99):.2f} m)\n")  # fmt: skip
             print("| estimate | AbsRel | RMSE (m) | δ1 | median ratio |\n| --- | --- | --- | --- | --- |")
             for label, values in results.items():
                 print(row(label, values))
-            print()
+            solved = {k: v for k, v in results.items() if k in variants}
+            best = min(solved, key=lambda k: solved[k]["AbsRel"])
+            default = solved["the default (no flags)"]["AbsRel"]
+            excess = default / solved[best]["AbsRel"] - 1
+            print(f"\nbest: {best}; the default's AbsRel is {excess:+.1%} from the best "
+                  f"({'within' if excess <= 0.05 else 'NOT within'} 5 %)\n")  # fmt: skip
     if not args.skip_timing:
         timing([(640, 480), (1126, 750)], 15.0)
+
+
+def flat_plane(scene: SimScene) -> np.ndarray:
+    """The trivial baseline: a plane at the ground truth's median depth."""
+    return np.full(scene.depth_m.shape, float(np.median(scene.depth_m[scene.measured])), np.float32)
+
+
+def brackets(candidates: list[tuple[float, ...]], pitch_m: float | None) -> None:
+    """AbsRel of the default solve of each bracket on each frame, beside the flat plane's: the bracket to shoot
+    at a working pitch (init-rig's is chosen so, at the pitch its rig.toml describes)."""
+    names = list(frames())
+    print("| bracket | " + " | ".join(names) + " | mean |\n|" + " --- |" * (len(names) + 2))
+    scenes = frames()
+    flat = [score(flat_plane(scenes[n]), scenes[n])["AbsRel"] for n in names]
+    print("| flat plane | " + " | ".join(f"{v:.3f}" for v in flat) + f" | {np.mean(flat):.3f} |")
+    with tempfile.TemporaryDirectory() as tmp:
+        for bracket in candidates:
+            values = []
+            for name in names:
+                folder = Path(tmp) / f"{name}-{'-'.join(f'{n:g}' for n in bracket)}"
+                data = read_scene(capture(scenes[name], folder, pitch_m, bracket))
+                values.append(score(solve_scene(data, SolveRequest()).result.depth_m, scenes[name])["AbsRel"])
+            label = ", ".join(f"f/{n:g}" for n in bracket)
+            print(f"| {label} | " + " | ".join(f"{v:.3f}" for v in values) + f" | {np.mean(values):.3f} |", flush=True)
 
 
 def timing(sizes: list[tuple[int, int]], max_coc_px: float) -> None:

@@ -25,7 +25,8 @@ from capture_agent.sim.rig import simulated_rig
 from capture_agent.sim.scene import sample_sim_scene
 from capture_agent.spool import Spool, upload_pending
 from defocus_common.errors import InputError
-from defocus_common.solve_options import SolveOptions, SolveRequest
+from defocus_common.results import score_lines
+from defocus_common.solve_options import COST_VOLUME_STAGE, SolveOptions, SolveRequest
 
 DEMO_BRACKET = BracketConfig(iso=100.0, f_numbers=(22.0, 8.0, 4.0), base_f_number=22.0, base_exposure_s=0.25,
                              working_resolution=None)  # fmt: skip
@@ -78,9 +79,8 @@ def run_demo(
         report = capture_scene(camera, depth, settings, spool, "demo", progress=progress)
         for warning in report.warnings:
             say(f"warning: {warning}")
-        # Both blurred frames, jointly: at 1.5–3.5 m, far beyond the 0.8 m focus, f/4 adds the stronger cue.
         request = SolveRequest(
-            prior="marigold-lcm" if marigold else "none", options=SolveOptions(iterations=iterations), blurred="all"
+            prior="marigold-lcm" if marigold else "none", options=SolveOptions(iterations=iterations)
         )
         with DepthClient(server.target) as client:
             sent = upload_pending(
@@ -93,7 +93,8 @@ def run_demo(
             job = client.submit(scene_id, request)
             for event in client.watch(job):
                 if progress is not None and event.HasField("progress"):
-                    progress("solve", event.progress.iteration, iterations)
+                    p = event.progress
+                    progress(p.stage if p.stage == COST_VOLUME_STAGE else "solve", p.iteration, p.iterations)
             result = folder / "result"
             metadata = client.result(job, result)
         server.kill(signal.SIGTERM)
@@ -104,6 +105,7 @@ def run_demo(
 def main_demo(args) -> int:
     """``capture-agent demo``: run, print the metrics and where the report is."""
     import json
+    import sys
 
     from defocus_common.progress import Bars
 
@@ -121,8 +123,9 @@ def main_demo(args) -> int:
         print(json.dumps(doc, indent=2))
         return 0
     if run.metrics_json:
-        m = json.loads(run.metrics_json)
-        print(f"vs the simulated RealSense ({m['view']} view, {m['valid_pixels']} px): RMSE {m['rmse_m']:.3f} m, "
-              f"AbsRel {m['abs_rel']:.3f}, δ1 {m['delta1']:.3f}")  # fmt: skip
+        lines, warnings = score_lines(json.loads(run.metrics_json))
+        print("\n".join(lines))
+        for warning in warnings:
+            print(f"warning: {warning}", file=sys.stderr)
     print(f"report: {run.report}")
     return 0

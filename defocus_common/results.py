@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import Any
 
 RESULT_FILES = (
     "depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "solve.json", "metrics.json", "points.ply",
@@ -28,3 +29,15 @@ def result_paths(folder: Path) -> list[Path]:
 def is_result_name(name: str) -> bool:
     """A plain file name a result may carry (no folder, not hidden)."""
     return bool(_NAME.fullmatch(name))
+
+
+def _scores(doc: dict[str, Any]) -> str:
+    return f"AbsRel {doc['abs_rel']:.3f}, RMSE {doc['rmse_m']:.3f} m, δ1 {doc['delta1']:.3f}"
+
+
+def score_lines(metrics: dict[str, Any]) -> tuple[list[str], list[str]]:
+    """What a person reads at the end of a scored solve, from metrics.json's content: the prediction's scores
+    beside each baseline's (same pixels, same view), and the warnings (each one line)."""
+    lines = [f"vs RealSense ({metrics['valid_pixels']} px, {metrics['view']} view): {_scores(metrics)}"]
+    lines += [f"  {name}: {_scores(b)}" for name, b in metrics.get("baselines", {}).items()]
+    return lines, list(metrics.get("warnings", []))

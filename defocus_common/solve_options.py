@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -164,7 +165,8 @@ class SolveRequest:
         prior: ``"none"`` or ``"marigold-lcm"``.
         marigold: Marigold-LCM weights (local folder or hub id), for offline solves; the service uses its own.
         processing_resolution: Marigold's long edge; None = the checkpoint's default.
-        blurred: f-numbers of the blurred frames to fit, ``"all"``, or None (the one nearest f/8).
+        blurred: f-numbers of the blurred frames to fit, or ``"all"`` (every blurred frame of the bracket: the
+            default, the best on ``bench/dfd_bench.py``; one frame alone loses to a flat plane there).
         blurred_weights: loss weight per selected blurred frame (None = equal).
         eval_range_m: valid reference depths for the metrics.
     """
@@ -173,20 +175,25 @@ class SolveRequest:
     prior: str = "none"
     marigold: str | None = None
     processing_resolution: int | None = None
-    blurred: tuple[float, ...] | str | None = None
+    blurred: tuple[float, ...] | str = "all"
     blurred_weights: tuple[float, ...] | None = None
     eval_range_m: tuple[float, float] = EVAL_RANGE_M
 
     def __post_init__(self) -> None:
         if self.prior not in PRIORS:
             raise InputError(f"prior must be one of {PRIORS}, got {self.prior!r}")
-        if isinstance(self.blurred, str) and self.blurred != "all":
+        if (isinstance(self.blurred, str) and self.blurred != "all") or not self.blurred:
             raise InputError(f"blurred must be f-numbers or 'all', got {self.blurred!r}")
         if self.processing_resolution is not None and self.processing_resolution < 8:
             raise InputError(f"processing_resolution must be ≥ 8, got {self.processing_resolution}")
         lo, hi = self.eval_range_m
         if not (0 <= lo < hi):
             raise InputError(f"eval range must satisfy 0 ≤ min < max, got {lo} and {hi}")
+
+    @property
+    def iterations(self) -> int:
+        """The optimiser iterations this request runs at most (:func:`planned_iterations`)."""
+        return planned_iterations(self.options, self.prior == "none")
 
     def frames_of(self, info: SceneInfo) -> tuple[list[FrameInfo], list[float]]:
         """The blurred frames of ``info`` this request fits, and their loss weights. ValueError names what
@@ -198,18 +205,24 @@ class SolveRequest:
         return frames, list(weights) if weights is not None else [1.0] * len(frames)
 
 
-PAPER_BEST_F_NUMBER = 8.0
-"""The blurred frame fitted by default is the one nearest this f-number (in stops)."""
+COST_VOLUME_STAGE = "cost volume"
+"""The stage of a solve that scores inverse-depth hypotheses (its steps: hypotheses)."""
+ITERATIONS_STAGE = "iterations"
+"""The stage of a solve that runs the optimiser (its steps: iterations, of the refinement or of Marigold's)."""
 
 
-def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str | None) -> list[FrameInfo]:
-    """The blurred frames to fit: ``None`` — the one nearest f/8 (the paper's best); ``"all"``; or by f-number."""
+def planned_iterations(options: SolveOptions, weight_free: bool) -> int:
+    """The optimiser iterations a solve runs at most: none for the weight-free depth unless ``dfd_refine``
+    (its cost volume is the answer), else ``options.iterations`` (fewer where the loss reaches its plateau)."""
+    return 0 if weight_free and not options.dfd_refine else options.iterations
+
+
+def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str) -> list[FrameInfo]:
+    """The blurred frames to fit: ``"all"``, or those at the given f-numbers."""
     blurred = list(info.blurred)
     if not blurred:
         raise InputError("the scene has no blurred frame: it needs one besides the aif frame")
     have = ", ".join(f"f/{f.f_number:g}" for f in blurred)
-    if f_numbers is None:
-        return [min(blurred, key=lambda f: (abs(math.log(f.f_number / PAPER_BEST_F_NUMBER)), f.f_number))]
     if f_numbers == "all":
         return blurred
     chosen = []
@@ -236,12 +249,13 @@ def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool 
     group.add_argument(
         "--blurred",
         type=_blurred,
-        help="f-numbers of the blurred frames to fit, e.g. 8,4, or all (default: nearest f/8)",
+        default="all",
+        help="f-numbers of the blurred frames to fit, e.g. 8, or all (default: all, every blurred frame)",
     )
     group.add_argument("--blurred-weights", type=numbers, help="loss weight per blurred frame, e.g. 1,0.5")
     for f in fields(SolveOptions):
         spec: Spec = f.metadata["spec"]
-        flag = spec.flag or "--" + f.name.replace("_", "-")
+        flag = _flag(f.name)
         text = spec.help + (f"; {spec.unit}" if spec.unit else "")
         if spec.kind is bool:
             group.add_argument(flag, dest=f.name, action="store_true", help=text)
@@ -252,10 +266,24 @@ def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool 
     group.add_argument("--eval-max-m", type=float, default=hi, help="metrics: farthest valid reference depth; m")
 
 
+def _flag(name: str) -> str:
+    spec: Spec = SolveOptions.spec(name)
+    return spec.flag or "--" + name.replace("_", "-")
+
+
 def solve_request_from_args(args: argparse.Namespace) -> SolveRequest:
-    """A SolveRequest from arguments declared by :func:`add_solve_arguments`; ValueError names a bad one."""
+    """A SolveRequest from arguments declared by :func:`add_solve_arguments`; ValueError names a bad one by its
+    flag."""
+    try:
+        options = SolveOptions(**{f.name: getattr(args, f.name) for f in fields(SolveOptions)})
+    except InputError as error:
+        # "SolveOptions.x" and the names with an underscore (s_min), which prose never holds, become their flags
+        names = "|".join(f.name for f in fields(SolveOptions) if "_" in f.name)
+        message = re.sub(r"SolveOptions\.(\w+)", lambda m: _flag(m.group(1)), str(error))
+        message = re.sub(rf"(?<![\w-])({names})\b", lambda m: _flag(m.group(1)), message)
+        raise InputError(message) from None
     return SolveRequest(
-        options=SolveOptions(**{f.name: getattr(args, f.name) for f in fields(SolveOptions)}),
+        options=options,
         prior=args.prior,
         marigold=getattr(args, "marigold", None),
         processing_resolution=args.processing_resolution,

@@ -211,7 +211,7 @@ def request_to_proto(request: SolveRequest) -> pb.SolveOptions:
         message.processing_resolution = request.processing_resolution
     if request.blurred == "all":
         message.blurred_all = True
-    elif request.blurred is not None:
+    else:
         message.blurred_f_numbers.extend(request.blurred)
     if request.blurred_weights is not None:
         message.blurred_weights.extend(request.blurred_weights)
@@ -223,7 +223,7 @@ def request_from_proto(message: pb.SolveOptions, marigold: str | None = None) ->
     values = {f.name: getattr(message, f.name) for f in fields(SolveOptions) if message.HasField(f.name)}
     if message.blurred_all and message.blurred_f_numbers:
         raise WireError("options: blurred_all and blurred_f_numbers exclude each other")
-    blurred = "all" if message.blurred_all else (tuple(message.blurred_f_numbers) or None)
+    blurred = tuple(message.blurred_f_numbers) or "all"
     lo, hi = EVAL_RANGE_M
     return SolveRequest(
         options=SolveOptions(**values),

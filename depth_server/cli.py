@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -187,12 +188,16 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 
 def _run_solve(args: argparse.Namespace) -> int:
-    from depth_server.results import solve_scene_dir
+    from defocus_common.results import score_lines
+    from depth_server.results import metrics_doc, solve_scene_dir
 
     request = solve_request_from_args(args)
     bars = Bars()
 
     def progress(p) -> None:
+        if p.loss is None:  # the cost volume's hypotheses
+            bars(p.stage, p.iteration, p.iterations)
+            return
         scale = "" if p.alpha is None else f", α {p.alpha:.3f} β {p.beta:.3f}"
         bars("solve", p.iteration, p.iterations, f"loss {p.loss:.3e}{scale}")
 
@@ -204,8 +209,7 @@ def _run_solve(args: argparse.Namespace) -> int:
     if args.json:
         doc = {"out": str(args.out), "iterations_run": result.iterations_run, "final_loss": result.final_loss,
                "alpha_m": result.alpha, "beta_m": result.beta, "frames": [f.f_number for f in solved.frames],
-               "metrics": None if solved.metrics is None else vars(solved.metrics),
-               "metrics_view": solved.metrics_view, "unscored_reason": solved.unscored_reason,
+               "metrics": metrics_doc(solved), "unscored_reason": solved.unscored_reason,
                "timings": result.timings}  # fmt: skip
         print(json.dumps(doc, indent=2, default=float))
         return 0
@@ -214,7 +218,7 @@ def _run_solve(args: argparse.Namespace) -> int:
         print(f"cost volume: {volume['hypotheses']} inverse-depth hypotheses in {volume['seconds']:.1f} s")
     if result.iterations_run:
         print(
-            f"{result.iterations_run} iterations in {result.timings['solve_s']:.1f} s "
+            f"{result.iterations_run} iterations in {result.timings['iterations_s']:.1f} s "
             f"({result.timings['per_iteration_s']:.3f} s/it), final loss {result.final_loss:.3e}"
         )
     else:
@@ -225,13 +229,12 @@ def _run_solve(args: argparse.Namespace) -> int:
     )
     if result.alpha is not None:
         print(f"alpha {result.alpha:.4f} m, beta {result.beta:.4f} m")
-    if solved.metrics is not None:
-        m = solved.metrics
-        print(
-            f"vs RealSense: RMSE {m.rmse_m:.3f} m, AbsRel {m.abs_rel:.3f}, log10 {m.log10:.3f}, "
-            f"δ1 {m.delta1:.3f}, δ2 {m.delta2:.3f}, δ3 {m.delta3:.3f} "
-            f"({m.valid_pixels} px, in the {solved.metrics_view} view)"
-        )
+    doc = metrics_doc(solved)
+    if doc is not None:
+        lines, warnings = score_lines(doc)
+        print("\n".join(lines))
+        for warning in warnings:
+            print(f"warning: {warning}", file=sys.stderr)
     elif solved.unscored_reason:
         print(f"no metrics: {solved.unscored_reason}")
     print(f"wrote {args.out}/")
@@ -262,6 +265,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cli_args.quiet_grpc_core()
     as_json = getattr(args, "json", False)
+    missing = cli_args.missing_server_extra()
+    if missing is not None:
+        return cli_args.fail(PROG, args.command, missing, as_json)
     try:
         return {"render-sample": _run_render, "solve": _run_solve, "serve": _run_serve}[args.command](args)
     except KeyboardInterrupt:

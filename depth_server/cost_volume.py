@@ -67,7 +67,7 @@ class CostVolumeResult:
     def describe(self) -> dict[str, object]:
         return {
             "hypotheses": self.hypotheses,
-            "bounds_m": [self.bounds_m[0], self.bounds_m[1] if math.isfinite(self.bounds_m[1]) else "inf"],
+            "bounds_m": [self.bounds_m[0], self.bounds_m[1] if math.isfinite(self.bounds_m[1]) else None],  # None: ∞
             "aggregation": self.aggregation,
             "seconds": round(self.seconds, 3),
         }
@@ -274,6 +274,7 @@ def cost_volume(
     guided_eps: float = 1e-4,
     step_px: float = 0.25,
     should_stop: Callable[[], bool] | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> CostVolumeResult:
     """Per-pixel depth from the blurred frames and the AIF (all [1, C, H, W], linear, energy-normalised).
 
@@ -285,6 +286,7 @@ def cost_volume(
         near_m, far_m: depth bounds; None = from the focus distance to infinity (far side).
         aggregation: ``"guided"`` (guided filter, the AIF's luminance as guide) or ``"box"``; ``window`` px.
         should_stop: asked before every hypothesis; True raises :class:`Stopped` (a cancelled job).
+        progress: ``progress(done, hypotheses)`` after every hypothesis.
     """
     if aggregation not in AGGREGATIONS:
         raise InputError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
@@ -397,6 +399,8 @@ def cost_volume(
         best_index = torch.where(better, k, best_index)
         best = torch.where(better, cost, best)
         previous_cost = cost
+        if progress is not None:
+            progress(k + 1, n)
 
     # 3. Each pixel from its best fitting window nearby; depth and confidence.
     lowest, position, best, left, right, second = _best_of_shifted_windows(lowest, position, best, left, right, second)

@@ -42,6 +42,24 @@ def _pyplot():
     return plt
 
 
+UNDER, OVER = "black", "magenta"
+"""The colours of values below and above a map's colour range (:func:`write_map_png`'s ``mark_outside``)."""
+ERROR_SCALE = 0.25
+"""The error map's colour bar spans 0 to this fraction of the depth colour range: the same scale for every report
+of a scene, whatever its errors."""
+
+
+def _outside(values: np.ndarray, lo: float, hi: float) -> str:
+    """A caption's note of the share of valid pixels outside [lo, hi], marked on the map."""
+    valid = np.asarray(values)[np.asarray(values) > 0]
+    if valid.size == 0:
+        return ""
+    below, above = float((valid < lo).mean()), float((valid > hi).mean())
+    parts = [f"{share:.1%} {side} ({colour})" for share, side, colour in
+             ((below, "below", UNDER), (above, "above", OVER)) if share > 0]  # fmt: skip
+    return f"; outside the colour range, marked: {', '.join(parts)}" if parts else ""
+
+
 def write_map_png(
     path: Path,
     values: np.ndarray,
@@ -52,16 +70,24 @@ def write_map_png(
     vmin: float | None = None,
     vmax: float | None = None,
     hide_zero: bool = False,
+    mark_outside: bool = False,
 ) -> None:
-    """A colour-mapped [H, W] map with a colour bar labelled ``label``; ``hide_zero`` leaves 0 (no data) blank."""
+    """A colour-mapped [H, W] map with a colour bar labelled ``label``; ``hide_zero`` leaves 0 (no data) blank;
+    ``mark_outside`` paints values below ``vmin`` and above ``vmax`` in :data:`UNDER` and :data:`OVER` (the colour
+    bar's end arrows) instead of clipping them to the ends of the scale."""
+    import matplotlib
+
     plt = _pyplot()
     shown_values = np.where(np.asarray(values) > 0, values, np.nan) if hide_zero else values
     h, w = np.shape(values)
     fig, ax = plt.subplots(figsize=(8.0, 8.0 * h / w + 0.6), dpi=100)
-    shown = ax.imshow(shown_values, cmap=cmap, vmin=vmin, vmax=vmax)
+    colours = matplotlib.colormaps[cmap]
+    if mark_outside:
+        colours = colours.with_extremes(under=UNDER, over=OVER)
+    shown = ax.imshow(shown_values, cmap=colours, vmin=vmin, vmax=vmax)
     ax.set_axis_off()
     ax.set_title(title, fontsize=10)
-    fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label=label)
+    fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label=label, extend="both" if mark_outside else "neither")
     fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
 
@@ -200,8 +226,11 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
         if valid.size:
             lo, hi = min(lo, float(np.percentile(valid, 1))), max(hi, float(np.percentile(valid, 99)))
     scale_note = "on the RealSense's colour scale" if panel is not None else "colour range: 1st–99th percentile"
-    write_map_png(out / "report_depth.png", depth, "predicted metric depth", "depth (m)", vmin=lo, vmax=hi)
-    figures.append(_figure("report_depth.png", f"predicted metric depth (m), {scale_note}: {lo:.2f}–{hi:.2f} m"))
+    write_map_png(out / "report_depth.png", depth, "predicted metric depth", "depth (m)", vmin=lo, vmax=hi,
+                  mark_outside=True)  # fmt: skip
+    figures.append(_figure(
+        "report_depth.png", f"predicted metric depth (m), {scale_note}: {lo:.2f}–{hi:.2f} m{_outside(depth, lo, hi)}"
+    ))  # fmt: skip
     if panel is not None:
         title = "RealSense depth, DSLR view" if panel.in_dslr_view else "RealSense depth, its own view"
         write_map_png(out / "report_realsense.png", panel.shown, title, "depth (m)",
@@ -210,12 +239,13 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     if solved.aligned is not None and panel is not None and panel.in_dslr_view:
         # In the DSLR view, beside the depth maps (the metrics themselves are computed in the aligned view).
         error = np.where((depth > 0) & (panel.shown > 0), np.abs(depth - panel.shown), 0.0)
-        top = float(np.percentile(error[error > 0], 99)) if np.any(error > 0) else 1.0
+        top = ERROR_SCALE * (hi - lo)
         write_map_png(out / "report_error.png", error, "|predicted − RealSense| in the DSLR view", "error (m)",
-                      cmap="magma", vmin=0.0, vmax=top, hide_zero=True)  # fmt: skip
+                      cmap="magma", vmin=0.0, vmax=top, hide_zero=True, mark_outside=True)  # fmt: skip
         figures.append(_figure(
-            "report_error.png", f"absolute error (m) in the DSLR view against the RealSense panel (metrics are "
-            f"computed in the {solved.aligned.view} view)"))  # fmt: skip
+            "report_error.png", f"absolute error (m) in the DSLR view against the RealSense panel, 0–{top:.2f} m "
+            f"({ERROR_SCALE:.0%} of the depth colour range){_outside(error, -1.0, top)} (metrics are computed in the "
+            f"{solved.aligned.view} view)"))  # fmt: skip
     write_map_png(out / "report_confidence.png", result.confidence, "confidence", "confidence (0–1)", cmap="viridis",
                   vmin=0.0, vmax=1.0)  # fmt: skip
     reference_cm = result.options["confidence_ref_m"] * 100
@@ -245,15 +275,24 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
             rows.append([label] + [f"{v:.3f}" for v in (b.rmse_m, b.abs_rel, b.log10, b.delta1, b.delta2, b.delta3)])
     rows += [[f"{name} — paper's captures, not this scene"] + [f"{v:.3f}" for v in values]
              for name, *values in PAPER_TABLE1]  # fmt: skip
+    warnings_note = "".join(f'<p class="warning">Warning: {html.escape(w)}.</p>' for w in solved.warnings)
     metrics_note = ""
     if solved.metrics is None:
         reason = solved.unscored_reason or "it carries no RealSense depth"
         metrics_note = f"<p>No metrics for this scene: {html.escape(reason)}.</p>"
     options = [[k, json.dumps(v)] for k, v in sorted(result.options.items())]
-    timings = [[k, f"{v:.3f}"] for k, v in result.timings.items()]
+    iterations_stage = "Marigold iterations" if result.alpha_history else "refinement iterations"
+    labels = {"cost_volume_s": "cost volume", "setup_s": "setup (prior, forward model)",
+              "iterations_s": f"{iterations_stage} ({result.iterations_run})", "per_iteration_s": "per iteration",
+              "classic_dfd_s": "classic DfD baseline (scoring)", "total_s": "total, solve"}  # fmt: skip
+    timings = [[labels.get(k, k), f"{v:.3f}"] for k, v in result.timings.items()]
     scale = "" if result.alpha is None else f", α {result.alpha:.4f} m, β {result.beta:.4f} m"
+    if result.iterations_run:
+        steps = f"{result.iterations_run} {iterations_stage}"
+    else:
+        steps = "the cost volume's depth, not refined (the iterations option applies to --dfd-refine)"
     summary = (
-        f"{html.escape(info.name or info.id)} — prior {html.escape(solved.prior)}, {result.iterations_run} iterations, "
+        f"{html.escape(info.name or info.id)} — prior {html.escape(solved.prior)}, {steps}, "
         f"final loss {result.final_loss:.3e}{scale}; depth {float(depth.min()):.3f}–{float(depth.max()):.3f} m"
     )
     lens = info.lens
@@ -271,7 +310,7 @@ figure {{ margin: 0; width: 430px; }} figure img {{ width: 100%; border: 1px sol
 figcaption {{ font-size: 0.85em; color: #555; }}
 table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }} td, th {{ border: 1px solid #ccc; padding: 0.2em 0.6em; }}
 table.metrics tbody tr:first-child {{ font-weight: bold; }}
-#image-status.missing {{ color: #b00; font-weight: bold; }}
+#image-status.missing, .warning {{ color: #b00; font-weight: bold; }}
 </style></head><body>
 <h1>Metric depth from defocus</h1>
 <p>{summary}</p>
@@ -280,8 +319,10 @@ table.metrics tbody tr:first-child {{ font-weight: bold; }}
 <h2>Inputs and depth</h2><div class="grid">{"".join(figures)}</div>
 <h2>Optimisation</h2>{curves_note}<div class="grid">{"".join(curves)}</div>
 <h2>Metrics</h2>{metrics_note}{_table(rows, header, "metrics")}
-<p>The first rows are this scene: the prediction, then the baselines on the same pixels (a flat plane at the
-reference's median depth; for prior none, the cost volume's depth before any refinement). The rows marked
+{warnings_note}<p>The first rows are this scene: the prediction, then the baselines on the same pixels: a flat plane
+at the reference's median depth; the simplest classic depth from defocus (the cost volume with the AIF taken as
+sharp, a box window, no median); where the solve went past it, the cost volume's depth before any iterations. The
+rows marked
 "paper's captures" are the paper's Table 1, measured on its 7 real indoor scenes at f/8 against the RealSense
 D435, not on this scene: they are not comparable with a simulated score.</p>
 <h2>Solve options</h2>{_table(options, ["option", "value"])}

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     PNGs (and metrics.json). Never overwrites."""
     from PIL import Image
 
+    started = time.perf_counter()
     out_dir = Path(out_dir)
     refuse_overwrite(out_dir, [*RESULT_FILES, *report_files(scene, solved)])
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -37,6 +39,13 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     lo, hi = robust_range(result.depth_m)
     title = f"{scene.info.name or scene.info.id} — prior {solved.prior}; colours span the 1st–99th percentile"
     write_map_png(out_dir / "depth.png", result.depth_m, title, f"depth (m), {lo:.2f}–{hi:.2f}", vmin=lo, vmax=hi)
+    doc = metrics_doc(solved)
+    if doc is not None:
+        (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
+    h, w = result.depth_m.shape
+    write_ply(out_dir / "points.ply", result.depth_m, scene.aif_image, dslr_camera(scene.info, (w, h)))
+    write_report(out_dir, scene, solved)
+    # solve.json last: it carries the time the writing took
     record: dict[str, Any] = {
         "scene": {"id": scene.info.id, "name": scene.info.name},  # no path: results travel to other machines
         "frames": [{"file": f.file, "f_number": f.f_number} for f in solved.frames],
@@ -50,19 +59,22 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
         "loss_history": result.loss_history,
         "alpha_history": result.alpha_history,
         "beta_history": result.beta_history,
-        "timings": result.timings,
+        "timings": {**result.timings, "writing_s": time.perf_counter() - started},
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
-    if solved.metrics is not None:
-        doc = {
-            **solved.metrics.to_json(),
-            "view": solved.metrics_view,
-            "baselines": {name: m.to_json() for name, m in solved.baselines.items()},
-        }
-        (out_dir / "metrics.json").write_text(json.dumps(doc, indent=2) + "\n")
-    h, w = result.depth_m.shape
-    write_ply(out_dir / "points.ply", result.depth_m, scene.aif_image, dslr_camera(scene.info, (w, h)))
-    write_report(out_dir, scene, solved)
+
+
+def metrics_doc(solved: SceneSolve) -> dict[str, Any] | None:
+    """metrics.json: the prediction's metrics, the view they were computed in, each baseline's on the same pixels,
+    and the warnings the reference gives (:func:`defocus_common.results.score_lines` reads it); None unscored."""
+    if solved.metrics is None:
+        return None
+    return {
+        **solved.metrics.to_json(),
+        "view": solved.metrics_view,
+        "baselines": {name: m.to_json() for name, m in solved.baselines.items()},
+        "warnings": solved.warnings,
+    }
 
 
 def solve_scene_dir(

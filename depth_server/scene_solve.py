@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
 
 from defocus_common.errors import InputError
 from defocus_common.scene import FrameInfo, Scene
-from defocus_common.solve_options import SolveRequest
+from defocus_common.solve_options import SolveOptions, SolveRequest
+from depth_server.cost_volume import Stopped
 from depth_server.evaluation.alignment import AlignedDepth, align_for_metrics
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
 from depth_server.prior.base import DepthPrior
 from depth_server.prior.models import ModelCache
-from depth_server.solve import BlurredFrame, Progress, SolveResult, solve
+from depth_server.solve import BlurredFrame, Progress, SolveResult, estimate_depth, solve
 
 
 @dataclass
@@ -32,6 +34,8 @@ class SceneSolve:
     """Prediction and reference in the view the metrics were computed in."""
     baselines: dict[str, DepthMetrics] = field(default_factory=dict)
     """The same metrics for the baselines (:func:`baseline_metrics`), on the same pixels."""
+    warnings: list[str] = field(default_factory=list)
+    """What the reference shows is wrong with the prediction (:func:`score_warnings`)."""
 
 
 def _tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -102,31 +106,76 @@ def solve_scene(
         aligned = align_for_metrics(result.depth_m, scene.info, scene.realsense_depth_m)
         if aligned is None:
             solved.unscored_reason = "the RealSense depth is in its own view and the scene carries no rig calibration"
-        else:
-            lo, hi = request.eval_range_m
-            solved.metrics = depth_metrics(aligned.pred_m, aligned.reference_m, min_depth_m=lo, max_depth_m=hi)
-            solved.metrics_view = aligned.view
-            solved.aligned = aligned
-            solved.baselines = baseline_metrics(aligned, result, scene, lo, hi)
+            return solved
+        lo, hi = request.eval_range_m
+        solved.metrics = depth_metrics(aligned.pred_m, aligned.reference_m, min_depth_m=lo, max_depth_m=hi)
+        solved.metrics_view = aligned.view
+        solved.aligned = aligned
+        started = time.perf_counter()
+        try:
+            classic = estimate_depth(aif, observations, classic_options(request.options), None, should_stop)
+        except Stopped:
+            result.stopped = True
+            return solved
+        result.timings["classic_dfd_s"] = time.perf_counter() - started
+        depths = {CLASSIC_BASELINE: classic.depth_m[0, 0].float().cpu().numpy()}
+        if result.initial_depth_m is not None and result.iterations_run:  # else it is the prediction itself
+            depths[COST_VOLUME_BASELINE] = result.initial_depth_m
+        solved.baselines = baseline_metrics(aligned, depths, scene, lo, hi)
+        solved.warnings = score_warnings(solved, request, scene, aligned, lo, hi)
     return solved
 
 
 FLAT_BASELINE = "flat plane at the reference's median depth"
+CLASSIC_BASELINE = "classic DfD: the cost volume with the AIF taken as sharp"
 COST_VOLUME_BASELINE = "the cost volume alone"
 
 
+def classic_options(options: SolveOptions) -> SolveOptions:
+    """The simplest classic depth from defocus, for a baseline: the cost volume of :func:`estimate_depth` with the
+    AIF taken as a pinhole image (the paper's model), a box window and no median over the depth."""
+    return replace(options, aif_blur="ignore", dfd_aggregation="box", dfd_median_px=1)
+
+
 def baseline_metrics(
-    aligned: AlignedDepth, result: SolveResult, scene: Scene, lo: float, hi: float
+    aligned: AlignedDepth, depths: dict[str, np.ndarray], scene: Scene, lo: float, hi: float
 ) -> dict[str, DepthMetrics]:
     """What a sceptic compares the prediction with, on the same pixels and in the same view: a flat plane at
-    the reference's median depth, and (for prior none) the cost volume's depth before any refinement."""
+    the reference's median depth, then each of ``depths`` ([H, W] metres in the AIF view, by name)."""
     valid = valid_mask(aligned.pred_m, aligned.reference_m, lo, hi)
     if not valid.any():
         return {}
     flat = np.where(aligned.pred_m > 0, np.float32(np.median(aligned.reference_m[valid])), 0.0).astype(np.float32)
     out = {FLAT_BASELINE: depth_metrics(flat, aligned.reference_m, min_depth_m=lo, max_depth_m=hi)}
-    if result.initial_depth_m is not None:
-        start = align_for_metrics(result.initial_depth_m, scene.info, scene.realsense_depth_m)
-        if start is not None:
-            out[COST_VOLUME_BASELINE] = depth_metrics(start.pred_m, start.reference_m, min_depth_m=lo, max_depth_m=hi)
+    for name, depth_m in depths.items():
+        other = align_for_metrics(depth_m, scene.info, scene.realsense_depth_m)
+        if other is not None:
+            out[name] = depth_metrics(other.pred_m, other.reference_m, min_depth_m=lo, max_depth_m=hi)
+    return out
+
+
+def score_warnings(
+    solved: SceneSolve, request: SolveRequest, scene: Scene, aligned: AlignedDepth, lo: float, hi: float
+) -> list[str]:
+    """Plain warnings where the reference shows the prediction cannot be trusted: it does not beat the flat plane,
+    or (prior none) most of the reference lies on the other side of the focus distance from ``--side``."""
+    out = []
+    m, flat = solved.metrics, solved.baselines.get(FLAT_BASELINE)
+    if m is not None and flat is not None and m.abs_rel >= flat.abs_rel:
+        out.append(
+            f"this depth does not beat a flat plane at the reference's median depth (AbsRel {m.abs_rel:.3f} against "
+            f"the plane's {flat.abs_rel:.3f}): do not use it as metric depth"
+        )
+    if request.prior == "none":
+        valid = valid_mask(aligned.pred_m, aligned.reference_m, lo, hi)
+        focus = scene.info.lens.focus_distance_m
+        nearer = float((aligned.reference_m[valid] < focus).mean()) if valid.any() else 0.0
+        side = request.options.side
+        if (side == "far" and nearer > 0.5) or (side == "near" and nearer < 0.5):
+            share, where, other = (nearer, "nearer", "near") if side == "far" else (1 - nearer, "farther", "far")
+            out.append(
+                f"{share:.0%} of the reference depth lies {where} than the focus distance {focus:g} m, but the solve "
+                f"took the scene to lie on the {side} side (--side {side}): blur alone cannot tell the sides apart; "
+                f"solve again with --side {other}"
+            )
     return out

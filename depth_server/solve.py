@@ -24,7 +24,7 @@ import torch.nn.functional as F
 
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
-from defocus_common.solve_options import SolveOptions
+from defocus_common.solve_options import COST_VOLUME_STAGE, ITERATIONS_STAGE, SolveOptions, planned_iterations
 from depth_server.cost_volume import (
     FAR_LIMIT_M,
     CostVolumeResult,
@@ -52,12 +52,17 @@ class BlurredFrame:
 
 @dataclass(frozen=True)
 class Progress:
+    """One step of a solve's stage: ``stage`` is :data:`COST_VOLUME_STAGE` (``iteration`` counts the
+    inverse-depth hypotheses done of ``iterations``; no loss yet) or :data:`ITERATIONS_STAGE` (the optimiser's
+    iterations: refinement, or Marigold's). ``elapsed_s`` counts from the solve's start."""
+
     iteration: int
     iterations: int
-    loss: float
+    loss: float | None
     alpha: float | None
     beta: float | None
     elapsed_s: float
+    stage: str = ITERATIONS_STAGE
 
 
 @dataclass
@@ -73,6 +78,9 @@ class SolveResult:
     iterations_run: int
     stopped_early: bool
     timings: dict[str, float]
+    """Seconds per stage: ``cost_volume_s`` (where one ran), ``setup_s`` (the prior and the forward model),
+    ``iterations_s`` and ``per_iteration_s`` (where iterations ran), ``total_s``; the scene's solve adds
+    ``classic_dfd_s`` (its baseline) and the result folder ``writing_s``."""
     prior: dict[str, Any]
     options: dict[str, Any] = field(default_factory=dict)
     alpha_history: list[float] = field(default_factory=list)
@@ -221,8 +229,10 @@ def estimate_depth(
     options: SolveOptions,
     aif_lens: ThinLens | None,
     should_stop: Callable[[], bool] | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> DefocusEstimate:
-    """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so."""
+    """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so;
+    ``progress(done, hypotheses)`` after each hypothesis."""
     volume = cost_volume(
         aif,
         [f.image for f in frames],
@@ -235,6 +245,7 @@ def estimate_depth(
         psf=options.psf,
         aggregation=options.dfd_aggregation,
         should_stop=should_stop,
+        progress=progress,
     )
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
     depth = 1.0 / cost_volume_depth(volume, options.dfd_median_px).clamp(1.0 / hi, 1.0 / lo)
@@ -333,7 +344,7 @@ def _stopped(aif: torch.Tensor, options: SolveOptions, seconds: float) -> SolveR
         final_loss=math.nan,
         iterations_run=0,
         stopped_early=False,
-        timings={"setup_s": seconds, "solve_s": 0.0, "per_iteration_s": 0.0, "total_s": seconds},
+        timings={"cost_volume_s": seconds, "total_s": seconds},
         prior={},
         options=asdict(options),
         stopped=True,
@@ -356,7 +367,7 @@ def solve(
         frames: the blurred observations, same shape as ``aif``, with their lenses (one focus distance).
         prior: the depth prior, built for this image (see :mod:`depth_server.prior`).
         options: solver settings.
-        progress: called after every iteration.
+        progress: called after every hypothesis of the cost volume and every iteration (:class:`Progress`).
         aif_lens: the AIF frame's lens (its f-number); with ``options.aif_blur == "model"`` its own defocus
             is modelled. None treats the AIF as a pinhole image.
         should_stop: asked before every hypothesis of the cost volume, once the setup is done and before every
@@ -388,13 +399,19 @@ def solve(
         raise InputError("every blurred frame needs a lower f-number than the AIF's (or aif_blur='ignore')")
 
     # Parameters: the prior's (z_T, or the correction grid over the cost volume's start) and (a, b).
-    estimate = None
+    estimate, cost_volume_s = None, 0.0
     weight_free = not prior.affine
     if weight_free or options.init == "dfd":
+
+        def hypothesis_done(done: int, total: int) -> None:
+            if progress is not None:
+                progress(Progress(done, total, None, None, None, time.perf_counter() - start, COST_VOLUME_STAGE))
+
         try:
-            estimate = estimate_depth(aif, frames, options, modelled_aif, should_stop)
+            estimate = estimate_depth(aif, frames, options, modelled_aif, should_stop, hypothesis_done)
         except Stopped:
             return _stopped(aif, options, time.perf_counter() - start)
+        cost_volume_s = time.perf_counter() - start
     if prior.affine:
         mapping: AffineDepth | MetricDepth = AffineDepth(options.s_min, options.s_max, options.lr_scale, device)
         if estimate is not None:
@@ -417,7 +434,7 @@ def solve(
     border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
     model = ForwardModel(aif, frames, _border_mask(shape, border, device), options, modelled_aif)
 
-    setup_s = time.perf_counter() - start
+    setup_s = time.perf_counter() - start - cost_volume_s
     history: list[float] = []
     alphas: list[float] = []
     betas: list[float] = []
@@ -443,7 +460,7 @@ def solve(
             alphas.append(alpha)
             betas.append(beta)
         if progress is not None:
-            progress(Progress(iteration, options.iterations, loss, alpha, beta, time.perf_counter() - start))
+            progress(Progress(iteration, iterations, loss, alpha, beta, time.perf_counter() - start))
         patience = options.early_stop_patience
         if early_stop_rel is not None and len(history) > patience:
             past = history[-patience - 1]
@@ -454,7 +471,7 @@ def solve(
     # (α, β) riding along, so the device never waits for the host in between. Decisions on a loss (progress,
     # the plateau, divergence) therefore come one iteration late; a plateau stops before the next step, as if
     # it were seen at once.
-    iterations = 0 if weight_free and not options.dfd_refine else options.iterations
+    iterations = planned_iterations(options, weight_free)
     loop_start = time.perf_counter()
     stopped = should_stop is not None and should_stop()
     pending: tuple[int, torch.Tensor, torch.Tensor] | None = None  # (iteration, [loss, α, β] on the device, depth)
@@ -515,9 +532,9 @@ def solve(
         iterations_run=len(history),
         stopped_early=stopped_early,
         timings={
+            **({"cost_volume_s": cost_volume_s} if estimate is not None else {}),
             "setup_s": setup_s,
-            "solve_s": solve_s,
-            "per_iteration_s": solve_s / max(len(history), 1),
+            **({"iterations_s": solve_s, "per_iteration_s": solve_s / len(history)} if history else {}),
             "total_s": time.perf_counter() - start,
         },
         prior=dict(

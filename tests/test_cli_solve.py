@@ -29,18 +29,44 @@ def test_solve_writes_every_result_file(tmp_path, scene_dir, capsys):
     assert record["iterations_run"] == len(record["loss_history"]) and record["options"]["dfd_refine"]
     assert record["prior"]["prior"] == "none" and record["alpha"] is None
     metrics = json.loads((out / "metrics.json").read_text())
-    keys = {"abs_rel", "rmse_m", "log10", "delta1", "delta2", "delta3", "valid_pixels", "view", "baselines"}
+    keys = {"abs_rel", "rmse_m", "log10", "delta1", "delta2", "delta3", "valid_pixels", "view", "baselines", "warnings"}
     assert set(metrics) == keys
     assert metrics["view"] == "aif"
     assert metrics["rmse_m"] < 0.2 and metrics["valid_pixels"] == 64 * 96
     flat = metrics["baselines"]["flat plane at the reference's median depth"]
-    assert set(metrics["baselines"]) == {"flat plane at the reference's median depth", "the cost volume alone"}
-    assert metrics["abs_rel"] < flat["abs_rel"] and metrics["rmse_m"] < flat["rmse_m"]
-    printed = capsys.readouterr().out
-    assert f"{record['iterations_run']} iterations" in printed and "vs RealSense: RMSE" in printed
+    assert set(metrics["baselines"]) == {
+        "flat plane at the reference's median depth",
+        "classic DfD: the cost volume with the AIF taken as sharp",
+        "the cost volume alone",  # refined: the cost volume's own depth is a baseline
+    }
+    assert metrics["abs_rel"] < flat["abs_rel"] and metrics["rmse_m"] < flat["rmse_m"] and metrics["warnings"] == []
+    printed = capsys.readouterr()
+    assert f"{record['iterations_run']} iterations" in printed.out and "warning" not in printed.err
+    line = f"vs RealSense ({64 * 96} px, aif view): AbsRel {metrics['abs_rel']:.3f}, RMSE {metrics['rmse_m']:.3f} m"
+    assert line in printed.out
+    assert f"flat plane at the reference's median depth: AbsRel {flat['abs_rel']:.3f}" in printed.out
 
     assert main(["solve", str(scene_dir), "-o", str(out), "--iterations", "1"]) == 2
     assert "already holds depth.npy" in capsys.readouterr().err
+
+
+def test_a_solve_that_loses_to_the_flat_plane_or_takes_the_wrong_side_says_so(tmp_path, capsys):
+    """A fronto-parallel plane: the flat plane at its median is exact, so no depth map can beat it; a scene
+    nearer than the focus distance solved with the default --side far is named as such."""
+    plane = write_test_scene(tmp_path / "plane", texture(64, 96), np.full((64, 96), 1.6, np.float32))
+    assert main(["solve", str(plane), "-o", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: this depth does not beat a flat plane at the reference's median depth (AbsRel" in err
+    assert "--side" not in err
+    assert json.loads((tmp_path / "a" / "metrics.json").read_text())["warnings"][0].startswith("this depth does not")
+
+    near = write_test_scene(tmp_path / "near", texture(64, 96), slanted_plane(64, 96, 0.5, 0.7))
+    assert main(["solve", str(near), "-o", str(tmp_path / "b")]) == 0
+    err = capsys.readouterr().err
+    assert "100% of the reference depth lies nearer than the focus distance 0.8 m" in err
+    assert "solve again with --side near" in err
+    assert main(["solve", str(near), "-o", str(tmp_path / "c"), "--side", "near"]) == 0
+    assert "--side" not in capsys.readouterr().err
 
 
 def test_solve_with_marigold_weights_from_a_directory(tmp_path, scene_dir, capsys):
@@ -61,7 +87,7 @@ def test_solve_with_marigold_weights_from_a_directory(tmp_path, scene_dir, capsy
     [
         (["--prior", "marigold-lcm"], "needs --marigold PATH_OR_ID"),
         (["--prior", "marigold-lcm", "--marigold", "/nonexistent/weights"], "no Marigold-LCM checkpoint at"),
-        (["--s-min", "3", "--s-max", "2"], "s_min must be < s_max"),
+        (["--s-min", "3", "--s-max", "2"], "--s-min must be < --s-max, got --s-min=3.0 ≥ --s-max=2.0"),
         (["--blurred", "5.6"], "no blurred frame at f/5.6; it has f/8, f/16"),
         (["--blurred", "8,16", "--blurred-weights", "1"], "1 weights for 2 blurred frames"),
         (["--device", "cuda"], "sees no CUDA GPU"),

@@ -19,7 +19,10 @@ def test_demo_runs_the_whole_workflow(tmp_path):
     solve = json.loads((run.result / "solve.json").read_text())
     assert [f["f_number"] for f in solve["frames"]] == [8.0, 4.0]
     assert solve["iterations_run"] == 0 and solve["prior"]["cost_volume"]["hypotheses"] >= 16  # prior none
-    assert set(metrics["baselines"]) == {"flat plane at the reference's median depth", "the cost volume alone"}
+    assert set(metrics["baselines"]) == {  # no iterations: the cost volume alone is the prediction itself
+        "flat plane at the reference's median depth",
+        "classic DfD: the cost volume with the AIF taken as sharp",
+    }
     assert any("server stopped" in line for line in lines)
 
 
@@ -27,7 +30,9 @@ def test_demo_cli_prints_the_metrics_and_the_report(tmp_path, capsys):
     assert main(["demo", "-o", str(tmp_path), "--resolution", "96x72", "--iterations", "3"]) == 0
     out = capsys.readouterr().out
     assert (
-        "vs the simulated RealSense (realsense view" in out
+        "vs RealSense (" in out
+        and "realsense view): AbsRel" in out
+        and "flat plane at the reference's median depth:" in out
         and "report: " in out
         and out.strip().endswith("report.html")
     )

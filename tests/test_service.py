@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import zstandard
 
-from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy
+from capture_agent.cli import main as capture_agent_main
+from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy, TlsMismatch
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.solve_options import SolveOptions, SolveRequest
@@ -73,8 +74,15 @@ def test_solve_through_the_service_equals_the_offline_solve(server, scene_dir, t
         assert sent > 0
         assert client.upload(scene_dir) == "synthetic-1"  # held already: acknowledged, nothing re-sent
         assert client.bytes_sent == sent
-    assert any(e.HasField("progress") for e in events)
-    assert events[-1].status.state == pb.JOB_STATE_FINISHED
+    stages = [(e.progress.stage, e.progress.iteration, e.progress.iterations) for e in events if e.HasField("progress")]
+    volume = [s for s in stages if s[0] == "cost volume"]
+    n = volume[-1][2]
+    assert volume == [("cost volume", k, n) for k in range(1, n + 1)]  # every hypothesis, then the iterations
+    refinement = stages[len(volume) :]
+    assert refinement and all(s[0] == "iterations" and s[2] == 25 for s in refinement)
+    running = [e.status for e in events if e.status.state == pb.JOB_STATE_RUNNING and e.status.stage]
+    assert {s.stage for s in running} == {"cost volume", "iterations"} and {s.iterations for s in running} == {25}
+    assert events[-1].status.state == pb.JOB_STATE_FINISHED and not events[-1].status.stage
     local = ["solve", str(scene_dir), "-o", str(tmp_path / "local"), "--iterations", "25", "--dfd-refine"]
     assert depth_server_main(local) == 0
     for name in ("depth.npy", "confidence.npy", "metrics.json"):
@@ -82,6 +90,17 @@ def test_solve_through_the_service_equals_the_offline_solve(server, scene_dir, t
     remote = json.loads((tmp_path / "remote" / "solve.json").read_text())
     local = json.loads((tmp_path / "local" / "solve.json").read_text())
     assert remote["loss_history"] == local["loss_history"] and remote["options"] == local["options"]
+
+
+def test_a_job_of_the_weight_free_depth_counts_the_iterations_it_will_run(server, scene_dir, tmp_path):
+    """Without --dfd-refine the cost volume is the answer: the job's record says 0 iterations, not the option's
+    200, and its progress is the cost volume's hypotheses."""
+    with DepthClient(server.target) as client:
+        job = client.submit(client.upload(scene_dir), SolveRequest())
+        events = list(client.watch(job))
+    assert {e.status.iterations for e in events} == {0}
+    assert {e.progress.stage for e in events if e.HasField("progress")} == {"cost volume"}
+    assert not any(e.progress.HasField("loss") for e in events)
 
 
 def test_bad_uploads_get_precise_codes_and_the_server_keeps_serving(server, stub, scene_dir):
@@ -235,7 +254,7 @@ def test_job_survives_a_killed_server_and_client_waits_for_a_late_one(tmp_path, 
             refined(400),
         )
         for event in client.watch(job):
-            if event.progress.iteration >= 3:
+            if event.progress.stage == "iterations" and event.progress.iteration >= 3:
                 break
     first.kill(signal.SIGKILL)
     record = json.loads((tmp_path / "data" / "jobs" / f"{job}.json").read_text())
@@ -267,7 +286,7 @@ def test_sigterm_stops_gracefully_and_the_job_resumes(tmp_path, scene_dir):
             refined(400),
         )
         for event in client.watch(job):
-            if event.progress.iteration >= 2:
+            if event.progress.stage == "iterations" and event.progress.iteration >= 2:
                 break
     assert server.kill(signal.SIGTERM) == 0
     record = json.loads((tmp_path / "data" / "jobs" / f"{job}.json").read_text())
@@ -366,7 +385,7 @@ def test_full_queue_and_cancelling_a_running_job(tmp_path, scene_dir):
         assert info.value.code == grpc.StatusCode.FAILED_PRECONDITION and "cancelled" in str(info.value)
 
 
-def test_tls_and_mutual_tls(tmp_path, scene_dir):
+def test_tls_and_mutual_tls(tmp_path, scene_dir, capsys):
     from tests.certs import make_certificates
 
     certs = make_certificates(tmp_path)
@@ -378,7 +397,25 @@ def test_tls_and_mutual_tls(tmp_path, scene_dir):
             assert client.upload(scene_dir) == "synthetic-1"
         with DepthClient(server.target, retry=fast) as plain, pytest.raises(DepthServiceError):
             plain.held_bytes("synthetic-1")  # plaintext cannot talk to a TLS server
+        (tmp_path / "strangers").mkdir()
+        strangers = make_certificates(tmp_path / "strangers")
+        start = time.monotonic()  # each said at once, not after the retries an unreachable server gets
+        for kwargs, problem in (({}, "server-tls"), ({"root_certificates": strangers["ca"].read_bytes()}, "untrusted")):
+            with DepthClient(server.target, **kwargs) as client, pytest.raises(TlsMismatch) as mismatch:
+                list(client.jobs())
+            assert mismatch.value.problem == problem
+        assert capture_agent_main(["jobs", "list", "--server", server.target]) == 2
+        assert time.monotonic() - start < 10
+        err = capsys.readouterr().err
+        assert f"the depth server at {server.target} speaks TLS: pass --tls-ca" in err and err.count("\n") == 1
+    with InProcessServer(tmp_path / "plain") as server:
+        with DepthClient(server.target, root_certificates=ca) as client, pytest.raises(TlsMismatch) as mismatch:
+            list(client.jobs())
+        assert mismatch.value.problem == "server-plaintext"
     with InProcessServer(tmp_path / "mtls", *tls, "--client-ca", str(certs["ca"])) as server:
+        with DepthClient(server.target, root_certificates=ca) as client, pytest.raises(TlsMismatch) as mismatch:
+            list(client.jobs())
+        assert mismatch.value.problem == "client-certificate"
         pair = (certs["client_key"].read_bytes(), certs["client"].read_bytes())
         with DepthClient(server.target, root_certificates=ca, client_certificate=pair) as client:
             assert client.upload(scene_dir) == "synthetic-1"

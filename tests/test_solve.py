@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from defocus_common.errors import InputError
-from defocus_common.solve_options import SolveOptions, SolveRequest, select_blurred
+from defocus_common.solve_options import COST_VOLUME_STAGE, ITERATIONS_STAGE, SolveOptions, SolveRequest, select_blurred
 from depth_server.prior import SmoothDepthPrior
 from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold
 from depth_server.scene_solve import solve_scene
@@ -84,7 +84,12 @@ def test_a_and_b_start_from_the_cost_volume_and_settle_many_times_sooner():
     def iterations_to_settle(init: str) -> int:
         scales = []
         options = SolveOptions(fix_latent=True, iterations=600, init=init)
-        solve(_tensor(aif), frames, OraclePrior(depth), options, progress=lambda p: scales.append((p.alpha, p.beta)))
+
+        def progress(p) -> None:
+            if p.stage == ITERATIONS_STAGE:
+                scales.append((p.alpha, p.beta))
+
+        solve(_tensor(aif), frames, OraclePrior(depth), options, progress=progress)
         off = [abs(a / 1.2 - 1) > 0.01 or abs(b / 1.0 - 1) > 0.01 for a, b in scales]
         return max((i + 1 for i, bad in enumerate(off) if bad), default=0)
 
@@ -105,7 +110,7 @@ def test_marigold_path_runs_decreases_the_loss_and_keeps_the_latent_on_its_spher
         frames,
         prior,
         SolveOptions(iterations=20),
-        progress=lambda p: norms.append(float(prior.z_T.detach().norm())),
+        progress=lambda p: p.stage == ITERATIONS_STAGE and norms.append(float(prior.z_T.detach().norm())),
     )
     assert result.iterations_run == 20 and len(norms) == 20
     assert result.loss_history[-1] < result.loss_history[0]
@@ -203,10 +208,12 @@ def test_should_stop_ends_the_solve_in_the_cost_volume_or_at_an_iteration_and_no
 
 def test_frame_selection():
     scene = make_scene(texture(16, 16), np.full((16, 16), 1.6, np.float32), f_numbers=(4.0, 11.0, 16.0))
-    assert [f.f_number for f in select_blurred(scene.info, None)] == [11.0]  # nearest f/8 in stops
+    assert [f.f_number for f in SolveRequest().frames_of(scene.info)[0]] == [4.0, 11.0, 16.0]  # default: all
     assert [f.f_number for f in select_blurred(scene.info, [16, 4])] == [16.0, 4.0]
     with pytest.raises(ValueError, match="no blurred frame at f/8; it has f/4, f/11, f/16"):
         select_blurred(scene.info, [8])
+    with pytest.raises(ValueError, match="blurred must be f-numbers or 'all', got \\(\\)"):
+        SolveRequest(blurred=())
 
 
 def test_bad_solver_inputs():
@@ -305,10 +312,17 @@ def test_each_iteration_reads_the_host_once(monkeypatch, tmp_path, prior_kind):
             prior, options = OraclePrior(depth), SolveOptions(fix_latent=True, iterations=iterations, init="paper")
         else:
             prior, options = MarigoldLCMPrior(components, _tensor(aif)), SolveOptions(iterations=iterations)
-        seen = []
+        reported = []
         reads["n"] = 0
-        result = solve(_tensor(aif), frames, prior, options, progress=seen.append)
+        result = solve(_tensor(aif), frames, prior, options, progress=reported.append)
+        seen = [p for p in reported if p.stage == ITERATIONS_STAGE]
+        volume = [p for p in reported if p.stage == COST_VOLUME_STAGE]
+        if prior_kind != "oracle":  # the others start from the cost volume, which reports each hypothesis
+            n = result.prior["cost_volume"]["hypotheses"]
+            assert [(p.iteration, p.iterations, p.loss) for p in volume] == [(k, n, None) for k in range(1, n + 1)]
+        assert reported == volume + seen  # the cost volume's, then the iterations'
         assert result.iterations_run == iterations and [p.iteration for p in seen] == list(range(1, iterations + 1))
+        assert {p.iterations for p in seen} == {iterations}
         assert [p.loss for p in seen] == result.loss_history
         if prior_kind != "none":
             assert [p.alpha for p in seen] == result.alpha_history and seen[-1].alpha == result.alpha

@@ -28,7 +28,7 @@ from typing import Any
 
 from defocus_common.files import fsync_dir, write_atomic
 from defocus_common.ids import SceneId, shown
-from defocus_common.solve_options import SolveRequest
+from defocus_common.solve_options import ITERATIONS_STAGE, SolveRequest
 from defocus_common.wire import request_from_json, request_to_json
 from depth_server.service.errors import (
     FailedPrecondition,
@@ -62,7 +62,10 @@ class JobRecord:
     finished_at: float | None = None
     error: str = ""
     iteration: int = 0
-    iterations: int = 0
+    iterations: int = 0  # the optimiser iterations the job runs at most (SolveRequest.iterations)
+    stage: str = ""  # while running: the solve's stage (defocus_common.solve_options), its step of steps
+    step: int = 0
+    steps: int = 0
     attempts: int = 0
     cancel_requested: bool = False
     worker: str = ""  # the worker (and node) of the latest attempt
@@ -180,7 +183,10 @@ class JobQueue:
         return records
 
     def _recover(self, record: JobRecord) -> JobRecord:
-        """What a record left queued or running by an earlier server has become."""
+        """What a record left queued or running by an earlier server has become (no stage running)."""
+        return replace(self._recovered_state(record), stage="", step=0, steps=0)
+
+    def _recovered_state(self, record: JobRecord) -> JobRecord:
         if self.result_dir(record.job_id).is_dir():  # published: the job finished before the server stopped
             return replace(record, state="finished", iteration=record.iterations, finished_at=time.time())
         if record.cancel_requested:
@@ -267,7 +273,7 @@ class JobQueue:
                 rig=rig,
                 scene_id=str(scene_id),
                 options=request_to_json(request),
-                iterations=request.options.iterations,
+                iterations=request.iterations,
             )
             self._save(record)
             position = self._queue.index(record.job_id) + 1
@@ -415,7 +421,10 @@ class JobQueue:
 
         def progress(p: Any) -> None:
             with self._cond:
-                current = replace(self._jobs[job_id], iteration=p.iteration)
+                changes = {"stage": p.stage, "step": p.iteration, "steps": p.iterations}
+                if p.stage == ITERATIONS_STAGE:
+                    changes["iteration"] = p.iteration
+                current = replace(self._jobs[job_id], **changes)
                 self._jobs[job_id] = current
             self._publish(current, p)
 
@@ -466,7 +475,7 @@ class JobQueue:
                 previous = self.seconds_per_job
                 self.seconds_per_job = seconds if previous is None else 0.7 * previous + 0.3 * seconds
             done = outcome["state"] in DONE
-            record = replace(current, **outcome, finished_at=time.time() if done else None)
+            record = replace(current, **outcome, stage="", step=0, steps=0, finished_at=time.time() if done else None)
             self._save_until_stored(record)
         shutil.rmtree(tmp, ignore_errors=True)
         fields_ = {"job": job_id, "rig": record.rig, "worker": record.worker, "seconds": round(time.time() - start, 2)}

@@ -130,6 +130,9 @@ def status_message(record: JobRecord, queue_position: int) -> pb.JobStatus:
         attempts=record.attempts,
         cancel_requested=record.cancel_requested,
         worker=record.worker,
+        stage=record.stage,
+        step=record.step,
+        steps=record.steps,
     )
 
 
@@ -138,8 +141,10 @@ def event_message(event: JobEvent) -> pb.JobEvent:
     p = event.progress
     if p is not None:
         message.progress.CopyFrom(
-            pb.Progress(iteration=p.iteration, iterations=p.iterations, loss=p.loss, elapsed_s=p.elapsed_s)
+            pb.Progress(iteration=p.iteration, iterations=p.iterations, elapsed_s=p.elapsed_s, stage=p.stage)
         )
+        if p.loss is not None:
+            message.progress.loss = p.loss
         if p.alpha is not None:
             message.progress.alpha, message.progress.beta = p.alpha, p.beta
     return message
