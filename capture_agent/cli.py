@@ -10,6 +10,7 @@ import argparse
 import contextlib
 import dataclasses
 import json
+import shutil
 import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -100,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
     _lens_flags(imp, defaults=False)
     imp.add_argument("--pixel-pitch-um", type=positive, help="sensor pixel pitch, µm (default: EXIF, or the rig's)")
     imp.add_argument("--srgb", action="store_true", help="the files are 8-bit sRGB JPEG/PNG/TIFF (approximate)")
+    imp.add_argument(
+        "--override-exif",
+        action="store_true",
+        help="--focus-m, --f-numbers, --exposures-s and --iso win over the files' EXIF (recorded as such), for "
+        "files whose EXIF is wrong; without it they fill gaps only",
+    )
     _depth_flags(imp, recording=True)
     imp.add_argument(
         "--depth-intrinsics",
@@ -123,7 +130,10 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument("--cx", type=float, help="default: the image centre")
     simulate.add_argument("--cy", type=float, help="default: the image centre")
     _lens_flags(simulate, defaults=True)
-    simulate.add_argument("--f-numbers", type=numbers, default=(22.0, 8.0), help="the bracket")
+    simulate.add_argument(
+        "--f-numbers", type=numbers, default=(22.0, 8.0, 4.0),
+        help="the bracket, distinct f-numbers of the simulated body's third stops (f/1.4–f/22), the largest the AIF",
+    )  # fmt: skip
     simulate.add_argument("--base-exposure-s", type=positive, default=0.25, help="exposure at the largest f-number")
     simulate.add_argument(
         "--pixel-pitch-um", type=positive, help="pixel pitch at the working resolution, µm (default: focal length / fx)"
@@ -349,9 +359,11 @@ def _capture(args: argparse.Namespace) -> int:
                      f"bracket.working_resolution {resolution[0]}×{resolution[1]}")  # fmt: skip
             resolution = None
         scene = sample_sim_scene(resolution)
+        # The simulated sensor has twice the frame's pixels per axis: rig.toml's pitch is the sensor's, so the
+        # frame's CoCs in pixels are those of the rig at half its sensor's resolution.
         camera, depth, settings = simulated_rig(
             scene, rig.focal_length_m, rig.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
-            realsense_frames=rig.realsense_frames,
+            realsense_frames=rig.realsense_frames, pixel_pitch_m=2.0 * rig.sensor_pixel_pitch_m,
         )  # fmt: skip
         if rig.calibration_file is not None:  # the rig's own file wins over the simulator's exact one
             settings = dataclasses.replace(settings, calibration=rig.calibration())
@@ -369,10 +381,11 @@ def _capture(args: argparse.Namespace) -> int:
             except BaseException:
                 camera.close()
                 raise
+    before = set(spool.state().partial)
     try:
         report = capture_scene(camera, depth, settings, spool, args.scene, progress=bars)
     except KeyboardInterrupt:
-        raise Interrupted(f"stopped; what was captured is kept in {spool.root}/.partial/") from None
+        raise Interrupted(_interrupted_capture(spool, before)) from None
     finally:
         bars.close()
         camera.close()
@@ -380,6 +393,20 @@ def _capture(args: argparse.Namespace) -> int:
     if args.upload:
         return _upload_spool(args, spool, rig)
     return 0
+
+
+def _interrupted_capture(spool, before: set[Path]) -> str:
+    """What Ctrl-C left of a capture: its frames kept in .partial/, or nothing (an empty folder is removed)."""
+    kept = []
+    for folder in set(spool.state().partial) - before:
+        files = [p for p in folder.rglob("*") if p.is_file()]
+        if files:
+            kept.append(f"{folder} ({len(files)} files)")
+        else:
+            shutil.rmtree(folder, ignore_errors=True)
+    if not kept:
+        return "stopped before any frame was captured; nothing was kept"
+    return f"stopped; what was captured is kept in {', '.join(kept)}"
 
 
 def _import(args: argparse.Namespace) -> int:
@@ -411,6 +438,7 @@ def _import(args: argparse.Namespace) -> int:
         calibration=calibration,
         source="the command line",
         radiometry=SRGB_RADIOMETRY if args.srgb else "raw",
+        over_exif=args.override_exif,
     )
     options = ImportOptions(settings, f_numbers=args.f_numbers, exposures_s=args.exposures_s, iso=args.iso)
     depth = None
@@ -449,6 +477,7 @@ def _first(*values):
 def _simulate(args: argparse.Namespace) -> int:
     from capture_agent.capture import capture_into
     from capture_agent.rig import BracketConfig
+    from capture_agent.sim.camera import check_bracket
     from capture_agent.sim.realsense import RealSensePose, default_pose
     from capture_agent.sim.rig import simulated_rig
     from capture_agent.sim.scene import load_rgbd, make_sim_scene, sample_sim_scene
@@ -471,8 +500,7 @@ def _simulate(args: argparse.Namespace) -> int:
                 f"the image is {w}×{h}; cropped to {scene.size[0]}×{scene.size[1]} (the Bayer mosaic needs even "
                 "sizes): ground truth from the uncropped depth no longer lines up on the last row/column"
             )
-    if len(args.f_numbers) < 2:
-        raise InputError("--f-numbers needs at least two apertures, e.g. 22,8")
+    check_bracket(args.f_numbers, "--f-numbers")
     bracket = BracketConfig(args.iso, args.f_numbers, max(args.f_numbers), args.base_exposure_s, None)
     if len(args.realsense_at) != 3 or len(args.realsense_rotation_deg) != 3:
         raise InputError("--realsense-at and --realsense-rotation-deg take three numbers each")
@@ -488,6 +516,9 @@ def _simulate(args: argparse.Namespace) -> int:
         report = capture_into(
             args.out, camera, depth, settings, args.name, args.out.name, progress=bars, warnings=notes
         )
+    except BaseException:  # the folder is this command's own, new: a failed run leaves nothing in the way
+        shutil.rmtree(args.out, ignore_errors=True)
+        raise
     finally:
         bars.close()
     _print_report(report, args.json)
@@ -547,9 +578,9 @@ def _watch_spool(args: argparse.Namespace, spool) -> int:
 
     from capture_agent.spool import watch_spool
 
-    stop = threading.Event()
+    stop, stopped_by = threading.Event(), []
     for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, lambda number, _frame: (stopped_by.append(number), stop.set()))
 
     def failed(path, error) -> None:
         print(f"not yet uploaded {path.name}: {error}; trying again in {args.watch:g} s", file=sys.stderr)
@@ -561,29 +592,34 @@ def _watch_spool(args: argparse.Namespace, spool) -> int:
             on_done=lambda path, sid: print(f"uploaded {path.name} as scene {sid}", flush=True), on_error=failed,
         )  # fmt: skip
     print(f"stopped; {count} scene(s) uploaded, {len(spool.state().pending)} pending")
-    return 0
+    # Ctrl-C ends as every command's does (130); SIGTERM (a service manager's stop) is an orderly end
+    return 130 if signal.SIGINT in stopped_by else 0
 
 
-def _follow(client, job_id: str, bars: Bars, iterations: int | None):
-    """Watch a job to its end with progress; returns its final status. Ctrl-C propagates."""
+def _follow(client, job_id: str, bars: Bars):
+    """Watch a job to its end with progress (a bar per stage: the cost volume's hypotheses, the iterations);
+    returns its final status. Ctrl-C propagates."""
     from defocus.v1 import depth_service_pb2 as pb
+    from defocus_common.solve_options import COST_VOLUME_STAGE
 
     final = None
-    running = False
+    running = ""  # the stage whose bar shows
     for event in client.watch(job_id):
         final = event.status
         if event.HasField("progress"):
-            if not running:
-                bars.start("solve")
-                running = True
             p = event.progress
-            bars("solve", p.iteration, p.iterations or iterations or p.iteration, f"loss {p.loss:.3e}")
+            stage = COST_VOLUME_STAGE if p.stage == COST_VOLUME_STAGE else "solve"
+            if running != stage:
+                bars.start(stage)
+                running = stage
+            note = f"loss {p.loss:.3e}" if p.HasField("loss") else ""
+            bars(stage, p.iteration, max(p.iterations, p.iteration), note)
         elif event.status.state == pb.JOB_STATE_QUEUED and event.status.queue_position:
             bars.describe("solve", f"queued #{event.status.queue_position}")
         elif event.status.state == pb.JOB_STATE_RUNNING and not running:
             bars.start("solve")
             bars.describe("solve", "running")
-            running = True
+            running = "solve"
     return final
 
 
@@ -595,7 +631,7 @@ def _job_doc(status) -> dict[str, Any]:
             "queue_position": status.queue_position, "attempts": status.attempts, "error": status.error,
             "iteration": status.iteration, "iterations": status.iterations, "created_at": status.created_at,
             "finished_at": status.finished_at, "cancel_requested": status.cancel_requested,
-            "worker": status.worker}  # fmt: skip
+            "worker": status.worker, "stage": status.stage, "step": status.step, "steps": status.steps}  # fmt: skip
 
 
 def _finished_or_raise(status, job_id: str) -> None:
@@ -622,6 +658,13 @@ def _print_result(args: argparse.Namespace, job_id: str, metadata) -> None:
     scale = "" if not metadata.HasField("alpha") else f", alpha {metadata.alpha:.4f} m, beta {metadata.beta:.4f} m"
     steps = f"{metadata.iterations_run} iterations" if metadata.iterations_run else "the cost volume, no iterations"
     print(f"{steps}, final loss {metadata.final_loss:.3e}{scale}")
+    if metadata.metrics_json:
+        from defocus_common.results import score_lines
+
+        lines, warnings = score_lines(json.loads(metadata.metrics_json))
+        print("\n".join(lines))
+        for warning in warnings:
+            print(f"warning: {warning}", file=sys.stderr)
     print(f"wrote {args.out}/")
 
 
@@ -650,7 +693,7 @@ def _solve(args: argparse.Namespace) -> int:
                     print(f"submitted; follow it with 'capture-agent jobs watch {job_id}'", file=sys.stderr)
                 return 0
             bars.say(f"job {job_id}")
-            final = _follow(client, job_id, bars, request.options.iterations)
+            final = _follow(client, job_id, bars)
         except KeyboardInterrupt:
             bars.close()
             if job_id is None:
@@ -685,7 +728,7 @@ def _jobs(args: argparse.Namespace) -> int:
                 doc = _job_doc(s)
                 when = datetime.fromtimestamp(s.created_at).strftime("%Y-%m-%d %H:%M:%S") if s.created_at else "?"
                 extra = f" #{s.queue_position}" if s.queue_position else ""
-                extra += f" {s.iteration}/{s.iterations}" if doc["state"] == "running" and s.iterations else ""
+                extra += f" {s.stage} {s.step}/{s.steps}" if doc["state"] == "running" and s.stage else ""
                 extra += f" — {s.error}" if s.error else ""
                 ran = f"  on {s.worker}" if s.worker else ""
                 print(f"{s.job_id}  {when}  {doc['state']:<9}{extra}  scene {s.scene_id}  attempts {s.attempts}{ran}")
@@ -701,7 +744,7 @@ def _jobs(args: argparse.Namespace) -> int:
             return 0
         if args.action == "watch":
             try:
-                final = _follow(client, args.job, bars, None)
+                final = _follow(client, args.job, bars)
             except KeyboardInterrupt:
                 raise Interrupted(f"stopped watching; job {args.job} goes on on the server") from None
             finally:
@@ -805,6 +848,19 @@ COMMANDS = {"capture": _capture, "import": _import, "simulate": _simulate, "stat
 
 def _server_message(server: _Server, error) -> str:
     """A refused or failed call in the user's words."""
+    from capture_agent.client import TlsMismatch
+
+    if isinstance(error, TlsMismatch):
+        return {
+            "untrusted": f"TLS: the certificate of the depth server at {server.target} is not trusted by --tls-ca "
+            f"(not signed by that CA, or for another host name): pass the CA that signed it ({error})",
+            "server-plaintext": f"the depth server at {server.target} does not speak TLS: leave out --tls-ca, or "
+            "start it with --tls-cert and --tls-key",
+            "server-tls": f"the depth server at {server.target} speaks TLS: pass --tls-ca CA.pem (the CA that signed "
+            "its certificate)",
+            "client-certificate": f"the depth server at {server.target} asks for a client certificate (mutual TLS): "
+            "pass --tls-cert and --tls-key",
+        }[error.problem]
     code = error.code.name
     if code == "UNAVAILABLE":
         return (f"cannot reach the depth server at {server.target}: is 'depth-server serve' running there, and is "

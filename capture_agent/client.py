@@ -40,6 +40,35 @@ class DepthServiceError(RuntimeError):
         self.code = code
 
 
+class TlsMismatch(DepthServiceError):
+    """The two ends disagree about TLS, which no retry mends. ``problem``: ``"untrusted"`` (the server's
+    certificate does not verify against the roots given), ``"server-plaintext"`` (TLS was asked for, the server
+    speaks plaintext), ``"server-tls"`` (plaintext was sent, the server speaks TLS) or ``"client-certificate"``
+    (the server asks for a client certificate, none was given)."""
+
+    def __init__(self, problem: str, message: str) -> None:
+        super().__init__(grpc.StatusCode.UNAVAILABLE, message)
+        self.problem = problem
+
+
+def speaks_tls(target: str, timeout_s: float = 2.0) -> bool:
+    """Whether the server at ``target`` (``HOST:PORT``) completes a TLS handshake (its certificate unchecked)."""
+    import socket
+    import ssl
+
+    host, _, port = target.rpartition(":")
+    if not host or not port.isdigit():
+        return False
+    context = ssl.create_default_context()
+    context.check_hostname, context.verify_mode = False, ssl.CERT_NONE
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s) as raw:
+            with context.wrap_socket(raw, server_hostname=host.strip("[]")):
+                return True
+    except (OSError, ssl.SSLError):
+        return False
+
+
 @dataclass(frozen=True)
 class RetryPolicy:
     attempts: int = 8
@@ -172,6 +201,8 @@ class DepthClient:
         else:
             self.channel = grpc.insecure_channel(target, options=options)
         self.stub = pb_grpc.DepthServiceStub(self.channel)
+        self.target, self.tls = target, root_certificates is not None or client_certificate is not None
+        self.client_certificate = client_certificate is not None
         self.metadata = (("authorization", f"Bearer {token}"),) if token else ()
         self.timeout_s, self.retry, self.on_retry = timeout_s, retry, on_retry
         self.min_rate_bytes_s, self.watch_s = min_rate_bytes_s, watch_s
@@ -190,12 +221,27 @@ class DepthClient:
         """After failed attempt number ``attempt``: raise unless its code is retried and attempts remain;
         otherwise sleep ``delay`` and return the next, doubled up to the policy's cap."""
         code = error.code()
+        details = error.details() or ""
+        if code == grpc.StatusCode.UNAVAILABLE:
+            problem = self._tls_problem(details)
+            if problem is not None:
+                raise TlsMismatch(problem, details) from None
         if code not in RETRIED or attempt >= self.retry.attempts:
-            raise DepthServiceError(code, error.details() or "") from None
+            raise DepthServiceError(code, details) from None
         if self.on_retry is not None:
             self.on_retry(code, attempt, delay)
         time.sleep(delay)
         return min(delay * 2, self.retry.max_delay_s)
+
+    def _tls_problem(self, details: str) -> str | None:
+        """What an UNAVAILABLE call's ``details`` say of a TLS mismatch (:class:`TlsMismatch`), or None. gRPC says
+        "Socket closed" both when a plaintext client meets a TLS server and when a TLS server wants a client
+        certificate: a handshake of our own tells these from a server that went away."""
+        if "Tls handshake failed" in details:
+            return "server-plaintext" if "WRONG_VERSION_NUMBER" in details else "untrusted"
+        if "Socket closed" in details and speaks_tls(self.target):
+            return "client-certificate" if self.tls and not self.client_certificate else "server-tls"
+        return None
 
     def _call(self, fn: Callable[[], T]) -> T:
         delay = self.retry.first_delay_s

@@ -42,6 +42,7 @@ class Stated:
         by: who stated them, for messages: ``"the camera"``, ``"the command line"``.
         hint: what to do when a value is missing everywhere, e.g. ``"pass --iso"``.
         record_key: the key under which a frame's record in ``scene.json`` keeps them.
+        wins: the stated values win over the file's (a person who knows the EXIF is wrong), recorded as such.
     """
 
     f_number: float | None
@@ -50,6 +51,7 @@ class Stated:
     by: str
     hint: str = ""
     record_key: str = "stated"
+    wins: bool = False
 
 
 @dataclass(frozen=True)
@@ -84,7 +86,8 @@ class Taken:
 
 @dataclass(frozen=True)
 class SceneSettings:
-    """The lens and sensor as the rig file or the command line gives them; ``source`` names which."""
+    """The lens and sensor as the rig file or the command line gives them; ``source`` names which. ``over_exif``:
+    the focus distance given here wins over the files' (recorded as such), else the files' wins."""
 
     focal_length_m: float | None
     focus_distance_m: float | None
@@ -93,6 +96,7 @@ class SceneSettings:
     calibration: dict[str, Any] | None
     source: str
     radiometry: str = "raw"
+    over_exif: bool = False
 
 
 @dataclass(frozen=True)
@@ -138,12 +142,16 @@ def settle_exposure(exif: ShotExif, stated: Stated, where: str, warnings: list[s
         if recorded is None:
             values[key], values["sources"][key] = said, stated.by
             continue
+        if stated.wins and said is not None:
+            values[key], values["sources"][key] = said, f"{stated.by}, over the file's {recorded:.4g}"
+            continue
         values[key], values["sources"][key] = recorded, exif.sources.get(key, "exif")
         if said is not None and not _close(recorded, said, 1e-3):
             disagree.append(f"{label} {recorded:.4g} (file) vs {said:.4g}")
     if disagree:
         warnings.append(
-            f"{where}: {stated.by} disagrees with the file: {', '.join(disagree)}; the file's values are used"
+            f"{where}: {stated.by} disagrees with the file: {', '.join(disagree)}; the file's values are used "
+            "(--override-exif uses the command line's)"
         )
     return values
 
@@ -224,15 +232,21 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
     return Frame(taken, header.exif, f_number, exposure_s, exposure["iso"], white_balance, linear, rgb, factor, record)
 
 
-def _lens_value(recorded: float | None, given: float | None, label: str, flag: str, source: str, notes: Notes):
-    """(value, where it came from): the file's value, else the settings'; a disagreement is warned about."""
+def _lens_value(
+    recorded: float | None, given: float | None, label: str, flag: str, source: str, notes: Notes, wins: bool = False
+):
+    """(value, where it came from): the file's value, else the settings'; a disagreement is warned about. With
+    ``wins`` the settings' value is taken over the file's."""
     if recorded is None:
         if given is None:
             raise RawFileError(f"the RAW files record no {label} and {source} gives none; pass {flag}")
         return given, source
+    if wins and given is not None:
+        return given, f"{source}, over the files' EXIF {recorded:.4g} m"
     if given is not None and not _close(recorded, given, FOCUS_TOLERANCE):
         notes.warnings.append(
-            f"the files record {label} {recorded:.4g} m, {source} says {given:.4g} m; using the files'"
+            f"the files record {label} {recorded:.4g} m, {source} says {given:.4g} m; using the files' "
+            f"(--override-exif uses {flag}'s)"
         )
     return recorded, "exif"
 
@@ -244,8 +258,9 @@ def assemble_scene(
     """The scene from its decoded frames (AIF first) and the optional depth capture."""
     aif = frames[0]
     focus, focus_source = _lens_value(
-        aif.exif.focus_distance_m, settings.focus_distance_m, "focus distance", "--focus-m", settings.source, notes
-    )
+        aif.exif.focus_distance_m, settings.focus_distance_m, "focus distance", "--focus-m", settings.source, notes,
+        settings.over_exif,
+    )  # fmt: skip
     # The lens's focal length comes from the settings where they give one: the rig file is measured, the EXIF
     # value is the zoom ring's nominal reading. Files without settings take the EXIF value.
     if settings.focal_length_m is not None:

@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from capture_agent.capture import CaptureReport, Progress
 from capture_agent.exif import RawFileError
@@ -92,6 +93,26 @@ def _per_file(values: tuple[float, ...] | None, files: list[Path], flag: str) ->
     return list(values)
 
 
+def _refuse_missing(missing: dict[str, Any], files: list[Path]) -> None:
+    """One error listing every value no file records and no flag gives, with the flag for each."""
+    order = ",".join(p.name for p in files)
+    per_file = {"f_number": ("f-number", "--f-numbers"), "exposure_s": ("exposure time", "--exposures-s in seconds")}
+    asks = [
+        f"the {label} of {', '.join(missing[key])} ({flag}, one per file in the order {order})"
+        for key, (label, flag) in per_file.items()
+        if missing[key]
+    ]
+    if missing["iso"]:
+        asks.append(f"the ISO of {', '.join(missing['iso'])} (--iso, one for all files)")
+    for key, label, flag in (("focus_distance_m", "focus distance", "--focus-m"),
+                             ("focal_length_m", "focal length", "--focal-length-mm"),
+                             ("pixel_pitch_m", "sensor pixel pitch", "--pixel-pitch-um")):  # fmt: skip
+        if missing[key]:
+            asks.append(f"the {label} ({flag}, or --rig rig.toml)")
+    if asks:
+        raise RawFileError("the files' EXIF lacks values the import needs; pass " + "; ".join(asks))
+
+
 def _read(path: Path) -> bytes:
     try:
         return path.read_bytes()
@@ -107,21 +128,27 @@ def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:
     f_numbers = _per_file(options.f_numbers, files, "--f-numbers")
     exposures = _per_file(options.exposures_s, files, "--exposures-s")
     reader = read_srgb_header if options.srgb else read_header
-    entries = []
+    over = options.settings.over_exif
+    entries, missing = [], {"f_number": [], "exposure_s": [], "iso": []}
     for path, f_number, exposure in zip(files, f_numbers, exposures, strict=True):
         data = _read(path)
         header = reader(data, str(path))
-        n = header.exif.f_number or f_number
-        if n is None:
-            raise RawFileError(
-                f"{path}: records no f-number (EXIF FNumber missing or 0); pass --f-numbers with one value per file"
-            )
+        for key, given in (("f_number", f_number), ("exposure_s", exposure), ("iso", options.iso)):
+            if getattr(header.exif, key) is None and given is None:
+                missing[key].append(path.name)
+        n = f_number if over and f_number is not None else header.exif.f_number or f_number
         stated = Stated(
             f_number, exposure, options.iso, "the command line", "pass --f-numbers, --exposures-s or --iso",
-            record_key="given_on_command_line",
+            record_key="given_on_command_line", wins=over,
         )  # fmt: skip
         entries.append((n, path, data, header, stated))
-    entries.sort(key=lambda e: -e[0])
+    entries.sort(key=lambda e: -(e[0] or 0.0))
+    aif, settings = entries[0][3].exif, options.settings
+    for key, _label, given in (("focus_distance_m", "focus distance", settings.focus_distance_m),
+                              ("focal_length_m", "focal length", settings.focal_length_m),
+                              ("pixel_pitch_m", "pixel pitch", settings.sensor_pixel_pitch_m)):  # fmt: skip
+        missing[key] = getattr(aif, key) is None and given is None
+    _refuse_missing(missing, files)
     for (a, pa, *_), (b, pb, *_) in itertools.pairwise(entries):
         if abs(a - b) <= 1e-3 * a:
             raise RawFileError(f"{pa} and {pb} were both taken at f/{a:g}: import one file per aperture")

@@ -14,6 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+from defocus_common.cli_args import missing_server_extra
+
 _ANNOUNCE = re.compile(r"listening on 127\.0\.0\.1:(\d+)")
 
 
@@ -38,6 +40,9 @@ class LocalServer:
         return f"127.0.0.1:{self.port}"
 
     def start(self, timeout_s: float = 120.0) -> LocalServer:
+        missing = missing_server_extra()
+        if missing is not None:
+            raise LocalServerError(missing)
         self.data_dir.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(

@@ -142,9 +142,22 @@ def _open(data: bytes, name: str) -> Iterator[rawpy.RawPy]:
         with _libraw_quiet(said):
             raw = rawpy.imread(io.BytesIO(data))
     except Exception as error:  # LibRawError subclasses, and ValueError/OSError from the buffer
-        raise RawFileError(f"{name}: not a RAW file LibRaw can read ({_reason(error, said)})") from None
+        hint = _image_hint(data)
+        raise RawFileError(f"{name}: not a RAW file LibRaw can read ({_reason(error, said)}){hint}") from None
     with raw:
         yield raw
+
+
+IMAGE_MAGIC = {b"\xff\xd8\xff": "a JPEG image", b"\x89PNG\r\n\x1a\n": "a PNG image", b"II*\x00": "a TIFF file",
+               b"MM\x00*": "a TIFF file"}  # fmt: skip
+
+
+def _image_hint(data: bytes) -> str:
+    """For a file LibRaw refused: what it is where its first bytes say, and the flag that reads 8-bit images."""
+    kind = next((kind for magic, kind in IMAGE_MAGIC.items() if data.startswith(magic)), None)
+    if kind is None:
+        return ""
+    return f"; it is {kind}: for 8-bit sRGB JPEG/PNG/TIFF files pass --srgb (approximate radiometry)"
 
 
 def _reason(error: BaseException, said: list[str]) -> str:

@@ -33,7 +33,7 @@ pixel_pitch_um = 6.41          # Canon EOS 5D Mark II
 
 [bracket]
 iso = 100
-f_numbers = [22, 8]            # the largest is the all-in-focus frame
+f_numbers = [22, 16]           # the largest is the all-in-focus frame; see README, "The bracket"
 base_f_number = 22             # the exposure below is right at this f-number
 base_exposure_s = 0.25
 # working_resolution = [1126, 750]   # width, height in pixels; default half the sensor

@@ -24,6 +24,21 @@ def version() -> str:
         return "unknown"
 
 
+SERVER_MODULES = ("torch", "kornia", "diffusers", "matplotlib", "ray", "grpc_health", "grpc_reflection")
+"""What the depth server imports beyond the agent's install: the ``server`` extra."""
+
+
+def missing_server_extra() -> str | None:
+    """None where the ``server`` extra is installed; else a one-line hint naming what is missing and the fix."""
+    from importlib.util import find_spec
+
+    missing = [name for name in SERVER_MODULES if find_spec(name) is None]
+    if not missing:
+        return None
+    return (f"the depth server needs the 'server' extra, which this install lacks (no module {', '.join(missing)}): "
+            "pip install -e '.[server]' in the repository (make install installs every extra)")  # fmt: skip
+
+
 class HelpFormatter(argparse.HelpFormatter):
     """argparse's help, with ``(default: X)`` after every option that has a default worth showing."""
 

@@ -38,7 +38,7 @@ def test_every_tool_has_a_version_and_help_with_defaults(tool):
     assert version.returncode == 0 and version.stdout.startswith(f"{tool} ")
     command = {"capture-agent": "simulate", "depth-server": "render-sample", "rig-calib": "board"}[tool]
     text = run(tool, command, "--help").stdout
-    wanted = {"capture-agent": "(default: 22,8)", "depth-server": "(default: 4,8,16)", "rig-calib": "(default: 7x5)"}
+    wanted = {"capture-agent": "(default: 22,8,4)", "depth-server": "(default: 4,8,16)", "rig-calib": "(default: 7x5)"}
     assert wanted[tool] in " ".join(text.split())
 
 

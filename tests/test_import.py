@@ -69,15 +69,20 @@ def test_values_the_files_lack_come_from_the_flags_or_are_asked_for(tmp_path):
     bare = [tmp_path / "a.dng", tmp_path / "b.dng"]
     for path in bare:
         path.write_bytes(canon_bytes())  # Magic Lantern wrote zeros for the exposure and the lens
-    err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s"), *LENS))
-    assert "a.dng: records no f-number" in err and "--f-numbers" in err
+    err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s")))
+    assert err.startswith("capture-agent import: the files' EXIF lacks values the import needs; pass ")
+    for ask in ("the f-number of a.dng, b.dng (--f-numbers, one per file in the order a.dng,b.dng)",
+                "the exposure time of a.dng, b.dng (--exposures-s in seconds, one per file in the order a.dng,b.dng)",
+                "the ISO of a.dng, b.dng (--iso, one for all files)", "the focal length (--focal-length-mm, or --rig",
+                "the focus distance (--focus-m, or --rig rig.toml)"):  # fmt: skip
+        assert ask in err, ask  # every missing value in one message
     err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s"), *LENS, "--f-numbers", "22,8"))
-    assert "records no exposure time" in err and "--exposures-s" in err
+    assert "f-number" not in err and "exposure time of a.dng, b.dng (--exposures-s" in err and "--iso" in err
     err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s"), "--f-numbers", "22,8,4"))
     assert "--f-numbers needs one value per file, 2 in this order: a.dng, b.dng; got 3" in err
     exposure = ["--f-numbers", "22,8", "--exposures-s", "0.25,0.0333", "--iso", "200"]
     err = one_line_error(agent("import", str(tmp_path), "-o", str(tmp_path / "s"), *exposure, "--focus-m", "1"))
-    assert "record no focal length" in err and "pass --focal-length-mm" in err
+    assert "the focal length (--focal-length-mm, or --rig rig.toml)" in err
     assert agent("import", str(tmp_path), "-o", str(tmp_path / "s"), *exposure, *LENS).returncode == 0
     frames = read_scene(tmp_path / "s").info.extra["capture"]["frames"]
     assert frames[0]["exposure_sources"] == {"f_number": "the command line", "exposure_s": "the command line",

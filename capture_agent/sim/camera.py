@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from datetime import datetime
@@ -25,6 +26,22 @@ EXPOSURES_S = tuple(
     + [1.0 / d for d in (4, 5, 6, 8, 10, 13, 15, 20, 25, 30, 40, 50, 60, 80, 100, 125, 160, 200, 250, 320, 400, 500,
                          640, 800, 1000, 1250, 1600, 2000, 2500, 3200, 4000)]
 )  # fmt: skip
+
+
+def check_bracket(f_numbers: tuple[float, ...], flag: str) -> None:
+    """InputError naming ``flag`` unless ``f_numbers`` are at least two distinct stops the simulated body has."""
+    if len(f_numbers) < 2:
+        raise InputError(f"{flag} needs at least two apertures, e.g. 22,8")
+    for n in f_numbers:
+        if not any(math.isclose(n, stop, rel_tol=1e-6) for stop in F_NUMBERS):
+            raise InputError(
+                f"{flag}: the simulated body has no f/{n:g}: it offers third stops from f/{F_NUMBERS[0]:g} to "
+                f"f/{F_NUMBERS[-1]:g} ({', '.join(f'{stop:g}' for stop in F_NUMBERS)})"
+            )
+    if len(set(f_numbers)) != len(f_numbers):
+        raise InputError(f"{flag}: the apertures must be distinct, got {','.join(f'{n:g}' for n in f_numbers)}")
+
+
 ISOS = (100.0, 125.0, 160.0, 200.0, 250.0, 320.0, 400.0, 500.0, 640.0, 800.0, 1000.0, 1250.0, 1600.0, 3200.0, 6400.0)
 
 
@@ -124,6 +141,7 @@ class SimulatedCamera:
             focal_length_m=self.focal_length_m,
             focus_distance_m=self.focus_distance_m if self.report_focus else None,
             taken_at=datetime.now(),
+            pixel_pitch_m=self.sensor_pixel_pitch_m,
         )
         return write_dng(
             mosaic,

@@ -28,6 +28,7 @@ class DngExif:
     focal_length_m: float
     focus_distance_m: float | None
     taken_at: datetime
+    pixel_pitch_m: float | None = None
 
 
 def _rational(value: float, max_denominator: int = 100000) -> tuple[int, int]:
@@ -73,6 +74,9 @@ def write_dng(
     ]
     if exif.focus_distance_m is not None:
         tags.append((37382, "2I", 1, _rational(exif.focus_distance_m, 1000), True))  # SubjectDistance, m
+    if exif.pixel_pitch_m is not None:  # as bodies write it: pixels per centimetre of the sensor
+        per_cm = _rational(0.01 / exif.pixel_pitch_m, 1000)
+        tags += [(41486, "2I", 1, per_cm, True), (41487, "2I", 1, per_cm, True), (41488, "H", 1, 3, True)]
     buffer = io.BytesIO()
     tifffile.imwrite(
         buffer,
