@@ -41,12 +41,12 @@ lint: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/capture-agent demo -o demo-out $(if $(MARIGOLD),--marigold "$(MARIGOLD)" --device auto)
 
-# The optics benchmark against the unfold baseline: about 3 min on 2 cores and up to 20 GB of memory (the
+# The optics benchmark against the unfold baseline: about 7 min on 2 cores and up to 20 GB of memory (the
 # baseline's, at 750×1126; each child is capped at 85 % of RAM and a size that cannot fit is skipped).
-# `make bench BENCH_ARGS=--quick` takes seconds and under 1 GB.
+# `make bench BENCH_ARGS=--quick` takes about 20 s and under 1 GB.
 BENCH_ARGS ?=
 bench: $(STAMP)
-	@echo "make bench: bench/optics_bench.py $(BENCH_ARGS) — about 3 min and up to 20 GB of memory without --quick"
+	@echo "make bench: bench/optics_bench.py $(BENCH_ARGS) — about 7 min and up to 20 GB of memory without --quick"
 	$(BIN)/python bench/optics_bench.py $(BENCH_ARGS)
 
 clean:
