@@ -114,8 +114,9 @@ def solve_scene(
         started = time.perf_counter()
         try:
             classic = estimate_depth(aif, observations, classic_options(request.options), None, should_stop)
-        except Stopped:
+        except Stopped:  # asked to stop while scoring: the solve as a whole stopped, nothing is an answer
             result.stopped = True
+            solved.metrics = solved.aligned = None
             return solved
         result.timings["classic_dfd_s"] = time.perf_counter() - started
         depths = {CLASSIC_BASELINE: classic.depth_m[0, 0].float().cpu().numpy()}
