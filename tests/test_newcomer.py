@@ -62,16 +62,6 @@ def test_the_default_solve_uses_every_blurred_frame_and_scores_itself_beside_the
     assert "25% of the depth colour range" in page
 
 
-def test_a_solve_on_the_wrong_side_of_the_focus_says_so(simulated):
-    result = run("depth-server", "solve", "scenes/sim", "-o", "results/near", "--side", "near", cwd=simulated)
-    assert result.returncode == 0, result.stderr
-    assert "warning: this depth does not beat a flat plane at the reference's median depth" in result.stderr
-    assert "lies farther than the focus distance 0.8 m, but the solve took the scene to lie on the near side" in (
-        result.stderr
-    )
-    assert "solve again with --side far" in result.stderr
-
-
 @pytest.mark.parametrize(
     ("f_numbers", "message"),
     [

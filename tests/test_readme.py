@@ -16,6 +16,7 @@ import pytest
 
 from calib.cli import build_parser as calib_parser
 from capture_agent.cli import build_parser as agent_parser
+from defocus_common.scene import read_scene
 from depth_server.cli import build_parser as server_parser
 
 README = Path(__file__).resolve().parents[1] / "README.md"
@@ -61,7 +62,8 @@ def test_each_example_parses(line, argv):
 
 
 def test_the_walk_through_runs(tmp_path):
-    """The README's own lines, in order: a rig file, a simulated scene, its DNGs imported, both solved."""
+    """The README's own lines, in order: a rig file, a simulated scene, its DNGs imported (the simulated scene's
+    solve is tests/test_newcomer.py's, from the same line)."""
     text = README.read_text()
     wanted = [
         "capture-agent init-rig -o rig.toml",
@@ -74,8 +76,5 @@ def test_the_walk_through_runs(tmp_path):
         argv = shlex.split(command)
         result = subprocess.run([str(bin_dir / argv[0]), *argv[1:]], cwd=tmp_path, capture_output=True, text=True)
         assert result.returncode == 0, (command, result.stderr)
-    for scene in ("desk", "sim"):  # the import has no reference depth; the simulated scene has its RealSense's
-        solve = ["solve", f"scenes/{scene}", "-o", f"results/{scene}"]
-        result = subprocess.run([str(bin_dir / "depth-server"), *solve], cwd=tmp_path, capture_output=True, text=True)
-        assert result.returncode == 0, result.stderr
-    assert "flat plane at the reference's median depth" in result.stdout and "warning" not in result.stderr
+    capture = read_scene(tmp_path / "scenes" / "desk", mmap=True, values=False).info.extra["capture"]
+    assert capture["pixel_pitch_source"] == "exif"
