@@ -12,8 +12,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from capture_agent.client import DepthClient
-from defocus.v1 import depth_service_pb2 as pb
 from tests.server_process import InProcessServer
 
 ROOT = Path(__file__).parents[1]
@@ -174,12 +172,8 @@ def test_ctrl_c_cancels_the_servers_job(tmp_path, scene, server):
         while line and not line.startswith("job "):
             line = child.stderr.readline()
         job = line.split()[1]
-        deadline = time.monotonic() + 120
-        # until the server reports it running, asked in this process: a job of this small scene stops at its
-        # plateau within seconds, and a poll by subprocess could see it running only once it had finished
-        with DepthClient(process.target, token=token.read_text().strip()) as client:
-            while time.monotonic() < deadline and client.status(job).state != pb.JOB_STATE_RUNNING:
-                time.sleep(0.05)
+        # at once: the client follows the job from here, and a job of this small scene can reach its plateau
+        # and finish within a second, before a poll would see it running
         os.kill(child.pid, signal.SIGINT)
         _, err = child.communicate(timeout=120)
     finally:
