@@ -166,6 +166,9 @@ def test_ctrl_c_cancels_the_servers_job(tmp_path, scene, server):
     child = subprocess.Popen(
         [sys.executable, "-m", TOOLS["capture-agent"], "solve", str(scene), "-o", str(tmp_path / "out"), *connect,
          *long_job], cwd=ROOT, stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        # as at a terminal: a suite started in the background (a non-interactive shell's `&`) ignores SIGINT,
+        # and a child inherits that
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     try:
         line = child.stderr.readline()
