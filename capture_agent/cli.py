@@ -659,12 +659,9 @@ def _print_result(args: argparse.Namespace, job_id: str, metadata) -> None:
     steps = f"{metadata.iterations_run} iterations" if metadata.iterations_run else "the cost volume, no iterations"
     print(f"{steps}, final loss {metadata.final_loss:.3e}{scale}")
     if metadata.metrics_json:
-        from defocus_common.results import score_lines
+        from defocus_common.results import print_scores
 
-        lines, warnings = score_lines(json.loads(metadata.metrics_json))
-        print("\n".join(lines))
-        for warning in warnings:
-            print(f"warning: {warning}", file=sys.stderr)
+        print_scores(json.loads(metadata.metrics_json))
     print(f"wrote {args.out}/")
 
 

@@ -239,8 +239,8 @@ class DepthClient:
         certificate: a handshake of our own tells these from a server that went away."""
         if "Tls handshake failed" in details:
             return "server-plaintext" if "WRONG_VERSION_NUMBER" in details else "untrusted"
-        if "Socket closed" in details and speaks_tls(self.target):
-            return "client-certificate" if self.tls and not self.client_certificate else "server-tls"
+        if "Socket closed" in details and not (self.tls and self.client_certificate) and speaks_tls(self.target):
+            return "client-certificate" if self.tls else "server-tls"
         return None
 
     def _call(self, fn: Callable[[], T]) -> T:

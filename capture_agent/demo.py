@@ -25,7 +25,7 @@ from capture_agent.sim.rig import simulated_rig
 from capture_agent.sim.scene import sample_sim_scene
 from capture_agent.spool import Spool, upload_pending
 from defocus_common.errors import InputError
-from defocus_common.results import score_lines
+from defocus_common.results import print_scores
 from defocus_common.solve_options import COST_VOLUME_STAGE, SolveOptions, SolveRequest
 
 DEMO_BRACKET = BracketConfig(iso=100.0, f_numbers=(22.0, 8.0, 4.0), base_f_number=22.0, base_exposure_s=0.25,
@@ -105,7 +105,6 @@ def run_demo(
 def main_demo(args) -> int:
     """``capture-agent demo``: run, print the metrics and where the report is."""
     import json
-    import sys
 
     from defocus_common.progress import Bars
 
@@ -123,9 +122,6 @@ def main_demo(args) -> int:
         print(json.dumps(doc, indent=2))
         return 0
     if run.metrics_json:
-        lines, warnings = score_lines(json.loads(run.metrics_json))
-        print("\n".join(lines))
-        for warning in warnings:
-            print(f"warning: {warning}", file=sys.stderr)
+        print_scores(json.loads(run.metrics_json))
     print(f"report: {run.report}")
     return 0

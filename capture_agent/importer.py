@@ -93,6 +93,15 @@ def _per_file(values: tuple[float, ...] | None, files: list[Path], flag: str) ->
     return list(values)
 
 
+LENS_VALUES = (
+    ("focus_distance_m", "focus distance", "--focus-m", "focus_distance_m"),
+    ("focal_length_m", "focal length", "--focal-length-mm", "focal_length_m"),
+    ("pixel_pitch_m", "sensor pixel pitch", "--pixel-pitch-um", "sensor_pixel_pitch_m"),
+)
+"""The lens and sensor values a scene needs from the AIF's EXIF or the settings: (EXIF key, label, flag,
+:class:`SceneSettings` attribute)."""
+
+
 def _refuse_missing(missing: dict[str, Any], files: list[Path]) -> None:
     """One error listing every value no file records and no flag gives, with the flag for each."""
     order = ",".join(p.name for p in files)
@@ -104,9 +113,7 @@ def _refuse_missing(missing: dict[str, Any], files: list[Path]) -> None:
     ]
     if missing["iso"]:
         asks.append(f"the ISO of {', '.join(missing['iso'])} (--iso, one for all files)")
-    for key, label, flag in (("focus_distance_m", "focus distance", "--focus-m"),
-                             ("focal_length_m", "focal length", "--focal-length-mm"),
-                             ("pixel_pitch_m", "sensor pixel pitch", "--pixel-pitch-um")):  # fmt: skip
+    for key, label, flag, _setting in LENS_VALUES:
         if missing[key]:
             asks.append(f"the {label} ({flag}, or --rig rig.toml)")
     if asks:
@@ -144,10 +151,8 @@ def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:
         entries.append((n, path, data, header, stated))
     entries.sort(key=lambda e: -(e[0] or 0.0))
     aif, settings = entries[0][3].exif, options.settings
-    for key, _label, given in (("focus_distance_m", "focus distance", settings.focus_distance_m),
-                              ("focal_length_m", "focal length", settings.focal_length_m),
-                              ("pixel_pitch_m", "pixel pitch", settings.sensor_pixel_pitch_m)):  # fmt: skip
-        missing[key] = getattr(aif, key) is None and given is None
+    for key, _label, _flag, setting in LENS_VALUES:
+        missing[key] = getattr(aif, key) is None and getattr(settings, setting) is None
     _refuse_missing(missing, files)
     for (a, pa, *_), (b, pb, *_) in itertools.pairwise(entries):
         if abs(a - b) <= 1e-3 * a:

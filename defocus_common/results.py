@@ -41,3 +41,13 @@ def score_lines(metrics: dict[str, Any]) -> tuple[list[str], list[str]]:
     lines = [f"vs RealSense ({metrics['valid_pixels']} px, {metrics['view']} view): {_scores(metrics)}"]
     lines += [f"  {name}: {_scores(b)}" for name, b in metrics.get("baselines", {}).items()]
     return lines, list(metrics.get("warnings", []))
+
+
+def print_scores(metrics: dict[str, Any]) -> None:
+    """:func:`score_lines` printed: the scores on stdout, each warning on stderr."""
+    import sys
+
+    lines, warnings = score_lines(metrics)
+    print("\n".join(lines))
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -188,7 +187,7 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 
 def _run_solve(args: argparse.Namespace) -> int:
-    from defocus_common.results import score_lines
+    from defocus_common.results import print_scores
     from depth_server.results import metrics_doc, solve_scene_dir
 
     request = solve_request_from_args(args)
@@ -231,10 +230,7 @@ def _run_solve(args: argparse.Namespace) -> int:
         print(f"alpha {result.alpha:.4f} m, beta {result.beta:.4f} m")
     doc = metrics_doc(solved)
     if doc is not None:
-        lines, warnings = score_lines(doc)
-        print("\n".join(lines))
-        for warning in warnings:
-            print(f"warning: {warning}", file=sys.stderr)
+        print_scores(doc)
     elif solved.unscored_reason:
         print(f"no metrics: {solved.unscored_reason}")
     print(f"wrote {args.out}/")
