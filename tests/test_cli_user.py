@@ -175,8 +175,12 @@ def test_ctrl_c_cancels_the_servers_job(tmp_path, scene, server):
         while line and not line.startswith("job "):
             line = child.stderr.readline()
         job = line.split()[1]
-        # at once: the client follows the job from here, and a job of this small scene can reach its plateau
-        # and finish within a second, before a poll would see it running
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:  # until the server reports it running
+            listed = json.loads(run("capture-agent", "jobs", "list", *connect, "--json").stdout)
+            if next(j for j in listed if j["job_id"] == job)["state"] == "running":
+                break
+            time.sleep(0.5)
         os.kill(child.pid, signal.SIGINT)
         _, err = child.communicate(timeout=120)
     finally:
