@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from defocus_common.documents import read_json
 from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite, write_atomic
 
@@ -78,12 +79,9 @@ class BoardSpec:
 
     @classmethod
     def read(cls, path: str | Path) -> BoardSpec:
+        doc = read_json(Path(path), f"board file {path}", BoardError)
         try:
-            return cls.from_json(json.loads(Path(path).read_text(encoding="utf-8")))
-        except FileNotFoundError:
-            raise BoardError(f"board file {path} does not exist") from None
-        except json.JSONDecodeError as error:
-            raise BoardError(f"board file {path} is not JSON: {error}") from None
+            return cls.from_json(doc)
         except TypeError as error:
             raise BoardError(f"board file {path}: {error}") from None
 

@@ -11,6 +11,7 @@ import numpy as np
 
 from defocus_common import cli_args
 from defocus_common.cli_args import positive, size
+from defocus_common.documents import read_json
 from defocus_common.errors import InputError
 
 PROG = "rig-calib"
@@ -54,7 +55,9 @@ def _board(args: argparse.Namespace) -> int:
 
 
 def _sdk_intrinsics(path: Path) -> dict:
-    doc = json.loads(path.read_text(encoding="utf-8"))
+    doc = read_json(path, str(path))
+    if not isinstance(doc, dict):
+        raise InputError(f"{path}: a JSON object of intrinsics (or a scene.json) is needed")
     if "capture" in doc:  # a scene.json written by the capture agent
         doc = (doc["capture"].get("realsense") or {}).get("color_intrinsics")
         if not doc:

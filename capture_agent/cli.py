@@ -73,6 +73,16 @@ def _depth_flags(parser: argparse.ArgumentParser, recording: bool = False) -> No
     parser.add_argument("--depth-scale", type=positive, help="PNG depth units per metre (TUM 5000, RealSense 1000)")
 
 
+def _max_megapixels(parser: argparse.ArgumentParser) -> None:
+    from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS
+
+    parser.add_argument(
+        "--max-megapixels", type=positive, default=DEFAULT_MAX_MEGAPIXELS,
+        help="refuse images and depth maps larger than this, checked before decoding (default %(default)g: about "
+        "20 bytes of memory per pixel)",
+    )  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = cli_args.parser(PROG, "Capture aperture brackets on the rig and get metric depth.")
     commands = cli_args.subcommands(parser)
@@ -100,7 +110,12 @@ def build_parser() -> argparse.ArgumentParser:
     imp.add_argument("--exposures-s", type=numbers, help="exposure time of each file, seconds, where EXIF has none")
     _lens_flags(imp, defaults=False)
     imp.add_argument("--pixel-pitch-um", type=positive, help="sensor pixel pitch, µm (default: EXIF, or the rig's)")
-    imp.add_argument("--srgb", action="store_true", help="the files are 8-bit sRGB JPEG/PNG/TIFF (approximate)")
+    kind = imp.add_mutually_exclusive_group()
+    kind.add_argument("--srgb", action="store_true", help="the files are 8-bit sRGB JPEG/PNG/TIFF (approximate)")
+    kind.add_argument(
+        "--linear", action="store_true", help="the files are linear 16-bit or float PNG/TIFF (a RAW developer's)"
+    )
+    _max_megapixels(imp)
     imp.add_argument(
         "--override-exif",
         action="store_true",
@@ -125,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     simulate = commands.add_parser("simulate", help="simulate a capture of an RGB-D pair into a scene directory")
     simulate.add_argument("--color", type=Path, help="colour image (sRGB PNG/JPEG); default the shipped TUM frame")
     _depth_flags(simulate)
+    _max_megapixels(simulate)
     simulate.add_argument("--fx", type=positive, help="focal length in pixels of the colour image")
     simulate.add_argument("--fy", type=positive, help="default: fx")
     simulate.add_argument("--cx", type=float, help="default: the image centre")
@@ -329,7 +345,7 @@ def _print_report(report, as_json: bool, verb: str = "captured") -> None:
         print(json.dumps(doc, indent=2))
         return
     for warning in report.warnings:
-        print(f"warning: {warning}", file=sys.stderr)
+        cli_args.warn(warning)
     print(f"{verb} scene {report.scene_id} in {report.timings.get('total_s', 0):.1f} s → {report.scene_dir}/")
 
 
@@ -412,7 +428,7 @@ def _interrupted_capture(spool, before: set[Path]) -> str:
 def _import(args: argparse.Namespace) -> int:
     from capture_agent.depth_file import RECORDING_SUFFIXES, depth_capture_from_file, depth_capture_from_recording
     from capture_agent.frames import SceneSettings
-    from capture_agent.importer import SRGB_RADIOMETRY, ImportOptions, find_files, import_to_folder, import_to_spool
+    from capture_agent.importer import RADIOMETRY, ImportOptions, find_files, import_to_folder, import_to_spool
     from capture_agent.spool import Spool
 
     rig = None
@@ -427,7 +443,8 @@ def _import(args: argparse.Namespace) -> int:
         calibration = read_calibration(args.calibration).doc
     elif rig is not None:
         calibration = rig.calibration()
-    files = find_files(args.files, srgb=args.srgb)
+    kind = "srgb" if args.srgb else "linear" if args.linear else "raw"
+    files = find_files(args.files, kind)
     settings = SceneSettings(
         focal_length_m=_first(args.focal_length_mm and args.focal_length_mm / 1000, rig and rig.focal_length_m),
         focus_distance_m=_first(args.focus_m, rig and rig.focus_distance_m),
@@ -437,10 +454,12 @@ def _import(args: argparse.Namespace) -> int:
         working_resolution=args.resolution or (rig.bracket.working_resolution if rig else None),
         calibration=calibration,
         source="the command line",
-        radiometry=SRGB_RADIOMETRY if args.srgb else "raw",
+        radiometry=RADIOMETRY[kind],
         over_exif=args.override_exif,
     )
-    options = ImportOptions(settings, f_numbers=args.f_numbers, exposures_s=args.exposures_s, iso=args.iso)
+    options = ImportOptions(
+        settings, kind, args.f_numbers, args.exposures_s, args.iso, max_megapixels=args.max_megapixels
+    )
     depth = None
     if args.depth is not None and args.depth.suffix.lower() in RECORDING_SUFFIXES:
         frames = rig.realsense_frames if rig is not None else 60
@@ -449,8 +468,9 @@ def _import(args: argparse.Namespace) -> int:
         if args.depth_intrinsics is None or len(args.depth_intrinsics) != 4:
             raise InputError("--depth needs --depth-intrinsics FX,FY,CX,CY (pixels of the depth map)")
         depth = depth_capture_from_file(
-            args.depth, args.depth_scale, args.depth_intrinsics, in_dslr_view=args.depth_in_dslr_view
-        )
+            args.depth, args.depth_scale, args.depth_intrinsics, in_dslr_view=args.depth_in_dslr_view,
+            max_megapixels=args.max_megapixels,
+        )  # fmt: skip
     if args.upload and args.spool is None:
         raise InputError("--upload goes with --spool (a scene folder made with -o uploads with 'upload SCENE')")
     bars = Bars()
@@ -492,7 +512,7 @@ def _simulate(args: argparse.Namespace) -> int:
     else:
         if args.fx is None:
             raise InputError("--fx (focal length of the colour image in pixels) is required with --color")
-        rgb, depth_m = load_rgbd(args.color, args.depth, args.depth_scale)
+        rgb, depth_m = load_rgbd(args.color, args.depth, args.depth_scale, args.max_megapixels)
         scene = make_sim_scene(rgb, depth_m, args.fx, args.fy, args.cx, args.cy, args.resolution)
         h, w = rgb.shape[:2] if args.resolution is None else args.resolution[::-1]
         if scene.size != (w, h):
@@ -652,12 +672,15 @@ def _print_result(args: argparse.Namespace, job_id: str, metadata) -> None:
                "final_loss": metadata.final_loss,
                "alpha_m": metadata.alpha if metadata.HasField("alpha") else None,
                "beta_m": metadata.beta if metadata.HasField("beta") else None,
-               "metrics": json.loads(metadata.metrics_json) if metadata.metrics_json else None}  # fmt: skip
+               "metrics": json.loads(metadata.metrics_json) if metadata.metrics_json else None,
+               "notes": list(metadata.notes)}  # fmt: skip
         _print_json(doc)
         return
     scale = "" if not metadata.HasField("alpha") else f", alpha {metadata.alpha:.4f} m, beta {metadata.beta:.4f} m"
     steps = f"{metadata.iterations_run} iterations" if metadata.iterations_run else "the cost volume, no iterations"
     print(f"{steps}, final loss {metadata.final_loss:.3e}{scale}")
+    for note in metadata.notes:
+        cli_args.warn(note, "note")
     if metadata.metrics_json:
         from defocus_common.results import print_scores
 

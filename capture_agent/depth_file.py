@@ -1,55 +1,23 @@
-"""Depth and colour images from files a user brings: a depth map as ``.npy`` (metres) or a 16-bit PNG (with its
-units per metre), and an sRGB colour image. Shared by ``simulate`` and ``import``.
+"""Depth maps from files a user brings: ``.npy`` (metres), a 16-bit PNG (with its units per metre) or a RealSense
+recording. Shared by ``simulate`` and ``import``.
 
-Mistakes that would otherwise surface only as absurd metrics are refused here: depth in millimetres
-passed as metres, colour images with transparent pixels.
+Mistakes that would otherwise surface only as absurd metrics are refused here: depth in millimetres passed as
+metres, maps larger than the pixel limit.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
-from PIL import Image, UnidentifiedImageError
 
+from capture_agent.images import open_image
+from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS, check_pixel_count
 from capture_agent.realsense import DepthCapture, Intrinsics, StreamInfo
 from defocus_common.errors import InputError
-from defocus_common.sample import srgb_to_linear
 
 MAX_PLAUSIBLE_DEPTH_M = 100.0
 """A depth map whose median valid value exceeds this is not in metres (millimetres, most likely)."""
-
-
-def open_image(path: Path | BinaryIO, name: str | None = None) -> Image.Image:
-    """PIL's image of ``path`` (or a binary handle, called ``name``); a missing or unreadable file gets a
-    one-line error naming it."""
-    name = name or str(path)
-    try:
-        return Image.open(path)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{name}: no such file") from None
-    except (UnidentifiedImageError, OSError) as error:
-        raise InputError(f"{name}: not an image this tool can read ({error})") from None
-
-
-def load_srgb(path: Path | BinaryIO, name: str | None = None) -> np.ndarray:
-    """An 8-bit sRGB image as linear RGB [H, W, 3] float32 in [0, 1]. Refuses 16-bit greyscale and images with
-    transparent pixels (what is behind them is unknown)."""
-    path_name = name or str(path)
-    with open_image(path, path_name) as img:
-        if img.mode in ("I;16", "I;16B", "I", "F"):
-            raise InputError(f"{path_name}: colour image must be RGB, got mode {img.mode} (a depth map?)")
-        if "A" in img.getbands() or (img.mode == "P" and "transparency" in img.info):
-            alpha = np.asarray(img.convert("RGBA"))[..., 3]
-            clear = float(np.mean(alpha < 255))
-            if clear > 0:
-                raise InputError(
-                    f"{path_name}: {100 * clear:.1f} % of its pixels are transparent; flatten it onto its background "
-                    "first (what is behind a transparent pixel is unknown)"
-                )
-        rgb8 = np.asarray(img.convert("RGB"))
-    return srgb_to_linear(rgb8.astype(np.float32) / 255.0)
 
 
 def check_metres(depth_m: np.ndarray, where: str) -> None:
@@ -67,26 +35,30 @@ def check_metres(depth_m: np.ndarray, where: str) -> None:
         )
 
 
-def load_depth_map(path: Path, depth_scale: float | None) -> np.ndarray:
+def load_depth_map(path: Path, depth_scale: float | None, max_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> np.ndarray:
     """Depth in metres [h, w] float32, 0 = no measurement: ``.npy`` in metres, or a single-channel 16-bit PNG
-    with ``depth_scale`` units per metre (TUM: 5000, RealSense: 1000)."""
+    with ``depth_scale`` units per metre (TUM: 5000, RealSense: 1000); either at most ``max_megapixels``."""
     if path.suffix.lower() == ".npy":
         if depth_scale is not None:
             raise InputError("--depth-scale applies to PNG depth only; .npy depth is in metres")
-        try:
-            depth = np.load(path, allow_pickle=False)
+        try:  # mapped, not read: the header's shape is checked before its data is touched
+            depth = np.load(path, mmap_mode="r", allow_pickle=False)
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: no such file") from None
-        except (ValueError, OSError) as error:
-            raise InputError(f"{path}: not a .npy array ({error})") from None
+        except (ValueError, OSError, EOFError) as error:
+            raise InputError(f"{path}: not a .npy array, or one cut short ({error})") from None
         if depth.ndim != 2 or not np.issubdtype(depth.dtype, np.number):
             raise InputError(f"{path}: depth must be a 2-D numeric array, got {depth.dtype} {list(depth.shape)}")
-        depth_m = depth.astype(np.float32)
+        check_pixel_count(depth.shape[1], depth.shape[0], max_megapixels, str(path))
+        depth_m = np.array(depth, dtype=np.float32)
     else:
         if depth_scale is None or not depth_scale > 0:
             raise InputError(f"{path}: a PNG depth map needs --depth-scale (units per metre, e.g. 5000 for TUM)")
-        with open_image(path) as img:
-            raw = np.asarray(img)
+        with open_image(path, max_megapixels=max_megapixels) as img:
+            try:
+                raw = np.asarray(img)
+            except (OSError, SyntaxError, ValueError) as error:
+                raise InputError(f"{path}: its image data could not be decoded ({error})") from None
         if raw.dtype not in (np.uint16, np.int32) or raw.ndim != 2:
             raise InputError(f"{path}: depth PNG must be single-channel 16-bit, got {raw.dtype} {list(raw.shape)}")
         depth_m = raw.astype(np.float32) / np.float32(depth_scale)
@@ -95,11 +67,12 @@ def load_depth_map(path: Path, depth_scale: float | None) -> np.ndarray:
 
 
 def depth_capture_from_file(
-    path: Path, depth_scale: float | None, intrinsics: tuple[float, float, float, float], *, in_dslr_view: bool
-) -> DepthCapture:
+    path: Path, depth_scale: float | None, intrinsics: tuple[float, float, float, float], *, in_dslr_view: bool,
+    max_megapixels: float = DEFAULT_MAX_MEGAPIXELS,
+) -> DepthCapture:  # fmt: skip
     """A depth map on disk as the scene's depth: one "frame", ``intrinsics`` (fx, fy, cx, cy) in pixels of the
     map; ``in_dslr_view`` when it is already registered to the DSLR's all-in-focus frame."""
-    depth = load_depth_map(path, depth_scale)
+    depth = load_depth_map(path, depth_scale, max_megapixels)
     fx, fy, cx, cy = intrinsics
     if not (fx > 0 and fy > 0):
         raise InputError(f"--depth-intrinsics: fx and fy must be > 0 pixels, got {fx:g}, {fy:g}")

@@ -43,6 +43,32 @@ class ShotExif:
     camera: str
     pixel_pitch_m: float | None = None
     sources: dict[str, str] = field(default_factory=dict)
+    implausible: dict[str, str] = field(default_factory=dict)
+    """Values the file records outside :data:`PLAUSIBLE` (read as None): key → the message refusing it,
+    raised where no other source gives the value."""
+
+
+PLAUSIBLE = {
+    "f_number": ("FNumber", 0.5, 256.0, "f/{:g}", "--f-numbers"),
+    "exposure_s": ("ExposureTime", 1e-6, 86400.0, "{:g} s", "--exposures-s"),
+    "iso": ("ISOSpeedRatings", 1.0, 10_000_000.0, "ISO {:g}", "--iso"),
+    "focal_length_m": ("FocalLength", 0.5, 5000.0, "{:g} mm", "--focal-length-mm"),  # checked in mm, as recorded
+    "focus_distance_m": ("SubjectDistance", 0.01, 1e5, "{:g} m", "--focus-m"),
+}
+"""Bounds no real exposure leaves, per value: (EXIF tag, low, high, how to print one, the flag that replaces it).
+A value outside them is a damaged or forged file, not a reading."""
+
+
+def implausible(key: str, value: float, name: str, source: str = "EXIF") -> str | None:
+    """None if ``value`` lies within :data:`PLAUSIBLE`; otherwise the message that refuses it, naming the
+    file, the field, the bounds and the flag that gives the value instead."""
+    tag, low, high, shown, flag = PLAUSIBLE[key]
+    if low <= value <= high:
+        return None
+    return (
+        f"{name}: {source} {tag} is {shown.format(value)}, outside the plausible {shown.format(low)} to "
+        f"{shown.format(high)}: the file is damaged; give the value with {flag}"
+    )
 
 
 @dataclass(frozen=True)
@@ -140,14 +166,22 @@ def read_exif(data: bytes, *, name: str = "RAW file", libraw: LibRawReading | No
     if not tags and libraw == LibRawReading():
         raise RawFileError(f"{name}: holds no EXIF and LibRaw found no exposure in it (is it a RAW file?)")
     sources: dict[str, str] = {}
+    refused: dict[str, str] = {}
+
+    def plausible(key: str, value: float, source: str) -> float | None:
+        message = implausible(key, value, name, source)
+        if message is None:
+            return value
+        refused[key] = message
+        return None
 
     def pick(key: str, exif_value: float | None, fallback: float) -> float | None:
         if exif_value is not None:
             sources[key] = "exif"
-            return exif_value
+            return plausible(key, exif_value, "EXIF")
         if fallback > 0 and math.isfinite(fallback):
             sources[key] = "libraw"
-            return fallback
+            return plausible(key, fallback, "the maker note's")
         return None
 
     trusted = not _apex_default(libraw)
@@ -156,8 +190,11 @@ def read_exif(data: bytes, *, name: str = "RAW file", libraw: LibRawReading | No
     iso = pick("iso", _number(tags, "ISOSpeedRatings", name), libraw.iso)
     focal_mm = pick("focal_length_m", _number(tags, "FocalLength", name), libraw.focal_length_mm)
     focus = _number(tags, "SubjectDistance", name)
+    if focus is not None and focus >= 2**32 - 1:
+        focus = None  # 0xFFFFFFFF: infinity, by the EXIF standard
     if focus is not None:
         sources["focus_distance_m"] = "exif"
+        focus = plausible("focus_distance_m", focus, "EXIF")
     elif (focus := _canon_focus_distance_m(tags)) is not None:
         sources["focus_distance_m"] = "maker note"
     taken = _tag(tags, "DateTimeOriginal")
@@ -173,5 +210,6 @@ def read_exif(data: bytes, *, name: str = "RAW file", libraw: LibRawReading | No
         taken_at=taken_at,
         camera=camera,
         pixel_pitch_m=_focal_plane_pitch_m(tags, name),
-        sources=sources,
+        sources={key: source for key, source in sources.items() if key not in refused},
+        implausible=refused,
     )

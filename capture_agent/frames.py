@@ -18,9 +18,9 @@ from PIL import Image
 
 from capture_agent import __version__
 from capture_agent.exif import RawFileError, ShotExif
-from capture_agent.raw import LinearFrame, RawHeader, decode_raw, read_header
+from capture_agent.images import decode_image, read_image_header
+from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS, LinearFrame, RawHeader, decode_raw, read_header
 from capture_agent.realsense import DepthCapture
-from capture_agent.srgb import decode_srgb, read_srgb_header
 from defocus_common.energy import energy_factor, energy_normalise
 from defocus_common.errors import InputError
 from defocus_common.files import write_atomic
@@ -54,6 +54,13 @@ class Stated:
     wins: bool = False
 
 
+def file_header(data: bytes, name: str, kind: str, max_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> RawHeader:
+    """The header of a file of ``kind`` (``"raw"``, ``"srgb"``, ``"linear"``), nothing decoded past it."""
+    if kind == "raw":
+        return read_header(data, name, max_megapixels)
+    return read_image_header(data, name, kind, max_megapixels)
+
+
 @dataclass(frozen=True)
 class Taken:
     """One RAW file, already on disk in the scene's ``raw/`` folder.
@@ -64,8 +71,9 @@ class Taken:
         source_file: where it came from (the camera's file name, or the imported file's path).
         planned: the bracket's plan for it (JSON-ready), None for imported files.
         header: its header when already read (import reads every header to group the files).
-        kind: ``"raw"``, or ``"srgb"`` for an 8-bit sRGB image (``capture_agent.srgb``).
+        kind: ``"raw"``, or an image file's kind, ``"srgb"`` or ``"linear"`` (``capture_agent.images``).
         label: what messages call it, where not ``raw_file``.
+        max_megapixels: the largest image it may decode to.
     """
 
     role: str
@@ -77,11 +85,24 @@ class Taken:
     header: RawHeader | None = None
     kind: str = "raw"
     label: str = ""
+    max_megapixels: float = DEFAULT_MAX_MEGAPIXELS
 
     @property
     def shown(self) -> str:
         """What messages call the file: ``label`` (the user's path, for imports), else ``raw_file``."""
         return self.label or self.raw_file
+
+    def read_header(self) -> RawHeader:
+        """Its header: exposure, white balance, size (as already read, where it was)."""
+        return self.header or file_header(self.data, self.shown, self.kind, self.max_megapixels)
+
+    def decode(self, white_balance: tuple[float, float, float], working_size: tuple[int, int] | None) -> LinearFrame:
+        """Its pixels as linear RGB at ``working_size`` (white balance applies to RAW files only)."""
+        if self.kind == "raw":
+            return decode_raw(
+                self.data, white_balance, working_size, name=self.shown, max_megapixels=self.max_megapixels
+            )
+        return decode_image(self.data, self.kind, working_size, self.shown, self.max_megapixels)
 
 
 @dataclass(frozen=True)
@@ -179,8 +200,7 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
     """Decode one RAW file and normalise it to the all-in-focus frame ``aif`` (None for the AIF itself,
     whose white balance then becomes the scene's)."""
     where = taken.shown
-    srgb = taken.kind == "srgb"
-    header = taken.header or (read_srgb_header if srgb else read_header)(taken.data, where)
+    header = taken.read_header()
     if aif is not None:
         _same_shoot(header, aif, where)
     exposure = settle_exposure(header.exif, taken.stated, where, notes.warnings)
@@ -194,10 +214,7 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
         notes.warnings.append(
             f"{where}: its as-shot white balance is unusable; using the body's {header.white_balance_source} balance"
         )
-    if srgb:
-        linear = decode_srgb(taken.data, working_resolution, where)
-    else:
-        linear = decode_raw(taken.data, white_balance, working_resolution, name=where)
+    linear = taken.decode(white_balance, working_resolution)
     check_frame_values(linear.rgb, f"frame {where}")
     f_number, exposure_s = exposure["f_number"], exposure["exposure_s"]
     if aif is None:

@@ -3,7 +3,11 @@ earlier shoot — decoded and energy-normalised exactly as a live capture is (``
 
 The files are grouped by the f-number they record (or the one given for each file where they record
 none); the largest is the all-in-focus frame. Each file is copied into the scene's ``raw/`` folder
-first; the originals are only read.
+first, under a name of the import's own making (never the user's file name); the originals are only read.
+
+The scene is built in a private staging folder (``mkdtemp`` beside the destination: unique, 0700) and appears
+by one rename once complete, under a lock on the destination's folder, never over anything: of imports racing
+for one name exactly one publishes, and an import removes only the staging folder it made itself.
 """
 
 from __future__ import annotations
@@ -11,7 +15,9 @@ from __future__ import annotations
 import functools
 import itertools
 import os
+import re
 import shutil
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -20,23 +26,34 @@ from typing import Any
 
 from capture_agent.capture import CaptureReport, Progress
 from capture_agent.exif import RawFileError
-from capture_agent.frames import Notes, SceneSettings, Stated, Taken, assemble_scene, process_frame, write_scene_folder
-from capture_agent.raw import read_header
+from capture_agent.frames import (
+    Notes,
+    SceneSettings,
+    Stated,
+    Taken,
+    assemble_scene,
+    file_header,
+    process_frame,
+    write_scene_folder,
+)
+from capture_agent.images import LINEAR, SRGB
+from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS
 from capture_agent.realsense import DepthCapture
 from capture_agent.spool import Spool
-from capture_agent.srgb import read_srgb_header
 from defocus_common.errors import InputError
-from defocus_common.files import fsync_dir, write_atomic
+from defocus_common.files import FOLDER_MODE, publish_dir, write_atomic
 from defocus_common.ids import SceneId
+from defocus_common.scene import read_scene
 
 RAW_SUFFIXES = frozenset(
     ".dng .cr2 .cr3 .crw .nef .nrw .arw .srf .sr2 .rw2 .raf .orf .pef .srw .gpr .3fr .iiq .erf .mef .mos .kdc .dcr "
     ".x3f .rwl .raw".split()
 )
-SRGB_SUFFIXES = frozenset(".jpg .jpeg .png .tif .tiff".split())
+IMAGE_SUFFIXES = {SRGB: frozenset(".jpg .jpeg .png .tif .tiff".split()), LINEAR: frozenset(".png .tif .tiff".split())}
+"""The image files a folder is searched for, per kind."""
 
-
-SRGB_RADIOMETRY = "srgb-approximate"
+RADIOMETRY = {"raw": "raw", SRGB: "srgb-approximate", LINEAR: "linear"}
+"""What a scene's ``radiometry`` records for files of each kind."""
 
 
 @dataclass(frozen=True)
@@ -46,26 +63,25 @@ class ImportOptions:
     settings' focal length and pixel pitch, which replace the EXIF's nominal values when given.
 
     Attributes:
-        settings: lens, sensor, working resolution and calibration (``radiometry`` ``"srgb-approximate"``
-            for 8-bit sRGB JPEG/PNG/TIFF files instead of RAW).
+        settings: lens, sensor, working resolution and calibration (its ``radiometry`` follows ``kind``).
+        kind: ``"raw"``, or ``"srgb"`` / ``"linear"`` for image files (``capture_agent.images``).
         f_numbers, exposures_s: one per file, None to leave to the files.
         iso: one ISO for all files.
+        max_megapixels: the largest image a file may hold (checked from its header, before decoding).
     """
 
     settings: SceneSettings
+    kind: str = "raw"
     f_numbers: tuple[float, ...] | None = None
     exposures_s: tuple[float, ...] | None = None
     iso: float | None = None
-
-    @property
-    def srgb(self) -> bool:
-        return self.settings.radiometry == SRGB_RADIOMETRY
+    max_megapixels: float = DEFAULT_MAX_MEGAPIXELS
 
 
-def find_files(paths: Sequence[Path], srgb: bool = False) -> list[Path]:
-    """The files to import: each path given, or a folder's RAW (or, with ``srgb``, image) files, sorted by name."""
-    suffixes = SRGB_SUFFIXES if srgb else RAW_SUFFIXES
-    kind = "image" if srgb else "RAW"
+def find_files(paths: Sequence[Path], kind: str = "raw") -> list[Path]:
+    """The files to import: each path given, or a folder's files of ``kind`` (by suffix), sorted by name."""
+    suffixes = IMAGE_SUFFIXES.get(kind, RAW_SUFFIXES)
+    kind = "RAW" if kind == "raw" else f"{kind} image"
     found: list[Path] = []
     for path in paths:
         if path.is_dir():
@@ -134,13 +150,14 @@ def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:
     Raises naming the file for an unreadable file, a missing f-number, or two files at one f-number."""
     f_numbers = _per_file(options.f_numbers, files, "--f-numbers")
     exposures = _per_file(options.exposures_s, files, "--exposures-s")
-    reader = read_srgb_header if options.srgb else read_header
     over = options.settings.over_exif
     entries, missing = [], {"f_number": [], "exposure_s": [], "iso": []}
     for path, f_number, exposure in zip(files, f_numbers, exposures, strict=True):
         data = _read(path)
-        header = reader(data, str(path))
+        header = file_header(data, str(path), options.kind, options.max_megapixels)
         for key, given in (("f_number", f_number), ("exposure_s", exposure), ("iso", options.iso)):
+            if key in header.exif.implausible and given is None:
+                raise RawFileError(header.exif.implausible[key])
             if getattr(header.exif, key) is None and given is None:
                 missing[key].append(path.name)
         n = f_number if over and f_number is not None else header.exif.f_number or f_number
@@ -153,17 +170,26 @@ def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:
     aif, settings = entries[0][3].exif, options.settings
     for key, _label, _flag, setting in LENS_VALUES:
         missing[key] = getattr(aif, key) is None and getattr(settings, setting) is None
+        if missing[key] and key in aif.implausible:
+            raise RawFileError(aif.implausible[key])
     _refuse_missing(missing, files)
     for (a, pa, *_), (b, pb, *_) in itertools.pairwise(entries):
         if abs(a - b) <= 1e-3 * a:
             raise RawFileError(f"{pa} and {pb} were both taken at f/{a:g}: import one file per aperture")
-    kind = "srgb" if options.srgb else "raw"
     bracket = []
     for i, (n, path, data, header, stated) in enumerate(entries):
-        raw_file = f"raw/{i + 1:02d}_f{n:g}{path.suffix.lower()}"
+        raw_file = f"raw/{i + 1:02d}_f{n:g}{stored_suffix(path)}"
         role = "aif" if i == 0 else "blurred"
-        bracket.append(Taken(role, data, raw_file, str(path), stated, header=header, kind=kind, label=str(path)))
+        bracket.append(Taken(role, data, raw_file, str(path), stated, header=header, kind=options.kind,
+                             label=str(path), max_megapixels=options.max_megapixels))  # fmt: skip
     return bracket
+
+
+def stored_suffix(path: Path) -> str:
+    """The suffix the copy in ``raw/`` gets: the file's own if it is a plain one (``.cr2``), else ``.bin``:
+    a name the user chose (``x.dng\nINJECT``) never reaches a stored name."""
+    suffix = path.suffix.lower()
+    return suffix if re.fullmatch(r"\.[a-z0-9]{1,5}", suffix) else ".bin"
 
 
 def import_into(
@@ -186,7 +212,7 @@ def import_into(
     (folder / "raw").mkdir(exist_ok=True)
     report = CaptureReport(scene_dir=folder, scene_id=scene_id)
     notes = Notes(report.warnings)
-    if options.srgb:
+    if options.kind == SRGB:
         notes.warnings.append(
             "sRGB frames: linearised with the inverse sRGB curve; a camera's tone curve makes the energy balance "
             "between them approximate (RAW files are exact)"
@@ -202,10 +228,15 @@ def import_into(
     return report
 
 
-def _staged(staging: Path, build: Callable[[Path], CaptureReport]) -> CaptureReport:
-    """Build a scene in ``staging``; on any failure (Ctrl-C included) remove it — its RAW files are copies."""
+def _staged(staging: Path, build: Callable[[Path], CaptureReport], publish: Callable[[Path], Path]) -> CaptureReport:
+    """Build a scene in ``staging`` (a folder this import made), read it back whole, and ``publish`` it; on any
+    failure (Ctrl-C included) remove ``staging`` — its RAW files are copies."""
     try:
-        return build(staging)
+        report = build(staging)
+        read_scene(staging)
+        os.chmod(staging, FOLDER_MODE)
+        report.scene_dir = publish(staging)
+        return report
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
@@ -216,20 +247,21 @@ def import_to_folder(
     progress: Progress | None = None,
 ) -> CaptureReport:  # fmt: skip
     """:func:`import_into` the new folder ``out``, which appears by one rename once the scene is complete."""
-    if out.exists():
-        raise FileExistsError(f"{out}: already exists; -o names a new scene folder")
+    if os.path.lexists(out):
+        what = "a symlink" if out.is_symlink() else "already exists"
+        raise FileExistsError(f"{out}: {what}; -o names a new scene folder")
     if not out.parent.is_dir():
         raise FileNotFoundError(f"{out.parent}: no such folder")
     scene_id = SceneId(out.name)
-    staging = out.parent / f".{out.name}.importing"
-    shutil.rmtree(staging, ignore_errors=True)  # an import interrupted before: copies only
     build = functools.partial(import_into, files=files, options=options, name=name, scene_id=scene_id, depth=depth,
                               progress=progress)  # fmt: skip
-    report = _staged(staging, build)
-    os.rename(staging, out)
-    fsync_dir(out.parent)
-    report.scene_dir = out
-    return report
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.importing-", dir=out.parent))
+
+    def publish(folder: Path) -> Path:
+        publish_dir(folder, out)
+        return out
+
+    return _staged(staging, build, publish)
 
 
 def import_to_spool(
@@ -246,6 +278,4 @@ def import_to_spool(
     scene_id = spool.new_id(name)
     build = functools.partial(import_into, files=files, options=options, name=name, scene_id=scene_id, depth=depth,
                               progress=progress)  # fmt: skip
-    report = _staged(spool.begin(scene_id), build)
-    report.scene_dir = spool.commit(report.scene_dir)
-    return report
+    return _staged(spool.begin(scene_id), build, spool.commit)

@@ -5,16 +5,19 @@ each 2×2 Bayer quad becomes one RGB pixel (half size: R, mean of the two greens
 average (OpenCV's INTER_AREA) brings the image to the working resolution. Both steps preserve the mean, so the
 energy-balance arithmetic stays exact. Pixels at the white level are tracked as saturated.
 
-Every entry point raises :class:`RawFileError` naming the file: for LibRaw's own exceptions, for files
-whose image data runs past their end (truncated copies, headers without pixels), for data LibRaw
-reports as corrupted (its stderr chatter is caught and turned into that one line, never shown), and
-for mosaics that hold no picture (every value at or far below the black level).
+Every entry point raises :class:`RawFileError` naming the file: for LibRaw's own exceptions (reading the
+header's white balance and exposure makes LibRaw unpack the pixels, so that too is inside the handling), for
+a sensor larger than the pixel limit (checked from the header before anything is unpacked), for files whose
+image data runs past their end (truncated copies, headers without pixels), for data LibRaw reports as
+corrupted (its stderr chatter is caught and turned into that one line, never shown), and for mosaics that
+hold no picture (every value at or far below the black level, or none above its read noise).
 """
 
 from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import os
 import sys
 import tempfile
@@ -36,6 +39,16 @@ FAR_BELOW_BLACK = 0.02
 """A raw value more than this × (white − black) below the black level is not sensor noise."""
 FAR_BELOW_LIMIT = 0.25
 """A mosaic with more than this fraction of its values far below the black level is damaged."""
+NO_PICTURE_FRACTION = 0.002
+"""A mosaic whose brightest 0.1 % of values stay within this × (white − black) (at least 16 codes) of the black
+level holds no picture: read noise only (pixels never written, a frame with the lens cap on)."""
+DEFAULT_MAX_MEGAPIXELS = 64.0
+"""The largest image an import decodes unless told otherwise (``--max-megapixels``): a decoded frame takes
+about 20 bytes per pixel at its peak, so 64 MP stays within a 2 GB single-board computer."""
+
+# tifffile reports what it cannot parse through logging ("TiffTag …: invalid value offset"); _check_extent
+# probes files that are not TIFF at all, so those lines are not news.
+logging.getLogger("tifffile").setLevel(logging.CRITICAL)
 
 
 @dataclass(frozen=True)
@@ -80,10 +93,11 @@ _LIBRAW_PREFIX = "unknown file: "
 
 
 @contextlib.contextmanager
-def _libraw_quiet(said: list[str]) -> Iterator[None]:
-    """Route file descriptor 2 to a scratch file while LibRaw runs: LibRaw reports damaged data with
-    fprintf(stderr, "…: data corrupted at …"). Its lines are appended to ``said``; anything else that
-    reached stderr meanwhile (another thread's progress bar) is written back."""
+def native_stderr_caught(said: list[str], prefix: str) -> Iterator[None]:
+    """Route file descriptor 2 to a scratch file while a C library runs that reports damaged data on stderr
+    itself (LibRaw: "unknown file: data corrupted at …", libpng: "libpng error: …"). Its lines, those starting
+    with ``prefix``, are appended to ``said``; anything else that reached stderr meanwhile (another thread's
+    progress bar) is written back."""
     with _STDERR, tempfile.TemporaryFile() as sink:
         sys.stderr.flush()
         saved = os.dup(2)
@@ -98,13 +112,17 @@ def _libraw_quiet(said: list[str]) -> Iterator[None]:
             text = sink.read().decode("utf-8", "replace")
             others = []
             for line in text.splitlines(keepends=True):
-                if line.startswith(_LIBRAW_PREFIX):  # LibRaw names a buffer "unknown file"
+                if line.startswith(prefix):
                     said.append(line.strip())
                 else:
                     others.append(line)
             if others:
                 sys.stderr.write("".join(others))
                 sys.stderr.flush()
+
+
+def _libraw_quiet(said: list[str]) -> contextlib.AbstractContextManager[None]:
+    return native_stderr_caught(said, _LIBRAW_PREFIX)  # LibRaw names a buffer "unknown file"
 
 
 def _libraw_complaint(said: list[str]) -> str:
@@ -135,8 +153,20 @@ def _check_extent(data: bytes, name: str) -> None:
         return
 
 
+def check_pixel_count(width: int, height: int, max_megapixels: float, name: str) -> None:
+    """Refuse an image of ``width`` × ``height`` pixels above ``max_megapixels`` before it is decoded."""
+    megapixels = width * height / 1e6
+    if megapixels > max_megapixels:
+        raise RawFileError(
+            f"{name}: {width}×{height} pixels ({megapixels:.0f} MP) is over the limit of {max_megapixels:g} MP; "
+            "pass --max-megapixels to decode a larger image (about 20 bytes of memory per pixel)"
+        )
+
+
 @contextlib.contextmanager
-def _open(data: bytes, name: str) -> Iterator[rawpy.RawPy]:
+def _open(data: bytes, name: str, max_megapixels: float) -> Iterator[rawpy.RawPy]:
+    """LibRaw's handle on ``data``, its size checked; every LibRaw exception raised inside (unpacking
+    included) becomes one :class:`RawFileError` naming the file."""
     said: list[str] = []
     try:
         with _libraw_quiet(said):
@@ -145,7 +175,12 @@ def _open(data: bytes, name: str) -> Iterator[rawpy.RawPy]:
         hint = _image_hint(data)
         raise RawFileError(f"{name}: not a RAW file LibRaw can read ({_reason(error, said)}){hint}") from None
     with raw:
-        yield raw
+        sizes = raw.sizes  # the header's: reading it unpacks nothing
+        check_pixel_count(int(sizes.raw_width), int(sizes.raw_height), max_megapixels, name)
+        try:
+            yield raw
+        except rawpy.LibRawError as error:
+            raise RawFileError(f"{name}: its image data could not be unpacked ({_reason(error, said)})") from None
 
 
 IMAGE_MAGIC = {b"\xff\xd8\xff": "a JPEG image", b"\x89PNG\r\n\x1a\n": "a PNG image", b"II*\x00": "a TIFF file",
@@ -157,7 +192,10 @@ def _image_hint(data: bytes) -> str:
     kind = next((kind for magic, kind in IMAGE_MAGIC.items() if data.startswith(magic)), None)
     if kind is None:
         return ""
-    return f"; it is {kind}: for 8-bit sRGB JPEG/PNG/TIFF files pass --srgb (approximate radiometry)"
+    return (
+        f"; it is {kind}: for 8-bit sRGB JPEG/PNG/TIFF files pass --srgb (approximate radiometry), for 16-bit or "
+        "float linear PNG/TIFF files --linear"
+    )
 
 
 def _reason(error: BaseException, said: list[str]) -> str:
@@ -173,14 +211,15 @@ def _gains(values) -> list[float] | None:
     return gains
 
 
-def read_header(data: bytes, name: str = "RAW file") -> RawHeader:
-    """Read a RAW file's exposure, white balance and size without unpacking its pixels.
+def read_header(data: bytes, name: str = "RAW file", max_megapixels: float = DEFAULT_MAX_MEGAPIXELS) -> RawHeader:
+    """Read a RAW file's exposure, white balance and size (LibRaw unpacks the pixels to give the first two).
 
-    Raises :class:`RawFileError` naming ``name`` if LibRaw cannot open it, it is truncated, or no
-    usable white balance or exposure is recorded.
+    Raises :class:`RawFileError` naming ``name`` if LibRaw cannot open or unpack it, it is larger than
+    ``max_megapixels``, it is truncated, or no usable white balance or exposure is recorded.
     """
     _check_extent(data, name)
-    with _open(data, name) as raw:
+    said: list[str] = []
+    with _open(data, name, max_megapixels) as raw, _libraw_quiet(said):
         other = raw.other
         reading = LibRawReading(
             f_number=float(other.aperture),
@@ -215,12 +254,20 @@ def _check_picture(mosaic: np.ndarray, black: np.ndarray, white: float, name: st
             f"{name}: holds no image data: every raw value is at or below the black level {level:g} "
             "(truncated, or written without pixels)"
         )
+    sample = mosaic[::4, ::4].astype(np.float32) if min(mosaic.shape) >= 64 else mosaic.astype(np.float32)
     margin = max(16.0, FAR_BELOW_BLACK * (white - level))
-    far = float(np.mean(mosaic[::4, ::4].astype(np.float32) < level - margin))
+    far = float(np.mean(sample < level - margin))
     if far > FAR_BELOW_LIMIT:
         raise RawFileError(
             f"{name}: {100 * far:.0f} % of raw values lie far below the black level {level:g}: the image data "
             "is damaged or truncated"
+        )
+    bright = float(np.quantile(sample, 0.999)) - float(black.max())
+    noise = max(16.0, NO_PICTURE_FRACTION * (white - level))
+    if bright < noise:
+        raise RawFileError(
+            f"{name}: holds no picture: its brightest raw values lie within {noise:g} of the black level "
+            f"{level:g} (of a range to {white:g}): pixels never written, or shot with the lens cap on"
         )
 
 
@@ -236,20 +283,18 @@ def decode_raw(
     working_size: tuple[int, int] | None = None,
     *,
     name: str = "RAW file",
+    max_megapixels: float = DEFAULT_MAX_MEGAPIXELS,
 ) -> LinearFrame:
     """Decode RAW bytes to a :class:`LinearFrame`; ``working_size`` is (width, height), default half size.
 
     Raises :class:`RawFileError` naming ``name`` for a file LibRaw cannot unpack, reports as corrupted, or
-    whose mosaic holds no picture; ValueError for a working size above half the sensor.
+    whose mosaic holds no picture; InputError for a working size above half the sensor.
     """
     _check_extent(data, name)
-    with _open(data, name) as raw:
+    with _open(data, name, max_megapixels) as raw:
         said: list[str] = []
-        try:
-            with _libraw_quiet(said):
-                mosaic = np.array(raw.raw_image_visible, copy=True)
-        except Exception as error:
-            raise RawFileError(f"{name}: its image data could not be unpacked ({_reason(error, said)})") from None
+        with _libraw_quiet(said):
+            mosaic = np.array(raw.raw_image_visible, copy=True)
         if said:
             raise RawFileError(f"{name}: LibRaw reports damaged image data ({_libraw_complaint(said)})")
         pattern = np.asarray(raw.raw_pattern)

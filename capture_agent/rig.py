@@ -7,20 +7,14 @@ Every key is shown, commented, in :data:`EXAMPLE_RIG_TOML` (``capture-agent init
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from capture_agent.realsense import DEFAULT_FRAMES, FILTERS
 from defocus_common.calibration import CalibrationError, read_calibration
+from defocus_common.documents import parse_toml, read_text
 from defocus_common.errors import InputError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 
 EXAMPLE_RIG_TOML = """\
 # rig.toml: the rig's lens, sensor, bracket, RealSense, calibration and spool (capture-agent init-rig).
@@ -195,10 +189,9 @@ def parse_rig(doc: dict[str, Any], path: Path) -> Rig:
 def read_rig(path: str | Path) -> Rig:
     """Read and validate ``rig.toml``. Raises :class:`RigFileError` naming the problem."""
     path = Path(path)
+    where = f"rig file {path}"
+    doc = parse_toml(read_text(path, where, RigFileError), where, RigFileError)
     try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise RigFileError(f"rig file {path} does not exist") from None
-    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as error:
-        raise RigFileError(f"{path} is not valid TOML: {error}") from None
-    return parse_rig(doc, path)
+        return parse_rig(doc, path)
+    except RigFileError as error:  # parse_rig speaks of "rig.toml": name the file that was read
+        raise RigFileError(str(error).replace("rig.toml:", f"{path}:", 1)) from None

@@ -23,7 +23,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from defocus_common.files import fsync_dir, write_atomic
+from defocus_common.files import fsync_dir, publish_dir, write_atomic
 from defocus_common.ids import SceneId
 
 SPACE_MARGIN_BYTES = 64 * 2**20
@@ -104,11 +104,7 @@ class Spool:
         """Move a scene folder into ``sub``/ by one rename, durably; never over an existing one."""
         target = self.root / sub / folder.name
         target.parent.mkdir(exist_ok=True)  # a spool opened without create= may lack done/
-        if target.exists():
-            raise FileExistsError(f"{target} already exists; a scene is never overwritten")
-        os.rename(folder, target)
-        fsync_dir(target.parent)
-        fsync_dir(folder.parent)
+        publish_dir(folder, target)
         return target
 
     def commit(self, partial: Path) -> Path:

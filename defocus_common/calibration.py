@@ -16,7 +16,6 @@ Extra keys (per-view residuals, the SDK's intrinsics for comparison, ...) are al
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from defocus_common.camera import PinholeCamera, RigidTransform, rotation_problem
+from defocus_common.documents import read_json
 from defocus_common.errors import InputError
 
 CALIBRATION_VERSION = 1
@@ -123,11 +123,9 @@ def parse_calibration(doc: Any) -> RigCalibration:
 
 
 def read_calibration(path: str | Path) -> RigCalibration:
-    path = Path(path)
+    """Read and validate rig-calib's ``rig.json``. Raises :class:`CalibrationError` naming the problem."""
+    doc = read_json(Path(path), f"calibration file {path}", CalibrationError)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise CalibrationError(f"calibration file {path} does not exist") from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise CalibrationError(f"calibration file {path} is not JSON: {error}") from None
-    return parse_calibration(doc)
+        return parse_calibration(doc)
+    except CalibrationError as error:  # parse_calibration speaks of "calibration": name the file that was read
+        raise CalibrationError(str(error).replace("calibration:", f"calibration file {path}:", 1)) from None

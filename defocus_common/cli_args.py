@@ -13,6 +13,7 @@ import errno
 import json
 import os
 import sys
+import unicodedata
 from importlib import metadata
 from typing import Any
 
@@ -140,13 +141,27 @@ def describe(error: BaseException) -> str:
     return str(error) or type(error).__name__
 
 
+def terminal_safe(text: str) -> str:
+    """``text`` with every control, format and line-separator character escaped (``\\n``, ``\\x1b``,
+    ``\\u202e``): a file name holding a newline or an ANSI escape cannot forge a line or recolour the terminal."""
+    return "".join(
+        ascii(c)[1:-1] if unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp") and c != "\t" else c for c in text
+    ).replace("\t", "\\t")
+
+
 def fail(prog: str, command: str, error: BaseException | str, as_json: bool, code: int = 2) -> int:
-    """Report a failure: one line on stderr, and with ``--json`` a JSON object on stdout as well."""
+    """Report a failure: one line on stderr (:func:`terminal_safe`), and with ``--json`` a JSON object on stdout
+    as well (JSON escapes on its own)."""
     message = error if isinstance(error, str) else describe(error)
     if as_json:
         print(json.dumps({"error": message, "command": command, "exit_code": code}))
-    print(f"{prog} {command}: {message}", file=sys.stderr)
+    print(f"{prog} {command}: {terminal_safe(message)}", file=sys.stderr)
     return code
+
+
+def warn(text: str, label: str = "warning") -> None:
+    """One ``warning:`` (or ``label``) line on stderr, :func:`terminal_safe`."""
+    print(f"{label}: {terminal_safe(text)}", file=sys.stderr)
 
 
 def quiet_grpc_core() -> None:

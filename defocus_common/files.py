@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
 import tempfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
@@ -25,6 +27,31 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+@contextlib.contextmanager
+def folder_lock(folder: Path) -> Iterator[None]:
+    """Hold an exclusive lock (flock) on ``folder`` itself: the writers of one folder's entries take turns."""
+    fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def publish_dir(staging: Path, target: Path) -> None:
+    """Move the complete folder ``staging`` to ``target`` by one rename, durably, under :func:`folder_lock` of
+    ``target``'s folder; never over anything already there (a folder, a file, a symlink, dangling or not):
+    of writers racing for one name, exactly one publishes and the others get FileExistsError."""
+    with folder_lock(target.parent):
+        if os.path.lexists(target):
+            kind = "a symlink" if os.path.islink(target) else "it"
+            raise FileExistsError(f"{target}: already exists ({kind} appeared while this ran); nothing is overwritten")
+        os.rename(staging, target)
+        fsync_dir(target.parent)
+    if staging.parent != target.parent:
+        fsync_dir(staging.parent)
+
+
 def _read_umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
@@ -32,6 +59,8 @@ def _read_umask() -> int:
 
 
 _FILE_MODE = 0o666 & ~_read_umask()  # what open() would give a new file (mkstemp's are private, 0600)
+FOLDER_MODE = 0o777 & ~_read_umask()
+"""What mkdir would give a new folder (mkdtemp's are private, 0700)."""
 
 
 def write_atomic(path: Path, content: bytes | Callable[[BinaryIO], object]) -> None:

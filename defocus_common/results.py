@@ -38,16 +38,17 @@ def _scores(doc: dict[str, Any]) -> str:
 def score_lines(metrics: dict[str, Any]) -> tuple[list[str], list[str]]:
     """What a person reads at the end of a scored solve, from metrics.json's content: the prediction's scores
     beside each baseline's (same pixels, same view), and the warnings (each one line)."""
-    lines = [f"vs RealSense ({metrics['valid_pixels']} px, {metrics['view']} view): {_scores(metrics)}"]
+    reference = metrics.get("reference", "RealSense")
+    lines = [f"vs {reference} ({metrics['valid_pixels']} px, {metrics['view']} view): {_scores(metrics)}"]
     lines += [f"  {name}: {_scores(b)}" for name, b in metrics.get("baselines", {}).items()]
     return lines, list(metrics.get("warnings", []))
 
 
 def print_scores(metrics: dict[str, Any]) -> None:
     """:func:`score_lines` printed: the scores on stdout, each warning on stderr."""
-    import sys
+    from defocus_common.cli_args import terminal_safe, warn
 
     lines, warnings = score_lines(metrics)
-    print("\n".join(lines))
+    print("\n".join(terminal_safe(line) for line in lines))
     for warning in warnings:
-        print(f"warning: {warning}", file=sys.stderr)
+        warn(warning)

@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from defocus_common.camera import rotation_problem
+from defocus_common.documents import read_json
 from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite, write_atomic
 from defocus_common.ids import IdError, SceneId
@@ -420,6 +421,15 @@ def _load_npy(path: Path, where: str, mmap: bool) -> np.ndarray:
         raise SceneError(f"{where}: {path.name!r} is not a readable .npy array ({error})") from None
 
 
+def reference_name(info: SceneInfo) -> str:
+    """What took a scene's reference depth, as its capture recorded it: the RealSense's model and serial, the
+    simulated RealSense, or ``depth map NAME`` for a file given to ``import --depth``."""
+    capture = info.extra.get("capture")
+    realsense = capture.get("realsense") if isinstance(capture, dict) else None
+    recorded = realsense.get("device") if isinstance(realsense, dict) else None
+    return recorded.strip()[:80] if isinstance(recorded, str) and recorded.strip() else "RealSense"
+
+
 def read_scene(directory: str | os.PathLike[str], *, mmap: bool = False, values: bool = True) -> Scene:
     """Read and validate a scene directory. Raises :class:`SceneError` naming the first problem found.
 
@@ -430,11 +440,7 @@ def read_scene(directory: str | os.PathLike[str], *, mmap: bool = False, values:
     meta = root / "scene.json"
     if not meta.is_file():
         raise SceneError(f"{root} is not a scene directory: scene.json is missing")
-    try:
-        doc = json.loads(meta.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise SceneError(f"scene.json is not valid JSON: {error}") from None
-    info = parse_scene_info(doc)
+    info = parse_scene_info(read_json(meta, "scene.json", SceneError))
     frames = {f.file: _load_npy(root / f.file, f"frame {f.file}", mmap) for f in info.frames}
     depth = None
     if info.realsense is not None:

@@ -39,7 +39,8 @@ def _exif_ifd(data: bytes) -> int:
 
 def with_exif(data: bytes, *, f_number=None, exposure_s=None, iso=None, focal_length_mm=None) -> bytes:
     """A copy of a little-endian DNG with the given EXIF values written over the ones it holds (in place:
-    rationals at their offsets, the ISO short inline), as a body that records them would."""
+    rationals at their offsets, the ISO short inline), as a body that records them would; a rational given as
+    (numerator, denominator) is written as it stands."""
     out = bytearray(data)
     wanted = {TAG_FNUMBER: f_number, TAG_EXPOSURE: exposure_s, TAG_ISO: iso, TAG_FOCAL: focal_length_mm}
     for tag, kind, n, at in _entries(out, _exif_ifd(out)):
@@ -47,9 +48,10 @@ def with_exif(data: bytes, *, f_number=None, exposure_s=None, iso=None, focal_le
         if value is None:
             continue
         if kind == _RATIONAL and n == 1:
-            fraction = Fraction(value).limit_denominator(100000)
+            fraction = value if isinstance(value, tuple) else Fraction(value).limit_denominator(100000)
+            numerator, denominator = fraction if isinstance(fraction, tuple) else fraction.as_integer_ratio()
             (offset,) = struct.unpack_from("<I", out, at + 8)
-            struct.pack_into("<2I", out, offset, fraction.numerator, fraction.denominator)
+            struct.pack_into("<2I", out, offset, numerator, denominator)
         elif kind == _SHORT and n == 1:
             struct.pack_into("<H", out, at + 8, int(value))
         else:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from defocus_common.scene import read_scene
+from defocus_common.scene import read_scene, reference_name
 from tests.raw_files import canon_bytes, damaged_copies, with_exif
 
 ROOT = Path(__file__).parents[1]
@@ -151,6 +151,7 @@ def test_depth_maps_are_checked_for_metres(tmp_path, canon_bracket):
     scene = read_scene(tmp_path / "s")
     assert scene.info.realsense.view == "aif" and scene.info.realsense.intrinsics["fx"] == 700
     np.testing.assert_allclose(scene.realsense_depth_m, 1.5)
+    assert reference_name(scene.info) == "depth map depth.npy"  # what the scores and the report call it
 
 
 def test_srgb_pairs_are_linearised_and_marked_approximate(tmp_path):
@@ -219,3 +220,41 @@ def test_a_realsense_recording_is_averaged_like_a_live_capture(tmp_path, canon_b
     err = one_line_error(agent("import", *map(str, canon_bracket), "-o", str(tmp_path / "t"), *LENS, "--depth",
                                str(tmp_path / "not.db3")))  # fmt: skip
     assert "not.db3: not a RealSense recording this SDK can play" in err
+
+
+def test_imports_racing_for_one_name_publish_exactly_one_complete_scene(tmp_path, canon_bracket):
+    out = tmp_path / "desk"
+    mine = tmp_path / ".desk.importing"  # a folder of the user's own that an older staging name would have hit
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    command = [sys.executable, "-m", "capture_agent.cli", "import", *map(str, canon_bracket), "-o", str(out), *LENS]
+    racers = [subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+              for _ in range(4)]  # fmt: skip
+    outcomes = [(racer.wait(timeout=300), racer.stderr.read()) for racer in racers]
+    assert sorted(code for code, _ in outcomes) == [0, 2, 2, 2], outcomes
+    for code, err in outcomes:
+        if code:
+            assert err.count("\n") == 1 and f"capture-agent import: {out}: " in err and "exists" in err, err
+    scene = read_scene(out)  # complete and readable
+    assert [f.f_number for f in scene.info.frames] == [22.0, 8.0] and len(list((out / "raw").iterdir())) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".desk.importing", "IMG_0001.dng", "IMG_0002.dng", "desk"]
+    assert (mine / "notes.txt").read_text() == "keep"  # nothing outside the destination touched
+
+
+def test_an_output_that_is_a_symlink_is_refused_and_a_hostile_file_name_never_reaches_a_stored_name(
+    tmp_path, canon_bracket
+):
+    link = tmp_path / "s"
+    link.symlink_to(tmp_path / "nowhere")
+    err = one_line_error(agent("import", *map(str, canon_bracket), "-o", str(link), *LENS))
+    assert f"{link}: a symlink; -o names a new scene folder" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["IMG_0001.dng", "IMG_0002.dng", "s"]
+    hostile = tmp_path / "IMG_0003.dng\nINJECT \x1b[31m"
+    canon_bracket[1].rename(hostile)
+    result = agent("import", str(canon_bracket[0]), str(hostile), "-o", str(tmp_path / "t"), *LENS)
+    assert result.returncode == 0, result.stderr
+    assert sorted(p.name for p in (tmp_path / "t" / "raw").iterdir()) == ["01_f22.dng", "02_f8.bin"]
+    assert "\x1b" not in result.stderr and "INJECT" not in result.stderr.replace("\\nINJECT", "")
+    hostile.write_bytes(b"not a raw file")
+    err = one_line_error(agent("import", str(canon_bracket[0]), str(hostile), "-o", str(tmp_path / "u"), *LENS))
+    assert "IMG_0003.dng\\nINJECT \\x1b[31m: not a RAW file LibRaw can read" in err

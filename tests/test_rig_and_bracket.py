@@ -54,7 +54,7 @@ def test_rig_file_round_trip(tmp_path):
     with pytest.raises(RigFileError, match="calibration.file: calibration file .* does not exist"):
         rig.calibration()
     (tmp_path / "rig.json").write_text('{"version": 1}')
-    with pytest.raises(RigFileError, match="calibration.file: calibration: dslr is missing"):
+    with pytest.raises(RigFileError, match="calibration.file: calibration file .*rig.json: dslr is missing"):
         rig.calibration()  # a broken calibration is refused before anything is captured with it
     doc = RealSensePose.mounted(
         (0.03, -0.07, 0.0), (0.0, 0.0, 0.0), Intrinsics(64, 48, 50, 50, 31.5, 23.5)
@@ -193,10 +193,11 @@ def test_the_readme_shows_the_rig_file_init_rig_writes(tmp_path):
     import re
     from pathlib import Path
 
-    from capture_agent.rig import EXAMPLE_RIG_TOML, parse_rig, tomllib
+    from capture_agent.rig import EXAMPLE_RIG_TOML, parse_rig
+    from defocus_common.documents import parse_toml
 
     readme = (Path(__file__).parents[1] / "README.md").read_text()
     blocks = re.findall(r"```toml\n(.*?)```", readme, re.S)
     assert EXAMPLE_RIG_TOML in blocks
-    rig = parse_rig(tomllib.loads(EXAMPLE_RIG_TOML), tmp_path / "rig.toml")
+    rig = parse_rig(parse_toml(EXAMPLE_RIG_TOML, "the example"), tmp_path / "rig.toml")
     assert rig.server_target == "127.0.0.1:50051" and rig.calibration() is None and rig.token_file is None

@@ -139,7 +139,7 @@ def test_not_a_scene(tmp_path):
     with pytest.raises(SceneError, match="scene.json is not valid JSON"):
         read_scene(tmp_path)
     (tmp_path / "scene.json").write_bytes(b"\xff\xfe")
-    with pytest.raises(SceneError, match="scene.json is not valid JSON"):
+    with pytest.raises(SceneError, match="scene.json is not UTF-8 text"):
         read_scene(tmp_path)
 
 

@@ -8,8 +8,9 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from capture_agent.depth_file import load_depth_map, load_srgb
-from capture_agent.raw import area_resize
+from capture_agent.depth_file import load_depth_map
+from capture_agent.images import load_srgb
+from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS, area_resize
 from defocus_common.camera import PinholeCamera
 from defocus_common.errors import InputError
 from defocus_common.sample import fill_invalid_nearest, load_sample_scene, sample_dir
@@ -101,10 +102,13 @@ def make_sim_scene(
     )
 
 
-def load_rgbd(color: Path, depth: Path, depth_scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def load_rgbd(
+    color: Path, depth: Path, depth_scale: float | None = None, max_megapixels: float = DEFAULT_MAX_MEGAPIXELS
+) -> tuple[np.ndarray, np.ndarray]:
     """Read a colour image (8-bit sRGB-encoded → linear) and a depth map (.npy metres, or a 16-bit PNG with
-    ``depth_scale`` units per metre). Returns (rgb_linear [H, W, 3] float32, depth_m [H, W] float32)."""
-    return load_srgb(color), load_depth_map(depth, depth_scale)
+    ``depth_scale`` units per metre), each at most ``max_megapixels``. Returns (rgb_linear [H, W, 3] float32,
+    depth_m [H, W] float32)."""
+    return load_srgb(color, max_megapixels=max_megapixels), load_depth_map(depth, depth_scale, max_megapixels)
 
 
 def sample_frame_size() -> tuple[int, int]:
