@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="Ray actors, each owning one device (a GPU where the cluster has them)",
     )
     serve.add_argument("--max-queue", type=int, default=64, help="queued jobs before RESOURCE_EXHAUSTED")
+    serve.add_argument(
+        "--max-rig-queue", type=int, default=16, help="queued and running jobs of one rig (its share of the queue)"
+    )
     serve.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights for jobs with prior marigold-lcm")
     serve.add_argument("--token-file", type=Path, help="'RIG TOKEN' lines; without it every caller is rig 'default'")
     serve.add_argument("--tls-cert", type=Path, help="PEM certificate chain")
@@ -103,14 +106,22 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--max-image-side", type=int, default=limits.max_image_side, help="pixels per image side")
     serve.add_argument("--max-arrays", type=int, default=limits.max_arrays, help="arrays (frames + depth) per scene")
     serve.add_argument(
-        "--max-rig-bytes", type=int, default=limits.max_rig_bytes, help="disk bytes of one rig's scenes (its quota)"
-    )
+        "--max-rig-bytes", type=int, default=limits.max_rig_bytes,
+        help="disk bytes of one rig's scenes and results (its quota)",
+    )  # fmt: skip
     serve.add_argument(
         "--min-free-bytes", type=int, default=limits.min_free_bytes, help="free bytes always left on the data disk"
     )
     serve.add_argument(
         "--max-concurrent-uploads", type=int, default=limits.max_concurrent_uploads, help="upload streams at once"
     )
+    serve.add_argument(
+        "--max-rig-uploads", type=int, default=limits.max_rig_uploads, help="upload streams of one rig at once"
+    )
+    serve.add_argument(
+        "--min-upload-bytes-per-s", type=int, default=limits.min_upload_bytes_per_s,
+        help="close an upload stream slower than this over 30 s (0: no floor); what arrived is kept",
+    )  # fmt: skip
     serve.add_argument("--max-chunk-bytes", type=int, default=limits.max_chunk_bytes, help="bytes per upload chunk")
     serve.add_argument(
         "--stream-idle-s", type=float, default=60.0, help="close an upload stream silent this long, seconds"
@@ -151,11 +162,14 @@ def serve_config(args: argparse.Namespace):
         data_dir=args.data_dir,
         devices=devices,
         max_queue=args.max_queue,
+        max_rig_queue=args.max_rig_queue,
         limits=Limits(
             max_scene_bytes=args.max_scene_bytes,
             max_array_bytes=args.max_array_bytes,
             max_image_side=args.max_image_side,
             max_concurrent_uploads=args.max_concurrent_uploads,
+            max_rig_uploads=args.max_rig_uploads,
+            min_upload_bytes_per_s=args.min_upload_bytes_per_s,
             max_chunk_bytes=args.max_chunk_bytes,
             max_arrays=args.max_arrays,
             max_rig_bytes=args.max_rig_bytes,
@@ -209,7 +223,7 @@ def _run_solve(args: argparse.Namespace) -> int:
         doc = {"out": str(args.out), "iterations_run": result.iterations_run, "final_loss": result.final_loss,
                "alpha_m": result.alpha, "beta_m": result.beta, "frames": [f.f_number for f in solved.frames],
                "metrics": metrics_doc(solved), "unscored_reason": solved.unscored_reason,
-               "timings": result.timings}  # fmt: skip
+               "notes": result.notes, "timings": result.timings}  # fmt: skip
         print(json.dumps(doc, indent=2, default=float))
         return 0
     volume = result.prior.get("cost_volume")
@@ -228,6 +242,8 @@ def _run_solve(args: argparse.Namespace) -> int:
     )
     if result.alpha is not None:
         print(f"alpha {result.alpha:.4f} m, beta {result.beta:.4f} m")
+    for note in result.notes:
+        cli_args.warn(note, "note")
     doc = metrics_doc(solved)
     if doc is not None:
         print_scores(doc)

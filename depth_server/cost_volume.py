@@ -63,10 +63,16 @@ class CostVolumeResult:
     bounds_m: tuple[float, float]
     seconds: float
     aggregation: str = "box"
+    step_px: float = 0.25
+    """The largest change of any lens's CoC from one hypothesis to the next, px (grown past the one asked for
+    where the range would otherwise need more than MAX_HYPOTHESES)."""
+    notes: tuple[str, ...] = ()
+    """What a person should know about how this volume was built (a step grown to fit the hypotheses' cap)."""
 
     def describe(self) -> dict[str, object]:
         return {
             "hypotheses": self.hypotheses,
+            "step_px": round(self.step_px, 4),
             "bounds_m": [self.bounds_m[0], self.bounds_m[1] if math.isfinite(self.bounds_m[1]) else None],  # None: ∞
             "aggregation": self.aggregation,
             "seconds": round(self.seconds, 3),
@@ -84,6 +90,8 @@ class Hypotheses:
 
     inverse_depth: torch.Tensor
     breaks: frozenset[int]
+    step_px: float = 0.25
+    """The CoC step between hypotheses actually taken, px."""
 
     def __len__(self) -> int:
         return len(self.inverse_depth)
@@ -147,7 +155,8 @@ def inverse_depth_hypotheses(
         for (a, b), n in zip(itertools.pairwise(ordered), steps, strict=True)
     ]
     starts = itertools.accumulate(steps[:-1], initial=0)
-    return Hypotheses(torch.cat([*pieces, torch.tensor([u_hi], dtype=torch.float64)]), frozenset(starts))
+    inverse = torch.cat([*pieces, torch.tensor([u_hi], dtype=torch.float64)])
+    return Hypotheses(inverse, frozenset(starts), step_px)
 
 
 class Stopped(Exception):
@@ -304,7 +313,16 @@ def cost_volume(
     coc_of = lambda lens, inverse: (  # noqa: E731
         coc_diameter_px(depth_of(inverse), lens) if lens is not None else torch.zeros_like(inverse)
     )
-    reach = math.ceil(kernel.support_px(float(max(coc_of(lens, u).max() for lens in [*lenses, aif_lens]))))
+    largest_coc = float(max(coc_of(lens, u).max() for lens in [*lenses, aif_lens]))
+    reach = math.ceil(kernel.support_px(largest_coc))
+    notes = ()
+    if hypotheses.step_px > step_px * (1 + 1e-9):
+        notes = (
+            f"the cost volume stepped {hypotheses.step_px:.2f} px of CoC between depth hypotheses instead of "
+            f"{step_px:g} px: CoCs reach {largest_coc:.0f} px on this depth range and it holds at most "
+            f"{MAX_HYPOTHESES} hypotheses, so its depth is coarser; narrow the range (dfd_near_m, dfd_far_m) or "
+            "solve at a lower resolution",
+        )
     residual = CrossResidual(aif, images, reach)
     total_weight = float(sum(weights))
     shares = [weight / total_weight for weight in weights]
@@ -422,4 +440,6 @@ def cost_volume(
         bounds_m=(bounds[0], bounds[1] if float(u[0]) > 0 else math.inf),
         seconds=time.perf_counter() - start,
         aggregation=aggregation,
+        step_px=hypotheses.step_px,
+        notes=notes,
     )

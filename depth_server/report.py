@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from defocus_common.sample import linear_to_srgb8
+from defocus_common.scene import reference_name
 
 if TYPE_CHECKING:
     from defocus_common.scene import Scene
@@ -232,10 +233,11 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
         "report_depth.png", f"predicted metric depth (m), {scale_note}: {lo:.2f}–{hi:.2f} m{_outside(depth, lo, hi)}"
     ))  # fmt: skip
     if panel is not None:
-        title = "RealSense depth, DSLR view" if panel.in_dslr_view else "RealSense depth, its own view"
+        reference = reference_name(scene.info)
+        title = f"{reference} depth, " + ("DSLR view" if panel.in_dslr_view else "its own view")
         write_map_png(out / "report_realsense.png", panel.shown, title, "depth (m)",
                       vmin=lo, vmax=hi, hide_zero=True)  # fmt: skip
-        figures.append(_figure("report_realsense.png", f"RealSense depth ({panel.where}; blank: no measurement)"))
+        figures.append(_figure("report_realsense.png", f"{reference} depth ({panel.where}; blank: no measurement)"))
     if solved.aligned is not None and panel is not None and panel.in_dslr_view:
         # In the DSLR view, beside the depth maps (the metrics themselves are computed in the aligned view).
         error = np.where((depth > 0) & (panel.shown > 0), np.abs(depth - panel.shown), 0.0)

@@ -59,6 +59,7 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
         "loss_history": result.loss_history,
         "alpha_history": result.alpha_history,
         "beta_history": result.beta_history,
+        "notes": result.notes,
         "timings": {**result.timings, "writing_s": time.perf_counter() - started},
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -72,6 +73,7 @@ def metrics_doc(solved: SceneSolve) -> dict[str, Any] | None:
     return {
         **solved.metrics.to_json(),
         "view": solved.metrics_view,
+        "reference": solved.reference,
         "baselines": {name: m.to_json() for name, m in solved.baselines.items()},
         "warnings": solved.warnings,
     }

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from defocus_common.errors import InputError
-from defocus_common.scene import FrameInfo, Scene
+from defocus_common.scene import FrameInfo, Scene, reference_name
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.cost_volume import Stopped
 from depth_server.evaluation.alignment import AlignedDepth, align_for_metrics
@@ -36,6 +36,8 @@ class SceneSolve:
     """The same metrics for the baselines (:func:`baseline_metrics`), on the same pixels."""
     warnings: list[str] = field(default_factory=list)
     """What the reference shows is wrong with the prediction (:func:`score_warnings`)."""
+    reference: str = "RealSense"
+    """What took the reference depth (:func:`reference_name`), as the scores and the report name it."""
 
 
 def _tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -101,7 +103,9 @@ def solve_scene(
     prior = build_prior(request, aif, empty_text_embedding, models)
     aif_lens = scene.info.lens.at(scene.info.aif.f_number)
     result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens, should_stop=should_stop)
-    solved = SceneSolve(result=result, frames=frames, metrics=None, prior=request.prior)
+    solved = SceneSolve(
+        result=result, frames=frames, metrics=None, prior=request.prior, reference=reference_name(scene.info)
+    )
     if scene.realsense_depth_m is not None and not result.stopped:
         aligned = align_for_metrics(result.depth_m, scene.info, scene.realsense_depth_m)
         if aligned is None:

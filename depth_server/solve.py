@@ -91,6 +91,9 @@ class SolveResult:
     what Marigold's α, β are fitted to with ``init="dfd"``; None when no cost volume ran."""
     stopped: bool = False
     """``should_stop`` asked the solve to stop: the result is the state it stopped in, not an answer."""
+    notes: list[str] = field(default_factory=list)
+    """What a person should know about how the depth was reached, each once, in words (a PSF clamped to the
+    render window, a cost volume stepped coarser than asked)."""
 
 
 class AffineDepth:
@@ -289,6 +292,19 @@ class ForwardModel:
         self.aif, self.frames, self.mask, self.options, self.aif_lens = aif, frames, mask, options, aif_lens
         self.normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
         self.lenses = [f.lens for f in frames] + ([aif_lens] if aif_lens is not None else [])
+        self.largest_coc_px = 0.0
+        """The widest CoC any render saw, px: where it exceeds the window, :meth:`clamp_note` says so."""
+
+    def clamp_note(self) -> list[str]:
+        """One note if any render clamped the PSF to ``max_window``, else none."""
+        plan = plan_window(self.largest_coc_px, get_psf(self.options.psf), self.options.max_window)
+        if not plan.clamped:
+            return []
+        return [
+            f"CoCs reached {self.largest_coc_px:.0f} px but max_window {self.options.max_window} holds "
+            f"{plan.coc_cap_px:.0f} px: the PSF was clamped there and those depths are less certain; raise max_window "
+            "(odd) or narrow the depth range"
+        ]
 
     def windows(self, depth_m: torch.Tensor, carried: torch.Tensor | None = None) -> tuple[list[float], list[float]]:
         """The largest CoC in pixels (the render window) of each blurred frame's lens and then the AIF's, at the
@@ -305,17 +321,19 @@ class ForwardModel:
         InputError (from :func:`render_trusted`) for a depth gone non-finite."""
         o = self.options
         frame_cocs = max_cocs[: len(self.frames)]
+        self.largest_coc_px = max(self.largest_coc_px, *max_cocs)
         if self.aif_lens is not None:
             aif_coc, top = max_cocs[-1], max(max_cocs)
             aif_energy = kernel_energy(o.psf, coc_diameter_px(depth_m, self.aif_lens), top)
         out = []
         for f, max_coc in zip(self.frames, frame_cocs, strict=True):
-            rendered = render_trusted(self.aif, depth_m, f.lens, psf=o.psf, max_window=o.max_window, max_coc_px=max_coc)
+            rendered = render_trusted(self.aif, depth_m, f.lens, psf=o.psf, max_window=o.max_window, max_coc_px=max_coc,
+                                      warn=False)  # fmt: skip
             if self.aif_lens is None:
                 out.append(rendered - f.image)
                 continue
             seen = render_trusted(f.image, depth_m, self.aif_lens, psf=o.psf, max_window=o.max_window,
-                                  max_coc_px=aif_coc)  # fmt: skip
+                                  max_coc_px=aif_coc, warn=False)  # fmt: skip
             noise = kernel_energy(o.psf, coc_diameter_px(depth_m, f.lens), top) + aif_energy
             out.append((rendered - seen) / noise.sqrt())
         return out
@@ -547,4 +565,5 @@ def solve(
         initial_depth_m=None if estimate is None else estimate.depth_m[0, 0].float().cpu().numpy(),
         options=asdict(options),
         stopped=stopped,
+        notes=[*(estimate.volume.notes if estimate is not None else ()), *model.clamp_note()],
     )

@@ -67,14 +67,19 @@ def write_test_scene(root: Path, aif: np.ndarray, depth_m: np.ndarray, f_numbers
 
 
 class SceneFolders:
-    """The one call the job queue makes of its scene store (``require_scene``), over folders the test wrote: by
-    (rig, scene id), or one folder for every job."""
+    """What the job queue asks of its scene store, over folders the test wrote: ``require_scene`` (by (rig, scene
+    id), or one folder for every job), ``check_result_room`` (no quota: always room) and the ``result_bytes`` the
+    queue installs."""
 
     def __init__(self, folders: dict[tuple[str, str], Path] | Path) -> None:
         self.folders = folders
+        self.result_bytes = lambda rig: 0
 
     def require_scene(self, rig: str, scene_id: str) -> Path:
         return self.folders if isinstance(self.folders, Path) else self.folders[(rig, scene_id)]
+
+    def check_result_room(self, rig: str, scene_id: str) -> None:
+        pass
 
 
 def refined(iterations: int) -> SolveRequest:

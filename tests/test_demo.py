@@ -30,7 +30,7 @@ def test_demo_cli_prints_the_metrics_and_the_report(tmp_path, capsys):
     assert main(["demo", "-o", str(tmp_path), "--resolution", "96x72", "--iterations", "3"]) == 0
     out = capsys.readouterr().out
     assert (
-        "vs RealSense (" in out
+        "vs Simulated RealSense (" in out
         and "realsense view): AbsRel" in out
         and "flat plane at the reference's median depth:" in out
         and "report: " in out

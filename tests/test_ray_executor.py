@@ -187,3 +187,89 @@ def test_a_token_refusal_is_told_apart_in_both_shapes_ray_raises_it():
     except ConnectionError as error:
         assert _join_failure(error) == ("auth", why)
     assert _join_failure(ConnectionError("refused")) == ("error", "ConnectionError: refused")
+
+
+def test_a_worker_that_cannot_start_is_reported_in_health_within_the_bound(address, monkeypatch):
+    import asyncio
+    import threading
+
+    from depth_server.service import ray_executor
+    from depth_server.service.executors import WorkerLost
+    from depth_server.service.server import update_health
+
+    monkeypatch.setattr(ray_executor, "WORKER_START_S", 2.0)
+    executor = RayExecutor(4, address, None)  # the instance has 3 CPUs and each actor takes one: one cannot start
+    stop = threading.Event()
+
+    def prepare(slot: str) -> None:
+        try:
+            executor.prepare(slot, stop.is_set)
+        except WorkerLost:  # the actor that never started, ended by close()
+            pass
+
+    threads = [threading.Thread(target=prepare, args=(slot,)) for slot in executor.slots]
+    for thread in threads:
+        thread.start()
+    try:
+        wait_until(lambda: executor.fault() is not None, 10, "a slow worker start reported")
+        assert "has not started within 2 s: the Ray cluster cannot place or start its actor" in executor.fault()
+
+        def ready() -> list[str]:
+            return [slot for slot in executor.slots if executor.where(slot).startswith(f"{slot} pid ")]
+
+        wait_until(lambda: len(ready()) == 3, 120, "three workers up")
+        (stuck,) = set(executor.slots) - set(ready())
+        assert executor.fault().startswith(f"worker {stuck} has not started"), executor.fault()  # the others cleared
+
+        class Health:
+            def __init__(self):
+                self.said = []
+
+            async def set(self, name, status):
+                self.said.append((name, status))
+
+        class Queue:
+            fault = None
+
+            def __init__(self, executor):
+                self.executor = executor
+
+            def workers_alive(self):
+                return True
+
+        health = Health()
+        assert asyncio.run(update_health(Queue(executor), health, True)) is False
+        assert {status for _, status in health.said} == {2}  # NOT_SERVING
+    finally:
+        stop.set()
+        executor.close()
+        for thread in threads:
+            thread.join(30)
+
+
+def test_the_fronts_own_ray_files_go_to_a_private_folder_under_the_data_dir_or_a_short_private_one(
+    tmp_path, monkeypatch
+):
+    import shutil
+    import tempfile
+
+    from depth_server.service.ray_executor import private_temp_dir
+
+    short = Path(tempfile.mkdtemp(prefix="dsd-", dir="/tmp"))
+    try:
+        (short / "data" / "ray").mkdir(parents=True, mode=0o777)  # an earlier run's, too open: tightened
+        assert private_temp_dir(short / "data") == short / "data" / "ray"
+        assert (short / "data" / "ray").stat().st_mode & 0o777 == 0o700
+    finally:
+        shutil.rmtree(short)
+    monkeypatch.delenv("RAY_TMPDIR", raising=False)
+    deep = tmp_path / ("x" * 40) / "data"  # its sockets' paths would pass 107 characters
+    fallback = private_temp_dir(deep)
+    try:
+        assert fallback.parent == Path("/tmp") and fallback.name.startswith("dsray-")
+        assert fallback.stat().st_mode & 0o777 == 0o700 and not (deep / "ray").exists()
+        again = private_temp_dir(deep)
+        shutil.rmtree(again)
+        assert again != fallback  # each start its own, never one another user made
+    finally:
+        shutil.rmtree(fallback)

@@ -45,10 +45,24 @@ def ray_processes():
         tree.kill()
 
 
-def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, scene_dir, ray_processes):
+@pytest.fixture
+def short_data_dir():
+    """A data folder whose path leaves room for Ray's socket paths under DATA/ray (107 characters in all)."""
+    import shutil
+    import tempfile
+
+    root = Path(tempfile.mkdtemp(prefix="dsd-", dir="/tmp"))
+    yield root / "data"
+    shutil.rmtree(root, ignore_errors=True)
+
+
+def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, scene_dir, ray_processes, short_data_dir):
     port = free_port()
     args = ("--executor", "ray", "--ray-workers", "1")
-    first = ServerProcess(tmp_path / "data", *args, port=port).start()
+    data = short_data_dir
+    first = ServerProcess(data, *args, port=port).start()
+    own = data / "ray"  # the front's own Ray instance keeps its sockets under the data folder, private
+    assert own.stat().st_mode & 0o777 == 0o700 and list(own.glob("session_*/sockets/raylet")), list(own.iterdir())
     with DepthClient(first.target) as client:
         job = client.submit(client.upload(scene_dir), refined(300))
         for event in client.watch(job):
@@ -58,10 +72,10 @@ def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, sc
     assert any("raylet" in line for line in ray_processes.left()), ray_processes.left()
     first.kill(signal.SIGKILL)
     assert not ray_processes.wait_gone(60, agents=False), "the killed front's Ray instance outlived it"
-    record = json.loads((tmp_path / "data" / "jobs" / f"{job}.json").read_text())
+    record = json.loads((data / "jobs" / f"{job}.json").read_text())
     assert record["state"] == "running" and record["worker"].startswith("ray-0 pid ")
 
-    with ServerProcess(tmp_path / "data", *args, port=port) as second, DepthClient(second.target) as client:
+    with ServerProcess(data, *args, port=port) as second, DepthClient(second.target) as client:
         states = [e.status.state for e in client.watch(job)]
         assert states[-1] == pb.JOB_STATE_FINISHED
         (listed,) = client._call(lambda: client.stub.ListJobs(pb.ListJobsRequest(), timeout=10)).jobs

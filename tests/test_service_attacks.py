@@ -639,3 +639,122 @@ def test_idle_upload_streams_are_closed_and_free_their_slot(tmp_path, scene_dir)
         with DepthClient(server.target) as client:  # the slot is free again, and what arrived was kept
             assert client.held_bytes("synthetic-1")["aif.npy"] == len(arrays["aif.npy"].data)
             assert client.upload(scene_dir) == "synthetic-1"
+
+
+# fair shares -----------------------------------------------------------------------------------------
+
+
+def test_a_rig_dripping_on_every_stream_cannot_starve_another(tmp_path, scene_dir):
+    import threading
+
+    tokens = write_tokens(tmp_path / "tokens.txt")
+    with InProcessServer(tmp_path / "data", "--token-file", str(tokens)) as server, raw_stub(server.target) as stub:
+        with DepthClient(server.target, token=TOKENS["rig-b"]) as b:
+            started = time.monotonic()
+            assert b.upload(scene_dir) == "synthetic-1"
+            alone_s = time.monotonic() - started
+        release = threading.Event()
+        outcomes: list[tuple[grpc.StatusCode, str]] = []
+
+        def drip(n: int) -> None:
+            manifest, arrays = encoded_scene(scene_dir, id=f"drip-{n}")
+
+            def messages():
+                yield pb.UploadChunk(manifest=manifest)
+                first = chunks(arrays, ("aif.npy",))[0]
+                for offset in range(0, 40):  # one byte every 0.1 s: never silent, never done
+                    if release.wait(0.1):
+                        return
+                    yield pb.UploadChunk(
+                        chunk=pb.ArrayChunk(name="aif.npy", offset=offset, data=first.chunk.data[offset : offset + 1])
+                    )
+
+            try:
+                stub.UploadScene(messages(), metadata=auth("rig-a"), timeout=30)
+                outcomes.append((grpc.StatusCode.OK, ""))
+            except grpc.RpcError as error:  # refused a slot, or (holding one) left incomplete at the release
+                outcomes.append((error.code(), error.details() or ""))
+
+        drippers = [threading.Thread(target=drip, args=(n,)) for n in range(8)]
+        for thread in drippers:
+            thread.start()
+        time.sleep(0.5)  # every dripper has asked for its slot
+        with DepthClient(server.target, token=TOKENS["rig-b"]) as b:
+            started = time.monotonic()
+            assert b.upload(encoded_scene_dir(scene_dir, tmp_path / "other")) == "other"
+            shared_s = time.monotonic() - started
+        release.set()
+        for thread in drippers:
+            thread.join(30)
+    refused = [details for code, details in outcomes if code == grpc.StatusCode.RESOURCE_EXHAUSTED]
+    assert len(refused) == 6 and all("--max-rig-uploads 2" in d for d in refused), outcomes
+    assert shared_s < 2 * alone_s + 0.5, (shared_s, alone_s)
+
+
+def encoded_scene_dir(scene_dir, out):
+    """A copy of ``scene_dir`` under another id (``out``'s name)."""
+    import shutil as _shutil
+
+    _shutil.copytree(scene_dir, out)
+    doc = json.loads((out / "scene.json").read_text())
+    doc["id"] = out.name
+    (out / "scene.json").write_text(json.dumps(doc))
+    return out
+
+
+def test_a_stream_below_the_rate_floor_is_closed_and_a_fast_one_is_not(monkeypatch):
+    from depth_server.service import servicer
+    from depth_server.service.errors import DeadlineExceeded
+
+    clock = [0.0]
+    monkeypatch.setattr(servicer.time, "monotonic", lambda: clock[0])
+    fast = servicer.RateFloor(1000, window_s=30)
+    for _ in range(100):  # 100 kB over 60 s
+        clock[0] += 0.6
+        fast.add(1000)
+    slow = servicer.RateFloor(1000, window_s=30)
+    with pytest.raises(DeadlineExceeded, match="below --min-upload-bytes-per-s 1000: it was closed; what arrived"):
+        for _ in range(100):  # one byte every 4 s
+            clock[0] += 4
+            slow.add(1)
+    assert clock[0] == pytest.approx(60 + 32)  # closed at the first look past the window
+
+
+def test_results_count_in_the_rigs_quota_and_each_rig_has_its_share_of_the_queue(tmp_path, scene_dir):
+    manifest, _ = encoded_scene(scene_dir)
+    scene_bytes = sum(a.byte_length + a.encoded_length for a in manifest.arrays)
+    tokens = write_tokens(tmp_path / "tokens.txt")
+    args = ("--token-file", str(tokens), "--max-rig-bytes", str(scene_bytes * 3), "--max-rig-queue", "1")
+    with InProcessServer(tmp_path / "data", *args) as server:
+        with DepthClient(server.target, token=TOKENS["rig-a"], retry=RetryPolicy(attempts=1)) as a:
+            a.upload(scene_dir)
+            first = a.submit("synthetic-1", LONG)
+            with pytest.raises(DepthServiceError) as info:  # one job is rig-a's share here
+                a.submit("synthetic-1", SHORT)
+            assert info.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED and "--max-rig-queue 1" in str(info.value)
+            with DepthClient(server.target, token=TOKENS["rig-b"]) as b:  # rig-b's share is its own
+                b.upload(scene_dir)
+                theirs = b.submit("synthetic-1", SHORT)
+                a.cancel(first)
+                assert _final_state(a, first) == pb.JOB_STATE_CANCELLED
+                assert _final_state(b, theirs) == pb.JOB_STATE_FINISHED
+            done = a.submit("synthetic-1", SHORT)
+            assert _final_state(a, done) == pb.JOB_STATE_FINISHED
+            result_bytes = sum(p.stat().st_size for p in (server.data_dir / "results" / done).iterdir())
+            held = scene_bytes + result_bytes
+            with pytest.raises(DepthServiceError) as info:  # scenes and results together are over the quota
+                for _ in range(8):
+                    _final_state(a, a.submit("synthetic-1", SHORT))
+            assert info.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED, info.value
+            assert "bytes of scenes and results; a result of about" in str(info.value), info.value
+            assert held < scene_bytes * 3
+
+
+def test_two_authorization_headers_are_refused_even_when_one_is_valid(two_rigs):
+    with raw_stub(two_rigs.target) as stub:
+        both = (("authorization", f"Bearer {TOKENS['rig-a']}"), ("authorization", f"Bearer {TOKENS['rig-b']}"))
+        for metadata in (both, both[::-1], (both[0], ("authorization", "Bearer wrong"))):
+            code, details = code_of(lambda m=metadata: stub.ListJobs(pb.ListJobsRequest(), metadata=m))
+            assert code == grpc.StatusCode.UNAUTHENTICATED, (code, details)
+            assert "2 authorization headers: send exactly one" in details
+        stub.ListJobs(pb.ListJobsRequest(), metadata=both[:1])  # one header: served

@@ -150,19 +150,21 @@ def render_trusted(
     max_window: int = 63,
     backend: str = "auto",
     max_coc_px: float | None = None,
+    warn: bool = True,
 ) -> torch.Tensor:
     """:func:`render_defocus` without its input checks, for a caller that guarantees them once for many calls
     (the solver, every iteration): the checks scan both tensors and read the result on the host.
 
     ``max_coc_px``: depth_m's largest CoC diameter in pixels (it sizes the window), when the caller has read it
-    on the host already (with other values, in one read); None reads it here.
+    on the host already (with other values, in one read); None reads it here. ``warn=False``: no
+    :class:`CoCClampedWarning` (a caller that reports clamping in its own words, once).
     """
     kernel = get_psf(psf)
     max_coc = float(largest_coc_px(depth_m, lens)) if max_coc_px is None else max_coc_px
     if not math.isfinite(max_coc):  # read anyway for the window: the one check a trusted caller still gets
         raise InputError("depth_m holds non-finite values")
     plan = plan_window(max_coc, kernel, max_window)
-    if plan.clamped:
+    if plan.clamped and warn:
         warnings.warn(
             CoCClampedWarning(
                 f"CoC diameters exceed max_window={max_window}: the {kernel.name} PSF is clamped to "

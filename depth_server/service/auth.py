@@ -44,9 +44,14 @@ class Authenticator:
         self.tokens = tokens
 
     def rig(self, metadata) -> str | None:
+        """The rig whose token the call presents; None for none, a wrong one, or more than one
+        ``authorization`` header (ambiguous credentials: no header wins over another)."""
         if self.tokens is None:
             return ANONYMOUS_RIG
-        header = dict(metadata or ()).get("authorization", "")
+        headers = authorization_headers(metadata)
+        if len(headers) != 1:
+            return None
+        header = headers[0]
         if not header.startswith("Bearer "):
             return None
         offered = header[len("Bearer ") :].strip()
@@ -54,6 +59,11 @@ class Authenticator:
             if hmac.compare_digest(token.encode(), offered.encode()):
                 return rig
         return None
+
+
+def authorization_headers(metadata) -> list[str]:
+    """Every ``authorization`` value of the call's metadata (gRPC gives keys in lower case)."""
+    return [value for key, value in metadata or () if key == "authorization"]
 
 
 class AuthInterceptor(grpc.aio.ServerInterceptor):
@@ -73,10 +83,15 @@ class AuthInterceptor(grpc.aio.ServerInterceptor):
         if self.authenticator.rig(details.invocation_metadata) is not None:
             return handler
 
+        count = len(authorization_headers(details.invocation_metadata))
+        reason = (
+            f"{count} authorization headers: send exactly one (ambiguous credentials are refused)"
+            if count > 1
+            else "a valid bearer token is required (authorization: Bearer …)"
+        )
+
         async def refuse(request_or_iterator, context):
-            await context.abort(
-                grpc.StatusCode.UNAUTHENTICATED, "a valid bearer token is required (authorization: Bearer …)"
-            )
+            await context.abort(grpc.StatusCode.UNAUTHENTICATED, reason)
 
         if handler.unary_unary:
             return grpc.unary_unary_rpc_method_handler(

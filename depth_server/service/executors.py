@@ -50,6 +50,10 @@ class Executor(Protocol):
 
     def where(self, slot: str) -> str: ...
 
+    def fault(self) -> str | None:
+        """Why no job can run now (health says NOT_SERVING with it); None while jobs can run."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -89,6 +93,9 @@ class LocalExecutor:
 
     def where(self, slot: str) -> str:
         return slot
+
+    def fault(self) -> str | None:
+        return None  # its slots are this process's own devices
 
     def close(self) -> None:
         pass

@@ -39,7 +39,7 @@ from depth_server.service.errors import (
     redact,
 )
 from depth_server.service.executors import Executor, WorkerLost, WorkerUnavailable
-from depth_server.service.scenes import SceneStore
+from depth_server.service.scenes import SceneStore, tree_bytes
 
 log = logging.getLogger("depth_server.jobs")
 STATES = ("queued", "running", "finished", "failed", "cancelled")
@@ -69,6 +69,7 @@ class JobRecord:
     attempts: int = 0
     cancel_requested: bool = False
     worker: str = ""  # the worker (and node) of the latest attempt
+    result_bytes: int = 0  # disk bytes of the published result (counted in the rig's quota)
 
     @classmethod
     def from_json(cls, doc: Any) -> JobRecord:
@@ -100,12 +101,13 @@ class JobQueue:
         executor: Executor,
         *,
         max_queue: int = 64,
+        max_rig_queue: int = 16,
         marigold: str | None = None,
         max_attempts: int = 3,
         retry_wait_s: float = 2.0,
     ) -> None:
         self.root, self.scenes, self.executor = Path(root).absolute(), scenes, executor
-        self.max_queue, self.marigold = max_queue, marigold
+        self.max_queue, self.max_rig_queue, self.marigold = max_queue, max_rig_queue, marigold
         self.max_attempts, self.retry_wait_s = max_attempts, retry_wait_s
         (self.root / "jobs").mkdir(parents=True, exist_ok=True)
         (self.root / "results").mkdir(parents=True, exist_ok=True)
@@ -119,6 +121,12 @@ class JobQueue:
         self.seconds_per_job: float | None = None  # running estimate, for the retry hint when the queue is full
         self.fault: str | None = None
         self._load()
+        scenes.result_bytes = self.result_bytes_of
+
+    def result_bytes_of(self, rig: str) -> int:
+        """Disk bytes of the rig's published results, as recorded when each was published."""
+        with self._cond:
+            return sum(self._jobs[j].result_bytes for j in self._by_rig.get(rig, ()))
 
     # --- records ------------------------------------------------------------------------------
 
@@ -259,7 +267,14 @@ class JobQueue:
         if request.prior == "marigold-lcm" and not self.marigold:
             raise FailedPrecondition("this server has no Marigold-LCM weights (start it with --marigold PATH)")
         self.scenes.require_scene(rig, scene_id)
+        self.scenes.check_result_room(rig, scene_id)
         with self._cond:
+            own = sum(1 for j in self._by_rig.get(rig, ()) if self._jobs[j].state in ("queued", "running"))
+            if own >= self.max_rig_queue:
+                raise ResourceExhausted(
+                    f"rig {rig} has {own} jobs queued or running (--max-rig-queue {self.max_rig_queue}), its share of "
+                    "the queue; retry when one has ended"
+                )
             waiting = len(self._queue)
             if waiting >= self.max_queue:
                 if self.seconds_per_job is None:
@@ -437,6 +452,7 @@ class JobQueue:
         try:
             request = request_from_json(record.options, self.marigold)
             scene_dir = self.scenes.require_scene(record.rig, SceneId(record.scene_id))
+            self.scenes.check_result_room(record.rig, SceneId(record.scene_id))  # before the result is written
             if self.executor.run(slot, scene_dir, tmp, request, progress, should_stop):
                 outcome = {"state": "finished"}
             elif self._jobs[job_id].cancel_requested:
@@ -452,6 +468,12 @@ class JobQueue:
                 outcome = {"state": "queued", "iteration": 0}
             else:
                 outcome = {"state": "failed", "error": f"{error}, in each of its {record.attempts} attempts"}
+        except ResourceExhausted as error:  # no room for its result: it may be made, or the job fails saying so
+            if record.attempts < self.max_attempts:
+                log.error("job %s: %s; it goes back to the queue", job_id, error)
+                outcome = {"state": "queued", "iteration": 0}
+            else:
+                outcome = {"state": "failed", "error": str(error)}
         except Exception as error:
             if disk_full(error) and record.attempts < self.max_attempts:
                 log.error("job %s: the data disk is full; it goes back to the queue", job_id)
@@ -469,6 +491,7 @@ class JobQueue:
                         tmp.rename(final)
                         fsync_dir(final.parent)
                     outcome["iteration"] = current.iterations
+                    outcome["result_bytes"] = tree_bytes(final)
                 except OSError as error:
                     outcome = {"state": "failed", "error": f"the result could not be published: {error.strerror}"}
                 seconds = time.time() - start
@@ -481,8 +504,18 @@ class JobQueue:
         fields_ = {"job": job_id, "rig": record.rig, "worker": record.worker, "seconds": round(time.time() - start, 2)}
         if record.error:
             fields_["error"] = record.error
+        if record.state == "finished":
+            fields_["notes"] = _notes(final)
         log.info(f"job {record.state}", extra={"fields": fields_})
         self._publish(record)
         if outcome["state"] == "queued" and not self._stopping:
             with self._cond:
                 self._cond.wait(self.retry_wait_s)  # a full disk: give it a moment before the next try
+
+
+def _notes(result_dir: Path) -> list[str]:
+    """The notes a finished job's solve.json records (how its depth was reached), for the log."""
+    try:
+        return list(json.loads((result_dir / "solve.json").read_text()).get("notes", []))
+    except (OSError, ValueError, AttributeError):
+        return []

@@ -261,8 +261,10 @@ def main(
     num_cpus: int,
     marigold: str | None,
     log_settings: tuple[str, bool],
+    temp_dir: str | None = None,
 ) -> None:
-    """The driver process: join ``address`` (or start an instance with ``num_cpus``), then serve the pipes."""
+    """The driver process: join ``address`` (or start an instance with ``num_cpus``, its sockets and session files
+    in ``temp_dir``), then serve the pipes."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a terminal's Ctrl-C is the front's to handle: it says close
     logs.configure(*log_settings)
     import ray
@@ -273,7 +275,7 @@ def main(
         else:  # "local": a new instance, even where `ray start` left one that a bare ray.init() would join
             ray.init(
                 address="local", num_cpus=num_cpus, include_dashboard=False, log_to_driver=False,
-                configure_logging=False,
+                configure_logging=False, _temp_dir=temp_dir,
             )  # fmt: skip
     except Exception as error:
         control.send(_join_failure(error))

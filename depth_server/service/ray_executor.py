@@ -22,6 +22,9 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
+import shutil
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -44,6 +47,38 @@ CONNECT_TIMEOUT_S = 3.0  # a TCP probe of the head's GCS port
 JOIN_TIMEOUT_S = 60.0  # the driver's ray.init, a fresh local instance included, on a slow machine
 RETRY_S = 2.0  # while the cluster is lost: how often the slots look for it again
 WAIT_S = 0.5  # how often a waiting slot looks at `stopping`
+WORKER_START_S = 120.0
+"""A worker whose actor is not up this long after it was asked for (or a cluster not answering this long) is
+reported: in the log and in health (NOT_SERVING with the reason) until it comes up."""
+_SOCKET_PATH_MAX = 107  # AF_UNIX
+_RAY_SOCKET_SUFFIX = len("/session_2026-12-17_19-55-12_123456_12345/sockets/plasma_store") + 2
+
+
+FALLBACK_PREFIX = "dsray-"
+
+
+def _fits(folder: Path) -> bool:
+    return len(str(folder)) + _RAY_SOCKET_SUFFIX <= _SOCKET_PATH_MAX
+
+
+def private_temp_dir(data_dir: Path) -> Path:
+    """Where the front's own Ray instance keeps its sockets and session files: ``DATA_DIR/ray``, mode 0700 (a
+    shared /tmp/ray lets any local user remove a raylet's sockets). Where that path is too long for Ray's Unix
+    sockets, a fresh 0700 folder of the server's own (mkdtemp: unique, never followed; in ``$RAY_TMPDIR`` where
+    that leaves room, else /tmp), logged, and removed by :meth:`RayExecutor.close`."""
+    folder = Path(data_dir).absolute() / "ray"
+    if _fits(folder):
+        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(folder, 0o700)
+        return folder
+    chosen = os.environ.get("RAY_TMPDIR")
+    base = chosen if chosen and _fits(Path(chosen) / f"{FALLBACK_PREFIX}xxxxxxxx") else "/tmp"
+    short = Path(tempfile.mkdtemp(prefix=FALLBACK_PREFIX, dir=base))
+    log.info(
+        "ray's sockets go to %s (0700): %s is too long a path for a Unix socket (%d characters at most)",
+        short, folder, _SOCKET_PATH_MAX,
+    )  # fmt: skip
+    return short
 
 
 class ClusterError(InputError):
@@ -70,7 +105,9 @@ class DriverGone(Exception):
 class Driver:
     """The driver process and the front's ends of its pipes."""
 
-    def __init__(self, slots: list[str], address: str | None, num_cpus: int, marigold: str | None) -> None:
+    def __init__(
+        self, slots: list[str], address: str | None, num_cpus: int, marigold: str | None, temp_dir: Path | None = None
+    ) -> None:
         context = multiprocessing.get_context("spawn")
         control, control_child = context.Pipe()
         ends = {slot: context.Pipe() for slot in slots}
@@ -78,7 +115,7 @@ class Driver:
         self.process = context.Process(
             target=ray_driver.main,
             args=(control_child, {s: theirs for s, (_, theirs) in ends.items()}, address, num_cpus, marigold,
-                  logs.settings()),
+                  logs.settings(), None if temp_dir is None else str(temp_dir)),
             name="ray-driver", daemon=True,
         )  # fmt: skip
         self.process.start()
@@ -167,10 +204,15 @@ class Driver:
 class RayExecutor:
     """``workers`` slots, each served by a :class:`~depth_server.service.ray_driver.SolveWorker` actor created
     when its thread is about to take a job. Without ``address`` the driver starts a Ray instance of the front's
-    own (``num_cpus``, default one per worker), stopped by :meth:`close`."""
+    own (``num_cpus``, default one per worker; its files in ``temp_dir``, see :func:`private_temp_dir`), stopped by
+    :meth:`close`."""
 
-    def __init__(self, workers: int, address: str | None, marigold: str | None, *, num_cpus: int | None = None):
-        self.marigold, self.address = marigold, address
+    def __init__(
+        self, workers: int, address: str | None, marigold: str | None, *, num_cpus: int | None = None,
+        temp_dir: Path | None = None,
+    ) -> None:  # fmt: skip
+        self.marigold, self.address, self.temp_dir = marigold, address, temp_dir
+        self._stuck: dict[str, str] = {}  # slot → why it is reported stuck (WORKER_START_S)
         self.num_cpus = num_cpus or max(workers, 1)
         self.slots = [f"ray-{i}" for i in range(workers)]
         self._ready: dict[str, tuple[Driver, str]] = {}  # slot → the driver its actor belongs to, where it runs
@@ -186,7 +228,7 @@ class RayExecutor:
         log.info("ray executor", extra={"fields": fields})
 
     def _start_driver(self, stopping: Callable[[], bool] = lambda: False) -> Driver:
-        driver = Driver(self.slots, self.address, self.num_cpus, self.marigold)
+        driver = Driver(self.slots, self.address, self.num_cpus, self.marigold, self.temp_dir)
         driver.join(self.address, stopping)
         return driver
 
@@ -254,8 +296,31 @@ class RayExecutor:
         log.error(f"{what}; running jobs go back to the queue, the front keeps serving")
         self._lost_at = time.monotonic()
 
+    def fault(self) -> str | None:
+        """Why the executor cannot run jobs now, where a worker start or the cluster has taken longer than
+        WORKER_START_S; None while it can."""
+        with self._lock:
+            stuck = next(iter(self._stuck.values()), None)
+        lost = self._lost_at is not None and time.monotonic() - self._lost_at > WORKER_START_S
+        if stuck is None and lost:
+            return f"the Ray cluster has not answered for {time.monotonic() - self._lost_at:.0f} s"
+        return stuck
+
+    def _waiting(self, slot: str, since: float) -> None:
+        """Report the slot stuck (once, logged) once its actor has been awaited longer than WORKER_START_S."""
+        waited = time.monotonic() - since
+        if waited <= WORKER_START_S or slot in self._stuck:
+            return
+        why = (f"worker {slot} has not started within {WORKER_START_S:.0f} s: the Ray cluster cannot place or start "
+               "its actor (its resources taken, or its raylet's sockets gone); queued jobs wait for it")  # fmt: skip
+        with self._lock:
+            self._stuck[slot] = why
+        log.error(why)
+
     def prepare(self, slot: str, stopping: Callable[[], bool]) -> None:
-        """Create the slot's actor if it has none (again after a loss), waiting for the cluster and its room."""
+        """Create the slot's actor if it has none (again after a loss), waiting for the cluster and its room; a
+        wait past WORKER_START_S is reported (:meth:`fault`) until the actor is up."""
+        since = time.monotonic()
         while True:
             driver = self._current_driver(stopping)
             if driver is None:
@@ -266,6 +331,7 @@ class RayExecutor:
             def idle() -> None:
                 if stopping():
                     raise _Abandon()
+                self._waiting(slot, since)
 
             try:
                 kind, detail = driver.call(slot, ("prepare",), lambda fields: None, idle)
@@ -278,7 +344,9 @@ class RayExecutor:
             node = f"node {detail['node'][:8]} {detail['ip']}"
             with self._lock:
                 self._ready[slot] = (driver, f"{slot} pid {detail['pid']} on {node} ({detail['device']})")
-            log.info("worker ready", extra={"fields": {"worker": self.where(slot)}})
+                was_stuck = self._stuck.pop(slot, None) is not None
+            fields = {"worker": self.where(slot), "waited_s": round(time.monotonic() - since, 1)}
+            (log.warning if was_stuck else log.info)("worker ready", extra={"fields": fields})
             return
 
     def _slot(self, slot: str) -> tuple[Driver | None, str]:
@@ -336,3 +404,5 @@ class RayExecutor:
             self._ready.clear()
         if driver is not None:
             driver.end()
+        if self.temp_dir is not None and self.temp_dir.name.startswith(FALLBACK_PREFIX):
+            shutil.rmtree(self.temp_dir, ignore_errors=True)  # private_temp_dir's own: nothing else uses it

@@ -12,18 +12,18 @@ from validated names (:mod:`defocus_common.ids`) and checked again to stay under
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import shutil
 import threading
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from defocus_common.documents import parse_json
 from defocus_common.files import fsync_dir, write_atomic
 from defocus_common.ids import RigName, SceneId, path_under, shown
 from defocus_common.scene import SceneError, check_depth_values, check_frame_values, parse_scene_info, read_scene
@@ -46,9 +46,11 @@ class Limits:
     max_array_bytes: int = 1 << 30  # decoded bytes of one array
     max_image_side: int = 8192  # pixels, either dimension
     max_concurrent_uploads: int = 8
+    max_rig_uploads: int = 2  # upload streams of one rig at once: the others keep slots of their own
+    min_upload_bytes_per_s: int = 16 << 10  # a stream slower than this over UPLOAD_RATE_WINDOW_S is closed
     max_chunk_bytes: int = 4 << 20
     max_arrays: int = 16  # arrays of one scene (its frames and the RealSense depth)
-    max_rig_bytes: int = 100 << 30  # disk bytes of one rig's scenes, held and uploading
+    max_rig_bytes: int = 100 << 30  # disk bytes of one rig's scenes (held and uploading) and results
     min_free_bytes: int = 256 << 20  # free space always left on the data disk
     max_scene_json_bytes: int = 1 << 20
 
@@ -72,7 +74,8 @@ class UploadState:
     manifest_sha256: str
 
 
-def _tree_bytes(folder: Path) -> int:
+def tree_bytes(folder: Path) -> int:
+    """Bytes of every file under ``folder`` (0 where it is missing)."""
     total = 0
     for parent, _, files in os.walk(folder):
         for name in files:
@@ -158,7 +161,7 @@ class Upload:
     def __init__(self, store: SceneStore, rig: str, manifest: Manifest, folder: Path) -> None:
         self.store, self.rig, self.manifest, self.folder = store, rig, manifest, folder
         self.arrays = {a.name: a for a in manifest.arrays}
-        info = parse_scene_info(json.loads(manifest.scene_json))
+        info = parse_scene_info(parse_json(manifest.scene_json, "manifest: scene_json", SceneError))
         self.scene_id = info.id
         self.depth_file = info.realsense.file if info.realsense else None
         self.bytes_written = 0
@@ -272,6 +275,8 @@ class SceneStore:
         self.root.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
         self._active: set[tuple[str, str]] = set()
+        self.result_bytes: Callable[[str], int] = lambda rig: 0
+        """Disk bytes of a rig's job results (the job queue installs its count): part of the rig's quota."""
         self.sweep()
 
     def scene_dir(self, rig: RigName, scene_id: SceneId) -> Path:
@@ -303,11 +308,7 @@ class SceneStore:
         if len(manifest.arrays) > limits.max_arrays:
             raise ResourceExhausted(f"manifest: {len(manifest.arrays)} arrays exceed --max-arrays {limits.max_arrays}")
         try:
-            info = parse_scene_info(json.loads(manifest.scene_json))
-        except json.JSONDecodeError as error:
-            raise InvalidArgument(f"manifest: scene_json is not valid JSON: {error}") from None
-        except RecursionError:
-            raise InvalidArgument("manifest: scene_json nests too deeply") from None
+            info = parse_scene_info(parse_json(manifest.scene_json, "scene_json", SceneError))
         except SceneError as error:
             raise InvalidArgument(f"manifest: {error}") from None
         files = {f.file for f in info.frames} | ({info.realsense.file} if info.realsense else set())
@@ -341,24 +342,42 @@ class SceneStore:
         return info.id
 
     def _rig_bytes(self, rig: RigName, besides: SceneId) -> int:
-        """Disk the rig takes: its held scenes as stored, its other uploads as their manifests declare."""
-        total = _tree_bytes(self.root / "scenes" / rig)
+        """Disk the rig takes: its held scenes as stored, its other uploads as their manifests declare, and its
+        jobs' results (:attr:`result_bytes`)."""
+        total = tree_bytes(self.root / "scenes" / rig) + self.result_bytes(str(rig))
         uploads = self.root / "uploads" / rig
         for stored in uploads.glob("*/manifest.pb") if uploads.is_dir() else ():
             if stored.parent.name != besides:
                 try:
                     total += Manifest.from_bytes(stored.read_bytes()).disk_bytes()
                 except (OSError, WireError):
-                    total += _tree_bytes(stored.parent)
+                    total += tree_bytes(stored.parent)
         return total
+
+    def check_result_room(self, rig: str, scene_id: SceneId) -> None:
+        """Refuse (ResourceExhausted) a job of ``rig`` on ``scene_id`` whose result the rig's quota or the data disk
+        cannot take; a result is taken to need twice the scene's bytes (its maps, point cloud and report)."""
+        needed = 2 * tree_bytes(self.scene_dir(RigName(rig), scene_id))
+        used = self._rig_bytes(RigName(rig), scene_id)
+        if used + needed > self.limits.max_rig_bytes:
+            raise ResourceExhausted(
+                f"rig {rig} holds {used} bytes of scenes and results; a result of about {needed} more exceeds "
+                f"--max-rig-bytes {self.limits.max_rig_bytes} (ask the operator to remove old scenes or results)"
+            )
+        free = shutil.disk_usage(self.root).free
+        if free < needed + self.limits.min_free_bytes:
+            raise ResourceExhausted(
+                f"the server's data disk has {free >> 20} MiB free; a result needs about {needed >> 20} MiB and "
+                f"{self.limits.min_free_bytes >> 20} MiB stay free; retry when the operator has made room"
+            )
 
     def _check_space(self, rig: RigName, scene_id: SceneId, manifest: Manifest) -> None:
         needed = manifest.disk_bytes()
         used = self._rig_bytes(rig, scene_id)
         if used + needed > self.limits.max_rig_bytes:
             raise ResourceExhausted(
-                f"rig {rig} holds {used} bytes; this scene's {needed} more exceed --max-rig-bytes "
-                f"{self.limits.max_rig_bytes} (ask the operator to remove old scenes)"
+                f"rig {rig} holds {used} bytes of scenes and results; this scene's {needed} more exceed "
+                f"--max-rig-bytes {self.limits.max_rig_bytes} (ask the operator to remove old scenes or results)"
             )
         free = shutil.disk_usage(self.root).free
         if free < needed + self.limits.min_free_bytes:
@@ -405,6 +424,12 @@ class SceneStore:
             if len(self._active) >= self.limits.max_concurrent_uploads:
                 raise ResourceExhausted(
                     f"{len(self._active)} uploads are in progress (--max-concurrent-uploads); retry shortly"
+                )
+            own = sum(1 for active_rig, _ in self._active if active_rig == key[0])
+            if own >= self.limits.max_rig_uploads:
+                raise ResourceExhausted(
+                    f"rig {rig} has {own} uploads in progress (--max-rig-uploads {self.limits.max_rig_uploads}); "
+                    "retry when one has ended"
                 )
             self._active.add(key)
         try:

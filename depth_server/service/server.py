@@ -38,6 +38,7 @@ class ServerConfig:
     ray_address: str | None = None  # an existing cluster's HOST:PORT; None starts a Ray instance of the front's own
     ray_workers: int = 1  # actors, each owning one device (a GPU where the cluster has them)
     max_queue: int = 64
+    max_rig_queue: int = 16  # one rig's queued and running jobs: its share of the queue
     limits: Limits = field(default_factory=Limits)
     token_file: Path | None = None
     tls_cert: Path | None = None
@@ -57,6 +58,7 @@ def check_config(config: ServerConfig) -> None:
     """Every numeric setting in its bounds, or a ValueError naming its flag."""
     positive = {
         "--max-queue": config.max_queue,
+        "--max-rig-queue": config.max_rig_queue,
         "--grace-s": config.grace_s,
         "--stream-idle-s": config.stream_idle_s,
         "--max-attempts": config.max_attempts,
@@ -64,9 +66,10 @@ def check_config(config: ServerConfig) -> None:
         "--ray-workers": config.ray_workers,
     }
     positive |= {f"--{f.name.replace('_', '-')}": getattr(config.limits, f.name) for f in fields(config.limits)}
+    may_be_zero = ("--min-free-bytes", "--min-upload-bytes-per-s")
     for flag, value in positive.items():
-        if value < 0 or (value == 0 and flag != "--min-free-bytes"):
-            raise InputError(f"{flag} must be {'≥ 0' if flag == '--min-free-bytes' else '> 0'}, got {value}")
+        if value < 0 or (value == 0 and flag not in may_be_zero):
+            raise InputError(f"{flag} must be {'≥ 0' if flag in may_be_zero else '> 0'}, got {value}")
 
 
 _LOCKS: list = []  # open lock files, held for the life of the process
@@ -126,9 +129,10 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
 def make_executor(config: ServerConfig) -> Executor:
     """The configured executor; for ``ray``, connected to its cluster (InputError if none answers)."""
     if config.executor == "ray":
-        from depth_server.service.ray_executor import RayExecutor
+        from depth_server.service.ray_executor import RayExecutor, private_temp_dir
 
-        return RayExecutor(config.ray_workers, config.ray_address, config.marigold)
+        temp_dir = None if config.ray_address else private_temp_dir(config.data_dir)
+        return RayExecutor(config.ray_workers, config.ray_address, config.marigold, temp_dir=temp_dir)
     return LocalExecutor(list(config.devices))
 
 
@@ -142,6 +146,7 @@ async def _start_in(
         scenes,
         executor,
         max_queue=config.max_queue,
+        max_rig_queue=config.max_rig_queue,
         marigold=config.marigold,
         max_attempts=config.max_attempts,
     )
@@ -189,7 +194,7 @@ _TASKS: list[asyncio.Task] = []
 
 async def update_health(jobs: JobQueue, health_servicer: health.aio.HealthServicer, serving: bool | None) -> bool:
     """SERVING while the job queue can write its records and every worker lives, else NOT_SERVING (logged)."""
-    fault = jobs.fault or (None if jobs.workers_alive() else "a worker thread has stopped")
+    fault = jobs.fault or jobs.executor.fault() or (None if jobs.workers_alive() else "a worker thread has stopped")
     if (fault is None) != serving:
         status = health_pb2.HealthCheckResponse.SERVING if fault is None else health_pb2.HealthCheckResponse.NOT_SERVING
         for name in ("", SERVICE_NAME):

@@ -8,6 +8,7 @@ import hashlib
 import inspect
 import json
 import logging
+import time
 import uuid
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -101,6 +102,32 @@ def rpc(method):
     return unary
 
 
+UPLOAD_RATE_WINDOW_S = 30.0
+"""The window over which an upload stream's rate is held to ``--min-upload-bytes-per-s``."""
+
+
+class RateFloor:
+    """Closes a stream that carries fewer than ``min_bytes_per_s`` over any ``window_s`` (a rig dripping a byte
+    every few seconds to hold its slots), checked as each message arrives."""
+
+    def __init__(self, min_bytes_per_s: float, window_s: float = UPLOAD_RATE_WINDOW_S) -> None:
+        self.min_bytes_per_s, self.window_s = min_bytes_per_s, window_s
+        self.since, self.bytes = time.monotonic(), 0
+
+    def add(self, n: int) -> None:
+        self.bytes += n
+        elapsed = time.monotonic() - self.since
+        if elapsed < self.window_s:
+            return
+        rate = self.bytes / elapsed
+        if rate < self.min_bytes_per_s:
+            raise errors.DeadlineExceeded(
+                f"the upload carried {rate:.0f} bytes/s over {elapsed:.0f} s, below --min-upload-bytes-per-s "
+                f"{self.min_bytes_per_s:g}: it was closed; what arrived is kept, resume it"
+            )
+        self.since, self.bytes = time.monotonic(), 0
+
+
 async def idle_bounded(iterator: AsyncIterator[Any], idle_s: float) -> AsyncIterator[Any]:
     """The messages of a client stream; DeadlineExceeded if none arrives for ``idle_s`` seconds."""
     iterator = aiter(iterator)
@@ -156,6 +183,7 @@ def _metadata(folder: Path) -> pb.ResultMetadata:
         final_loss=solve["final_loss"],
         iterations_run=solve["iterations_run"],
         timings_json=json.dumps(solve["timings"]),
+        notes=solve.get("notes", []),
     )
     if solve["alpha"] is not None:
         metadata.alpha, metadata.beta = solve["alpha"], solve["beta"]
@@ -197,11 +225,13 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
             async for _ in messages:
                 pass  # a scene already held: drain and acknowledge
             return pb.UploadReply(scene_id=scene_id, already_held=True)
+        floor = RateFloor(self.scenes.limits.min_upload_bytes_per_s)
         with upload:
             async for message in messages:
                 if message.WhichOneof("kind") != "chunk":
                     raise errors.InvalidArgument("only the first message of UploadScene may be a manifest")
                 chunk = message.chunk
+                floor.add(len(chunk.data))
                 upload.write(chunk.name, chunk.offset, chunk.data)  # one append, an incremental decode: quick
             await asyncio.to_thread(upload.finish)
         log.info("scene held", extra={"fields": {"rig": rig, "scene": upload.scene_id, "bytes": upload.bytes_written}})
