@@ -29,7 +29,19 @@ def test_solve_writes_every_result_file(tmp_path, scene_dir, capsys):
     assert record["iterations_run"] == len(record["loss_history"]) and record["options"]["dfd_refine"]
     assert record["prior"]["prior"] == "none" and record["alpha"] is None
     metrics = json.loads((out / "metrics.json").read_text())
-    keys = {"abs_rel", "rmse_m", "log10", "delta1", "delta2", "delta3", "valid_pixels", "view", "baselines", "warnings"}
+    keys = {
+        "abs_rel",
+        "rmse_m",
+        "log10",
+        "delta1",
+        "delta2",
+        "delta3",
+        "valid_pixels",
+        "view",
+        "reference",
+        "baselines",
+        "warnings",
+    }
     assert set(metrics) == keys
     assert metrics["view"] == "aif"
     assert metrics["rmse_m"] < 0.2 and metrics["valid_pixels"] == 64 * 96

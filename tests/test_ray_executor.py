@@ -258,7 +258,7 @@ def test_the_fronts_own_ray_files_go_to_a_private_folder_under_the_data_dir_or_a
     short = Path(tempfile.mkdtemp(prefix="dsd-", dir="/tmp"))
     try:
         (short / "data" / "ray").mkdir(parents=True, mode=0o777)  # an earlier run's, too open: tightened
-        assert private_temp_dir(short / "data") == short / "data" / "ray"
+        assert private_temp_dir(short / "data") == short / "data" / "ray" / "r"  # Ray makes "r" 0777 itself
         assert (short / "data" / "ray").stat().st_mode & 0o777 == 0o700
     finally:
         shutil.rmtree(short)
@@ -266,10 +266,10 @@ def test_the_fronts_own_ray_files_go_to_a_private_folder_under_the_data_dir_or_a
     deep = tmp_path / ("x" * 40) / "data"  # its sockets' paths would pass 107 characters
     fallback = private_temp_dir(deep)
     try:
-        assert fallback.parent == Path("/tmp") and fallback.name.startswith("dsray-")
-        assert fallback.stat().st_mode & 0o777 == 0o700 and not (deep / "ray").exists()
+        assert fallback.parent.parent == Path("/tmp") and fallback.parent.name.startswith("dsray-")
+        assert fallback.parent.stat().st_mode & 0o777 == 0o700 and not (deep / "ray").exists()
         again = private_temp_dir(deep)
-        shutil.rmtree(again)
+        shutil.rmtree(again.parent)
         assert again != fallback  # each start its own, never one another user made
     finally:
-        shutil.rmtree(fallback)
+        shutil.rmtree(fallback.parent)

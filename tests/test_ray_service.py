@@ -62,7 +62,7 @@ def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, sc
     data = short_data_dir
     first = ServerProcess(data, *args, port=port).start()
     own = data / "ray"  # the front's own Ray instance keeps its sockets under the data folder, private
-    assert own.stat().st_mode & 0o777 == 0o700 and list(own.glob("session_*/sockets/raylet")), list(own.iterdir())
+    assert own.stat().st_mode & 0o777 == 0o700 and list(own.glob("r/session_*/sockets/raylet")), list(own.rglob("*"))
     with DepthClient(first.target) as client:
         job = client.submit(client.upload(scene_dir), refined(300))
         for event in client.watch(job):

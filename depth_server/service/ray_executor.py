@@ -62,21 +62,22 @@ def _fits(folder: Path) -> bool:
 
 
 def private_temp_dir(data_dir: Path) -> Path:
-    """Where the front's own Ray instance keeps its sockets and session files: ``DATA_DIR/ray``, mode 0700 (a
-    shared /tmp/ray lets any local user remove a raylet's sockets). Where that path is too long for Ray's Unix
-    sockets, a fresh 0700 folder of the server's own (mkdtemp: unique, never followed; in ``$RAY_TMPDIR`` where
-    that leaves room, else /tmp), logged, and removed by :meth:`RayExecutor.close`."""
-    folder = Path(data_dir).absolute() / "ray"
-    if _fits(folder):
-        folder.mkdir(mode=0o700, parents=True, exist_ok=True)
-        os.chmod(folder, 0o700)
-        return folder
+    """Where the front's own Ray instance keeps its sockets and session files: ``DATA_DIR/ray/r``. Ray makes the
+    folder it is given 0777, so what keeps other local users out (a shared /tmp/ray lets any of them remove a
+    raylet's sockets) is its parent, ``DATA_DIR/ray``, mode 0700. Where that path is too long for Ray's Unix
+    sockets, ``r`` in a fresh 0700 folder of the server's own (mkdtemp: unique, never followed; in
+    ``$RAY_TMPDIR`` where that leaves room, else /tmp), logged, and removed by :meth:`RayExecutor.close`."""
+    private = Path(data_dir).absolute() / "ray"
+    if _fits(private / "r"):
+        private.mkdir(mode=0o700, parents=True, exist_ok=True)
+        os.chmod(private, 0o700)
+        return private / "r"
     chosen = os.environ.get("RAY_TMPDIR")
-    base = chosen if chosen and _fits(Path(chosen) / f"{FALLBACK_PREFIX}xxxxxxxx") else "/tmp"
-    short = Path(tempfile.mkdtemp(prefix=FALLBACK_PREFIX, dir=base))
+    base = chosen if chosen and _fits(Path(chosen) / f"{FALLBACK_PREFIX}xxxxxxxx" / "r") else "/tmp"
+    short = Path(tempfile.mkdtemp(prefix=FALLBACK_PREFIX, dir=base)) / "r"
     log.info(
-        "ray's sockets go to %s (0700): %s is too long a path for a Unix socket (%d characters at most)",
-        short, folder, _SOCKET_PATH_MAX,
+        "ray's sockets go to %s (in a 0700 folder): %s is too long a path for a Unix socket (%d characters at most)",
+        short, private, _SOCKET_PATH_MAX,
     )  # fmt: skip
     return short
 
@@ -404,5 +405,5 @@ class RayExecutor:
             self._ready.clear()
         if driver is not None:
             driver.end()
-        if self.temp_dir is not None and self.temp_dir.name.startswith(FALLBACK_PREFIX):
-            shutil.rmtree(self.temp_dir, ignore_errors=True)  # private_temp_dir's own: nothing else uses it
+        if self.temp_dir is not None and self.temp_dir.parent.name.startswith(FALLBACK_PREFIX):
+            shutil.rmtree(self.temp_dir.parent, ignore_errors=True)  # private_temp_dir's own: nothing else uses it

@@ -367,8 +367,9 @@ class SceneStore:
         free = shutil.disk_usage(self.root).free
         if free < needed + self.limits.min_free_bytes:
             raise ResourceExhausted(
-                f"the server's data disk has {free >> 20} MiB free; a result needs about {needed >> 20} MiB and "
-                f"{self.limits.min_free_bytes >> 20} MiB stay free; retry when the operator has made room"
+                f"the server's data disk is full for a result: {free / 2**20:.1f} MiB free, a result needs about "
+                f"{needed / 2**20:.1f} MiB and {self.limits.min_free_bytes / 2**20:.0f} MiB stay free; retry when the "
+                "operator has made room"
             )
 
     def _check_space(self, rig: RigName, scene_id: SceneId, manifest: Manifest) -> None:
