@@ -17,6 +17,10 @@ from defocus_common.camera import PinholeCamera, RigidTransform
 from defocus_common.errors import InputError
 
 MIN_VIEWS = 4
+HELD_OUT_MIN_VIEWS = 8
+"""With at least this many views both cameras saw, a quarter of them is held out of a first fit to check it."""
+ROTATION_GOAL_DEG = 0.08
+"""The pose's rotation uncertainty a calibration should reach; above it the report asks for more views."""
 OUTLIER_FACTOR = 3.0
 OUTLIER_FLOOR_PX = 0.5
 CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
@@ -145,6 +149,107 @@ def calibrate_pose(
     return PoseResult(RigidTransform(rotation, translation.reshape(3)), float(rms), per_view), dslr, rs
 
 
+@dataclass(frozen=True)
+class HeldOutCheck:
+    """How far the calibrated pose is from what each held-out view says on its own: per view, the board's pose
+    in each camera by PnP (the calibrated intrinsics) gives a DSLR→RealSense transform; its rotation angle from
+    the calibrated one (degrees) and the distance between the translations (metres). Medians over the views."""
+
+    rotation_deg: float
+    translation_m: float
+    per_view: dict[str, tuple[float, float]]
+    fitted_views: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "views": sorted(self.per_view),
+            "fitted_views": self.fitted_views,
+            "median_rotation_deg": self.rotation_deg,
+            "median_translation_m": self.translation_m,
+        }
+
+
+@dataclass(frozen=True)
+class PoseSpread:
+    """How much the pose moves when the views are resampled (a bootstrap: ``samples`` refits, each on as many
+    views drawn with replacement): the RMS rotation angle (degrees) and translation distance (metres) of the
+    refits from the pose. It follows the pose's error where held-out views cannot: both cameras' intrinsics are
+    refitted with it, so a rotation traded against the RealSense's principal point shows."""
+
+    rotation_deg: float
+    translation_m: float
+    samples: int
+
+    def to_json(self) -> dict[str, Any]:
+        return {"rotation_deg": self.rotation_deg, "translation_m": self.translation_m, "samples": self.samples}
+
+
+def _board_pose(view: Detection, camera: CameraResult) -> RigidTransform:
+    _, r, t = cv2.solvePnP(view.object_points, view.image_points, camera.K, camera.dist)
+    r, t = cv2.solvePnPRefineLM(view.object_points, view.image_points, camera.K, camera.dist, r, t)
+    return RigidTransform(cv2.Rodrigues(r)[0], t.reshape(3))
+
+
+def held_out_check(
+    dslr_views: dict[str, Detection], rs_views: dict[str, Detection], dslr: CameraResult, rs: CameraResult,
+    pose: PoseResult,
+) -> HeldOutCheck:  # fmt: skip
+    """:class:`HeldOutCheck` of ``pose`` on views both cameras saw that the fit did not use."""
+    per_view = {}
+    for name in sorted(set(dslr_views) & set(rs_views)):
+        seen = _board_pose(dslr_views[name], dslr).inverse().then(_board_pose(rs_views[name], rs))
+        apart = pose.realsense_from_dslr.inverse().then(seen)
+        per_view[name] = (apart.angle_deg, float(np.linalg.norm(seen.t - pose.realsense_from_dslr.t)))
+    if not per_view:
+        raise CalibrationFailed("no held-out view shows the board to both cameras")
+    angles, distances = zip(*per_view.values(), strict=True)
+    return HeldOutCheck(float(np.median(angles)), float(np.median(distances)), per_view, len(pose.per_view_rms_px))
+
+
+def pose_spread(
+    dslr_views: dict[str, Detection], rs_views: dict[str, Detection], pose: PoseResult, samples: int = 24,
+    seed: int = 0,
+) -> PoseSpread:  # fmt: skip
+    """:class:`PoseSpread` of ``pose`` over ``samples`` refits on views drawn with replacement (seeded: the same
+    views give the same figure)."""
+    common = sorted(set(dslr_views) & set(rs_views))
+    rng = np.random.default_rng(seed)
+    angles, distances = [], []
+    for _ in range(samples):
+        drawn = rng.choice(len(common), len(common), replace=True)
+        names = {f"{common[i]}#{k}": common[i] for k, i in enumerate(drawn)}
+        dslr_set = {key: dslr_views[name] for key, name in names.items()}
+        rs_set = {key: rs_views[name] for key, name in names.items()}
+        try:
+            dslr, rs = calibrate_camera(dslr_set, "DSLR"), calibrate_camera(rs_set, "RealSense colour")
+            refit, _, _ = calibrate_pose(dslr_set, rs_set, dslr, rs)
+        except (CalibrationFailed, cv2.error):
+            continue  # a draw too narrow to fit: the others tell the spread
+        apart = pose.realsense_from_dslr.inverse().then(refit.realsense_from_dslr)
+        angles.append(apart.angle_deg)
+        distances.append(float(np.linalg.norm(refit.realsense_from_dslr.t - pose.realsense_from_dslr.t)))
+    if not angles:
+        raise CalibrationFailed("no resampling of the views could be fitted: the views are too few or too alike")
+    rms = lambda values: float(np.sqrt(np.mean(np.square(values))))  # noqa: E731
+    return PoseSpread(rms(angles), rms(distances), len(angles))
+
+
+def check_on_held_out_views(
+    dslr_views: dict[str, Detection], rs_views: dict[str, Detection]
+) -> HeldOutCheck | None:  # fmt: skip
+    """Fit both cameras and the pose without every fourth view both cameras saw, and :func:`held_out_check` it on
+    those; None with fewer than HELD_OUT_MIN_VIEWS such views (too few to spare a quarter)."""
+    common = sorted(set(dslr_views) & set(rs_views))
+    if len(common) < HELD_OUT_MIN_VIEWS:
+        return None
+    held = set(common[::4])
+    fit_dslr = {n: v for n, v in dslr_views.items() if n not in held}
+    fit_rs = {n: v for n, v in rs_views.items() if n not in held}
+    dslr, rs = calibrate_camera(fit_dslr, "DSLR"), calibrate_camera(fit_rs, "RealSense colour")
+    pose, dslr, rs = calibrate_pose(fit_dslr, fit_rs, dslr, rs)
+    return held_out_check({n: dslr_views[n] for n in held}, {n: rs_views[n] for n in held}, dslr, rs, pose)
+
+
 def _refined(camera: CameraResult, detections: dict[str, Detection], k: np.ndarray, dist: np.ndarray) -> CameraResult:
     dist = dist.reshape(-1)[:5]
     rms, per_view = _views_rms(detections, sorted(camera.per_view_rms_px), k, dist)
@@ -167,6 +272,29 @@ def _sdk_comparison(sdk: dict[str, Any], rs: CameraResult) -> dict[str, Any]:
     }
 
 
+def _check_lines(check: HeldOutCheck | None, spread: PoseSpread) -> list[str]:
+    """What the report says of the pose's own checks, with a warning where its rotation is not pinned."""
+    lines = [
+        f"pose spread over {spread.samples} refits on resampled views: {spread.rotation_deg:.3f}° and "
+        f"{1000 * spread.translation_m:.2f} mm (RMS)"
+    ]
+    if check is None:
+        lines.append(f"pose not checked on held-out views: fewer than {HELD_OUT_MIN_VIEWS} views show the board to "
+                     "both cameras (shoot 15–25)")  # fmt: skip
+    else:
+        lines.append(
+            f"pose checked on {len(check.per_view)} views left out of a fit on the other {check.fitted_views}: each "
+            f"disagrees by {check.rotation_deg:.3f}° and {1000 * check.translation_m:.2f} mm (median)"
+        )
+    if spread.rotation_deg > ROTATION_GOAL_DEG:
+        lines.append(
+            f"warning: the pose's rotation moves by more than {ROTATION_GOAL_DEG}° between refits: add views (the "
+            "RealSense's corners are the noisy ones: fill its frame, tilt the board up to 40°, or calibrate its "
+            "colour stream at 1280×720 or more)"
+        )
+    return lines
+
+
 def solve_rig(
     spec: BoardSpec, dslr_dir: Path, realsense_dir: Path, sdk_color: dict[str, Any] | None = None
 ) -> tuple[dict[str, Any], list[str]]:
@@ -177,6 +305,8 @@ def solve_rig(
     dslr = calibrate_camera(dslr_views, "DSLR")
     rs = calibrate_camera(rs_views, "RealSense colour")
     pose, dslr, rs = calibrate_pose(dslr_views, rs_views, dslr, rs)
+    check = check_on_held_out_views(dslr_views, rs_views)
+    spread = pose_spread(dslr_views, rs_views, pose)
     for what, cam in (("DSLR", dslr), ("RealSense colour", rs)):
         report.append(f"{what}: {len(cam.per_view_rms_px)} views, RMS {cam.rms_px:.3f} px, fx {cam.K[0, 0]:.2f} px")
         report.extend(f"{what}: view {n} is an outlier (RMS {cam.per_view_rms_px[n]:.2f} px)" for n in cam.outliers)
@@ -184,6 +314,7 @@ def solve_rig(
         f"pose: {len(pose.per_view_rms_px)} common views, RMS {pose.rms_px:.3f} px, "
         f"baseline {np.linalg.norm(pose.realsense_from_dslr.t) * 1000:.1f} mm"
     )
+    report.extend(_check_lines(check, spread))
     rs_extra = {} if sdk_color is None else {"compared_with_sdk": _sdk_comparison(sdk_color, rs)}
     if sdk_color is not None:
         diff = rs_extra["compared_with_sdk"]["fx_difference"]
@@ -192,7 +323,12 @@ def solve_rig(
         dslr.to_json(),
         rs.to_json(**rs_extra),
         pose.realsense_from_dslr,
-        {"rms_px": pose.rms_px, "per_view_rms_px": pose.per_view_rms_px},
+        {
+            "rms_px": pose.rms_px,
+            "per_view_rms_px": pose.per_view_rms_px,
+            **({} if check is None else {"held_out": check.to_json()}),
+            "spread": spread.to_json(),
+        },
         created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
         board=spec.to_json(),
         rejected_views={

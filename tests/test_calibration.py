@@ -115,6 +115,25 @@ def test_the_joint_refinement_pins_the_pose(tmp_path, capsys):
     assert np.linalg.norm(got.t - want.t) < 0.0005 and want.inverse().then(got).angle_deg < 0.08
     for got, want in ((cal.dslr.K, DSLR_K), (cal.realsense_color.K, RS_K)):
         assert abs(got[0, 0] / want[0, 0] - 1) < 0.001 and abs(got[1, 1] / want[1, 1] - 1) < 0.001
+    # The checks a user reads without the truth: the pose's spread over refits on resampled views, and a
+    # quarter of the views held out of a fit on the others.
+    pose = json.loads(out.read_text())["realsense_from_dslr"]
+    held, spread = pose["held_out"], pose["spread"]
+    assert len(held["views"]) == 6 and held["fitted_views"] == 18
+    assert held["median_rotation_deg"] < 0.2 and held["median_translation_m"] < 0.002
+    assert spread["samples"] == 24 and 0 < spread["rotation_deg"] < 0.08 and spread["translation_m"] < 0.0005
+    printed = capsys.readouterr().out
+    assert "pose checked on 6 views left out of a fit on the other 18" in printed and "warning" not in printed
+
+
+def test_a_pose_that_moves_between_refits_asks_for_more_views():
+    from calib.solve import HeldOutCheck, PoseSpread, _check_lines
+
+    held = HeldOutCheck(0.05, 0.001, {f"v{i}": (0.05, 0.001) for i in range(4)}, fitted_views=16)
+    assert len(_check_lines(held, PoseSpread(0.03, 0.0002, 24))) == 2
+    said = _check_lines(None, PoseSpread(0.2, 0.001, 20))
+    assert "0.200° and 1.00 mm (RMS)" in said[0] and "fewer than 8 views" in said[1]
+    assert said[2].startswith("warning: the pose's rotation moves by more than 0.08° between refits: add views")
 
 
 def test_too_few_views_and_hidden_boards(view_folders):
