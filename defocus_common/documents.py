@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -38,24 +39,24 @@ def read_text(path: Path, where: str, error: type[InputError] = InputError) -> s
         raise error(f"{where} is not UTF-8 text (byte {decode_error.start})") from None
 
 
+def _parse(loads: Callable[[str], Any], syntax: type[Exception], kind: str, text: str, where: str,
+           error: type[InputError]) -> Any:  # fmt: skip
+    try:
+        return loads(text)
+    except syntax as decode_error:
+        raise error(f"{where} is not valid {kind}: {decode_error}") from None
+    except RecursionError:
+        raise error(f"{where} is not valid {kind}: it nests too deeply") from None
+
+
 def parse_json(text: str, where: str, error: type[InputError] = InputError) -> Any:
     """The JSON document ``text``; a syntax error or nesting too deep for the parser is one ``error``."""
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as decode_error:
-        raise error(f"{where} is not valid JSON: {decode_error}") from None
-    except RecursionError:
-        raise error(f"{where} is not valid JSON: it nests too deeply") from None
+    return _parse(json.loads, json.JSONDecodeError, "JSON", text, where, error)
 
 
 def parse_toml(text: str, where: str, error: type[InputError] = InputError) -> dict[str, Any]:
     """The TOML document ``text``; a syntax error or nesting too deep for the parser is one ``error``."""
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as decode_error:
-        raise error(f"{where} is not valid TOML: {decode_error}") from None
-    except RecursionError:
-        raise error(f"{where} is not valid TOML: it nests too deeply") from None
+    return _parse(tomllib.loads, tomllib.TOMLDecodeError, "TOML", text, where, error)
 
 
 def read_json(path: Path, where: str, error: type[InputError] = InputError) -> Any:

@@ -746,7 +746,7 @@ def test_results_count_in_the_rigs_quota_and_each_rig_has_its_share_of_the_queue
                 for _ in range(8):
                     _final_state(a, a.submit("synthetic-1", SHORT))
             assert info.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED, info.value
-            assert "bytes of scenes and results; a result of about" in str(info.value), info.value
+            assert "bytes of scenes and results; a result needs" in str(info.value), info.value
             assert held < scene_bytes * 3
 
 

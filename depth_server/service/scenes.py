@@ -358,33 +358,26 @@ class SceneStore:
         """Refuse (ResourceExhausted) a job of ``rig`` on ``scene_id`` whose result the rig's quota or the data disk
         cannot take; a result is taken to need twice the scene's bytes (its maps, point cloud and report)."""
         needed = 2 * tree_bytes(self.scene_dir(RigName(rig), scene_id))
-        used = self._rig_bytes(RigName(rig), scene_id)
-        if used + needed > self.limits.max_rig_bytes:
-            raise ResourceExhausted(
-                f"rig {rig} holds {used} bytes of scenes and results; a result of about {needed} more exceeds "
-                f"--max-rig-bytes {self.limits.max_rig_bytes} (ask the operator to remove old scenes or results)"
-            )
-        free = shutil.disk_usage(self.root).free
-        if free < needed + self.limits.min_free_bytes:
-            raise ResourceExhausted(
-                f"the server's data disk is full for a result: {free / 2**20:.1f} MiB free, a result needs about "
-                f"{needed / 2**20:.1f} MiB and {self.limits.min_free_bytes / 2**20:.0f} MiB stay free; retry when the "
-                "operator has made room"
-            )
+        self._check_room(RigName(rig), scene_id, needed, "a result")
 
     def _check_space(self, rig: RigName, scene_id: SceneId, manifest: Manifest) -> None:
-        needed = manifest.disk_bytes()
+        self._check_room(rig, scene_id, manifest.disk_bytes(), "this scene")
+
+    def _check_room(self, rig: RigName, scene_id: SceneId, needed: int, what: str) -> None:
+        """ResourceExhausted unless ``needed`` more bytes (``what`` takes them) fit the rig's quota and leave
+        --min-free-bytes free on the data disk."""
         used = self._rig_bytes(rig, scene_id)
         if used + needed > self.limits.max_rig_bytes:
             raise ResourceExhausted(
-                f"rig {rig} holds {used} bytes of scenes and results; this scene's {needed} more exceed "
+                f"rig {rig} holds {used} bytes of scenes and results; {what} needs {needed} more, over "
                 f"--max-rig-bytes {self.limits.max_rig_bytes} (ask the operator to remove old scenes or results)"
             )
         free = shutil.disk_usage(self.root).free
         if free < needed + self.limits.min_free_bytes:
             raise ResourceExhausted(
-                f"the server's data disk has {free >> 20} MiB free; this scene needs {needed >> 20} MiB "
-                f"and {self.limits.min_free_bytes >> 20} MiB stay free; retry when the operator has made room"
+                f"the server's data disk is full for {what}: {free / 2**20:.1f} MiB free, {what} needs "
+                f"{needed / 2**20:.1f} MiB and {self.limits.min_free_bytes / 2**20:.0f} MiB stay free; retry when the "
+                "operator has made room"
             )
 
     def begin(self, rig: RigName, manifest: Manifest) -> tuple[SceneId, Upload | None]:
