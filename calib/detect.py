@@ -10,11 +10,11 @@ import numpy as np
 
 from calib.board import BoardSpec
 from defocus_common.errors import InputError
+from defocus_common.files import RAW_SUFFIXES
 
 MIN_CORNERS = 8
 """A view with fewer ChArUco corners than this is rejected (too little to constrain a pose)."""
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-RAW_SUFFIXES = (".dng", ".cr2", ".cr3", ".nef", ".arw", ".raf", ".orf", ".rw2")
 
 
 class ViewRejected(InputError):
@@ -75,9 +75,11 @@ def detect_folder(spec: BoardSpec, folder: Path) -> tuple[dict[str, Detection], 
     folder = Path(folder)
     if not folder.is_dir():
         raise ViewRejected(f"{folder} is not a folder of calibration views")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES + RAW_SUFFIXES)
+    files = sorted(
+        p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES or p.suffix.lower() in RAW_SUFFIXES
+    )
     if not files:
-        raise ViewRejected(f"{folder} holds no images ({', '.join(IMAGE_SUFFIXES + RAW_SUFFIXES)})")
+        raise ViewRejected(f"{folder} holds no images ({', '.join(IMAGE_SUFFIXES)}, or a camera's RAW files)")
     found, rejected = {}, {}
     for path in files:
         try:

@@ -41,14 +41,10 @@ from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS
 from capture_agent.realsense import DepthCapture
 from capture_agent.spool import Spool
 from defocus_common.errors import InputError
-from defocus_common.files import FOLDER_MODE, publish_dir, write_atomic
+from defocus_common.files import FOLDER_MODE, RAW_SUFFIXES, publish_dir, write_atomic
 from defocus_common.ids import SceneId
 from defocus_common.scene import read_scene
 
-RAW_SUFFIXES = frozenset(
-    ".dng .cr2 .cr3 .crw .nef .nrw .arw .srf .sr2 .rw2 .raf .orf .pef .srw .gpr .3fr .iiq .erf .mef .mos .kdc .dcr "
-    ".x3f .rwl .raw".split()
-)
 IMAGE_SUFFIXES = {SRGB: frozenset(".jpg .jpeg .png .tif .tiff".split()), LINEAR: frozenset(".png .tif .tiff".split())}
 """The image files a folder is searched for, per kind."""
 

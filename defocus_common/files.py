@@ -10,6 +10,12 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+RAW_SUFFIXES = frozenset(
+    ".dng .cr2 .cr3 .crw .nef .nrw .arw .srf .sr2 .rw2 .raf .orf .pef .srw .gpr .3fr .iiq .erf .mef .mos .kdc .dcr "
+    ".x3f .rwl .raw".split()
+)
+"""Camera RAW files by suffix (lower case), as folders of them are searched: imports and calibration views."""
+
 
 def refuse_overwrite(directory: Path, names: Iterable[str], what: str = "choose an empty output folder") -> None:
     """Raise FileExistsError naming every one of ``names`` that already exists in ``directory``."""

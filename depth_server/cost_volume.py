@@ -44,11 +44,11 @@ import torch.nn.functional as F
 
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
+from defocus_common.solve_options import AGGREGATIONS
 from depth_server.optics.coc import coc_diameter_px
 from depth_server.optics.cross_residual import CrossResidual, noise_energy
 from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
 
-AGGREGATIONS = ("guided", "box")
 FAR_LIMIT_M = 60.0  # the depth written for "at infinity": beyond it the CoC moves by < F/60 of its range
 
 

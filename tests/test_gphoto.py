@@ -91,8 +91,8 @@ def test_busy_is_retried_and_other_errors_are_not(sim):
 
 
 def test_errors_a_person_can_act_on():
-    assert "no camera found" in str(explain(gp.GPhoto2Error(-105)))
-    claim = str(explain(gp.GPhoto2Error(-53)))
+    assert "no camera found" in str(explain(gp.GPhoto2Error(gp.GP_ERROR_MODEL_NOT_FOUND)))
+    claim = str(explain(gp.GPhoto2Error(gp.GP_ERROR_IO_USB_CLAIM)))
     assert "could not claim" in claim and "automounter" in claim and "gvfs" in claim
 
 

@@ -2,7 +2,7 @@
 
 Canon EOS bodies name their controls ``aperture``, ``shutterspeed``, ``iso`` and ``imageformat``;
 generic PTP cameras (and libgphoto2's virtual camera) use ``f-number``, ``shutterspeed``,
-``exposureindex``. Each call is bounded: busy (-110), I/O and timeout errors are retried a few times
+``exposureindex``. Each call is bounded: busy, I/O and timeout errors are retried a few times
 with exponential backoff, after draining the camera's events so that a Canon body does not stay busy.
 """
 
@@ -21,9 +21,14 @@ WIDGETS = {
     "format": ("imageformat", "imagequality"),
 }
 PARSERS = {"f_number": parse_f_number, "exposure_s": parse_shutter_s, "iso": parse_iso}
-RETRIED_CODES = {-110: "camera busy", -7: "I/O error", -10: "timeout", -34: "read error", -35: "write error"}
-NO_CAMERA = -105
-USB_CLAIM = -53
+RETRIED = {"GP_ERROR_CAMERA_BUSY": "camera busy", "GP_ERROR_IO": "I/O error", "GP_ERROR_TIMEOUT": "timeout",
+           "GP_ERROR_IO_READ": "read error", "GP_ERROR_IO_WRITE": "write error"}  # fmt: skip
+"""libgphoto2's errors that a retry may clear (by their names in the gphoto2 module), as messages say them."""
+
+
+def retried_codes(gp: Any) -> dict[int, str]:
+    """:data:`RETRIED` by libgphoto2's error code."""
+    return {getattr(gp, name): said for name, said in RETRIED.items()}
 
 
 def _gp():
@@ -36,12 +41,12 @@ def _gp():
 
 def explain(error: Exception) -> CameraError:
     """A gphoto2 error as a message a person can act on."""
-    code = getattr(error, "code", None)
-    if code == NO_CAMERA:
+    code, gp = getattr(error, "code", None), _gp()
+    if code == gp.GP_ERROR_MODEL_NOT_FOUND:
         return CameraError(
             "no camera found: connect the DSLR by USB, switch it on, and check 'gphoto2 --auto-detect' lists it"
         )
-    if code == USB_CLAIM:
+    if code == gp.GP_ERROR_IO_USB_CLAIM:
         return CameraError(
             "could not claim the camera's USB device: another program holds it, usually the desktop's automounter "
             "(gvfs-gphoto2-volume-monitor); stop it ('pkill -f gvfs-gphoto2') or unmount the camera, then retry"
@@ -60,6 +65,7 @@ class GPhotoCamera:
 
     def __init__(self, camera: Any = None, *, retries: int = 4, backoff_s: float = 0.5, event_drain: int = 100) -> None:
         self._gp = _gp()
+        self._retried_codes = retried_codes(self._gp)
         self.retries, self.backoff_s, self.event_drain = retries, backoff_s, event_drain
         self.retried: list[str] = []
         if camera is None:
@@ -76,14 +82,15 @@ class GPhotoCamera:
             try:
                 return fn(*args)
             except self._gp.GPhoto2Error as error:
-                if error.code not in RETRIED_CODES:
+                said = self._retried_codes.get(error.code)
+                if said is None:
                     raise explain(error) from None
                 if attempt >= self.retries:
                     raise CameraError(
-                        f"camera {RETRIED_CODES[error.code]} after {attempt + 1} attempts ({error}); check the USB "
+                        f"camera {said} after {attempt + 1} attempts ({error}); check the USB "
                         "cable, that the body is awake and not writing to its card, then retry"
                     ) from None
-                self.retried.append(f"{RETRIED_CODES[error.code]} ({error.code})")
+                self.retried.append(f"{said} ({error.code})")
                 time.sleep(self.backoff_s * 2**attempt)
                 attempt += 1
                 if hasattr(self, "_camera"):
