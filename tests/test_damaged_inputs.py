@@ -353,3 +353,37 @@ def test_the_import_refuses_each_kind_with_exit_2_one_line_and_nothing_published
             path.unlink()
     print("peak RSS of the refused imports, MiB:", peaks)
     assert max(peaks.values()) < PEAK_RSS_MIB, peaks
+
+
+def test_damaged_realsense_recordings_are_refused_in_one_line_and_left_as_they_were(tmp_path):
+    import gc
+    import time
+
+    import pyrealsense2 as rs
+
+    from tests.test_realsense import H, SoftwareRealSense, W
+
+    device = SoftwareRealSense()
+    recording = tmp_path / "desk.db3"
+    recorder = rs.recorder(str(recording), device.device)
+    sensor = recorder.query_sensors()[0]
+    sensor.open(device.depth_profile)
+    sensor.start(lambda frame: None)
+    device.inject([np.full((H, W), 1000 + 10 * k, np.uint16) for k in range(4)])
+    time.sleep(0.5)
+    sensor.stop()
+    sensor.close()
+    del sensor, recorder
+    gc.collect()
+    bracket = []
+    for f_number, exposure_s in ((22, 1 / 4), (8, 1 / 30)):
+        bracket.append(tmp_path / f"f{f_number}.dng")
+        bracket[-1].write_bytes(with_exif(canon_bytes(), f_number=f_number, exposure_s=exposure_s, iso=100))
+    for label, blob in cuts(recording.read_bytes()).items():  # the SDK in a child: a crash there is not ours
+        bad = tmp_path / f"{label.replace(' ', '_').replace('%', 'pc')}.db3"
+        bad.write_bytes(blob)
+        result = _import(*map(str, bracket), "-o", str(tmp_path / "s"), *LENS, "--depth", str(bad), cwd=tmp_path)
+        assert result.returncode == 2, (label, result.stderr)
+        assert result.stderr.count("\n") == 1, result.stderr
+        assert f"{bad}: not a RealSense recording this SDK can play" in result.stderr, result.stderr
+        assert bad.read_bytes() == blob and not (tmp_path / "s").exists()  # read only, nothing published
