@@ -688,6 +688,7 @@ def test_a_rig_dripping_on_every_stream_cannot_starve_another(tmp_path, scene_di
             thread.join(30)
     refused = [details for code, details in outcomes if code == grpc.StatusCode.RESOURCE_EXHAUSTED]
     assert len(refused) == 6 and all("--max-rig-uploads 2" in d for d in refused), outcomes
+    print(f"rig-b's upload: alone {alone_s:.2f} s, beside rig-a's 8 dripping streams {shared_s:.2f} s")
     assert shared_s < 2 * alone_s + 0.5, (shared_s, alone_s)
 
 
