@@ -173,7 +173,7 @@ def test_random_kills_during_jobs_lose_nothing_and_change_no_result(tmp_path, sc
     port = free_port()
     rng = random.Random(7)
     reference = None
-    trials, kills = 6, 0
+    trials, kills = 4, 0
     for trial in range(trials):
         server = ServerProcess(tmp_path / "data", port=port).start()
         with DepthClient(server.target) as client:

@@ -425,16 +425,16 @@ def test_confidence_is_zero_where_blur_cannot_tell_depth():
 def test_a_clamped_psf_and_a_coarser_cost_volume_are_said_once_in_words():
     import warnings
 
-    aif = texture(64, 64)
-    depth = np.full((64, 64), 0.5, dtype=np.float32)
+    aif = texture(40, 40)
+    depth = np.full((40, 40), 0.5, dtype=np.float32)
     frames = [BlurredFrame(_tensor(blur(aif, depth, 2.0)), LENS.at(2.0))]
     options = SolveOptions(side="near", dfd_near_m=0.1, max_window=9, border_px=4)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no Python warning with a source line reaches the user
-        result = solve(_tensor(aif), frames, SmoothDepthPrior(64, 64), options)
+        result = solve(_tensor(aif), frames, SmoothDepthPrior(40, 40), options)
     stepped, clamped = result.notes
     assert stepped.startswith("the cost volume stepped ") and "instead of 0.25 px" in stepped, stepped
     assert result.prior["cost_volume"]["step_px"] > 0.25 and result.prior["cost_volume"]["hypotheses"] <= 256
     assert "max_window 9 holds 9 px: the PSF was clamped there" in clamped, clamped
-    wide = solve(_tensor(aif), frames, SmoothDepthPrior(64, 64), SolveOptions(side="near", dfd_near_m=0.4))
+    wide = solve(_tensor(aif), frames, SmoothDepthPrior(40, 40), SolveOptions(side="near", dfd_near_m=0.4))
     assert wide.notes == []

@@ -144,10 +144,10 @@ def prior_input(aif_linear: torch.Tensor) -> torch.Tensor:
     Marigold was trained on display-referred (sRGB) photographs; a linear frame would look to it like
     a dark, low-contrast image.
     """
+    from kornia.color import linear_rgb_to_rgb  # the sRGB transfer curve, differentiable
+
     scale = torch.quantile(aif_linear.detach().flatten().float(), 0.999).clamp_min(1e-12)
-    v = (aif_linear / scale).clamp(0.0, 1.0)
-    encoded = torch.where(v <= 0.0031308, 12.92 * v, 1.055 * v.clamp_min(1e-12) ** (1 / 2.4) - 0.055)
-    return encoded * 2.0 - 1.0
+    return linear_rgb_to_rgb((aif_linear / scale).clamp(0.0, 1.0)) * 2.0 - 1.0
 
 
 class MarigoldLCMPrior:
