@@ -158,7 +158,7 @@ class HeldOutCheck:
     rotation_deg: float
     translation_m: float
     per_view: dict[str, tuple[float, float]]
-    fitted_views: int = 0
+    fitted_views: int
 
     def to_json(self) -> dict[str, Any]:
         return {

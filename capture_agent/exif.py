@@ -168,20 +168,20 @@ def read_exif(data: bytes, *, name: str = "RAW file", libraw: LibRawReading | No
     sources: dict[str, str] = {}
     refused: dict[str, str] = {}
 
-    def plausible(key: str, value: float, source: str) -> float | None:
-        message = implausible(key, value, name, source)
-        if message is None:
-            return value
-        refused[key] = message
-        return None
+    def plausible(key: str, value: float, source: str, said: str) -> float | None:
+        """``value`` (its ``source`` recorded) if plausible, else None with the refusal in ``refused``."""
+        message = implausible(key, value, name, said)
+        if message is not None:
+            refused[key] = message
+            return None
+        sources[key] = source
+        return value
 
     def pick(key: str, exif_value: float | None, fallback: float) -> float | None:
         if exif_value is not None:
-            sources[key] = "exif"
-            return plausible(key, exif_value, "EXIF")
+            return plausible(key, exif_value, "exif", "EXIF")
         if fallback > 0 and math.isfinite(fallback):
-            sources[key] = "libraw"
-            return plausible(key, fallback, "the maker note's")
+            return plausible(key, fallback, "libraw", "the maker note's")
         return None
 
     trusted = not _apex_default(libraw)
@@ -193,8 +193,7 @@ def read_exif(data: bytes, *, name: str = "RAW file", libraw: LibRawReading | No
     if focus is not None and focus >= 2**32 - 1:
         focus = None  # 0xFFFFFFFF: infinity, by the EXIF standard
     if focus is not None:
-        sources["focus_distance_m"] = "exif"
-        focus = plausible("focus_distance_m", focus, "EXIF")
+        focus = plausible("focus_distance_m", focus, "exif", "EXIF")
     elif (focus := _canon_focus_distance_m(tags)) is not None:
         sources["focus_distance_m"] = "maker note"
     taken = _tag(tags, "DateTimeOriginal")
@@ -210,6 +209,6 @@ def read_exif(data: bytes, *, name: str = "RAW file", libraw: LibRawReading | No
         taken_at=taken_at,
         camera=camera,
         pixel_pitch_m=_focal_plane_pitch_m(tags, name),
-        sources={key: source for key, source in sources.items() if key not in refused},
+        sources=sources,
         implausible=refused,
     )

@@ -46,6 +46,8 @@ SATURATED_CODE = 254 / 255
 Image.MAX_IMAGE_PIXELS = None
 
 _TIFF_MAGIC = (b"II*\x00", b"MM\x00*")
+_GREY_DEEP_MODES = ("I;16", "I;16B", "I;16L", "I", "F")
+"""PIL's modes of single-channel images deeper than 8 bits (depth maps, linear grey)."""
 
 
 def open_image(
@@ -79,7 +81,7 @@ def _decoded(img: Image.Image, name: str, mode: str) -> np.ndarray:
 def _stored_bits(img: Image.Image) -> int:
     """Bits per sample as stored: PIL opens a 16-bit RGB PNG or TIFF as mode "RGB" (cut to 8 bits on decode);
     its tile's raw mode ("RGB;16B") keeps the stored depth."""
-    if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
+    if img.mode in _GREY_DEEP_MODES:
         return 16
     rawmode = str(img.tile[0].args[0] if isinstance(img.tile[0].args, tuple) else img.tile[0].args) if img.tile else ""
     return 16 if ";16" in rawmode or ";32" in rawmode else 8
@@ -92,7 +94,7 @@ def load_srgb(
     linear data) and images with transparent pixels (what is behind them is unknown)."""
     path_name = name or str(path)
     with open_image(path, path_name, max_megapixels) as img:
-        if img.mode in ("I;16", "I;16B", "I;16L", "I", "F"):
+        if img.mode in _GREY_DEEP_MODES:
             raise InputError(f"{path_name}: colour image must be RGB, got mode {img.mode} (a depth map?)")
         _check_bits(_stored_bits(img), SRGB, path_name)
         if "A" in img.getbands() or (img.mode == "P" and "transparency" in img.info):
@@ -149,8 +151,10 @@ def read_image_header(
     return RawHeader(exif, (1.0, 1.0, 1.0), "as shot", size)
 
 
-def _linear_pixels(data: bytes, name: str) -> np.ndarray:
-    """The stored samples of a 16-bit or float RGB PNG/TIFF, [H, W, 3], as their own dtype."""
+def _linear_pixels(data: bytes, name: str, max_megapixels: float) -> np.ndarray:
+    """The stored samples of a 16-bit or float RGB PNG/TIFF, [H, W, 3], as their own dtype; its size and depth
+    checked from the header first."""
+    _check_bits(_image_format(data, name, max_megapixels)[1], LINEAR, name)
     if data.startswith(_TIFF_MAGIC):
         try:
             pixels = tifffile.imread(io.BytesIO(data), key=0)
@@ -167,7 +171,6 @@ def _linear_pixels(data: bytes, name: str) -> np.ndarray:
             pixels = pixels[..., [2, 1, 0, 3][: pixels.shape[2]]]  # OpenCV's BGR(A) to RGB(A)
     else:
         raise InputError(f"{name}: --linear reads 16-bit or float PNG and TIFF files; this is neither")
-    _check_bits(8 * pixels.dtype.itemsize, LINEAR, name)
     if pixels.dtype not in (np.uint16, np.float16, np.float32, np.float64):
         raise InputError(f"{name}: --linear reads 16-bit integer or float samples, got {pixels.dtype}")
     if pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
@@ -181,10 +184,10 @@ def _linear_pixels(data: bytes, name: str) -> np.ndarray:
     return pixels
 
 
-def _linear_rgb(data: bytes, name: str) -> tuple[np.ndarray, np.ndarray]:
+def _linear_rgb(data: bytes, name: str, max_megapixels: float) -> tuple[np.ndarray, np.ndarray]:
     """Linear RGB float32 (1.0 = the file's white: 65535 for 16-bit, 1.0 for float) and where it clipped
     (16-bit samples at the top of their range; float files record no clipping)."""
-    pixels = _linear_pixels(data, name)
+    pixels = _linear_pixels(data, name, max_megapixels)
     if pixels.dtype == np.uint16:
         rgb = pixels.astype(np.float32) / np.float32(65535)
         return rgb, (rgb >= SATURATION_FRACTION).any(axis=-1)
@@ -199,14 +202,13 @@ def decode_image(
     max_megapixels: float = DEFAULT_MAX_MEGAPIXELS,
 ) -> LinearFrame:  # fmt: skip
     """An image file's bytes (``kind`` :data:`SRGB` or :data:`LINEAR`) as a :class:`LinearFrame` at
-    ``working_size`` (width, height; default its own)."""
-    _check_bits(_image_format(data, name, max_megapixels)[1], kind, name)
+    ``working_size`` (width, height; default its own). Each kind's reader checks the header (size, depth) first."""
     try:
         if kind == SRGB:
             rgb = load_srgb(io.BytesIO(data), name, max_megapixels)
             clipped = (rgb >= srgb_to_linear(np.float32(SATURATED_CODE))).any(axis=-1)
         else:
-            rgb, clipped = _linear_rgb(data, name)
+            rgb, clipped = _linear_rgb(data, name, max_megapixels)
     except InputError as error:
         raise RawFileError(str(error)) from None
     h, w = rgb.shape[:2]

@@ -183,7 +183,7 @@ def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:
 
 def stored_suffix(path: Path) -> str:
     """The suffix the copy in ``raw/`` gets: the file's own if it is a plain one (``.cr2``), else ``.bin``:
-    a name the user chose (``x.dng\nINJECT``) never reaches a stored name."""
+    a name the user chose (a suffix holding a newline or a terminal escape) never reaches a stored name."""
     suffix = path.suffix.lower()
     return suffix if re.fullmatch(r"\.[a-z0-9]{1,5}", suffix) else ".bin"
 

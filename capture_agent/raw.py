@@ -164,9 +164,10 @@ def check_pixel_count(width: int, height: int, max_megapixels: float, name: str)
 
 
 @contextlib.contextmanager
-def _open(data: bytes, name: str, max_megapixels: float) -> Iterator[rawpy.RawPy]:
-    """LibRaw's handle on ``data``, its size checked; every LibRaw exception raised inside (unpacking
-    included) becomes one :class:`RawFileError` naming the file."""
+def _open(data: bytes, name: str, max_megapixels: float) -> Iterator[tuple[rawpy.RawPy, list[str]]]:
+    """LibRaw's handle on ``data``, its size checked, and the list its stderr complaints go to (wrap the LibRaw
+    calls in ``_libraw_quiet`` of it); every LibRaw exception raised inside (unpacking included) becomes one
+    :class:`RawFileError` naming the file, with those complaints."""
     said: list[str] = []
     try:
         with _libraw_quiet(said):
@@ -178,7 +179,7 @@ def _open(data: bytes, name: str, max_megapixels: float) -> Iterator[rawpy.RawPy
         sizes = raw.sizes  # the header's: reading it unpacks nothing
         check_pixel_count(int(sizes.raw_width), int(sizes.raw_height), max_megapixels, name)
         try:
-            yield raw
+            yield raw, said
         except rawpy.LibRawError as error:
             raise RawFileError(f"{name}: its image data could not be unpacked ({_reason(error, said)})") from None
 
@@ -218,8 +219,7 @@ def read_header(data: bytes, name: str = "RAW file", max_megapixels: float = DEF
     ``max_megapixels``, it is truncated, or no usable white balance or exposure is recorded.
     """
     _check_extent(data, name)
-    said: list[str] = []
-    with _open(data, name, max_megapixels) as raw, _libraw_quiet(said):
+    with _open(data, name, max_megapixels) as (raw, said), _libraw_quiet(said):
         other = raw.other
         reading = LibRawReading(
             f_number=float(other.aperture),
@@ -291,8 +291,7 @@ def decode_raw(
     whose mosaic holds no picture; InputError for a working size above half the sensor.
     """
     _check_extent(data, name)
-    with _open(data, name, max_megapixels) as raw:
-        said: list[str] = []
+    with _open(data, name, max_megapixels) as (raw, said):
         with _libraw_quiet(said):
             mosaic = np.array(raw.raw_image_visible, copy=True)
         if said:

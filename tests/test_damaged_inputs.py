@@ -356,25 +356,10 @@ def test_the_import_refuses_each_kind_with_exit_2_one_line_and_nothing_published
 
 
 def test_damaged_realsense_recordings_are_refused_in_one_line_and_left_as_they_were(tmp_path):
-    import gc
-    import time
-
-    import pyrealsense2 as rs
-
     from tests.test_realsense import H, SoftwareRealSense, W
 
-    device = SoftwareRealSense()
     recording = tmp_path / "desk.db3"
-    recorder = rs.recorder(str(recording), device.device)
-    sensor = recorder.query_sensors()[0]
-    sensor.open(device.depth_profile)
-    sensor.start(lambda frame: None)
-    device.inject([np.full((H, W), 1000 + 10 * k, np.uint16) for k in range(4)])
-    time.sleep(0.5)
-    sensor.stop()
-    sensor.close()
-    del sensor, recorder
-    gc.collect()
+    SoftwareRealSense().record(recording, [np.full((H, W), 1000 + 10 * k, np.uint16) for k in range(4)])
     bracket = []
     for f_number, exposure_s in ((22, 1 / 4), (8, 1 / 30)):
         bracket.append(tmp_path / f"f{f_number}.dng")

@@ -188,25 +188,10 @@ def test_paths_that_are_not_there_are_named(tmp_path, canon_bracket):
 
 
 def test_a_realsense_recording_is_averaged_like_a_live_capture(tmp_path, canon_bracket):
-    import gc
-    import time
-
-    import pyrealsense2 as rs
-
     from tests.test_realsense import H, SoftwareRealSense, W
 
-    device = SoftwareRealSense()
     recording = tmp_path / "desk.db3"
-    recorder = rs.recorder(str(recording), device.device)
-    sensor = recorder.query_sensors()[0]
-    sensor.open(device.depth_profile)
-    sensor.start(lambda frame: None)
-    device.inject([np.full((H, W), 1000 + 10 * k, np.uint16) for k in range(8)])
-    time.sleep(0.5)
-    sensor.stop()
-    sensor.close()
-    del sensor, recorder
-    gc.collect()
+    SoftwareRealSense().record(recording, [np.full((H, W), 1000 + 10 * k, np.uint16) for k in range(8)])
     result = agent("import", *map(str, canon_bracket), "-o", str(tmp_path / "s"), *LENS, "--depth", str(recording))
     assert result.returncode == 0, result.stderr
     assert "the depth is in the RealSense's own view and the command line names no calibration" in result.stderr

@@ -87,6 +87,22 @@ class SoftwareRealSense:
             frame.domain, frame.profile = rs.timestamp_domain.hardware_clock, self.depth_profile
             self.depth_sensor.on_video_frame(frame)
 
+    def record(self, path, frames) -> None:
+        """A RealSense SDK recording at ``path`` (.db3) of the depth ``frames`` [H, W] uint16 (millimetres)."""
+        import gc
+        import time
+
+        recorder = rs.recorder(str(path), self.device)
+        sensor = recorder.query_sensors()[0]
+        sensor.open(self.depth_profile)
+        sensor.start(lambda frame: None)
+        self.inject(frames)
+        time.sleep(0.5)  # the recorder writes from its own thread
+        sensor.stop()
+        sensor.close()
+        del sensor, recorder
+        gc.collect()  # the file is complete only once the recorder is gone
+
     def inject_color(self, rgb):
         self._keep.append(rgb)
         frame = rs.software_video_frame()
