@@ -8,7 +8,7 @@ with the AIF taken as sharp, one frame, a wider median, refinement). Scored agai
 the AIF view (measured pixels, a 16 px border left out), in one run, beside the flat plane at the ground truth's
 median depth (the trivial baseline); then how far the default is from the best configuration, and the time of
 each solve and its peak memory (RSS above the start). Then the time of the default solve against image size
-and largest CoC (the TUM frame resampled, simulated at a pitch that gives it).
+and largest CoC (the TUM frame resampled, simulated at a pitch that gives it), beside one median alone.
 
 ``--brackets`` compares brackets instead (the default solve of each): which to shoot at a working pitch.
 
@@ -174,8 +174,10 @@ def brackets(candidates: list[tuple[float, ...]], pitch_m: float | None) -> None
             print(f"| {label} | " + " | ".join(f"{v:.3f}" for v in values) + f" | {np.mean(values):.3f} |", flush=True)
 
 
-def timing(sizes: list[tuple[int, int]], max_coc_px: float) -> None:
-    """Time and peak RSS of the default solve (two blurred frames) against image size."""
+def timing(sizes: list[tuple[int, int]], max_coc_px: float, rounds: int = 2) -> None:
+    """Time of the default solve (two blurred frames) against image size, beside the same solve with one median
+    (``--dfd-smooth-px 1``, the wide median off) in the same process, alternated ``rounds`` times: the minimum of
+    each, their ratio, and the process's peak RSS."""
     import torch
     import torch.nn.functional as F
 
@@ -185,8 +187,8 @@ def timing(sizes: list[tuple[int, int]], max_coc_px: float) -> None:
     from depth_server.solve import BlurredFrame, solve
 
     base = sample_sim_scene()
-    print("| size | largest CoC (px) | hypotheses | seconds | peak RSS growth (MB) | process peak RSS (MB) |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    print("| size | largest CoC (px) | hypotheses | default (s) | one median (s) | ratio | process peak RSS (MB) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for w, h in sizes:
         rgb = torch.from_numpy(base.radiance).permute(2, 0, 1)[None]
         rgb = F.interpolate(rgb, (h, w), mode="bilinear", align_corners=False)[0].permute(1, 2, 0).numpy()
@@ -198,14 +200,16 @@ def timing(sizes: list[tuple[int, int]], max_coc_px: float) -> None:
         tensor = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32)).permute(2, 0, 1)[None]  # noqa: E731
         aif = tensor(sim_render(rgb, depth, lens(22.0)))
         frames = [BlurredFrame(tensor(sim_render(rgb, depth, lens(n))), lens(n)) for n in (8.0, 4.0)]
-        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-        start = time.perf_counter()
-        result = solve(aif, frames, SmoothDepthPrior(h, w), SolveOptions(), aif_lens=lens(22.0))
-        seconds = time.perf_counter() - start
-        peak_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+        seconds: dict[str, list[float]] = {"default": [], "one median": []}
+        for _ in range(rounds):
+            for label, options in (("one median", SolveOptions(dfd_smooth_px=1)), ("default", SolveOptions())):
+                start = time.perf_counter()
+                result = solve(aif, frames, SmoothDepthPrior(h, w), options, aif_lens=lens(22.0))
+                seconds[label].append(time.perf_counter() - start)
+        new, old = min(seconds["default"]), min(seconds["one median"])
         peak_total = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        print(f"| {w}×{h} | {max_coc_px:g} | {result.prior['cost_volume']['hypotheses']} | {seconds:.1f} | "
-              f"{max(peak_mb, 0):.0f} | {peak_total:.0f} |")  # fmt: skip
+        print(f"| {w}×{h} | {max_coc_px:g} | {result.prior['cost_volume']['hypotheses']} | {new:.2f} | {old:.2f} | "
+              f"{new / old:.2f} | {peak_total:.0f} |")  # fmt: skip
 
 
 if __name__ == "__main__":

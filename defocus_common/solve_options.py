@@ -134,7 +134,12 @@ class SolveOptions:
     dfd_aggregation: str = option("box", "prior none: how the cost volume aggregates costs", choices=AGGREGATIONS)
     dfd_median_px: int = option(
         41, "prior none: the separable median over the cost volume's depth, odd (larger: quieter surfaces, softer "
-        "depth edges; 121 on a plane)", unit="px", minimum=1, maximum=161, odd=True,
+        "depth edges)", unit="px", minimum=1, maximum=161, odd=True,
+    )  # fmt: skip
+    dfd_smooth_px: int = option(
+        121, "prior none: a wider median, taken where the depth is smooth at its scale (where it fits the depth "
+        "nearly as well as the --dfd-median-px one: within 1.25×), odd; at most --dfd-median-px turns it off",
+        unit="px", minimum=1, maximum=481, odd=True,
     )  # fmt: skip
     dfd_refine: bool = option(
         False, "prior none: refine the cost volume's depth through the scatter model (iterations steps)"

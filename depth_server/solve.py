@@ -251,7 +251,7 @@ def estimate_depth(
         progress=progress,
     )
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
-    depth = 1.0 / cost_volume_depth(volume, options.dfd_median_px).clamp(1.0 / hi, 1.0 / lo)
+    depth = 1.0 / cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px).clamp(1.0 / hi, 1.0 / lo)
     return DefocusEstimate(volume, depth, (lo, hi))
 
 

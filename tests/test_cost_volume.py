@@ -8,11 +8,14 @@ from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.cost_volume import (
     KINK_LIMIT_PX,
+    CostVolumeResult,
     Stopped,
     box_filter,
     cost_volume,
+    cost_volume_depth,
     fill_unconfident,
     inverse_depth_hypotheses,
+    separable_median,
 )
 from depth_server.optics import DiscPSF, coc_diameter_px
 from tests.scenes import slanted_plane, texture
@@ -32,6 +35,68 @@ def test_box_filter_matches_a_brute_force_loop():
                 block = x[..., max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1].numpy()
                 expected[..., i, j] = block.mean(axis=(-2, -1))
         np.testing.assert_allclose(box_filter(x, window).numpy(), expected, rtol=1e-12, atol=1e-12)
+
+
+def _median_loop(x: np.ndarray, window: int) -> np.ndarray:
+    """Columns then rows, each pixel's window clipped to the frame and padded with the border value."""
+    r, h, w = window // 2, x.shape[-2], x.shape[-1]
+    columns = np.empty_like(x)
+    for i in range(h):
+        rows = [min(max(k, 0), h - 1) for k in range(i - r, i + r + 1)]
+        columns[..., i, :] = np.median(x[..., rows, :], axis=-2)
+    out = np.empty_like(x)
+    for j in range(w):
+        cols = [min(max(k, 0), w - 1) for k in range(j - r, j + r + 1)]
+        out[..., j] = np.median(columns[..., cols], axis=-1)
+    return out
+
+
+def test_the_separable_median_matches_a_loop_in_bands_and_on_a_coarse_grid(monkeypatch):
+    x = torch.rand(1, 2, 23, 31, dtype=torch.float64)
+    for band in (1 << 24, 200):  # one band, and a band of a few rows (the large-frame path)
+        monkeypatch.setattr("depth_server.cost_volume.MEDIAN_BAND_ELEMENTS", band)
+        for window in (1, 5, 21, 61):
+            expected = _median_loop(x.numpy(), window)
+            np.testing.assert_array_equal(separable_median(x, window).numpy(), expected)
+            for step in (2, 4):  # at every step-th pixel the same, bilinear in between
+                coarse = separable_median(x, window, step).numpy()
+                assert coarse.shape == expected.shape
+                grid = (..., slice(None, None, step), slice(None, None, step))
+                np.testing.assert_allclose(coarse[grid], expected[grid], rtol=0, atol=1e-15)
+                if step == 2:  # halfway between two samples: their mean
+                    halfway = (coarse[..., 0, 0] + coarse[..., 2, 0]) / 2
+                    np.testing.assert_allclose(coarse[..., 1, 0], halfway, rtol=0, atol=1e-15)
+    ramp = torch.linspace(0.2, 0.9, 61, dtype=torch.float64)[None, None, :, None] + torch.zeros(1, 1, 61, 45)
+    inner = (..., slice(12, -12), slice(12, -12))  # a plane's windows are symmetric away from the borders: kept
+    np.testing.assert_allclose(separable_median(ramp, 21, 4)[inner].numpy(), ramp[inner].numpy(), rtol=0, atol=1e-12)
+
+
+def _volume(inverse_depth: torch.Tensor) -> CostVolumeResult:
+    return CostVolumeResult(1 / inverse_depth, inverse_depth, torch.ones_like(inverse_depth), 10, (0.5, 10.0), 0.0)
+
+
+def test_the_wide_median_quiets_smooth_surfaces_and_leaves_edges_and_small_objects_to_the_narrow_one():
+    torch.manual_seed(0)
+    h, w = 320, 400
+    rows = torch.linspace(0.5, 0.7, h, dtype=torch.float64)[:, None]  # a slanted wall, 1.4–2 m
+    truth = (rows + torch.zeros(1, w, dtype=torch.float64))[None, None].clone()
+    truth[..., 100:150, 250:300] = 1.0  # a box 1 m away, 50 px wide: smaller than the wide median
+    noisy = truth + 0.01 * torch.randn_like(truth)
+    narrow = cost_volume_depth(_volume(noisy), 41, 1)
+    both = cost_volume_depth(_volume(noisy), 41, 121)
+    assert torch.equal(cost_volume_depth(_volume(noisy), 41, 41), narrow)  # at most the narrow window: off
+    assert torch.equal(cost_volume_depth(_volume(noisy), 1, 121), noisy)  # no median at all
+    wall = torch.zeros_like(truth, dtype=torch.bool)
+    wall[..., 70:-70, 70:190] = True  # farther from the box and the borders than the wide median reaches
+
+    def rms(x: torch.Tensor, where: torch.Tensor) -> float:
+        return float(((x - truth)[where] ** 2).mean().sqrt())
+
+    assert rms(both, wall) < 0.6 * rms(narrow, wall), (rms(both, wall), rms(narrow, wall))
+    box = torch.zeros_like(wall)
+    box[..., 104:146, 254:296] = True
+    assert float((both - truth)[box].abs().max()) < 0.05  # the box is not smoothed into the wall
+    assert rms(both, box) <= 1.05 * rms(narrow, box)
 
 
 def test_fill_keeps_trusted_pixels_and_gives_the_rest_the_weighted_mean_of_their_neighbours():
