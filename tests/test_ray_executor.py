@@ -175,9 +175,10 @@ def test_a_token_refusal_is_told_apart_in_both_shapes_ray_raises_it():
     from ray.exceptions import AuthenticationError
 
     from depth_server.service.ray_driver import _join_failure
+    from depth_server.service.ray_messages import JoinFailed
 
     why = "RPC error: InvalidAuthToken: Authentication token is missing or incorrect"
-    assert _join_failure(AuthenticationError(f"{why}. To connect to a cluster …")) == ("auth", why)
+    assert _join_failure(AuthenticationError(f"{why}. To connect to a cluster …")) == JoinFailed(True, why)
     try:  # ray.init's other shape: the traceback only in a RuntimeError's text
         try:
             trace = f"Traceback …\nray.exceptions.AuthenticationError: {why}. Ensure …"
@@ -185,8 +186,8 @@ def test_a_token_refusal_is_told_apart_in_both_shapes_ray_raises_it():
         except RuntimeError as inner:
             raise ConnectionError("Failed to connect to Ray cluster at 10.0.0.1:6379") from inner
     except ConnectionError as error:
-        assert _join_failure(error) == ("auth", why)
-    assert _join_failure(ConnectionError("refused")) == ("error", "ConnectionError: refused")
+        assert _join_failure(error) == JoinFailed(True, why)
+    assert _join_failure(ConnectionError("refused")) == JoinFailed(False, "ConnectionError: refused")
 
 
 def test_a_worker_that_cannot_start_is_reported_in_health_within_the_bound(address, monkeypatch):

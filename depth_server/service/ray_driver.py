@@ -6,12 +6,7 @@ starts a Ray instance of its own), owns one :class:`SolveWorker` actor per slot 
 it, talking to the front over one pipe per slot plus a control pipe. It ends when the front says so, when the
 front is gone (its pipe closes, even after a SIGKILL) and when the cluster is lost (the GCS stops answering):
 the front sees the pipes close, puts running jobs back in its queue and starts a new driver once the cluster
-answers again.
-
-Slot pipe, front → driver: ``("prepare",)`` → ``("ready", where)`` or ``("lost", why)``;
-``("run", scene_dir, out_dir, request_doc)`` → ``("progress", fields)``…, then ``("done", finished)``,
-``("lost", why)`` or ``("failed", exception)``; ``("stop",)`` while it runs asks the solve to stop.
-Control pipe: ``("model_loads",)`` → ``("model_loads", n)``; ``("close",)`` (or the pipe closing) ends it.
+answers again. What the pipes carry: :mod:`depth_server.service.ray_messages`.
 """
 
 from __future__ import annotations
@@ -32,6 +27,22 @@ from typing import Any
 from defocus_common.scene import read_scene
 from defocus_common.wire import request_from_json
 from depth_server.service import logs
+from depth_server.service.ray_messages import (
+    Close,
+    CountModelLoads,
+    Done,
+    Failed,
+    JobProgress,
+    Joined,
+    JoinFailed,
+    Lost,
+    ModelLoads,
+    Prepare,
+    Ready,
+    Run,
+    SlotReply,
+    Stop,
+)
 
 POLL_S = 0.25  # how often a running job's actor is asked for its progress (and told of a stop)
 GCS_PROBE_S = 1.0  # how often the driver checks that the cluster's GCS still answers
@@ -154,18 +165,18 @@ class Slot:
         try:
             while True:
                 message = self.conn.recv()
-                if message[0] == "prepare":
+                if isinstance(message, Prepare):
                     self.conn.send(self._prepare())
-                elif message[0] == "run":
-                    self.conn.send(self._run(*message[1:]))
+                elif isinstance(message, Run):
+                    self.conn.send(self._run(message))
         except (EOFError, OSError):  # the front is gone or this driver is ending
             return
 
-    def _prepare(self) -> tuple[str, Any]:
+    def _prepare(self) -> Ready | Lost:
         import ray
 
         if self.actor is not None:
-            return ("ready", self.where)
+            return Ready(self.where)
         options: dict[str, Any] = {"max_concurrency": 2, "num_cpus": 1, "max_restarts": 0}
         if self.gpus:
             options["num_gpus"] = 1
@@ -173,46 +184,46 @@ class Slot:
         try:
             self.where = ray.get(actor.where.remote())
         except _lost_errors() as error:
-            return ("lost", f"worker {self.name} could not start ({type(error).__name__})")
+            return Lost(f"worker {self.name} could not start ({type(error).__name__})")
         self.actor = actor
-        return ("ready", self.where)
+        return Ready(self.where)
 
-    def _run(self, scene_dir: str, out_dir: str, request_doc: dict[str, Any]) -> tuple[str, Any]:
+    def _run(self, run: Run) -> SlotReply:
         import ray
 
         if self.actor is None:
-            return ("lost", f"worker {self.name} has no actor")
+            return Lost(f"worker {self.name} has no actor")
         try:
-            scene = ray.put(read_scene(Path(scene_dir)))
-            job = self.actor.solve.remote(scene, request_doc)
+            scene = ray.put(read_scene(Path(run.scene_dir)))
+            job = self.actor.solve.remote(scene, run.request)
             stop = False
             while True:
                 done, _ = ray.wait([job], timeout=POLL_S)
                 while self.conn.poll():
-                    stop = stop or self.conn.recv()[0] == "stop"
+                    stop = stop or isinstance(self.conn.recv(), Stop)
                 for event in ray.get(self.actor.poll.remote(stop)):
-                    self.conn.send(("progress", event))
+                    self.conn.send(JobProgress(event))
                 if done:
                     break
             files = ray.get(job)
         except _lost_errors() as error:
             self.discard()
-            return ("lost", f"was lost mid-job ({type(error).__name__})")
+            return Lost(f"was lost mid-job ({type(error).__name__})")
         except ray.exceptions.RayTaskError as error:  # the solve itself raised: the job's own failure
             cause = getattr(error, "cause", None)
-            return ("failed", _sendable(cause if isinstance(cause, Exception) else RuntimeError(str(error))))
+            return Failed(_sendable(cause if isinstance(cause, Exception) else RuntimeError(str(error))))
         except Exception as error:  # the scene could not be read, …
-            return ("failed", _sendable(error))
+            return Failed(_sendable(error))
         if files is None:
-            return ("done", False)
+            return Done(False)
         try:
             for name, data in files.items():
-                path = Path(out_dir) / name
+                path = Path(run.out_dir) / name
                 path.parent.mkdir(parents=True, exist_ok=True)
                 path.write_bytes(data)
         except OSError as error:  # a full disk among them: the front's queue decides
-            return ("failed", _sendable(error))
-        return ("done", True)
+            return Failed(_sendable(error))
+        return Done(True)
 
     def discard(self) -> None:
         import ray
@@ -238,8 +249,8 @@ def _watch_gcs(address: str) -> None:
             os._exit(EXIT_CLUSTER_LOST)  # the front says why, from this exit code
 
 
-def _join_failure(error: BaseException) -> tuple[str, str]:
-    """``("auth", why)`` when ray.init failed on the cluster's token authentication, else ``("error", why)``.
+def _join_failure(error: BaseException) -> JoinFailed:
+    """Why ray.init failed, ``auth`` when on the cluster's token authentication.
     Ray raises the AuthenticationError itself, or a ConnectionError from a RuntimeError whose text holds the
     AuthenticationError's traceback."""
     from ray.exceptions import AuthenticationError
@@ -249,9 +260,9 @@ def _join_failure(error: BaseException) -> tuple[str, str]:
         text = f"{type(cause).__name__}: {cause}"
         found = re.search(r"AuthenticationError: ([^.\n]*)", text)
         if isinstance(cause, AuthenticationError) or found:
-            return ("auth", found.group(1) if found else str(cause))
+            return JoinFailed(True, found.group(1) if found else str(cause))
         cause = cause.__cause__ or cause.__context__
-    return ("error", f"{type(error).__name__}: {error}")
+    return JoinFailed(False, f"{type(error).__name__}: {error}")
 
 
 def main(
@@ -286,14 +297,14 @@ def main(
         threading.Thread(target=slot.serve, name=f"driver-{slot.name}", daemon=True).start()
     gcs = ray.get_runtime_context().gcs_address
     threading.Thread(target=_watch_gcs, args=(gcs,), name="gcs-watch", daemon=True).start()
-    control.send(("ready", {"gpus": gpus, "gcs": gcs}))
+    control.send(Joined(gpus, gcs))
     try:
         while True:
             message = control.recv()
-            if message[0] == "model_loads":
+            if isinstance(message, CountModelLoads):
                 live = [s.actor for s in served if s.actor is not None]
-                control.send(("model_loads", sum(ray.get([a.model_loads.remote() for a in live]))))
-            elif message[0] == "close":
+                control.send(ModelLoads(sum(ray.get([a.model_loads.remote() for a in live]))))
+            elif isinstance(message, Close):
                 break
     except (EOFError, OSError):  # the front is gone (killed, even): end its actors and its instance too
         pass

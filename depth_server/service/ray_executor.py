@@ -36,6 +36,19 @@ from defocus_common.solve_options import SolveRequest
 from defocus_common.wire import request_to_json
 from depth_server.service import logs, ray_driver
 from depth_server.service.executors import WorkerLost, WorkerUnavailable
+from depth_server.service.ray_messages import (
+    Close,
+    CountModelLoads,
+    Failed,
+    JobProgress,
+    JoinFailed,
+    Lost,
+    ModelLoads,
+    Prepare,
+    Run,
+    SlotReply,
+    Stop,
+)
 
 log = logging.getLogger("depth_server.ray")
 START_HINT = "start one with `ray start --head` (and `ray start --address HEAD:6379` on each GPU host)"
@@ -145,39 +158,40 @@ class Driver:
                 hint = f"; if the cluster uses token authentication, {AUTH_HINT}" if address else ""
                 raise ClusterError(f"{where}: the driver did not join within {JOIN_TIMEOUT_S:.0f} s{hint}")
         try:
-            kind, detail = self.control.recv()
+            reply = self.control.recv()
         except (EOFError, OSError):
-            kind, detail = "error", f"the driver process ended (exit code {self.process.exitcode})"
-        if kind == "auth":
-            raise ClusterError(f"{where}: the cluster refused this front ({detail}); {AUTH_HINT}")
-        if kind != "ready":
-            raise ClusterError(f"{where}: cannot join the cluster ({detail}); {START_HINT}")
-        return bool(detail["gpus"]), str(detail["gcs"])
+            reply = JoinFailed(False, f"the driver process ended (exit code {self.process.exitcode})")
+        if isinstance(reply, JoinFailed) and reply.auth:
+            raise ClusterError(f"{where}: the cluster refused this front ({reply.why}); {AUTH_HINT}")
+        if isinstance(reply, JoinFailed):
+            raise ClusterError(f"{where}: cannot join the cluster ({reply.why}); {START_HINT}")
+        return reply.gpus, reply.gcs
 
     def call(
-        self, slot: str, message: tuple, progress: Callable[[dict[str, Any]], None], idle: Callable[[], None]
-    ) -> tuple:
-        """Send ``message`` on the slot's pipe; hand each ``("progress", fields)`` reply to ``progress`` and
-        return the first other reply, running ``idle`` between them. DriverGone when the driver ends first."""
+        self, slot: str, message: Prepare | Run, progress: Callable[[dict[str, Any]], None], idle: Callable[[], None]
+    ) -> SlotReply:
+        """Send ``message`` on the slot's pipe; hand each :class:`JobProgress`'s fields to ``progress`` and return
+        the first other reply, running ``idle`` between them. DriverGone when the driver ends first."""
         conn = self.slots[slot]
         try:
             conn.send(message)
             while True:
                 if conn.poll(ray_driver.POLL_S):
                     reply = conn.recv()
-                    if reply[0] != "progress":
+                    if not isinstance(reply, JobProgress):
                         return reply
-                    progress(reply[1])
+                    progress(reply.fields)
                 idle()
         except (EOFError, OSError):
             self.lost = True
             raise DriverGone() from None
 
-    def ask(self, message: tuple) -> Any:
+    def model_loads(self) -> int:
         with self.control_lock:
             try:
-                self.control.send(message)
-                return self.control.recv()[1]
+                self.control.send(CountModelLoads())
+                reply: ModelLoads = self.control.recv()
+                return reply.count
             except (EOFError, OSError):
                 self.lost = True
                 raise DriverGone() from None
@@ -193,7 +207,7 @@ class Driver:
         """Ask the driver to end its actors (and its own instance), then make sure it has ended."""
         with self.control_lock:
             try:
-                self.control.send(("close",))
+                self.control.send(Close())
             except OSError:
                 pass
         self.process.join(timeout_s)
@@ -335,16 +349,17 @@ class RayExecutor:
                 self._waiting(slot, since)
 
             try:
-                kind, detail = driver.call(slot, ("prepare",), lambda fields: None, idle)
+                reply = driver.call(slot, Prepare(), lambda fields: None, idle)
             except DriverGone:
                 continue
             except _Abandon:
                 return  # close() ends the driver, and with it the actor being made
-            if kind == "lost":
-                raise WorkerLost(detail)
-            node = f"node {detail['node'][:8]} {detail['ip']}"
+            if isinstance(reply, Lost):
+                raise WorkerLost(reply.why)
+            where = reply.where
+            node = f"node {where['node'][:8]} {where['ip']}"
             with self._lock:
-                self._ready[slot] = (driver, f"{slot} pid {detail['pid']} on {node} ({detail['device']})")
+                self._ready[slot] = (driver, f"{slot} pid {where['pid']} on {node} ({where['device']})")
                 was_stuck = self._stuck.pop(slot, None) is not None
             fields = {"worker": self.where(slot), "waited_s": round(time.monotonic() - since, 1)}
             (log.warning if was_stuck else log.info)("worker ready", extra={"fields": fields})
@@ -361,7 +376,7 @@ class RayExecutor:
     def model_loads(self) -> int:
         """Model loads of every live actor, summed."""
         driver = self._driver
-        return 0 if driver is None else driver.ask(("model_loads",))
+        return 0 if driver is None else driver.model_loads()
 
     def run(
         self,
@@ -382,21 +397,21 @@ class RayExecutor:
         def idle() -> None:
             nonlocal stop_sent
             if not stop_sent and should_stop():
-                driver.slots[slot].send(("stop",))
+                driver.slots[slot].send(Stop())
                 stop_sent = True
 
-        message = ("run", str(scene_dir), str(out_dir), request_to_json(request))
+        message = Run(str(scene_dir), str(out_dir), request_to_json(request))
         try:
-            kind, detail = driver.call(slot, message, lambda fields: progress(Progress(**fields)), idle)
+            reply = driver.call(slot, message, lambda fields: progress(Progress(**fields)), idle)
         except DriverGone:
             raise WorkerLost(f"worker {worker}: the Ray cluster (or its driver) was lost mid-job") from None
-        if kind == "lost":
+        if isinstance(reply, Lost):
             with self._lock:
                 self._ready.pop(slot, None)
-            raise WorkerLost(f"worker {worker} {detail}")
-        if kind == "failed":
-            raise detail
-        return bool(detail)
+            raise WorkerLost(f"worker {worker} {reply.why}")
+        if isinstance(reply, Failed):
+            raise reply.error
+        return reply.finished
 
     def close(self) -> None:
         self._closed = True

@@ -19,7 +19,7 @@ import grpc
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.errors import InputError
-from defocus_common.ids import IdError, RigName, SceneId
+from defocus_common.ids import RigName, SceneId
 from defocus_common.results import result_paths
 from defocus_common.wire import CHUNK_BYTES, Manifest, request_from_proto
 from depth_server.service import errors
@@ -53,7 +53,7 @@ def status_of(error: BaseException) -> tuple[grpc.StatusCode, str]:
     """The status code and message a client gets for an exception escaping a call."""
     if isinstance(error, errors.ServiceError):
         return STATUS[type(error)], str(error)
-    if isinstance(error, IdError):
+    if isinstance(error, InputError):  # the request's values (ids among them) broke a documented bound
         return grpc.StatusCode.INVALID_ARGUMENT, str(error)
     if disk_full(error):
         log.error("the data disk is full: %s", error)
