@@ -191,17 +191,18 @@ class Slot:
     def _run(self, run: Run) -> SlotReply:
         import ray
 
-        if self.actor is None:
+        actor = self.actor  # this job's, even if the driver's close discards it meanwhile (then a lost actor)
+        if actor is None:
             return Lost(f"worker {self.name} has no actor")
         try:
             scene = ray.put(read_scene(Path(run.scene_dir)))
-            job = self.actor.solve.remote(scene, run.request)
+            job = actor.solve.remote(scene, run.request)
             stop = False
             while True:
                 done, _ = ray.wait([job], timeout=POLL_S)
                 while self.conn.poll():
                     stop = stop or isinstance(self.conn.recv(), Stop)
-                for event in ray.get(self.actor.poll.remote(stop)):
+                for event in ray.get(actor.poll.remote(stop)):
                     self.conn.send(JobProgress(event))
                 if done:
                     break
