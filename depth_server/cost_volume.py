@@ -180,8 +180,6 @@ def box_filter(x: torch.Tensor, window: int) -> torch.Tensor:
 
 
 FILL_QUANTILE = 0.1
-MEDIAN_PX = 41
-SMOOTH_PX = 121
 SMOOTH_TOLERANCE = 0.25
 SMOOTH_STEP = 4  # the wide median and both fits are smooth fields: taken at every 4th pixel, interpolated
 
@@ -246,9 +244,7 @@ def _median_along_columns(x: torch.Tensor, window: int, step: int) -> torch.Tens
     return torch.cat(bands, dim=-2)
 
 
-def cost_volume_depth(
-    estimate: CostVolumeResult, median_px: int = MEDIAN_PX, smooth_px: int = SMOOTH_PX
-) -> torch.Tensor:
+def cost_volume_depth(estimate: CostVolumeResult, median_px: int, smooth_px: int) -> torch.Tensor:
     """The estimator's inverse depth (1/m, [1, 1, H, W]): unconfident pixels filled from their neighbours, then
     a ``median_px`` separable median, which removes wrong minima (isolated or in patches of a few pixels), averages
     the noise of the rest and keeps edges.
@@ -256,7 +252,7 @@ def cost_volume_depth(
     Where the surface is smooth at a larger scale the ``smooth_px`` median (if wider) is taken instead: where it
     explains the filled depth around a pixel (the ``median_px`` median of |filled − that median|) within
     SMOOTH_TOLERANCE of how well the narrow one does, nothing between the two scales is lost by it, and its value
-    is quieter (on a plane at 1.6 m, RMSE 4.3 mm against 15.7 mm); at edges, small objects and bending surfaces the
+    is quieter (on a plane at 1.6 m, RMSE 4.2 mm against 15.7 mm); at edges, small objects and bending surfaces the
     wide median fits worse and the narrow one is kept (the benchmark frames' AbsRel is unchanged or lower)."""
     filled = fill_unconfident(estimate.inverse_depth, estimate.confidence)
     if median_px <= 1:
