@@ -8,6 +8,7 @@ loses nothing captured; the scene appears in the spool's pending/ by one rename 
 from __future__ import annotations
 
 import queue
+import shutil
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -89,6 +90,46 @@ Progress = Callable[[str, int, int], None]
 """progress(stage, done, total): stage is 'capture', 'decode' or 'realsense'."""
 
 
+def open_devices(
+    rig: Rig, *, simulate: bool = False, say: Callable[[str], None] = print
+) -> tuple[Camera, DepthCamera | None, CaptureSettings]:
+    """The rig's camera and RealSense (None when rig.toml turns it off) and the settings to capture with;
+    ``simulate``: the simulated rig looking at the shipped RGB-D frame (:func:`~capture_agent.sim.rig.
+    simulated_rig_for`). The caller closes the camera."""
+    if simulate:
+        from capture_agent.sim.rig import simulated_rig_for
+
+        return simulated_rig_for(rig, say)
+    from capture_agent.camera.gphoto import GPhotoCamera
+
+    camera = GPhotoCamera()
+    depth = None
+    if rig.realsense_enabled:
+        from capture_agent.realsense import RealSenseCamera
+
+        try:
+            depth = RealSenseCamera(filters=rig.realsense_filters)
+        except BaseException:
+            camera.close()
+            raise
+    return camera, depth, CaptureSettings.from_rig(rig)
+
+
+def left_by_interrupt(spool: Spool, before: set[Path]) -> str:
+    """What Ctrl-C left of a capture, in words: its frames kept in .partial/, or nothing (a capture folder that
+    holds no file is removed). ``before``: the .partial/ folders there before the capture began."""
+    kept = []
+    for folder in set(spool.state().partial) - before:
+        files = [p for p in folder.rglob("*") if p.is_file()]
+        if files:
+            kept.append(f"{folder} ({len(files)} files)")
+        else:
+            shutil.rmtree(folder, ignore_errors=True)
+    if not kept:
+        return "stopped before any frame was captured; nothing was kept"
+    return f"stopped; what was captured is kept in {', '.join(kept)}"
+
+
 def capture_scene(
     camera: Camera,
     depth_camera: DepthCamera | None,
@@ -123,9 +164,37 @@ def capture_into(
     check_space: Callable[[int], None] | None = None,
     progress: Progress | None = None,
     warnings: Sequence[str] = (),
+    new_folder: bool = False,
 ) -> CaptureReport:
     """Capture one scene into ``folder`` (new or empty; RAW files go to ``folder/raw/`` as they arrive);
-    ``warnings`` start the report's (and the scene's) list."""
+    ``warnings`` start the report's (and the scene's) list. ``new_folder``: ``folder`` must not exist, and a
+    capture that fails removes it (it is the capture's own: nothing is left in the way of the next try)."""
+    if not new_folder:
+        return _capture_into(folder, camera, depth_camera, settings, name, scene_id, plan=plan,
+                             check_space=check_space, progress=progress, warnings=warnings)  # fmt: skip
+    if folder.exists():
+        raise FileExistsError(f"{folder}: already exists; -o names a new scene folder")
+    try:
+        return _capture_into(folder, camera, depth_camera, settings, name, scene_id, plan=plan,
+                             check_space=check_space, progress=progress, warnings=warnings)  # fmt: skip
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+
+
+def _capture_into(
+    folder: Path,
+    camera: Camera,
+    depth_camera: DepthCamera | None,
+    settings: CaptureSettings,
+    name: str,
+    scene_id: str,
+    *,
+    plan: list[PlannedFrame] | None,
+    check_space: Callable[[int], None] | None,
+    progress: Progress | None,
+    warnings: Sequence[str],
+) -> CaptureReport:
     notify = progress or (lambda stage, done, total: None)
     t0 = time.monotonic()
     plan = plan if plan is not None else plan_bracket(settings.bracket, camera.choices())

@@ -19,14 +19,23 @@ from typing import TypeVar
 import grpc
 import numpy as np
 
+from capture_agent.job_status import JobEvent, JobNotFinished, JobState, JobStatus
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite
-from defocus_common.results import EARLIER_RESULTS, is_result_name
+from defocus_common.results import EARLIER_RESULTS, ResultSummary, is_result_name
 from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveRequest
-from defocus_common.wire import CHUNK_BYTES, EncodedArray, Manifest, encode_array, request_to_proto
+from defocus_common.wire import (
+    CHUNK_BYTES,
+    EncodedArray,
+    Manifest,
+    WireError,
+    encode_array,
+    request_to_proto,
+    summary_from_proto,
+)
 
 RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
 T = TypeVar("T")
@@ -307,23 +316,23 @@ class DepthClient:
         status = self._call(lambda: self.stub.SubmitJob(message, timeout=self.timeout_s, metadata=self.metadata))
         return status.job_id
 
-    def status(self, job_id: str) -> pb.JobStatus:
-        return self._call(
+    def status(self, job_id: str) -> JobStatus:
+        return JobStatus.from_proto(self._call(
             lambda: self.stub.GetJob(pb.GetJobRequest(job_id=job_id), timeout=self.timeout_s, metadata=self.metadata)
-        )
+        ))  # fmt: skip
 
-    def jobs(self, page_size: int = 0) -> Iterator[pb.JobStatus]:
+    def jobs(self, page_size: int = 0) -> Iterator[JobStatus]:
         """Every job of this rig, oldest first, fetched a page at a time."""
         token = ""
         while True:
             request = pb.ListJobsRequest(page_size=page_size, page_token=token)
             reply = self._call(lambda r=request: self.stub.ListJobs(r, timeout=self.timeout_s, metadata=self.metadata))
-            yield from reply.jobs
+            yield from map(JobStatus.from_proto, reply.jobs)
             token = reply.next_page_token
             if not token:
                 return
 
-    def watch(self, job_id: str) -> Iterator[pb.JobEvent]:
+    def watch(self, job_id: str) -> Iterator[JobEvent]:
         """Events until the job ends; re-opens the stream every ``watch_s`` and reconnects (bounded) if the
         server goes away meanwhile."""
         delay = self.retry.first_delay_s
@@ -335,8 +344,9 @@ class DepthClient:
                     pb.WatchJobRequest(job_id=job_id), timeout=self.watch_s, metadata=self.metadata
                 ):
                     failures, received = 0, True
+                    event = JobEvent.from_proto(event)
                     yield event
-                    if event.status.state in (pb.JOB_STATE_FINISHED, pb.JOB_STATE_FAILED, pb.JOB_STATE_CANCELLED):
+                    if event.status.state.ended:
                         return
                 return
             except grpc.RpcError as error:
@@ -345,21 +355,20 @@ class DepthClient:
                 failures += 1
                 delay = self._wait_or_raise(error, failures, delay)
 
-    def cancel(self, job_id: str) -> pb.JobStatus:
-        return self._call(
-            lambda: self.stub.CancelJob(
-                pb.CancelJobRequest(job_id=job_id), timeout=self.timeout_s, metadata=self.metadata
-            )
+    def cancel(self, job_id: str) -> JobStatus:
+        request = pb.CancelJobRequest(job_id=job_id)
+        return JobStatus.from_proto(
+            self._call(lambda: self.stub.CancelJob(request, timeout=self.timeout_s, metadata=self.metadata))
         )
 
-    def result(self, job_id: str, out_dir: str | Path) -> pb.ResultMetadata:
+    def result(self, job_id: str, out_dir: str | Path) -> ResultSummary:
         """Write the job's result files (the same as ``depth-server solve``) into ``out_dir``, streamed to disk
         as they arrive: each goes to a hidden part file, is checked (length and sha256) and renamed once the
         whole result arrived. Never overwrites; a broken stream leaves no part behind and is retried."""
         out = Path(out_dir)
         refuse_overwrite(out, EARLIER_RESULTS)
 
-        def fetch() -> pb.ResultMetadata:
+        def fetch() -> ResultSummary:
             parts = _ResultParts(out)
             try:
                 metadata = None
@@ -372,8 +381,13 @@ class DepthClient:
                         parts.begin(chunk.file)
                     elif kind == "chunk":
                         parts.write(chunk.chunk.name, chunk.chunk.data)
+                if metadata is None:
+                    raise DepthServiceError(grpc.StatusCode.DATA_LOSS, "the result came without its metadata")
+                summary = summary_from_proto(metadata)
                 parts.publish()
-                return metadata
+                return summary
+            except WireError as error:
+                raise DepthServiceError(grpc.StatusCode.DATA_LOSS, str(error)) from None
             finally:
                 parts.discard()
 
@@ -384,8 +398,8 @@ class DepthClient:
         scene_dir: str | Path,
         out_dir: str | Path,
         request: SolveRequest = SolveRequest(),
-        progress: Callable[[pb.JobEvent], None] | None = None,
-    ) -> pb.ResultMetadata:
+        progress: Callable[[JobEvent], None] | None = None,
+    ) -> ResultSummary:
         """Upload, submit, watch and fetch: the result files land in ``out_dir``."""
         refuse_overwrite(Path(out_dir), EARLIER_RESULTS)
         job_id = self.submit(self.upload(scene_dir), request)
@@ -394,9 +408,6 @@ class DepthClient:
             final = event
             if progress is not None:
                 progress(event)
-        if final is None or final.status.state != pb.JOB_STATE_FINISHED:
-            state = pb.JobState.Name(final.status.state) if final else "unknown"
-            raise DepthServiceError(
-                grpc.StatusCode.ABORTED, f"job {job_id} ended {state}: {final.status.error if final else ''}"
-            )
+        if final is None or final.status.state != JobState.FINISHED:
+            raise JobNotFinished(job_id, final.status if final is not None else None)
         return self.result(job_id, out_dir)

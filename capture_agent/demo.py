@@ -25,7 +25,7 @@ from capture_agent.sim.rig import simulated_rig
 from capture_agent.sim.scene import sample_sim_scene
 from capture_agent.spool import Spool, upload_pending
 from defocus_common.errors import InputError
-from defocus_common.results import print_scores
+from defocus_common.results import ResultSummary, print_scores
 from defocus_common.solve_options import COST_VOLUME_STAGE, SolveOptions, SolveRequest
 
 DEMO_BRACKET = BracketConfig(iso=100.0, f_numbers=(22.0, 8.0, 4.0), base_f_number=22.0, base_exposure_s=0.25,
@@ -36,7 +36,7 @@ DEMO_BRACKET = BracketConfig(iso=100.0, f_numbers=(22.0, 8.0, 4.0), base_f_numbe
 class DemoRun:
     folder: Path
     result: Path
-    metrics_json: str
+    summary: ResultSummary
     report: Path
 
 
@@ -92,14 +92,14 @@ def run_demo(
             say(f"uploaded {done.name} (server scene {scene_id}); solving with {method} …")
             job = client.submit(scene_id, request)
             for event in client.watch(job):
-                if progress is not None and event.HasField("progress"):
+                if progress is not None and event.progress is not None:
                     p = event.progress
                     progress(p.stage if p.stage == COST_VOLUME_STAGE else "solve", p.iteration, p.iterations)
             result = folder / "result"
-            metadata = client.result(job, result)
+            summary = client.result(job, result)
         server.kill(signal.SIGTERM)
     say(f"server stopped; results in {result}/")
-    return DemoRun(folder, result, metadata.metrics_json, result / "report.html")
+    return DemoRun(folder, result, summary, result / "report.html")
 
 
 def main_demo(args) -> int:
@@ -118,10 +118,10 @@ def main_demo(args) -> int:
         bars.close()
     if getattr(args, "json", False):
         doc = {"run_dir": str(run.folder), "result_dir": str(run.result), "report": str(run.report),
-               "metrics": json.loads(run.metrics_json) if run.metrics_json else None}  # fmt: skip
+               "metrics": run.summary.metrics}  # fmt: skip
         print(json.dumps(doc, indent=2))
         return 0
-    if run.metrics_json:
-        print_scores(json.loads(run.metrics_json))
+    if run.summary.metrics is not None:
+        print_scores(run.summary.metrics)
     print(f"report: {run.report}")
     return 0

@@ -145,3 +145,19 @@ def _until_the_end(frames, path: Path):
     except RealSenseError:
         if n == 0:
             raise RealSenseError(f"{path}: the recording holds no depth frame") from None
+
+
+def depth_for_import(
+    path: Path, *, depth_scale: float | None = None, intrinsics: tuple[float, ...] | None = None,
+    in_dslr_view: bool = False, max_megapixels: float = DEFAULT_MAX_MEGAPIXELS, frames: int = 60,
+    filters: tuple[str, ...] = (),
+) -> DepthCapture:  # fmt: skip
+    """``import --depth``: a RealSense recording (by its suffix, :data:`RECORDING_SUFFIXES`; ``frames`` averaged
+    through ``filters``, the rig's), else a depth map whose pinhole ``intrinsics`` (fx, fy, cx, cy) are given."""
+    if path.suffix.lower() in RECORDING_SUFFIXES:
+        return depth_capture_from_recording(path, frames, filters)
+    if intrinsics is None or len(intrinsics) != 4:
+        raise InputError("--depth needs --depth-intrinsics FX,FY,CX,CY (pixels of the depth map)")
+    return depth_capture_from_file(
+        path, depth_scale, tuple(intrinsics), in_dslr_view=in_dslr_view, max_megapixels=max_megapixels
+    )

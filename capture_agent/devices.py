@@ -1,6 +1,59 @@
-"""Which devices are connected, asked without opening them (for ``capture-agent status``)."""
+"""Which devices are connected, asked without opening them, and what the rig's spool holds
+(``capture-agent status``); the camera's settings and choices (``capture-agent check-camera``)."""
 
 from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+
+def rig_status(rig_file: Path | None = None, spool_dir: Path | None = None) -> dict[str, Any]:
+    """``{"spool": …, "camera": …, "realsense": …}``: the spool of ``spool_dir`` (else the rig's; left out
+    without either) with ``exists`` and, where it exists, :meth:`~capture_agent.spool.SpoolState.to_json` and
+    its free bytes; each device in one line (:func:`detect_devices`). A ``spool_dir`` that is not there is
+    refused (a typo), never created; a rig's spool that is not there yet is reported as such."""
+    from capture_agent.rig import read_rig
+    from capture_agent.spool import Spool
+
+    doc: dict[str, Any] = {}
+    rig_spool = read_rig(rig_file).spool_dir if rig_file is not None and spool_dir is None else None
+    if rig_spool is not None and not rig_spool.exists():  # a rig that has not captured yet
+        doc["spool"] = {"dir": str(rig_spool), "exists": False}
+    elif spool_dir is not None or rig_spool is not None:
+        folder = spool_dir or rig_spool
+        doc["spool"] = {"dir": str(folder), "exists": True, **Spool(folder, create=False).state().to_json()}
+    doc.update(detect_devices())
+    return doc
+
+
+def status_lines(doc: dict[str, Any]) -> list[str]:
+    """:func:`rig_status`'s answer in words, a line each."""
+    lines = []
+    spool = doc.get("spool")
+    if spool is not None and not spool["exists"]:
+        lines.append(f"spool {spool['dir']}: none yet (the first capture makes it)")
+    elif spool is not None:
+        lines.append(f"spool {spool['dir']}: {len(spool['pending'])} pending, {len(spool['done'])} uploaded, "
+                     f"{len(spool['partial'])} interrupted, {spool['free_bytes'] / 2**30:.1f} GiB free")  # fmt: skip
+        lines += [
+            f"  interrupted capture kept in .partial/{name} (its RAW files are in raw/)" for name in spool["partial"]
+        ]
+        lines += [f"  pending {name}" for name in spool["pending"]]
+    return [*lines, f"camera: {doc['camera']}", f"realsense: {doc['realsense']}"]
+
+
+def camera_report() -> dict[str, Any]:
+    """The connected camera's description, current settings and the values it offers, by setting."""
+    from capture_agent.camera.gphoto import GPhotoCamera
+
+    camera = GPhotoCamera()
+    try:
+        choices, settings = camera.choices(), camera.settings()
+        return {"camera": camera.description, "settings": settings, "choices": {
+            "f_numbers": choices.f_numbers, "exposures_s": choices.exposures_s, "isos": choices.isos,
+            "formats": choices.formats}}  # fmt: skip
+    finally:
+        camera.close()
 
 
 def detect_devices() -> dict[str, str]:
@@ -34,3 +87,12 @@ def _realsense() -> str:
     return "; ".join(
         f"{d.get_info(rs.camera_info.name)} (serial {d.get_info(rs.camera_info.serial_number)})" for d in devices
     )
+
+
+def camera_lines(doc: dict[str, Any]) -> list[str]:
+    """:func:`camera_report`'s answer in words: the camera, each setting, the values each control offers."""
+    lines = [doc["camera"], *(f"  {name} = {value}" for name, value in doc["settings"].items())]
+    for key, values in doc["choices"].items():
+        shown = ", ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values)
+        lines.append(f"{key}: {shown or '(no control)'}")
+    return lines

@@ -39,7 +39,9 @@ from capture_agent.frames import (
 from capture_agent.images import LINEAR, SRGB
 from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS
 from capture_agent.realsense import DepthCapture
+from capture_agent.rig import Rig
 from capture_agent.spool import Spool
+from defocus_common.calibration import read_calibration
 from defocus_common.errors import InputError
 from defocus_common.files import FOLDER_MODE, RAW_SUFFIXES, publish_dir, write_atomic
 from defocus_common.ids import SceneId
@@ -72,6 +74,37 @@ class ImportOptions:
     exposures_s: tuple[float, ...] | None = None
     iso: float | None = None
     max_megapixels: float = DEFAULT_MAX_MEGAPIXELS
+
+
+def import_options(
+    kind: str = "raw", *, rig: Rig | None = None, calibration_file: Path | None = None,
+    focal_length_m: float | None = None, focus_distance_m: float | None = None,
+    sensor_pixel_pitch_m: float | None = None, working_resolution: tuple[int, int] | None = None,
+    f_numbers: tuple[float, ...] | None = None, exposures_s: tuple[float, ...] | None = None,
+    iso: float | None = None, over_exif: bool = False, max_megapixels: float = DEFAULT_MAX_MEGAPIXELS,
+) -> ImportOptions:  # fmt: skip
+    """The command line's values, then rig.toml's (``rig``) where they leave a gap; the calibration from
+    ``calibration_file`` (rig-calib's rig.json), else the rig's. ``over_exif``: the focus, f-numbers, exposures
+    and ISO given win over the files' EXIF (recorded as such) instead of filling its gaps."""
+    if calibration_file is not None:
+        calibration = read_calibration(calibration_file).doc
+    else:
+        calibration = rig.calibration() if rig is not None else None
+
+    def first(given: Any, from_rig: str) -> Any:
+        return given or (getattr(rig, from_rig) if rig is not None else None)
+
+    settings = SceneSettings(
+        focal_length_m=first(focal_length_m, "focal_length_m"),
+        focus_distance_m=first(focus_distance_m, "focus_distance_m"),
+        sensor_pixel_pitch_m=first(sensor_pixel_pitch_m, "sensor_pixel_pitch_m"),
+        working_resolution=working_resolution or (rig.bracket.working_resolution if rig is not None else None),
+        calibration=calibration,
+        source="the command line",
+        radiometry=RADIOMETRY[kind],
+        over_exif=over_exif,
+    )
+    return ImportOptions(settings, kind, f_numbers, exposures_s, iso, max_megapixels=max_megapixels)
 
 
 def find_files(paths: Sequence[Path], kind: str = "raw") -> list[Path]:

@@ -195,3 +195,12 @@ def read_rig(path: str | Path) -> Rig:
         return parse_rig(doc, path)
     except RigFileError as error:  # parse_rig speaks of "rig.toml": name the file that was read
         raise RigFileError(str(error).replace("rig.toml:", f"{path}:", 1)) from None
+
+
+def write_example_rig(path: Path) -> None:
+    """Write :data:`EXAMPLE_RIG_TOML` to ``path``; an existing file is never overwritten."""
+    from defocus_common.files import write_atomic
+
+    if path.exists():
+        raise FileExistsError(f"{path}: already exists; a rig file is never overwritten")
+    write_atomic(path, EXAMPLE_RIG_TOML.encode())

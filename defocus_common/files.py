@@ -10,6 +10,8 @@ from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+from defocus_common.errors import InputError
+
 RAW_SUFFIXES = frozenset(
     ".dng .cr2 .cr3 .crw .nef .nrw .arw .srf .sr2 .rw2 .raf .orf .pef .srw .gpr .3fr .iiq .erf .mef .mos .kdc .dcr "
     ".x3f .rwl .raw".split()
@@ -89,3 +91,10 @@ def write_atomic(path: Path, content: bytes | Callable[[BinaryIO], object]) -> N
         Path(tmp).unlink(missing_ok=True)
         raise
     fsync_dir(path.parent)
+
+
+def output_folder(path: Path) -> Path:
+    """An output folder as the user named it (``-o``): refused when it names a file."""
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path}: is a file; -o names an output folder")
+    return path

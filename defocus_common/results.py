@@ -4,7 +4,9 @@ this order, fetched by the client. Torch-free, so the servicer and the agent nee
 
 from __future__ import annotations
 
+import json
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +33,46 @@ def is_result_name(name: str) -> bool:
     return bool(_NAME.fullmatch(name))
 
 
+@dataclass(frozen=True)
+class ResultSummary:
+    """What a finished solve says of itself, the same wherever it is read: solve.json and metrics.json of a
+    result folder, the service's ``ResultMetadata``, the two CLIs' output.
+
+    ``alpha_m``/``beta_m`` are the affine depth scale and shift in metres (None without a prior that has
+    them); ``metrics`` is metrics.json's content (None when the scene could not be scored); ``timings`` are
+    seconds by stage; ``notes`` say, in words, how the depth was reached.
+    """
+
+    iterations_run: int
+    final_loss: float
+    alpha_m: float | None = None
+    beta_m: float | None = None
+    notes: tuple[str, ...] = ()
+    timings: dict[str, float] = field(default_factory=dict)
+    metrics: dict[str, Any] | None = None
+
+    @classmethod
+    def from_folder(cls, folder: Path) -> ResultSummary:
+        """Read a result folder's solve.json (and metrics.json where it was scored)."""
+        solve = json.loads((folder / "solve.json").read_text(encoding="utf-8"))
+        metrics_file = folder / "metrics.json"
+        metrics = json.loads(metrics_file.read_text(encoding="utf-8")) if metrics_file.exists() else None
+        return cls(
+            iterations_run=solve["iterations_run"], final_loss=solve["final_loss"], alpha_m=solve["alpha"],
+            beta_m=solve["beta"], notes=tuple(solve.get("notes", ())), timings=solve["timings"], metrics=metrics,
+        )  # fmt: skip
+
+    def to_json(self) -> dict[str, Any]:
+        """The CLIs' ``--json`` fields."""
+        return {"iterations_run": self.iterations_run, "final_loss": self.final_loss, "alpha_m": self.alpha_m,
+                "beta_m": self.beta_m, "metrics": self.metrics, "notes": list(self.notes),
+                "timings": self.timings}  # fmt: skip
+
+    def scale_words(self) -> str:
+        """``alpha … m, beta … m``, or empty without a scale."""
+        return "" if self.alpha_m is None else f"alpha {self.alpha_m:.4f} m, beta {self.beta_m:.4f} m"
+
+
 def _scores(doc: dict[str, Any]) -> str:
     return f"AbsRel {doc['abs_rel']:.3f}, RMSE {doc['rmse_m']:.3f} m, δ1 {doc['delta1']:.3f}"
 
@@ -52,3 +94,15 @@ def print_scores(metrics: dict[str, Any]) -> None:
     print("\n".join(terminal_safe(line) for line in lines))
     for warning in warnings:
         warn(warning)
+
+
+def print_summary(summary: ResultSummary) -> None:
+    """The lines both CLIs end a solve with: the scale (stdout), each note (stderr), the scores."""
+    from defocus_common.cli_args import warn
+
+    if summary.alpha_m is not None:
+        print(summary.scale_words())
+    for note in summary.notes:
+        warn(note, "note")
+    if summary.metrics is not None:
+        print_scores(summary.metrics)

@@ -430,6 +430,19 @@ def reference_name(info: SceneInfo) -> str:
     return recorded.strip()[:80] if isinstance(recorded, str) and recorded.strip() else "RealSense"
 
 
+def scene_folder(path: Path) -> Path:
+    """A scene folder as the user named it, or a one-line error saying what they named instead."""
+    if path.is_file():
+        if path.name == "scene.json":
+            raise InputError(f"{path}: pass the scene's folder, {path.parent}, not its scene.json")
+        raise InputError(f"{path}: is a file; pass the scene folder (the one holding scene.json)")
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such folder")
+    if not (path / "scene.json").is_file():
+        raise InputError(f"{path}: holds no scene.json; not a scene folder")
+    return path
+
+
 def read_scene(directory: str | os.PathLike[str], *, mmap: bool = False, values: bool = True) -> Scene:
     """Read and validate a scene directory. Raises :class:`SceneError` naming the first problem found.
 

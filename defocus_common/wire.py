@@ -7,6 +7,7 @@ their raw row-major bytes (explicit dtype with byte order), zstd-compressed, one
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -20,6 +21,7 @@ from google.protobuf.message import DecodeError
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.errors import InputError
 from defocus_common.ids import shown
+from defocus_common.results import ResultSummary
 from defocus_common.solve_options import EVAL_RANGE_M, SolveOptions, SolveRequest
 
 ARRAY_DTYPES = ("<f4",)
@@ -252,3 +254,29 @@ def request_from_json(doc: dict[str, Any], marigold: str | None = None) -> Solve
     except json_format.ParseError as error:
         raise WireError(f"options: {error}") from None
     return request_from_proto(message, marigold)
+
+
+def summary_to_proto(summary: ResultSummary) -> pb.ResultMetadata:
+    message = pb.ResultMetadata(
+        final_loss=summary.final_loss, iterations_run=summary.iterations_run,
+        timings_json=json.dumps(summary.timings), notes=summary.notes,
+        metrics_json=json.dumps(summary.metrics) if summary.metrics is not None else "",
+    )  # fmt: skip
+    if summary.alpha_m is not None:
+        message.alpha, message.beta = summary.alpha_m, summary.beta_m
+    return message
+
+
+def summary_from_proto(message: pb.ResultMetadata) -> ResultSummary:
+    """The server's ResultMetadata; its JSON fields are the server's, so bad JSON is a :class:`WireError`."""
+    try:
+        metrics = json.loads(message.metrics_json) if message.metrics_json else None
+        timings = json.loads(message.timings_json) if message.timings_json else {}
+    except ValueError as error:
+        raise WireError(f"ResultMetadata: metrics_json/timings_json is not JSON ({error})") from None
+    return ResultSummary(
+        iterations_run=message.iterations_run, final_loss=message.final_loss,
+        alpha_m=message.alpha if message.HasField("alpha") else None,
+        beta_m=message.beta if message.HasField("beta") else None,
+        notes=tuple(message.notes), timings=timings, metrics=metrics,
+    )  # fmt: skip

@@ -201,8 +201,8 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 
 def _run_solve(args: argparse.Namespace) -> int:
-    from defocus_common.results import print_scores
-    from depth_server.results import metrics_doc, solve_scene_dir
+    from defocus_common.results import print_summary
+    from depth_server.results import result_summary, solve_scene_dir
 
     request = solve_request_from_args(args)
     bars = Bars()
@@ -218,12 +218,10 @@ def _run_solve(args: argparse.Namespace) -> int:
         solved = solve_scene_dir(args.scene, args.out, request, device=args.device, progress=progress)
     finally:
         bars.close()
-    result = solved.result
+    result, summary = solved.result, result_summary(solved)
     if args.json:
-        doc = {"out": str(args.out), "iterations_run": result.iterations_run, "final_loss": result.final_loss,
-               "alpha_m": result.alpha, "beta_m": result.beta, "frames": [f.f_number for f in solved.frames],
-               "metrics": metrics_doc(solved), "unscored_reason": solved.unscored_reason,
-               "notes": result.notes, "timings": result.timings}  # fmt: skip
+        doc = {"out": str(args.out), **summary.to_json(), "frames": [f.f_number for f in solved.frames],
+               "unscored_reason": solved.unscored_reason}  # fmt: skip
         print(json.dumps(doc, indent=2, default=float))
         return 0
     volume = result.prior.get("cost_volume")
@@ -240,14 +238,8 @@ def _run_solve(args: argparse.Namespace) -> int:
         f"depth {result.depth_m.min():.3f}–{result.depth_m.max():.3f} m; frames "
         + ", ".join(f"f/{f.f_number:g}" for f in solved.frames)
     )
-    if result.alpha is not None:
-        print(f"alpha {result.alpha:.4f} m, beta {result.beta:.4f} m")
-    for note in result.notes:
-        cli_args.warn(note, "note")
-    doc = metrics_doc(solved)
-    if doc is not None:
-        print_scores(doc)
-    elif solved.unscored_reason:
+    print_summary(summary)
+    if summary.metrics is None and solved.unscored_reason:
         print(f"no metrics: {solved.unscored_reason}")
     print(f"wrote {args.out}/")
     return 0

@@ -12,7 +12,7 @@ import numpy as np
 
 from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite
-from defocus_common.results import RESULT_FILES
+from defocus_common.results import RESULT_FILES, ResultSummary
 from defocus_common.scene import Scene, read_scene
 from defocus_common.solve_options import SolveRequest
 from depth_server.export import dslr_camera, write_ply
@@ -63,6 +63,15 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
         "timings": {**result.timings, "writing_s": time.perf_counter() - started},
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
+
+
+def result_summary(solved: SceneSolve) -> ResultSummary:
+    """The solve's summary, as solve.json and metrics.json will say it."""
+    result = solved.result
+    return ResultSummary(
+        iterations_run=result.iterations_run, final_loss=result.final_loss, alpha_m=result.alpha,
+        beta_m=result.beta, notes=tuple(result.notes), timings=dict(result.timings), metrics=metrics_doc(solved),
+    )  # fmt: skip
 
 
 def metrics_doc(solved: SceneSolve) -> dict[str, Any] | None:

@@ -72,6 +72,8 @@ def test_files_arrive_whole_after_a_cut_stream_is_retried(tmp_path):
         (lambda: [META, *_file("../escape", b"x")], "result file name '../escape' refused"),
         (lambda: [META, *_file(".hidden", b"x")], "result file name '.hidden' refused"),
         (lambda: [META, _chunk("depth.npy", b"x")], "outside its file"),
+        (lambda: _file("depth.npy", b"x"), "without its metadata"),
+        (lambda: [pb.ResultChunk(metadata=pb.ResultMetadata(metrics_json="{")), *_file("depth.npy", b"x")], "JSON"),
     ],
 )  # fmt: skip
 def test_damaged_or_hostile_results_leave_nothing(tmp_path, stream, message):
@@ -88,3 +90,42 @@ def test_an_earlier_result_is_never_overwritten(tmp_path):
         client.result("a" * 32, tmp_path / "out")
     assert (tmp_path / "out" / "report.html").read_text() == "mine"
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["report.html"]
+
+
+def test_a_result_folders_summary_travels_the_wire_unchanged(tmp_path):
+    """solve.json + metrics.json → ResultMetadata → the client's summary: the same values, None where unset."""
+    import json
+
+    from defocus_common.results import ResultSummary
+    from defocus_common.wire import summary_from_proto, summary_to_proto
+
+    metrics = {"abs_rel": 0.034, "rmse_m": 0.28, "delta1": 0.97, "valid_pixels": 1200, "view": "DSLR"}
+    solve = {"iterations_run": 7, "final_loss": 1.5e-3, "alpha": 0.8, "beta": 0.1, "notes": ["a PSF clamped"],
+             "timings": {"total_s": 2.5}}  # fmt: skip
+    (tmp_path / "solve.json").write_text(json.dumps(solve))
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    summary = ResultSummary.from_folder(tmp_path)
+    assert summary == ResultSummary(7, 1.5e-3, 0.8, 0.1, ("a PSF clamped",), {"total_s": 2.5}, metrics)
+    assert summary_from_proto(summary_to_proto(summary)) == summary
+    (tmp_path / "metrics.json").unlink()
+    (tmp_path / "solve.json").write_text(json.dumps({**solve, "alpha": None, "beta": None}))
+    unscored = ResultSummary.from_folder(tmp_path)
+    assert unscored.metrics is None and unscored.alpha_m is None and unscored.scale_words() == ""
+    assert summary_from_proto(summary_to_proto(unscored)) == unscored
+
+
+def test_job_statuses_and_events_read_from_the_wire():
+    from capture_agent.job_status import JobEvent, JobState, JobStatus
+
+    message = pb.JobStatus(job_id="a" * 32, scene_id="s-1", state=pb.JOB_STATE_RUNNING, attempts=2, stage="iterations",
+                           step=3, steps=9, worker="w0")  # fmt: skip
+    status = JobStatus.from_proto(message)
+    assert status.state is JobState.RUNNING and status.state == pb.JOB_STATE_RUNNING and not status.state.ended
+    assert status.to_json()["state"] == "running" and (status.step, status.steps, status.attempts) == (3, 9, 2)
+    assert "running   iterations 3/9" in status.line() and "on w0" in status.line()
+    assert JobStatus.from_proto(pb.JobStatus(state=99)).state is JobState.UNSPECIFIED  # a newer server's state
+    bare = JobEvent.from_proto(pb.JobEvent(status=message))
+    assert bare.progress is None
+    event = JobEvent.from_proto(pb.JobEvent(status=message, progress=pb.Progress(iteration=3, iterations=9, loss=0.5)))
+    assert (event.progress.iteration, event.progress.loss, event.progress.alpha) == (3, 0.5, None)
+    assert all(JobState(s).ended == (s in (3, 4, 5)) for s in range(6))

@@ -14,7 +14,7 @@ def test_demo_runs_the_whole_workflow(tmp_path):
     assert len(done) == 1 and (done[0] / "upload.json").is_file()
     for name in ("report.html", "points.ply", "depth.npy", "depth_mm.png", "metrics.json", "report_depth.png"):
         assert (run.result / name).is_file(), name
-    metrics = json.loads(run.metrics_json)
+    metrics = run.summary.metrics
     assert metrics["view"] == "realsense" and metrics["valid_pixels"] > 1000
     solve = json.loads((run.result / "solve.json").read_text())
     assert [f["f_number"] for f in solve["frames"]] == [8.0, 4.0]

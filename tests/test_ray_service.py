@@ -66,7 +66,7 @@ def test_front_restart_runs_the_job_once_more_and_ray_stops_with_it(tmp_path, sc
     with DepthClient(first.target) as client:
         job = client.submit(client.upload(scene_dir), refined(300))
         for event in client.watch(job):
-            if event.progress.stage == "iterations" and event.progress.iteration >= 3:
+            if event.progress is not None and event.progress.stage == "iterations" and event.progress.iteration >= 3:
                 break
     ray_processes.track(first.proc.pid)  # the front, its driver, the Ray instance and its workers
     assert any("raylet" in line for line in ray_processes.left()), ray_processes.left()
@@ -140,7 +140,11 @@ def test_a_wrong_token_is_one_error_and_a_cluster_lost_while_the_front_runs_come
             assert [e.status.state for e in client.watch(done)][-1] == pb.JOB_STATE_FINISHED
             running = client.submit(scene, refined(150))
             for event in client.watch(running):
-                if event.progress.stage == "iterations" and event.progress.iteration >= 3:
+                if (
+                    event.progress is not None
+                    and event.progress.stage == "iterations"
+                    and event.progress.iteration >= 3
+                ):
                     break
             head.crash()
             wait_until(lambda: client.status(running).state == pb.JOB_STATE_QUEUED, 30, "the job back in the queue")

@@ -74,7 +74,7 @@ def test_solve_through_the_service_equals_the_offline_solve(server, scene_dir, t
         assert sent > 0
         assert client.upload(scene_dir) == "synthetic-1"  # held already: acknowledged, nothing re-sent
         assert client.bytes_sent == sent
-    stages = [(e.progress.stage, e.progress.iteration, e.progress.iterations) for e in events if e.HasField("progress")]
+    stages = [(e.progress.stage, e.progress.iteration, e.progress.iterations) for e in events if e.progress is not None]
     volume = [s for s in stages if s[0] == "cost volume"]
     n = volume[-1][2]
     assert volume == [("cost volume", k, n) for k in range(1, n + 1)]  # every hypothesis, then the iterations
@@ -99,8 +99,8 @@ def test_a_job_of_the_weight_free_depth_counts_the_iterations_it_will_run(server
         job = client.submit(client.upload(scene_dir), SolveRequest())
         events = list(client.watch(job))
     assert {e.status.iterations for e in events} == {0}
-    assert {e.progress.stage for e in events if e.HasField("progress")} == {"cost volume"}
-    assert not any(e.progress.HasField("loss") for e in events)
+    assert {e.progress.stage for e in events if e.progress is not None} == {"cost volume"}
+    assert all(e.progress.loss is None for e in events if e.progress is not None)
 
 
 def test_bad_uploads_get_precise_codes_and_the_server_keeps_serving(server, stub, scene_dir):
@@ -254,7 +254,7 @@ def test_job_survives_a_killed_server_and_client_waits_for_a_late_one(tmp_path, 
             refined(400),
         )
         for event in client.watch(job):
-            if event.progress.stage == "iterations" and event.progress.iteration >= 3:
+            if event.progress is not None and event.progress.stage == "iterations" and event.progress.iteration >= 3:
                 break
     first.kill(signal.SIGKILL)
     record = json.loads((tmp_path / "data" / "jobs" / f"{job}.json").read_text())
@@ -286,7 +286,7 @@ def test_sigterm_stops_gracefully_and_the_job_resumes(tmp_path, scene_dir):
             refined(400),
         )
         for event in client.watch(job):
-            if event.progress.stage == "iterations" and event.progress.iteration >= 2:
+            if event.progress is not None and event.progress.stage == "iterations" and event.progress.iteration >= 2:
                 break
     assert server.kill(signal.SIGTERM) == 0
     record = json.loads((tmp_path / "data" / "jobs" / f"{job}.json").read_text())

@@ -49,7 +49,11 @@ def two_rigs(tmp_path_factory):
 
 def _running(client: DepthClient, job_id: str, iteration: int = 1) -> None:
     for event in client.watch(job_id):
-        if event.progress.stage == "iterations" and event.progress.iteration >= iteration:
+        if (
+            event.progress is not None
+            and event.progress.stage == "iterations"
+            and event.progress.iteration >= iteration
+        ):
             return
     raise AssertionError(f"job {job_id} ended before iteration {iteration}")
 
@@ -614,7 +618,11 @@ def test_a_server_frozen_mid_call_fails_uploads_and_watches_in_bounded_time(tmp_
             try:
                 with pytest.raises(DepthServiceError) as info:
                     for event in client.watch(job):
-                        if event.progress.stage == "iterations" and event.progress.iteration >= 2:
+                        if (
+                            event.progress is not None
+                            and event.progress.stage == "iterations"
+                            and event.progress.iteration >= 2
+                        ):
                             freeze()
                 assert info.value.code == grpc.StatusCode.UNAVAILABLE, info.value
                 assert time.monotonic() - frozen_at[0] < 10

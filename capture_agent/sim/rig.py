@@ -3,12 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
 
 from capture_agent.capture import CaptureSettings
-from capture_agent.rig import BracketConfig
-from capture_agent.sim.camera import SimulatedCamera
+from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS
+from capture_agent.rig import BracketConfig, Rig
+from capture_agent.sim.camera import SimulatedCamera, check_bracket
 from capture_agent.sim.realsense import RealSensePose, SimulatedRealSense, default_pose
-from capture_agent.sim.scene import SimScene
+from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_frame_size, sample_sim_scene
+from defocus_common.errors import InputError
 
 
 def simulated_rig(
@@ -54,3 +59,88 @@ def simulated_rig(
         calibration=calibration,
     )
     return camera, depth, settings
+
+
+def simulated_rig_for(
+    rig: Rig, say: Callable[[str], None] = print
+) -> tuple[SimulatedCamera, SimulatedRealSense | None, CaptureSettings]:
+    """The simulated rig with rig.toml's lens, bracket and RealSense, looking at the shipped RGB-D frame
+    (``capture --simulate``); a working resolution larger than the frame is said and left out."""
+    resolution = rig.bracket.working_resolution
+    native = sample_frame_size()
+    if resolution is not None and (resolution[0] > native[0] or resolution[1] > native[1]):
+        say(f"note: the simulated rig's frame is {native[0]}×{native[1]}; capturing at that instead of "
+            f"bracket.working_resolution {resolution[0]}×{resolution[1]}")  # fmt: skip
+        resolution = None
+    scene = sample_sim_scene(resolution)
+    # The simulated sensor has twice the frame's pixels per axis: rig.toml's pitch is the sensor's, so the
+    # frame's CoCs in pixels are those of the rig at half its sensor's resolution.
+    camera, depth, settings = simulated_rig(
+        scene, rig.focal_length_m, rig.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
+        realsense_frames=rig.realsense_frames, pixel_pitch_m=2.0 * rig.sensor_pixel_pitch_m,
+    )  # fmt: skip
+    if rig.calibration_file is not None:  # the rig's own file wins over the simulator's exact one
+        settings = dataclasses.replace(settings, calibration=rig.calibration())
+    return camera, depth, settings
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """What ``capture-agent simulate`` is asked for. ``color``/``depth`` an RGB-D pair (None: the shipped TUM
+    frame) with the colour image's pinhole ``fx``…``cy`` in pixels (``fy`` default ``fx``, centre default the
+    image's); ``resolution`` (width, height); the lens in metres; the bracket's ``f_numbers`` (the largest the
+    AIF) at ``iso``, ``base_exposure_s`` at the largest; the RealSense at ``realsense_at`` (metres, DSLR axes)
+    rotated by ``realsense_rotation_deg`` (a rotation vector), or in the DSLR's own view, or left out."""
+
+    focal_length_m: float
+    focus_m: float
+    f_numbers: Sequence[float]
+    color: Path | None = None
+    depth: Path | None = None
+    depth_scale: float | None = None
+    max_megapixels: float = DEFAULT_MAX_MEGAPIXELS
+    fx: float | None = None
+    fy: float | None = None
+    cx: float | None = None
+    cy: float | None = None
+    resolution: tuple[int, int] | None = None
+    iso: float = 100.0
+    base_exposure_s: float = 0.25
+    pixel_pitch_m: float | None = None
+    realsense: bool = True
+    realsense_at: Sequence[float] = (0.03, -0.07, 0.0)
+    realsense_rotation_deg: Sequence[float] = (1.0, -1.5, 0.5)
+    realsense_in_dslr_view: bool = False
+    seed: int = 0
+
+
+def simulation_rig(
+    sim: Simulation,
+) -> tuple[SimulatedCamera, SimulatedRealSense | None, CaptureSettings, list[str]]:
+    """The simulated rig :class:`Simulation` asks for, and the notes a person should read (a crop, say)."""
+    if (sim.color is None) != (sim.depth is None):
+        raise InputError("--color and --depth go together (leave both out for the shipped TUM frame)")
+    notes = []
+    if sim.color is None:
+        scene = sample_sim_scene(sim.resolution)
+    else:
+        if sim.fx is None:
+            raise InputError("--fx (focal length of the colour image in pixels) is required with --color")
+        rgb, depth_m = load_rgbd(sim.color, sim.depth, sim.depth_scale, sim.max_megapixels)
+        scene = make_sim_scene(rgb, depth_m, sim.fx, sim.fy, sim.cx, sim.cy, sim.resolution)
+        h, w = rgb.shape[:2] if sim.resolution is None else sim.resolution[::-1]
+        if scene.size != (w, h):
+            notes.append(
+                f"the image is {w}×{h}; cropped to {scene.size[0]}×{scene.size[1]} (the Bayer mosaic needs even "
+                "sizes): ground truth from the uncropped depth no longer lines up on the last row/column"
+            )
+    check_bracket(sim.f_numbers, "--f-numbers")
+    bracket = BracketConfig(sim.iso, tuple(sim.f_numbers), max(sim.f_numbers), sim.base_exposure_s, None)
+    if len(sim.realsense_at) != 3 or len(sim.realsense_rotation_deg) != 3:
+        raise InputError("--realsense-at and --realsense-rotation-deg take three numbers each")
+    pose = RealSensePose.mounted(sim.realsense_at, sim.realsense_rotation_deg, default_pose(scene).intrinsics)
+    camera, depth, settings = simulated_rig(
+        scene, sim.focal_length_m, sim.focus_m, bracket, realsense=sim.realsense, realsense_pose=pose,
+        realsense_in_dslr_view=sim.realsense_in_dslr_view, seed=sim.seed, pixel_pitch_m=sim.pixel_pitch_m,
+    )  # fmt: skip
+    return camera, depth, settings, notes

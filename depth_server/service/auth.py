@@ -9,7 +9,7 @@ from pathlib import Path
 import grpc
 
 from defocus_common.errors import InputError
-from defocus_common.ids import IdError, RigName
+from defocus_common.ids import TOKEN_MIN_CHARS, IdError, RigName
 
 ANONYMOUS_RIG = "default"
 OPEN_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
@@ -23,8 +23,8 @@ def load_tokens(path: Path) -> dict[str, str]:
         if not line or line.startswith("#"):
             continue
         parts = line.split()
-        if len(parts) != 2 or len(parts[1]) < 16:
-            raise InputError(f"{path}:{number}: expected 'RIG TOKEN' (a token of ≥ 16 characters)")
+        if len(parts) != 2 or len(parts[1]) < TOKEN_MIN_CHARS:
+            raise InputError(f"{path}:{number}: expected 'RIG TOKEN' (a token of ≥ {TOKEN_MIN_CHARS} characters)")
         try:
             RigName(parts[0], "the rig")
         except IdError as error:

@@ -6,7 +6,6 @@ import asyncio
 import functools
 import hashlib
 import inspect
-import json
 import logging
 import time
 import uuid
@@ -20,8 +19,8 @@ from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.errors import InputError
 from defocus_common.ids import RigName, SceneId
-from defocus_common.results import result_paths
-from defocus_common.wire import CHUNK_BYTES, Manifest, request_from_proto
+from defocus_common.results import ResultSummary, result_paths
+from defocus_common.wire import CHUNK_BYTES, Manifest, request_from_proto, summary_to_proto
 from depth_server.service import errors
 from depth_server.service.auth import Authenticator
 from depth_server.service.errors import redact
@@ -177,21 +176,6 @@ def event_message(event: JobEvent) -> pb.JobEvent:
     return message
 
 
-def _metadata(folder: Path) -> pb.ResultMetadata:
-    solve = json.loads((folder / "solve.json").read_text())
-    metadata = pb.ResultMetadata(
-        final_loss=solve["final_loss"],
-        iterations_run=solve["iterations_run"],
-        timings_json=json.dumps(solve["timings"]),
-        notes=solve.get("notes", []),
-    )
-    if solve["alpha"] is not None:
-        metadata.alpha, metadata.beta = solve["alpha"], solve["beta"]
-    if (folder / "metrics.json").exists():
-        metadata.metrics_json = (folder / "metrics.json").read_text()
-    return metadata
-
-
 def _result_file(path: Path) -> list[pb.ResultChunk]:
     data = path.read_bytes()
     header = pb.ResultFile(name=path.name, byte_length=len(data), sha256=hashlib.sha256(data).hexdigest())
@@ -286,7 +270,8 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
             detail = f": {record.error}" if record.error else ""
             raise errors.FailedPrecondition(f"job {record.job_id} is {record.state}, not finished{detail}")
         folder = self.jobs.result_dir(record.job_id)
-        yield pb.ResultChunk(metadata=await asyncio.to_thread(_metadata, folder))
+        summary = await asyncio.to_thread(ResultSummary.from_folder, folder)
+        yield pb.ResultChunk(metadata=summary_to_proto(summary))
         for path in await asyncio.to_thread(result_paths, folder):
             for chunk in await asyncio.to_thread(_result_file, path):
                 yield chunk
