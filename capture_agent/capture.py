@@ -31,6 +31,7 @@ from capture_agent.frames import (
 from capture_agent.realsense import DepthCamera, DepthCapture, capture_depth
 from capture_agent.rig import BracketConfig, Rig
 from capture_agent.spool import Spool
+from defocus_common.calibration import RigCalibration
 from defocus_common.files import write_atomic
 
 SATURATED_LIMIT = 0.005
@@ -51,7 +52,7 @@ class CaptureSettings:
     sensor_pixel_pitch_m: float
     realsense_frames: int = 60
     realsense_filters: tuple[str, ...] = ()
-    calibration: dict[str, Any] | None = None
+    calibration: RigCalibration | None = None
 
     def scene_settings(self) -> SceneSettings:
         return SceneSettings(

@@ -21,6 +21,7 @@ from capture_agent.exif import RawFileError, ShotExif
 from capture_agent.images import decode_image, read_image_header
 from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS, LinearFrame, RawHeader, decode_raw, read_header
 from capture_agent.realsense import DepthCapture
+from defocus_common.calibration import RigCalibration
 from defocus_common.energy import energy_factor, energy_normalise
 from defocus_common.errors import InputError
 from defocus_common.files import write_atomic
@@ -114,7 +115,7 @@ class SceneSettings:
     focus_distance_m: float | None
     sensor_pixel_pitch_m: float | None
     working_resolution: tuple[int, int] | None
-    calibration: dict[str, Any] | None
+    calibration: RigCalibration | None
     source: str
     radiometry: str = "raw"
     over_exif: bool = False

@@ -87,7 +87,7 @@ def import_options(
     ``calibration_file`` (rig-calib's rig.json), else the rig's. ``over_exif``: the focus, f-numbers, exposures
     and ISO given win over the files' EXIF (recorded as such) instead of filling its gaps."""
     if calibration_file is not None:
-        calibration = read_calibration(calibration_file).doc
+        calibration = read_calibration(calibration_file)
     else:
         calibration = rig.calibration() if rig is not None else None
 

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from capture_agent.realsense import DEFAULT_FRAMES, FILTERS
-from defocus_common.calibration import CalibrationError, read_calibration
+from defocus_common.calibration import CalibrationError, RigCalibration, read_calibration
 from defocus_common.documents import parse_toml, read_text
 from defocus_common.errors import InputError
 
@@ -79,13 +79,13 @@ class Rig:
     server_target: str | None
     token_file: Path | None
 
-    def calibration(self) -> dict[str, Any] | None:
-        """The rig calibration document, validated (``defocus_common.calibration``) and copied into every
-        scene; None when the rig names none."""
+    def calibration(self) -> RigCalibration | None:
+        """The rig calibration, read and validated (``defocus_common.calibration``), copied into every scene;
+        None when the rig names none."""
         if self.calibration_file is None:
             return None
         try:
-            return read_calibration(self.calibration_file).doc
+            return read_calibration(self.calibration_file)
         except CalibrationError as error:
             raise RigFileError(f"rig.toml: calibration.file: {error}") from None
 

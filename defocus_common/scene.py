@@ -22,7 +22,7 @@ Layout (schema 2; schema-1 scenes still read)::
   frame. In view ``"realsense"`` both are required: a scene never falls back silently to no distortion
   and an identity pose. Schema 1 kept them in ``capture.realsense`` (``depth_intrinsics``,
   ``depth_to_color``), where the reader still finds them.
-- ``calibration`` (optional): the rig calibration object, or null
+- ``calibration`` (optional): the rig calibration object (:mod:`defocus_common.calibration`), or null
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ from typing import Any
 
 import numpy as np
 
-from defocus_common.camera import rotation_problem
+from defocus_common.calibration import CalibrationError, RigCalibration, parse_calibration
+from defocus_common.camera import PinholeCamera, RigidTransform, rotation_problem
 from defocus_common.documents import read_json
 from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite, write_atomic
@@ -99,6 +100,22 @@ class RealSenseInfo:
     distortion: dict[str, Any] = field(default_factory=lambda: dict(NO_DISTORTION))
     depth_to_color: dict[str, Any] | None = None
 
+    def camera(self, size: tuple[int, int]) -> PinholeCamera:
+        """The depth camera of a depth map of ``size`` (w, h). OpenCV's model is Brown–Conrady: the coefficients
+        of the SDK's other models are not applied (the D4xx depth streams report zeros)."""
+        i = self.intrinsics
+        brown = self.distortion["model"] == "brown_conrady"
+        return PinholeCamera.from_intrinsics(
+            i["fx"], i["fy"], i["cx"], i["cy"], size, self.distortion["coeffs"] if brown else None
+        )
+
+    def color_from_depth(self) -> RigidTransform:
+        """X_color = R · X_depth + t (identity where the depth is in the colour camera's frame)."""
+        if self.depth_to_color is None:
+            return RigidTransform.identity()
+        pose = self.depth_to_color
+        return RigidTransform(np.asarray(pose["rotation"], np.float64), np.asarray(pose["translation_m"], np.float64))
+
 
 @dataclass(frozen=True)
 class SceneInfo:
@@ -110,7 +127,7 @@ class SceneInfo:
     lens: LensInfo
     frames: tuple[FrameInfo, ...]
     realsense: RealSenseInfo | None = None
-    calibration: dict[str, Any] | None = None
+    calibration: RigCalibration | None = None
     schema: int = SCHEMA_VERSION
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -132,7 +149,7 @@ class SceneInfo:
             lens=vars(self.lens).copy(),
             frames=[vars(f).copy() for f in self.frames],
             realsense=None if self.realsense is None else json.loads(json.dumps(vars(self.realsense))),
-            calibration=self.calibration,
+            calibration=None if self.calibration is None else self.calibration.doc,
         )
         return doc
 
@@ -338,7 +355,10 @@ def parse_scene_info(doc: Any) -> SceneInfo:
             raise SceneError(f"scene.json: realsense.file {realsense.file!r} is also a frame's file")
     calibration = doc.get("calibration")
     if calibration is not None:
-        calibration = _object(calibration, "calibration")
+        try:
+            calibration = parse_calibration(_object(calibration, "calibration"))
+        except CalibrationError as error:
+            raise SceneError(f"scene.json: {error}") from None
     known = {"schema", "id", "name", "captured_at", "lens", "frames", "realsense", "calibration"}
     return SceneInfo(
         id=scene_id,

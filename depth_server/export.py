@@ -6,7 +6,6 @@ from pathlib import Path
 
 import numpy as np
 
-from defocus_common.calibration import parse_calibration
 from defocus_common.camera import PinholeCamera
 from defocus_common.errors import InputError
 from defocus_common.sample import linear_to_srgb8
@@ -17,7 +16,7 @@ def dslr_camera(info: SceneInfo, size: tuple[int, int]) -> PinholeCamera:
     """The DSLR at the working resolution: from the rig calibration where the scene has one, else the thin
     lens's pinhole (fx = fy = f / s, principal point at the centre, no distortion)."""
     if info.calibration is not None:
-        return parse_calibration(info.calibration).dslr.scaled_to(size)
+        return info.calibration.dslr.scaled_to(size)
     f = info.lens.focal_length_m / info.lens.pixel_pitch_m
     w, h = size
     return PinholeCamera.from_intrinsics(f, f, (w - 1) / 2.0, (h - 1) / 2.0, size)

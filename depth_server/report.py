@@ -172,7 +172,6 @@ def close_cracks(depth_m: np.ndarray, footprint_px: float) -> np.ndarray:
 
 def realsense_panel(scene: Scene, size_hw: tuple[int, int]) -> RealSensePanel | None:
     """The scene's RealSense depth in the DSLR view at ``size_hw`` (H, W), or None without RealSense depth."""
-    from defocus_common.calibration import parse_calibration
     from depth_server.evaluation.alignment import realsense_in_dslr, realsense_view
 
     info, rs = scene.info, scene.realsense_depth_m
@@ -183,7 +182,7 @@ def realsense_panel(scene: Scene, size_hw: tuple[int, int]) -> RealSensePanel | 
         return RealSensePanel(rs, rs, "registered to the AIF frame", True)
     if info.calibration is None:
         return RealSensePanel(rs, rs, "in its own view (no rig calibration)", False)
-    calibration = parse_calibration(info.calibration)
+    calibration = info.calibration
     view = realsense_view(info, calibration, rs.shape)
     raw = realsense_in_dslr(rs, calibration, view, (w, h))
     footprint = calibration.dslr.scaled_to((w, h)).K[0, 0] / view.camera.K[0, 0]

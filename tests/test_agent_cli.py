@@ -35,10 +35,10 @@ def test_simulate_the_shipped_frame(tmp_path, capsys):
     assert scene.aif_image.shape == (120, 160, 3) and [f.f_number for f in scene.info.frames] == [22.0, 8.0, 4.0]
     # the simulated RealSense sits on the hot shoe; the scene carries the exact rig calibration
     assert scene.info.realsense.view == "realsense" and scene.realsense_depth_m.shape == (120, 160)
-    pose = scene.info.calibration["realsense_from_dslr"]
+    pose = scene.info.calibration.doc["realsense_from_dslr"]
     centre = -np.asarray(pose["R"]).T @ np.asarray(pose["t"])
     np.testing.assert_allclose(centre, [0.03, -0.07, 0.0], atol=1e-12)
-    assert scene.info.calibration["dslr"]["size"] == [320, 240]
+    assert scene.info.calibration.doc["dslr"]["size"] == [320, 240]
     # pixel pitch from f / fx: TUM's fx = 525 px at 640 wide, a quarter at 160
     assert scene.info.lens.pixel_pitch_m == pytest.approx(0.05 / (525.0 / 4), rel=1e-6)
     assert main(["simulate", "-o", str(tmp_path / "s")]) == 2

@@ -269,7 +269,7 @@ def test_every_damaged_rig_file_calibration_and_scene_json_is_refused_in_one_lin
     scene_dir = tmp_path / "scene"
     assert main(["simulate", "-o", str(scene_dir), "--resolution", "64x48", "--f-numbers", "22,8"]) == 0
     scene_json = (scene_dir / "scene.json").read_bytes()
-    calibration = json.dumps(read_scene(scene_dir).info.calibration).encode()
+    calibration = json.dumps(read_scene(scene_dir).info.calibration.doc).encode()
     rig = EXAMPLE_RIG_TOML.encode()
     corpora = {
         "rig.toml": (text_damage(rig, b"a = " + b"[" * 100000), read_rig),

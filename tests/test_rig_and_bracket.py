@@ -60,7 +60,7 @@ def test_rig_file_round_trip(tmp_path):
         (0.03, -0.07, 0.0), (0.0, 0.0, 0.0), Intrinsics(64, 48, 50, 50, 31.5, 23.5)
     ).calibration(PinholeCamera(np.diag([100.0, 100.0, 1.0]), np.zeros(5), (128, 96)))
     (tmp_path / "rig.json").write_text(json.dumps(doc))
-    assert rig.calibration() == doc
+    assert rig.calibration().doc == doc
 
 
 @pytest.mark.parametrize(

@@ -78,6 +78,7 @@ def test_never_overwrites(tmp_path, scene):
         (lambda d: d["realsense"].update(view="side"), "realsense.view must be one of"),
         (lambda d: d["realsense"]["intrinsics"].pop("fx"), "realsense.intrinsics.fx is missing"),
         (lambda d: d.update(calibration=[1, 2]), "calibration must be an object"),
+        (lambda d: d.update(calibration={"version": 1}), "scene.json: calibration: dslr is missing"),
         (lambda d: d["realsense"].update(view="realsense") or d["realsense"].pop("distortion"),
          "realsense.distortion is missing \\(required when view is 'realsense'\\)"),
         (lambda d: d["realsense"].update(view="realsense") or d["realsense"].pop("depth_to_color"),

@@ -13,6 +13,7 @@ from capture_agent.rig import BracketConfig, Rig
 from capture_agent.sim.camera import SimulatedCamera, check_bracket
 from capture_agent.sim.realsense import RealSensePose, SimulatedRealSense, default_pose
 from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_frame_size, sample_sim_scene
+from defocus_common.calibration import parse_calibration
 from defocus_common.errors import InputError
 
 
@@ -49,7 +50,7 @@ def simulated_rig(
         if pose is not None:
             w, h = scene.size
             sensor = scene.camera.scaled_to((2 * w, 2 * h))
-            calibration = pose.calibration(sensor)
+            calibration = parse_calibration(pose.calibration(sensor))
     settings = CaptureSettings(
         bracket=dataclasses.replace(bracket, working_resolution=None),
         focal_length_m=focal_length_m,

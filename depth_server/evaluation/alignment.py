@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from defocus_common.calibration import RigCalibration, parse_calibration
+from defocus_common.calibration import RigCalibration
 from defocus_common.camera import PinholeCamera, RigidTransform
 from defocus_common.errors import InputError
 from defocus_common.reproject import pixel_rays, reproject_depth, zbuffer
@@ -31,23 +31,13 @@ class RealSenseView:
 
 def realsense_view(info: SceneInfo, calibration: RigCalibration, depth_shape: tuple[int, int]) -> RealSenseView:
     """The RealSense depth camera of ``info`` (intrinsics, distortion and depth → colour extrinsics from the
-    scene's validated RealSense section), posed by ``calibration``. OpenCV's model is Brown–Conrady: the
-    coefficients of other SDK models are not applied (the D4xx depth streams report zeros)."""
+    scene's validated RealSense section, :meth:`~defocus_common.scene.RealSenseInfo.camera`), posed by
+    ``calibration``."""
     if info.realsense is None:
         raise InputError("the scene carries no RealSense depth")
-    rs = info.realsense
-    brown = rs.distortion["model"] == "brown_conrady"
     h, w = depth_shape
-    camera = PinholeCamera.from_intrinsics(
-        rs.intrinsics["fx"], rs.intrinsics["fy"], rs.intrinsics["cx"], rs.intrinsics["cy"], (w, h),
-        rs.distortion["coeffs"] if brown else None,
-    )  # fmt: skip
-    depth_to_color = (
-        RigidTransform.identity()  # the depth is in the colour camera's frame
-        if rs.depth_to_color is None
-        else RigidTransform(np.asarray(rs.depth_to_color["rotation"]), np.asarray(rs.depth_to_color["translation_m"]))
-    )
-    return RealSenseView(camera, calibration.realsense_from_dslr.then(depth_to_color.inverse()))
+    camera = info.realsense.camera((w, h))
+    return RealSenseView(camera, calibration.realsense_from_dslr.then(info.realsense.color_from_depth().inverse()))
 
 
 def prediction_in_realsense(pred_m: np.ndarray, calibration: RigCalibration, view: RealSenseView) -> np.ndarray:
@@ -91,7 +81,7 @@ def align_for_metrics(pred_m: np.ndarray, info: SceneInfo, rs_depth_m: np.ndarra
         return AlignedDepth(np.asarray(pred_m), np.asarray(rs_depth_m), "aif")
     if info.calibration is None:
         return None
-    calibration = parse_calibration(info.calibration)
+    calibration = info.calibration
     view = realsense_view(info, calibration, np.shape(rs_depth_m))
     return AlignedDepth(
         prediction_in_realsense(pred_m, calibration, view), view.camera.undistort_depth(rs_depth_m), "realsense"
