@@ -36,7 +36,7 @@ from depth_server.cost_volume import (
 from depth_server.optics import coc_diameter_px, largest_coc_px, plan_window, render_trusted
 from depth_server.optics.coc import coc_ddepth_px_per_m
 from depth_server.optics.cross_residual import kernel_energy
-from depth_server.optics.psf import get_psf
+from depth_server.optics.psf import RadialPSF, get_psf
 from depth_server.prior.base import DepthPrior
 
 
@@ -155,10 +155,13 @@ def _border_mask(shape: tuple[int, int], border: int, device: torch.device) -> t
 
 
 def _auto_border(
-    mapping: AffineDepth | MetricDepth, frames: Sequence[BlurredFrame], options: SolveOptions, shape: tuple[int, int]
+    mapping: AffineDepth | MetricDepth,
+    frames: Sequence[BlurredFrame],
+    psf: RadialPSF,
+    options: SolveOptions,
+    shape: tuple[int, int],
 ) -> int:
     lo, hi = mapping.depth_range()
-    psf = get_psf(options.psf)
     worst = 0
     for frame in frames:
         ends = torch.tensor([max(lo, 1e-6), hi], dtype=torch.float64)
@@ -288,8 +291,10 @@ class ForwardModel:
         mask: torch.Tensor,
         options: SolveOptions,
         aif_lens: ThinLens | None = None,
+        psf: RadialPSF | None = None,
     ) -> None:
         self.aif, self.frames, self.mask, self.options, self.aif_lens = aif, frames, mask, options, aif_lens
+        self.psf = psf if psf is not None else get_psf(options.psf)
         self.normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
         self.lenses = [f.lens for f in frames] + ([aif_lens] if aif_lens is not None else [])
         self.largest_coc_px = 0.0
@@ -297,7 +302,7 @@ class ForwardModel:
 
     def clamp_note(self) -> list[str]:
         """One note if any render clamped the PSF to ``max_window``, else none."""
-        plan = plan_window(self.largest_coc_px, get_psf(self.options.psf), self.options.max_window)
+        plan = plan_window(self.largest_coc_px, self.psf, self.options.max_window)
         if not plan.clamped:
             return []
         return [
@@ -324,17 +329,17 @@ class ForwardModel:
         self.largest_coc_px = max(self.largest_coc_px, *max_cocs)
         if self.aif_lens is not None:
             aif_coc, top = max_cocs[-1], max(max_cocs)
-            aif_energy = kernel_energy(o.psf, coc_diameter_px(depth_m, self.aif_lens), top)
+            aif_energy = kernel_energy(self.psf, coc_diameter_px(depth_m, self.aif_lens), top)
         out = []
         for f, max_coc in zip(self.frames, frame_cocs, strict=True):
-            rendered = render_trusted(self.aif, depth_m, f.lens, psf=o.psf, max_window=o.max_window, max_coc_px=max_coc,
-                                      warn=False)  # fmt: skip
+            rendered = render_trusted(self.aif, depth_m, f.lens, psf=self.psf, max_window=o.max_window,
+                                      max_coc_px=max_coc, warn=False)  # fmt: skip
             if self.aif_lens is None:
                 out.append(rendered - f.image)
                 continue
-            seen = render_trusted(f.image, depth_m, self.aif_lens, psf=o.psf, max_window=o.max_window,
+            seen = render_trusted(f.image, depth_m, self.aif_lens, psf=self.psf, max_window=o.max_window,
                                   max_coc_px=aif_coc, warn=False)  # fmt: skip
-            noise = kernel_energy(o.psf, coc_diameter_px(depth_m, f.lens), top) + aif_energy
+            noise = kernel_energy(self.psf, coc_diameter_px(depth_m, f.lens), top) + aif_energy
             out.append((rendered - seen) / noise.sqrt())
         return out
 
@@ -449,8 +454,9 @@ def solve(
             fixed_relative = prior.relative_depth()
 
     shape = (aif.shape[-2], aif.shape[-1])
-    border = _auto_border(mapping, frames, options, shape) if options.border_px is None else options.border_px
-    model = ForwardModel(aif, frames, _border_mask(shape, border, device), options, modelled_aif)
+    psf = get_psf(options.psf)  # resolved once: every render and kernel below takes this one
+    border = _auto_border(mapping, frames, psf, options, shape) if options.border_px is None else options.border_px
+    model = ForwardModel(aif, frames, _border_mask(shape, border, device), options, modelled_aif, psf)
 
     setup_s = time.perf_counter() - start - cost_volume_s
     history: list[float] = []

@@ -61,6 +61,13 @@ def test_disc_second_moment_matches_gaussian_sigma():
     assert (kernel * ys**2).sum() == pytest.approx((c / 4) ** 2, rel=0.02)
 
 
+def test_the_options_offer_every_psf_and_only_those():
+    from defocus_common.solve_options import PSF_NAMES
+    from depth_server.optics.psf import PSFS
+
+    assert tuple(PSFS) == PSF_NAMES
+
+
 def test_get_psf_by_name_and_unknown():
     assert get_psf("disc").name == "disc" and get_psf("gaussian").name == "gaussian"
     psf = GaussianPSF(sigma_floor_px=0.3)

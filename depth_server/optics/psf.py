@@ -124,7 +124,9 @@ def grid_distances(radius_px: float) -> list[float]:
     return [math.sqrt(q) for q in sorted(squares) if q <= radius_px * radius_px]
 
 
-PSFS: dict[str, RadialPSF] = {"disc": DiscPSF(), "gaussian": GaussianPSF()}
+PSFS: dict[str, RadialPSF] = {psf.name: psf for psf in (DiscPSF(), GaussianPSF())}
+"""Every PSF by name; its keys are ``defocus_common.solve_options.PSF_NAMES`` (the torch-free list the options and
+the agent offer)."""
 
 
 def psf_kernels(psf: str | RadialPSF, coc_px: torch.Tensor, reach: int) -> tuple[torch.Tensor, torch.Tensor]:

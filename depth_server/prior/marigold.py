@@ -26,6 +26,8 @@ import torch
 from defocus_common.errors import InputError
 
 LAYOUT = ("model_index.json", "unet", "vae", "scheduler")
+DEFAULT_PROCESSING_RESOLUTION = 768
+"""The processing resolution of a checkpoint whose model_index.json names none (diffusers' Marigold default)."""
 WEIGHTS_HELP = (
     "Marigold-LCM weights are needed for --prior marigold-lcm: download them once on a machine with network "
     "access (`hf download prs-eth/marigold-depth-lcm-v1-0 --local-dir marigold-depth-lcm-v1-0`) "
@@ -127,7 +129,7 @@ def load_marigold(
         empty_text_embedding = _empty_text_embedding(name, {k: v for k, v in kwargs.items() if k != "torch_dtype"})
     for module in (unet, vae):
         module.requires_grad_(False).eval().to(device=device)
-    resolution = int(model_index.get("default_processing_resolution") or 768)
+    resolution = int(model_index.get("default_processing_resolution") or DEFAULT_PROCESSING_RESOLUTION)
     return MarigoldComponents(
         unet=unet,
         vae=vae,
