@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import html
 import json
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -18,6 +17,7 @@ import numpy as np
 
 from defocus_common.sample import linear_to_srgb8
 from defocus_common.scene import reference_name
+from depth_server.evaluation.realsense_panel import realsense_panel
 
 if TYPE_CHECKING:
     from defocus_common.scene import Scene
@@ -140,58 +140,6 @@ def robust_range(depth_m: np.ndarray) -> tuple[float, float]:
     return (lo, hi) if hi > lo else (lo, lo + 1e-3)
 
 
-@dataclass(frozen=True)
-class RealSensePanel:
-    """The RealSense depth for the report's panel at the prediction's size.
-
-    Attributes:
-        raw: [H, W] metres, 0 = no measurement: as registered or splatted into the DSLR view.
-        shown: ``raw`` with the cracks between splatted RealSense pixels closed (the picture).
-        where: how it got there, for captions.
-        in_dslr_view: False when it is in the RealSense's own view (no calibration).
-    """
-
-    raw: np.ndarray
-    shown: np.ndarray
-    where: str
-    in_dslr_view: bool
-
-
-def close_cracks(depth_m: np.ndarray, footprint_px: float) -> np.ndarray:
-    """Fill the gaps a coarser camera leaves when splatted into a finer one: each empty pixel takes the nearest
-    surface (smallest depth) within a ``footprint_px`` square; larger empty areas stay empty."""
-    k = max(1, int(np.ceil(footprint_px))) | 1
-    if k == 1:
-        return depth_m
-    import cv2
-
-    far = np.where(depth_m > 0, depth_m, np.inf).astype(np.float32)
-    near = cv2.erode(far, np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
-    return np.where(depth_m > 0, depth_m, np.where(np.isfinite(near), near, 0.0)).astype(np.float32)
-
-
-def realsense_panel(scene: Scene, size_hw: tuple[int, int]) -> RealSensePanel | None:
-    """The scene's RealSense depth in the DSLR view at ``size_hw`` (H, W), or None without RealSense depth."""
-    from depth_server.evaluation.alignment import realsense_in_dslr, realsense_view
-
-    info, rs = scene.info, scene.realsense_depth_m
-    if rs is None:
-        return None
-    h, w = size_hw
-    if info.realsense.view == "aif":
-        return RealSensePanel(rs, rs, "registered to the AIF frame", True)
-    if info.calibration is None:
-        return RealSensePanel(rs, rs, "in its own view (no rig calibration)", False)
-    calibration = info.calibration
-    view = realsense_view(info, calibration, rs.shape)
-    raw = realsense_in_dslr(rs, calibration, view, (w, h))
-    footprint = calibration.dslr.scaled_to((w, h)).K[0, 0] / view.camera.K[0, 0]
-    where = "reprojected into the DSLR view through the rig calibration"
-    if footprint > 1:
-        where += f", gaps between its pixels closed over {max(1, int(np.ceil(footprint))) | 1} px"
-    return RealSensePanel(raw, close_cracks(raw, footprint), where, True)
-
-
 def _table(rows: list[list[str]], header: list[str], cls: str = "") -> str:
     head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
     body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in row) + "</tr>" for row in rows)
@@ -207,18 +155,75 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     """Write report.html and its PNGs into ``out_dir`` (depth.png, metrics.json and solve.json are the
     solve's own files, referenced from the page). Returns the names written."""
     out = Path(out_dir)
-    result, info = solved.result, scene.info
-    depth = result.depth_m
+    figures = _input_figures(out, scene, solved) + _depth_figures(out, scene, solved)
+    curves, curves_note = _curve_figures(out, solved.result)
+    summary, lens_line = _summary_lines(scene, solved)
+    metrics_section = _metrics_section(solved)
+    solve_tables = _solve_tables(solved.result)
+    files_note = ", <code>metrics.json</code>" if solved.metrics is not None else ""
+    info = scene.info
+    page = f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><title>defocus-rig — {html.escape(info.id)}</title>
+<style>
+body {{ font-family: sans-serif; margin: 2em; color: #222; max-width: 1400px; }}
+.grid {{ display: flex; flex-wrap: wrap; gap: 1em; }}
+figure {{ margin: 0; width: 430px; }} figure img {{ width: 100%; border: 1px solid #ccc; }}
+figcaption {{ font-size: 0.85em; color: #555; }}
+table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }} td, th {{ border: 1px solid #ccc; padding: 0.2em 0.6em; }}
+table.metrics tbody tr:first-child {{ font-weight: bold; }}
+#image-status.missing, .warning {{ color: #b00; font-weight: bold; }}
+</style></head><body>
+<h1>Metric depth from defocus</h1>
+<p>{summary}</p>
+<p>{lens_line}</p>
+<p id="image-status"></p>
+<h2>Inputs and depth</h2><div class="grid">{"".join(figures)}</div>
+<h2>Optimisation</h2>{curves_note}<div class="grid">{"".join(curves)}</div>
+{metrics_section}
+{solve_tables}
+<h2>Files</h2><p><code>depth.npy</code> (float32 metres), <code>depth_mm.png</code> (16-bit millimetres),
+<code>depth.png</code> (colour map),
+<code>points.ply</code> (coloured point cloud, DSLR camera coordinates), <code>confidence.npy</code>,
+<code>solve.json</code>{files_note}.</p>
+<script>
+// Say so when the PNGs did not travel with this page.
+window.addEventListener("load", function () {{
+  var images = Array.prototype.slice.call(document.images);
+  var broken = images.filter(function (img) {{ return !(img.complete && img.naturalWidth > 0); }});
+  var status = document.getElementById("image-status");
+  status.dataset.loaded = String(images.length - broken.length);
+  status.dataset.broken = String(broken.length);
+  if (broken.length) {{
+    status.className = "missing";
+    status.textContent = broken.length + " of " + images.length +
+      " images are missing: keep the report_*.png files beside report.html.";
+  }}
+}});
+</script>
+</body></html>
+"""
+    (out / "report.html").write_text(page, encoding="utf-8")
+    return report_files(scene, solved)
+
+
+def _input_figures(out: Path, scene: Scene, solved: SceneSolve) -> list[str]:
+    """The AIF and each blurred frame solved with, on one white level."""
+    info = scene.info
     white = max(float(np.percentile(scene.aif_image, 99.5)), 1e-6)
-    figures = []
     _write_image_png(out / "report_aif.png", scene.aif_image, white)
-    figures.append(
-        _figure("report_aif.png", f"all-in-focus input, f/{info.aif.f_number:g}, {info.aif.exposure_s:.4g} s")
-    )
+    figures = [_figure("report_aif.png", f"all-in-focus input, f/{info.aif.f_number:g}, {info.aif.exposure_s:.4g} s")]
     for frame in solved.frames:
         name = f"report_blurred_f{frame.f_number:g}.png"
         _write_image_png(out / name, scene.image(frame), white)
         figures.append(_figure(name, f"blurred input, f/{frame.f_number:g} (energy-normalised to the AIF)"))
+    return figures
+
+
+def _depth_figures(out: Path, scene: Scene, solved: SceneSolve) -> list[str]:
+    """The predicted depth and the RealSense's on one colour scale, their error in the DSLR view, the confidence."""
+    result = solved.result
+    depth = result.depth_m
+    figures = []
     lo, hi = robust_range(depth)
     panel = realsense_panel(scene, depth.shape)
     if panel is not None:
@@ -251,6 +256,11 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
                   vmin=0.0, vmax=1.0)  # fmt: skip
     reference_cm = result.options["confidence_ref_m"] * 100
     figures.append(_figure("report_confidence.png", f"confidence: 1 / (1 + σ_d / {reference_cm:g} cm)"))
+    return figures
+
+
+def _curve_figures(out: Path, result) -> tuple[list[str], str]:
+    """The loss and α/β over the iterations, and a note for each curve there is none of (and why)."""
     curves = []
     if result.loss_history:  # none when the weight-free estimate is not refined
         _write_curves(out / "report_loss.png", [("loss", result.loss_history)], "defocus loss", log=True)
@@ -266,6 +276,11 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     if not result.loss_history:
         curves_note += "<p>No loss curve: the cost volume's depth was not refined (<code>--dfd-refine</code> does).</p>"
 
+    return curves, curves_note
+
+
+def _metrics_section(solved: SceneSolve) -> str:
+    """The metrics table (this scene, its baselines, the paper's Table 1), the warnings and how to read them."""
     header = ["", "RMSE (m) ↓", "AbsRel ↓", "log10 ↓", "δ1 ↑", "δ2 ↑", "δ3 ↑"]
     rows = []
     if solved.metrics is not None:
@@ -281,12 +296,36 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     if solved.metrics is None:
         reason = solved.unscored_reason or "it carries no RealSense depth"
         metrics_note = f"<p>No metrics for this scene: {html.escape(reason)}.</p>"
+    return f"""<h2>Metrics</h2>{metrics_note}{_table(rows, header, "metrics")}
+{warnings_note}<p>The first rows are this scene: the prediction, then the baselines on the same pixels: a flat plane
+at the reference's median depth; the simplest classic depth from defocus (the cost volume with the AIF taken as
+sharp, a box window, no median); where the solve went past it, the cost volume's depth before any iterations. The
+rows marked
+"paper's captures" are the paper's Table 1, measured on its 7 real indoor scenes at f/8 against the RealSense
+D435, not on this scene: they are not comparable with a simulated score.</p>"""
+
+
+def _iterations_stage(result) -> str:
+    return "Marigold iterations" if result.alpha_history else "refinement iterations"
+
+
+def _solve_tables(result) -> str:
+    """The solve's options and its timings by stage."""
     options = [[k, json.dumps(v)] for k, v in sorted(result.options.items())]
-    iterations_stage = "Marigold iterations" if result.alpha_history else "refinement iterations"
+    iterations_stage = _iterations_stage(result)
     labels = {"cost_volume_s": "cost volume", "setup_s": "setup (prior, forward model)",
               "iterations_s": f"{iterations_stage} ({result.iterations_run})", "per_iteration_s": "per iteration",
               "classic_dfd_s": "classic DfD baseline (scoring)", "total_s": "total, solve"}  # fmt: skip
     timings = [[labels.get(k, k), f"{v:.3f}"] for k, v in result.timings.items()]
+    return (f"<h2>Solve options</h2>{_table(options, ['option', 'value'])}\n"
+            f"<h2>Timings (s)</h2>{_table(timings, ['stage', 'seconds'])}")  # fmt: skip
+
+
+def _summary_lines(scene: Scene, solved: SceneSolve) -> tuple[str, str]:
+    """The page's first two lines (HTML): what was solved and how it ended; the scene and its lens."""
+    result, info = solved.result, scene.info
+    depth = result.depth_m
+    iterations_stage = _iterations_stage(result)
     scale = "" if result.alpha is None else f", α {result.alpha:.4f} m, β {result.beta:.4f} m"
     if result.iterations_run:
         steps = f"{result.iterations_run} {iterations_stage}"
@@ -302,52 +341,4 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
         f"{lens.focal_length_m * 1000:g} mm focused at {lens.focus_distance_m:g} m, "
         f"{lens.pixel_pitch_m * 1e6:.2f} µm per pixel at {depth.shape[1]}×{depth.shape[0]}."
     )
-    page = f"""<!DOCTYPE html>
-<html lang="en"><head><meta charset="utf-8"><title>defocus-rig — {html.escape(info.id)}</title>
-<style>
-body {{ font-family: sans-serif; margin: 2em; color: #222; max-width: 1400px; }}
-.grid {{ display: flex; flex-wrap: wrap; gap: 1em; }}
-figure {{ margin: 0; width: 430px; }} figure img {{ width: 100%; border: 1px solid #ccc; }}
-figcaption {{ font-size: 0.85em; color: #555; }}
-table {{ border-collapse: collapse; margin: 0.5em 0 1.5em; }} td, th {{ border: 1px solid #ccc; padding: 0.2em 0.6em; }}
-table.metrics tbody tr:first-child {{ font-weight: bold; }}
-#image-status.missing, .warning {{ color: #b00; font-weight: bold; }}
-</style></head><body>
-<h1>Metric depth from defocus</h1>
-<p>{summary}</p>
-<p>{lens_line}</p>
-<p id="image-status"></p>
-<h2>Inputs and depth</h2><div class="grid">{"".join(figures)}</div>
-<h2>Optimisation</h2>{curves_note}<div class="grid">{"".join(curves)}</div>
-<h2>Metrics</h2>{metrics_note}{_table(rows, header, "metrics")}
-{warnings_note}<p>The first rows are this scene: the prediction, then the baselines on the same pixels: a flat plane
-at the reference's median depth; the simplest classic depth from defocus (the cost volume with the AIF taken as
-sharp, a box window, no median); where the solve went past it, the cost volume's depth before any iterations. The
-rows marked
-"paper's captures" are the paper's Table 1, measured on its 7 real indoor scenes at f/8 against the RealSense
-D435, not on this scene: they are not comparable with a simulated score.</p>
-<h2>Solve options</h2>{_table(options, ["option", "value"])}
-<h2>Timings (s)</h2>{_table(timings, ["stage", "seconds"])}
-<h2>Files</h2><p><code>depth.npy</code> (float32 metres), <code>depth_mm.png</code> (16-bit millimetres),
-<code>depth.png</code> (colour map),
-<code>points.ply</code> (coloured point cloud, DSLR camera coordinates), <code>confidence.npy</code>,
-<code>solve.json</code>{", <code>metrics.json</code>" if solved.metrics is not None else ""}.</p>
-<script>
-// Say so when the PNGs did not travel with this page.
-window.addEventListener("load", function () {{
-  var images = Array.prototype.slice.call(document.images);
-  var broken = images.filter(function (img) {{ return !(img.complete && img.naturalWidth > 0); }});
-  var status = document.getElementById("image-status");
-  status.dataset.loaded = String(images.length - broken.length);
-  status.dataset.broken = String(broken.length);
-  if (broken.length) {{
-    status.className = "missing";
-    status.textContent = broken.length + " of " + images.length +
-      " images are missing: keep the report_*.png files beside report.html.";
-  }}
-}});
-</script>
-</body></html>
-"""
-    (out / "report.html").write_text(page, encoding="utf-8")
-    return report_files(scene, solved)
+    return summary, lens_line

@@ -84,7 +84,7 @@ def test_report_renders_in_headless_chromium(solved, tmp_path):
 
 
 def test_cracks_of_a_coarser_camera_are_closed_and_holes_kept():
-    from depth_server.report import close_cracks
+    from depth_server.evaluation.realsense_panel import close_cracks
 
     plane = np.linspace(1.0, 2.0, 60, dtype=np.float32)[None].repeat(40, 0)
     splatted = np.zeros_like(plane)
@@ -114,7 +114,7 @@ def test_a_report_without_realsense_claims_nothing_of_it(tmp_path):
 
 def test_the_realsense_panel_is_in_the_dslr_view(solved):
     from defocus_common.scene import read_scene
-    from depth_server.report import realsense_panel
+    from depth_server.evaluation.realsense_panel import realsense_panel
 
     root, result = solved
     scene = read_scene(root / "scene")
