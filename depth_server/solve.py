@@ -374,6 +374,103 @@ def _stopped(aif: torch.Tensor, options: SolveOptions, seconds: float) -> SolveR
     )
 
 
+def _check_inputs(
+    aif: torch.Tensor, frames: Sequence[BlurredFrame], options: SolveOptions, aif_lens: ThinLens | None
+) -> ThinLens | None:
+    """Refuse what the solve cannot use, naming it; return the AIF lens whose blur is modelled (None: a pinhole
+    AIF). Checked once here, not in every render of the loop: the depth the loop renders is bounded by
+    construction."""
+    if aif.dim() != 4 or aif.shape[0] != 1:
+        raise InputError(f"aif must have shape [1, C, H, W], got {tuple(aif.shape)}")
+    if not frames:
+        raise InputError("frames must hold at least one blurred frame")
+    for k, frame in enumerate(frames):
+        if frame.image.shape != aif.shape:
+            raise InputError(
+                f"frames[{k}] has shape {tuple(frame.image.shape)}, the aif {tuple(aif.shape)}: they must match"
+            )
+        if not (frame.weight > 0 and math.isfinite(frame.weight)):
+            raise InputError(f"frames[{k}].weight must be finite and > 0, got {frame.weight}")
+    for name, image in (("aif", aif), *((f"frames[{k}]", f.image) for k, f in enumerate(frames))):
+        if not image.dtype.is_floating_point or not bool(torch.isfinite(image).all()):
+            raise InputError(f"{name} must be a floating-point image holding only finite values")
+    focus = frames[0].lens.focus_distance_m
+    if any(frame.lens.focus_distance_m != focus for frame in frames):
+        raise InputError("all blurred frames must share one focus distance")
+    modelled_aif = aif_lens if options.aif_blur == "model" else None
+    if modelled_aif is not None and any(f.lens.f_number >= modelled_aif.f_number for f in frames):
+        raise InputError("every blurred frame needs a lower f-number than the AIF's (or aif_blur='ignore')")
+    return modelled_aif
+
+
+class _Iterates:
+    """The loop's record on the host: each iteration's loss and (α, β), the best iterate (kept on the weight-free
+    path), the plateau. Each iteration reads the host once: the windows its renders need, with the previous
+    iteration's values riding along (:meth:`carried`, then :meth:`take`), so the device never waits for the host
+    in between; a plateau therefore stops before the next step, as if it were seen at once."""
+
+    def __init__(
+        self,
+        options: SolveOptions,
+        weight_free: bool,
+        iterations: int,
+        progress: Callable[[Progress], None] | None,
+        start: float,
+    ) -> None:
+        self.options, self.iterations, self.progress, self.start = options, iterations, progress, start
+        self.keep_best = weight_free  # the weight-free path returns its best iterate
+        self.early_stop_rel = options.early_stop_rel
+        if self.keep_best and self.early_stop_rel is None:
+            self.early_stop_rel = DFD_EARLY_STOP_REL
+        self.history: list[float] = []
+        self.alphas: list[float] = []
+        self.betas: list[float] = []
+        self.best: tuple[float, torch.Tensor] | None = None
+        self.pending: tuple[int, torch.Tensor, torch.Tensor] | None = None  # (iteration, [loss, α, β], depth)
+
+    def defer(self, iteration: int, values: torch.Tensor, depth_m: torch.Tensor) -> None:
+        """An iteration done: its [loss, α, β] stay on the device until the next read."""
+        self.pending = (iteration, values, depth_m.detach())
+
+    def carried(self) -> torch.Tensor | None:
+        """The values waiting to ride along with the next host read."""
+        return None if self.pending is None else self.pending[1]
+
+    def take(self, values: list[float]) -> bool:
+        """The waiting iteration's values as read on the host; True when the loss has reached its plateau."""
+        if self.pending is None:
+            return False
+        iteration, _, depth_m = self.pending
+        self.pending = None
+        return self._record(iteration, values, depth_m)
+
+    def flush(self) -> bool | None:
+        """The loop ended: read the last iteration's values (None when nothing waits); True at a plateau."""
+        if self.pending is None:
+            return None
+        return self._record(self.pending[0], self.pending[1].tolist(), self.pending[2])
+
+    def _record(self, iteration: int, values: list[float], depth_m: torch.Tensor) -> bool:
+        loss, alpha, beta = values[0], *(values[1:] or (None, None))
+        if not math.isfinite(loss):
+            raise InputError(
+                f"the solve diverged at iteration {iteration} (the loss became {loss}); lower lr_latent or lr_scale"
+            )
+        self.history.append(loss)
+        if self.keep_best and (self.best is None or loss < self.best[0]):
+            self.best = (loss, depth_m)
+        if alpha is not None:
+            self.alphas.append(alpha)
+            self.betas.append(beta)
+        if self.progress is not None:
+            self.progress(Progress(iteration, self.iterations, loss, alpha, beta, time.perf_counter() - self.start))
+        patience = self.options.early_stop_patience
+        if self.early_stop_rel is not None and len(self.history) > patience:
+            past = self.history[-patience - 1]
+            return past - self.history[-1] < self.early_stop_rel * abs(past)
+        return False
+
+
 def solve(
     aif: torch.Tensor,
     frames: Sequence[BlurredFrame],
@@ -398,30 +495,13 @@ def solve(
             shutting down).
     """
     start = time.perf_counter()
-    if aif.dim() != 4 or aif.shape[0] != 1:
-        raise InputError(f"aif must have shape [1, C, H, W], got {tuple(aif.shape)}")
-    if not frames:
-        raise InputError("frames must hold at least one blurred frame")
-    for k, frame in enumerate(frames):
-        if frame.image.shape != aif.shape:
-            raise InputError(
-                f"frames[{k}] has shape {tuple(frame.image.shape)}, the aif {tuple(aif.shape)}: they must match"
-            )
-        if not (frame.weight > 0 and math.isfinite(frame.weight)):
-            raise InputError(f"frames[{k}].weight must be finite and > 0, got {frame.weight}")
-    # Checked once here, not in every render of the loop: the depth the loop renders is bounded by construction.
-    for name, image in (("aif", aif), *((f"frames[{k}]", f.image) for k, f in enumerate(frames))):
-        if not image.dtype.is_floating_point or not bool(torch.isfinite(image).all()):
-            raise InputError(f"{name} must be a floating-point image holding only finite values")
-    focus = frames[0].lens.focus_distance_m
-    if any(frame.lens.focus_distance_m != focus for frame in frames):
-        raise InputError("all blurred frames must share one focus distance")
+    # 1. Check the inputs: aif and frames [1, C, H, W], finite, one focus distance.
+    modelled_aif = _check_inputs(aif, frames, options, aif_lens)
     device = aif.device
-    modelled_aif = aif_lens if options.aif_blur == "model" else None
-    if modelled_aif is not None and any(f.lens.f_number >= modelled_aif.f_number for f in frames):
-        raise InputError("every blurred frame needs a lower f-number than the AIF's (or aif_blur='ignore')")
 
-    # Parameters: the prior's (z_T, or the correction grid over the cost volume's start) and (a, b).
+    # 2. Initialise: the cost volume's depth [1, 1, H, W] (the weight-free start, or init "dfd"), the prior's
+    #    parameters (z_T [1, 4, h, w], or the correction grid over the cost volume's start) and the depth mapping
+    #    (a, b for an affine prior), the optimiser, the forward model.
     estimate, cost_volume_s = None, 0.0
     weight_free = not prior.affine
     if weight_free or options.init == "dfd":
@@ -459,61 +539,26 @@ def solve(
     model = ForwardModel(aif, frames, _border_mask(shape, border, device), options, modelled_aif, psf)
 
     setup_s = time.perf_counter() - start - cost_volume_s
-    history: list[float] = []
-    alphas: list[float] = []
-    betas: list[float] = []
-    stopped_early = False
-    keep_best = weight_free  # the weight-free path returns its best iterate
-    early_stop_rel = options.early_stop_rel
-    if keep_best and early_stop_rel is None:
-        early_stop_rel = DFD_EARLY_STOP_REL
-    best: tuple[float, torch.Tensor] | None = None
-
-    def record(iteration: int, values: list[float], depth_m: torch.Tensor) -> bool:
-        """Take an iteration's loss and (α, β) read on the host; True when the loss has reached its plateau."""
-        nonlocal best
-        loss, alpha, beta = values[0], *(values[1:] or (None, None))
-        if not math.isfinite(loss):
-            raise InputError(
-                f"the solve diverged at iteration {iteration} (the loss became {loss}); lower lr_latent or lr_scale"
-            )
-        history.append(loss)
-        if keep_best and (best is None or loss < best[0]):
-            best = (loss, depth_m)
-        if alpha is not None:
-            alphas.append(alpha)
-            betas.append(beta)
-        if progress is not None:
-            progress(Progress(iteration, iterations, loss, alpha, beta, time.perf_counter() - start))
-        patience = options.early_stop_patience
-        if early_stop_rel is not None and len(history) > patience:
-            past = history[-patience - 1]
-            return past - history[-1] < early_stop_rel * abs(past)
-        return False
-
-    # Each iteration reads the host once: the windows its renders need, with the previous iteration's loss and
-    # (α, β) riding along, so the device never waits for the host in between. Decisions on a loss (progress,
-    # the plateau, divergence) therefore come one iteration late; a plateau stops before the next step, as if
-    # it were seen at once.
     iterations = planned_iterations(options, weight_free)
+    record = _Iterates(options, weight_free, iterations, progress, start)
+
+    # 3. Iterate: render → loss → backward → step → project. Decisions on a loss (progress, the plateau,
+    #    divergence) come one iteration late: _Iterates reads it with the next iteration's windows.
     loop_start = time.perf_counter()
     stopped = should_stop is not None and should_stop()
-    pending: tuple[int, torch.Tensor, torch.Tensor] | None = None  # (iteration, [loss, α, β] on the device, depth)
+    stopped_early = False
     for iteration in range(0 if stopped else iterations):
         if should_stop is not None and should_stop():
             stopped = True
             break
         optimiser.zero_grad(set_to_none=True)
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
-        # Loss: the defocus data term (plus the prior's own regulariser, zero for Marigold).
-        depth = mapping(relative)
-        max_cocs, carried = model.windows(depth, None if pending is None else pending[1])
-        if pending is not None:
-            done, pending = record(pending[0], carried, pending[2]), None
-            if done:
-                stopped_early = True
-                break
-        try:
+        depth = mapping(relative)  # [1, 1, H, W] metres
+        max_cocs, carried = model.windows(depth, record.carried())
+        if record.take(carried):
+            stopped_early = True
+            break
+        try:  # the defocus data term, plus the prior's own regulariser (zero for Marigold)
             loss = model.loss(model.residuals(depth, max_cocs)) + prior.regulariser()
         except InputError as error:  # the one check left in the loop: a depth gone non-finite
             raise InputError(
@@ -521,13 +566,14 @@ def solve(
             ) from None
         loss.backward()
         optimiser.step()
-        # Projection: ‖z_T‖ = √M for Marigold; nothing for the others.
-        prior.project()
-        pending = (iteration + 1, torch.cat([loss.detach().reshape(1), mapping.scalars().to(device)]), depth.detach())
-    if pending is not None:
-        stopped_early = record(pending[0], pending[1].tolist(), pending[2])
+        prior.project()  # ‖z_T‖ = √M for Marigold; nothing for the others
+        record.defer(iteration + 1, torch.cat([loss.detach().reshape(1), mapping.scalars().to(device)]), depth)
+    last = record.flush()
+    stopped_early = stopped_early if last is None else last
     solve_s = time.perf_counter() - loop_start
+    history, alphas, betas, best = record.history, record.alphas, record.betas, record.best
 
+    # 4. Finish: the last iterate (the best one on the weight-free path), its confidence [1, 1, H, W], the record.
     with torch.no_grad():
         relative = fixed_relative if fixed_relative is not None else prior.relative_depth()
         depth = mapping(relative)
