@@ -170,16 +170,14 @@ def capture_into(
     """Capture one scene into ``folder`` (new or empty; RAW files go to ``folder/raw/`` as they arrive);
     ``warnings`` start the report's (and the scene's) list. ``new_folder``: ``folder`` must not exist, and a
     capture that fails removes it (it is the capture's own: nothing is left in the way of the next try)."""
-    if not new_folder:
-        return _capture_into(folder, camera, depth_camera, settings, name, scene_id, plan=plan,
-                             check_space=check_space, progress=progress, warnings=warnings)  # fmt: skip
-    if folder.exists():
+    if new_folder and folder.exists():
         raise FileExistsError(f"{folder}: already exists; -o names a new scene folder")
     try:
         return _capture_into(folder, camera, depth_camera, settings, name, scene_id, plan=plan,
                              check_space=check_space, progress=progress, warnings=warnings)  # fmt: skip
     except BaseException:
-        shutil.rmtree(folder, ignore_errors=True)
+        if new_folder:
+            shutil.rmtree(folder, ignore_errors=True)
         raise
 
 
