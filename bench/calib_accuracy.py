@@ -24,7 +24,7 @@ import numpy as np
 
 from calib.detect import detect_folder
 from calib.solve import calibrate_camera, calibrate_pose, check_on_held_out_views, pose_spread
-from tests.test_calibration import DSLR_K, DSLR_SIZE, PX_PER_M, RIG, RS_K, RS_SIZE, SPEC, views, write_views
+from tests.calib.test_calibration import DSLR_K, DSLR_SIZE, PX_PER_M, RIG, RS_K, RS_SIZE, SPEC, views, write_views
 
 DSLR_DIST = np.array([-0.09, 0.05, 0.0004, -0.0003, -0.01])
 """The ray-cast DSLR's lens: a 50 mm-like barrel, with some k3 and decentring."""

@@ -35,7 +35,7 @@ from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_
 from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.evaluation.metrics import depth_metrics
-from depth_server.scene_solve import classic_options, solve_scene
+from depth_server.solver.scene_solve import classic_options, solve_scene
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BORDER = 16
@@ -184,7 +184,7 @@ def timing(sizes: list[tuple[int, int]], max_coc_px: float, rounds: int = 2) -> 
     from capture_agent.sim.optics import render_defocus as sim_render
     from defocus_common.lens import ThinLens
     from depth_server.prior import SmoothDepthPrior
-    from depth_server.solve import BlurredFrame, solve
+    from depth_server.solver.solve import BlurredFrame, solve
 
     base = sample_sim_scene()
     print("| size | largest CoC (px) | hypotheses | default (s) | one median (s) | ratio | process peak RSS (MB) |")

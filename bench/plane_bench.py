@@ -34,7 +34,7 @@ from capture_agent.sim.scene import SimScene, make_sim_scene, sample_sim_scene
 from defocus_common.lens import ThinLens
 from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
-from depth_server.scene_solve import solve_scene
+from depth_server.solver.scene_solve import solve_scene
 
 BORDER = 16
 FOCAL_M = 0.05

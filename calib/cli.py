@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from defocus_common import cli_args
-from defocus_common.cli_args import positive, size
+from defocus_common.cli import args as cli_args
+from defocus_common.cli.args import positive, size
 from defocus_common.documents import read_json
 from defocus_common.errors import InputError
 

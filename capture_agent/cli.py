@@ -15,11 +15,11 @@ from pathlib import Path
 from typing import Any
 
 from capture_agent.cli_flags import PROG, build_parser
-from defocus_common import cli_args
+from defocus_common.cli import args as cli_args
+from defocus_common.cli.progress import Bars
+from defocus_common.cli.solve_flags import solve_request_from_args
 from defocus_common.errors import InputError
 from defocus_common.files import output_folder
-from defocus_common.progress import Bars
-from defocus_common.solve_options import solve_request_from_args
 
 __all__ = ["build_parser", "main"]
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from defocus_common import cli_args
-from defocus_common.cli_args import host_port, numbers, positive, size
+from defocus_common.cli import args as cli_args
+from defocus_common.cli.args import host_port, numbers, positive, size
+from defocus_common.cli.solve_flags import add_solve_arguments
 from defocus_common.ids import TOKEN_MIN_CHARS
-from defocus_common.solve_options import add_solve_arguments
 
 PROG = "capture-agent"
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from capture_agent.client import DepthClient, DepthServiceError, TlsMismatch
 from capture_agent.rig import Rig, read_rig
-from defocus_common.cli_args import host_port, quiet_grpc_core
+from defocus_common.cli.args import host_port, quiet_grpc_core
 from defocus_common.errors import InputError
 from defocus_common.ids import TOKEN_MIN_CHARS
 

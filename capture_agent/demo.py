@@ -106,7 +106,7 @@ def main_demo(args) -> int:
     """``capture-agent demo``: run, print the metrics and where the report is."""
     import json
 
-    from defocus_common.progress import Bars
+    from defocus_common.cli.progress import Bars
 
     bars = Bars()
     try:

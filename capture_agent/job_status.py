@@ -9,7 +9,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from defocus.v1 import depth_service_pb2 as pb
-from defocus_common.progress import Bars
+from defocus_common.cli.progress import Bars
 from defocus_common.solve_options import COST_VOLUME_STAGE
 
 

@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from defocus_common.cli_args import missing_server_extra
+from defocus_common.cli.args import missing_server_extra
 
 _ANNOUNCE = re.compile(r"listening on 127\.0\.0\.1:(\d+)")
 

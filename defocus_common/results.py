@@ -1,4 +1,4 @@
-"""The files of a solve's result folder, by name: written by ``depth_server.results``, sent by the service in
+"""The files of a solve's result folder, by name: written by ``depth_server.outputs.results``, sent by the service in
 this order, fetched by the client. Torch-free, so the servicer and the agent need nothing else to know them.
 """
 
@@ -88,7 +88,7 @@ def score_lines(metrics: dict[str, Any]) -> tuple[list[str], list[str]]:
 
 def print_scores(metrics: dict[str, Any]) -> None:
     """:func:`score_lines` printed: the scores on stdout, each warning on stderr."""
-    from defocus_common.cli_args import terminal_safe, warn
+    from defocus_common.cli.args import terminal_safe, warn
 
     lines, warnings = score_lines(metrics)
     print("\n".join(terminal_safe(line) for line in lines))
@@ -98,7 +98,7 @@ def print_scores(metrics: dict[str, Any]) -> None:
 
 def print_summary(summary: ResultSummary) -> None:
     """The lines both CLIs end a solve with: the scale (stdout), each note (stderr), the scores."""
-    from defocus_common.cli_args import warn
+    from defocus_common.cli.args import warn
 
     if summary.alpha_m is not None:
         print(summary.scale_words())

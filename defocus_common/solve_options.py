@@ -5,14 +5,11 @@ Pure Python (no torch), so that the agent can parse and send the same options th
 
 from __future__ import annotations
 
-import argparse
 import math
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
-from defocus_common.cli_args import numbers
 from defocus_common.errors import InputError
 from defocus_common.scene import FrameInfo, SceneInfo
 
@@ -31,8 +28,9 @@ EVAL_RANGE_M = (1e-3, math.inf)
 @dataclass(frozen=True)
 class Spec:
     """What a solve option is, beside its default: its help (with the paper's value), unit and bounds. The CLI
-    flags, the wire mapping and the validation all follow from these (:func:`add_solve_arguments`,
-    :func:`defocus_common.wire.request_to_proto`, :meth:`SolveOptions.__post_init__`).
+    flags, the wire mapping and the validation all follow from these
+    (:func:`defocus_common.cli.solve_flags.add_solve_arguments`, :func:`defocus_common.wire.request_to_proto`,
+    :meth:`SolveOptions.__post_init__`).
 
     Attributes:
         kind: bool, int, float or str. None is allowed when the default is None.
@@ -237,62 +235,3 @@ def select_blurred(info: SceneInfo, f_numbers: Sequence[float] | str) -> list[Fr
             raise InputError(f"blurred: the scene has no blurred frame at f/{float(n):g}; it has {have}")
         chosen.append(match[0])
     return chosen
-
-
-def _blurred(text: str) -> str | tuple[float, ...]:
-    return "all" if text == "all" else numbers(text)
-
-
-def add_solve_arguments(parser: argparse.ArgumentParser, *, marigold_path: bool = True) -> None:
-    """The solve options, the same on every command that solves or submits a solve: one flag per
-    :class:`SolveOptions` field (from its :class:`Spec`), then the request's own."""
-    group = parser.add_argument_group("solve options (defaults: the paper's)")
-    group.add_argument("--prior", choices=PRIORS, default="none", help="depth prior (none: defocus alone)")
-    if marigold_path:
-        group.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights: local folder or hub id")
-    group.add_argument("--processing-resolution", type=int, help="Marigold's long edge (default: the checkpoint's)")
-    group.add_argument(
-        "--blurred",
-        type=_blurred,
-        default="all",
-        help="f-numbers of the blurred frames to fit, e.g. 8, or all (default: all, every blurred frame)",
-    )
-    group.add_argument("--blurred-weights", type=numbers, help="loss weight per blurred frame, e.g. 1,0.5")
-    for f in fields(SolveOptions):
-        spec: Spec = f.metadata["spec"]
-        flag = _flag(f.name)
-        text = spec.help + (f"; {spec.unit}" if spec.unit else "")
-        if spec.kind is bool:
-            group.add_argument(flag, dest=f.name, action="store_true", help=text)
-        else:
-            group.add_argument(flag, dest=f.name, type=spec.kind, default=f.default, choices=spec.choices, help=text)
-    lo, hi = EVAL_RANGE_M
-    group.add_argument("--eval-min-m", type=float, default=lo, help="metrics: nearest valid reference depth; m")
-    group.add_argument("--eval-max-m", type=float, default=hi, help="metrics: farthest valid reference depth; m")
-
-
-def _flag(name: str) -> str:
-    spec: Spec = SolveOptions.spec(name)
-    return spec.flag or "--" + name.replace("_", "-")
-
-
-def solve_request_from_args(args: argparse.Namespace) -> SolveRequest:
-    """A SolveRequest from arguments declared by :func:`add_solve_arguments`; ValueError names a bad one by its
-    flag."""
-    try:
-        options = SolveOptions(**{f.name: getattr(args, f.name) for f in fields(SolveOptions)})
-    except InputError as error:
-        # "SolveOptions.x" and the names with an underscore (s_min), which prose never holds, become their flags
-        names = "|".join(f.name for f in fields(SolveOptions) if "_" in f.name)
-        message = re.sub(r"SolveOptions\.(\w+)", lambda m: _flag(m.group(1)), str(error))
-        message = re.sub(rf"(?<![\w-])({names})\b", lambda m: _flag(m.group(1)), message)
-        raise InputError(message) from None
-    return SolveRequest(
-        options=options,
-        prior=args.prior,
-        marigold=getattr(args, "marigold", None),
-        processing_resolution=args.processing_resolution,
-        blurred=args.blurred,
-        blurred_weights=None if args.blurred_weights is None else tuple(args.blurred_weights),
-        eval_range_m=(args.eval_min_m, args.eval_max_m),
-    )

@@ -7,12 +7,12 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from defocus_common import cli_args
-from defocus_common.cli_args import numbers, positive
+from defocus_common.cli import args as cli_args
+from defocus_common.cli.args import numbers, positive
+from defocus_common.cli.progress import Bars
+from defocus_common.cli.solve_flags import add_solve_arguments, solve_request_from_args
 from defocus_common.errors import InputError
 from defocus_common.lens import PAPER_LENS, ThinLens
-from defocus_common.progress import Bars
-from defocus_common.solve_options import add_solve_arguments, solve_request_from_args
 from depth_server.service.scenes import Limits
 
 PROG = "depth-server"
@@ -142,8 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def serve_config(args: argparse.Namespace):
     """The ServerConfig of parsed ``serve`` arguments (devices checked). InputError names a bad one."""
-    from depth_server.scene_solve import resolve_device
     from depth_server.service.server import ServerConfig
+    from depth_server.solver.scene_solve import resolve_device
 
     devices = tuple(d.strip() for d in args.device.split(",") if d.strip())
     if devices == ("auto",):
@@ -202,7 +202,7 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 def _run_solve(args: argparse.Namespace) -> int:
     from defocus_common.results import print_summary
-    from depth_server.results import result_summary, solve_scene_dir
+    from depth_server.outputs.results import result_summary, solve_scene_dir
 
     request = solve_request_from_args(args)
     bars = Bars()

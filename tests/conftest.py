@@ -12,7 +12,7 @@ import torch
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
 # python-gphoto2 picks libgphoto2's virtual USB camera when this is set before its import; the gphoto2
-# backend tests put the files it serves there (tests/test_gphoto.py).
+# backend tests put the files it serves there (tests/agent/test_gphoto.py).
 if "VCAMERADIR" not in os.environ:
     os.environ["VCAMERADIR"] = tempfile.mkdtemp(prefix="vcamera-")
     atexit.register(shutil.rmtree, os.environ["VCAMERADIR"], True)

@@ -63,7 +63,7 @@ def test_each_example_parses(line, argv):
 
 def test_the_walk_through_runs(tmp_path):
     """The README's own lines, in order: a rig file, a simulated scene, its DNGs imported (the simulated scene's
-    solve is tests/test_newcomer.py's, from the same line)."""
+    solve is tests/agent/test_newcomer.py's, from the same line)."""
     text = README.read_text()
     wanted = [
         "capture-agent init-rig -o rig.toml",

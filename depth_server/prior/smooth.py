@@ -1,7 +1,7 @@
 """Prior ``none``: depth from defocus alone — the cost volume's depth, refined as a smooth correction.
 
 The solver first estimates depth per pixel with the defocus cost volume
-(:mod:`depth_server.cost_volume`) and hands its inverse depth to :meth:`SmoothDepthPrior.initialise`.
+(:mod:`depth_server.solver.cost_volume`) and hands its inverse depth to :meth:`SmoothDepthPrior.initialise`.
 The prior's parameters are then a coarse grid (every ``grid_px`` pixels) of inverse-depth offsets,
 zero at the start, upsampled bicubically and added to that start: the exact scatter model corrects
 what the shift-invariant cost volume got wrong at low spatial frequency, while the per-pixel detail of

@@ -62,8 +62,8 @@ def run_solve(
     should_stop: Callable[[], bool],
 ) -> bool:  # fmt: skip
     """Solve a scene directory into ``out_dir`` on ``device``, with this process's model cache."""
+    from depth_server.outputs.results import solve_scene_dir
     from depth_server.prior.models import PROCESS_MODELS
-    from depth_server.results import solve_scene_dir
 
     solved = solve_scene_dir(
         scene_dir, out_dir, request, device=device, progress=progress, should_stop=should_stop, models=PROCESS_MODELS

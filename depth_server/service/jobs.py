@@ -83,7 +83,7 @@ class JobRecord:
 class JobEvent:
     record: JobRecord
     queue_position: int
-    progress: Any = None  # depth_server.solve.Progress on per-iteration events
+    progress: Any = None  # depth_server.solver.solve.Progress on per-iteration events
 
 
 def disk_full(error: BaseException) -> bool:

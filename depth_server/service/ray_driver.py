@@ -97,9 +97,9 @@ class SolveWorker:
     def solve(self, scene: Any, request_doc: dict[str, Any]) -> dict[str, bytes] | None:
         """Solve ``scene`` (a :class:`~defocus_common.scene.Scene`); the result files by relative path, or None
         when a poll asked it to stop."""
+        from depth_server.outputs.results import write_outputs
         from depth_server.prior.models import PROCESS_MODELS
-        from depth_server.results import write_outputs
-        from depth_server.scene_solve import solve_scene
+        from depth_server.solver.scene_solve import solve_scene
 
         with self._lock:
             self._events, self._stop = [], False

@@ -387,7 +387,7 @@ class RayExecutor:
         progress: Callable[[Any], None],
         should_stop: Callable[[], bool],
     ) -> bool:
-        from depth_server.solve import Progress
+        from depth_server.solver.solve import Progress
 
         driver, worker = self._slot(slot)
         if driver is None or not driver.alive() or not driver.answering():

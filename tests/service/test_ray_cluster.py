@@ -12,7 +12,7 @@ ray = pytest.importorskip("ray")
 
 from ray.cluster_utils import Cluster  # noqa: E402
 
-from depth_server.results import solve_scene_dir  # noqa: E402
+from depth_server.outputs.results import solve_scene_dir  # noqa: E402
 from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import RayExecutor  # noqa: E402
 from tests.conftest import headway, torch_threads, wait_progressing  # noqa: E402

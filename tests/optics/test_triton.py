@@ -175,7 +175,7 @@ def test_kernels_compile_for_hopper_without_spills():
     from pathlib import Path
 
     env = {k: v for k, v in os.environ.items() if k != "TRITON_INTERPRET"}
-    script = Path(__file__).resolve().parent.parent / "bench" / "triton_compile_report.py"
+    script = Path(__file__).resolve().parents[2] / "bench" / "triton_compile_report.py"
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0, done.stdout + done.stderr
     rows = [line for line in done.stdout.splitlines() if line.startswith(("normaliser", "forward", "backward"))]

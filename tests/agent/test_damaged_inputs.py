@@ -30,7 +30,7 @@ from defocus_common.sample import sample_dir
 from defocus_common.scene import read_scene
 from tests.raw_files import canon_bytes, pixel_offset, with_exif
 
-ROOT = Path(__file__).parents[1]
+ROOT = Path(__file__).parents[2]
 LENS = ["--focal-length-mm", "50", "--focus-m", "1.2", "--pixel-pitch-um", "4.3"]
 HUGE = 60000
 """The width and height a forged header claims: 3.6 gigapixels."""
@@ -356,7 +356,7 @@ def test_the_import_refuses_each_kind_with_exit_2_one_line_and_nothing_published
 
 
 def test_damaged_realsense_recordings_are_refused_in_one_line_and_left_as_they_were(tmp_path):
-    from tests.test_realsense import H, SoftwareRealSense, W
+    from tests.agent.test_realsense import H, SoftwareRealSense, W
 
     recording = tmp_path / "desk.db3"
     SoftwareRealSense().record(recording, [np.full((H, W), 1000 + 10 * k, np.uint16) for k in range(4)])

@@ -196,7 +196,7 @@ def test_the_readme_shows_the_rig_file_init_rig_writes(tmp_path):
     from capture_agent.rig import EXAMPLE_RIG_TOML, parse_rig
     from defocus_common.documents import parse_toml
 
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
     blocks = re.findall(r"```toml\n(.*?)```", readme, re.S)
     assert EXAMPLE_RIG_TOML in blocks
     rig = parse_rig(parse_toml(EXAMPLE_RIG_TOML, "the example"), tmp_path / "rig.toml")

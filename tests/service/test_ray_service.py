@@ -26,7 +26,7 @@ pytest.importorskip("ray")
 from capture_agent.client import DepthClient
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.scene import write_scene
-from depth_server.results import solve_scene_dir
+from depth_server.outputs.results import solve_scene_dir
 from depth_server.service.ray_executor import ClusterError, RayExecutor
 from tests.conftest import torch_threads, wait_until
 from tests.processes import ProcessTree, ray_temp_dir

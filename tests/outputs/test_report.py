@@ -12,8 +12,8 @@ from capture_agent.capture import capture_into
 from capture_agent.sim.rig import simulated_rig
 from capture_agent.sim.scene import sample_sim_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
-from depth_server.export import dslr_camera, read_ply
-from depth_server.results import solve_scene_dir
+from depth_server.outputs.export import dslr_camera, read_ply
+from depth_server.outputs.results import solve_scene_dir
 from tests.agent_helpers import BRACKET
 
 

@@ -6,7 +6,8 @@ import torch
 
 from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS, ThinLens
-from depth_server.cost_volume import (
+from depth_server.optics import DiscPSF, coc_diameter_px
+from depth_server.solver.cost_volume import (
     KINK_LIMIT_PX,
     CostVolumeResult,
     Stopped,
@@ -17,7 +18,6 @@ from depth_server.cost_volume import (
     inverse_depth_hypotheses,
     separable_median,
 )
-from depth_server.optics import DiscPSF, coc_diameter_px
 from tests.scenes import slanted_plane, texture
 
 
@@ -54,7 +54,7 @@ def _median_loop(x: np.ndarray, window: int) -> np.ndarray:
 def test_the_separable_median_matches_a_loop_in_bands_and_on_a_coarse_grid(monkeypatch):
     x = torch.rand(1, 2, 23, 31, dtype=torch.float64)
     for band in (1 << 24, 200):  # one band, and a band of a few rows (the large-frame path)
-        monkeypatch.setattr("depth_server.cost_volume.MEDIAN_BAND_ELEMENTS", band)
+        monkeypatch.setattr("depth_server.solver.cost_volume.MEDIAN_BAND_ELEMENTS", band)
         for window in (1, 5, 21, 61):
             expected = _median_loop(x.numpy(), window)
             np.testing.assert_array_equal(separable_median(x, window).numpy(), expected)

@@ -12,12 +12,12 @@ import torch
 from defocus_common.errors import InputError
 from defocus_common.scene import FrameInfo, Scene, reference_name
 from defocus_common.solve_options import SolveOptions, SolveRequest
-from depth_server.cost_volume import Stopped
 from depth_server.evaluation.alignment import AlignedDepth, align_for_metrics
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
 from depth_server.prior.base import DepthPrior
 from depth_server.prior.models import ModelCache
-from depth_server.solve import BlurredFrame, Progress, SolveResult, estimate_depth, solve
+from depth_server.solver.cost_volume import Stopped
+from depth_server.solver.solve import BlurredFrame, Progress, SolveResult, estimate_depth, solve
 
 
 @dataclass

@@ -69,7 +69,7 @@ def test_kill_between_frames_loses_nothing(tmp_path):
     spool = Spool(tmp_path / "spool")
     earlier = _capture(spool, "earlier")
     before = _digest(earlier.scene_dir)
-    proc = subprocess.Popen([sys.executable, "-c", SLOW_CAPTURE, str(spool.root)], cwd=Path(__file__).parents[1])
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_CAPTURE, str(spool.root)], cwd=Path(__file__).parents[2])
     deadline = time.monotonic() + 60
     first = None
     while time.monotonic() < deadline and first is None:

@@ -15,9 +15,9 @@ from defocus_common.files import refuse_overwrite
 from defocus_common.results import RESULT_FILES, ResultSummary
 from defocus_common.scene import Scene, read_scene
 from defocus_common.solve_options import SolveRequest
-from depth_server.export import dslr_camera, write_ply
-from depth_server.report import report_files, robust_range, write_map_png, write_report
-from depth_server.scene_solve import SceneSolve, solve_scene
+from depth_server.outputs.export import dslr_camera, write_ply
+from depth_server.outputs.report import report_files, robust_range, write_map_png, write_report
+from depth_server.solver.scene_solve import SceneSolve, solve_scene
 
 
 def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:

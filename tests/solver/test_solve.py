@@ -10,8 +10,8 @@ from defocus_common.errors import InputError
 from defocus_common.solve_options import COST_VOLUME_STAGE, ITERATIONS_STAGE, SolveOptions, SolveRequest, select_blurred
 from depth_server.prior import SmoothDepthPrior
 from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold
-from depth_server.scene_solve import solve_scene
-from depth_server.solve import BlurredFrame, solve
+from depth_server.solver.scene_solve import solve_scene
+from depth_server.solver.solve import BlurredFrame, solve
 from tests.scenes import LENS, blur, make_scene, slanted_plane, texture
 from tests.tiny_marigold import build_tiny_marigold
 
@@ -184,7 +184,7 @@ def test_early_stop_on_a_plateau():
 
 
 def test_should_stop_ends_the_solve_in_the_cost_volume_or_at_an_iteration_and_nothing_is_written(tmp_path):
-    from depth_server.results import solve_scene_dir
+    from depth_server.outputs.results import solve_scene_dir
     from tests.scenes import write_test_scene
 
     scene_dir = write_test_scene(tmp_path / "scene", texture(48, 64), np.full((48, 64), 1.8, np.float32))
@@ -353,7 +353,7 @@ def test_the_solve_step_compiles_to_one_graph_with_the_eager_gradients(aif_blur)
     generating code (the GPU bench compiles for real)."""
     import warnings
 
-    from depth_server.solve import AffineDepth, ForwardModel, _border_mask
+    from depth_server.solver.solve import AffineDepth, ForwardModel, _border_mask
 
     aif = texture(32, 48)
     depth = slanted_plane(32, 48, 1.2, 2.0)
@@ -386,7 +386,7 @@ def test_the_cross_convolution_data_term_vanishes_at_the_true_depth_and_has_floa
     both defocused) is zero at its depth inside the border, larger away from it; its gradient in depth passes a
     float64 gradcheck, and so does the kernel energy that normalises it."""
     from depth_server.optics.cross_residual import kernel_energy
-    from depth_server.solve import ForwardModel, _border_mask
+    from depth_server.solver.solve import ForwardModel, _border_mask
 
     aif_lens, lens = LENS.at(22.0), LENS.at(8.0)
     sharp = texture(40, 48).astype(np.float64)
@@ -411,7 +411,7 @@ def test_the_cross_convolution_data_term_vanishes_at_the_true_depth_and_has_floa
 def test_confidence_is_zero_where_blur_cannot_tell_depth():
     """The widest frame's CoC below a pixel (a delta PSF) or within a hair of its value at infinity: no depth cue,
     whatever the cost curve says; from half a pixel beyond either, full."""
-    from depth_server.solve import identifiable
+    from depth_server.solver.solve import identifiable
 
     lens = LENS.at(8.0)  # 32 µm: CoC 13 px at infinity
     frames = [BlurredFrame(torch.zeros(1, 3, 1, 5), lens), BlurredFrame(torch.zeros(1, 3, 1, 5), LENS.at(11.0))]

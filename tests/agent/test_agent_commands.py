@@ -15,7 +15,7 @@ from defocus_common.sample import sample_dir
 from defocus_common.scene import read_scene
 from tests.server_process import InProcessServer
 
-ROOT = Path(__file__).parents[1]
+ROOT = Path(__file__).parents[2]
 
 
 def _rig(tmp_path: Path, **extra: str) -> Path:

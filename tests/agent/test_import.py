@@ -13,7 +13,7 @@ from PIL import Image
 from defocus_common.scene import read_scene, reference_name
 from tests.raw_files import canon_bytes, damaged_copies, with_exif
 
-ROOT = Path(__file__).parents[1]
+ROOT = Path(__file__).parents[2]
 LENS = ["--focal-length-mm", "50", "--focus-m", "1.2", "--pixel-pitch-um", "4.3"]
 
 
@@ -188,7 +188,7 @@ def test_paths_that_are_not_there_are_named(tmp_path, canon_bracket):
 
 
 def test_a_realsense_recording_is_averaged_like_a_live_capture(tmp_path, canon_bracket):
-    from tests.test_realsense import H, SoftwareRealSense, W
+    from tests.agent.test_realsense import H, SoftwareRealSense, W
 
     recording = tmp_path / "desk.db3"
     SoftwareRealSense().record(recording, [np.full((H, W), 1000 + 10 * k, np.uint16) for k in range(8)])

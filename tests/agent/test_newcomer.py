@@ -18,7 +18,7 @@ from PIL import Image
 from defocus_common.scene import read_scene
 
 BIN = Path(sys.executable).parent
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def run(tool: str, *args: str, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -97,7 +97,7 @@ def test_a_failed_simulate_leaves_nothing_in_the_way(tmp_path, monkeypatch, caps
 
 def test_a_missing_server_extra_is_named_with_its_fix(tmp_path, monkeypatch, capsys):
     from capture_agent.cli import main as agent
-    from defocus_common import cli_args
+    from defocus_common.cli import args as cli_args
     from depth_server.cli import main as server
 
     monkeypatch.setattr(cli_args, "SERVER_MODULES", (*cli_args.SERVER_MODULES, "no_such_module_here"))

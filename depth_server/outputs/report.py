@@ -21,7 +21,7 @@ from depth_server.evaluation.realsense_panel import realsense_panel
 
 if TYPE_CHECKING:
     from defocus_common.scene import Scene
-    from depth_server.scene_solve import SceneSolve
+    from depth_server.solver.scene_solve import SceneSolve
 
 PAPER_TABLE1 = (
     ("Depth Pro", 0.468, 0.246, 0.105, 0.597, 0.821, 0.990),

@@ -4,7 +4,7 @@
     d_m = s_max·σ(a)·d + s_min·σ(b),   d = prior(z_T) ∈ [0, 1]
 
 Read top to bottom: parameters, optimiser, loss, projection, as in the paper. The weight-free prior
-(``none``) starts from the defocus cost volume's depth (:mod:`depth_server.cost_volume`) and refines it
+(``none``) starts from the defocus cost volume's depth (:mod:`depth_server.solver.cost_volume`) and refines it
 through the exact scatter model; its best iterate is returned and it stops on a loss plateau by default.
 With ``aif_blur="model"`` the AIF is itself defocused (its CoC is N_b/N_aif of each blurred frame's), and
 the data term is the cross-convolution residual of :class:`ForwardModel`, exact for either frame's blur.
@@ -25,7 +25,12 @@ import torch.nn.functional as F
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import COST_VOLUME_STAGE, ITERATIONS_STAGE, SolveOptions, planned_iterations
-from depth_server.cost_volume import (
+from depth_server.optics import coc_diameter_px, largest_coc_px, plan_window, render_trusted
+from depth_server.optics.coc import coc_ddepth_px_per_m
+from depth_server.optics.cross_residual import kernel_energy
+from depth_server.optics.psf import RadialPSF, get_psf
+from depth_server.prior.base import DepthPrior
+from depth_server.solver.cost_volume import (
     FAR_LIMIT_M,
     CostVolumeResult,
     Stopped,
@@ -33,11 +38,6 @@ from depth_server.cost_volume import (
     cost_volume,
     cost_volume_depth,
 )
-from depth_server.optics import coc_diameter_px, largest_coc_px, plan_window, render_trusted
-from depth_server.optics.coc import coc_ddepth_px_per_m
-from depth_server.optics.cross_residual import kernel_energy
-from depth_server.optics.psf import RadialPSF, get_psf
-from depth_server.prior.base import DepthPrior
 
 
 @dataclass(frozen=True)
@@ -184,6 +184,12 @@ def confidence_map(
     does not fit (occlusions, motion) and where the CoC barely changes with depth. ``residuals`` are the forward
     model's (:class:`ForwardModel`) at ``depth_m``; the gradient is the observed blurred frame's.
     """
+    if len(residuals) != len(frames):
+        raise InputError(f"confidence_map needs one residual per frame, got {len(frames)} and {len(residuals)}")
+    for k, (frame, r) in enumerate(zip(frames, residuals, strict=True)):
+        if r.shape[-2:] != depth_m.shape[-2:] or frame.image.shape[-2:] != depth_m.shape[-2:]:
+            raise InputError(f"confidence_map: frames[{k}] and its residual must be {tuple(depth_m.shape[-2:])} like "
+                             f"depth_m, got {tuple(frame.image.shape[-2:])} and {tuple(r.shape[-2:])}")  # fmt: skip
     residual = torch.zeros_like(depth_m)
     signal = torch.zeros_like(depth_m)
     for frame, r in zip(frames, residuals, strict=True):
@@ -325,6 +331,8 @@ class ForwardModel:
         """Every frame's residual [1, C, H, W] at the depths [1, 1, H, W], with the windows of :meth:`windows`;
         InputError (from :func:`render_trusted`) for a depth gone non-finite."""
         o = self.options
+        if not all(math.isfinite(c) for c in max_cocs):  # the renders would say so too, after the kernel energy
+            raise InputError("depth_m holds non-finite values")
         frame_cocs = max_cocs[: len(self.frames)]
         self.largest_coc_px = max(self.largest_coc_px, *max_cocs)
         if self.aif_lens is not None:

@@ -2,7 +2,7 @@
 models loaded once per worker, progress and cancel through the actor, a worker killed mid-job, the front's
 driver process killed mid-job, a full disk under the result, a cluster that does not answer. The job queue
 runs in this process, as in the server; the server's own Ray start-up, its restarts and a lost cluster are
-in tests/test_ray_service.py."""
+in tests/service/test_ray_service.py."""
 
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from defocus_common.solve_options import SolveOptions, SolveRequest  # noqa: E402
-from depth_server.results import solve_scene_dir  # noqa: E402
+from depth_server.outputs.results import solve_scene_dir  # noqa: E402
 from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import ClusterError, RayExecutor  # noqa: E402
 from tests.conftest import headway, torch_threads, wait_progressing, wait_until  # noqa: E402

@@ -14,7 +14,7 @@ import pytest
 
 from tests.server_process import InProcessServer
 
-ROOT = Path(__file__).parents[1]
+ROOT = Path(__file__).parents[2]
 TOOLS = {"capture-agent": "capture_agent.cli", "depth-server": "depth_server.cli", "rig-calib": "calib.cli"}
 TOKEN = "rig-token-0123456789abcdef"
 

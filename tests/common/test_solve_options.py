@@ -7,7 +7,8 @@ import math
 
 import pytest
 
-from defocus_common.solve_options import SolveOptions, SolveRequest, add_solve_arguments, solve_request_from_args
+from defocus_common.cli.solve_flags import add_solve_arguments, solve_request_from_args
+from defocus_common.solve_options import SolveOptions, SolveRequest
 from defocus_common.wire import request_from_proto, request_to_proto
 
 # A value other than the default for every field: adding a field without adding it here fails the test below.

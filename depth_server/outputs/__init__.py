@@ -1,0 +1,2 @@
+"""What a solve leaves: the result folder (:mod:`.results`), its report (:mod:`.report`) and exports
+(:mod:`.export`)."""
