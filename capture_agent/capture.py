@@ -33,6 +33,7 @@ from capture_agent.rig import BracketConfig, Rig
 from capture_agent.spool import Spool
 from defocus_common.calibration import RigCalibration
 from defocus_common.files import write_atomic
+from defocus_common.scene import LensInfo
 
 SATURATED_LIMIT = 0.005
 """A frame with more than this fraction of saturated pixels is flagged."""
@@ -47,18 +48,16 @@ class CaptureSettings:
     """What a capture needs to know beyond the devices (from rig.toml, or the simulator's own)."""
 
     bracket: BracketConfig
-    focal_length_m: float
-    focus_distance_m: float
-    sensor_pixel_pitch_m: float
+    lens: LensInfo
     realsense_frames: int = 60
     realsense_filters: tuple[str, ...] = ()
     calibration: RigCalibration | None = None
 
     def scene_settings(self) -> SceneSettings:
         return SceneSettings(
-            focal_length_m=self.focal_length_m,
-            focus_distance_m=self.focus_distance_m,
-            sensor_pixel_pitch_m=self.sensor_pixel_pitch_m,
+            focal_length_m=self.lens.focal_length_m,
+            focus_distance_m=self.lens.focus_distance_m,
+            sensor_pixel_pitch_m=self.lens.pixel_pitch_m,
             working_resolution=self.bracket.working_resolution,
             calibration=self.calibration,
             source="rig.toml",
@@ -68,9 +67,7 @@ class CaptureSettings:
     def from_rig(cls, rig: Rig) -> CaptureSettings:
         return cls(
             bracket=rig.bracket,
-            focal_length_m=rig.focal_length_m,
-            focus_distance_m=rig.focus_distance_m,
-            sensor_pixel_pitch_m=rig.sensor_pixel_pitch_m,
+            lens=rig.lens,
             realsense_frames=rig.realsense_frames,
             realsense_filters=rig.realsense_filters,
             calibration=rig.calibration(),

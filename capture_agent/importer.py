@@ -92,12 +92,12 @@ def import_options(
         calibration = rig.calibration() if rig is not None else None
 
     def first(given: Any, from_rig: str) -> Any:
-        return given or (getattr(rig, from_rig) if rig is not None else None)
+        return given or (getattr(rig.lens, from_rig) if rig is not None else None)
 
     settings = SceneSettings(
         focal_length_m=first(focal_length_m, "focal_length_m"),
         focus_distance_m=first(focus_distance_m, "focus_distance_m"),
-        sensor_pixel_pitch_m=first(sensor_pixel_pitch_m, "sensor_pixel_pitch_m"),
+        sensor_pixel_pitch_m=first(sensor_pixel_pitch_m, "pixel_pitch_m"),
         working_resolution=working_resolution or (rig.bracket.working_resolution if rig is not None else None),
         calibration=calibration,
         source="the command line",

@@ -15,6 +15,7 @@ from capture_agent.realsense import DEFAULT_FRAMES, FILTERS
 from defocus_common.calibration import CalibrationError, RigCalibration, read_calibration
 from defocus_common.documents import parse_toml, read_text
 from defocus_common.errors import InputError
+from defocus_common.scene import LensInfo
 
 EXAMPLE_RIG_TOML = """\
 # rig.toml: the rig's lens, sensor, bracket, RealSense, calibration and spool (capture-agent init-rig).
@@ -64,12 +65,11 @@ class BracketConfig:
 
 @dataclass(frozen=True)
 class Rig:
-    """A parsed, validated rig file. Lengths in metres."""
+    """A parsed, validated rig file. Lengths in metres; ``lens`` the lens focused at its distance on the sensor's
+    own pixel pitch (the scene records it at the working resolution, :meth:`LensInfo.at` gives each f-number's)."""
 
     path: Path
-    focal_length_m: float
-    focus_distance_m: float
-    sensor_pixel_pitch_m: float
+    lens: LensInfo
     bracket: BracketConfig
     realsense_enabled: bool
     realsense_frames: int
@@ -172,9 +172,7 @@ def parse_rig(doc: dict[str, Any], path: Path) -> Rig:
     token = _get(doc, "server", "token_file", None)
     return Rig(
         path=path,
-        focal_length_m=focal,
-        focus_distance_m=focus,
-        sensor_pixel_pitch_m=pitch,
+        lens=LensInfo(focal, focus, pitch),
         bracket=bracket,
         realsense_enabled=enabled,
         realsense_frames=frames,

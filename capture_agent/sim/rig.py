@@ -15,6 +15,7 @@ from capture_agent.sim.realsense import RealSensePose, SimulatedRealSense, defau
 from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_frame_size, sample_sim_scene
 from defocus_common.calibration import parse_calibration
 from defocus_common.errors import InputError
+from defocus_common.scene import LensInfo
 
 
 def simulated_rig(
@@ -53,9 +54,7 @@ def simulated_rig(
             calibration = parse_calibration(pose.calibration(sensor))
     settings = CaptureSettings(
         bracket=dataclasses.replace(bracket, working_resolution=None),
-        focal_length_m=focal_length_m,
-        focus_distance_m=focus_distance_m,
-        sensor_pixel_pitch_m=camera.sensor_pixel_pitch_m,
+        lens=LensInfo(focal_length_m, focus_distance_m, camera.sensor_pixel_pitch_m),
         realsense_frames=realsense_frames,
         calibration=calibration,
     )
@@ -77,8 +76,8 @@ def simulated_rig_for(
     # The simulated sensor has twice the frame's pixels per axis: rig.toml's pitch is the sensor's, so the
     # frame's CoCs in pixels are those of the rig at half its sensor's resolution.
     camera, depth, settings = simulated_rig(
-        scene, rig.focal_length_m, rig.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
-        realsense_frames=rig.realsense_frames, pixel_pitch_m=2.0 * rig.sensor_pixel_pitch_m,
+        scene, rig.lens.focal_length_m, rig.lens.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
+        realsense_frames=rig.realsense_frames, pixel_pitch_m=2.0 * rig.lens.pixel_pitch_m,
     )  # fmt: skip
     if rig.calibration_file is not None:  # the rig's own file wins over the simulator's exact one
         settings = dataclasses.replace(settings, calibration=rig.calibration())

@@ -1,5 +1,6 @@
 """rig.toml parsing and the bracket plan: snapping, order, and what gets recorded."""
 
+import dataclasses
 import json
 import math
 
@@ -46,7 +47,9 @@ def test_rig_file_round_trip(tmp_path):
     path = tmp_path / "rig.toml"
     path.write_text(RIG)
     rig = read_rig(path)
-    assert (rig.focal_length_m, rig.focus_distance_m, rig.sensor_pixel_pitch_m) == pytest.approx((0.05, 0.8, 6.41e-6))
+    assert (rig.lens.focal_length_m, rig.lens.focus_distance_m, rig.lens.pixel_pitch_m) == pytest.approx(
+        (0.05, 0.8, 6.41e-6)
+    )
     assert rig.bracket.f_numbers == (22.0, 8.0, 4.0) and rig.bracket.base_f_number == 22.0
     assert rig.bracket.working_resolution == (1126, 750)
     assert rig.realsense_enabled and rig.realsense_frames == 30 and rig.realsense_filters == ("spatial",)
@@ -167,7 +170,7 @@ def test_focus_distance_from_exif_else_the_rig(tmp_path):
     assert scene.info.lens.focus_distance_m == 0.8
     assert scene.info.extra["capture"]["focus_distance_source"] == "rig.toml"
     camera, _, settings = simulated_rig(flat_scene(), 0.05, 1.2, BRACKET)
-    settings = settings.__class__(**{**vars(settings), "focus_distance_m": 0.8})
+    settings = dataclasses.replace(settings, lens=dataclasses.replace(settings.lens, focus_distance_m=0.8))
     report = capture_into(tmp_path / "b", camera, None, settings, "b", "b")
     scene = read_scene(tmp_path / "b")
     assert scene.info.lens.focus_distance_m == 1.2 and scene.info.extra["capture"]["focus_distance_source"] == "exif"
