@@ -351,6 +351,13 @@ def _init_rig(args: argparse.Namespace) -> int:
     return 0
 
 
+def _ui(args: argparse.Namespace) -> int:
+    from capture_agent.web.app import serve_page
+
+    serve_page(args.rig, args.listen, simulate=args.simulate)
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from capture_agent.demo import main_demo
 
@@ -362,7 +369,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 COMMANDS = {"capture": _capture, "import": _import, "simulate": _simulate, "status": _status,
             "check-camera": _check_camera, "upload": _upload, "solve": _solve, "jobs": _jobs, "init-rig": _init_rig,
-            "demo": _demo}  # fmt: skip
+            "demo": _demo, "ui": _ui}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -189,6 +189,14 @@ def build_parser() -> argparse.ArgumentParser:
     check = commands.add_parser("check-camera", help="list the camera's settings and the values it offers")
     _json_flag(check)
 
+    ui = commands.add_parser("ui", help="the field page: devices, capture, spool, uploads and jobs in a browser")
+    ui.add_argument("--rig", type=Path, required=True, help="rig.toml (its spool, bracket, [server] and token)")
+    ui.add_argument(
+        "--listen", type=host_port, default="127.0.0.1:8470",
+        help="HOST:PORT to serve on (default %(default)s, this machine only; 0.0.0.0:8470 for the rig's Wi-Fi)",
+    )  # fmt: skip
+    ui.add_argument("--simulate", action="store_true", help="the simulated rig on the shipped RGB-D frame")
+
     init = commands.add_parser("init-rig", help="write an example rig.toml to edit (every key, commented)")
     init.add_argument("-o", "--out", type=Path, default=Path("rig.toml"), help="file to write (never overwritten)")
 

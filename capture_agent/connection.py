@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from capture_agent.client import DepthClient, DepthServiceError, TlsMismatch
+from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy, TlsMismatch
 from capture_agent.rig import Rig, read_rig
 from defocus_common.cli.args import host_port, quiet_grpc_core
 from defocus_common.errors import InputError
@@ -29,7 +29,7 @@ class ServerRefused(Exception):
 class ConnectionOptions:
     """The depth-server flags of a command: ``server`` ``HOST:PORT`` (None: the rig's); ``rig_file`` a rig.toml
     giving what the flags leave out; PEM files for TLS; ``timeout_s`` each call's deadline; ``keepalive_s`` how
-    long a silent server is waited for (twice), seconds."""
+    long a silent server is waited for (twice), seconds; ``retry`` how often an unanswered call is tried."""
 
     server: str | None = None
     token_file: Path | None = None
@@ -39,6 +39,7 @@ class ConnectionOptions:
     tls_key: Path | None = None
     timeout_s: float = 60.0
     keepalive_s: float = 10.0
+    retry: RetryPolicy = RetryPolicy()
 
 
 @dataclass(frozen=True)
@@ -110,7 +111,7 @@ def connect(options: ConnectionOptions, say: Callable[[str], None], rig: Rig | N
 
     client = DepthClient(
         server.target, token=server.token, root_certificates=roots, client_certificate=client_certificate,
-        timeout_s=options.timeout_s, keepalive_s=options.keepalive_s, on_retry=tell,
+        timeout_s=options.timeout_s, keepalive_s=options.keepalive_s, retry=options.retry, on_retry=tell,
     )  # fmt: skip
     try:
         with client:

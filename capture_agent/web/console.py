@@ -1,0 +1,272 @@
+"""What the field page shows and does, without the web: the rig's devices and bracket, one capture at a time with its
+per-frame progress, the spool, uploads, and the server's jobs for this rig. Every change is an event
+(:meth:`FieldConsole.subscribe`); the blocking work (devices, decoding, gRPC) runs in worker threads.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import re
+import threading
+import time
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+from capture_agent.client import RetryPolicy
+from capture_agent.connection import ConnectionOptions, ServerRefused, connect
+from capture_agent.job_status import JobNotFinished, JobState
+from capture_agent.rig import Rig
+from capture_agent.spool import Spool, upload_pending
+from defocus_common.cli.args import describe
+from defocus_common.errors import InputError
+from defocus_common.results import ResultSummary, result_paths
+from defocus_common.solve_options import SolveRequest
+
+JOB_ID = re.compile(r"[0-9a-f]{32}")
+SERVER_TIMEOUT_S = 5.0
+"""A call to the depth server waits this long (and is tried twice) before the page says the server is away; the
+page asks again at its next refresh or button."""
+
+
+class Busy(InputError):
+    """A capture or an upload is already running: one at a time."""
+
+
+@dataclasses.dataclass
+class Activity:
+    """What runs now (``capture`` or ``upload``, or ""), its stage and steps, and how the last one ended."""
+
+    running: str = ""
+    stage: str = ""
+    done: int = 0
+    total: int = 0
+    started_at: float = 0.0
+    last: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+
+class FieldConsole:
+    """The rig behind the page. ``simulate``: the simulated rig on the shipped RGB-D frame instead of hardware."""
+
+    def __init__(self, rig: Rig, *, simulate: bool = False, server: ConnectionOptions | None = None) -> None:
+        self.rig, self.simulate = rig, simulate
+        self.server = server or ConnectionOptions(
+            rig_file=rig.path, timeout_s=SERVER_TIMEOUT_S, keepalive_s=5.0, retry=RetryPolicy(attempts=2)
+        )
+        self.spool = Spool(rig.spool_dir)
+        self.activity = Activity()
+        self.last_capture: dict[str, Any] = {}
+        self.server_state: dict[str, Any] = {"reachable": None, "detail": "not asked yet"}
+        self._lock = threading.Lock()
+        self._subscribers: set[asyncio.Queue[dict[str, Any] | None]] = set()
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    # --- events -------------------------------------------------------------------------------
+
+    def bind(self, loop: asyncio.AbstractEventLoop) -> None:
+        """The loop whose subscribers get events sent from worker threads."""
+        self._loop = loop
+
+    async def subscribe(self) -> AsyncIterator[dict[str, Any]]:
+        """Every event from now on: ``{"kind": "progress"|"state", ...}``."""
+        queue: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue(maxsize=256)
+        self._subscribers.add(queue)
+        try:
+            while (event := await queue.get()) is not None:
+                yield event
+        finally:
+            self._subscribers.discard(queue)
+
+    def close(self) -> None:
+        """End every subscription (the server is stopping); call it on the loop."""
+        for queue in list(self._subscribers):
+            _offer(queue, None)
+
+    def _emit(self, event: dict[str, Any]) -> None:
+        if self._loop is None:
+            return
+        for queue in list(self._subscribers):
+            self._loop.call_soon_threadsafe(_offer, queue, event)
+
+    # --- what the page reads ------------------------------------------------------------------
+
+    def state(self) -> dict[str, Any]:
+        """Devices, bracket, spool, the running activity, the last capture and the server, as JSON values."""
+        from capture_agent.devices import detect_devices
+
+        simulated = {"camera": "simulated DSLR", "realsense": "simulated RealSense"}
+        devices = simulated if self.simulate else detect_devices()
+        spool = self.spool.state()
+        bracket = self.rig.bracket
+        return {
+            "rig": str(self.rig.path),
+            "simulated": self.simulate,
+            "devices": devices,
+            "bracket": {"f_numbers": list(bracket.f_numbers), "iso": bracket.iso,
+                        "base_exposure_s": bracket.base_exposure_s,
+                        "lens_mm": self.rig.lens.focal_length_m * 1000, "focus_m": self.rig.lens.focus_distance_m},
+            "spool": {"dir": str(self.spool.root), "pending": [p.name for p in spool.pending],
+                      "done": [p.name for p in spool.done], "interrupted": [p.name for p in spool.partial],
+                      "free_bytes": spool.free_bytes},
+            "activity": dataclasses.asdict(self.activity),
+            "last_capture": self.last_capture,
+            "server": dict(self.server_state),
+        }  # fmt: skip
+
+    def scene_folder(self, scene_id: str) -> Path | None:
+        """The spool's folder of ``scene_id`` (pending/ or done/), found by listing, never by joining a path."""
+        spool = self.spool.state()
+        return next((p for p in [*spool.pending, *spool.done] if p.name == scene_id), None)
+
+    # --- what the page does -------------------------------------------------------------------
+
+    def reserve(self, what: str) -> None:
+        """Mark ``what`` (``capture`` or ``upload``) running, so that a second one is refused (:class:`Busy`) from
+        now on, before its thread starts; the call that runs it then passes ``reserved=True``."""
+        with self._lock:
+            if self.activity.running:
+                raise Busy(f"a {self.activity.running} is running; wait for it to end")
+            self.activity = Activity(running=what, started_at=time.time(), last=self.activity.last)
+        self._emit({"kind": "state"})
+
+    def _end(self, outcome: dict[str, Any]) -> None:
+        with self._lock:
+            self.activity = Activity(last=outcome)
+        self._emit({"kind": "state"})
+
+    def _progress(self, stage: str, done: int, total: int) -> None:
+        self.activity.stage, self.activity.done, self.activity.total = stage, done, total
+        self._emit({"kind": "progress", "stage": stage, "done": done, "total": total})
+
+    def capture(self, name: str, *, reserved: bool = False) -> dict[str, Any]:
+        """Bracket one scene into the spool, as ``capture-agent capture`` does (blocking: run it in a thread)."""
+        from capture_agent.capture import capture_scene, left_by_interrupt, open_devices
+
+        if not isinstance(name, str) or not name.strip():
+            raise InputError("scene: a name for the scene is needed (letters, digits, . _ -)")
+        if not reserved:
+            self.reserve("capture")
+        before = set(self.spool.state().partial)
+        try:
+            camera, depth, settings = open_devices(self.rig, simulate=self.simulate, say=lambda line: None)
+            try:
+                report = capture_scene(camera, depth, settings, self.spool, name, progress=self._progress)
+            finally:
+                camera.close()
+        except Exception as error:
+            outcome = {"what": "capture", "ok": False, "error": describe(error),
+                       "kept": left_by_interrupt(self.spool, before)}  # fmt: skip
+            self._end(outcome)
+            return outcome
+        outcome = {"what": "capture", "ok": True, "scene_id": report.scene_id, "warnings": report.warnings,
+                   "seconds": report.timings.get("total_s", 0.0), "frames": _frames(report.scene_dir)}  # fmt: skip
+        self.last_capture = outcome
+        self._end(outcome)
+        return outcome
+
+    def upload(self, *, reserved: bool = False) -> dict[str, Any]:
+        """Upload every pending scene (blocking); the server away is an outcome, not an error."""
+        if not reserved:
+            self.reserve("upload")
+        sent: list[dict[str, str]] = []
+        try:
+            with connect(self.server, say=lambda line: None, rig=self.rig) as client:
+
+                def send(path: Path) -> str:
+                    return client.upload(path, lambda done, total: self._progress(f"upload {path.name}", done, total))
+
+                upload_pending(self.spool, send, lambda path, sid: sent.append({"scene": path.name, "scene_id": sid}))
+        except (ServerRefused, InputError, OSError) as error:
+            self._server(False, describe(error))
+            outcome = {"what": "upload", "ok": False, "error": describe(error), "uploaded": sent}
+        else:
+            self._server(True, "upload accepted")
+            outcome = {"what": "upload", "ok": True, "uploaded": sent}
+        self._end(outcome)
+        return outcome
+
+    def jobs(self) -> dict[str, Any]:
+        """This rig's jobs on the server (blocking), or why the server did not answer."""
+        try:
+            with connect(self.server, say=lambda line: None, rig=self.rig) as client:
+                statuses = [s.to_json() for s in client.jobs()]
+        except (ServerRefused, InputError, OSError) as error:
+            self._server(False, describe(error))
+            return {"reachable": False, "error": describe(error), "jobs": []}
+        self._server(True, f"{len(statuses)} job(s)")
+        return {"reachable": True, "jobs": statuses}
+
+    def solve(self) -> dict[str, Any]:
+        """Submit the default solve of the latest uploaded scene (blocking); its job id, or why not."""
+        uploaded = self.uploaded()
+        if not uploaded:
+            raise InputError("nothing uploaded yet: capture, then Upload now")
+        scene_id = uploaded[-1]["scene_id"]
+        try:
+            with connect(self.server, say=lambda line: None, rig=self.rig) as client:
+                job_id = client.submit(scene_id, SolveRequest())
+        except (ServerRefused, InputError, OSError) as error:
+            self._server(False, describe(error))
+            return {"ok": False, "error": describe(error)}
+        self._server(True, f"job {job_id} submitted")
+        return {"ok": True, "job_id": job_id, "scene_id": scene_id}
+
+    def uploaded(self) -> list[dict[str, str]]:
+        """The spool's uploaded scenes, oldest first: ``{"scene": folder name, "scene_id": the server's}``."""
+        found = []
+        for folder in self.spool.state().done:
+            try:
+                receipt = json.loads((folder / "upload.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            if isinstance(receipt, dict) and isinstance(receipt.get("server_scene_id"), str):
+                found.append({"scene": folder.name, "scene_id": receipt["server_scene_id"]})
+        return found
+
+    def result(self, job_id: str) -> dict[str, Any]:
+        """A finished job's result files, fetched once into the spool's ``results/<job id>/`` (blocking); their
+        summary. Refused for an id that is not a job id, or a job that has not finished."""
+        if not JOB_ID.fullmatch(job_id):
+            raise InputError("job: a job id is 32 hex digits")
+        folder = self.spool.root / "results" / job_id
+        if not (folder / "solve.json").is_file():
+            try:
+                with connect(self.server, say=lambda line: None, rig=self.rig) as client:
+                    status = client.status(job_id)
+                    if status.state != JobState.FINISHED:
+                        raise JobNotFinished(job_id, status)
+                    client.result(job_id, folder)
+            except (ServerRefused, JobNotFinished, OSError) as error:
+                return {"ok": False, "error": describe(error)}
+        summary = ResultSummary.from_folder(folder)
+        return {"ok": True, "job_id": job_id, "files": [p.name for p in result_paths(folder)], **summary.to_json()}
+
+    def result_file(self, job_id: str, name: str) -> Path | None:
+        """A fetched result's file by name, found by listing the result folder (None: no such file)."""
+        if not JOB_ID.fullmatch(job_id):
+            return None
+        folder = self.spool.root / "results" / job_id
+        return next((p for p in result_paths(folder) if p.name == name), None) if folder.is_dir() else None
+
+    def _server(self, reachable: bool, detail: str) -> None:
+        changed = self.server_state.get("reachable") != reachable
+        self.server_state = {"reachable": reachable, "detail": detail, "at": time.time()}
+        if changed:
+            self._emit({"kind": "state"})
+
+
+def _frames(scene_dir: Path) -> list[str]:
+    """The thumbnails a scene offers: ``aif``, ``blurred-f<N>`` per blurred frame, ``depth`` with RealSense depth."""
+    from defocus_common.scene import read_scene
+
+    info = read_scene(scene_dir, mmap=True, values=False).info
+    names = ["aif", *(f"blurred-f{f.f_number:g}" for f in info.blurred)]
+    return names + (["depth"] if info.realsense is not None else [])
+
+
+def _offer(queue: asyncio.Queue[dict[str, Any] | None], event: dict[str, Any] | None) -> None:
+    if queue.full():  # a page that stopped reading: it reloads the state on its next event
+        queue.get_nowait()
+    queue.put_nowait(event)

@@ -1,0 +1,213 @@
+"use strict";
+// The field page: every string from the rig is shown with textContent, never parsed as HTML.
+let csrf = null;
+const $ = (id) => document.getElementById(id);
+
+function text(id, value, cls) {
+  const el = $(id);
+  el.textContent = value;
+  if (cls !== undefined) el.className = cls;
+}
+
+async function call(method, path, body) {
+  const options = { method, headers: {}, credentials: "same-origin" };
+  if (csrf) options.headers["X-CSRF-Token"] = csrf;
+  if (body !== undefined) {
+    options.headers["Content-Type"] = "application/json";
+    options.body = JSON.stringify(body);
+  }
+  const response = await fetch(path, options);
+  let doc = {};
+  try { doc = await response.json(); } catch (e) { doc = {}; }
+  if (response.status === 401) { showLogin(doc.error || ""); throw new Error(doc.error || "log in"); }
+  if (!response.ok) throw new Error(doc.error || response.statusText);
+  return doc;
+}
+
+function showLogin(message) {
+  csrf = null;
+  $("console").hidden = true;
+  $("login").hidden = false;
+  text("login-error", message);
+}
+
+function list(id, items) {
+  const ul = $(id);
+  ul.replaceChildren(...items.map((item) => { const li = document.createElement("li"); li.textContent = item; return li; }));
+}
+
+function render(state) {
+  text("rig", state.rig + (state.simulated ? " (simulated rig)" : ""));
+  const dl = $("devices");
+  dl.replaceChildren();
+  for (const [name, value] of Object.entries(state.devices)) {
+    const dt = document.createElement("dt"); dt.textContent = name;
+    const dd = document.createElement("dd"); dd.textContent = value;
+    dl.append(dt, dd);
+  }
+  const b = state.bracket;
+  text("bracket", `bracket f/${b.f_numbers.join(", f/")} at ISO ${b.iso}, ${b.base_exposure_s} s at f/${b.f_numbers[0]}; ` +
+    `${b.lens_mm} mm focused at ${b.focus_m} m`);
+  const a = state.activity;
+  $("capture").disabled = $("upload").disabled = Boolean(a.running);
+  text("activity", a.running ? `${a.running}: ${a.stage} ${a.done}/${a.total}` : "idle");
+  $("progress").hidden = !a.running;
+  if (a.running && a.total) { $("progress").max = a.total; $("progress").value = a.done; }
+  showOutcome(a.last);
+  showCapture(state.last_capture);
+  const s = state.spool;
+  text("spool", `${s.dir}: ${s.pending.length} pending, ${s.done.length} uploaded, ${s.interrupted.length} interrupted, ` +
+    `${(s.free_bytes / 2 ** 30).toFixed(1)} GiB free`);
+  list("pending", s.pending);
+  const server = state.server;
+  if (server.reachable === false) text("server", `depth server away: ${server.detail} (retry with Upload now)`, "away");
+  else if (server.reachable) text("server", `depth server: ${server.detail}`, "ok");
+  else text("server", "depth server: not asked yet", "");
+}
+
+let shownCapture = null;
+function showOutcome(last) {
+  if (!last || !last.what) { text("outcome", ""); return; }
+  if (!last.ok) { text("outcome", `${last.what} failed: ${last.error}${last.kept ? "; " + last.kept : ""}`, "error"); return; }
+  if (last.what === "upload") {
+    text("outcome", `uploaded ${last.uploaded.length} scene(s)` + last.uploaded.map((u) => ` ${u.scene} → ${u.scene_id}`).join(","), "ok");
+    return;
+  }
+  text("outcome", `captured ${last.scene_id} in ${last.seconds.toFixed(1)} s` +
+    (last.warnings.length ? "; " + last.warnings.join("; ") : ""), last.warnings.length ? "error" : "ok");
+}
+
+function showCapture(last) {
+  if (!last || !last.scene_id || shownCapture === last.scene_id) return;
+  shownCapture = last.scene_id;
+  $("thumbs").replaceChildren(...last.frames.map((kind) => {
+    const figure = document.createElement("figure");
+    const img = document.createElement("img");
+    img.className = "thumb";
+    img.alt = kind;
+    img.src = `/thumb/${encodeURIComponent(last.scene_id)}/${encodeURIComponent(kind)}`;
+    const caption = document.createElement("figcaption");
+    caption.textContent = kind === "depth" ? "RealSense depth" : kind;
+    figure.append(img, caption);
+    return figure;
+  }));
+}
+
+async function refresh() {
+  try { render(await call("GET", "/api/state")); } catch (e) { /* shown by call */ }
+}
+
+async function refreshJobs() {
+  text("jobs-status", "asking the depth server …", "");
+  try {
+    const doc = await call("GET", "/api/jobs");
+    if (!doc.reachable) { text("jobs-status", `depth server away: ${doc.error}`, "away"); return; }
+    text("jobs-status", `${doc.jobs.length} job(s)`, "ok");
+    $("jobs").replaceChildren(...doc.jobs.map((j) => {
+      const tr = document.createElement("tr");
+      for (const value of [j.job_id, j.scene_id, j.state + (j.error ? ": " + j.error : ""), progressOf(j)]) {
+        const td = document.createElement("td"); td.textContent = value; tr.append(td);
+      }
+      const cell = document.createElement("td");
+      if (j.state === "finished") {
+        const button = document.createElement("button");
+        button.type = "button"; button.className = "show-result"; button.textContent = "depth";
+        button.addEventListener("click", () => showResult(j.job_id));
+        cell.append(button);
+      }
+      tr.append(cell);
+      return tr;
+    }));
+    if (doc.jobs.some((j) => j.state === "queued" || j.state === "running")) setTimeout(refreshJobs, 2000);
+    refresh();
+  } catch (e) { text("jobs-status", e.message, "error"); }
+}
+
+const seen = {};  // job id → [first time, first step] of its running stage: the ETA's rate
+function progressOf(j) {
+  if (j.state === "queued") return j.queue_position ? `queued #${j.queue_position}` : "queued";
+  if (j.state !== "running" || !j.steps) return "";
+  const now = Date.now() / 1000, key = j.job_id + j.stage;
+  if (!seen[key]) seen[key] = [now, j.step];
+  const [t0, s0] = seen[key];
+  let eta = "";
+  if (j.step > s0 && now > t0) eta = `, about ${Math.ceil((j.steps - j.step) * (now - t0) / (j.step - s0))} s left`;
+  return `${j.stage} ${j.step}/${j.steps}${eta}`;
+}
+
+async function showResult(jobId) {
+  text("jobs-status", `fetching the result of ${jobId} …`, "");
+  try {
+    const doc = await call("POST", `/api/results/${encodeURIComponent(jobId)}`);
+    if (!doc.ok) { text("jobs-status", doc.error, "error"); return; }
+    const base = `/results/${encodeURIComponent(jobId)}/`;
+    text("result-title", `job ${jobId}`);
+    $("result-depth").src = base + "depth.png";
+    const lines = [`${doc.iterations_run} iterations, final loss ${doc.final_loss.toExponential(3)}`];
+    if (doc.alpha_m !== null) lines.push(`alpha ${doc.alpha_m.toFixed(4)} m, beta ${doc.beta_m.toFixed(4)} m`);
+    const m = doc.metrics;
+    if (m) {
+      lines.push(`vs ${m.reference || "RealSense"} (${m.valid_pixels} px, ${m.view} view): AbsRel ${m.abs_rel.toFixed(3)}, RMSE ${m.rmse_m.toFixed(3)} m, δ1 ${m.delta1.toFixed(3)}`);
+      for (const [name, b] of Object.entries(m.baselines || {})) {
+        lines.push(`${name}: AbsRel ${b.abs_rel.toFixed(3)}, RMSE ${b.rmse_m.toFixed(3)} m, δ1 ${b.delta1.toFixed(3)}`);
+      }
+    } else lines.push("no metrics (the scene could not be scored)");
+    for (const note of doc.notes) lines.push("note: " + note);
+    list("result-lines", lines);
+    $("result-report").href = base + "report.html";
+    $("result").hidden = false;
+    text("jobs-status", `result of ${jobId}`, "ok");
+  } catch (e) { text("jobs-status", e.message, "error"); }
+}
+
+function listen() {
+  const events = new EventSource("/api/events");
+  events.onmessage = (message) => {
+    const event = JSON.parse(message.data);
+    if (event.kind === "progress") {
+      text("activity", `${event.stage} ${event.done}/${event.total}`);
+      $("progress").hidden = false; $("progress").max = event.total || 1; $("progress").value = event.done;
+    } else refresh();
+  };
+}
+
+async function start() {
+  try {
+    csrf = (await call("GET", "/api/session")).csrf;
+  } catch (e) { return; }
+  $("login").hidden = true;
+  $("console").hidden = false;
+  await refresh();
+  listen();
+  refreshJobs();
+  setInterval(refresh, 5000);
+}
+
+window.addEventListener("DOMContentLoaded", () => {
+  $("login-form").addEventListener("submit", async (event) => {
+    event.preventDefault();
+    try {
+      csrf = (await call("POST", "/api/login", { token: $("token").value })).csrf;
+      $("token").value = "";
+      start();
+    } catch (e) { text("login-error", e.message, "error"); }
+  });
+  $("capture-form").addEventListener("submit", async (event) => {
+    event.preventDefault();
+    try { await call("POST", "/api/capture", { scene: $("scene").value }); refresh(); }
+    catch (e) { text("outcome", e.message, "error"); }
+  });
+  $("upload").addEventListener("click", async () => {
+    try { await call("POST", "/api/upload"); refresh(); } catch (e) { text("outcome", e.message, "error"); }
+  });
+  $("refresh-jobs").addEventListener("click", refreshJobs);
+  $("solve").addEventListener("click", async () => {
+    try {
+      const doc = await call("POST", "/api/solve");
+      if (!doc.ok) { text("jobs-status", doc.error, "error"); return; }
+      text("jobs-status", `job ${doc.job_id} submitted for ${doc.scene_id}`, "ok");
+      refreshJobs();
+    } catch (e) { text("jobs-status", e.message, "error"); }
+  });
+  start();
+});

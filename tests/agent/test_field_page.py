@@ -1,0 +1,166 @@
+"""``capture-agent ui``'s application attacked and used through its HTTP API (aiohttp's test server, the simulated
+rig): nothing without the rig's token, no state change without the CSRF token or from another site, no file
+outside the spool's scenes, a capture from the API to its thumbnails, a server away said as such."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import socket
+import time
+
+import pytest
+from aiohttp.test_utils import TestClient, TestServer
+from PIL import Image
+
+from capture_agent.rig import read_rig
+from capture_agent.web.app import CSRF_HEADER, SESSION_COOKIE, make_app
+from capture_agent.web.console import FieldConsole
+
+TOKEN = "field-page-token-0123456789"
+
+
+def closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def write_rig(tmp_path, server_port: int):
+    rig = tmp_path / "rig.toml"
+    rig.write_text(f"""
+[lens]
+focal_length_mm = 50
+focus_distance_m = 0.8
+[sensor]
+pixel_pitch_um = 16
+[bracket]
+f_numbers = [22, 8]
+iso = 100
+base_exposure_s = 0.25
+working_resolution = [160, 120]
+[realsense]
+enabled = true
+frames = 5
+[spool]
+dir = "spool"
+[server]
+target = "127.0.0.1:{server_port}"
+""")
+    return rig
+
+
+def run(tmp_path, body, *, host: str | None = None):
+    """``body(client)`` against the page's application on a simulated rig whose server is away."""
+    console = FieldConsole(read_rig(write_rig(tmp_path, closed_port())), simulate=True)
+
+    async def main():
+        server = TestServer(make_app(console, TOKEN), host="127.0.0.1")
+        async with TestClient(server) as client:
+            return await body(client)
+
+    return asyncio.run(main())
+
+
+async def login(client) -> dict[str, str]:
+    response = await client.post("/api/login", json={"token": TOKEN})
+    assert response.status == 200 and SESSION_COOKIE in response.cookies
+    return {CSRF_HEADER: (await response.json())["csrf"]}
+
+
+async def wait_for_end(client, what: str) -> dict:
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        state = await (await client.get("/api/state")).json()
+        if not state["activity"]["running"] and state["activity"]["last"].get("what") == what:
+            return state
+        await asyncio.sleep(0.2)
+    raise AssertionError(f"the {what} did not end")
+
+
+def test_nothing_but_the_page_without_the_token_and_no_change_without_csrf(tmp_path):
+    async def body(client):
+        page = await client.get("/")
+        assert page.status == 200 and "script-src 'self'" in page.headers["Content-Security-Policy"]
+        assert "frame-ancestors 'none'" in page.headers["Content-Security-Policy"]
+        for method, path in (("GET", "/api/state"), ("GET", "/api/jobs"), ("GET", "/api/events"),
+                             ("POST", "/api/capture"), ("POST", "/api/upload"), ("GET", "/thumb/a/aif")):  # fmt: skip
+            response = await client.request(method, path, json={"scene": "x"})
+            assert response.status == 401, (method, path)
+        wrong = await client.post("/api/login", json={"token": TOKEN[:-1] + "x"})
+        assert wrong.status == 401 and SESSION_COOKIE not in wrong.cookies
+        form = await client.post("/api/login", data={"token": TOKEN})  # a cross-site form cannot send JSON
+        assert form.status == 415
+        headers = await login(client)
+        assert (await client.get("/api/state")).status == 200
+        no_csrf = await client.post("/api/capture", json={"scene": "desk"})
+        bad_csrf = await client.post("/api/capture", json={"scene": "desk"}, headers={CSRF_HEADER: "forged"})
+        other_site = await client.post(
+            "/api/capture", json={"scene": "desk"}, headers={**headers, "Origin": "http://evil.example"}
+        )
+        assert (no_csrf.status, bad_csrf.status, other_site.status) == (403, 403, 403)
+        assert "another site" in (await other_site.json())["error"]
+        rebound = await client.get("/", headers={"Host": "evil.example:8470"})  # DNS rebinding
+        assert rebound.status == 421
+        state = await (await client.get("/api/state")).json()
+        assert state["spool"]["pending"] == [] and not state["activity"]["running"]  # nothing was captured
+        await client.post("/api/logout", headers=headers)
+        assert (await client.get("/api/state")).status == 401
+
+    run(tmp_path, body)
+
+
+def test_no_file_outside_the_spools_scenes_is_reachable(tmp_path):
+    (tmp_path / "secret.txt").write_text("not for the page")
+
+    async def body(client):
+        await login(client)
+        for path in ("/thumb/..%2F..%2Fsecret.txt/aif", "/thumb/../secret.txt", "/static/..%2Fapp.py",
+                     "/static/%2e%2e/console.py", "/static/page.html", "/thumb/%2e%2e/aif", "/thumb/pending/aif",
+                     "/thumb/.partial/aif", "/..%2f..%2fsecret.txt", "/static/../../secret.txt"):  # fmt: skip
+            response = await client.get(path)
+            assert response.status == 404, path
+            assert "not for the page" not in await response.text()
+
+    run(tmp_path, body)
+
+
+def test_a_capture_from_the_api_to_its_thumbnails_and_an_upload_to_a_server_that_is_away(tmp_path):
+    async def body(client):
+        headers = await login(client)
+        started = await client.post("/api/capture", json={"scene": "desk <b>"}, headers=headers)
+        assert started.status == 202
+        again = await client.post("/api/capture", json={"scene": "desk"}, headers=headers)
+        assert again.status == 409 and "running" in (await again.json())["error"]
+        state = await wait_for_end(client, "capture")
+        last = state["activity"]["last"]
+        assert last["ok"] and last["frames"] == ["aif", "blurred-f8", "depth"], last
+        assert state["spool"]["pending"] == [last["scene_id"]] and last["scene_id"].startswith("desk-b-")
+        for kind in last["frames"]:
+            response = await client.get(f"/thumb/{last['scene_id']}/{kind}")
+            assert response.status == 200 and response.content_type == "image/png"
+            image = Image.open(io.BytesIO(await response.read()))
+            assert image.size == (160, 120) and len(set(image.get_flattened_data())) > 50  # a picture, not a blank
+        for kind in ("blurred-f4", "depth2", "aif/../x"):
+            assert (await client.get(f"/thumb/{last['scene_id']}/{kind}")).status == 404
+        assert (await client.post("/api/upload", headers=headers)).status == 202
+        state = await wait_for_end(client, "upload")
+        assert (
+            not state["activity"]["last"]["ok"]
+            and "cannot reach the depth server" in state["activity"]["last"]["error"]
+        )
+        assert state["server"]["reachable"] is False and state["spool"]["pending"] == [last["scene_id"]]
+        jobs = await (await client.get("/api/jobs")).json()
+        assert jobs["reachable"] is False and jobs["jobs"] == []
+
+    run(tmp_path, body)
+
+
+@pytest.mark.parametrize("body", [{"scene": ""}, {"scene": 7}, {"scene": "x" * 65}, {}])
+def test_a_bad_scene_name_is_refused_in_words(tmp_path, body):
+    async def call(client):
+        headers = await login(client)
+        response = await client.post("/api/capture", json=body, headers=headers)
+        assert response.status == 400 and "scene:" in (await response.json())["error"]
+
+    run(tmp_path, call)
