@@ -139,7 +139,8 @@ def test_capture_without_hardware_says_what_to_do(tmp_path, capsys):
 def test_the_agent_never_imports_torch():
     script = (
         "import sys, capture_agent.cli, capture_agent.capture, capture_agent.client, capture_agent.camera.gphoto, "
-        "capture_agent.realsense, capture_agent.sim.rig, capture_agent.spool; "
+        "capture_agent.realsense, capture_agent.sim.rig, capture_agent.spool, capture_agent.web.app, "
+        "capture_agent.web.console; "
         "assert 'torch' not in sys.modules, 'torch was imported'"
     )
     subprocess.run([sys.executable, "-c", script], cwd=ROOT, check=True, timeout=120)
