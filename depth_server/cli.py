@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from defocus_common.cli import args as cli_args
-from defocus_common.cli.args import numbers, positive
+from defocus_common.cli.args import host_port, numbers, positive
 from defocus_common.cli.progress import Bars
 from defocus_common.cli.solve_flags import add_solve_arguments, solve_request_from_args
 from defocus_common.errors import InputError
@@ -93,6 +93,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     serve.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights for jobs with prior marigold-lcm")
     serve.add_argument("--token-file", type=Path, help="'RIG TOKEN' lines; without it every caller is rig 'default'")
+    serve.add_argument(
+        "--web", type=host_port, metavar="HOST:PORT",
+        help="also serve the results page there (off by default; needs --token-file: a browser logs in with a "
+        "rig's token and sees that rig's scenes, jobs and results)",
+    )  # fmt: skip
     serve.add_argument("--tls-cert", type=Path, help="PEM certificate chain")
     serve.add_argument("--tls-key", type=Path, help="PEM private key")
     serve.add_argument("--client-ca", type=Path, help="PEM CA bundle: require client certificates (mutual TLS)")
@@ -183,6 +188,7 @@ def serve_config(args: argparse.Namespace):
         tls_key=args.tls_key,
         client_ca=args.client_ca,
         marigold=args.marigold,
+        web=args.web,
     )
 
 

@@ -59,7 +59,7 @@ class InProcessServer:
     healthy = ServerProcess.healthy
 
     def _serve(self) -> None:
-        from depth_server.service.server import start
+        from depth_server.service.server import start, stop_web
 
         async def main() -> None:
             try:
@@ -71,7 +71,7 @@ class InProcessServer:
             self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
             self._started.set()
             await self._stop.wait()
-            await asyncio.gather(server.stop(grace=1.0), asyncio.to_thread(jobs.stop, 10.0))
+            await asyncio.gather(server.stop(grace=1.0), asyncio.to_thread(jobs.stop, 10.0), stop_web(server))
 
         asyncio.run(main())
 

@@ -24,6 +24,7 @@ from defocus_common.cli.args import describe
 from defocus_common.errors import InputError
 from defocus_common.results import ResultSummary, result_paths
 from defocus_common.solve_options import SolveRequest
+from defocus_common.web_session import Conflict
 
 JOB_ID = re.compile(r"[0-9a-f]{32}")
 SERVER_TIMEOUT_S = 5.0
@@ -31,7 +32,7 @@ SERVER_TIMEOUT_S = 5.0
 page asks again at its next refresh or button."""
 
 
-class Busy(InputError):
+class Busy(Conflict):
     """A capture or an upload is already running: one at a time."""
 
 

@@ -1,36 +1,5 @@
 "use strict";
-// The field page: every string from the rig is shown with textContent, never parsed as HTML.
-let csrf = null;
-const $ = (id) => document.getElementById(id);
-
-function text(id, value, cls) {
-  const el = $(id);
-  el.textContent = value;
-  if (cls !== undefined) el.className = cls;
-}
-
-async function call(method, path, body) {
-  const options = { method, headers: {}, credentials: "same-origin" };
-  if (csrf) options.headers["X-CSRF-Token"] = csrf;
-  if (body !== undefined) {
-    options.headers["Content-Type"] = "application/json";
-    options.body = JSON.stringify(body);
-  }
-  const response = await fetch(path, options);
-  let doc = {};
-  try { doc = await response.json(); } catch (e) { doc = {}; }
-  if (response.status === 401) { showLogin(doc.error || ""); throw new Error(doc.error || "log in"); }
-  if (!response.ok) throw new Error(doc.error || response.statusText);
-  return doc;
-}
-
-function showLogin(message) {
-  csrf = null;
-  $("console").hidden = true;
-  $("login").hidden = false;
-  text("login-error", message);
-}
-
+// The field page (session.js logs in and calls): every string from the rig is shown with textContent.
 function list(id, items) {
   const ul = $(id);
   ul.replaceChildren(...items.map((item) => { const li = document.createElement("li"); li.textContent = item; return li; }));
@@ -171,27 +140,14 @@ function listen() {
   };
 }
 
-async function start() {
-  try {
-    csrf = (await call("GET", "/api/session")).csrf;
-  } catch (e) { return; }
-  $("login").hidden = true;
-  $("console").hidden = false;
-  await refresh();
+function ready() {
+  refresh();
   listen();
   refreshJobs();
   setInterval(refresh, 5000);
 }
 
 window.addEventListener("DOMContentLoaded", () => {
-  $("login-form").addEventListener("submit", async (event) => {
-    event.preventDefault();
-    try {
-      csrf = (await call("POST", "/api/login", { token: $("token").value })).csrf;
-      $("token").value = "";
-      start();
-    } catch (e) { text("login-error", e.message, "error"); }
-  });
   $("capture-form").addEventListener("submit", async (event) => {
     event.preventDefault();
     try { await call("POST", "/api/capture", { scene: $("scene").value }); refresh(); }
@@ -209,5 +165,5 @@ window.addEventListener("DOMContentLoaded", () => {
       refreshJobs();
     } catch (e) { text("jobs-status", e.message, "error"); }
   });
-  start();
+  startSession(ready);
 });

@@ -49,6 +49,7 @@ class ServerConfig:
     stream_idle_s: float = 60.0  # an upload stream that sends nothing for this long is closed
     max_attempts: int = 3  # runs of one job before a job that keeps stopping the server is failed
     keepalive_s: float = 30.0  # ping each client this often; one that does not answer in keepalive_s/3 is dropped
+    web: str | None = None  # HOST:PORT of the results page (depth_server.service.web); None: no page
 
 
 HEALTH_POLL_S = 0.5
@@ -66,6 +67,8 @@ def check_config(config: ServerConfig) -> None:
         "--ray-workers": config.ray_workers,
     }
     positive |= {f"--{f.name.replace('_', '-')}": getattr(config.limits, f.name) for f in fields(config.limits)}
+    if config.web is not None and config.token_file is None:
+        raise InputError("--web needs --token-file: the browser logs in with a rig's token")
     may_be_zero = ("--min-free-bytes", "--min-upload-bytes-per-s")
     for flag, value in positive.items():
         if value < 0 or (value == 0 and flag not in may_be_zero):
@@ -182,6 +185,8 @@ async def _start_in(
     if port == 0:
         raise InputError(f"--listen {config.listen}: cannot bind (address in use or not local)")
     await server.start()
+    if config.web is not None:
+        _WEB[id(server)] = await _start_web(config.web, jobs, scenes, auth)
     jobs.start()
     serving = await update_health(jobs, health_servicer, None)
     monitor = asyncio.get_running_loop().create_task(watch_health(jobs, health_servicer, serving))
@@ -190,6 +195,38 @@ async def _start_in(
 
 
 _TASKS: list[asyncio.Task] = []
+_WEB: dict[int, object] = {}  # the results page's aiohttp runner, by its gRPC server's id
+
+
+async def _start_web(listen: str, jobs: JobQueue, scenes: SceneStore, auth: Authenticator):
+    """The results page on ``listen`` (``HOST:PORT``), on this loop; InputError when it cannot bind."""
+    from aiohttp import web
+
+    from defocus_common.web_session import is_loopback
+    from depth_server.service.web.app import make_app
+
+    host, _, port = listen.rpartition(":")
+    runner = web.AppRunner(make_app(jobs, scenes, auth, loopback=is_loopback(host.strip("[]"))))
+    await runner.setup()
+    try:
+        await web.TCPSite(runner, host.strip("[]"), int(port)).start()
+    except OSError as error:
+        await runner.cleanup()
+        raise InputError(f"--web {listen}: cannot bind ({error.strerror or error})") from None
+    return runner
+
+
+async def stop_web(server: grpc.aio.Server) -> None:
+    """Stop the results page of ``server`` (nothing without one)."""
+    runner = _WEB.pop(id(server), None)
+    if runner is not None:
+        await runner.cleanup()
+
+
+def web_address(server: grpc.aio.Server) -> str | None:
+    """The results page's ``HOST:PORT`` as bound, or None without one."""
+    runner = _WEB.get(id(server))
+    return None if runner is None else "{}:{}".format(*runner.addresses[0][:2])
 
 
 async def update_health(jobs: JobQueue, health_servicer: health.aio.HealthServicer, serving: bool | None) -> bool:
@@ -218,10 +255,12 @@ async def serve(config: ServerConfig, *, announce=print) -> None:
     host = config.listen.rsplit(":", 1)[0]
     workers = ", ".join(jobs.executor.where(slot) for slot in jobs.executor.slots)
     announce(f"depth-server listening on {host}:{port} (data {config.data_dir}, {config.executor} workers: {workers})")
+    if (page := web_address(server)) is not None:
+        announce(f"results page on http://{page}/ (log in with a rig's token from {config.token_file})")
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     await stop.wait()
     log.info("shutting down: no new calls; the running job stops at its next iteration and stays queued")
-    await asyncio.gather(server.stop(grace=5.0), asyncio.to_thread(jobs.stop, config.grace_s))
+    await asyncio.gather(server.stop(grace=5.0), asyncio.to_thread(jobs.stop, config.grace_s), stop_web(server))

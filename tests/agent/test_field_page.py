@@ -14,8 +14,9 @@ from aiohttp.test_utils import TestClient, TestServer
 from PIL import Image
 
 from capture_agent.rig import read_rig
-from capture_agent.web.app import CSRF_HEADER, SESSION_COOKIE, make_app
+from capture_agent.web.app import make_app
 from capture_agent.web.console import FieldConsole
+from defocus_common.web_session import CSRF_HEADER, SESSION_COOKIE
 
 TOKEN = "field-page-token-0123456789"
 

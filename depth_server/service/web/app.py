@@ -1,0 +1,107 @@
+"""The results page's application: the scenes, jobs and results of the session's rig, behind the pages' one
+security layer (:mod:`defocus_common.web_session`) and with the gRPC API's rig isolation: every lookup goes through
+the job queue and the scene store with the session's rig, so another rig's job is as unknown here as over gRPC.
+Result files are found by name in the job's result listing, never by joining a path from the request."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+from aiohttp import web
+
+from defocus_common.ids import RigName
+from defocus_common.results import ResultSummary, result_paths
+from defocus_common.web_session import Conflict, result_file_response, rig_of, session_app
+from depth_server.service.auth import Authenticator
+from depth_server.service.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied
+from depth_server.service.jobs import MAX_PAGE_SIZE, JobQueue, JobRecord
+from depth_server.service.scenes import SceneStore
+
+JOBS = web.AppKey("jobs", JobQueue)
+SCENES = web.AppKey("scenes", SceneStore)
+
+
+def make_app(jobs: JobQueue, scenes: SceneStore, auth: Authenticator, *, loopback: bool) -> web.Application:
+    """The results page over the server's own job queue and scene store; ``auth`` maps a token to its rig."""
+
+    def login(token: str) -> str | None:
+        return auth.rig([("authorization", f"Bearer {token}")])
+
+    app = session_app(login, loopback=loopback, page_package="depth_server.service.web", page="page.html",
+                      static=("page.js", "page.css"))  # fmt: skip
+    app[JOBS], app[SCENES] = jobs, scenes
+    app.router.add_get("/api/jobs", _jobs)
+    app.router.add_get("/api/scenes", _scenes)
+    app.router.add_post("/api/jobs/{job}/cancel", _cancel)
+    app.router.add_get("/api/jobs/{job}/summary", _summary)
+    app.router.add_get("/results/{job}/{name}", _result_file)
+    return app
+
+
+def _job(record: JobRecord, files: list[str]) -> dict[str, Any]:
+    return {"job_id": record.job_id, "scene_id": record.scene_id, "state": record.state, "error": record.error,
+            "stage": record.stage, "step": record.step, "steps": record.steps, "created_at": record.created_at,
+            "finished_at": record.finished_at, "attempts": record.attempts, "files": files}  # fmt: skip
+
+
+def _files(jobs: JobQueue, record: JobRecord) -> list[str]:
+    return [p.name for p in result_paths(jobs.result_dir(record.job_id))] if record.state == "finished" else []
+
+
+async def _jobs(request: web.Request) -> web.Response:
+    jobs = request.app[JOBS]
+
+    def listing() -> list[dict[str, Any]]:
+        found, token = [], ""
+        while True:
+            page, token = jobs.list(rig_of(request), MAX_PAGE_SIZE, token)
+            found += [_job(record, _files(jobs, record)) for record, _ in page]
+            if not token:
+                return found
+
+    return web.json_response({"rig": rig_of(request), "jobs": await asyncio.to_thread(listing)})
+
+
+async def _scenes(request: web.Request) -> web.Response:
+    folder = request.app[SCENES].root / "scenes" / RigName(rig_of(request))
+    names = sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
+    return web.json_response({"scenes": names})
+
+
+def _record(request: web.Request) -> JobRecord:
+    try:
+        return request.app[JOBS].get(rig_of(request), request.match_info["job"])
+    except (NotFound, PermissionDenied, InvalidArgument):  # another rig's job is as unknown as none
+        raise web.HTTPNotFound() from None
+
+
+async def _cancel(request: web.Request) -> web.Response:
+    record = _record(request)
+    try:
+        cancelled = await asyncio.to_thread(request.app[JOBS].cancel, rig_of(request), record.job_id)
+    except FailedPrecondition as error:
+        raise Conflict(str(error)) from None
+    return web.json_response(_job(cancelled, []))
+
+
+async def _summary(request: web.Request) -> web.Response:
+    record = _record(request)
+    if record.state != "finished":
+        raise Conflict(f"job {record.job_id} is {record.state}, not finished")
+    summary = await asyncio.to_thread(ResultSummary.from_folder, request.app[JOBS].result_dir(record.job_id))
+    return web.json_response(summary.to_json())
+
+
+async def _result_file(request: web.Request) -> web.StreamResponse:
+    record = _record(request)
+    name = request.match_info["name"]
+    path = next((p for p in _paths(request.app[JOBS], record) if p.name == name), None)
+    if path is None:
+        raise web.HTTPNotFound()
+    return result_file_response(path)
+
+
+def _paths(jobs: JobQueue, record: JobRecord) -> list[Path]:
+    return result_paths(jobs.result_dir(record.job_id)) if record.state == "finished" else []

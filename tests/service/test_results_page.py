@@ -1,0 +1,119 @@
+"""``depth-server serve --web``: the results page of the rig whose token the browser presents, attacked through its
+HTTP API (no session, no CSRF, another rig's job, paths out of the result) and used in headless chromium."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import aiohttp
+import pytest
+
+from capture_agent.client import DepthClient
+from defocus_common.solve_options import SolveRequest
+from defocus_common.web_session import CSRF_HEADER
+from tests.browser import CHROMIUM, Chromium
+from tests.server_process import InProcessServer, free_port
+
+TOKEN_A, TOKEN_B = "a" * 20, "b" * 20
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory, scene_dir):
+    """A server with two rigs and its results page; rig-a has one finished job."""
+    root = tmp_path_factory.mktemp("results-page")
+    (root / "tokens.txt").write_text(f"rig-a {TOKEN_A}\nrig-b {TOKEN_B}\n")
+    (root / "secret.txt").write_text("not for the page")
+    web_port = free_port()
+    args = ("--token-file", str(root / "tokens.txt"), "--web", f"127.0.0.1:{web_port}")
+    with InProcessServer(root / "data", *args) as server:
+        with DepthClient(server.target, token=TOKEN_A) as client:
+            job = client.submit(client.upload(scene_dir), SolveRequest())
+            deadline = time.monotonic() + 120
+            while client.status(job).state.label != "finished":
+                assert time.monotonic() < deadline, client.status(job)
+                time.sleep(0.2)
+        yield f"http://127.0.0.1:{web_port}", job
+
+
+async def _session(base: str, token: str | None) -> tuple[aiohttp.ClientSession, dict[str, str]]:
+    session = aiohttp.ClientSession(base, cookie_jar=aiohttp.CookieJar(unsafe=True))
+    if token is None:
+        return session, {}
+    async with session.post("/api/login", json={"token": token}) as reply:
+        assert reply.status == 200
+        return session, {CSRF_HEADER: (await reply.json())["csrf"]}
+
+
+def test_a_rig_sees_its_own_jobs_and_results_and_nothing_else(served):
+    base, job = served
+
+    async def main():
+        a, a_csrf = await _session(base, TOKEN_A)
+        b, b_csrf = await _session(base, TOKEN_B)
+        anonymous, _ = await _session(base, None)
+        try:
+            jobs = await (await a.get("/api/jobs")).json()
+            assert jobs["rig"] == "rig-a" and [j["job_id"] for j in jobs["jobs"]] == [job]
+            assert {"depth.png", "report.html", "solve.json"} <= set(jobs["jobs"][0]["files"])
+            depth = await a.get(f"/results/{job}/depth.png")
+            assert depth.status == 200 and depth.content_type == "image/png" and len(await depth.read()) > 1000
+            report = await a.get(f"/results/{job}/report.html")
+            assert report.status == 200 and "script-src" not in report.headers["Content-Security-Policy"]
+            summary = await (await a.get(f"/api/jobs/{job}/summary")).json()
+            assert summary["iterations_run"] == 0 and summary["metrics"]["abs_rel"] > 0
+            assert (await (await a.get("/api/scenes")).json())["scenes"] == ["synthetic-1"]
+            # rig-b: none of it, not even that it exists
+            assert (await (await b.get("/api/jobs")).json())["jobs"] == []
+            assert (await (await b.get("/api/scenes")).json())["scenes"] == []
+            for path in (f"/results/{job}/depth.png", f"/api/jobs/{job}/summary"):
+                assert (await b.get(path)).status == 404, path
+            assert (await b.post(f"/api/jobs/{job}/cancel", headers=b_csrf)).status == 404
+            # no session, no CSRF, another site
+            for path in ("/api/jobs", "/api/scenes", f"/results/{job}/depth.png", f"/api/jobs/{job}/summary"):
+                assert (await anonymous.get(path)).status == 401, path
+            assert (await a.post(f"/api/jobs/{job}/cancel")).status == 403
+            other_site = {**a_csrf, "Origin": "http://evil.example"}
+            assert (await a.post(f"/api/jobs/{job}/cancel", headers=other_site)).status == 403
+            ended = await a.post(f"/api/jobs/{job}/cancel", headers=a_csrf)
+            assert ended.status == 409 and "already ended" in (await ended.json())["error"]
+            # paths out of the result folder
+            for path in (f"/results/{job}/..%2F..%2F..%2Fsecret.txt", f"/results/{job}/.manifest.pb",
+                         f"/results/{job}/..", "/results/..%2F..%2Fsecret.txt/x", f"/results/{job}/%2e%2e%2fjobs",
+                         "/static/..%2Fapp.py", "/static/page.html", f"/results/{'0' * 32}/depth.png"):  # fmt: skip
+                response = await a.get(path)
+                assert response.status == 404 and "not for the page" not in await response.text(), path
+        finally:
+            for session in (a, b, anonymous):
+                await session.close()
+
+    asyncio.run(main())
+
+
+def test_web_needs_a_token_file(tmp_path):
+    from depth_server.cli import main
+
+    assert main(["serve", "--data-dir", str(tmp_path / "d"), "--web", f"127.0.0.1:{free_port()}"]) == 2
+    assert not (tmp_path / "d").exists()
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (make test installs it)")
+def test_the_results_page_in_chromium(served, tmp_path):
+    base, _ = served
+
+    async def main():
+        async with Chromium(tmp_path / "profile") as page:
+            await page.goto(base + "/")
+            await page.wait_for("!document.getElementById('login').hidden")
+            await page.evaluate(f"document.getElementById('token').value = {TOKEN_A!r}; "
+                                "document.getElementById('login-form').requestSubmit(); true")  # fmt: skip
+            await page.wait_for("document.querySelector('button.show-result') !== null")
+            assert await page.evaluate("document.getElementById('rig').textContent") == "rig rig-a"
+            await page.evaluate("document.querySelector('button.show-result').click(); true")
+            await page.wait_for("document.getElementById('result-depth').complete && "
+                                "document.getElementById('result-depth').naturalWidth > 0")  # fmt: skip
+            assert "AbsRel" in await page.evaluate("document.getElementById('result-lines').textContent")
+            await page.goto(await page.evaluate("document.getElementById('result-report').href"))
+            assert "Metric depth from defocus" in await page.evaluate("document.body.innerText")
+
+    asyncio.run(main())
