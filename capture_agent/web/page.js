@@ -70,7 +70,11 @@ async function refreshJobs() {
   text("jobs-status", "asking the depth server …", "");
   try {
     const doc = await call("GET", "/api/jobs");
-    if (!doc.reachable) { text("jobs-status", `depth server away: ${doc.error}`, "away"); return; }
+    if (!doc.reachable) {  // asked again every 10 s until it answers
+      text("jobs-status", `depth server away: ${doc.error}; asking again in 10 s`, "away");
+      setTimeout(refreshJobs, 10000);
+      return;
+    }
     text("jobs-status", `${doc.jobs.length} job(s)`, "ok");
     $("jobs").replaceChildren(...doc.jobs.map((j) => {
       const tr = document.createElement("tr");
@@ -129,12 +133,21 @@ async function showResult(jobId) {
   } catch (e) { text("jobs-status", e.message, "error"); }
 }
 
+const started = {};  // stage → [time, done] of its first event: an upload's rate
+function rate(event) {
+  if (!event.stage.startsWith("upload")) return "";
+  const now = Date.now() / 1000;
+  if (!started[event.stage]) started[event.stage] = [now, event.done];
+  const [t0, d0] = started[event.stage];
+  return now > t0 ? ` bytes, ${((event.done - d0) / (now - t0) / 1e6).toFixed(1)} MB/s` : " bytes";
+}
+
 function listen() {
   const events = new EventSource("/api/events");
   events.onmessage = (message) => {
     const event = JSON.parse(message.data);
     if (event.kind === "progress") {
-      text("activity", `${event.stage} ${event.done}/${event.total}`);
+      text("activity", `${event.stage} ${event.done}/${event.total}${rate(event)}`);
       $("progress").hidden = false; $("progress").max = event.total || 1; $("progress").value = event.done;
     } else refresh();
   };
