@@ -42,6 +42,22 @@ def status_lines(doc: dict[str, Any]) -> list[str]:
     return [*lines, f"camera: {doc['camera']}", f"realsense: {doc['realsense']}"]
 
 
+CAMERA_DETAILS = {"batterylevel": "battery", "lensname": "lens", "autoexposuremode": "mode", "expprogram": "mode",
+                  "focusmode": "focus", "serialnumber": "serial", "deviceversion": "firmware"}  # fmt: skip
+"""The camera settings a person checks before a bracket, by libgphoto2's widget name, and what to call them."""
+
+
+def camera_details() -> dict[str, str]:
+    """The connected camera in a few words: its description and, where its driver reports them, battery, lens,
+    exposure mode, focus mode, serial number and firmware (:data:`CAMERA_DETAILS`)."""
+    report = camera_report()
+    details = {"camera": report["camera"]}
+    for widget, label in CAMERA_DETAILS.items():
+        if widget in report["settings"] and label not in details:
+            details[label] = report["settings"][widget]
+    return details
+
+
 def camera_report() -> dict[str, Any]:
     """The connected camera's description, current settings and the values it offers, by setting."""
     from capture_agent.camera.gphoto import GPhotoCamera
@@ -84,8 +100,14 @@ def _realsense() -> str:
     devices = rs.context().query_devices()
     if len(devices) == 0:
         return "none detected"
+
+    def firmware(d) -> str:
+        info = rs.camera_info.firmware_version
+        return f", firmware {d.get_info(info)}" if d.supports(info) else ""
+
     return "; ".join(
-        f"{d.get_info(rs.camera_info.name)} (serial {d.get_info(rs.camera_info.serial_number)})" for d in devices
+        f"{d.get_info(rs.camera_info.name)} (serial {d.get_info(rs.camera_info.serial_number)}{firmware(d)})"
+        for d in devices
     )
 
 

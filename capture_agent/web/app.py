@@ -40,6 +40,7 @@ def make_app(console: FieldConsole, token: str, *, loopback: bool = True) -> web
     app.router.add_get("/api/state", _state)
     app.router.add_get("/api/events", _events)
     app.router.add_get("/api/jobs", _jobs)
+    app.router.add_get("/api/camera", _camera)
     app.router.add_post("/api/capture", _capture)
     app.router.add_post("/api/upload", _upload)
     app.router.add_post("/api/solve", _solve)
@@ -65,6 +66,10 @@ async def _state(request: web.Request) -> web.Response:
 
 async def _jobs(request: web.Request) -> web.Response:
     return web.json_response(await asyncio.to_thread(request.app[CONSOLE].jobs))
+
+
+async def _camera(request: web.Request) -> web.Response:
+    return web.json_response(await asyncio.to_thread(request.app[CONSOLE].camera))
 
 
 async def _events(request: web.Request) -> web.StreamResponse:

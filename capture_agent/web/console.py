@@ -116,6 +116,21 @@ class FieldConsole:
             "server": dict(self.server_state),
         }  # fmt: skip
 
+    def camera(self) -> dict[str, Any]:
+        """The camera's details (battery, lens, mode, … where it reports them; blocking: it opens the camera), or
+        why not; refused while a capture holds the camera."""
+        from capture_agent.camera.base import CameraError
+        from capture_agent.devices import camera_details
+
+        if self.activity.running == "capture":
+            raise Busy("the capture holds the camera; ask again once it ends")
+        if self.simulate:
+            return {"ok": True, "details": {"camera": "simulated DSLR (no settings to report)"}}
+        try:
+            return {"ok": True, "details": camera_details()}
+        except (CameraError, OSError) as error:
+            return {"ok": False, "error": describe(error)}
+
     def scene_folder(self, scene_id: str) -> Path | None:
         """The spool's folder of ``scene_id`` (pending/ or done/), found by listing, never by joining a path."""
         spool = self.spool.state()

@@ -7,13 +7,7 @@ function list(id, items) {
 
 function render(state) {
   text("rig", state.rig + (state.simulated ? " (simulated rig)" : ""));
-  const dl = $("devices");
-  dl.replaceChildren();
-  for (const [name, value] of Object.entries(state.devices)) {
-    const dt = document.createElement("dt"); dt.textContent = name;
-    const dd = document.createElement("dd"); dd.textContent = value;
-    dl.append(dt, dd);
-  }
+  definitions("devices", Object.entries(state.devices));
   const b = state.bracket;
   text("bracket", `bracket f/${b.f_numbers.join(", f/")} at ISO ${b.iso}, ${b.base_exposure_s} s at f/${b.f_numbers[0]}; ` +
     `${b.lens_mm} mm focused at ${b.focus_m} m`);
@@ -60,6 +54,21 @@ function showCapture(last) {
     figure.append(img, caption);
     return figure;
   }));
+}
+
+function definitions(id, entries) {
+  $(id).replaceChildren(...entries.flatMap(([name, value]) => {
+    const dt = document.createElement("dt"); dt.textContent = name;
+    const dd = document.createElement("dd"); dd.textContent = value;
+    return [dt, dd];
+  }));
+}
+
+async function cameraDetails() {
+  try {
+    const doc = await call("GET", "/api/camera");
+    definitions("camera", doc.ok ? Object.entries(doc.details) : [["camera", `not connected: ${doc.error}`]]);
+  } catch (e) { definitions("camera", [["camera", e.message]]); }
 }
 
 async function refresh() {
@@ -170,6 +179,7 @@ window.addEventListener("DOMContentLoaded", () => {
     try { await call("POST", "/api/upload"); refresh(); } catch (e) { text("outcome", e.message, "error"); }
   });
   $("refresh-jobs").addEventListener("click", refreshJobs);
+  $("camera-details").addEventListener("click", cameraDetails);
   $("solve").addEventListener("click", async () => {
     try {
       const doc = await call("POST", "/api/solve");

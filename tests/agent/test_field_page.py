@@ -165,3 +165,20 @@ def test_a_bad_scene_name_is_refused_in_words(tmp_path, body):
         assert response.status == 400 and "scene:" in (await response.json())["error"]
 
     run(tmp_path, call)
+
+
+def test_camera_details_from_the_virtual_body_and_the_simulated_one(tmp_path):
+    """libgphoto2's virtual camera (VCAMERADIR, conftest) reports a battery level, a serial number and a firmware."""
+    rig = read_rig(write_rig(tmp_path, closed_port()))
+    details = FieldConsole(rig).camera()
+    assert details["ok"], details
+    assert details["details"]["camera"].endswith("on usb:001,001")
+    assert {"battery", "serial", "firmware"} <= set(details["details"]), details
+    assert FieldConsole(rig, simulate=True).camera()["details"]["camera"].startswith("simulated DSLR")
+
+    async def body(client):
+        await login(client)
+        reply = await (await client.get("/api/camera")).json()
+        assert reply["ok"] and reply["details"]["camera"].startswith("simulated DSLR")
+
+    run(tmp_path, body)

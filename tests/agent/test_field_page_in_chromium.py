@@ -101,6 +101,8 @@ async def _drive(url: str, tmp_path: Path, server_port: int, pid: int, shots: Pa
         assert await page.evaluate("document.querySelectorAll('#pending img').length") == 0
         assert await page.evaluate("window.pwned === undefined")
         shutil.rmtree(tmp_path / "spool" / "pending" / HOSTILE)
+        await page.evaluate("document.getElementById('camera-details').click(); true")
+        await page.wait_for("document.getElementById('camera').textContent.includes('simulated DSLR')")
 
         with PeakRss(pid) as rss:
             await page.evaluate("document.getElementById('scene').value = 'desk'; "
