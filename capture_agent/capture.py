@@ -7,11 +7,12 @@ loses nothing captured; the scene appears in the spool's pending/ by one rename 
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import shutil
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -150,6 +151,19 @@ def capture_scene(
     return report
 
 
+@contextlib.contextmanager
+def new_scene_folder(folder: Path) -> Iterator[Path]:
+    """A scene folder that must not exist yet, removed again when the block fails: it is the block's own, so a
+    failed capture leaves nothing in the way of the next try."""
+    if folder.exists():
+        raise FileExistsError(f"{folder}: already exists; -o names a new scene folder")
+    try:
+        yield folder
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+
+
 def capture_into(
     folder: Path,
     camera: Camera,
@@ -162,35 +176,9 @@ def capture_into(
     check_space: Callable[[int], None] | None = None,
     progress: Progress | None = None,
     warnings: Sequence[str] = (),
-    new_folder: bool = False,
 ) -> CaptureReport:
     """Capture one scene into ``folder`` (new or empty; RAW files go to ``folder/raw/`` as they arrive);
-    ``warnings`` start the report's (and the scene's) list. ``new_folder``: ``folder`` must not exist, and a
-    capture that fails removes it (it is the capture's own: nothing is left in the way of the next try)."""
-    if new_folder and folder.exists():
-        raise FileExistsError(f"{folder}: already exists; -o names a new scene folder")
-    try:
-        return _capture_into(folder, camera, depth_camera, settings, name, scene_id, plan=plan,
-                             check_space=check_space, progress=progress, warnings=warnings)  # fmt: skip
-    except BaseException:
-        if new_folder:
-            shutil.rmtree(folder, ignore_errors=True)
-        raise
-
-
-def _capture_into(
-    folder: Path,
-    camera: Camera,
-    depth_camera: DepthCamera | None,
-    settings: CaptureSettings,
-    name: str,
-    scene_id: str,
-    *,
-    plan: list[PlannedFrame] | None,
-    check_space: Callable[[int], None] | None,
-    progress: Progress | None,
-    warnings: Sequence[str],
-) -> CaptureReport:
+    ``warnings`` start the report's (and the scene's) list."""
     notify = progress or (lambda stage, done, total: None)
     t0 = time.monotonic()
     plan = plan if plan is not None else plan_bracket(settings.bracket, camera.choices())

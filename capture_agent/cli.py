@@ -154,24 +154,25 @@ def _si(value: float | None, unit: float) -> float | None:
 
 
 def _simulate(args: argparse.Namespace) -> int:
-    from capture_agent.capture import capture_into
+    from capture_agent.capture import capture_into, new_scene_folder
     from capture_agent.sim.rig import Simulation, simulation_rig
 
-    camera, depth, settings, notes = simulation_rig(Simulation(
-        focal_length_m=args.focal_length_mm / 1000.0, focus_m=args.focus_m, f_numbers=args.f_numbers,
-        color=args.color, depth=args.depth, depth_scale=args.depth_scale, max_megapixels=args.max_megapixels,
-        fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, resolution=args.resolution, iso=args.iso,
-        base_exposure_s=args.base_exposure_s, pixel_pitch_m=_si(args.pixel_pitch_um, 1e-6),
-        realsense=not args.no_realsense, realsense_at=args.realsense_at,
-        realsense_rotation_deg=args.realsense_rotation_deg, realsense_in_dslr_view=args.realsense_in_dslr_view,
-        seed=args.seed,
-    ))  # fmt: skip
     bars = Bars()
-    try:
-        report = capture_into(args.out, camera, depth, settings, args.name, args.out.name, progress=bars,
-                              warnings=notes, new_folder=True)  # fmt: skip
-    finally:
-        bars.close()
+    with new_scene_folder(args.out) as folder:  # refused before any set-up; removed again if anything fails
+        camera, depth, settings, notes = simulation_rig(Simulation(
+            focal_length_m=args.focal_length_mm / 1000.0, focus_m=args.focus_m, f_numbers=args.f_numbers,
+            color=args.color, depth=args.depth, depth_scale=args.depth_scale, max_megapixels=args.max_megapixels,
+            fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, resolution=args.resolution, iso=args.iso,
+            base_exposure_s=args.base_exposure_s, pixel_pitch_m=_si(args.pixel_pitch_um, 1e-6),
+            realsense=not args.no_realsense, realsense_at=args.realsense_at,
+            realsense_rotation_deg=args.realsense_rotation_deg, realsense_in_dslr_view=args.realsense_in_dslr_view,
+            seed=args.seed,
+        ))  # fmt: skip
+        try:
+            report = capture_into(folder, camera, depth, settings, args.name, folder.name, progress=bars,
+                                  warnings=notes)  # fmt: skip
+        finally:
+            bars.close()
     _print_report(args, report)
     return 0
 

@@ -81,17 +81,17 @@ def test_a_failed_simulate_leaves_nothing_in_the_way(tmp_path, monkeypatch, caps
     import capture_agent.capture as capture
     from capture_agent.cli import main
 
-    real = capture._capture_into  # the capture itself; capture_into's cleanup is what is tested
+    real = capture.capture_into
 
     def full_disk(folder, *args, **kwargs):
         (Path(folder) / "raw").mkdir(parents=True)
         (Path(folder) / "raw" / "01_f22.dng").write_bytes(b"half")
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(capture, "_capture_into", full_disk)
+    monkeypatch.setattr(capture, "capture_into", full_disk)
     assert main(["simulate", "-o", str(tmp_path / "s"), "--resolution", "96x72"]) == 2
     assert "the disk is full" in capsys.readouterr().err and not (tmp_path / "s").exists()
-    monkeypatch.setattr(capture, "_capture_into", real)
+    monkeypatch.setattr(capture, "capture_into", real)
     assert main(["simulate", "-o", str(tmp_path / "s"), "--resolution", "96x72"]) == 0  # the retry just works
 
 
