@@ -72,8 +72,7 @@ def _print_result(args: argparse.Namespace, job_id: str, summary) -> None:
 
     if args.json:
         return _emit(args, {"job_id": job_id, "out": str(args.out), **summary.to_json()})
-    steps = f"{summary.iterations_run} iterations" if summary.iterations_run else "the cost volume, no iterations"
-    print(f"{steps}, final loss {summary.final_loss:.3e}")
+    print(summary.steps_words())
     print_summary(summary)
     print(f"wrote {args.out}/")
 

@@ -30,6 +30,10 @@ SPACE_MARGIN_BYTES = 64 * 2**20
 """Free space always left on the spool's disk, beyond a scene's estimate."""
 
 
+RECEIPT = "upload.json"
+"""An uploaded scene's receipt in done/: the server's scene id and when it acknowledged the upload."""
+
+
 class SpoolFullError(OSError):
     """The spool's disk lacks room for the next scene; nothing was captured."""
 
@@ -113,8 +117,21 @@ class Spool:
 
     def mark_uploaded(self, scene_dir: Path, receipt: dict[str, Any]) -> Path:
         """Write ``upload.json`` into a pending scene and move it to done/."""
-        write_atomic(scene_dir / "upload.json", (json.dumps(receipt, indent=2) + "\n").encode())
+        write_atomic(scene_dir / RECEIPT, (json.dumps(receipt, indent=2) + "\n").encode())
         return self._move(scene_dir, "done")
+
+    def uploaded(self) -> list[tuple[Path, str]]:
+        """The uploaded scenes (done/, by name) with the id the server gave each, from their receipts; a folder
+        whose receipt cannot be read is left out."""
+        found = []
+        for folder in self.state().done:
+            try:
+                receipt = json.loads((folder / RECEIPT).read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            if isinstance(receipt, dict) and isinstance(receipt.get("server_scene_id"), str):
+                found.append((folder, receipt["server_scene_id"]))
+        return found
 
 
 def upload_pending(

@@ -15,6 +15,8 @@ from pathlib import Path
 from defocus_common.errors import InputError
 
 _NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]{0,63}")
+JOB_ID = re.compile(r"[0-9a-f]{32}")
+"""A job id, as the depth server makes them: 32 lowercase hex digits."""
 TOKEN_MIN_CHARS = 16
 """A rig's bearer token is one word of at least this many characters (server token files, the agent's)."""
 _SHOWN_CHARACTERS = 48

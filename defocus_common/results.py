@@ -28,6 +28,12 @@ def result_paths(folder: Path) -> list[Path]:
     return fixed + sorted(p for p in folder.glob(REPORT_IMAGES) if p.is_file())
 
 
+def result_file(folder: Path, name: str) -> Path | None:
+    """The result file called ``name`` in ``folder``, found in its listing (:func:`result_paths`), never by joining
+    the name to the folder; None when there is none."""
+    return next((p for p in result_paths(folder) if p.name == name), None) if folder.is_dir() else None
+
+
 def is_result_name(name: str) -> bool:
     """A plain file name a result may carry (no folder, not hidden)."""
     return bool(_NAME.fullmatch(name))
@@ -67,6 +73,22 @@ class ResultSummary:
         return {"iterations_run": self.iterations_run, "final_loss": self.final_loss, "alpha_m": self.alpha_m,
                 "beta_m": self.beta_m, "metrics": self.metrics, "notes": list(self.notes),
                 "timings": self.timings}  # fmt: skip
+
+    def steps_words(self) -> str:
+        """``N iterations, final loss …`` (``the cost volume, no iterations`` for an unrefined weight-free solve)."""
+        steps = f"{self.iterations_run} iterations" if self.iterations_run else "the cost volume, no iterations"
+        return f"{steps}, final loss {self.final_loss:.3e}"
+
+    def lines(self) -> list[str]:
+        """The summary for a page, a line each: steps and loss, the scale, the scores beside the baselines
+        (:func:`score_lines`) with their warnings, or that it was not scored, then the notes."""
+        lines = [self.steps_words(), *([self.scale_words()] if self.alpha_m is not None else [])]
+        if self.metrics is None:
+            lines.append("no metrics (the scene could not be scored)")
+        else:
+            scores, warnings = score_lines(self.metrics)
+            lines += scores + [f"warning: {w}" for w in warnings]
+        return lines + [f"note: {note}" for note in self.notes]
 
     def scale_words(self) -> str:
         """``alpha … m, beta … m``, or empty without a scale."""

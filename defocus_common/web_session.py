@@ -97,14 +97,17 @@ def result_file_response(path: Path) -> web.FileResponse:
     return web.FileResponse(path, headers=headers)
 
 
-def is_loopback(host: str) -> bool:
-    """Whether a listen host (a name or an address) is this machine only."""
+def listen_address(listen: str) -> tuple[str, int, bool]:
+    """A page's ``HOST:PORT`` (``[::1]:8470`` for IPv6) as (host, port, whether it is this machine only)."""
     import ipaddress
 
+    host, _, port = listen.rpartition(":")
+    host = host.strip("[]")
     try:
-        return host == "localhost" or ipaddress.ip_address(host.strip("[]")).is_loopback
+        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
     except ValueError:
-        return False
+        loopback = False
+    return host, int(port), loopback
 
 
 def rig_of(request: web.Request) -> str:

@@ -131,16 +131,15 @@ def serve_page(rig_file: Path, listen: str, *, simulate: bool = False, say: Call
     token, said once."""
     from capture_agent.connection import read_token
     from capture_agent.rig import read_rig
-    from defocus_common.web_session import is_loopback
+    from defocus_common.web_session import listen_address
 
     rig = read_rig(rig_file)
     token, source = read_token(rig.token_file), str(rig.token_file or "$DEFOCUS_TOKEN")
     if token is None:
         token, source = secrets.token_urlsafe(18), "this run (printed here once)"
         say(f"token for the page: {token}")
-    host, _, port = listen.rpartition(":")
-    host = host.strip("[]")
-    app = make_app(FieldConsole(rig, simulate=simulate), token, loopback=is_loopback(host))
+    host, port, loopback = listen_address(listen)
+    app = make_app(FieldConsole(rig, simulate=simulate), token, loopback=loopback)
     shown = f"[{host}]" if ":" in host else host
     say(f"field page on http://{shown}:{port}/ (log in with the token from {source}; Ctrl-C stops)")
-    web.run_app(app, host=host, port=int(port), print=None, handle_signals=True)
+    web.run_app(app, host=host, port=port, print=None, handle_signals=True)

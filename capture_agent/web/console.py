@@ -7,29 +7,33 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import json
-import re
 import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
-from capture_agent.client import RetryPolicy
+from capture_agent.client import DepthClient, RetryPolicy
 from capture_agent.connection import ConnectionOptions, ServerRefused, connect
 from capture_agent.job_status import JobNotFinished, JobState
 from capture_agent.rig import Rig
 from capture_agent.spool import Spool, upload_pending
+from capture_agent.web.thumbnails import thumbnail_kinds
 from defocus_common.cli.args import describe
 from defocus_common.errors import InputError
-from defocus_common.results import ResultSummary, result_paths
+from defocus_common.ids import JOB_ID
+from defocus_common.results import ResultSummary, result_file, result_paths
 from defocus_common.solve_options import SolveRequest
 from defocus_common.web_session import Conflict
 
-JOB_ID = re.compile(r"[0-9a-f]{32}")
+T = TypeVar("T")
 SERVER_TIMEOUT_S = 5.0
 """A call to the depth server waits this long (and is tried twice) before the page says the server is away; the
 page asks again at its next refresh or button."""
+
+
+class ServerAway(Exception):
+    """The depth server did not answer or refused; the message says why, in the user's words."""
 
 
 class Busy(Conflict):
@@ -108,9 +112,7 @@ class FieldConsole:
             "bracket": {"f_numbers": list(bracket.f_numbers), "iso": bracket.iso,
                         "base_exposure_s": bracket.base_exposure_s,
                         "lens_mm": self.rig.lens.focal_length_m * 1000, "focus_m": self.rig.lens.focus_distance_m},
-            "spool": {"dir": str(self.spool.root), "pending": [p.name for p in spool.pending],
-                      "done": [p.name for p in spool.done], "interrupted": [p.name for p in spool.partial],
-                      "free_bytes": spool.free_bytes},
+            "spool": {"dir": str(self.spool.root), **spool.to_json()},
             "activity": dataclasses.asdict(self.activity),
             "last_capture": self.last_capture,
             "server": dict(self.server_state),
@@ -177,7 +179,8 @@ class FieldConsole:
             self._end(outcome)
             return outcome
         outcome = {"what": "capture", "ok": True, "scene_id": report.scene_id, "warnings": report.warnings,
-                   "seconds": report.timings.get("total_s", 0.0), "frames": _frames(report.scene_dir)}  # fmt: skip
+                   "seconds": report.timings.get("total_s", 0.0),
+                   "frames": thumbnail_kinds(report.scene_dir)}  # fmt: skip
         self.last_capture = outcome
         self._end(outcome)
         return outcome
@@ -187,18 +190,18 @@ class FieldConsole:
         if not reserved:
             self.reserve("upload")
         sent: list[dict[str, str]] = []
+
+        def upload_all(client: DepthClient) -> None:
+            def send(path: Path) -> str:
+                return client.upload(path, lambda done, total: self._progress(f"upload {path.name}", done, total))
+
+            upload_pending(self.spool, send, lambda path, sid: sent.append({"scene": path.name, "scene_id": sid}))
+
         try:
-            with connect(self.server, say=lambda line: None, rig=self.rig) as client:
-
-                def send(path: Path) -> str:
-                    return client.upload(path, lambda done, total: self._progress(f"upload {path.name}", done, total))
-
-                upload_pending(self.spool, send, lambda path, sid: sent.append({"scene": path.name, "scene_id": sid}))
-        except (ServerRefused, InputError, OSError) as error:
-            self._server(False, describe(error))
-            outcome = {"what": "upload", "ok": False, "error": describe(error), "uploaded": sent}
+            self._ask(upload_all, lambda _: "upload accepted")
+        except ServerAway as away:
+            outcome = {"what": "upload", "ok": False, "error": str(away), "uploaded": sent}
         else:
-            self._server(True, "upload accepted")
             outcome = {"what": "upload", "ok": True, "uploaded": sent}
         self._end(outcome)
         return outcome
@@ -206,80 +209,70 @@ class FieldConsole:
     def jobs(self) -> dict[str, Any]:
         """This rig's jobs on the server (blocking), or why the server did not answer."""
         try:
-            with connect(self.server, say=lambda line: None, rig=self.rig) as client:
-                statuses = [s.to_json() for s in client.jobs()]
-        except (ServerRefused, InputError, OSError) as error:
-            self._server(False, describe(error))
-            return {"reachable": False, "error": describe(error), "jobs": []}
-        self._server(True, f"{len(statuses)} job(s)")
+            statuses = self._ask(lambda client: [s.to_json() for s in client.jobs()], lambda s: f"{len(s)} job(s)")
+        except ServerAway as away:
+            return {"reachable": False, "error": str(away), "jobs": []}
         return {"reachable": True, "jobs": statuses}
 
     def solve(self) -> dict[str, Any]:
         """Submit the default solve of the latest uploaded scene (blocking); its job id, or why not."""
-        uploaded = self.uploaded()
+        uploaded = self.spool.uploaded()
         if not uploaded:
             raise InputError("nothing uploaded yet: capture, then Upload now")
-        scene_id = uploaded[-1]["scene_id"]
+        scene_id = uploaded[-1][1]
         try:
-            with connect(self.server, say=lambda line: None, rig=self.rig) as client:
-                job_id = client.submit(scene_id, SolveRequest())
-        except (ServerRefused, InputError, OSError) as error:
-            self._server(False, describe(error))
-            return {"ok": False, "error": describe(error)}
-        self._server(True, f"job {job_id} submitted")
+            job_id = self._ask(lambda client: client.submit(scene_id, SolveRequest()), lambda j: f"job {j} submitted")
+        except ServerAway as away:
+            return {"ok": False, "error": str(away)}
         return {"ok": True, "job_id": job_id, "scene_id": scene_id}
-
-    def uploaded(self) -> list[dict[str, str]]:
-        """The spool's uploaded scenes, oldest first: ``{"scene": folder name, "scene_id": the server's}``."""
-        found = []
-        for folder in self.spool.state().done:
-            try:
-                receipt = json.loads((folder / "upload.json").read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                continue
-            if isinstance(receipt, dict) and isinstance(receipt.get("server_scene_id"), str):
-                found.append({"scene": folder.name, "scene_id": receipt["server_scene_id"]})
-        return found
 
     def result(self, job_id: str) -> dict[str, Any]:
         """A finished job's result files, fetched once into the spool's ``results/<job id>/`` (blocking); their
         summary. Refused for an id that is not a job id, or a job that has not finished."""
         if not JOB_ID.fullmatch(job_id):
             raise InputError("job: a job id is 32 hex digits")
-        folder = self.spool.root / "results" / job_id
+        folder = self._results / job_id
         if not (folder / "solve.json").is_file():
+
+            def fetch(client: DepthClient) -> None:
+                status = client.status(job_id)
+                if status.state != JobState.FINISHED:
+                    raise JobNotFinished(job_id, status)
+                client.result(job_id, folder)
+
             try:
-                with connect(self.server, say=lambda line: None, rig=self.rig) as client:
-                    status = client.status(job_id)
-                    if status.state != JobState.FINISHED:
-                        raise JobNotFinished(job_id, status)
-                    client.result(job_id, folder)
-            except (ServerRefused, JobNotFinished, OSError) as error:
+                self._ask(fetch, lambda _: f"result of {job_id} fetched")
+            except (ServerAway, JobNotFinished) as error:
                 return {"ok": False, "error": describe(error)}
         summary = ResultSummary.from_folder(folder)
-        return {"ok": True, "job_id": job_id, "files": [p.name for p in result_paths(folder)], **summary.to_json()}
+        return {"ok": True, "job_id": job_id, "files": [p.name for p in result_paths(folder)], **summary.to_json(),
+                "lines": summary.lines()}  # fmt: skip
 
     def result_file(self, job_id: str, name: str) -> Path | None:
         """A fetched result's file by name, found by listing the result folder (None: no such file)."""
-        if not JOB_ID.fullmatch(job_id):
-            return None
-        folder = self.spool.root / "results" / job_id
-        return next((p for p in result_paths(folder) if p.name == name), None) if folder.is_dir() else None
+        return result_file(self._results / job_id, name) if JOB_ID.fullmatch(job_id) else None
+
+    @property
+    def _results(self) -> Path:
+        return self.spool.root / "results"
+
+    def _ask(self, call: Callable[[DepthClient], T], said: Callable[[T], str]) -> T:
+        """``call(client)`` on the rig's depth server, its answer recorded as the server's state (``said``); the
+        server away or refusing raises :class:`ServerAway` with the reason, recorded too."""
+        try:
+            with connect(self.server, say=lambda line: None, rig=self.rig) as client:
+                answer = call(client)
+        except (ServerRefused, InputError, OSError) as error:
+            self._server(False, describe(error))
+            raise ServerAway(describe(error)) from None
+        self._server(True, said(answer))
+        return answer
 
     def _server(self, reachable: bool, detail: str) -> None:
         changed = self.server_state.get("reachable") != reachable
         self.server_state = {"reachable": reachable, "detail": detail, "at": time.time()}
         if changed:
             self._emit({"kind": "state"})
-
-
-def _frames(scene_dir: Path) -> list[str]:
-    """The thumbnails a scene offers: ``aif``, ``blurred-f<N>`` per blurred frame, ``depth`` with RealSense depth."""
-    from defocus_common.scene import read_scene
-
-    info = read_scene(scene_dir, mmap=True, values=False).info
-    names = ["aif", *(f"blurred-f{f.f_number:g}" for f in info.blurred)]
-    return names + (["depth"] if info.realsense is not None else [])
 
 
 def _offer(queue: asyncio.Queue[dict[str, Any] | None], event: dict[str, Any] | None) -> None:

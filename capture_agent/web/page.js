@@ -19,7 +19,7 @@ function render(state) {
   showOutcome(a.last);
   showCapture(state.last_capture);
   const s = state.spool;
-  text("spool", `${s.dir}: ${s.pending.length} pending, ${s.done.length} uploaded, ${s.interrupted.length} interrupted, ` +
+  text("spool", `${s.dir}: ${s.pending.length} pending, ${s.done.length} uploaded, ${s.partial.length} interrupted, ` +
     `${(s.free_bytes / 2 ** 30).toFixed(1)} GiB free`);
   list("pending", s.pending);
   const server = state.server;
@@ -125,16 +125,7 @@ async function showResult(jobId) {
     const base = `/results/${encodeURIComponent(jobId)}/`;
     text("result-title", `job ${jobId}`);
     $("result-depth").src = base + "depth.png";
-    const lines = [`${doc.iterations_run} iterations, final loss ${doc.final_loss.toExponential(3)}`];
-    if (doc.alpha_m !== null) lines.push(`alpha ${doc.alpha_m.toFixed(4)} m, beta ${doc.beta_m.toFixed(4)} m`);
-    const m = doc.metrics;
-    if (m) {
-      lines.push(`vs ${m.reference || "RealSense"} (${m.valid_pixels} px, ${m.view} view): AbsRel ${m.abs_rel.toFixed(3)}, RMSE ${m.rmse_m.toFixed(3)} m, δ1 ${m.delta1.toFixed(3)}`);
-      for (const [name, b] of Object.entries(m.baselines || {})) {
-        lines.push(`${name}: AbsRel ${b.abs_rel.toFixed(3)}, RMSE ${b.rmse_m.toFixed(3)} m, δ1 ${b.delta1.toFixed(3)}`);
-      }
-    } else lines.push("no metrics (the scene could not be scored)");
-    for (const note of doc.notes) lines.push("note: " + note);
+    const lines = doc.lines;  // the summary in words, as the CLIs say it (ResultSummary.lines)
     list("result-lines", lines);
     $("result-report").href = base + "report.html";
     $("result").hidden = false;

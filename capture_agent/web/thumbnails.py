@@ -19,6 +19,13 @@ THUMBNAIL_WIDTH = 320
 KIND = re.compile(r"aif|depth|blurred-f(\d+(?:\.\d+)?)")
 
 
+def thumbnail_kinds(scene_dir: Path) -> list[str]:
+    """The thumbnails a scene offers: ``aif``, ``blurred-f<N>`` per blurred frame, ``depth`` with RealSense depth."""
+    info = read_scene(scene_dir, mmap=True, values=False).info
+    kinds = ["aif", *(f"blurred-f{f.f_number:g}" for f in info.blurred)]
+    return kinds + (["depth"] if info.realsense is not None else [])
+
+
 def thumbnail_png(scene_dir: Path, kind: str) -> bytes | None:
     """The PNG of ``kind`` (``aif``, ``blurred-f<N>``, ``depth``) of the scene in ``scene_dir``; None when the scene
     has no such frame."""

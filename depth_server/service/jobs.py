@@ -17,7 +17,6 @@ import errno
 import json
 import logging
 import os
-import re
 import shutil
 import threading
 import time
@@ -27,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from defocus_common.files import fsync_dir, write_atomic
-from defocus_common.ids import SceneId, shown
+from defocus_common.ids import JOB_ID, SceneId, shown
 from defocus_common.solve_options import ITERATIONS_STAGE, SolveRequest
 from defocus_common.wire import request_from_json, request_to_json
 from depth_server.service.errors import (
@@ -44,7 +43,6 @@ from depth_server.service.scenes import SceneStore, tree_bytes
 log = logging.getLogger("depth_server.jobs")
 STATES = ("queued", "running", "finished", "failed", "cancelled")
 DONE = ("finished", "failed", "cancelled")
-JOB_ID = re.compile(r"[0-9a-f]{32}")
 DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE = 100, 1000
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 ENDED_FILE = "ended.jsonl"

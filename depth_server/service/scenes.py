@@ -282,6 +282,11 @@ class SceneStore:
     def scene_dir(self, rig: RigName, scene_id: SceneId) -> Path:
         return path_under(self.root, "scenes", RigName(rig), SceneId(scene_id))
 
+    def scene_ids(self, rig: RigName) -> list[str]:
+        """The rig's published scenes, by id."""
+        folder = self.root / "scenes" / RigName(rig)
+        return sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
+
     def _upload_dir(self, rig: RigName, scene_id: SceneId) -> Path:
         return path_under(self.root, "uploads", RigName(rig), SceneId(scene_id))
 

@@ -202,14 +202,14 @@ async def _start_web(listen: str, jobs: JobQueue, scenes: SceneStore, auth: Auth
     """The results page on ``listen`` (``HOST:PORT``), on this loop; InputError when it cannot bind."""
     from aiohttp import web
 
-    from defocus_common.web_session import is_loopback
+    from defocus_common.web_session import listen_address
     from depth_server.service.web.app import make_app
 
-    host, _, port = listen.rpartition(":")
-    runner = web.AppRunner(make_app(jobs, scenes, auth, loopback=is_loopback(host.strip("[]"))))
+    host, port, loopback = listen_address(listen)
+    runner = web.AppRunner(make_app(jobs, scenes, auth, loopback=loopback))
     await runner.setup()
     try:
-        await web.TCPSite(runner, host.strip("[]"), int(port)).start()
+        await web.TCPSite(runner, host, port).start()
     except OSError as error:
         await runner.cleanup()
         raise InputError(f"--web {listen}: cannot bind ({error.strerror or error})") from None

@@ -6,13 +6,12 @@ Result files are found by name in the job's result listing, never by joining a p
 from __future__ import annotations
 
 import asyncio
-from pathlib import Path
 from typing import Any
 
 from aiohttp import web
 
 from defocus_common.ids import RigName
-from defocus_common.results import ResultSummary, result_paths
+from defocus_common.results import ResultSummary, result_file, result_paths
 from defocus_common.web_session import Conflict, result_file_response, rig_of, session_app
 from depth_server.service.auth import Authenticator
 from depth_server.service.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied
@@ -50,6 +49,13 @@ def _files(jobs: JobQueue, record: JobRecord) -> list[str]:
     return [p.name for p in result_paths(jobs.result_dir(record.job_id))] if record.state == "finished" else []
 
 
+def _finished(request: web.Request) -> JobRecord:
+    record = _record(request)
+    if record.state != "finished":
+        raise Conflict(f"job {record.job_id} is {record.state}, not finished")
+    return record
+
+
 async def _jobs(request: web.Request) -> web.Response:
     jobs = request.app[JOBS]
 
@@ -65,9 +71,7 @@ async def _jobs(request: web.Request) -> web.Response:
 
 
 async def _scenes(request: web.Request) -> web.Response:
-    folder = request.app[SCENES].root / "scenes" / RigName(rig_of(request))
-    names = sorted(p.name for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []
-    return web.json_response({"scenes": names})
+    return web.json_response({"scenes": request.app[SCENES].scene_ids(RigName(rig_of(request)))})
 
 
 def _record(request: web.Request) -> JobRecord:
@@ -87,21 +91,14 @@ async def _cancel(request: web.Request) -> web.Response:
 
 
 async def _summary(request: web.Request) -> web.Response:
-    record = _record(request)
-    if record.state != "finished":
-        raise Conflict(f"job {record.job_id} is {record.state}, not finished")
+    record = _finished(request)
     summary = await asyncio.to_thread(ResultSummary.from_folder, request.app[JOBS].result_dir(record.job_id))
-    return web.json_response(summary.to_json())
+    return web.json_response({**summary.to_json(), "lines": summary.lines()})
 
 
 async def _result_file(request: web.Request) -> web.StreamResponse:
     record = _record(request)
-    name = request.match_info["name"]
-    path = next((p for p in _paths(request.app[JOBS], record) if p.name == name), None)
-    if path is None:
+    path = result_file(request.app[JOBS].result_dir(record.job_id), request.match_info["name"])
+    if path is None or record.state != "finished":
         raise web.HTTPNotFound()
     return result_file_response(path)
-
-
-def _paths(jobs: JobQueue, record: JobRecord) -> list[Path]:
-    return result_paths(jobs.result_dir(record.job_id)) if record.state == "finished" else []

@@ -39,13 +39,7 @@ async function showResult(job) {
     const base = `/results/${encodeURIComponent(job.job_id)}/`;
     text("result-title", `job ${job.job_id} (scene ${job.scene_id})`);
     $("result-depth").src = base + "depth.png";
-    const lines = [`${doc.iterations_run} iterations, final loss ${doc.final_loss.toExponential(3)}`];
-    const m = doc.metrics;
-    if (m) {
-      lines.push(`vs ${m.reference || "RealSense"} (${m.valid_pixels} px, ${m.view} view): AbsRel ${m.abs_rel.toFixed(3)}, RMSE ${m.rmse_m.toFixed(3)} m, δ1 ${m.delta1.toFixed(3)}`);
-      for (const [name, b] of Object.entries(m.baselines || {})) lines.push(`${name}: AbsRel ${b.abs_rel.toFixed(3)}, RMSE ${b.rmse_m.toFixed(3)} m, δ1 ${b.delta1.toFixed(3)}`);
-    } else lines.push("no metrics (the scene could not be scored)");
-    for (const note of doc.notes) lines.push("note: " + note);
+    const lines = doc.lines;  // the summary in words, as the CLIs say it (ResultSummary.lines)
     $("result-lines").replaceChildren(...lines.map((line) => { const li = document.createElement("li"); li.textContent = line; return li; }));
     $("result-report").href = base + "report.html";
     $("result-files").replaceChildren(...job.files.map((name) => {
