@@ -8,13 +8,14 @@ import base64
 import itertools
 import json
 import shutil
-import socket
 import subprocess
 import time
 from pathlib import Path
 from typing import Any
 
 import aiohttp
+
+from tests.server_process import free_port
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 PHONE = {"width": 390, "height": 844, "deviceScaleFactor": 2, "mobile": True}
@@ -33,9 +34,7 @@ class Chromium:
         self._ids = itertools.count(1)
 
     async def __aenter__(self) -> Chromium:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
+        port = free_port()
         self.process = subprocess.Popen(
             [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", f"--remote-debugging-port={port}",
              f"--user-data-dir={self.profile}", "--no-first-run", "about:blank"],

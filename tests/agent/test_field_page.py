@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import io
-import socket
 import time
 
 import pytest
@@ -17,14 +16,9 @@ from capture_agent.rig import read_rig
 from capture_agent.web.app import make_app
 from capture_agent.web.console import FieldConsole
 from defocus_common.web_session import CSRF_HEADER, SESSION_COOKIE
+from tests.server_process import free_port
 
 TOKEN = "field-page-token-0123456789"
-
-
-def closed_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def write_rig(tmp_path, server_port: int):
@@ -53,7 +47,7 @@ target = "127.0.0.1:{server_port}"
 
 def run(tmp_path, body, *, host: str | None = None):
     """``body(client)`` against the page's application on a simulated rig whose server is away."""
-    console = FieldConsole(read_rig(write_rig(tmp_path, closed_port())), simulate=True)
+    console = FieldConsole(read_rig(write_rig(tmp_path, free_port())), simulate=True)
 
     async def main():
         server = TestServer(make_app(console, TOKEN), host="127.0.0.1")
@@ -169,7 +163,7 @@ def test_a_bad_scene_name_is_refused_in_words(tmp_path, body):
 
 def test_camera_details_from_the_virtual_body_and_the_simulated_one(tmp_path):
     """libgphoto2's virtual camera (VCAMERADIR, conftest) reports a battery level, a serial number and a firmware."""
-    rig = read_rig(write_rig(tmp_path, closed_port()))
+    rig = read_rig(write_rig(tmp_path, free_port()))
     details = FieldConsole(rig).camera()
     assert details["ok"], details
     assert details["details"]["camera"].endswith("on usb:001,001")

@@ -19,8 +19,9 @@ import psutil
 import pytest
 
 from capture_agent.local_server import LocalServer
-from tests.agent.test_field_page import TOKEN, closed_port, write_rig
+from tests.agent.test_field_page import TOKEN, write_rig
 from tests.browser import CHROMIUM, DESKTOP, PHONE, Chromium
+from tests.server_process import free_port
 
 HOSTILE = '<img src=x onerror="window.pwned=1">'
 RSS_BUDGET_MB = 500
@@ -64,10 +65,10 @@ class PeakRss:
 
 @pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (make test installs it)")
 def test_the_field_page_from_login_to_thumbnails_and_an_upload_through_a_server_that_comes_back(tmp_path, capsys):
-    server_port = closed_port()
+    server_port = free_port()
     rig = write_rig(tmp_path, server_port)
     (tmp_path / "spool" / "pending" / HOSTILE).mkdir(parents=True)
-    ui_port = closed_port()
+    ui_port = free_port()
     env = dict(os.environ, DEFOCUS_TOKEN=TOKEN, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
         [sys.executable, "-m", "capture_agent.cli", "ui", "--rig", str(rig), "--simulate",
