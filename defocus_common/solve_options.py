@@ -139,6 +139,11 @@ class SolveOptions:
         "nearly as well as the --dfd-median-px one: within 1.25×), odd; at most --dfd-median-px turns it off",
         unit="px", minimum=1, maximum=481, odd=True,
     )  # fmt: skip
+    dfd_polish_px: int = option(
+        61, "prior none: where the depth is smooth (see --dfd-smooth-px), re-estimate it from the frames' cost summed "
+        "over this window (a local plane moved to fit them best), odd; 1 turns it off",
+        unit="px", minimum=1, maximum=241, odd=True,
+    )  # fmt: skip
     dfd_refine: bool = option(
         False, "prior none: refine the cost volume's depth through the scatter model (iterations steps)"
     )

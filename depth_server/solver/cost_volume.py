@@ -244,10 +244,10 @@ def _median_along_columns(x: torch.Tensor, window: int, step: int) -> torch.Tens
     return torch.cat(bands, dim=-2)
 
 
-def cost_volume_depth(estimate: CostVolumeResult, median_px: int, smooth_px: int) -> torch.Tensor:
+def cost_volume_depth(estimate: CostVolumeResult, median_px: int, smooth_px: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The estimator's inverse depth (1/m, [1, 1, H, W]): unconfident pixels filled from their neighbours, then
     a ``median_px`` separable median, which removes wrong minima (isolated or in patches of a few pixels), averages
-    the noise of the rest and keeps edges.
+    the noise of the rest and keeps edges; and where the surface is smooth ([1, 1, H, W], bool).
 
     Where the surface is smooth at a larger scale the ``smooth_px`` median (if wider) is taken instead: where it
     explains the filled depth around a pixel (the ``median_px`` median of |filled − that median|) within
@@ -255,15 +255,151 @@ def cost_volume_depth(estimate: CostVolumeResult, median_px: int, smooth_px: int
     is quieter (on a plane at 1.6 m, RMSE 4.2 mm against 15.7 mm); at edges, small objects and bending surfaces the
     wide median fits worse and the narrow one is kept (the benchmark frames' AbsRel is unchanged or lower)."""
     filled = fill_unconfident(estimate.inverse_depth, estimate.confidence)
+    nowhere = torch.zeros_like(filled, dtype=torch.bool)
     if median_px <= 1:
-        return filled
+        return filled, nowhere
     narrow = separable_median(filled, median_px)
     if smooth_px <= median_px:
-        return narrow
+        return narrow, nowhere
     wide = separable_median(filled, smooth_px, SMOOTH_STEP)
     narrow_fit = separable_median((filled - narrow).abs(), median_px, SMOOTH_STEP)
     wide_fit = separable_median((filled - wide).abs(), median_px, SMOOTH_STEP)
-    return torch.where(wide_fit <= (1 + SMOOTH_TOLERANCE) * narrow_fit, wide, narrow)
+    smooth = wide_fit <= (1 + SMOOTH_TOLERANCE) * narrow_fit
+    return torch.where(smooth, wide, narrow), smooth
+
+
+def local_plane(inverse: torch.Tensor, mask: torch.Tensor, window: int, ridge_px2: float = 1e-3) -> torch.Tensor:
+    """At every pixel, the least-squares plane a + b·x + c·y through the ``mask``ed values of ``inverse`` in the
+    ``window``×``window`` box around it, evaluated there ([1, 1, H, W] float64; NaN where the box holds no masked
+    pixel). Inverse depth is affine in the image coordinates on any plane of the scene, so a plane is kept exactly,
+    also where the mask cuts the box (a box mean would pull a slope toward the masked pixels' centroid).
+    ``ridge_px2`` is added to the coordinates' variances (a full box's are window²/12): a box whose masked pixels
+    lie on a line still fits."""
+    u, m = inverse.double(), mask.double()
+    h, w = u.shape[-2:]
+    y, x = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64, device=u.device) - h / 2,
+        torch.arange(w, dtype=torch.float64, device=u.device) - w / 2,
+        indexing="ij",
+    )
+    x, y = x.expand_as(u), y.expand_as(u)
+    moments = box_filter(torch.cat([m, m * x, m * y, m * u, m * x * x, m * y * y, m * x * y, m * x * u, m * y * u], 1),
+                         window)  # fmt: skip
+    share, sums = moments[:, :1], moments[:, 1:]
+    mx, my, mu, xx, yy, xy, xu, yu = (sums / share).unbind(1)
+    cxx, cyy, cxy = xx - mx * mx + ridge_px2, yy - my * my + ridge_px2, xy - mx * my
+    cxu, cyu = xu - mx * mu, yu - my * mu
+    det = cxx * cyy - cxy * cxy
+    slope_x, slope_y = (cyy * cxu - cxy * cyu) / det, (cxx * cyu - cxy * cxu) / det
+    return (mu + slope_x * (x[:, 0] - mx) + slope_y * (y[:, 0] - my))[:, None]
+
+
+POLISH_SPAN = 0.04  # the offsets reach ±4 % of the inverse depth
+POLISH_SAMPLES = 17
+
+
+def polish_inverse_depth(
+    aif: torch.Tensor,
+    images: Sequence[torch.Tensor],
+    lenses: Sequence[ThinLens],
+    weights: Sequence[float],
+    inverse: torch.Tensor,
+    smooth: torch.Tensor,
+    *,
+    aif_lens: ThinLens | None,
+    window: int,
+    smooth_px: int,
+    side: str = "far",
+    near_m: float | None = None,
+    far_m: float | None = None,
+    psf: str = "disc",
+    step_px: float = 0.25,
+    samples: int = POLISH_SAMPLES,
+    should_stop: Callable[[], bool] | None = None,
+) -> torch.Tensor:
+    """Where the depth is ``smooth`` ([1, 1, H, W] bool, of :func:`cost_volume_depth`), the inverse depth ``inverse``
+    ([1, 1, H, W], 1/m) re-estimated from the frames' cost summed over each ``window``: the :func:`local_plane`
+    through it, scaled by the factor that fits the frames best over the window (each pixel's cost taken at its own
+    depth on the scaled plane, the factors ``samples`` steps within 1 ± POLISH_SPAN), then
+    the ``smooth_px`` separable median; elsewhere ``inverse`` as it is.
+
+    Why: each pixel's own minimum gathers on the kinks of the disc's rim (its cost curve has a corner there and noise
+    makes the corner the minimum), and a median over such estimates lands on the kink (a plane at 2.5 m, f/22 + f/8:
+    +1.8 %). Summed over many pixels, the cost's minimum is at the true depth (the cross residual is exact): the sum
+    is what the window takes, without asking the scene to be one plane. Streams over the hypotheses as the volume
+    does (the residuals of three hypotheses interpolate any depth of their piece); :class:`Stopped` when
+    ``should_stop`` says so."""
+    hypotheses, scorer, _ = _prepare(aif, images, lenses, weights, aif_lens, side, near_m, far_m, psf, step_px)
+    u = hypotheses.inverse_depth
+    share = smooth.to(inverse.dtype)
+    area = box_filter(share, window)
+    base = torch.where(smooth, local_plane(inverse, smooth, window).to(inverse.dtype), inverse)
+    offsets = torch.linspace(-POLISH_SPAN, POLISH_SPAN, samples, dtype=torch.float64)  # relative to the plane
+    cost = _offset_costs(scorer, hypotheses, base, smooth, offsets, should_stop)  # [samples, 1, H, W]
+    fit = box_filter(cost, window) / area.clamp_min(1e-12)  # the cost is 0 off the smooth region
+    h, w = inverse.shape[-2:]
+    _, where = _refine_sampled(fit.reshape(samples, h * w), torch.arange(samples, dtype=torch.float64))
+    factor = 1.0 + (offsets[0] + where.double() * float(offsets[1] - offsets[0])).reshape(1, 1, h, w)
+    moved = (base.double() * factor).clamp(float(u[0]), float(u[-1])).to(inverse.dtype)
+    polished = torch.where(smooth, moved, inverse)
+    return torch.where(smooth, separable_median(polished, smooth_px, SMOOTH_STEP), inverse)
+
+
+def _offset_costs(
+    scorer: _Scorer, hypotheses: Hypotheses, base: torch.Tensor, where: torch.Tensor, offsets: torch.Tensor,
+    should_stop: Callable[[], bool] | None,
+) -> torch.Tensor:  # fmt: skip
+    """[len(offsets), 1, H, W]: each pixel's noise-normalised cost (the frames' shares, the channels' mean) at its
+    inverse depth ``base`` [1, 1, H, W] × (1 + each offset), from the residuals of the three hypotheses of the piece
+    that holds it (computed once each, in order, only where some pixel needs them); only ``where`` ([1, 1, H, W]
+    bool) is scored, 0 elsewhere."""
+    u = hypotheses.inverse_depth
+    n, (h, w), j = len(u), base.shape[-2:], len(offsets)
+    hw, dtype, device = h * w, base.dtype, base.device
+    pixels = where.flatten().nonzero()[:, 0]
+    targets = base.flatten()[pixels].double().cpu()[None, :] * (1.0 + offsets[:, None])
+    targets = targets.clamp(float(u[0]), float(u[-1])).flatten()  # [J·P], offset-major
+    segment = (torch.searchsorted(u, targets, right=True) - 1).clamp(0, n - 2)
+    breaks = torch.zeros(n, dtype=torch.bool)
+    breaks[list(hypotheses.breaks)] = True
+    first = torch.where(breaks[segment], segment, segment - 1)  # the piece's hypotheses first, first+1, first+2
+    t = ((targets - u[first]) / (u[first + 1] - u[first])).to(dtype)  # in [0, 2]
+    order = torch.argsort(first)
+    counts = torch.bincount(first, minlength=n).tolist()
+    grid = torch.linspace(0.0, 2.0, 2 * SAMPLES_PER_STEP + 1, dtype=torch.float64)
+    cost = torch.zeros(len(targets), dtype=dtype, device=device)
+    residuals: dict[int, list[torch.Tensor]] = {}  # hypothesis → each frame's scaled residual [C, H·W]
+    pixels, done = pixels.to(device), 0
+    for a, count in enumerate(counts):
+        if count == 0:
+            continue
+        if should_stop is not None and should_stop():
+            raise Stopped(f"stopped refining at hypothesis {a} of {n}")
+        for k in range(a, a + 3):
+            if k not in residuals:
+                residuals[k] = [r.reshape(r.shape[1], hw) for r in scorer.scaled_residuals(u[k : k + 1])]
+        for k in [k for k in residuals if k < a]:
+            del residuals[k]
+        ids = order[done : done + count]
+        done += count
+        at = t[ids].to(device)
+        ids = ids.to(device)
+        source = pixels[ids % len(pixels)]
+        basis = _lagrange(at)  # [m, 3]
+        # The noise weights along the piece, interpolated linearly in t.
+        table = scorer.noise_weights(u[a] + grid * (u[a + 1] - u[a])).to(device, dtype)  # [frames, G]
+        position = at * SAMPLES_PER_STEP
+        below = position.floor().long().clamp(0, len(grid) - 2)
+        frac = position - below
+        total = torch.zeros(count, dtype=dtype, device=device)
+        for f in range(len(scorer.lenses)):
+            r = sum(basis[:, i] * residuals[a + i][f].index_select(1, source) for i in range(3))
+            weight = table[f, below] * (1 - frac) + table[f, below + 1] * frac
+            total += weight * (r * r).mean(dim=0)
+        cost[ids] = total
+    out = torch.zeros((j, hw), dtype=dtype, device=device)
+    out[:, pixels] = cost.reshape(j, -1)
+    return out.reshape(j, 1, h, w)
 
 
 def _aggregate(cost: torch.Tensor, guide: torch.Tensor | None, window: int, eps: float) -> torch.Tensor:
@@ -309,6 +445,63 @@ def _best_of_shifted_windows(lowest: torch.Tensor, *fields: torch.Tensor) -> lis
     return [x.flatten().gather(0, index).reshape(x.shape) for x in (lowest, *fields)]
 
 
+def _depth_of(inverse: torch.Tensor) -> torch.Tensor:
+    return 1.0 / inverse.clamp_min(1.0 / (10 * FAR_LIMIT_M))
+
+
+def _coc_of(lens: ThinLens | None, inverse: torch.Tensor) -> torch.Tensor:
+    """CoC diameters (px) of ``lens`` at the inverse depths ``inverse``; zeros for a pinhole (None)."""
+    return coc_diameter_px(_depth_of(inverse), lens) if lens is not None else torch.zeros_like(inverse)
+
+
+class _Scorer:
+    """The noise-normalised cross-residual cost of the blurred frames against the AIF, at any inverse depth."""
+
+    def __init__(
+        self, aif: torch.Tensor, images: Sequence[torch.Tensor], lenses: Sequence[ThinLens], weights: Sequence[float],
+        aif_lens: ThinLens | None, kernel: RadialPSF, reach: int,
+    ) -> None:  # fmt: skip
+        self.residual = CrossResidual(aif, images, reach)
+        self.lenses, self.aif_lens, self.kernel, self.reach = list(lenses), aif_lens, kernel, reach
+        total = float(sum(weights))
+        self.shares = [weight / total for weight in weights]
+
+    def noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
+        """[frames, S]: share_j / ((S_b·S_aif)²·(‖h_b‖² + ‖h_aif‖²)) at the inverse depths [S]: the factor that turns
+        the square of a frame's scaled residual (below) into its share of the noise-normalised cost."""
+        h_aif, s_aif = psf_kernels(self.kernel, _coc_of(self.aif_lens, inverse), self.reach)
+        out = []
+        for lens, share in zip(self.lenses, self.shares, strict=True):
+            h_b, s_b = psf_kernels(self.kernel, _coc_of(lens, inverse), self.reach)
+            out.append(share / ((s_b * s_aif) ** 2 * noise_energy(h_b, h_aif)))
+        return torch.stack(out)
+
+    def scaled_residuals(self, inverse: torch.Tensor) -> list[torch.Tensor]:
+        """Each frame's residual [1, C, H, W] at one inverse depth ([1]) times both kernels' weight sums, S_b·S_aif·r:
+        within a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c)."""
+        h_aif, s_aif = psf_kernels(self.kernel, _coc_of(self.aif_lens, inverse), self.reach)
+        aif_spectrum = self.residual.symmetric_spectra(h_aif)[0]
+        out = []
+        for j, lens in enumerate(self.lenses):
+            h_b, s_b = psf_kernels(self.kernel, _coc_of(lens, inverse), self.reach)
+            r = self.residual(j, self.residual.symmetric_spectra(h_b)[0], aif_spectrum)
+            out.append(r * float(s_b * s_aif))
+        return out
+
+
+def _prepare(
+    aif: torch.Tensor, images: Sequence[torch.Tensor], lenses: Sequence[ThinLens], weights: Sequence[float],
+    aif_lens: ThinLens | None, side: str, near_m: float | None, far_m: float | None, psf: str, step_px: float,
+) -> tuple[Hypotheses, _Scorer, float]:  # fmt: skip
+    """The hypotheses, the scorer whose kernels reach every CoC of them, and the largest CoC (px)."""
+    kernel = get_psf(psf)
+    hypotheses = inverse_depth_hypotheses([*lenses, *([aif_lens] if aif_lens else [])], side, near_m, far_m, step_px,
+                                          kernel)  # fmt: skip
+    largest_coc = float(max(_coc_of(lens, hypotheses.inverse_depth).max() for lens in [*lenses, aif_lens]))
+    reach = math.ceil(kernel.support_px(largest_coc))
+    return hypotheses, _Scorer(aif, images, lenses, weights, aif_lens, kernel, reach), largest_coc
+
+
 def cost_volume(
     aif: torch.Tensor,
     images: Sequence[torch.Tensor],
@@ -342,21 +535,14 @@ def cost_volume(
     if aggregation not in AGGREGATIONS:
         raise InputError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
     start = time.perf_counter()
-    kernel = get_psf(psf)
     device, dtype = aif.device, aif.dtype
     h, w = aif.shape[-2:]
 
     # 1. Hypotheses, and every kernel's reach.
-    hypotheses = inverse_depth_hypotheses([*lenses, *([aif_lens] if aif_lens else [])], side, near_m, far_m, step_px,
-                                          kernel)  # fmt: skip
+    hypotheses, scorer, largest_coc = _prepare(aif, images, lenses, weights, aif_lens, side, near_m, far_m, psf,
+                                               step_px)  # fmt: skip
     u = hypotheses.inverse_depth
     n = len(u)
-    depth_of = lambda inverse: 1.0 / inverse.clamp_min(1.0 / (10 * FAR_LIMIT_M))  # noqa: E731
-    coc_of = lambda lens, inverse: (  # noqa: E731
-        coc_diameter_px(depth_of(inverse), lens) if lens is not None else torch.zeros_like(inverse)
-    )
-    largest_coc = float(max(coc_of(lens, u).max() for lens in [*lenses, aif_lens]))
-    reach = math.ceil(kernel.support_px(largest_coc))
     notes = ()
     if hypotheses.step_px > step_px * (1 + 1e-9):
         notes = (
@@ -365,9 +551,6 @@ def cost_volume(
             f"{MAX_HYPOTHESES} hypotheses, so its depth is coarser; narrow the range (dfd_near_m, dfd_far_m) or "
             "solve at a lower resolution",
         )
-    residual = CrossResidual(aif, images, reach)
-    total_weight = float(sum(weights))
-    shares = [weight / total_weight for weight in weights]
     guide = None
     if aggregation == "guided":
         guide = aif.mean(dim=1, keepdim=True)
@@ -376,27 +559,7 @@ def cost_volume(
     def aggregate(x: torch.Tensor) -> torch.Tensor:
         return _aggregate(x, guide, window, guided_eps)
 
-    def noise_weights(inverse: torch.Tensor) -> torch.Tensor:
-        """[frames, S]: share_j / ((S_b·S_aif)²·(‖h_b‖² + ‖h_aif‖²)) at the inverse depths [S]: the factor that turns
-        the square of a frame's scaled residual (below) into its share of the noise-normalised cost."""
-        h_aif, s_aif = psf_kernels(kernel, coc_of(aif_lens, inverse), reach)
-        out = []
-        for lens, share in zip(lenses, shares, strict=True):
-            h_b, s_b = psf_kernels(kernel, coc_of(lens, inverse), reach)
-            out.append(share / ((s_b * s_aif) ** 2 * noise_energy(h_b, h_aif)))
-        return torch.stack(out)
-
-    def scaled_residuals(k: int) -> list[torch.Tensor]:
-        """Each frame's residual [1, C, H, W] at hypothesis ``k`` times both kernels' weight sums, S_b·S_aif·r: within
-        a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c)."""
-        h_aif, s_aif = psf_kernels(kernel, coc_of(aif_lens, u[k : k + 1]), reach)
-        aif_spectrum = residual.symmetric_spectra(h_aif)[0]
-        out = []
-        for j, lens in enumerate(lenses):
-            h_b, s_b = psf_kernels(kernel, coc_of(lens, u[k : k + 1]), reach)
-            r = residual(j, residual.symmetric_spectra(h_b)[0], aif_spectrum)
-            out.append(r * float(s_b * s_aif))
-        return out
+    noise_weights, scaled_residuals = scorer.noise_weights, lambda k: scorer.scaled_residuals(u[k : k + 1])
 
     def combined(pairs: list[tuple[torch.Tensor, torch.Tensor]], weights: torch.Tensor) -> torch.Tensor:
         """Σ_j ρ_j·mean_c(a_j·b_j) [1, 1, H, W] over the frames j, ρ_j = frame j's noise weight (``weights`` [F], of
@@ -473,7 +636,7 @@ def cost_volume(
     sharpness = torch.where(finite, curvature / (best + 1e-12), torch.zeros_like(best))
     uniqueness = torch.where(torch.isfinite(second), 1.0 - best / second.clamp_min(1e-20), torch.ones_like(best))
     confidence = (sharpness / (1.0 + sharpness)) * uniqueness.clamp(0.0, 1.0)
-    bounds = sorted((float(depth_of(u[0])), float(depth_of(u[-1]))))
+    bounds = sorted((float(_depth_of(u[0])), float(_depth_of(u[-1]))))
     return CostVolumeResult(
         depth_m=depth.to(dtype),
         inverse_depth=inverse.to(dtype),

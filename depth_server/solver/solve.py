@@ -37,6 +37,7 @@ from depth_server.solver.cost_volume import (
     box_filter,
     cost_volume,
     cost_volume_depth,
+    polish_inverse_depth,
 )
 
 
@@ -260,8 +261,14 @@ def estimate_depth(
         progress=progress,
     )
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
-    depth = 1.0 / cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px).clamp(1.0 / hi, 1.0 / lo)
-    return DefocusEstimate(volume, depth, (lo, hi))
+    inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px)
+    if options.dfd_polish_px > 1 and bool(smooth.any()):
+        inverse = polish_inverse_depth(
+            aif, [f.image for f in frames], [f.lens for f in frames], [f.weight for f in frames], inverse, smooth,
+            aif_lens=aif_lens, window=options.dfd_polish_px, smooth_px=options.dfd_smooth_px, side=options.side,
+            near_m=options.dfd_near_m, far_m=options.dfd_far_m, psf=options.psf, should_stop=should_stop,
+        )  # fmt: skip
+    return DefocusEstimate(volume, 1.0 / inverse.clamp(1.0 / hi, 1.0 / lo), (lo, hi))
 
 
 def fit_affine(mapping: AffineDepth, relative: torch.Tensor, depth_m: torch.Tensor, confidence: torch.Tensor) -> None:

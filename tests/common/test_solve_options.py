@@ -16,7 +16,8 @@ CHANGED = {
     "iterations": 37, "lr_latent": 2e-3, "lr_scale": 7e-3, "s_min": 0.9, "s_max": 6.5, "psf": "gaussian",
     "max_window": 31, "fix_latent": True, "side": "near", "early_stop_rel": 0.01, "early_stop_patience": 9,
     "border_px": 5, "seed": 11, "confidence_ref_m": 0.12, "aif_blur": "ignore", "dfd_near_m": 0.6,
-    "dfd_far_m": 9.0, "dfd_aggregation": "guided", "dfd_median_px": 121, "dfd_smooth_px": 201, "dfd_refine": True,
+    "dfd_far_m": 9.0, "dfd_aggregation": "guided", "dfd_median_px": 121, "dfd_smooth_px": 201, "dfd_polish_px": 31,
+    "dfd_refine": True,
     "init": "paper",
 }  # fmt: skip
 

@@ -16,6 +16,8 @@ from depth_server.solver.cost_volume import (
     cost_volume_depth,
     fill_unconfident,
     inverse_depth_hypotheses,
+    local_plane,
+    polish_inverse_depth,
     separable_median,
 )
 from tests.scenes import slanted_plane, texture
@@ -82,10 +84,11 @@ def test_the_wide_median_quiets_smooth_surfaces_and_leaves_edges_and_small_objec
     truth = (rows + torch.zeros(1, w, dtype=torch.float64))[None, None].clone()
     truth[..., 100:150, 250:300] = 1.0  # a box 1 m away, 50 px wide: smaller than the wide median
     noisy = truth + 0.01 * torch.randn_like(truth)
-    narrow = cost_volume_depth(_volume(noisy), 41, 1)
-    both = cost_volume_depth(_volume(noisy), 41, 121)
-    assert torch.equal(cost_volume_depth(_volume(noisy), 41, 41), narrow)  # at most the narrow window: off
-    assert torch.equal(cost_volume_depth(_volume(noisy), 1, 121), noisy)  # no median at all
+    narrow, nowhere = cost_volume_depth(_volume(noisy), 41, 1)
+    both, smooth = cost_volume_depth(_volume(noisy), 41, 121)
+    assert torch.equal(cost_volume_depth(_volume(noisy), 41, 41)[0], narrow)  # at most the narrow window: off
+    assert torch.equal(cost_volume_depth(_volume(noisy), 1, 121)[0], noisy)  # no median at all
+    assert not bool(nowhere.any()) and bool(smooth[..., 70:-70, 70:190].all()) and not bool(smooth[..., 125, 275])
     wall = torch.zeros_like(truth, dtype=torch.bool)
     wall[..., 70:-70, 70:190] = True  # farther from the box and the borders than the wide median reaches
 
@@ -218,3 +221,53 @@ def test_a_slanted_plane_and_the_confidence_of_a_textureless_patch():
     assert np.mean(np.abs(ratio - 1) < 0.05) > 0.8  # the raw per-pixel minimum, one blurred frame
     confidence = result.confidence[0, 0].numpy()
     assert confidence[12:-12, 2:12].mean() < 0.5 * confidence[textured].mean()
+
+
+def test_the_local_plane_keeps_a_plane_where_the_mask_cuts_its_box_and_is_a_least_squares_fit():
+    h, w = 40, 52
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    plane = torch.from_numpy(0.5 + 0.004 * x - 0.003 * y)[None, None]
+    mask = torch.from_numpy((x - 20) ** 2 + (y - 18) ** 2 < 15**2)[None, None]  # a disc: boxes cut at its rim
+    assert float((local_plane(plane, mask, 11, ridge_px2=0.0) - plane)[mask].abs().max()) < 1e-9
+    assert float((local_plane(plane, mask, 11) - plane)[mask].abs().max()) < 1e-5  # the ridge's pull on a cut box
+    field = torch.rand(1, 1, h, w, dtype=torch.float64)
+    fitted = local_plane(field, mask, 11, ridge_px2=0.0)
+    for i, j in ((18, 20), (5, 20), (18, 33), (30, 28)):  # inside, and at the rim of the disc
+        rows, cols = slice(max(i - 5, 0), i + 6), slice(max(j - 5, 0), j + 6)
+        inside = mask[0, 0, rows, cols].numpy()
+        design = np.stack([np.ones(inside.sum()), x[rows, cols][inside] - j, y[rows, cols][inside] - i], 1)
+        coefficients, *_ = np.linalg.lstsq(design, field[0, 0, rows, cols].numpy()[inside], rcond=None)
+        assert float(fitted[0, 0, i, j]) == pytest.approx(coefficients[0], abs=1e-9)
+
+
+def _plane_frames(d: float, h: int = 72, w: int = 88):
+    image = texture(h, w).astype(np.float64)
+    lens = lambda n: ThinLens(0.05, 0.8, n, 0.05 / 525)  # noqa: E731  the demo's pitch
+    depth = np.full((h, w), d)
+    return (_tensor(sim_render(image, depth, lens(22.0))), [_tensor(sim_render(image, depth, lens(8.0)))], [lens(8.0)],
+            [1.0], lens(22.0))  # fmt: skip
+
+
+def test_the_polish_moves_a_biased_plane_to_its_depth_and_leaves_the_rest_alone():
+    # 2.5 m, f/22 + f/8 at the demo's pitch: the f/8 CoC is 0.025 px below a kink of the disc's rim, where per-pixel
+    # minima gather. Start 1.5 % too near (a fifth of the polish's span); where the mask is off nothing moves.
+    aif, frames, lenses, weights, aif_lens = _plane_frames(2.5)
+    start = torch.full((1, 1, 72, 88), 1.015 / 2.5)
+    smooth = torch.ones_like(start, dtype=torch.bool)
+    smooth[..., :, :8] = False
+    polished = polish_inverse_depth(aif, frames, lenses, weights, start, smooth, aif_lens=aif_lens, window=31,
+                                    smooth_px=41)  # fmt: skip
+    ratio = float((1.0 / polished[..., 12:-12, 20:-12]).median()) / 2.5
+    assert ratio == pytest.approx(1.0, abs=3e-3), ratio
+    assert torch.equal(polished[..., :8], start[..., :8])
+
+
+def test_should_stop_reaches_the_polish():
+    aif, frames, lenses, weights, aif_lens = _plane_frames(2.0, 24, 32)
+    start = torch.full((1, 1, 24, 32), 0.5)
+    asked = []
+    with pytest.raises(Stopped, match=r"stopped refining at hypothesis \d+ of"):
+        polish_inverse_depth(aif, frames, lenses, weights, start, torch.ones_like(start, dtype=torch.bool),
+                             aif_lens=aif_lens, window=9, smooth_px=11,
+                             should_stop=lambda: asked.append(1) or True)  # fmt: skip
+    assert len(asked) == 1  # before the first residual

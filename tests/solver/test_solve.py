@@ -188,10 +188,12 @@ def test_should_stop_ends_the_solve_in_the_cost_volume_or_at_an_iteration_and_no
     from tests.scenes import write_test_scene
 
     scene_dir = write_test_scene(tmp_path / "scene", texture(48, 64), np.full((48, 64), 1.8, np.float32))
-    whole = solve_scene_dir(scene_dir, tmp_path / "whole", SolveRequest(SolveOptions(iterations=3, dfd_refine=True)))
+    unpolished = {"dfd_polish_px": 1}  # the polish asks too (tests/solver/test_cost_volume.py)
+    whole = solve_scene_dir(scene_dir, tmp_path / "whole", SolveRequest(SolveOptions(iterations=3, dfd_refine=True,
+                                                                                     **unpolished)))  # fmt: skip
     assert not whole.result.stopped and (tmp_path / "whole" / "depth.npy").is_file()
     hypotheses = whole.result.prior["cost_volume"]["hypotheses"]
-    options = SolveOptions(iterations=50, dfd_refine=True, early_stop_patience=10**6)
+    options = SolveOptions(iterations=50, dfd_refine=True, early_stop_patience=10**6, **unpolished)
     # Asked before every hypothesis of the cost volume, once after the setup, then before each iteration.
     for stop_at, iterations_run in ((5, 0), (hypotheses + 4, 2)):
         asked: list[bool] = []
