@@ -88,6 +88,7 @@ VARIANTS = {
     "--aif-blur ignore": SolveRequest(SolveOptions(aif_blur="ignore")),
     "--blurred 8 (one frame)": SolveRequest(blurred=(8.0,)),
     "--dfd-median-px 121": SolveRequest(SolveOptions(dfd_median_px=121)),
+    "--dfd-polish-px 1 (no polish)": SolveRequest(SolveOptions(dfd_polish_px=1)),
 }
 """The configurations solved on every frame: what a user gets with no flags, and the alternatives."""
 
