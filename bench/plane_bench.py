@@ -85,7 +85,7 @@ def sweep(pitch_m: float, side: str, depths: tuple[float, ...], focus_m: float, 
         for blurred, widest in (((8.0,), 8.0), ("all", 4.0)):
             ok, coc = identifiable(depth, focus_m, widest, pitch_m, side)
             found = {}
-            variants = {"default": {}, "pinhole AIF": {"aif_blur": "ignore"}, "median 121": {"dfd_median_px": 121}}
+            variants = {"default": {}, "pinhole AIF": {"aif_blur": "ignore"}, "no polish": {"dfd_polish_px": 1}}
             for label, changes in variants.items():
                 start = time.perf_counter()
                 request = SolveRequest(SolveOptions(side=side, **changes), prior="none", blurred=blurred)
@@ -99,14 +99,14 @@ def sweep(pitch_m: float, side: str, depths: tuple[float, ...], focus_m: float, 
 def report(rows: list[dict], title: str) -> None:
     print(f"\n{title}\n")
     print("| bracket | depth (m) | widest CoC (px) | identifiable | median ratio | spread | RMSE (mm) | confidence "
-          "| pinhole AIF: median ratio | median 121: RMSE (mm) | seconds |")  # fmt: skip
+          "| pinhole AIF: median ratio | no polish: median ratio | seconds |")  # fmt: skip
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         s, seconds = r["default"]
-        p, m = r["pinhole AIF"][0], r["median 121"][0]
+        p, m = r["pinhole AIF"][0], r["no polish"][0]
         print(f"| {r['bracket']} | {r['depth']:.3f} | {r['coc']:.2f} | {'yes' if r['identifiable'] else 'no'} | "
               f"{s.ratio:.4f} | {s.spread:.4f} | {s.rmse_mm:.1f} | {s.confidence:.3f} | {p.ratio:.4f} | "
-              f"{m.rmse_mm:.1f} | {seconds:.1f} |")  # fmt: skip
+              f"{m.ratio:.4f} | {seconds:.1f} |")  # fmt: skip
     for bracket in sorted({r["bracket"] for r in rows}):
         inside = [r for r in rows if r["bracket"] == bracket and r["identifiable"]]
         outside = [r for r in rows if r["bracket"] == bracket and not r["identifiable"]]
@@ -115,10 +115,12 @@ def report(rows: list[dict], title: str) -> None:
             spread = max(r["default"][0].spread for r in inside)
             within = sum(abs(r["default"][0].ratio - 1) <= 3e-3 for r in inside)
             classic = max(abs(r["pinhole AIF"][0].ratio - 1) for r in inside)
+            unpolished = sum(abs(r["no polish"][0].ratio - 1) <= 3e-3 for r in inside)
             confidence = np.mean([r["default"][0].confidence for r in inside])
             print(f"\n{bracket}, identifiable ({len(inside)}): worst |median − 1| {100 * worst:.2f} % "
                   f"({within}/{len(inside)} within 0.3 %), worst spread {100 * spread:.2f} %, mean confidence "
-                  f"{confidence:.3f}; pinhole AIF worst {100 * classic:.2f} %")  # fmt: skip
+                  f"{confidence:.3f}; pinhole AIF worst {100 * classic:.2f} %; without the polish {unpolished}/"
+                  f"{len(inside)} within 0.3 %")  # fmt: skip
         if outside:
             confidence = np.mean([r["default"][0].confidence for r in outside])
             print(f"{bracket}, not identifiable ({len(outside)}): mean confidence {confidence:.3f}")

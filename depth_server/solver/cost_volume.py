@@ -345,6 +345,9 @@ def polish_inverse_depth(
     return torch.where(smooth, separable_median(polished, smooth_px, SMOOTH_STEP), inverse)
 
 
+OFFSET_CHUNK = 1 << 16  # pixels scored at once: the temporaries are [C, offsets, chunk]
+
+
 def _offset_costs(
     scorer: _Scorer, hypotheses: Hypotheses, base: torch.Tensor, where: torch.Tensor, offsets: torch.Tensor,
     should_stop: Callable[[], bool] | None,
@@ -355,50 +358,55 @@ def _offset_costs(
     bool) is scored, 0 elsewhere."""
     u = hypotheses.inverse_depth
     n, (h, w), j = len(u), base.shape[-2:], len(offsets)
-    hw, dtype, device = h * w, base.dtype, base.device
+    dtype, device = base.dtype, base.device
     pixels = where.flatten().nonzero()[:, 0]
-    targets = base.flatten()[pixels].double().cpu()[None, :] * (1.0 + offsets[:, None])
-    targets = targets.clamp(float(u[0]), float(u[-1])).flatten()  # [J·P], offset-major
-    segment = (torch.searchsorted(u, targets, right=True) - 1).clamp(0, n - 2)
-    breaks = torch.zeros(n, dtype=torch.bool)
-    breaks[list(hypotheses.breaks)] = True
-    first = torch.where(breaks[segment], segment, segment - 1)  # the piece's hypotheses first, first+1, first+2
-    t = ((targets - u[first]) / (u[first + 1] - u[first])).to(dtype)  # in [0, 2]
-    order = torch.argsort(first)
-    counts = torch.bincount(first, minlength=n).tolist()
+    plane = base.flatten()[pixels].double()
+    factors = (1.0 + offsets).to(device)
+    targets = (plane[None, :] * factors[:, None]).clamp(float(u[0]), float(u[-1]))  # [J, P]
+    lowest, highest = targets[0], targets[-1]
+    # Triple a (hypotheses a, a+1, a+2 of one piece) scores the segment [u_a, u_a+1) when a starts a piece and
+    # [u_a+1, u_a+2) when a+1 does not: the segments it interpolates exactly.
+    spans = {}
+    for a in range(n - 2):
+        lo = float(u[a]) if a in hypotheses.breaks else float(u[a + 1])
+        hi = float(u[a + 2]) if a + 1 not in hypotheses.breaks else float(u[a + 1])
+        if a + 1 in hypotheses.breaks and a not in hypotheses.breaks:
+            continue  # a piece's last triple: its segment belongs to the triple before
+        spans[a] = (-math.inf if a == 0 else lo, math.inf if hi >= float(u[-1]) else hi)
     grid = torch.linspace(0.0, 2.0, 2 * SAMPLES_PER_STEP + 1, dtype=torch.float64)
-    cost = torch.zeros(len(targets), dtype=dtype, device=device)
+    cost = torch.zeros((j, len(pixels)), dtype=dtype, device=device)
     residuals: dict[int, list[torch.Tensor]] = {}  # hypothesis → each frame's scaled residual [C, H·W]
-    pixels, done = pixels.to(device), 0
-    for a, count in enumerate(counts):
-        if count == 0:
+    for a, (lo, hi) in spans.items():
+        chosen = ((highest >= lo) & (lowest < hi)).nonzero()[:, 0]
+        if len(chosen) == 0:
             continue
         if should_stop is not None and should_stop():
             raise Stopped(f"stopped refining at hypothesis {a} of {n}")
         for k in range(a, a + 3):
             if k not in residuals:
-                residuals[k] = [r.reshape(r.shape[1], hw) for r in scorer.scaled_residuals(u[k : k + 1])]
+                residuals[k] = [r.flatten(2)[0] for r in scorer.scaled_residuals(u[k : k + 1])]
         for k in [k for k in residuals if k < a]:
             del residuals[k]
-        ids = order[done : done + count]
-        done += count
-        at = t[ids].to(device)
-        ids = ids.to(device)
-        source = pixels[ids % len(pixels)]
-        basis = _lagrange(at)  # [m, 3]
         # The noise weights along the piece, interpolated linearly in t.
         table = scorer.noise_weights(u[a] + grid * (u[a + 1] - u[a])).to(device, dtype)  # [frames, G]
-        position = at * SAMPLES_PER_STEP
-        below = position.floor().long().clamp(0, len(grid) - 2)
-        frac = position - below
-        total = torch.zeros(count, dtype=dtype, device=device)
-        for f in range(len(scorer.lenses)):
-            r = sum(basis[:, i] * residuals[a + i][f].index_select(1, source) for i in range(3))
-            weight = table[f, below] * (1 - frac) + table[f, below + 1] * frac
-            total += weight * (r * r).mean(dim=0)
-        cost[ids] = total
-    out = torch.zeros((j, hw), dtype=dtype, device=device)
-    out[:, pixels] = cost.reshape(j, -1)
+        step = float(u[a + 1] - u[a])
+        for part in chosen.split(OFFSET_CHUNK):
+            at = targets[:, part]
+            inside = (at >= lo) & (at < hi)
+            t = ((at - float(u[a])) / step).to(dtype)  # [J, m], in [0, 2] where inside
+            basis = [(t - 1) * (t - 2) / 2, -t * (t - 2), t * (t - 1) / 2]
+            position = (t * SAMPLES_PER_STEP).clamp(0, len(grid) - 1)
+            below = position.floor().long().clamp(max=len(grid) - 2)
+            frac = position - below
+            total = torch.zeros_like(t)
+            source = pixels[part]
+            for f in range(len(scorer.lenses)):
+                r = sum(basis[i][None] * residuals[a + i][f][:, source][:, None, :] for i in range(3))  # [C, J, m]
+                weight = table[f, below] * (1 - frac) + table[f, below + 1] * frac
+                total += weight * (r * r).mean(dim=0)
+            cost[:, part] += torch.where(inside, total, 0.0)
+    out = torch.zeros((j, h * w), dtype=dtype, device=device)
+    out[:, pixels] = cost
     return out.reshape(j, 1, h, w)
 
 
