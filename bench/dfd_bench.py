@@ -176,9 +176,10 @@ def brackets(candidates: list[tuple[float, ...]], pitch_m: float | None) -> None
 
 
 def timing(sizes: list[tuple[int, int]], max_coc_px: float, rounds: int = 2) -> None:
-    """Time of the default solve (two blurred frames) against image size, beside the same solve with one median
-    (``--dfd-smooth-px 1``, the wide median off) in the same process, alternated ``rounds`` times: the minimum of
-    each, their ratio, and the process's peak RSS."""
+    """Time of the default solve (two blurred frames) against image size, beside the same solve without the polish
+    (``--dfd-polish-px 1``) and with one median (``--dfd-smooth-px 1``: neither the wide median nor the polish) in
+    the same process, alternated ``rounds`` times: the minimum of each, the default's ratios to them, and the
+    process's peak RSS."""
     import torch
     import torch.nn.functional as F
 
@@ -188,8 +189,9 @@ def timing(sizes: list[tuple[int, int]], max_coc_px: float, rounds: int = 2) -> 
     from depth_server.solver.solve import BlurredFrame, solve
 
     base = sample_sim_scene()
-    print("| size | largest CoC (px) | hypotheses | default (s) | one median (s) | ratio | process peak RSS (MB) |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| size | largest CoC (px) | hypotheses | default (s) | no polish (s) | one median (s) | ratios | "
+          "process peak RSS (MB) |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for w, h in sizes:
         rgb = torch.from_numpy(base.radiance).permute(2, 0, 1)[None]
         rgb = F.interpolate(rgb, (h, w), mode="bilinear", align_corners=False)[0].permute(1, 2, 0).numpy()
@@ -201,16 +203,19 @@ def timing(sizes: list[tuple[int, int]], max_coc_px: float, rounds: int = 2) -> 
         tensor = lambda a: torch.from_numpy(np.ascontiguousarray(a, np.float32)).permute(2, 0, 1)[None]  # noqa: E731
         aif = tensor(sim_render(rgb, depth, lens(22.0)))
         frames = [BlurredFrame(tensor(sim_render(rgb, depth, lens(n))), lens(n)) for n in (8.0, 4.0)]
-        seconds: dict[str, list[float]] = {"default": [], "one median": []}
+        variants = {"one median": SolveOptions(dfd_smooth_px=1), "no polish": SolveOptions(dfd_polish_px=1),
+                    "default": SolveOptions()}  # fmt: skip
+        seconds: dict[str, list[float]] = {label: [] for label in variants}
         for _ in range(rounds):
-            for label, options in (("one median", SolveOptions(dfd_smooth_px=1)), ("default", SolveOptions())):
+            for label, options in variants.items():
                 start = time.perf_counter()
                 result = solve(aif, frames, SmoothDepthPrior(h, w), options, aif_lens=lens(22.0))
                 seconds[label].append(time.perf_counter() - start)
-        new, old = min(seconds["default"]), min(seconds["one median"])
+        new, unpolished, old = (min(seconds[label]) for label in ("default", "no polish", "one median"))
         peak_total = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        print(f"| {w}×{h} | {max_coc_px:g} | {result.prior['cost_volume']['hypotheses']} | {new:.2f} | {old:.2f} | "
-              f"{new / old:.2f} | {peak_total:.0f} |")  # fmt: skip
+        print(f"| {w}×{h} | {max_coc_px:g} | {result.prior['cost_volume']['hypotheses']} | {new:.2f} | "
+              f"{unpolished:.2f} | {old:.2f} | {new / unpolished:.2f}×, {new / old:.2f}× | "
+              f"{peak_total:.0f} |")  # fmt: skip
 
 
 if __name__ == "__main__":
