@@ -368,10 +368,9 @@ def _offset_costs(
     # [u_a+1, u_a+2) when a+1 does not: the segments it interpolates exactly.
     spans = {}
     for a in range(n - 2):
-        lo = float(u[a]) if a in hypotheses.breaks else float(u[a + 1])
-        hi = float(u[a + 2]) if a + 1 not in hypotheses.breaks else float(u[a + 1])
         if a + 1 in hypotheses.breaks and a not in hypotheses.breaks:
             continue  # a piece's last triple: its segment belongs to the triple before
+        lo, hi = float(u[a]) if a in hypotheses.breaks else float(u[a + 1]), float(u[a + 2])
         spans[a] = (-math.inf if a == 0 else lo, math.inf if hi >= float(u[-1]) else hi)
     grid = torch.linspace(0.0, 2.0, 2 * SAMPLES_PER_STEP + 1, dtype=torch.float64)
     cost = torch.zeros((j, len(pixels)), dtype=dtype, device=device)
@@ -394,14 +393,14 @@ def _offset_costs(
             at = targets[:, part]
             inside = (at >= lo) & (at < hi)
             t = ((at - float(u[a])) / step).to(dtype)  # [J, m], in [0, 2] where inside
-            basis = [(t - 1) * (t - 2) / 2, -t * (t - 2), t * (t - 1) / 2]
+            basis = _lagrange(t)  # [J, m, 3]
             position = (t * SAMPLES_PER_STEP).clamp(0, len(grid) - 1)
             below = position.floor().long().clamp(max=len(grid) - 2)
             frac = position - below
             total = torch.zeros_like(t)
             source = pixels[part]
             for f in range(len(scorer.lenses)):
-                r = sum(basis[i][None] * residuals[a + i][f][:, source][:, None, :] for i in range(3))  # [C, J, m]
+                r = sum(basis[..., i][None] * residuals[a + i][f][:, source][:, None, :] for i in range(3))  # [C, J, m]
                 weight = table[f, below] * (1 - frac) + table[f, below + 1] * frac
                 total += weight * (r * r).mean(dim=0)
             cost[:, part] += torch.where(inside, total, 0.0)
@@ -428,8 +427,8 @@ SHIFT_PX = 1  # each pixel takes the best fitting of the windows centred within 
 
 
 def _lagrange(t: torch.Tensor) -> torch.Tensor:
-    """[len(t), 3]: L_0, L_1, L_2 at ``t``."""
-    return torch.stack([(t - 1) * (t - 2) / 2, -t * (t - 2), t * (t - 1) / 2], dim=1)
+    """[*t.shape, 3]: L_0, L_1, L_2 at ``t``."""
+    return torch.stack([(t - 1) * (t - 2) / 2, -t * (t - 2), t * (t - 1) / 2], dim=-1)
 
 
 def _refine_sampled(values: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -246,28 +246,17 @@ def estimate_depth(
 ) -> DefocusEstimate:
     """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so;
     ``progress(done, hypotheses)`` after each hypothesis."""
-    volume = cost_volume(
-        aif,
-        [f.image for f in frames],
-        [f.lens for f in frames],
-        [f.weight for f in frames],
-        aif_lens=aif_lens,
-        side=options.side,
-        near_m=options.dfd_near_m,
-        far_m=options.dfd_far_m,
-        psf=options.psf,
-        aggregation=options.dfd_aggregation,
-        should_stop=should_stop,
-        progress=progress,
-    )
+    inputs = {  # what the volume and the polish read: the same frames, lenses and depth range
+        "aif": aif, "images": [f.image for f in frames], "lenses": [f.lens for f in frames],
+        "weights": [f.weight for f in frames], "aif_lens": aif_lens, "side": options.side,
+        "near_m": options.dfd_near_m, "far_m": options.dfd_far_m, "psf": options.psf,
+    }  # fmt: skip
+    volume = cost_volume(**inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress)
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
     inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px)
     if options.dfd_polish_px > 1 and bool(smooth.any()):
-        inverse = polish_inverse_depth(
-            aif, [f.image for f in frames], [f.lens for f in frames], [f.weight for f in frames], inverse, smooth,
-            aif_lens=aif_lens, window=options.dfd_polish_px, smooth_px=options.dfd_smooth_px, side=options.side,
-            near_m=options.dfd_near_m, far_m=options.dfd_far_m, psf=options.psf, should_stop=should_stop,
-        )  # fmt: skip
+        inverse = polish_inverse_depth(**inputs, inverse=inverse, smooth=smooth, window=options.dfd_polish_px,
+                                       smooth_px=options.dfd_smooth_px, should_stop=should_stop)  # fmt: skip
     return DefocusEstimate(volume, 1.0 / inverse.clamp(1.0 / hi, 1.0 / lo), (lo, hi))
 
 
