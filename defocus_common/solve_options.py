@@ -136,7 +136,7 @@ class SolveOptions:
     )  # fmt: skip
     dfd_smooth_px: int = option(
         121, "prior none: a wider median, taken where the depth is smooth at its scale (where it fits the depth "
-        "nearly as well as the --dfd-median-px one: within 1.25×), odd; at most --dfd-median-px turns it off",
+        "nearly as well as the --dfd-median-px one: within 1.3×), odd; at most --dfd-median-px turns it off",
         unit="px", minimum=1, maximum=481, odd=True,
     )  # fmt: skip
     dfd_polish_px: int = option(

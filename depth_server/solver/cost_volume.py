@@ -180,7 +180,7 @@ def box_filter(x: torch.Tensor, window: int) -> torch.Tensor:
 
 
 FILL_QUANTILE = 0.1
-SMOOTH_TOLERANCE = 0.25
+SMOOTH_TOLERANCE = 0.3
 SMOOTH_STEP = 4  # the wide median and both fits are smooth fields: taken at every 4th pixel, interpolated
 
 
@@ -294,8 +294,8 @@ def local_plane(inverse: torch.Tensor, mask: torch.Tensor, window: int, ridge_px
     return (mu + slope_x * (x[:, 0] - mx) + slope_y * (y[:, 0] - my))[:, None]
 
 
-POLISH_SPAN = 0.04  # the offsets reach ±4 % of the inverse depth
-POLISH_SAMPLES = 17
+POLISH_SPAN = 0.12  # the offsets reach ±12 % of the inverse depth: a window whose median sits in a textureless
+POLISH_SAMPLES = 25  # patch can be that far off, and a span that stops short leaves the window there
 
 
 def polish_inverse_depth(
