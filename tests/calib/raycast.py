@@ -59,13 +59,14 @@ def raycast(board: np.ndarray, rays: np.ndarray, size: tuple[int, int], rotation
     grid = rays.reshape(-1, h, w, 2)
     to_board = np.array([[PX_PER_M, 0, -0.5], [0, PX_PER_M, -0.5], [0, 0, 1]])  # metres → board pixel indices
     plane = to_board @ np.linalg.inv(np.c_[rotation[:, :2], translation])  # normalised image → board
-    coarse = cv2.perspectiveTransform(np.ascontiguousarray(grid[len(grid) // 2, ::8, ::8]), plane)
+    step, margin = 8, 16  # where the board is: every 8th pixel's ray, widened by 16 px
+    coarse = cv2.perspectiveTransform(np.ascontiguousarray(grid[len(grid) // 2, ::step, ::step]), plane)
     rows, cols = np.nonzero((coarse[..., 0] >= 0) & (coarse[..., 0] < board.shape[1]) & (coarse[..., 1] >= 0)
                             & (coarse[..., 1] < board.shape[0]))  # fmt: skip
     image = np.full((h, w), 255.0)
     if len(rows):
-        y0, y1 = max(0, 8 * rows.min() - 16), min(h, 8 * rows.max() + 17)
-        x0, x1 = max(0, 8 * cols.min() - 16), min(w, 8 * cols.max() + 17)
+        y0, y1 = max(0, step * rows.min() - margin), min(h, step * rows.max() + margin + 1)
+        x0, x1 = max(0, step * cols.min() - margin), min(w, step * cols.max() + margin + 1)
         near = np.ascontiguousarray(grid[:, y0:y1, x0:x1]).reshape(-1, x1 - x0, 2)
         samples = cv2.remap(board, cv2.perspectiveTransform(near, plane), None, cv2.INTER_LINEAR, borderValue=255)
         image[y0:y1, x0:x1] = samples.reshape(len(grid), y1 - y0, x1 - x0).mean(axis=0)
@@ -81,13 +82,11 @@ def write_raycast_views(root: Path, count: int, seed: int, rs_rays: int = RS_RAY
     board = SPEC.image(PX_PER_M)
     rng = np.random.default_rng(100 + seed)
     pose = RIG.from_dslr
-    dslr_rays, rs_rays = (
-        pixel_rays(DSLR_K, DSLR_DIST, DSLR_SIZE, DSLR_RAYS),
-        pixel_rays(RS_K, RS_DIST, RS_SIZE, rs_rays),
-    )
+    dslr_grid = pixel_rays(DSLR_K, DSLR_DIST, DSLR_SIZE, DSLR_RAYS)
+    rs_grid = pixel_rays(RS_K, RS_DIST, RS_SIZE, rs_rays)
     for i, (rotation, translation) in enumerate(views(count, seed)):
-        dslr = raycast(board, dslr_rays, DSLR_SIZE, rotation, translation, rng)
-        rs = raycast(board, rs_rays, RS_SIZE, pose.R @ rotation, pose.R @ translation + pose.t, rng)
+        dslr = raycast(board, dslr_grid, DSLR_SIZE, rotation, translation, rng)
+        rs = raycast(board, rs_grid, RS_SIZE, pose.R @ rotation, pose.R @ translation + pose.t, rng)
         cv2.imwrite(str(root / "dslr" / f"view{i:02d}.png"), dslr)
         cv2.imwrite(str(root / "realsense" / f"view{i:02d}.png"), rs)
     return root
