@@ -25,7 +25,8 @@ from defocus_common.lens import PAPER_LENS
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics import render_defocus
 from depth_server.prior.marigold import MarigoldComponents, MarigoldLCMPrior
-from depth_server.solver.solve import BlurredFrame, solve
+from depth_server.solver.frames import BlurredFrame
+from depth_server.solver.solve import solve
 
 MARIGOLD_UNET = {
     "act_fn": "silu",

@@ -22,7 +22,8 @@ from defocus_common.lens import PAPER_LENS
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics import render_defocus
 from depth_server.prior import SmoothDepthPrior
-from depth_server.solver.solve import BlurredFrame, solve
+from depth_server.solver.frames import BlurredFrame
+from depth_server.solver.solve import solve
 
 
 def main() -> None:

@@ -26,8 +26,10 @@ from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics import coc_diameter_px, render_defocus
 from depth_server.optics.cross_residual import kernel_energy
+from depth_server.solver.confidence import confidence_map
 from depth_server.solver.cost_volume import cost_volume
-from depth_server.solver.solve import BlurredFrame, ForwardModel, confidence_map
+from depth_server.solver.forward_model import ForwardModel
+from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from tests.scenes import LENS, blur, texture
 
 H, W = 10, 12
@@ -120,14 +122,16 @@ def _confidence(dtype: torch.dtype, device: torch.device) -> Built:
 
 def _cost_volume(dtype: torch.dtype, device: torch.device) -> Built:
     def depth(aif: torch.Tensor, blurred: torch.Tensor) -> torch.Tensor:
-        return cost_volume(aif, [blurred], [LENS_8], [1.0], aif_lens=AIF_LENS, near_m=1.2, far_m=4.0).depth_m
+        inputs = DefocusInputs(aif, (BlurredFrame(blurred, LENS_8),), AIF_LENS, near_m=1.2, far_m=4.0)
+        return cost_volume(inputs).depth_m
 
     return depth, _images(dtype, device)
 
 
-def _cost_volume_with(**changes: object) -> object:
+def _cost_volume_with(near_m: float | None = None, far_m: float | None = None, **changes: object) -> object:
     aif, blurred = _images(torch.float64, torch.device("cpu"))
-    return cost_volume(aif, [blurred], [LENS_8], [1.0], aif_lens=AIF_LENS, **changes)
+    return cost_volume(DefocusInputs(aif, (BlurredFrame(blurred, LENS_8),), AIF_LENS, near_m=near_m, far_m=far_m),
+                       **changes)  # fmt: skip
 
 
 def _cpu(build: Callable[[torch.dtype, torch.device], Built]) -> Built:
@@ -145,7 +149,7 @@ OPERATORS = (
     ),
     Operator(
         "coc_diameter_px", _coc, (1, 1, H, W),
-        bad=((lambda: ThinLens(0.05, 0.8, -1.0, 3.2e-5), InputError, "ThinLens.f_number must be finite and > 0"),
+        bad=((lambda: ThinLens(0.05, 0.8, -1.0, 3.2e-5), InputError, "ThinLens.f_number must be a finite number > 0"),
              (lambda: ThinLens(0.05, 0.04, 8.0, 3.2e-5), InputError, "focus_distance_m")),
     ),
     Operator(

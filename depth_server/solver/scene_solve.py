@@ -1,4 +1,6 @@
-"""Solve a scene directory: pick the frames, build the prior, run the solver, score and write results."""
+"""Solve one scene: pick its frames, build the prior, run the solver, and score the depth against the scene's
+reference beside the baselines a sceptic asks for. Nothing is written here (:mod:`depth_server.solve_job` writes a
+result folder)."""
 
 from __future__ import annotations
 
@@ -11,13 +13,14 @@ import torch
 
 from defocus_common.errors import InputError
 from defocus_common.scene import FrameInfo, Scene, reference_name
-from defocus_common.solve_options import SolveOptions, SolveRequest
+from defocus_common.solve_options import Progress, SolveOptions, SolveRequest
 from depth_server.evaluation.alignment import AlignedDepth, align_for_metrics
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
 from depth_server.prior.base import DepthPrior
 from depth_server.prior.models import ModelCache
-from depth_server.solver.cost_volume import Stopped
-from depth_server.solver.solve import BlurredFrame, Progress, SolveResult, estimate_depth, solve
+from depth_server.solver.defocus_depth import estimate_depth
+from depth_server.solver.frames import BlurredFrame, Stopped
+from depth_server.solver.solve import SolveResult, solve
 
 
 @dataclass

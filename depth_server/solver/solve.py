@@ -20,50 +20,17 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
-from defocus_common.solve_options import COST_VOLUME_STAGE, ITERATIONS_STAGE, SolveOptions, planned_iterations
-from depth_server.optics import coc_diameter_px, largest_coc_px, plan_window, render_trusted
-from depth_server.optics.coc import coc_ddepth_px_per_m
-from depth_server.optics.cross_residual import kernel_energy
-from depth_server.optics.psf import RadialPSF, get_psf
+from defocus_common.solve_options import COST_VOLUME_STAGE, Progress, SolveOptions, planned_iterations
+from depth_server.optics.psf import get_psf
 from depth_server.prior.base import DepthPrior
-from depth_server.solver.cost_volume import (
-    FAR_LIMIT_M,
-    CostVolumeResult,
-    Stopped,
-    box_filter,
-    cost_volume,
-    cost_volume_depth,
-    polish_inverse_depth,
-)
-
-
-@dataclass(frozen=True)
-class BlurredFrame:
-    """One defocused observation: image [1, C, H, W] (energy-normalised to the AIF), its lens, its loss weight."""
-
-    image: torch.Tensor
-    lens: ThinLens
-    weight: float = 1.0
-    name: str = ""
-
-
-@dataclass(frozen=True)
-class Progress:
-    """One step of a solve's stage: ``stage`` is :data:`COST_VOLUME_STAGE` (``iteration`` counts the
-    inverse-depth hypotheses done of ``iterations``; no loss yet) or :data:`ITERATIONS_STAGE` (the optimiser's
-    iterations: refinement, or Marigold's). ``elapsed_s`` counts from the solve's start."""
-
-    iteration: int
-    iterations: int
-    loss: float | None
-    alpha: float | None
-    beta: float | None
-    elapsed_s: float
-    stage: str = ITERATIONS_STAGE
+from depth_server.solver.confidence import confidence_map, identifiable
+from depth_server.solver.defocus_depth import estimate_depth
+from depth_server.solver.depth_maps import AffineDepth, MetricDepth, fit_affine
+from depth_server.solver.forward_model import ForwardModel, auto_border, border_mask
+from depth_server.solver.frames import BlurredFrame, Stopped
 
 
 @dataclass
@@ -97,266 +64,7 @@ class SolveResult:
     render window, a cost volume stepped coarser than asked)."""
 
 
-class AffineDepth:
-    """The paper's d_m = s_max·σ(a)·d + s_min·σ(b), with a = b = 0 at the start."""
-
-    def __init__(self, s_min: float, s_max: float, lr: float, device: torch.device) -> None:
-        self.s_min, self.s_max, self.lr = s_min, s_max, lr
-        self.a = torch.zeros((), device=device, requires_grad=True)
-        self.b = torch.zeros((), device=device, requires_grad=True)
-
-    def param_groups(self) -> list[dict[str, Any]]:
-        return [{"params": [self.a, self.b], "lr": self.lr}]
-
-    def __call__(self, relative: torch.Tensor) -> torch.Tensor:
-        return self.s_max * torch.sigmoid(self.a) * relative + self.s_min * torch.sigmoid(self.b)
-
-    def scalars(self) -> torch.Tensor:
-        """[2] (α, β) in metres, on the device: read on the host only with other values (see :func:`solve`)."""
-        with torch.no_grad():
-            return torch.stack([self.s_max * torch.sigmoid(self.a), self.s_min * torch.sigmoid(self.b)])
-
-    def alpha_beta(self) -> tuple[float, float]:
-        alpha, beta = self.scalars().tolist()
-        return alpha, beta
-
-    def depth_range(self) -> tuple[float, float]:
-        return 0.0, self.s_min + self.s_max
-
-
-class MetricDepth:
-    """The identity, for a prior whose field is already depth in metres within [lo, hi] (prior ``none``)."""
-
-    def __init__(self, lo: float, hi: float) -> None:
-        self.lo, self.hi = lo, hi
-
-    def param_groups(self) -> list[dict[str, Any]]:
-        return []
-
-    def __call__(self, depth_m: torch.Tensor) -> torch.Tensor:
-        return depth_m
-
-    def scalars(self) -> torch.Tensor:
-        return torch.zeros(0)
-
-    def alpha_beta(self) -> tuple[None, None]:
-        return None, None
-
-    def depth_range(self) -> tuple[float, float]:
-        return self.lo, self.hi
-
-
-def _border_mask(shape: tuple[int, int], border: int, device: torch.device) -> torch.Tensor:
-    h, w = shape
-    if 2 * border >= min(h, w):
-        raise InputError(f"border_px={border} leaves no pixel of a {h}×{w} frame for the loss; lower it")
-    mask = torch.zeros((1, 1, h, w), device=device)
-    mask[..., border : h - border, border : w - border] = 1.0
-    return mask
-
-
-def _auto_border(
-    mapping: AffineDepth | MetricDepth,
-    frames: Sequence[BlurredFrame],
-    psf: RadialPSF,
-    options: SolveOptions,
-    shape: tuple[int, int],
-) -> int:
-    lo, hi = mapping.depth_range()
-    worst = 0
-    for frame in frames:
-        ends = torch.tensor([max(lo, 1e-6), hi], dtype=torch.float64)
-        worst = max(worst, plan_window(float(coc_diameter_px(ends, frame.lens).max()), psf, options.max_window).half_px)
-    return min(worst, min(shape) // 8)
-
-
-def confidence_map(
-    depth_m: torch.Tensor,
-    frames: Sequence[BlurredFrame],
-    residuals: Sequence[torch.Tensor],
-    options: SolveOptions,
-    window: int = 9,
-) -> torch.Tensor:
-    """Per-pixel confidence in [0, 1] from the local defocus residual and the depth sensitivity of the CoC.
-
-    A depth error δ changes the blur by about ½·|∇x_b|·|∂c/∂d|·δ (intensity), so with R the local mean squared
-    residual and E the local mean of (½·|∇x_b|·|∂c/∂d|)², σ_d = sqrt(R / E) is a depth uncertainty in metres;
-    confidence = 1 / (1 + σ_d / confidence_ref_m). Low where the scene is textureless (E → 0), where the model
-    does not fit (occlusions, motion) and where the CoC barely changes with depth. ``residuals`` are the forward
-    model's (:class:`ForwardModel`) at ``depth_m``; the gradient is the observed blurred frame's.
-    """
-    if len(residuals) != len(frames):
-        raise InputError(f"confidence_map needs one residual per frame, got {len(frames)} and {len(residuals)}")
-    for k, (frame, r) in enumerate(zip(frames, residuals, strict=True)):
-        if r.shape[-2:] != depth_m.shape[-2:] or frame.image.shape[-2:] != depth_m.shape[-2:]:
-            raise InputError(f"confidence_map: frames[{k}] and its residual must be {tuple(depth_m.shape[-2:])} like "
-                             f"depth_m, got {tuple(frame.image.shape[-2:])} and {tuple(r.shape[-2:])}")  # fmt: skip
-    residual = torch.zeros_like(depth_m)
-    signal = torch.zeros_like(depth_m)
-    for frame, r in zip(frames, residuals, strict=True):
-        residual += frame.weight * (r**2).mean(dim=1, keepdim=True)
-        image = frame.image
-        gy = F.pad(image[..., 1:, :] - image[..., :-1, :], (0, 0, 0, 1))
-        gx = F.pad(image[..., :, 1:] - image[..., :, :-1], (0, 1, 0, 0))
-        gradient2 = (gx**2 + gy**2).mean(dim=1, keepdim=True)
-        sensitivity = coc_ddepth_px_per_m(depth_m, frame.lens).abs()
-        signal += frame.weight * 0.25 * gradient2 * sensitivity**2
-    sigma_m = torch.sqrt(box_filter(residual, window) / (box_filter(signal, window) + 1e-20))
-    return 1.0 / (1.0 + sigma_m / options.confidence_ref_m)
-
-
-IDENTIFIABLE_PX = 0.5
-
-
-def identifiable(depth_m: torch.Tensor, frames: Sequence[BlurredFrame]) -> torch.Tensor:
-    """[1, 1, H, W] in [0, 1]: whether blur can tell depth here at all. The disc PSF is a delta below a CoC of one
-    pixel, and beyond the focus distance the CoC tends to its value at infinity: with c the widest frame's CoC at
-    each depth, 0 where c ≤ 1 px or c has reached that limit, 1 from IDENTIFIABLE_PX away from either, linear in
-    between."""
-    widest = max((f.lens for f in frames), key=lambda lens: lens.coc_scale_px)
-    coc = coc_diameter_px(depth_m, widest)
-    rising = ((coc - 1.0) / IDENTIFIABLE_PX).clamp(0.0, 1.0)
-    changing = torch.where(
-        depth_m > widest.focus_distance_m, ((widest.coc_scale_px - coc) / IDENTIFIABLE_PX).clamp(0.0, 1.0), 1.0
-    )
-    return rising * changing
-
-
 DFD_EARLY_STOP_REL = 1e-3  # prior none stops on this plateau unless the options give another
-
-
-@dataclass(frozen=True)
-class DefocusEstimate:
-    """The weight-free depth before any refinement: ``volume`` the cost volume's per-pixel result, ``depth_m`` its
-    depth (unconfident pixels filled, median filtered; [1, 1, H, W] in metres) within ``bounds_m`` (far capped at
-    FAR_LIMIT_M)."""
-
-    volume: CostVolumeResult
-    depth_m: torch.Tensor
-    bounds_m: tuple[float, float]
-
-
-def estimate_depth(
-    aif: torch.Tensor,
-    frames: Sequence[BlurredFrame],
-    options: SolveOptions,
-    aif_lens: ThinLens | None,
-    should_stop: Callable[[], bool] | None = None,
-    progress: Callable[[int, int], None] | None = None,
-) -> DefocusEstimate:
-    """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so;
-    ``progress(done, hypotheses)`` after each hypothesis."""
-    inputs = {  # what the volume and the polish read: the same frames, lenses and depth range
-        "aif": aif, "images": [f.image for f in frames], "lenses": [f.lens for f in frames],
-        "weights": [f.weight for f in frames], "aif_lens": aif_lens, "side": options.side,
-        "near_m": options.dfd_near_m, "far_m": options.dfd_far_m, "psf": options.psf,
-    }  # fmt: skip
-    volume = cost_volume(**inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress)
-    lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
-    inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px)
-    if options.dfd_polish_px > 1 and bool(smooth.any()):
-        inverse = polish_inverse_depth(**inputs, inverse=inverse, smooth=smooth, window=options.dfd_polish_px,
-                                       smooth_px=options.dfd_smooth_px, should_stop=should_stop)  # fmt: skip
-    return DefocusEstimate(volume, 1.0 / inverse.clamp(1.0 / hi, 1.0 / lo), (lo, hi))
-
-
-def fit_affine(mapping: AffineDepth, relative: torch.Tensor, depth_m: torch.Tensor, confidence: torch.Tensor) -> None:
-    """Start a, b from the least-squares fit depth_m ≈ α·relative + β on the more confident half of the
-    pixels (α, β kept inside the affine map's open ranges (0, s_max) and (0, s_min))."""
-    mask = (confidence >= torch.quantile(confidence.flatten().float(), 0.5).to(confidence.dtype)).flatten()
-    x, y = relative.flatten()[mask].double(), depth_m.flatten()[mask].double()
-    design = torch.stack([x, torch.ones_like(x)], dim=1)
-    alpha, beta = torch.linalg.lstsq(design, y[:, None]).solution[:, 0].tolist()
-    eps = 1e-3
-    alpha = min(max(alpha, eps * mapping.s_max), (1 - eps) * mapping.s_max)
-    beta = min(max(beta, eps * mapping.s_min), (1 - eps) * mapping.s_min)
-    with torch.no_grad():
-        mapping.a.fill_(math.log(alpha / (mapping.s_max - alpha)))
-        mapping.b.fill_(math.log(beta / (mapping.s_min - beta)))
-
-
-class ForwardModel:
-    """The data term of one solve, per blurred frame: with the AIF's own lens (``aif_blur="model"``) the
-    cross-convolution residual g(x_aif, d, N_b) − g(x_b, d, N_aif) (both scatter renders; zero at the true depth of
-    a patch of constant depth whatever the PSF), divided per pixel by sqrt(‖h_b‖² + ‖h_aif‖²) at its depth, the
-    residual's noise over the images'; with a pinhole AIF (the paper's model) g(x_aif, d, N_b) − x_b. Compared
-    inside the border mask, weighted, normalised by the weights, the masked pixels and the channels.
-
-    :meth:`windows` reads the host (the window each render needs); :meth:`residuals` and :meth:`loss` do not, so
-    that ``loss(residuals(depth, max_cocs))`` is one graph for ``torch.compile``.
-    """
-
-    def __init__(
-        self,
-        aif: torch.Tensor,
-        frames: Sequence[BlurredFrame],
-        mask: torch.Tensor,
-        options: SolveOptions,
-        aif_lens: ThinLens | None = None,
-        psf: RadialPSF | None = None,
-    ) -> None:
-        self.aif, self.frames, self.mask, self.options, self.aif_lens = aif, frames, mask, options, aif_lens
-        self.psf = psf if psf is not None else get_psf(options.psf)
-        self.normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
-        self.lenses = [f.lens for f in frames] + ([aif_lens] if aif_lens is not None else [])
-        self.largest_coc_px = 0.0
-        """The widest CoC any render saw, px: where it exceeds the window, :meth:`clamp_note` says so."""
-
-    def clamp_note(self) -> list[str]:
-        """One note if any render clamped the PSF to ``max_window``, else none."""
-        plan = plan_window(self.largest_coc_px, self.psf, self.options.max_window)
-        if not plan.clamped:
-            return []
-        return [
-            f"CoCs reached {self.largest_coc_px:.0f} px but max_window {self.options.max_window} holds "
-            f"{plan.coc_cap_px:.0f} px: the PSF was clamped there and those depths are less certain; raise max_window "
-            "(odd) or narrow the depth range"
-        ]
-
-    def windows(self, depth_m: torch.Tensor, carried: torch.Tensor | None = None) -> tuple[list[float], list[float]]:
-        """The largest CoC in pixels (the render window) of each blurred frame's lens and then the AIF's, at the
-        depths [1, 1, H, W], and ``carried``'s values (a 1-D tensor of earlier scalars): one read on the host."""
-        read = [torch.stack([largest_coc_px(depth_m, lens) for lens in self.lenses]).double()]
-        if carried is not None:
-            read.append(carried.to(depth_m.device, torch.float64))
-        values = torch.cat(read).tolist()
-        n = len(self.lenses)
-        return values[:n], values[n:]
-
-    def residuals(self, depth_m: torch.Tensor, max_cocs: Sequence[float]) -> list[torch.Tensor]:
-        """Every frame's residual [1, C, H, W] at the depths [1, 1, H, W], with the windows of :meth:`windows`;
-        InputError (from :func:`render_trusted`) for a depth gone non-finite."""
-        o = self.options
-        if not all(math.isfinite(c) for c in max_cocs):  # the renders would say so too, after the kernel energy
-            raise InputError("depth_m holds non-finite values")
-        frame_cocs = max_cocs[: len(self.frames)]
-        self.largest_coc_px = max(self.largest_coc_px, *max_cocs)
-        if self.aif_lens is not None:
-            aif_coc, top = max_cocs[-1], max(max_cocs)
-            aif_energy = kernel_energy(self.psf, coc_diameter_px(depth_m, self.aif_lens), top)
-        out = []
-        for f, max_coc in zip(self.frames, frame_cocs, strict=True):
-            rendered = render_trusted(self.aif, depth_m, f.lens, psf=self.psf, max_window=o.max_window,
-                                      max_coc_px=max_coc, warn=False)  # fmt: skip
-            if self.aif_lens is None:
-                out.append(rendered - f.image)
-                continue
-            seen = render_trusted(f.image, depth_m, self.aif_lens, psf=self.psf, max_window=o.max_window,
-                                  max_coc_px=aif_coc, warn=False)  # fmt: skip
-            noise = kernel_energy(self.psf, coc_diameter_px(depth_m, f.lens), top) + aif_energy
-            out.append((rendered - seen) / noise.sqrt())
-        return out
-
-    def evaluate(self, depth_m: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """Every frame's residual at ``depth_m`` [1, 1, H, W] and their data term (one read on the host)."""
-        max_cocs, _ = self.windows(depth_m)
-        residuals = self.residuals(depth_m, max_cocs)
-        return residuals, self.loss(residuals)
-
-    def loss(self, residuals: Sequence[torch.Tensor]) -> torch.Tensor:
-        """Σ_k w_k ‖mask · residual_k‖² / normaliser, a 0-dim tensor."""
-        total = sum(f.weight * ((r**2) * self.mask).sum() for f, r in zip(self.frames, residuals, strict=True))
-        return total / self.normaliser
 
 
 def _stopped(aif: torch.Tensor, options: SolveOptions, seconds: float) -> SolveResult:
@@ -539,8 +247,8 @@ def solve(
 
     shape = (aif.shape[-2], aif.shape[-1])
     psf = get_psf(options.psf)  # resolved once: every render and kernel below takes this one
-    border = _auto_border(mapping, frames, psf, options, shape) if options.border_px is None else options.border_px
-    model = ForwardModel(aif, frames, _border_mask(shape, border, device), options, modelled_aif, psf)
+    border = auto_border(mapping, frames, psf, options, shape) if options.border_px is None else options.border_px
+    model = ForwardModel(aif, frames, border_mask(shape, border, device), options, modelled_aif, psf)
 
     setup_s = time.perf_counter() - start - cost_volume_s
     iterations = planned_iterations(options, weight_free)

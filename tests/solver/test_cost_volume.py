@@ -7,24 +7,24 @@ import torch
 from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.optics import DiscPSF, coc_diameter_px
-from depth_server.solver.cost_volume import (
-    KINK_LIMIT_PX,
-    CostVolumeResult,
-    Stopped,
-    box_filter,
-    cost_volume,
-    cost_volume_depth,
-    fill_unconfident,
-    inverse_depth_hypotheses,
-    local_plane,
-    polish_inverse_depth,
-    separable_median,
-)
+from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
+from depth_server.solver.filters import box_filter, local_plane, separable_median
+from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
+from depth_server.solver.hypotheses import KINK_LIMIT_PX, inverse_depth_hypotheses
+from depth_server.solver.polish import polish_inverse_depth
+from depth_server.solver.volume_depth import cost_volume_depth, fill_unconfident
 from tests.scenes import slanted_plane, texture
 
 
 def _tensor(image: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32)).permute(2, 0, 1)[None]
+
+
+def _inputs(aif: torch.Tensor, images: list[torch.Tensor], lenses: list[ThinLens], aif_lens: ThinLens | None,
+            **bounds: object) -> DefocusInputs:  # fmt: skip
+    """The AIF and the blurred frames (weight 1 each) as the cost volume and the polish read them."""
+    frames = tuple(BlurredFrame(image, lens) for image, lens in zip(images, lenses, strict=True))
+    return DefocusInputs(aif, frames, aif_lens, **bounds)
 
 
 def test_box_filter_matches_a_brute_force_loop():
@@ -56,7 +56,7 @@ def _median_loop(x: np.ndarray, window: int) -> np.ndarray:
 def test_the_separable_median_matches_a_loop_in_bands_and_on_a_coarse_grid(monkeypatch):
     x = torch.rand(1, 2, 23, 31, dtype=torch.float64)
     for band in (1 << 24, 200):  # one band, and a band of a few rows (the large-frame path)
-        monkeypatch.setattr("depth_server.solver.cost_volume.MEDIAN_BAND_ELEMENTS", band)
+        monkeypatch.setattr("depth_server.solver.filters.MEDIAN_BAND_ELEMENTS", band)
         for window in (1, 5, 21, 61):
             expected = _median_loop(x.numpy(), window)
             np.testing.assert_array_equal(separable_median(x, window).numpy(), expected)
@@ -151,7 +151,7 @@ def test_a_textured_plane_is_found_from_the_simulators_renders(aif_blur):
     aif_lens = PAPER_LENS.with_f_number(22.0)
     aif = sim_render(image, depth, aif_lens) if aif_blur == "model" else image.astype(np.float32)
     blurred = [_tensor(sim_render(image, depth, lens)) for lens in lenses]
-    result = cost_volume(_tensor(aif), blurred, lenses, [1.0, 1.0], aif_lens=aif_lens if aif_blur == "model" else None)
+    result = cost_volume(_inputs(_tensor(aif), blurred, lenses, aif_lens if aif_blur == "model" else None))
     inner = result.depth_m[0, 0, 16:-16, 16:-16].numpy()
     # The exact two-frame residual and its interpolation between hypotheses: no bias, no locking to a hypothesis.
     assert np.median(inner) == pytest.approx(2.2, rel=1e-3)
@@ -184,8 +184,7 @@ def test_fronto_parallel_planes_are_unbiased_wherever_depth_is_identifiable(brac
         depth = np.full(image.shape[:2], d)
         aif = _tensor(sim_render(image, depth, lens(22.0)))
         frames = [_tensor(sim_render(image, depth, lens(n))) for n in bracket]
-        result = cost_volume(aif, frames, [lens(n) for n in bracket], [1.0] * len(bracket), aif_lens=lens(22.0),
-                             side=side)  # fmt: skip
+        result = cost_volume(_inputs(aif, frames, [lens(n) for n in bracket], lens(22.0), side=side))
         ratio = float(result.depth_m[0, 0, 12:-12, 12:-12].median()) / d
         assert ratio == pytest.approx(1.0, abs=3e-3), (d, c)
         checked += 1
@@ -196,13 +195,14 @@ def test_should_stop_is_asked_before_every_hypothesis_and_stops_the_volume():
     image = texture(24, 32).astype(np.float64)
     depth = np.full((24, 32), 2.0)
     lens, aif_lens = PAPER_LENS.with_f_number(8.0), PAPER_LENS.with_f_number(22.0)
-    args = (_tensor(sim_render(image, depth, aif_lens)), [_tensor(sim_render(image, depth, lens))], [lens], [1.0])
+    inputs = _inputs(_tensor(sim_render(image, depth, aif_lens)), [_tensor(sim_render(image, depth, lens))], [lens],
+                     aif_lens)  # fmt: skip
     asked = []
-    finished = cost_volume(*args, aif_lens=aif_lens, should_stop=lambda: asked.append(1) and False)
+    finished = cost_volume(inputs, should_stop=lambda: asked.append(1) and False)
     assert len(asked) == finished.hypotheses
     asked.clear()
     with pytest.raises(Stopped, match=r"stopped at hypothesis 3 of"):
-        cost_volume(*args, aif_lens=aif_lens, should_stop=lambda: asked.append(1) or len(asked) > 3)
+        cost_volume(inputs, should_stop=lambda: asked.append(1) or len(asked) > 3)
 
 
 def test_a_slanted_plane_and_the_confidence_of_a_textureless_patch():
@@ -210,10 +210,8 @@ def test_a_slanted_plane_and_the_confidence_of_a_textureless_patch():
     image[:, :24] = 0.3  # no texture: no defocus cue
     depth = slanted_plane(64, 96, 1.4, 3.0).astype(np.float64)
     lens, aif_lens = PAPER_LENS.with_f_number(4.0), PAPER_LENS.with_f_number(22.0)
-    result = cost_volume(
-        _tensor(sim_render(image, depth, aif_lens)), [_tensor(sim_render(image, depth, lens))], [lens], [1.0],
-        aif_lens=aif_lens,
-    )  # fmt: skip
+    aif, blurred = _tensor(sim_render(image, depth, aif_lens)), _tensor(sim_render(image, depth, lens))
+    result = cost_volume(_inputs(aif, [blurred], [lens], aif_lens))
     estimate = result.depth_m[0, 0].numpy()
     textured = (slice(12, -12), slice(36, -12))
     ratio = estimate[textured] / depth[textured]
@@ -244,30 +242,28 @@ def _plane_frames(d: float, h: int = 72, w: int = 88):
     image = texture(h, w).astype(np.float64)
     lens = lambda n: ThinLens(0.05, 0.8, n, 0.05 / 525)  # noqa: E731  the demo's pitch
     depth = np.full((h, w), d)
-    return (_tensor(sim_render(image, depth, lens(22.0))), [_tensor(sim_render(image, depth, lens(8.0)))], [lens(8.0)],
-            [1.0], lens(22.0))  # fmt: skip
+    return _inputs(_tensor(sim_render(image, depth, lens(22.0))), [_tensor(sim_render(image, depth, lens(8.0)))],
+                   [lens(8.0)], lens(22.0))  # fmt: skip
 
 
 def test_the_polish_moves_a_biased_plane_to_its_depth_and_leaves_the_rest_alone():
     # 2.5 m, f/22 + f/8 at the demo's pitch: the f/8 CoC is 0.025 px below a kink of the disc's rim, where per-pixel
     # minima gather. Start 1.5 % too near (a fifth of the polish's span); where the mask is off nothing moves.
-    aif, frames, lenses, weights, aif_lens = _plane_frames(2.5)
+    inputs = _plane_frames(2.5)
     start = torch.full((1, 1, 72, 88), 1.015 / 2.5)
     smooth = torch.ones_like(start, dtype=torch.bool)
     smooth[..., :, :8] = False
-    polished = polish_inverse_depth(aif, frames, lenses, weights, start, smooth, aif_lens=aif_lens, window=31,
-                                    smooth_px=41)  # fmt: skip
+    polished = polish_inverse_depth(inputs, start, smooth, window=31, smooth_px=41)
     ratio = float((1.0 / polished[..., 12:-12, 20:-12]).median()) / 2.5
     assert ratio == pytest.approx(1.0, abs=3e-3), ratio
     assert torch.equal(polished[..., :8], start[..., :8])
 
 
 def test_should_stop_reaches_the_polish():
-    aif, frames, lenses, weights, aif_lens = _plane_frames(2.0, 24, 32)
+    inputs = _plane_frames(2.0, 24, 32)
     start = torch.full((1, 1, 24, 32), 0.5)
     asked = []
     with pytest.raises(Stopped, match=r"stopped refining at hypothesis \d+ of"):
-        polish_inverse_depth(aif, frames, lenses, weights, start, torch.ones_like(start, dtype=torch.bool),
-                             aif_lens=aif_lens, window=9, smooth_px=11,
+        polish_inverse_depth(inputs, start, torch.ones_like(start, dtype=torch.bool), window=9, smooth_px=11,
                              should_stop=lambda: asked.append(1) or True)  # fmt: skip
     assert len(asked) == 1  # before the first residual

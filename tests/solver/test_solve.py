@@ -10,8 +10,9 @@ from defocus_common.errors import InputError
 from defocus_common.solve_options import COST_VOLUME_STAGE, ITERATIONS_STAGE, SolveOptions, SolveRequest, select_blurred
 from depth_server.prior import SmoothDepthPrior
 from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold
+from depth_server.solver.frames import BlurredFrame
 from depth_server.solver.scene_solve import solve_scene
-from depth_server.solver.solve import BlurredFrame, solve
+from depth_server.solver.solve import solve
 from tests.scenes import LENS, blur, make_scene, slanted_plane, texture
 from tests.tiny_marigold import build_tiny_marigold
 
@@ -184,7 +185,7 @@ def test_early_stop_on_a_plateau():
 
 
 def test_should_stop_ends_the_solve_in_the_cost_volume_or_at_an_iteration_and_nothing_is_written(tmp_path):
-    from depth_server.outputs.results import solve_scene_dir
+    from depth_server.solve_job import solve_scene_dir
     from tests.scenes import write_test_scene
 
     scene_dir = write_test_scene(tmp_path / "scene", texture(48, 64), np.full((48, 64), 1.8, np.float32))
@@ -231,9 +232,9 @@ def test_bad_solver_inputs():
         SolveOptions(s_min=2.0, s_max=2.0)
     with pytest.raises(ValueError, match="max_window must be an odd integer"):
         SolveOptions(max_window=64)
-    with pytest.raises(ValueError, match="iterations must be ≥ 1, got 0"):
+    with pytest.raises(ValueError, match="iterations must be an integer ≥ 1, got 0"):
         SolveOptions(iterations=0)
-    with pytest.raises(ValueError, match="lr_latent must be > 0, got -1.0"):
+    with pytest.raises(ValueError, match="lr_latent must be a finite number > 0, got -1.0"):
         SolveOptions(lr_latent=-1.0)
     with pytest.raises(ValueError, match="holds nothing beyond the focus distance"):
         solve(aif, [frame], SmoothDepthPrior(16, 16), SolveOptions(dfd_far_m=0.5))
@@ -355,12 +356,13 @@ def test_the_solve_step_compiles_to_one_graph_with_the_eager_gradients(aif_blur)
     generating code (the GPU bench compiles for real)."""
     import warnings
 
-    from depth_server.solver.solve import AffineDepth, ForwardModel, _border_mask
+    from depth_server.solver.depth_maps import AffineDepth
+    from depth_server.solver.forward_model import ForwardModel, border_mask
 
     aif = texture(32, 48)
     depth = slanted_plane(32, 48, 1.2, 2.0)
     frames = [BlurredFrame(_tensor(blur(aif, depth, 8.0)), LENS.at(8.0), weight=0.5)]
-    mask = _border_mask((32, 48), 3, torch.device("cpu"))
+    mask = border_mask((32, 48), 3, torch.device("cpu"))
     model = ForwardModel(_tensor(aif), frames, mask, SolveOptions(), LENS.at(22.0) if aif_blur == "model" else None)
     mapping = AffineDepth(1.49, 3.5, 5e-3, torch.device("cpu"))
     relative = OraclePrior(depth).relative
@@ -388,14 +390,14 @@ def test_the_cross_convolution_data_term_vanishes_at_the_true_depth_and_has_floa
     both defocused) is zero at its depth inside the border, larger away from it; its gradient in depth passes a
     float64 gradcheck, and so does the kernel energy that normalises it."""
     from depth_server.optics.cross_residual import kernel_energy
-    from depth_server.solver.solve import ForwardModel, _border_mask
+    from depth_server.solver.forward_model import ForwardModel, border_mask
 
     aif_lens, lens = LENS.at(22.0), LENS.at(8.0)
     sharp = texture(40, 48).astype(np.float64)
     plane = np.full((40, 48), 2.1)
     image = lambda n: _tensor(blur(sharp, plane, n).astype(np.float64))  # noqa: E731
     frames = [BlurredFrame(image(8.0), lens)]
-    mask = _border_mask((40, 48), 10, torch.device("cpu"))
+    mask = border_mask((40, 48), 10, torch.device("cpu"))
     model = ForwardModel(image(22.0), frames, mask, SolveOptions(), aif_lens)
     losses = {d: float(model.evaluate(torch.full((1, 1, 40, 48), d, dtype=torch.float64))[1]) for d in (1.9, 2.1, 2.3)}
     scale = float((frames[0].image ** 2).mean())
@@ -413,7 +415,7 @@ def test_the_cross_convolution_data_term_vanishes_at_the_true_depth_and_has_floa
 def test_confidence_is_zero_where_blur_cannot_tell_depth():
     """The widest frame's CoC below a pixel (a delta PSF) or within a hair of its value at infinity: no depth cue,
     whatever the cost curve says; from half a pixel beyond either, full."""
-    from depth_server.solver.solve import identifiable
+    from depth_server.solver.confidence import identifiable
 
     lens = LENS.at(8.0)  # 32 µm: CoC 13 px at infinity
     frames = [BlurredFrame(torch.zeros(1, 3, 1, 5), lens), BlurredFrame(torch.zeros(1, 3, 1, 5), LENS.at(11.0))]

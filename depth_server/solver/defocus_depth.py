@@ -1,0 +1,49 @@
+"""The weight-free depth before any refinement: the cost volume (:mod:`.cost_volume`), its per-pixel estimate made
+a depth map (:mod:`.volume_depth`), and the polish where that map is smooth (:mod:`.polish`)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+from defocus_common.lens import ThinLens
+from defocus_common.solve_options import SolveOptions
+from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
+from depth_server.solver.frames import BlurredFrame, DefocusInputs
+from depth_server.solver.hypotheses import FAR_LIMIT_M
+from depth_server.solver.polish import polish_inverse_depth
+from depth_server.solver.volume_depth import cost_volume_depth
+
+
+@dataclass(frozen=True)
+class DefocusEstimate:
+    """The weight-free depth before any refinement: ``volume`` the cost volume's per-pixel result, ``depth_m`` its
+    depth (unconfident pixels filled, median filtered; [1, 1, H, W] in metres) within ``bounds_m`` (far capped at
+    FAR_LIMIT_M)."""
+
+    volume: CostVolumeResult
+    depth_m: torch.Tensor
+    bounds_m: tuple[float, float]
+
+
+def estimate_depth(
+    aif: torch.Tensor,
+    frames: Sequence[BlurredFrame],
+    options: SolveOptions,
+    aif_lens: ThinLens | None,
+    should_stop: Callable[[], bool] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> DefocusEstimate:
+    """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so;
+    ``progress(done, hypotheses)`` after each hypothesis."""
+    inputs = DefocusInputs(aif, tuple(frames), aif_lens, options.side, options.dfd_near_m, options.dfd_far_m,
+                           options.psf)  # what the volume and the polish read  # fmt: skip
+    volume = cost_volume(inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress)
+    lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
+    inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px)
+    if options.dfd_polish_px > 1 and bool(smooth.any()):
+        inverse = polish_inverse_depth(inputs, inverse, smooth, window=options.dfd_polish_px,
+                                       smooth_px=options.dfd_smooth_px, should_stop=should_stop)  # fmt: skip
+    return DefocusEstimate(volume, 1.0 / inverse.clamp(1.0 / hi, 1.0 / lo), (lo, hi))

@@ -1,0 +1,94 @@
+"""Filters of [B, C, H, W] fields that the weight-free depth uses: box means, separable medians, local planes,
+and the cost's aggregation (a box, or kornia's guided filter)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def box_filter(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Mean over a ``window``×``window`` box (odd) of [B, C, H, W], clipped at the borders (the mean of the
+    pixels inside the frame): separable sums over zero-padded windows, over the number of pixels inside."""
+    r = window // 2
+    h, w = x.shape[-2:]
+    sums = F.pad(x, (0, 0, r, r)).unfold(-2, window, 1).sum(dim=-1)
+    sums = F.pad(sums, (r, r, 0, 0)).unfold(-1, window, 1).sum(dim=-1)
+
+    def inside(n: int) -> torch.Tensor:
+        i = torch.arange(n, device=x.device, dtype=x.dtype)
+        return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
+
+    return sums / (inside(h)[:, None] * inside(w)[None, :])
+
+
+def separable_median(x: torch.Tensor, window: int, step: int = 1) -> torch.Tensor:
+    """The median over ``window`` pixels (odd) along each column, then along each row, of [B, C, H, W] (borders
+    replicated): a robust smoother that keeps steps and, for a window's symmetric samples of a plane, the plane
+    (Narendra's separable median; O(window) per pixel, where the square median is O(window²)).
+
+    With ``step`` > 1 it is taken at every ``step``-th pixel of each axis (step² times less work) and interpolated
+    bilinearly in between: for a field that is smooth at the window's scale."""
+    if step == 1:
+        return _median_along_both(x, window, 1)
+    h, w = x.shape[-2:]
+    rows, cols = -(-(h - 1) // step) * step + 1, -(-(w - 1) // step) * step + 1  # whole steps (padded by replication)
+    coarse = _median_along_both(F.pad(x, (0, cols - w, 0, rows - h), mode="replicate"), window, step)
+    return F.interpolate(coarse, size=(rows, cols), mode="bilinear", align_corners=True)[..., :h, :w]
+
+
+def _median_along_both(x: torch.Tensor, window: int, step: int) -> torch.Tensor:
+    columns = _median_along_columns(x, window, step)
+    return _median_along_columns(columns.transpose(-1, -2), window, step).transpose(-1, -2)
+
+
+MEDIAN_BAND_ELEMENTS = 1 << 24  # a band's unfolded copy (window × its rows × width): memory stays O(H·W)
+
+
+def _median_along_columns(x: torch.Tensor, window: int, step: int) -> torch.Tensor:
+    """The median over ``window`` rows (replicated at the borders) at every ``step``-th row of [B, C, H, W], in
+    bands of rows."""
+    padded = F.pad(x, (0, 0, window // 2, window // 2), mode="replicate")
+    centres = range(0, x.shape[-2], step)
+    per_band = max(1, MEDIAN_BAND_ELEMENTS // (window * x[..., :1, :].numel()))
+    bands = []
+    for k in range(0, len(centres), per_band):
+        n = min(per_band, len(centres) - k)
+        rows = padded[..., centres[k] : centres[k] + (n - 1) * step + window, :]
+        bands.append(rows.unfold(-2, window, step).median(dim=-1).values)
+    return torch.cat(bands, dim=-2)
+
+
+def local_plane(inverse: torch.Tensor, mask: torch.Tensor, window: int, ridge_px2: float = 1e-3) -> torch.Tensor:
+    """At every pixel, the least-squares plane a + b·x + c·y through the ``mask``ed values of ``inverse`` in the
+    ``window``×``window`` box around it, evaluated there ([1, 1, H, W] float64; NaN where the box holds no masked
+    pixel). Inverse depth is affine in the image coordinates on any plane of the scene, so a plane is kept exactly,
+    also where the mask cuts the box (a box mean would pull a slope toward the masked pixels' centroid).
+    ``ridge_px2`` is added to the coordinates' variances (a full box's are window²/12): a box whose masked pixels
+    lie on a line still fits."""
+    u, m = inverse.double(), mask.double()
+    h, w = u.shape[-2:]
+    y, x = torch.meshgrid(
+        torch.arange(h, dtype=torch.float64, device=u.device) - h / 2,
+        torch.arange(w, dtype=torch.float64, device=u.device) - w / 2,
+        indexing="ij",
+    )
+    x, y = x.expand_as(u), y.expand_as(u)
+    moments = box_filter(torch.cat([m, m * x, m * y, m * u, m * x * x, m * y * y, m * x * y, m * x * u, m * y * u], 1),
+                         window)  # fmt: skip
+    share, sums = moments[:, :1], moments[:, 1:]
+    mx, my, mu, xx, yy, xy, xu, yu = (sums / share).unbind(1)
+    cxx, cyy, cxy = xx - mx * mx + ridge_px2, yy - my * my + ridge_px2, xy - mx * my
+    cxu, cyu = xu - mx * mu, yu - my * mu
+    det = cxx * cyy - cxy * cxy
+    slope_x, slope_y = (cyy * cxu - cxy * cyu) / det, (cxx * cyu - cxy * cxu) / det
+    return (mu + slope_x * (x[:, 0] - mx) + slope_y * (y[:, 0] - my))[:, None]
+
+
+def aggregate(cost: torch.Tensor, guide: torch.Tensor | None, window: int, eps: float) -> torch.Tensor:
+    """A box mean, or with a guide kornia's (fast, subsampled) guided filter."""
+    if guide is None:
+        return box_filter(cost, window)
+    from kornia.filters import guided_blur
+
+    return guided_blur(guide, cost, window, eps, subsample=2)

@@ -1,0 +1,56 @@
+"""What the solver's stages read: a blurred frame, and the inputs every weight-free stage scores against.
+
+:class:`BlurredFrame` is one defocused observation. :class:`DefocusInputs` holds the AIF, the blurred frames, the
+AIF's lens and the depth range: the cost volume (:mod:`.cost_volume`) and the polish (:mod:`.polish`) read the same
+one. :class:`Stopped` is how a stage says that ``should_stop`` ended it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from defocus_common.lens import ThinLens
+
+
+@dataclass(frozen=True)
+class BlurredFrame:
+    """One defocused observation: image [1, C, H, W] (energy-normalised to the AIF), its lens, its loss weight."""
+
+    image: torch.Tensor
+    lens: ThinLens
+    weight: float = 1.0
+    name: str = ""
+
+
+@dataclass(frozen=True)
+class DefocusInputs:
+    """The AIF [1, C, H, W] (linear, energy-normalised like the frames) and the blurred ``frames`` (one focus
+    distance); ``aif_lens`` the AIF's lens, or None to treat the AIF as a pinhole image (the paper's model).
+    ``side``: which side of the focus plane the scene lies on (blur alone cannot tell); ``near_m``, ``far_m``:
+    depth bounds (None: from the focus distance to infinity on the far side). ``psf``: its name."""
+
+    aif: torch.Tensor
+    frames: tuple[BlurredFrame, ...]
+    aif_lens: ThinLens | None
+    side: str = "far"
+    near_m: float | None = None
+    far_m: float | None = None
+    psf: str = "disc"
+
+    @property
+    def images(self) -> list[torch.Tensor]:
+        return [frame.image for frame in self.frames]
+
+    @property
+    def lenses(self) -> list[ThinLens]:
+        return [frame.lens for frame in self.frames]
+
+    @property
+    def weights(self) -> list[float]:
+        return [frame.weight for frame in self.frames]
+
+
+class Stopped(Exception):
+    """``should_stop`` answered True between two hypotheses: the cost volume (or the polish) was left unfinished."""

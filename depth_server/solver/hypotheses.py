@@ -1,0 +1,110 @@
+"""Inverse-depth hypotheses of the cost volume: where the kernels are smooth in 1/d, and how 1/d maps to depth.
+
+The CoC is linear in u = 1/d. Every kink of the PSF (a CoC at which a ring of pixels starts or stops gaining
+weight, :meth:`RadialPSF.kinks_px`) for any lens is a hypothesis; between two kinks the hypotheses are evenly
+spaced, so that within a piece each kernel is smooth in u (for the disc, linear in c).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from defocus_common.errors import InputError
+from defocus_common.lens import ThinLens
+from depth_server.optics.coc import coc_diameter_px
+from depth_server.optics.psf import RadialPSF
+
+FAR_LIMIT_M = 60.0  # the depth written for "at infinity": beyond it the CoC moves by < F/60 of its range
+MAX_HYPOTHESES = 256
+KINK_LIMIT_PX = 8.0  # kinks of kernels up to this CoC are hypotheses; beyond, a kink moves a kernel little
+
+
+@dataclass(frozen=True)
+class Hypotheses:
+    """inverse_depth: [K] in 1/m, float64, ascending. breaks: the indices of the hypotheses that start a piece
+    (0 and every kink): between two breaks the hypotheses are evenly spaced, at least three to a piece."""
+
+    inverse_depth: torch.Tensor
+    breaks: frozenset[int]
+    step_px: float = 0.25
+    """The CoC step between hypotheses actually taken, px."""
+
+    def __len__(self) -> int:
+        return len(self.inverse_depth)
+
+
+def inverse_depth_hypotheses(
+    lenses: Sequence[ThinLens],
+    side: str,
+    near_m: float | None,
+    far_m: float | None,
+    step_px: float = 0.25,
+    psf: RadialPSF | None = None,
+) -> Hypotheses:
+    """Inverse depths between the focus distance and infinity on the far side (or the user's bounds), between
+    the bounds and the focus distance on the near side.
+
+    Every kink of ``psf`` (:meth:`RadialPSF.kinks_px`, up to KINK_LIMIT_PX) for any of ``lenses`` (every kernel the
+    residual uses) is a hypothesis, so that between two breaks each kernel is smooth in 1/d; in between,
+    hypotheses are evenly spaced so that no lens's CoC moves by more than ``step_px`` from one to the next, two
+    steps at least — ``step_px`` grown by quarters where that would take more than MAX_HYPOTHESES."""
+    focus = lenses[0].focus_distance_m
+    if side == "far":
+        lo_d = focus if near_m is None else max(near_m, focus)
+        hi_d = math.inf if far_m is None else far_m
+        if hi_d <= lo_d:
+            raise InputError(f"the depth range [{near_m}, {far_m}] m holds nothing beyond the focus distance {focus} m")
+    else:
+        hi_d = focus if far_m is None else min(far_m, focus)
+        lo_d = near_m if near_m is not None else focus / 3.0
+        if hi_d <= lo_d:
+            raise InputError(f"the depth range [{near_m}, {far_m}] m holds nothing before the focus distance {focus} m")
+    u_hi, u_lo = 1.0 / lo_d, (0.0 if math.isinf(hi_d) else 1.0 / hi_d)
+    edges = {u_lo, u_hi}
+    if psf is not None:
+        for lens in lenses:
+            k = lens.coc_scale_px
+            for c in psf.kinks_px(min(max(k * abs(1.0 - focus * u) for u in (u_lo, u_hi)), KINK_LIMIT_PX)):
+                u = (1.0 - c / k if side == "far" else 1.0 + c / k) / focus
+                if u_lo < u < u_hi:
+                    edges.add(u)
+    ordered = sorted(edges)
+    scale = max(lens.coc_scale_px for lens in lenses) * focus  # |dc/du| = k·F
+
+    def split(step: float) -> list[int]:
+        return [max(math.ceil((b - a) * scale / step), 2) for a, b in itertools.pairwise(ordered)]
+
+    steps = split(step_px)
+    while sum(steps) + 1 > MAX_HYPOTHESES and 2 * len(steps) + 1 <= MAX_HYPOTHESES:
+        step_px *= 1.25  # wide CoCs: coarser between kinks (the interpolation there is exact for the disc)
+        steps = split(step_px)
+    if sum(steps) + 1 > MAX_HYPOTHESES:
+        raise InputError(
+            f"the depth range holds {len(steps) - 1} kinks of the PSF, more than {MAX_HYPOTHESES // 2 - 1} hypotheses "
+            "can follow: narrow it (dfd_near_m, dfd_far_m) or solve at a lower resolution"
+        )
+    while sum(steps) < 15:  # at least 16 hypotheses: split the widest steps further
+        widest = max(range(len(steps)), key=lambda n: (ordered[n + 1] - ordered[n]) / steps[n])
+        steps[widest] += 1
+    pieces = [
+        torch.linspace(a, b, n + 1, dtype=torch.float64)[:-1]
+        for (a, b), n in zip(itertools.pairwise(ordered), steps, strict=True)
+    ]
+    starts = itertools.accumulate(steps[:-1], initial=0)
+    inverse = torch.cat([*pieces, torch.tensor([u_hi], dtype=torch.float64)])
+    return Hypotheses(inverse, frozenset(starts), step_px)
+
+
+def depth_of_inverse(inverse: torch.Tensor) -> torch.Tensor:
+    """Depth (m) of the inverse depths ``inverse`` (1/m), 0 taken as 10·FAR_LIMIT_M."""
+    return 1.0 / inverse.clamp_min(1.0 / (10 * FAR_LIMIT_M))
+
+
+def coc_at_inverse(lens: ThinLens | None, inverse: torch.Tensor) -> torch.Tensor:
+    """CoC diameters (px) of ``lens`` at the inverse depths ``inverse``; zeros for a pinhole (None)."""
+    return coc_diameter_px(depth_of_inverse(inverse), lens) if lens is not None else torch.zeros_like(inverse)

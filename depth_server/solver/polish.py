@@ -1,0 +1,125 @@
+"""The polish: where the weight-free depth is smooth, re-estimate it from the frames' cost summed over a window.
+
+Each pixel's own cost minimum gathers on the kinks of the disc's rim; summed over many pixels the cross residual's
+minimum is at the true depth. So a local plane through the median's depth is scaled by the factor that fits the
+frames best over each window (:func:`polish_inverse_depth`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import torch
+
+from depth_server.solver.filters import box_filter, local_plane, separable_median
+from depth_server.solver.frames import DefocusInputs, Stopped
+from depth_server.solver.hypotheses import Hypotheses
+from depth_server.solver.scorer import SAMPLES_PER_STEP, Scorer, lagrange, prepare_scoring, refine_sampled
+from depth_server.solver.volume_depth import SMOOTH_STEP
+
+POLISH_SPAN = 0.12  # the offsets reach ±12 % of the inverse depth: a window whose median sits in a textureless
+POLISH_SAMPLES = 25  # patch can be that far off, and a span that stops short leaves the window there
+
+
+def polish_inverse_depth(
+    inputs: DefocusInputs,
+    inverse: torch.Tensor,
+    smooth: torch.Tensor,
+    *,
+    window: int,
+    smooth_px: int,
+    step_px: float = 0.25,
+    samples: int = POLISH_SAMPLES,
+    should_stop: Callable[[], bool] | None = None,
+) -> torch.Tensor:
+    """Where the depth is ``smooth`` ([1, 1, H, W] bool, of :func:`~.volume_depth.cost_volume_depth`), the inverse
+    depth ``inverse`` ([1, 1, H, W], 1/m) re-estimated from ``inputs``' frames' cost summed over each ``window``: the
+    :func:`local_plane` through it, scaled by the factor that fits the frames best over the window (each pixel's cost
+    taken at its own depth on the scaled plane, the factors ``samples`` steps within 1 ± POLISH_SPAN), then the
+    ``smooth_px`` separable median; elsewhere ``inverse`` as it is.
+
+    Why: each pixel's own minimum gathers on the kinks of the disc's rim (its cost curve has a corner there and noise
+    makes the corner the minimum), and a median over such estimates lands on the kink (a plane at 2.5 m, f/22 + f/8:
+    +1.8 %). Summed over many pixels, the cost's minimum is at the true depth (the cross residual is exact): the sum
+    is what the window takes, without asking the scene to be one plane. Streams over the hypotheses as the volume
+    does (the residuals of three hypotheses interpolate any depth of their piece); :class:`Stopped` when
+    ``should_stop`` says so."""
+    hypotheses, scorer, _ = prepare_scoring(inputs, step_px)
+    u = hypotheses.inverse_depth
+    share = smooth.to(inverse.dtype)
+    area = box_filter(share, window)
+    base = torch.where(smooth, local_plane(inverse, smooth, window).to(inverse.dtype), inverse)
+    offsets = torch.linspace(-POLISH_SPAN, POLISH_SPAN, samples, dtype=torch.float64)  # relative to the plane
+    cost = _offset_costs(scorer, hypotheses, base, smooth, offsets, should_stop)  # [samples, 1, H, W]
+    fit = box_filter(cost, window) / area.clamp_min(1e-12)  # the cost is 0 off the smooth region
+    h, w = inverse.shape[-2:]
+    _, where = refine_sampled(fit.reshape(samples, h * w), torch.arange(samples, dtype=torch.float64))
+    factor = 1.0 + (offsets[0] + where.double() * float(offsets[1] - offsets[0])).reshape(1, 1, h, w)
+    moved = (base.double() * factor).clamp(float(u[0]), float(u[-1])).to(inverse.dtype)
+    polished = torch.where(smooth, moved, inverse)
+    return torch.where(smooth, separable_median(polished, smooth_px, SMOOTH_STEP), inverse)
+
+
+OFFSET_CHUNK = 1 << 16  # pixels scored at once: the temporaries are [C, offsets, chunk]
+
+
+def _offset_costs(
+    scorer: Scorer, hypotheses: Hypotheses, base: torch.Tensor, where: torch.Tensor, offsets: torch.Tensor,
+    should_stop: Callable[[], bool] | None,
+) -> torch.Tensor:  # fmt: skip
+    """[len(offsets), 1, H, W]: each pixel's noise-normalised cost (the frames' shares, the channels' mean) at its
+    inverse depth ``base`` [1, 1, H, W] × (1 + each offset), from the residuals of the three hypotheses of the piece
+    that holds it (computed once each, in order, only where some pixel needs them); only ``where`` ([1, 1, H, W]
+    bool) is scored, 0 elsewhere."""
+    u = hypotheses.inverse_depth
+    n, (h, w), j = len(u), base.shape[-2:], len(offsets)
+    dtype, device = base.dtype, base.device
+    pixels = where.flatten().nonzero()[:, 0]
+    plane = base.flatten()[pixels].double()
+    factors = (1.0 + offsets).to(device)
+    targets = (plane[None, :] * factors[:, None]).clamp(float(u[0]), float(u[-1]))  # [J, P]
+    lowest, highest = targets[0], targets[-1]
+    # Triple a (hypotheses a, a+1, a+2 of one piece) scores the segment [u_a, u_a+1) when a starts a piece and
+    # [u_a+1, u_a+2) when a+1 does not: the segments it interpolates exactly.
+    spans = {}
+    for a in range(n - 2):
+        if a + 1 in hypotheses.breaks and a not in hypotheses.breaks:
+            continue  # a piece's last triple: its segment belongs to the triple before
+        lo, hi = float(u[a]) if a in hypotheses.breaks else float(u[a + 1]), float(u[a + 2])
+        spans[a] = (-math.inf if a == 0 else lo, math.inf if hi >= float(u[-1]) else hi)
+    grid = torch.linspace(0.0, 2.0, 2 * SAMPLES_PER_STEP + 1, dtype=torch.float64)
+    cost = torch.zeros((j, len(pixels)), dtype=dtype, device=device)
+    residuals: dict[int, list[torch.Tensor]] = {}  # hypothesis → each frame's scaled residual [C, H·W]
+    for a, (lo, hi) in spans.items():
+        chosen = ((highest >= lo) & (lowest < hi)).nonzero()[:, 0]
+        if len(chosen) == 0:
+            continue
+        if should_stop is not None and should_stop():
+            raise Stopped(f"stopped refining at hypothesis {a} of {n}")
+        for k in range(a, a + 3):
+            if k not in residuals:
+                residuals[k] = [r.flatten(2)[0] for r in scorer.scaled_residuals(u[k : k + 1])]
+        for k in [k for k in residuals if k < a]:
+            del residuals[k]
+        # The noise weights along the piece, interpolated linearly in t.
+        table = scorer.noise_weights(u[a] + grid * (u[a + 1] - u[a])).to(device, dtype)  # [frames, G]
+        step = float(u[a + 1] - u[a])
+        for part in chosen.split(OFFSET_CHUNK):
+            at = targets[:, part]
+            inside = (at >= lo) & (at < hi)
+            t = ((at - float(u[a])) / step).to(dtype)  # [J, m], in [0, 2] where inside
+            basis = lagrange(t)  # [J, m, 3]
+            position = (t * SAMPLES_PER_STEP).clamp(0, len(grid) - 1)
+            below = position.floor().long().clamp(max=len(grid) - 2)
+            frac = position - below
+            total = torch.zeros_like(t)
+            source = pixels[part]
+            for f in range(len(scorer.lenses)):
+                r = sum(basis[..., i][None] * residuals[a + i][f][:, source][:, None, :] for i in range(3))  # [C, J, m]
+                weight = table[f, below] * (1 - frac) + table[f, below + 1] * frac
+                total += weight * (r * r).mean(dim=0)
+            cost[:, part] += torch.where(inside, total, 0.0)
+    out = torch.zeros((j, h * w), dtype=dtype, device=device)
+    out[:, pixels] = cost
+    return out.reshape(j, 1, h, w)

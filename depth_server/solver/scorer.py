@@ -1,0 +1,93 @@
+"""The noise-normalised cross-residual cost of the blurred frames against the AIF, at any inverse depth, and the
+interpolation of that cost along a piece of the hypotheses (shared by the cost volume and the polish).
+
+For a hypothesis u = 1/d every blurred frame's residual r = h(c_b(d)) ⊛ I_aif − h(c_aif(d)) ⊛ I_b
+(:mod:`depth_server.optics.cross_residual`) is divided by ‖h_b‖² + ‖h_aif‖², its noise variance over the images'.
+Between two kinks the disc's weights and their sum S are linear in c, so S_b·S_aif·r is exactly a quadratic in
+1/d: three hypotheses of a piece interpolate it (by the Lagrange basis, :func:`lagrange`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+
+from defocus_common.lens import ThinLens
+from depth_server.optics.cross_residual import CrossResidual, noise_energy
+from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
+from depth_server.solver.frames import DefocusInputs
+from depth_server.solver.hypotheses import Hypotheses, coc_at_inverse, inverse_depth_hypotheses
+
+# Three evenly spaced hypotheses t = 0, 1, 2 of one piece interpolate the scaled residual, a quadratic in t, by the
+# Lagrange basis L_0 = (t − 1)(t − 2)/2, L_1 = −t(t − 2), L_2 = t(t − 1)/2: its aggregated square at t is
+# Σ_(i,m) L_i(t)·L_m(t)·G_im, G the aggregated products of the three residuals (six, in the order of PAIRS).
+PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+SAMPLES_PER_STEP = 8
+
+
+def lagrange(t: torch.Tensor) -> torch.Tensor:
+    """[*t.shape, 3]: L_0, L_1, L_2 at ``t``."""
+    return torch.stack([(t - 1) * (t - 2) / 2, -t * (t - 2), t * (t - 1) / 2], dim=-1)
+
+
+def refine_sampled(values: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The minimum of a curve sampled at evenly spaced ``t`` ([S]) per pixel (``values`` [S, H·W]): the lowest
+    sample, moved by a parabola through it and its neighbours where both exist; its value and where it is."""
+    best, index = values.min(dim=0)
+    inner = index.clamp(1, len(t) - 2)
+    below, at, above = (values.gather(0, (inner + d)[None])[0] for d in (-1, 0, 1))
+    bend = below - 2 * at + above
+    usable = (index == inner) & (bend > 0)
+    shift = torch.where(usable, 0.5 * (below - above) / bend.where(usable, torch.ones_like(bend)), 0.0).clamp(-1, 1)
+    where = t.to(values.device)[index] + shift * float(t[1] - t[0])
+    return torch.where(usable, at - 0.25 * (below - above) * shift, best), where
+
+
+class Scorer:
+    """The noise-normalised cross-residual cost of the blurred frames against the AIF, at any inverse depth."""
+
+    def __init__(
+        self, aif: torch.Tensor, images: Sequence[torch.Tensor], lenses: Sequence[ThinLens], weights: Sequence[float],
+        aif_lens: ThinLens | None, kernel: RadialPSF, reach: int,
+    ) -> None:  # fmt: skip
+        self.residual = CrossResidual(aif, images, reach)
+        self.lenses, self.aif_lens, self.kernel, self.reach = list(lenses), aif_lens, kernel, reach
+        total = float(sum(weights))
+        self.shares = [weight / total for weight in weights]
+
+    def noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
+        """[frames, S]: share_j / ((S_b·S_aif)²·(‖h_b‖² + ‖h_aif‖²)) at the inverse depths [S]: the factor that turns
+        the square of a frame's scaled residual (below) into its share of the noise-normalised cost."""
+        h_aif, s_aif = psf_kernels(self.kernel, coc_at_inverse(self.aif_lens, inverse), self.reach)
+        out = []
+        for lens, share in zip(self.lenses, self.shares, strict=True):
+            h_b, s_b = psf_kernels(self.kernel, coc_at_inverse(lens, inverse), self.reach)
+            out.append(share / ((s_b * s_aif) ** 2 * noise_energy(h_b, h_aif)))
+        return torch.stack(out)
+
+    def scaled_residuals(self, inverse: torch.Tensor) -> list[torch.Tensor]:
+        """Each frame's residual [1, C, H, W] at one inverse depth ([1]) times both kernels' weight sums, S_b·S_aif·r:
+        within a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c)."""
+        h_aif, s_aif = psf_kernels(self.kernel, coc_at_inverse(self.aif_lens, inverse), self.reach)
+        aif_spectrum = self.residual.symmetric_spectra(h_aif)[0]
+        out = []
+        for j, lens in enumerate(self.lenses):
+            h_b, s_b = psf_kernels(self.kernel, coc_at_inverse(lens, inverse), self.reach)
+            r = self.residual(j, self.residual.symmetric_spectra(h_b)[0], aif_spectrum)
+            out.append(r * float(s_b * s_aif))
+        return out
+
+
+def prepare_scoring(inputs: DefocusInputs, step_px: float) -> tuple[Hypotheses, Scorer, float]:
+    """The hypotheses of ``inputs``' depth range (a CoC step of ``step_px``), the scorer whose kernels reach every
+    CoC of them, and the largest CoC (px)."""
+    lenses, aif_lens = inputs.lenses, inputs.aif_lens
+    kernel = get_psf(inputs.psf)
+    hypotheses = inverse_depth_hypotheses([*lenses, *([aif_lens] if aif_lens else [])], inputs.side, inputs.near_m,
+                                          inputs.far_m, step_px, kernel)  # fmt: skip
+    largest_coc = float(max(coc_at_inverse(lens, hypotheses.inverse_depth).max() for lens in [*lenses, aif_lens]))
+    reach = math.ceil(kernel.support_px(largest_coc))
+    scorer = Scorer(inputs.aif, inputs.images, lenses, inputs.weights, aif_lens, kernel, reach)
+    return hypotheses, scorer, largest_coc
