@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
+from defocus_common import validate
 from defocus_common.documents import read_json
 from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite, write_atomic
@@ -35,15 +36,13 @@ class BoardSpec:
 
     def __post_init__(self) -> None:
         for name in ("squares_x", "squares_y"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or not 3 <= value <= 40:
-                raise BoardError(f"board: {name} must be an integer in [3, 40], got {value!r}")
+            validate.number(getattr(self, name), f"board: {name}", BoardError, minimum=3, maximum=40, integer=True)
         for name in ("square_m", "marker_m"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < 1:
-                raise BoardError(f"board: {name} must be in (0, 1) metres, got {value!r}")
+            validate.number(getattr(self, name), f"board: {name}", BoardError, minimum=0, maximum=1, open_min=True,
+                            open_max=True, unit="m")  # fmt: skip
         if self.marker_m >= self.square_m:
             raise BoardError(f"board: marker_m ({self.marker_m}) must be smaller than square_m ({self.square_m})")
+        validate.string(self.dictionary, "board: dictionary", BoardError)
         if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
             raise BoardError(f"board: unknown ArUco dictionary {self.dictionary!r} (e.g. DICT_5X5_100)")
         markers = (self.squares_x * self.squares_y) // 2
@@ -70,8 +69,7 @@ class BoardSpec:
 
     @classmethod
     def from_json(cls, doc: Any) -> BoardSpec:
-        if not isinstance(doc, dict):
-            raise BoardError("BOARD.json must hold an object")
+        validate.mapping(doc, "BOARD.json", BoardError)
         unknown = sorted(set(doc) - {f for f in cls.__dataclass_fields__})
         if unknown:
             raise BoardError(f"BOARD.json: unknown keys {unknown}")

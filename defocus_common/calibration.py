@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from defocus_common import validate
 from defocus_common.camera import PinholeCamera, RigidTransform, rotation_problem
 from defocus_common.documents import read_json
 from defocus_common.errors import InputError
@@ -57,11 +58,11 @@ def _matrix(value: Any, shape: tuple[int, ...], where: str) -> np.ndarray:
 
 def _camera(doc: dict[str, Any], key: str) -> PinholeCamera:
     cam = doc.get(key)
-    if not isinstance(cam, dict):
+    if cam is None:
         raise CalibrationError(f"calibration: {key} is missing (an object with K, dist, size)")
+    cam = validate.mapping(cam, f"calibration: {key}", CalibrationError)
     for field in ("K", "dist", "size"):
-        if field not in cam:
-            raise CalibrationError(f"calibration: {key}.{field} is missing")
+        validate.required(cam, field, f"calibration: {key}.", CalibrationError)
     k = _matrix(cam["K"], (3, 3), f"{key}.K")
     if k[0, 0] <= 0 or k[1, 1] <= 0 or not np.allclose(k[2], [0, 0, 1]) or k[1, 0] != 0 or k[2, 0] != 0:
         raise CalibrationError(f"calibration: {key}.K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
@@ -70,9 +71,11 @@ def _camera(doc: dict[str, Any], key: str) -> PinholeCamera:
         raise CalibrationError(f"calibration: {key}.dist must list 4, 5, 8, 12 or 14 coefficients (OpenCV's order)")
     dist = _matrix(cam["dist"], (len(dist),), f"{key}.dist")
     size = cam["size"]
-    if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+    if not (isinstance(size, list) and len(size) == 2):
         raise CalibrationError(f"calibration: {key}.size must be [width, height] in pixels, got {size!r}")
-    return PinholeCamera(k, dist, (size[0], size[1]))
+    width, height = (validate.number(v, f"calibration: {key}.size[{i}]", CalibrationError, minimum=1, integer=True,
+                                     unit="px") for i, v in enumerate(size))  # fmt: skip
+    return PinholeCamera(k, dist, (width, height))
 
 
 def calibration_document(
@@ -101,8 +104,7 @@ def calibration_document(
 
 def parse_calibration(doc: Any) -> RigCalibration:
     """Validate a decoded calibration document. Raises :class:`CalibrationError` naming the problem."""
-    if not isinstance(doc, dict):
-        raise CalibrationError("calibration must be a JSON object")
+    validate.mapping(doc, "calibration", CalibrationError)
     version = doc.get("version")
     if version != CALIBRATION_VERSION or isinstance(version, bool):
         raise CalibrationError(f"calibration: unknown version {version!r} (this reader knows {CALIBRATION_VERSION})")

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -39,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from defocus_common import validate
 from defocus_common.calibration import CalibrationError, RigCalibration, parse_calibration
 from defocus_common.camera import PinholeCamera, RigidTransform, rotation_problem
 from defocus_common.documents import read_json
@@ -174,25 +174,20 @@ class Scene:
 # --- field checks -------------------------------------------------------------------------------
 
 
+# The shared checks (defocus_common.validate), speaking of scene.json and raising SceneError.
+
+
 def _require(doc: dict[str, Any], key: str, where: str) -> Any:
-    if key not in doc:
-        raise SceneError(f"scene.json: {where}{key} is missing")
-    return doc[key]
+    return validate.required(doc, key, f"scene.json: {where}", SceneError)
 
 
 def _number(value: Any, where: str, *, positive: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise SceneError(f"scene.json: {where} must be a number, got {value!r}")
-    number = float(value)
-    if not math.isfinite(number) or (positive and number <= 0):
-        raise SceneError(f"scene.json: {where} must be finite{' and > 0' if positive else ''}, got {value!r}")
-    return number
+    bound = {"minimum": 0.0, "open_min": True} if positive else {}
+    return validate.number(value, f"scene.json: {where}", SceneError, **bound)
 
 
 def _string(value: Any, where: str) -> str:
-    if not isinstance(value, str):
-        raise SceneError(f"scene.json: {where} must be a string, got {value!r}")
-    return value
+    return validate.string(value, f"scene.json: {where}", SceneError)
 
 
 def _file_name(value: Any, where: str) -> str:
@@ -203,9 +198,7 @@ def _file_name(value: Any, where: str) -> str:
 
 
 def _object(value: Any, where: str) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise SceneError(f"scene.json: {where} must be an object, got {type(value).__name__}")
-    return value
+    return validate.mapping(value, f"scene.json: {where}", SceneError)
 
 
 def _distortion(value: Any, where: str) -> dict[str, Any]:

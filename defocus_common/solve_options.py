@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+from defocus_common import validate
 from defocus_common.errors import InputError
 from defocus_common.scene import FrameInfo, SceneInfo
 
@@ -60,28 +61,22 @@ class Spec:
                 raise InputError(f"{where} must be set, got None")
             return
         if self.kind is bool:
-            if not isinstance(value, bool):
-                raise InputError(f"{where} must be true or false, got {value!r}")
+            validate.boolean(value, where)
             return
         if self.kind is str:
             if value not in (self.choices or ()):
                 raise InputError(f"{where} must be one of {self.choices}, got {value!r}")
             return
-        numeric = (int,) if self.kind is int else (int, float)
-        if isinstance(value, bool) or not isinstance(value, numeric) or not math.isfinite(value):
-            what = "an integer" if self.kind is int else "a finite number"
-            raise InputError(f"{where} must be {what}, got {value!r}")
+        validate.number(value, where, minimum=self.minimum, maximum=self.maximum, open_min=self.open_min,
+                        open_max=self.open_max, integer=self.kind is int)  # fmt: skip
         if self.odd and value % 2 == 0:
-            raise InputError(f"{where} must be an odd integer ≥ {self.minimum:g}, got {value!r}")
-        low_bad = self.minimum is not None and (value <= self.minimum if self.open_min else value < self.minimum)
-        high_bad = self.maximum is not None and (value >= self.maximum if self.open_max else value > self.maximum)
-        if low_bad or high_bad:
-            raise InputError(f"{where} must be {self.bounds()}, got {value!r}")
+            raise InputError(f"{where} must be an odd integer {self.bounds()}, got {value!r}")
 
     def bounds(self) -> str:
-        low = None if self.minimum is None else f"{'>' if self.open_min else '≥'} {self.minimum:g}"
-        high = None if self.maximum is None else f"{'<' if self.open_max else '≤'} {self.maximum:g}"
-        return " and ".join(v for v in (low, high) if v) or "any value"
+        """The bounds in words (:func:`defocus_common.validate.bounds_text`), "any value" without any."""
+        return validate.bounds_text(self.minimum, self.maximum, open_min=self.open_min, open_max=self.open_max) or (
+            "any value"
+        )
 
 
 def option(default: Any, help: str, *, kind: type | None = None, **spec: Any) -> Any:
@@ -217,6 +212,21 @@ COST_VOLUME_STAGE = "cost volume"
 """The stage of a solve that scores inverse-depth hypotheses (its steps: hypotheses)."""
 ITERATIONS_STAGE = "iterations"
 """The stage of a solve that runs the optimiser (its steps: iterations, of the refinement or of Marigold's)."""
+
+
+@dataclass(frozen=True)
+class Progress:
+    """One step of a solve's stage: ``stage`` is :data:`COST_VOLUME_STAGE` (``iteration`` counts the
+    inverse-depth hypotheses done of ``iterations``; no loss yet) or :data:`ITERATIONS_STAGE` (the optimiser's
+    iterations: refinement, or Marigold's). ``elapsed_s`` counts from the solve's start."""
+
+    iteration: int
+    iterations: int
+    loss: float | None
+    alpha: float | None
+    beta: float | None
+    elapsed_s: float
+    stage: str = ITERATIONS_STAGE
 
 
 def planned_iterations(options: SolveOptions, weight_free: bool) -> int:

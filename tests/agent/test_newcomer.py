@@ -183,5 +183,7 @@ def test_an_image_given_as_raw_is_refused_with_the_flag_that_reads_it(tmp_path):
 
 def test_a_bad_solve_option_is_named_by_its_flag(simulated):
     result = run("depth-server", "solve", "scenes/sim", "-o", "results/x", "--iterations", "-3", cwd=simulated)
-    assert one_line(result, "depth-server solve: ") == "depth-server solve: --iterations must be ≥ 1, got -3\n"
+    assert (
+        one_line(result, "depth-server solve: ") == "depth-server solve: --iterations must be an integer ≥ 1, got -3\n"
+    )
     assert not (simulated / "results" / "x").exists()

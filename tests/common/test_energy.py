@@ -35,10 +35,10 @@ def test_energy_normalise_never_modifies_its_input():
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        ((0.0, 8.0, 0.5, 22.0), "exposure_s must be finite and > 0, got 0.0"),
-        ((0.1, -8.0, 0.5, 22.0), "f_number must be finite and > 0"),
-        ((0.1, 8.0, float("inf"), 22.0), "ref_exposure_s must be finite and > 0"),
-        ((0.1, 8.0, 0.5, float("nan")), "ref_f_number must be finite and > 0"),
+        ((0.0, 8.0, 0.5, 22.0), "exposure_s must be a finite number > 0, got 0.0"),
+        ((0.1, -8.0, 0.5, 22.0), "f_number must be a finite number > 0"),
+        ((0.1, 8.0, float("inf"), 22.0), "ref_exposure_s must be a finite number > 0"),
+        ((0.1, 8.0, 0.5, float("nan")), "ref_f_number must be a finite number > 0"),
     ],
 )
 def test_energy_rejects_bad_exposure_values(args, message):

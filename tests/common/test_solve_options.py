@@ -68,16 +68,16 @@ def test_defaults_walk_the_same_way_and_unset_wire_fields_take_them():
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
-        ("iterations", 0, "SolveOptions.iterations must be ≥ 1, got 0"),
+        ("iterations", 0, "SolveOptions.iterations must be an integer ≥ 1, got 0"),
         ("max_window", 4, "SolveOptions.max_window must be an odd integer ≥ 1, got 4"),
-        ("early_stop_rel", 1.0, "SolveOptions.early_stop_rel must be > 0 and < 1, got 1.0"),
-        ("lr_latent", math.inf, "SolveOptions.lr_latent must be a finite number, got inf"),
-        ("border_px", -1, "SolveOptions.border_px must be ≥ 0, got -1"),
-        ("border_px", 2.5, "SolveOptions.border_px must be an integer, got 2.5"),
+        ("early_stop_rel", 1.0, "SolveOptions.early_stop_rel must be a number in (0, 1), got 1.0"),
+        ("lr_latent", math.inf, "SolveOptions.lr_latent must be a finite number > 0, got inf"),
+        ("border_px", -1, "SolveOptions.border_px must be an integer ≥ 0, got -1"),
+        ("border_px", 2.5, "SolveOptions.border_px must be an integer ≥ 0, got 2.5"),
         ("fix_latent", 1, "SolveOptions.fix_latent must be true or false, got 1"),
         ("psf", "box", "SolveOptions.psf must be one of ('disc', 'gaussian'), got 'box'"),
         ("seed", None, "SolveOptions.seed must be set, got None"),
-        ("confidence_ref_m", 0.0, "SolveOptions.confidence_ref_m must be > 0, got 0.0"),
+        ("confidence_ref_m", 0.0, "SolveOptions.confidence_ref_m must be a finite number > 0, got 0.0"),
     ],
 )
 def test_bounds_come_from_the_declaration(field, value, message):

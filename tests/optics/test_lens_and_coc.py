@@ -50,10 +50,10 @@ def test_coc_gradcheck_float64():
 @pytest.mark.parametrize(
     ("field", "value", "message"),
     [
-        ("focal_length_m", 0.0, "ThinLens.focal_length_m must be finite and > 0"),
-        ("focus_distance_m", -1.0, "ThinLens.focus_distance_m must be finite and > 0"),
-        ("f_number", math.nan, "ThinLens.f_number must be finite and > 0"),
-        ("pixel_pitch_m", math.inf, "ThinLens.pixel_pitch_m must be finite and > 0"),
+        ("focal_length_m", 0.0, "ThinLens.focal_length_m must be a finite number > 0"),
+        ("focus_distance_m", -1.0, "ThinLens.focus_distance_m must be a finite number > 0"),
+        ("f_number", math.nan, "ThinLens.f_number must be a finite number > 0"),
+        ("pixel_pitch_m", math.inf, "ThinLens.pixel_pitch_m must be a finite number > 0"),
         ("focus_distance_m", 0.05, r"ThinLens.focus_distance_m must be > focal_length_m \(0.05 m\)"),
     ],
 )

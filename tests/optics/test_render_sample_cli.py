@@ -34,9 +34,9 @@ def test_render_sample_writes_viewable_files_and_refuses_to_overwrite(tmp_path, 
 
 def test_render_sample_reports_bad_arguments(tmp_path, capsys):
     assert main(["render-sample", "-o", str(tmp_path / "x"), "--f-numbers", "0"]) == 2
-    assert "ThinLens.f_number must be finite and > 0" in capsys.readouterr().err
+    assert "ThinLens.f_number must be a finite number > 0" in capsys.readouterr().err
     assert main(["render-sample", "-o", str(tmp_path / "z"), "--f-numbers", "8,-2"]) == 2
-    assert "ThinLens.f_number must be finite and > 0, got -2.0" in capsys.readouterr().err
+    assert "ThinLens.f_number must be a finite number > 0, got -2.0" in capsys.readouterr().err
     assert not (tmp_path / "z").exists()
     assert main(["render-sample", "-o", str(tmp_path / "y"), "--focus-m", "0.01"]) == 2
     assert "focus_distance_m must be > focal_length_m" in capsys.readouterr().err
