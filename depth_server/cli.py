@@ -208,7 +208,8 @@ def _run_serve(args: argparse.Namespace) -> int:
 
 def _run_solve(args: argparse.Namespace) -> int:
     from defocus_common.results import print_summary
-    from depth_server.outputs.results import result_summary, solve_scene_dir
+    from depth_server.outputs.results import result_summary
+    from depth_server.solve_job import solve_scene_dir
 
     request = solve_request_from_args(args)
     bars = Bars()

@@ -1,5 +1,6 @@
-"""A solve's result folder: :func:`write_outputs` writes every file ``defocus_common.results`` names;
-:func:`solve_scene_dir` reads a scene, solves it and writes them."""
+"""A solve's result folder: :func:`write_outputs` writes every file ``defocus_common.results`` names, and
+:func:`result_summary` says what solve.json and metrics.json will (:mod:`depth_server.solve_job` solves a scene
+folder into one)."""
 
 from __future__ import annotations
 
@@ -13,11 +14,10 @@ import numpy as np
 from defocus_common.errors import InputError
 from defocus_common.files import refuse_overwrite
 from defocus_common.results import RESULT_FILES, ResultSummary
-from defocus_common.scene import Scene, read_scene
-from defocus_common.solve_options import SolveRequest
+from defocus_common.scene import Scene
 from depth_server.outputs.export import dslr_camera, write_ply
 from depth_server.outputs.report import report_files, robust_range, write_map_png, write_report
-from depth_server.solver.scene_solve import SceneSolve, solve_scene
+from depth_server.solver.scene_solve import SceneSolve
 
 
 def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
@@ -86,19 +86,3 @@ def metrics_doc(solved: SceneSolve) -> dict[str, Any] | None:
         "baselines": {name: m.to_json() for name, m in solved.baselines.items()},
         "warnings": solved.warnings,
     }
-
-
-def solve_scene_dir(
-    scene_dir: Path,
-    out_dir: Path,
-    request: SolveRequest = SolveRequest(),
-    **kwargs: Any,
-) -> SceneSolve:
-    """Read a scene directory, solve it and write the result files into ``out_dir`` — unless the solve was
-    stopped (``should_stop``), which writes nothing."""
-    scene = read_scene(scene_dir)
-    refuse_overwrite(Path(out_dir), RESULT_FILES)  # before minutes of work, and again when writing
-    solved = solve_scene(scene, request, **kwargs)
-    if not solved.result.stopped:
-        write_outputs(out_dir, scene, solved)
-    return solved

@@ -16,11 +16,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 
-from defocus_common.solve_options import SolveRequest
+from defocus_common.solve_options import Progress, SolveRequest
 
-Runner = Callable[[Path, Path, SolveRequest, str, Callable[[Any], None], Callable[[], bool]], bool]
+Runner = Callable[[Path, Path, SolveRequest, str, Callable[[Progress], None], Callable[[], bool]], bool]
 """runner(scene_dir, out_dir, request, device, progress, should_stop) → True when it finished, False when
 ``should_stop`` stopped it (nothing written)."""
 
@@ -44,7 +44,7 @@ class Executor(Protocol):
         scene_dir: Path,
         out_dir: Path,
         request: SolveRequest,
-        progress: Callable[[Any], None],
+        progress: Callable[[Progress], None],
         should_stop: Callable[[], bool],
     ) -> bool: ...
 
@@ -58,12 +58,12 @@ class Executor(Protocol):
 
 
 def run_solve(
-    scene_dir: Path, out_dir: Path, request: SolveRequest, device: str, progress: Callable[[Any], None],
+    scene_dir: Path, out_dir: Path, request: SolveRequest, device: str, progress: Callable[[Progress], None],
     should_stop: Callable[[], bool],
 ) -> bool:  # fmt: skip
     """Solve a scene directory into ``out_dir`` on ``device``, with this process's model cache."""
-    from depth_server.outputs.results import solve_scene_dir
     from depth_server.prior.models import PROCESS_MODELS
+    from depth_server.solve_job import solve_scene_dir
 
     solved = solve_scene_dir(
         scene_dir, out_dir, request, device=device, progress=progress, should_stop=should_stop, models=PROCESS_MODELS
@@ -86,7 +86,7 @@ class LocalExecutor:
         scene_dir: Path,
         out_dir: Path,
         request: SolveRequest,
-        progress: Callable[[Any], None],
+        progress: Callable[[Progress], None],
         should_stop: Callable[[], bool],
     ) -> bool:
         return self.runner(scene_dir, out_dir, request, slot, progress, should_stop)

@@ -21,13 +21,13 @@ import shutil
 import threading
 import time
 import uuid
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 from defocus_common.files import fsync_dir, write_atomic
 from defocus_common.ids import JOB_ID, SceneId, shown
-from defocus_common.solve_options import ITERATIONS_STAGE, SolveRequest
+from defocus_common.solve_options import ITERATIONS_STAGE, Progress, SolveRequest
 from defocus_common.wire import request_from_json, request_to_json
 from depth_server.service.errors import (
     FailedPrecondition,
@@ -38,50 +38,13 @@ from depth_server.service.errors import (
     redact,
 )
 from depth_server.service.executors import Executor, WorkerLost, WorkerUnavailable
+from depth_server.service.job_record import JobEvent, JobRecord, JobState
 from depth_server.service.scenes import SceneStore, tree_bytes
 
 log = logging.getLogger("depth_server.jobs")
-STATES = ("queued", "running", "finished", "failed", "cancelled")
-DONE = ("finished", "failed", "cancelled")
 DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE = 100, 1000
 DISK_FULL = (errno.ENOSPC, errno.EDQUOT)
 ENDED_FILE = "ended.jsonl"
-
-
-@dataclass(frozen=True)
-class JobRecord:
-    job_id: str
-    rig: str
-    scene_id: str
-    options: dict[str, Any]  # the solve request as JSON (defocus_common.wire.request_to_json)
-    state: str = "queued"
-    created_at: float = field(default_factory=time.time)
-    started_at: float | None = None
-    finished_at: float | None = None
-    error: str = ""
-    iteration: int = 0
-    iterations: int = 0  # the optimiser iterations the job runs at most (SolveRequest.iterations)
-    stage: str = ""  # while running: the solve's stage (defocus_common.solve_options), its step of steps
-    step: int = 0
-    steps: int = 0
-    attempts: int = 0
-    cancel_requested: bool = False
-    worker: str = ""  # the worker (and node) of the latest attempt
-    result_bytes: int = 0  # disk bytes of the published result (counted in the rig's quota)
-
-    @classmethod
-    def from_json(cls, doc: Any) -> JobRecord:
-        known = {f.name for f in fields(cls)}
-        if not isinstance(doc, dict) or not {"job_id", "rig", "scene_id", "options"} <= doc.keys():
-            raise ValueError("not a job record")
-        return cls(**{k: v for k, v in doc.items() if k in known})
-
-
-@dataclass(frozen=True)
-class JobEvent:
-    record: JobRecord
-    queue_position: int
-    progress: Any = None  # depth_server.solver.solve.Progress on per-iteration events
 
 
 def disk_full(error: BaseException) -> bool:
@@ -149,7 +112,7 @@ class JobQueue:
         self._jobs[record.job_id] = record
         if old is None:
             self._by_rig.setdefault(record.rig, []).append(record.job_id)
-        was, now = old is not None and old.state == "queued", record.state == "queued"
+        was, now = old is not None and old.state == JobState.QUEUED, record.state == JobState.QUEUED
         if now and not was:
             self._queue.append(record.job_id)
             self._queue.sort(key=lambda j: self._jobs[j].created_at)
@@ -194,24 +157,24 @@ class JobQueue:
 
     def _recovered_state(self, record: JobRecord) -> JobRecord:
         if self.result_dir(record.job_id).is_dir():  # published: the job finished before the server stopped
-            return replace(record, state="finished", iteration=record.iterations, finished_at=time.time())
+            return replace(record, state=JobState.FINISHED, iteration=record.iterations, finished_at=time.time())
         if record.cancel_requested:
-            return replace(record, state="cancelled", finished_at=time.time())
-        if record.state == "running" and record.attempts >= self.max_attempts:
+            return replace(record, state=JobState.CANCELLED, finished_at=time.time())
+        if record.state == JobState.RUNNING and record.attempts >= self.max_attempts:
             return replace(
                 record,
-                state="failed",
+                state=JobState.FAILED,
                 finished_at=time.time(),
                 error=f"the server stopped during each of its {record.attempts} attempts (killed, or crashed by "
                 "this job); it is not tried again",
             )
-        return replace(record, state="queued", iteration=0)
+        return replace(record, state=JobState.QUEUED, iteration=0)
 
     def _load(self) -> None:
         self._sweep()
         records = self._read_records()
         for record in sorted(records.values(), key=lambda r: r.created_at):
-            if record.state in ("queued", "running"):
+            if record.state.waiting_or_running:
                 recovered = self._recover(record)
                 if recovered != record:
                     self._save(recovered)
@@ -230,7 +193,7 @@ class JobQueue:
     def _compact(self) -> None:
         """Move the records of ended jobs into ended.jsonl (appended, fsync'd, then the files go), so that a
         server with a long history starts by reading one file. A crash in between leaves both: the same record."""
-        ended = [r for r in self._jobs.values() if r.state in DONE and self._path(r.job_id).exists()]
+        ended = [r for r in self._jobs.values() if r.state.ended and self._path(r.job_id).exists()]
         if not ended:
             return
         lines = "".join(json.dumps(asdict(record)) + "\n" for record in ended).encode()
@@ -267,7 +230,7 @@ class JobQueue:
         self.scenes.require_scene(rig, scene_id)
         self.scenes.check_result_room(rig, scene_id)
         with self._cond:
-            own = sum(1 for j in self._by_rig.get(rig, ()) if self._jobs[j].state in ("queued", "running"))
+            own = sum(1 for j in self._by_rig.get(rig, ()) if self._jobs[j].state.waiting_or_running)
             if own >= self.max_rig_queue:
                 raise ResourceExhausted(
                     f"rig {rig} has {own} jobs queued or running (--max-rig-queue {self.max_rig_queue}), its share of "
@@ -326,10 +289,10 @@ class JobQueue:
         self.get(rig, job_id)
         with self._cond:
             record = self._jobs[job_id]
-            if record.state in DONE:
+            if record.state.ended:
                 raise FailedPrecondition(f"job {job_id} has already ended ({record.state})")
-            if record.state == "queued":
-                record = replace(record, state="cancelled", cancel_requested=True, finished_at=time.time())
+            if record.state == JobState.QUEUED:
+                record = replace(record, state=JobState.CANCELLED, cancel_requested=True, finished_at=time.time())
             else:
                 record = replace(record, cancel_requested=True)  # the worker stops at the next iteration
             self._save(record)
@@ -352,7 +315,7 @@ class JobQueue:
             else:
                 self._subscribers.pop(job_id, None)
 
-    def _publish(self, record: JobRecord, progress: Any = None) -> None:
+    def _publish(self, record: JobRecord, progress: Progress | None = None) -> None:
         """Send an event to the job's watchers; a change of state also tells every queued job its new place."""
         with self._cond:
             if progress is not None:  # per iteration: the job is running, nobody else moves
@@ -398,7 +361,11 @@ class JobQueue:
                 if self._queue:
                     queued = self._jobs[self._queue[0]]
                     record = replace(
-                        queued, state="running", started_at=time.time(), attempts=queued.attempts + 1, worker=worker
+                        queued,
+                        state=JobState.RUNNING,
+                        started_at=time.time(),
+                        attempts=queued.attempts + 1,
+                        worker=worker,
                     )
                     self._save(record)
                     return record
@@ -432,7 +399,7 @@ class JobQueue:
         shutil.rmtree(tmp, ignore_errors=True)
         start = time.time()
 
-        def progress(p: Any) -> None:
+        def progress(p: Progress) -> None:
             with self._cond:
                 changes = {"stage": p.stage, "step": p.iteration, "steps": p.iterations}
                 if p.stage == ITERATIONS_STAGE:
@@ -446,44 +413,42 @@ class JobQueue:
                 return self._jobs[job_id].cancel_requested or self._stopping
 
         outcome: dict[str, Any]
-        unspent = {"state": "queued", "iteration": 0, "attempts": record.attempts - 1}  # back, this try not counted
+        unspent = {
+            "state": JobState.QUEUED,
+            "iteration": 0,
+            "attempts": record.attempts - 1,
+        }  # back, this try not counted
         try:
             request = request_from_json(record.options, self.marigold)
             scene_dir = self.scenes.require_scene(record.rig, SceneId(record.scene_id))
             self.scenes.check_result_room(record.rig, SceneId(record.scene_id))  # before the result is written
             if self.executor.run(slot, scene_dir, tmp, request, progress, should_stop):
-                outcome = {"state": "finished"}
+                outcome = {"state": JobState.FINISHED}
             elif self._jobs[job_id].cancel_requested:
-                outcome = {"state": "cancelled"}
+                outcome = {"state": JobState.CANCELLED}
             else:  # the server is stopping: not the job's fault
                 outcome = unspent
         except WorkerUnavailable as error:  # it never ran
             log.warning("job %s: %s; it goes back to the queue", job_id, error)
             outcome = unspent
         except WorkerLost as error:
-            if record.attempts < self.max_attempts:
-                log.error("job %s: %s; it goes back to the queue", job_id, error)
-                outcome = {"state": "queued", "iteration": 0}
-            else:
-                outcome = {"state": "failed", "error": f"{error}, in each of its {record.attempts} attempts"}
+            outcome = self._retry_or_fail(record, str(error), f"{error}, in each of its {record.attempts} attempts")
         except ResourceExhausted as error:  # no room for its result: it may be made, or the job fails saying so
-            if record.attempts < self.max_attempts:
-                log.error("job %s: %s; it goes back to the queue", job_id, error)
-                outcome = {"state": "queued", "iteration": 0}
-            else:
-                outcome = {"state": "failed", "error": str(error)}
+            outcome = self._retry_or_fail(record, str(error), str(error))
         except Exception as error:
-            if disk_full(error) and record.attempts < self.max_attempts:
-                log.error("job %s: the data disk is full; it goes back to the queue", job_id)
-                outcome = {"state": "queued", "iteration": 0}
+            failure = redact(f"{type(error).__name__}: {error}", self.root)
+            if disk_full(error):
+                outcome = self._retry_or_fail(record, "the data disk is full", failure)
             else:  # the job fails, the server keeps serving
                 log.exception("job %s failed", job_id)
-                outcome = {"state": "failed", "error": redact(f"{type(error).__name__}: {error}", self.root)}
+                outcome = {"state": JobState.FAILED, "error": failure}
         with self._cond:
             current = self._jobs[job_id]
-            if outcome["state"] in ("finished", "queued") and current.cancel_requested:
-                outcome = {"state": "cancelled"}
-            if outcome["state"] == "finished":  # publish and record under one lock: a cancel sees one or the other
+            if outcome["state"] in (JobState.FINISHED, JobState.QUEUED) and current.cancel_requested:
+                outcome = {"state": JobState.CANCELLED}
+            if (
+                outcome["state"] == JobState.FINISHED
+            ):  # publish and record under one lock: a cancel sees one or the other
                 try:
                     if not final.exists():
                         tmp.rename(final)
@@ -491,24 +456,36 @@ class JobQueue:
                     outcome["iteration"] = current.iterations
                     outcome["result_bytes"] = tree_bytes(final)
                 except OSError as error:
-                    outcome = {"state": "failed", "error": f"the result could not be published: {error.strerror}"}
+                    outcome = {
+                        "state": JobState.FAILED,
+                        "error": f"the result could not be published: {error.strerror}",
+                    }
                 seconds = time.time() - start
                 previous = self.seconds_per_job
                 self.seconds_per_job = seconds if previous is None else 0.7 * previous + 0.3 * seconds
-            done = outcome["state"] in DONE
+            done = outcome["state"].ended
             record = replace(current, **outcome, stage="", step=0, steps=0, finished_at=time.time() if done else None)
             self._save_until_stored(record)
         shutil.rmtree(tmp, ignore_errors=True)
         fields_ = {"job": job_id, "rig": record.rig, "worker": record.worker, "seconds": round(time.time() - start, 2)}
         if record.error:
             fields_["error"] = record.error
-        if record.state == "finished":
+        if record.state == JobState.FINISHED:
             fields_["notes"] = _notes(final)
         log.info(f"job {record.state}", extra={"fields": fields_})
         self._publish(record)
-        if outcome["state"] == "queued" and not self._stopping:
+        if outcome["state"] == JobState.QUEUED and not self._stopping:
             with self._cond:
                 self._cond.wait(self.retry_wait_s)  # a full disk: give it a moment before the next try
+
+    def _retry_or_fail(self, record: JobRecord, why: str, failure: str) -> dict[str, Any]:
+        """A running job's attempt ended by something that is not the job's fault (a lost worker, no room for its
+        result, a full disk): back to the queue while it has attempts left (``why`` logged), else failed saying
+        ``failure``."""
+        if record.attempts < self.max_attempts:
+            log.error("job %s: %s; it goes back to the queue", record.job_id, why)
+            return {"state": JobState.QUEUED, "iteration": 0}
+        return {"state": JobState.FAILED, "error": failure}
 
 
 def _notes(result_dir: Path) -> list[str]:

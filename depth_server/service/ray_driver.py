@@ -97,22 +97,20 @@ class SolveWorker:
     def solve(self, scene: Any, request_doc: dict[str, Any]) -> dict[str, bytes] | None:
         """Solve ``scene`` (a :class:`~defocus_common.scene.Scene`); the result files by relative path, or None
         when a poll asked it to stop."""
-        from depth_server.outputs.results import write_outputs
         from depth_server.prior.models import PROCESS_MODELS
-        from depth_server.solver.scene_solve import solve_scene
+        from depth_server.solve_job import solve_into
 
         with self._lock:
             self._events, self._stop = [], False
         request = request_from_json(request_doc, self.marigold)
-        solved = solve_scene(
-            scene, request, device=self.device, progress=self._progress, should_stop=self._should_stop,
-            models=PROCESS_MODELS,
-        )  # fmt: skip
-        if solved.result.stopped:
-            return None
         with tempfile.TemporaryDirectory(prefix="defocus-result-") as tmp:
             out = Path(tmp) / "result"
-            write_outputs(out, scene, solved)
+            solved = solve_into(
+                scene, out, request, device=self.device, progress=self._progress, should_stop=self._should_stop,
+                models=PROCESS_MODELS,
+            )  # fmt: skip
+            if solved.result.stopped:
+                return None
             return {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
 
     def poll(self, stop: bool) -> list[dict[str, Any]]:

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from defocus_common.errors import InputError
-from defocus_common.solve_options import SolveRequest
+from defocus_common.solve_options import Progress, SolveRequest
 from defocus_common.wire import request_to_json
 from depth_server.service import logs, ray_driver
 from depth_server.service.executors import WorkerLost, WorkerUnavailable
@@ -384,11 +384,9 @@ class RayExecutor:
         scene_dir: Path,
         out_dir: Path,
         request: SolveRequest,
-        progress: Callable[[Any], None],
+        progress: Callable[[Progress], None],
         should_stop: Callable[[], bool],
     ) -> bool:
-        from depth_server.solver.solve import Progress
-
         driver, worker = self._slot(slot)
         if driver is None or not driver.alive() or not driver.answering():
             raise WorkerUnavailable(f"worker {worker}: its Ray cluster is not answering")

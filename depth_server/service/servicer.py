@@ -24,7 +24,8 @@ from defocus_common.wire import CHUNK_BYTES, Manifest, request_from_proto, summa
 from depth_server.service import errors
 from depth_server.service.auth import Authenticator
 from depth_server.service.errors import redact
-from depth_server.service.jobs import DONE, JobEvent, JobQueue, JobRecord, disk_full
+from depth_server.service.job_record import JobEvent, JobRecord, JobState
+from depth_server.service.jobs import JobQueue, disk_full
 from depth_server.service.scenes import SceneStore
 
 STATUS = {
@@ -38,11 +39,11 @@ STATUS = {
     errors.DeadlineExceeded: grpc.StatusCode.DEADLINE_EXCEEDED,
 }
 STATE = {
-    "queued": pb.JOB_STATE_QUEUED,
-    "running": pb.JOB_STATE_RUNNING,
-    "finished": pb.JOB_STATE_FINISHED,
-    "failed": pb.JOB_STATE_FAILED,
-    "cancelled": pb.JOB_STATE_CANCELLED,
+    JobState.QUEUED: pb.JOB_STATE_QUEUED,
+    JobState.RUNNING: pb.JOB_STATE_RUNNING,
+    JobState.FINISHED: pb.JOB_STATE_FINISHED,
+    JobState.FAILED: pb.JOB_STATE_FAILED,
+    JobState.CANCELLED: pb.JOB_STATE_CANCELLED,
 }
 MAX_DETAILS = 1000  # characters of a status message: far inside the client's metadata limit
 log = logging.getLogger("depth_server.service")
@@ -255,7 +256,7 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
         try:
             record = self.jobs.get(rig, request.job_id)  # again, now that no event can be missed
             yield pb.JobEvent(status=status_message(record, self.jobs.queue_position(record.job_id)))
-            while record.state not in DONE:
+            while not record.state.ended:
                 event = await queue.get()
                 record = event.record
                 yield event_message(event)
@@ -266,7 +267,7 @@ class DepthServicer(pb_grpc.DepthServiceServicer):
     async def GetResult(self, request: pb.GetResultRequest, context) -> AsyncIterator[pb.ResultChunk]:
         rig = await self._rig(context)
         record = self.jobs.get(rig, request.job_id)
-        if record.state != "finished":
+        if record.state != JobState.FINISHED:
             detail = f": {record.error}" if record.error else ""
             raise errors.FailedPrecondition(f"job {record.job_id} is {record.state}, not finished{detail}")
         folder = self.jobs.result_dir(record.job_id)

@@ -26,8 +26,8 @@ pytest.importorskip("ray")
 from capture_agent.client import DepthClient
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.scene import write_scene
-from depth_server.outputs.results import solve_scene_dir
 from depth_server.service.ray_executor import ClusterError, RayExecutor
+from depth_server.solve_job import solve_scene_dir
 from tests.conftest import torch_threads, wait_until
 from tests.processes import ProcessTree, ray_temp_dir
 from tests.scenes import make_scene, refined, slanted_plane, texture

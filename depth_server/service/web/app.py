@@ -15,7 +15,8 @@ from defocus_common.results import ResultSummary, result_file, result_paths
 from defocus_common.web_session import Conflict, result_file_response, rig_of, session_app
 from depth_server.service.auth import Authenticator
 from depth_server.service.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied
-from depth_server.service.jobs import MAX_PAGE_SIZE, JobQueue, JobRecord
+from depth_server.service.job_record import JobRecord, JobState
+from depth_server.service.jobs import MAX_PAGE_SIZE, JobQueue
 from depth_server.service.scenes import SceneStore
 
 JOBS = web.AppKey("jobs", JobQueue)
@@ -46,12 +47,12 @@ def _job(record: JobRecord, files: list[str]) -> dict[str, Any]:
 
 
 def _files(jobs: JobQueue, record: JobRecord) -> list[str]:
-    return [p.name for p in result_paths(jobs.result_dir(record.job_id))] if record.state == "finished" else []
+    return [p.name for p in result_paths(jobs.result_dir(record.job_id))] if record.state == JobState.FINISHED else []
 
 
 def _finished(request: web.Request) -> JobRecord:
     record = _record(request)
-    if record.state != "finished":
+    if record.state != JobState.FINISHED:
         raise Conflict(f"job {record.job_id} is {record.state}, not finished")
     return record
 
@@ -99,6 +100,6 @@ async def _summary(request: web.Request) -> web.Response:
 async def _result_file(request: web.Request) -> web.StreamResponse:
     record = _record(request)
     path = result_file(request.app[JOBS].result_dir(record.job_id), request.match_info["name"])
-    if path is None or record.state != "finished":
+    if path is None or record.state != JobState.FINISHED:
         raise web.HTTPNotFound()
     return result_file_response(path)
