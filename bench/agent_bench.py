@@ -29,7 +29,7 @@ from capture_agent.bracket import plan_bracket
 from capture_agent.camera.base import Exposure, Shot
 from capture_agent.capture import capture_scene
 from capture_agent.rig import BracketConfig
-from capture_agent.sim.rig import simulated_rig
+from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import make_sim_scene
 from capture_agent.spool import Spool
 from defocus_common.scene import read_scene
@@ -110,7 +110,7 @@ def main() -> None:
     width, height = (int(v) for v in args.size.split("x"))
     scene = bench_scene(width, height)
     bracket = BracketConfig(100.0, PAPER_BRACKET, 22.0, 0.25, None)
-    camera, depth, settings = simulated_rig(scene, 0.05, 0.8, bracket, latency_s=args.latency)
+    camera, depth, settings = simulated_rig_for_scene(scene, 0.05, 0.8, bracket, latency_s=args.latency)
     t = time.perf_counter()
     files = {}
     for frame in plan_bracket(bracket, camera.choices()):

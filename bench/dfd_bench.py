@@ -30,7 +30,7 @@ import numpy as np
 from capture_agent.capture import capture_into
 from capture_agent.rig import BracketConfig
 from capture_agent.sim.realsense import RealSensePose, default_pose
-from capture_agent.sim.rig import simulated_rig
+from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_sim_scene
 from defocus_common.scene import read_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
@@ -58,7 +58,7 @@ def capture(scene: SimScene, out: Path, pitch_m: float | None, f_numbers: tuple[
     bracket = BracketConfig(100.0, f_numbers, 22.0, 0.25, None)
     base = default_pose(scene)
     pose = RealSensePose.mounted((0.03, -0.07, 0.0), (1.0, -1.5, 0.5), base.intrinsics)
-    camera, depth, settings = simulated_rig(
+    camera, depth, settings = simulated_rig_for_scene(
         scene, 0.05, 0.8, bracket, realsense=True, realsense_pose=pose, realsense_in_dslr_view=True, seed=0,
         pixel_pitch_m=pitch_m,
     )  # fmt: skip
@@ -186,7 +186,8 @@ def timing(sizes: list[tuple[int, int]], max_coc_px: float, rounds: int = 2) -> 
     from capture_agent.sim.optics import render_defocus as sim_render
     from defocus_common.lens import ThinLens
     from depth_server.prior import SmoothDepthPrior
-    from depth_server.solver.solve import BlurredFrame, solve
+    from depth_server.solver.frames import BlurredFrame
+    from depth_server.solver.solve import solve
 
     base = sample_sim_scene()
     print("| size | largest CoC (px) | hypotheses | default (s) | no polish (s) | one median (s) | ratios | "

@@ -29,7 +29,7 @@ import numpy as np
 
 from capture_agent.capture import capture_into
 from capture_agent.rig import BracketConfig
-from capture_agent.sim.rig import simulated_rig
+from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import SimScene, make_sim_scene, sample_sim_scene
 from defocus_common.lens import ThinLens
 from defocus_common.scene import read_scene
@@ -78,8 +78,8 @@ def sweep(pitch_m: float, side: str, depths: tuple[float, ...], focus_m: float, 
     for depth in depths:
         folder = root / f"{side}-{pitch_m * 1e6:.0f}um-{depth:.3f}"
         bracket = BracketConfig(100.0, (22.0, 8.0, 4.0), 22.0, 0.25, None)
-        camera, _, settings = simulated_rig(plane_scene(depth), FOCAL_M, focus_m, bracket, realsense=False, seed=0,
-                                            pixel_pitch_m=pitch_m)  # fmt: skip
+        camera, _, settings = simulated_rig_for_scene(plane_scene(depth), FOCAL_M, focus_m, bracket, realsense=False,
+                                                      seed=0, pixel_pitch_m=pitch_m)  # fmt: skip
         capture_into(folder, camera, None, settings, folder.name, folder.name)
         scene = read_scene(folder)
         for blurred, widest in (((8.0,), 8.0), ("all", 4.0)):

@@ -22,7 +22,6 @@ from capture_agent.camera.base import Camera
 from capture_agent.frames import (
     Frame,
     Notes,
-    SceneSettings,
     Stated,
     Taken,
     assemble_scene,
@@ -30,11 +29,9 @@ from capture_agent.frames import (
     write_scene_folder,
 )
 from capture_agent.realsense import DepthCamera, DepthCapture, capture_depth
-from capture_agent.rig import BracketConfig, Rig
+from capture_agent.rig import CaptureSettings
 from capture_agent.spool import Spool
-from defocus_common.calibration import RigCalibration
 from defocus_common.files import write_atomic
-from defocus_common.scene import LensInfo
 
 SATURATED_LIMIT = 0.005
 """A frame with more than this fraction of saturated pixels is flagged."""
@@ -42,37 +39,6 @@ UNDEREXPOSED_LEVEL = 0.02
 """A frame whose 99th-percentile level (before normalisation, 1 = white) is below this is flagged."""
 RAW_ESTIMATE_BYTES = 64 * 2**20
 """Space reserved per RAW file before the first one shows its real size."""
-
-
-@dataclass(frozen=True)
-class CaptureSettings:
-    """What a capture needs to know beyond the devices (from rig.toml, or the simulator's own)."""
-
-    bracket: BracketConfig
-    lens: LensInfo
-    realsense_frames: int = 60
-    realsense_filters: tuple[str, ...] = ()
-    calibration: RigCalibration | None = None
-
-    def scene_settings(self) -> SceneSettings:
-        return SceneSettings(
-            focal_length_m=self.lens.focal_length_m,
-            focus_distance_m=self.lens.focus_distance_m,
-            sensor_pixel_pitch_m=self.lens.pixel_pitch_m,
-            working_resolution=self.bracket.working_resolution,
-            calibration=self.calibration,
-            source="rig.toml",
-        )
-
-    @classmethod
-    def from_rig(cls, rig: Rig) -> CaptureSettings:
-        return cls(
-            bracket=rig.bracket,
-            lens=rig.lens,
-            realsense_frames=rig.realsense_frames,
-            realsense_filters=rig.realsense_filters,
-            calibration=rig.calibration(),
-        )
 
 
 @dataclass
@@ -87,31 +53,6 @@ class CaptureReport:
 
 Progress = Callable[[str, int, int], None]
 """progress(stage, done, total): stage is 'capture', 'decode' or 'realsense'."""
-
-
-def open_devices(
-    rig: Rig, *, simulate: bool = False, say: Callable[[str], None] = print
-) -> tuple[Camera, DepthCamera | None, CaptureSettings]:
-    """The rig's camera and RealSense (None when rig.toml turns it off) and the settings to capture with;
-    ``simulate``: the simulated rig looking at the shipped RGB-D frame (:func:`~capture_agent.sim.rig.
-    simulated_rig_for`). The caller closes the camera."""
-    if simulate:
-        from capture_agent.sim.rig import simulated_rig_for
-
-        return simulated_rig_for(rig, say)
-    from capture_agent.camera.gphoto import GPhotoCamera
-
-    camera = GPhotoCamera()
-    depth = None
-    if rig.realsense_enabled:
-        from capture_agent.realsense import RealSenseCamera
-
-        try:
-            depth = RealSenseCamera(filters=rig.realsense_filters)
-        except BaseException:
-            camera.close()
-            raise
-    return camera, depth, CaptureSettings.from_rig(rig)
 
 
 def left_by_interrupt(spool: Spool, before: set[Path]) -> str:

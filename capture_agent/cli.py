@@ -89,7 +89,8 @@ def _print_job(args: argparse.Namespace, status) -> None:
 
 
 def _capture(args: argparse.Namespace) -> int:
-    from capture_agent.capture import capture_scene, left_by_interrupt, open_devices
+    from capture_agent.capture import capture_scene, left_by_interrupt
+    from capture_agent.devices import open_devices
     from capture_agent.rig import read_rig
     from capture_agent.spool import Spool
 
@@ -154,11 +155,11 @@ def _si(value: float | None, unit: float) -> float | None:
 
 def _simulate(args: argparse.Namespace) -> int:
     from capture_agent.capture import capture_into, new_scene_folder
-    from capture_agent.sim.rig import Simulation, simulation_rig
+    from capture_agent.sim.rig import SimulateRequest, simulated_rig_for_request
 
     bars = Bars()
     with new_scene_folder(args.out) as folder:  # refused before any set-up; removed again if anything fails
-        camera, depth, settings, notes = simulation_rig(Simulation(
+        camera, depth, settings, notes = simulated_rig_for_request(SimulateRequest(
             focal_length_m=args.focal_length_mm / 1000.0, focus_m=args.focus_m, f_numbers=args.f_numbers,
             color=args.color, depth=args.depth, depth_scale=args.depth_scale, max_megapixels=args.max_megapixels,
             fx=args.fx, fy=args.fy, cx=args.cx, cy=args.cy, resolution=args.resolution, iso=args.iso,

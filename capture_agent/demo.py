@@ -21,7 +21,7 @@ from pathlib import Path
 from capture_agent.capture import capture_scene
 from capture_agent.local_server import LocalServer
 from capture_agent.rig import BracketConfig
-from capture_agent.sim.rig import simulated_rig
+from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import sample_sim_scene
 from capture_agent.spool import Spool, upload_pending
 from defocus_common.errors import InputError
@@ -72,7 +72,7 @@ def run_demo(
     with server:
         say(f"depth-server on {server.target}; log {server.log_path}")
         scene = sample_sim_scene(resolution)
-        camera, depth, settings = simulated_rig(scene, 0.05, 0.80, DEMO_BRACKET)
+        camera, depth, settings = simulated_rig_for_scene(scene, 0.05, 0.80, DEMO_BRACKET)
         spool = Spool(folder / "spool")
         say(f"capturing f/{', f/'.join(f'{n:g}' for n in DEMO_BRACKET.f_numbers)} of the TUM frame "
             f"({scene.size[0]}×{scene.size[1]}) with the simulated rig …")  # fmt: skip

@@ -1,10 +1,17 @@
-"""Which devices are connected, asked without opening them, and what the rig's spool holds
-(``capture-agent status``); the camera's settings and choices (``capture-agent check-camera``)."""
+"""The rig's devices: which are connected, asked without opening them, and what the rig's spool holds
+(``capture-agent status``); the camera's settings and choices (``capture-agent check-camera``); the devices
+opened for a capture, real or simulated (:func:`open_devices`)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from capture_agent.camera.base import Camera
+    from capture_agent.realsense import DepthCamera
+    from capture_agent.rig import CaptureSettings, Rig
 
 
 def rig_status(rig_file: Path | None = None, spool_dir: Path | None = None) -> dict[str, Any]:
@@ -118,3 +125,30 @@ def camera_lines(doc: dict[str, Any]) -> list[str]:
         shown = ", ".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values)
         lines.append(f"{key}: {shown or '(no control)'}")
     return lines
+
+
+def open_devices(
+    rig: Rig, *, simulate: bool = False, say: Callable[[str], None] = print
+) -> tuple[Camera, DepthCamera | None, CaptureSettings]:
+    """The rig's camera and RealSense (None when rig.toml turns it off) and the settings to capture with;
+    ``simulate``: the simulated rig looking at the shipped RGB-D frame (:func:`~capture_agent.sim.rig.
+    simulated_rig_for_capture`). The caller closes the camera."""
+    if simulate:
+        from capture_agent.sim.rig import simulated_rig_for_capture
+
+        return simulated_rig_for_capture(rig, say)
+    from capture_agent.camera.gphoto import GPhotoCamera
+
+    camera = GPhotoCamera()
+    depth = None
+    if rig.realsense_enabled:
+        from capture_agent.realsense import RealSenseCamera
+
+        try:
+            depth = RealSenseCamera(filters=rig.realsense_filters)
+        except BaseException:
+            camera.close()
+            raise
+    from capture_agent.rig import CaptureSettings
+
+    return camera, depth, CaptureSettings.from_rig(rig)

@@ -6,12 +6,13 @@ Every key is shown, commented, in :data:`EXAMPLE_RIG_TOML` (``capture-agent init
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from capture_agent.frames import SceneSettings
 from capture_agent.realsense import DEFAULT_FRAMES, FILTERS
+from defocus_common import validate
 from defocus_common.calibration import CalibrationError, RigCalibration, read_calibration
 from defocus_common.documents import parse_toml, read_text
 from defocus_common.errors import InputError
@@ -101,12 +102,10 @@ def _get(doc: dict, table: str, key: str, default: Any = ...) -> Any:
     return section[key]
 
 
-def _positive(doc: dict, table: str, key: str, default: Any = ..., upper: float = math.inf) -> float:
-    value = _get(doc, table, key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not (0 < value < upper):
-        bound = "> 0" if upper == math.inf else f"in (0, {upper:g})"
-        raise RigFileError(f"rig.toml: {table}.{key} must be a number {bound}, got {value!r}")
-    return float(value)
+def _positive(doc: dict, table: str, key: str, default: Any = ..., upper: float | None = None) -> float:
+    """A number in (0, ``upper``) (> 0 without ``upper``), or the RigFileError that names it."""
+    return validate.number(_get(doc, table, key, default), f"rig.toml: {table}.{key}", RigFileError, minimum=0.0,
+                           maximum=upper, open_min=True, open_max=True)  # fmt: skip
 
 
 def _path(base: Path, value: Any, where: str) -> Path:
@@ -131,24 +130,20 @@ def parse_rig(doc: dict[str, Any], path: Path) -> Rig:
     f_numbers = _get(doc, "bracket", "f_numbers")
     if not isinstance(f_numbers, list) or len(f_numbers) < 2:
         raise RigFileError(f"rig.toml: bracket.f_numbers must list at least two f-numbers, got {f_numbers!r}")
-    numbers = []
-    for i, n in enumerate(f_numbers):
-        if isinstance(n, bool) or not isinstance(n, (int, float)) or not (0.5 <= n <= 128):
-            raise RigFileError(f"rig.toml: bracket.f_numbers[{i}] must be a number in [0.5, 128], got {n!r}")
-        numbers.append(float(n))
+    numbers = [validate.number(n, f"rig.toml: bracket.f_numbers[{i}]", RigFileError, minimum=0.5, maximum=128)
+               for i, n in enumerate(f_numbers)]  # fmt: skip
     if len(set(numbers)) != len(numbers):
         raise RigFileError(f"rig.toml: bracket.f_numbers must be distinct, got {f_numbers}")
     resolution = _get(doc, "bracket", "working_resolution", None)
     if resolution is not None:
-        if (
-            not isinstance(resolution, list)
-            or len(resolution) != 2
-            or not all(isinstance(v, int) and not isinstance(v, bool) and 2 <= v <= 20000 for v in resolution)
-        ):
-            raise RigFileError(
-                f"rig.toml: bracket.working_resolution must be [width, height] in pixels (2–20000), got {resolution!r}"
-            )
-        resolution = (resolution[0], resolution[1])
+        if not isinstance(resolution, list) or len(resolution) != 2:
+            raise RigFileError(f"rig.toml: bracket.working_resolution must be [width, height] in pixels, got "
+                               f"{resolution!r}")  # fmt: skip
+        resolution = tuple(
+            validate.number(v, f"rig.toml: bracket.working_resolution[{i}]", RigFileError, minimum=2, maximum=20000,
+                            integer=True, unit="px")
+            for i, v in enumerate(resolution)
+        )  # fmt: skip
     bracket = BracketConfig(
         iso=_positive(doc, "bracket", "iso", upper=1e6),
         f_numbers=tuple(numbers),
@@ -156,12 +151,10 @@ def parse_rig(doc: dict[str, Any], path: Path) -> Rig:
         base_exposure_s=_positive(doc, "bracket", "base_exposure_s", upper=3600),
         working_resolution=resolution,
     )
-    enabled = _get(doc, "realsense", "enabled", "realsense" in doc)
-    if not isinstance(enabled, bool):
-        raise RigFileError(f"rig.toml: realsense.enabled must be true or false, got {enabled!r}")
-    frames = _get(doc, "realsense", "frames", DEFAULT_FRAMES)
-    if isinstance(frames, bool) or not isinstance(frames, int) or not 1 <= frames <= 10000:
-        raise RigFileError(f"rig.toml: realsense.frames must be an integer in [1, 10000], got {frames!r}")
+    enabled = validate.boolean(_get(doc, "realsense", "enabled", "realsense" in doc), "rig.toml: realsense.enabled",
+                               RigFileError)  # fmt: skip
+    frames = validate.number(_get(doc, "realsense", "frames", DEFAULT_FRAMES), "rig.toml: realsense.frames",
+                             RigFileError, minimum=1, maximum=10000, integer=True)  # fmt: skip
     filters = _get(doc, "realsense", "filters", [])
     if not isinstance(filters, list) or any(f not in FILTERS for f in filters):
         raise RigFileError(f"rig.toml: realsense.filters must list some of {list(FILTERS)}, got {filters!r}")
@@ -202,3 +195,34 @@ def write_example_rig(path: Path) -> None:
     if path.exists():
         raise FileExistsError(f"{path}: already exists; a rig file is never overwritten")
     write_atomic(path, EXAMPLE_RIG_TOML.encode())
+
+
+@dataclass(frozen=True)
+class CaptureSettings:
+    """What a capture needs to know beyond the devices: rig.toml's (:meth:`from_rig`), or the simulator's own."""
+
+    bracket: BracketConfig
+    lens: LensInfo
+    realsense_frames: int = 60
+    realsense_filters: tuple[str, ...] = ()
+    calibration: RigCalibration | None = None
+
+    def scene_settings(self) -> SceneSettings:
+        return SceneSettings(
+            focal_length_m=self.lens.focal_length_m,
+            focus_distance_m=self.lens.focus_distance_m,
+            sensor_pixel_pitch_m=self.lens.pixel_pitch_m,
+            working_resolution=self.bracket.working_resolution,
+            calibration=self.calibration,
+            source="rig.toml",
+        )
+
+    @classmethod
+    def from_rig(cls, rig: Rig) -> CaptureSettings:
+        return cls(
+            bracket=rig.bracket,
+            lens=rig.lens,
+            realsense_frames=rig.realsense_frames,
+            realsense_filters=rig.realsense_filters,
+            calibration=rig.calibration(),
+        )

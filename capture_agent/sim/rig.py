@@ -1,4 +1,9 @@
-"""The whole simulated rig in one call: camera, RealSense and the capture settings that go with them."""
+"""The whole simulated rig in one call: camera, RealSense and the capture settings that go with them.
+
+Each builder is named for its callers: :func:`simulated_rig_for_scene` (any :class:`SimScene`: the demo, the
+benchmarks, the tests), :func:`simulated_rig_for_capture` (rig.toml's rig behind ``capture --simulate`` and the
+field page) and :func:`simulated_rig_for_request` (what ``capture-agent simulate`` is asked, a
+:class:`SimulateRequest`)."""
 
 from __future__ import annotations
 
@@ -7,9 +12,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from capture_agent.capture import CaptureSettings
 from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS
-from capture_agent.rig import BracketConfig, Rig
+from capture_agent.rig import BracketConfig, CaptureSettings, Rig
 from capture_agent.sim.camera import SimulatedCamera, check_bracket
 from capture_agent.sim.realsense import RealSensePose, SimulatedRealSense, default_pose
 from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_frame_size, sample_sim_scene
@@ -18,7 +22,7 @@ from defocus_common.errors import InputError
 from defocus_common.scene import LensInfo
 
 
-def simulated_rig(
+def simulated_rig_for_scene(
     scene: SimScene,
     focal_length_m: float,
     focus_distance_m: float,
@@ -61,7 +65,7 @@ def simulated_rig(
     return camera, depth, settings
 
 
-def simulated_rig_for(
+def simulated_rig_for_capture(
     rig: Rig, say: Callable[[str], None] = print
 ) -> tuple[SimulatedCamera, SimulatedRealSense | None, CaptureSettings]:
     """The simulated rig with rig.toml's lens, bracket and RealSense, looking at the shipped RGB-D frame
@@ -75,7 +79,7 @@ def simulated_rig_for(
     scene = sample_sim_scene(resolution)
     # The simulated sensor has twice the frame's pixels per axis: rig.toml's pitch is the sensor's, so the
     # frame's CoCs in pixels are those of the rig at half its sensor's resolution.
-    camera, depth, settings = simulated_rig(
+    camera, depth, settings = simulated_rig_for_scene(
         scene, rig.lens.focal_length_m, rig.lens.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
         realsense_frames=rig.realsense_frames, pixel_pitch_m=2.0 * rig.lens.pixel_pitch_m,
     )  # fmt: skip
@@ -85,7 +89,7 @@ def simulated_rig_for(
 
 
 @dataclass(frozen=True)
-class Simulation:
+class SimulateRequest:
     """What ``capture-agent simulate`` is asked for. ``color``/``depth`` an RGB-D pair (None: the shipped TUM
     frame) with the colour image's pinhole ``fx``…``cy`` in pixels (``fy`` default ``fx``, centre default the
     image's); ``resolution`` (width, height); the lens in metres; the bracket's ``f_numbers`` (the largest the
@@ -114,10 +118,10 @@ class Simulation:
     seed: int = 0
 
 
-def simulation_rig(
-    sim: Simulation,
+def simulated_rig_for_request(
+    sim: SimulateRequest,
 ) -> tuple[SimulatedCamera, SimulatedRealSense | None, CaptureSettings, list[str]]:
-    """The simulated rig :class:`Simulation` asks for, and the notes a person should read (a crop, say)."""
+    """The simulated rig :class:`SimulateRequest` asks for, and the notes a person should read (a crop, say)."""
     if (sim.color is None) != (sim.depth is None):
         raise InputError("--color and --depth go together (leave both out for the shipped TUM frame)")
     notes = []
@@ -139,7 +143,7 @@ def simulation_rig(
     if len(sim.realsense_at) != 3 or len(sim.realsense_rotation_deg) != 3:
         raise InputError("--realsense-at and --realsense-rotation-deg take three numbers each")
     pose = RealSensePose.mounted(sim.realsense_at, sim.realsense_rotation_deg, default_pose(scene).intrinsics)
-    camera, depth, settings = simulated_rig(
+    camera, depth, settings = simulated_rig_for_scene(
         scene, sim.focal_length_m, sim.focus_m, bracket, realsense=sim.realsense, realsense_pose=pose,
         realsense_in_dslr_view=sim.realsense_in_dslr_view, seed=sim.seed, pixel_pitch_m=sim.pixel_pitch_m,
     )  # fmt: skip

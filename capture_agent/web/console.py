@@ -160,7 +160,8 @@ class FieldConsole:
 
     def capture(self, name: str, *, reserved: bool = False) -> dict[str, Any]:
         """Bracket one scene into the spool, as ``capture-agent capture`` does (blocking: run it in a thread)."""
-        from capture_agent.capture import capture_scene, left_by_interrupt, open_devices
+        from capture_agent.capture import capture_scene, left_by_interrupt
+        from capture_agent.devices import open_devices
 
         if not isinstance(name, str) or not name.strip():
             raise InputError("scene: a name for the scene is needed (letters, digits, . _ -)")

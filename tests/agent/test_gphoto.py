@@ -18,7 +18,7 @@ from capture_agent.camera.base import CameraError, Exposure  # noqa: E402
 from capture_agent.camera.gphoto import GPhotoCamera, explain  # noqa: E402
 from capture_agent.camera.values import parse_f_number, parse_shutter_s  # noqa: E402
 from capture_agent.capture import capture_into  # noqa: E402
-from capture_agent.sim.rig import simulated_rig  # noqa: E402
+from capture_agent.sim.rig import simulated_rig_for_scene  # noqa: E402
 from defocus_common.scene import read_scene  # noqa: E402
 from tests.agent_helpers import BRACKET, flat_scene  # noqa: E402
 
@@ -28,7 +28,7 @@ SERVED = Path(os.environ["VCAMERADIR"]) / "capture.jpg"
 @pytest.fixture(scope="module")
 def sim():
     # one geometry for the whole module: the virtual camera reads each file's size once
-    camera, depth, settings = simulated_rig(flat_scene(32, 48), 0.05, 0.8, BRACKET)
+    camera, depth, settings = simulated_rig_for_scene(flat_scene(32, 48), 0.05, 0.8, BRACKET)
     SERVED.write_bytes(camera.dng(Exposure(22.0, 0.1, 100.0)))
     return camera, depth, settings
 

@@ -15,7 +15,7 @@ from capture_agent.realsense import Intrinsics
 from capture_agent.rig import RigFileError, parse_rig, read_rig
 from capture_agent.sim.camera import EXPOSURES_S, F_NUMBERS, ISOS
 from capture_agent.sim.realsense import RealSensePose
-from capture_agent.sim.rig import simulated_rig
+from capture_agent.sim.rig import simulated_rig_for_scene
 from defocus_common.camera import PinholeCamera
 from defocus_common.scene import read_scene
 from tests.agent_helpers import BRACKET, flat_scene
@@ -144,7 +144,7 @@ def test_plan_refuses_what_the_body_does_not_offer():
 
 def test_recorded_values_are_the_files_not_the_plan(tmp_path):
     """A body that quietly takes another shutter speed than asked: EXIF wins, and a warning says so."""
-    camera, depth, settings = simulated_rig(flat_scene(), 0.05, 0.8, BRACKET)
+    camera, depth, settings = simulated_rig_for_scene(flat_scene(), 0.05, 0.8, BRACKET)
 
     class Sloppy(type(camera)):
         def dng(self, exposure):
@@ -164,12 +164,12 @@ def test_recorded_values_are_the_files_not_the_plan(tmp_path):
 
 
 def test_focus_distance_from_exif_else_the_rig(tmp_path):
-    camera, _, settings = simulated_rig(flat_scene(), 0.05, 0.8, BRACKET, report_focus=False)
+    camera, _, settings = simulated_rig_for_scene(flat_scene(), 0.05, 0.8, BRACKET, report_focus=False)
     capture_into(tmp_path / "a", camera, None, settings, "a", "a")
     scene = read_scene(tmp_path / "a")
     assert scene.info.lens.focus_distance_m == 0.8
     assert scene.info.extra["capture"]["focus_distance_source"] == "rig.toml"
-    camera, _, settings = simulated_rig(flat_scene(), 0.05, 1.2, BRACKET)
+    camera, _, settings = simulated_rig_for_scene(flat_scene(), 0.05, 1.2, BRACKET)
     settings = dataclasses.replace(settings, lens=dataclasses.replace(settings.lens, focus_distance_m=0.8))
     report = capture_into(tmp_path / "b", camera, None, settings, "b", "b")
     scene = read_scene(tmp_path / "b")
@@ -178,13 +178,13 @@ def test_focus_distance_from_exif_else_the_rig(tmp_path):
 
 
 def test_saturated_and_underexposed_frames_are_flagged(tmp_path):
-    camera, _, settings = simulated_rig(
+    camera, _, settings = simulated_rig_for_scene(
         flat_scene(level=1.0), 0.05, 0.8, BRACKET.__class__(100.0, (22.0, 8.0), 22.0, 2.0, None)
     )
     report = capture_into(tmp_path / "hot", camera, None, settings, "hot", "hot")
     flags = [f["flags"] for f in read_scene(tmp_path / "hot").info.extra["capture"]["frames"]]
     assert flags == [["saturated"], ["saturated"]] and sum("saturated" in w for w in report.warnings) == 2
-    camera, _, settings = simulated_rig(
+    camera, _, settings = simulated_rig_for_scene(
         flat_scene(level=0.05), 0.05, 0.8, BRACKET.__class__(100.0, (22.0, 8.0), 22.0, 1 / 15, None)
     )
     report = capture_into(tmp_path / "dark", camera, None, settings, "dark", "dark")

@@ -15,7 +15,7 @@ from capture_agent import spool as spool_module
 from capture_agent.capture import capture_scene
 from capture_agent.exif import RawFileError
 from capture_agent.raw import decode_raw
-from capture_agent.sim.rig import simulated_rig
+from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.spool import Spool, SpoolFullError, upload_pending
 from defocus_common.scene import read_scene
 from tests.agent_helpers import BRACKET, textured_scene
@@ -28,7 +28,7 @@ def _digest(folder: Path) -> dict[str, str]:
 
 
 def _capture(spool: Spool, name: str = "desk"):
-    camera, depth, settings = simulated_rig(textured_scene(), 0.05, 0.8, BRACKET)
+    camera, depth, settings = simulated_rig_for_scene(textured_scene(), 0.05, 0.8, BRACKET)
     return capture_scene(camera, depth, settings, spool, name)
 
 
@@ -48,11 +48,11 @@ SLOW_CAPTURE = textwrap.dedent(
     """
     import sys
     from capture_agent.capture import capture_scene
-    from capture_agent.sim.rig import simulated_rig
+    from capture_agent.sim.rig import simulated_rig_for_scene
     from capture_agent.spool import Spool
     from tests.agent_helpers import BRACKET, textured_scene
 
-    camera, depth, settings = simulated_rig(textured_scene(), 0.05, 0.8, BRACKET, latency_s=30.0)
+    camera, depth, settings = simulated_rig_for_scene(textured_scene(), 0.05, 0.8, BRACKET, latency_s=30.0)
     camera.latency_s = 0.0
     original = camera.capture
     def capture():
@@ -131,7 +131,7 @@ def test_partial_folder_names_are_never_reused(tmp_path):
 
 def test_a_frame_that_will_not_decode_stops_the_bracket_and_keeps_the_raw_files(tmp_path):
     spool = Spool(tmp_path / "spool")
-    camera, depth, settings = simulated_rig(
+    camera, depth, settings = simulated_rig_for_scene(
         textured_scene(), 0.05, 0.8, BRACKET.__class__(100.0, (22.0, 8.0, 4.0), 22.0, 0.25, None)
     )
     real = camera.dng

@@ -9,18 +9,18 @@ import numpy as np
 import pytest
 
 from capture_agent.capture import capture_into
-from capture_agent.sim.rig import simulated_rig
+from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import sample_sim_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.outputs.export import dslr_camera, read_ply
-from depth_server.outputs.results import solve_scene_dir
+from depth_server.solve_job import solve_scene_dir
 from tests.agent_helpers import BRACKET
 
 
 @pytest.fixture(scope="module")
 def solved(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
-    camera, depth, settings = simulated_rig(sample_sim_scene((160, 120)), 0.05, 0.8, BRACKET)
+    camera, depth, settings = simulated_rig_for_scene(sample_sim_scene((160, 120)), 0.05, 0.8, BRACKET)
     capture_into(root / "scene", camera, depth, settings, "desk", "desk-1")
     request = SolveRequest(options=SolveOptions(iterations=15, dfd_refine=True))
     return root, solve_scene_dir(root / "scene", root / "out", request)
@@ -102,7 +102,7 @@ def test_cracks_of_a_coarser_camera_are_closed_and_holes_kept():
 
 
 def test_a_report_without_realsense_claims_nothing_of_it(tmp_path):
-    camera, _, settings = simulated_rig(sample_sim_scene((96, 72)), 0.05, 0.8, BRACKET)
+    camera, _, settings = simulated_rig_for_scene(sample_sim_scene((96, 72)), 0.05, 0.8, BRACKET)
     capture_into(tmp_path / "scene", camera, None, settings, "desk", "desk-2")
     solve_scene_dir(tmp_path / "scene", tmp_path / "out", SolveRequest())
     page = (tmp_path / "out" / "report.html").read_text()
