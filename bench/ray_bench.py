@@ -27,9 +27,9 @@ from depth_server.prior.marigold import load_marigold
 from depth_server.prior.models import PROCESS_MODELS
 from depth_server.service.executors import LocalExecutor
 from depth_server.service.jobs import JobQueue
-from tests.scenes import slanted_plane, texture, write_test_scene
-from tests.server_process import ServerProcess
-from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
+from tests.support.scenes import slanted_plane, texture, write_test_scene
+from tests.support.server_process import ServerProcess
+from tests.support.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
 
 JOBS = 8
 

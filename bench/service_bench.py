@@ -28,8 +28,8 @@ from capture_agent.client import DepthClient
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.solve_options import SolveOptions, SolveRequest
-from tests.scenes import slanted_plane, texture, write_test_scene
-from tests.server_process import ServerProcess
+from tests.support.scenes import slanted_plane, texture, write_test_scene
+from tests.support.server_process import ServerProcess
 
 
 def rss_mb(pid: int) -> float:

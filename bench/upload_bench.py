@@ -27,7 +27,7 @@ from capture_agent.client import DepthClient, encode_scene
 from defocus_common.energy import energy_factor
 from defocus_common.sample import load_sample_scene
 from defocus_common.scene import FrameInfo, LensInfo, Scene, SceneInfo, write_scene
-from tests.server_process import ServerProcess
+from tests.support.server_process import ServerProcess
 
 
 def big_scene(root: Path, height: int, width: int) -> Path:

@@ -31,7 +31,7 @@ def _deterministic():
 @pytest.fixture(scope="session")
 def scene_dir(tmp_path_factory):
     """A small scene directory (48×64, a slanted plane 1.6–2.4 m, AIF + f/8) for service tests."""
-    from tests.scenes import slanted_plane, texture, write_test_scene
+    from tests.support.scenes import slanted_plane, texture, write_test_scene
 
     root = tmp_path_factory.mktemp("scene")
     return write_test_scene(root / "scene", texture(48, 64), slanted_plane(48, 64, 1.6, 2.4), f_numbers=(8.0,))

@@ -13,7 +13,7 @@ from PIL import Image
 from capture_agent.cli import main
 from defocus_common.sample import sample_dir
 from defocus_common.scene import read_scene
-from tests.server_process import InProcessServer
+from tests.support.server_process import InProcessServer
 
 ROOT = Path(__file__).parents[2]
 
@@ -150,7 +150,7 @@ def test_watching_uploader_waits_for_a_late_server(tmp_path):
     import signal
     import time
 
-    from tests.server_process import free_port
+    from tests.support.server_process import free_port
 
     assert main(["simulate", "-o", str(tmp_path / "scene"), "--resolution", "96x72"]) == 0
     spool = tmp_path / "spool"

@@ -28,7 +28,7 @@ from defocus_common.calibration import read_calibration
 from defocus_common.errors import InputError
 from defocus_common.sample import sample_dir
 from defocus_common.scene import read_scene
-from tests.raw_files import canon_bytes, pixel_offset, with_exif
+from tests.support.raw_files import canon_bytes, pixel_offset, with_exif
 
 ROOT = Path(__file__).parents[2]
 LENS = ["--focal-length-mm", "50", "--focus-m", "1.2", "--pixel-pitch-um", "4.3"]

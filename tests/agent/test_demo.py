@@ -46,7 +46,7 @@ def test_demo_names_missing_weights_before_any_work(tmp_path, capsys):
 
 
 def test_demo_with_marigold_weights_uses_the_papers_prior(tmp_path):
-    from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
+    from tests.support.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
 
     weights = tmp_path / "marigold"
     build_tiny_marigold(weights)

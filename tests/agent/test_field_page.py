@@ -16,7 +16,7 @@ from capture_agent.rig import read_rig
 from capture_agent.web.app import make_app
 from capture_agent.web.console import FieldConsole
 from defocus_common.web_session import CSRF_HEADER, SESSION_COOKIE
-from tests.server_process import free_port
+from tests.support.server_process import free_port
 
 TOKEN = "field-page-token-0123456789"
 

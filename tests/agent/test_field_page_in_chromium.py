@@ -20,8 +20,8 @@ import pytest
 
 from capture_agent.local_server import LocalServer
 from tests.agent.test_field_page import TOKEN, write_rig
-from tests.browser import CHROMIUM, DESKTOP, PHONE, Chromium
-from tests.server_process import free_port
+from tests.support.browser import CHROMIUM, DESKTOP, PHONE, Chromium
+from tests.support.server_process import free_port
 
 HOSTILE = '<img src=x onerror="window.pwned=1">'
 RSS_BUDGET_MB = 500

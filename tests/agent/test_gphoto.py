@@ -20,7 +20,7 @@ from capture_agent.camera.values import parse_f_number, parse_shutter_s  # noqa:
 from capture_agent.capture import capture_into  # noqa: E402
 from capture_agent.sim.rig import simulated_rig_for_scene  # noqa: E402
 from defocus_common.scene import read_scene  # noqa: E402
-from tests.agent_helpers import BRACKET, flat_scene  # noqa: E402
+from tests.support.agent_helpers import BRACKET, flat_scene  # noqa: E402
 
 SERVED = Path(os.environ["VCAMERADIR"]) / "capture.jpg"
 

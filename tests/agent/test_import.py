@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 
 from defocus_common.scene import read_scene, reference_name
-from tests.raw_files import canon_bytes, damaged_copies, with_exif
+from tests.support.raw_files import canon_bytes, damaged_copies, with_exif
 
 ROOT = Path(__file__).parents[2]
 LENS = ["--focal-length-mm", "50", "--focus-m", "1.2", "--pixel-pitch-um", "4.3"]

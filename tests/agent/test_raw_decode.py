@@ -9,7 +9,7 @@ from capture_agent.exif import RawFileError, read_exif
 from capture_agent.raw import decode_raw, read_header
 from capture_agent.sim.sensor import SensorModel
 from defocus_common.energy import energy_normalise
-from tests.agent_helpers import dng_bytes
+from tests.support.agent_helpers import dng_bytes
 
 
 def test_decode_matches_a_hand_computed_half_size_image():

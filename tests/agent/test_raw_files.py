@@ -10,8 +10,8 @@ import tifffile
 
 from capture_agent.exif import RawFileError, read_exif
 from capture_agent.raw import _libraw_quiet, decode_raw, read_header
-from tests.agent_helpers import dng_bytes
-from tests.raw_files import canon_bytes, damaged_copies, with_as_shot_neutral, with_exif
+from tests.support.agent_helpers import dng_bytes
+from tests.support.raw_files import canon_bytes, damaged_copies, with_as_shot_neutral, with_exif
 
 
 def _unpack_canon_mosaic(data: bytes) -> np.ndarray:

@@ -5,7 +5,7 @@ import pytest
 
 from capture_agent.realsense import RealSenseError, average_depth, capture_depth
 from capture_agent.sim.realsense import SimulatedRealSense
-from tests.agent_helpers import textured_scene
+from tests.support.agent_helpers import textured_scene
 
 W, H = 64, 48
 

@@ -18,7 +18,7 @@ from capture_agent.sim.realsense import RealSensePose
 from capture_agent.sim.rig import simulated_rig_for_scene
 from defocus_common.camera import PinholeCamera
 from defocus_common.scene import read_scene
-from tests.agent_helpers import BRACKET, flat_scene
+from tests.support.agent_helpers import BRACKET, flat_scene
 
 RIG = """
 [lens]

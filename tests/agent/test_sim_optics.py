@@ -7,8 +7,8 @@ import torch
 from capture_agent.sim.optics import coc_diameter_px, disc_weight, render_defocus
 from defocus_common.lens import PAPER_LENS
 from depth_server.optics import render_defocus as server_render
-from tests import reference
 from tests.conftest import depth_for_coc
+from tests.support import reference
 
 
 def _scene(h, w, max_coc, seed):

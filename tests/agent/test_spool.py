@@ -18,7 +18,7 @@ from capture_agent.raw import decode_raw
 from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.spool import Spool, SpoolFullError, upload_pending
 from defocus_common.scene import read_scene
-from tests.agent_helpers import BRACKET, textured_scene
+from tests.support.agent_helpers import BRACKET, textured_scene
 
 
 def _digest(folder: Path) -> dict[str, str]:
@@ -50,7 +50,7 @@ SLOW_CAPTURE = textwrap.dedent(
     from capture_agent.capture import capture_scene
     from capture_agent.sim.rig import simulated_rig_for_scene
     from capture_agent.spool import Spool
-    from tests.agent_helpers import BRACKET, textured_scene
+    from tests.support.agent_helpers import BRACKET, textured_scene
 
     camera, depth, settings = simulated_rig_for_scene(textured_scene(), 0.05, 0.8, BRACKET, latency_s=30.0)
     camera.latency_s = 0.0

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.server_process import InProcessServer
+from tests.support.server_process import InProcessServer
 
 ROOT = Path(__file__).parents[2]
 TOOLS = {"capture-agent": "capture_agent.cli", "depth-server": "depth_server.cli", "rig-calib": "calib.cli"}

@@ -6,7 +6,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from defocus_common.scene import SceneError, parse_scene_info, read_scene, write_scene
-from tests.scenes import make_scene
+from tests.support.scenes import make_scene
 
 
 @pytest.fixture

@@ -20,7 +20,7 @@ from defocus_common.wire import (
     check_array_manifest,
     encode_array,
 )
-from tests.raw_files import canon_bytes
+from tests.support.raw_files import canon_bytes
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ import torch
 
 from depth_server.optics.cross_residual import CrossResidual, noise_energy
 from depth_server.optics.psf import psf_kernels
-from tests.scenes import texture
+from tests.support.scenes import texture
 
 
 def convolve(image: np.ndarray, kernel: np.ndarray) -> np.ndarray:

@@ -6,7 +6,7 @@ import torch
 
 from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.optics import coc_diameter_px
-from tests import reference
+from tests.support import reference
 
 
 def test_paper_lens_coc_hand_values():

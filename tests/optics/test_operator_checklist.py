@@ -1,11 +1,11 @@
-"""The shared per-operator checklist (``tests/operator_checklist.py``) applied to every operator of the forward model:
-render_defocus, the CoC, the two residuals (exact two-frame, AIF taken as sharp), the kernel energy that normalises
-the exact one, the confidence map and the cost volume."""
+"""The shared per-operator checklist (``tests/support/operator_checklist.py``) applied to every operator of the
+forward model: render_defocus, the CoC, the two residuals (exact two-frame, AIF taken as sharp), the kernel energy
+that normalises the exact one, the confidence map and the cost volume."""
 
 import pytest
 import torch
 
-from tests.operator_checklist import OPERATORS, Operator
+from tests.support.operator_checklist import OPERATORS, Operator
 
 CPU = torch.device("cpu")
 DEVICES = [CPU] + ([torch.device("cuda")] if torch.cuda.is_available() else [])

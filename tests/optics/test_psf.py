@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from depth_server.optics import DiscPSF, GaussianPSF, get_psf
-from tests import reference
+from tests.support import reference
 
 CASES = [(DiscPSF(), reference.disc_weight), (GaussianPSF(), reference.gaussian_weight)]
 

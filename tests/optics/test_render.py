@@ -7,8 +7,8 @@ import torch
 from defocus_common.lens import PAPER_LENS
 from depth_server.optics import CoCClampedWarning, coc_diameter_px, plan_window, render_defocus
 from depth_server.optics.psf import DiscPSF, GaussianPSF
-from tests import reference
 from tests.conftest import depth_for_coc
+from tests.support import reference
 
 
 def _scene(b, c, h, w, max_coc, dtype=torch.float64, seed=0):

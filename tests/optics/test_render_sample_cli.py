@@ -5,7 +5,7 @@ import pytest
 from PIL import Image
 
 from depth_server.cli import main
-from tests import reference
+from tests.support import reference
 
 
 def test_render_sample_writes_viewable_files_and_refuses_to_overwrite(tmp_path, capsys):

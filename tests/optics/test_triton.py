@@ -13,8 +13,8 @@ from defocus_common.lens import PAPER_LENS
 from depth_server.optics import CoCClampedWarning, coc_diameter_px, plan_window, render_defocus
 from depth_server.optics import triton_defocus as td
 from depth_server.optics.psf import DiscPSF, GaussianPSF, get_psf
-from tests import reference
 from tests.conftest import depth_for_coc
+from tests.support import reference
 
 DEVICE = "cpu" if td.INTERPRETED else "cuda"
 pytestmark = pytest.mark.skipif(

@@ -5,8 +5,8 @@ import pytest
 from PIL import Image
 
 from depth_server.cli import main
-from tests.scenes import slanted_plane, texture, write_test_scene
-from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
+from tests.support.scenes import slanted_plane, texture, write_test_scene
+from tests.support.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
 
 
 @pytest.fixture

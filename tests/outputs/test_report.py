@@ -14,7 +14,7 @@ from capture_agent.sim.scene import sample_sim_scene
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.outputs.export import dslr_camera, read_ply
 from depth_server.solve_job import solve_scene_dir
-from tests.agent_helpers import BRACKET
+from tests.support.agent_helpers import BRACKET
 
 
 @pytest.fixture(scope="module")

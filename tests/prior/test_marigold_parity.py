@@ -6,7 +6,7 @@ import torch
 from diffusers import MarigoldDepthPipeline
 
 from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold, prior_input
-from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
+from tests.support.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
 
 
 def test_relative_depth_matches_the_diffusers_pipeline(tmp_path):

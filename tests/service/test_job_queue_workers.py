@@ -9,7 +9,7 @@ from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.service.executors import LocalExecutor, WorkerLost, WorkerUnavailable
 from depth_server.service.jobs import JobQueue
 from tests.conftest import wait_until
-from tests.scenes import SceneFolders
+from tests.support.scenes import SceneFolders
 
 
 def _run(tmp_path: Path, failures: list[Exception], max_attempts: int = 3):

@@ -9,8 +9,8 @@ import torch
 from defocus_common.solve_options import SolveOptions, SolveRequest
 from depth_server.prior.models import ModelCache
 from depth_server.solver.scene_solve import solve_scene
-from tests.scenes import make_scene, slanted_plane, texture
-from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
+from tests.support.scenes import make_scene, slanted_plane, texture
+from tests.support.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold
 
 
 def test_one_load_per_key_even_when_jobs_ask_together(tmp_path):

@@ -16,8 +16,8 @@ from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import RayExecutor  # noqa: E402
 from depth_server.solve_job import solve_scene_dir  # noqa: E402
 from tests.conftest import headway, torch_threads, wait_progressing  # noqa: E402
-from tests.processes import ray_temp_dir, started_here  # noqa: E402
-from tests.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
+from tests.support.processes import ray_temp_dir, started_here  # noqa: E402
+from tests.support.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
 
 
 @pytest.fixture

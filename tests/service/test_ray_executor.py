@@ -23,10 +23,10 @@ from depth_server.service.jobs import JobQueue  # noqa: E402
 from depth_server.service.ray_executor import ClusterError, RayExecutor  # noqa: E402
 from depth_server.solve_job import solve_scene_dir  # noqa: E402
 from tests.conftest import headway, torch_threads, wait_progressing, wait_until  # noqa: E402
-from tests.processes import ray_temp_dir, started_here  # noqa: E402
-from tests.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
-from tests.service_attack import fill_disk, small_disk  # noqa: E402
-from tests.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # noqa: E402
+from tests.support.processes import ray_temp_dir, started_here  # noqa: E402
+from tests.support.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
+from tests.support.service_attack import fill_disk, small_disk  # noqa: E402
+from tests.support.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # noqa: E402
 
 
 @pytest.fixture(scope="module")

@@ -29,9 +29,9 @@ from defocus_common.scene import write_scene
 from depth_server.service.ray_executor import ClusterError, RayExecutor
 from depth_server.solve_job import solve_scene_dir
 from tests.conftest import torch_threads, wait_until
-from tests.processes import ProcessTree, ray_temp_dir
-from tests.scenes import make_scene, refined, slanted_plane, texture
-from tests.server_process import ServerProcess, free_port
+from tests.support.processes import ProcessTree, ray_temp_dir
+from tests.support.scenes import make_scene, refined, slanted_plane, texture
+from tests.support.server_process import ServerProcess, free_port
 
 
 @pytest.fixture

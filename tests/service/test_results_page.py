@@ -12,8 +12,8 @@ import pytest
 from capture_agent.client import DepthClient
 from defocus_common.solve_options import SolveRequest
 from defocus_common.web_session import CSRF_HEADER
-from tests.browser import CHROMIUM, Chromium
-from tests.server_process import InProcessServer, free_port
+from tests.support.browser import CHROMIUM, Chromium
+from tests.support.server_process import InProcessServer, free_port
 
 TOKEN_A, TOKEN_B = "a" * 20, "b" * 20
 

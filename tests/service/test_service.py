@@ -15,11 +15,11 @@ from capture_agent.cli import main as capture_agent_main
 from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy, TlsMismatch
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
-from defocus_common.solve_options import SolveOptions, SolveRequest
+from defocus_common.solve_options import ITERATIONS_STAGE, SolveOptions, SolveRequest
 from defocus_common.wire import encode_array
 from depth_server.cli import main as depth_server_main
-from tests.scenes import refined
-from tests.server_process import InProcessServer, ServerProcess, free_port
+from tests.support.scenes import refined
+from tests.support.server_process import InProcessServer, ServerProcess, free_port
 
 REQUEST = SolveRequest(SolveOptions(iterations=25, dfd_refine=True))  # the same as the local CLI below
 
@@ -245,17 +245,25 @@ def test_upload_resumes_after_the_server_is_killed(tmp_path, scene_dir):
         assert client.bytes_sent == total - len(sent)  # nothing acknowledged went twice
 
 
+def _submit_and_watch_until(client: DepthClient, scene_dir, request, *, iteration: int) -> str:
+    """Upload the scene, submit ``request`` and watch the job until its optimiser has run ``iteration`` iterations
+    (the moment to kill the server in); the job's id."""
+    job = client.submit(client.upload(scene_dir), request)
+    for event in client.watch(job):
+        if (
+            event.progress is not None
+            and event.progress.stage == ITERATIONS_STAGE
+            and event.progress.iteration >= iteration
+        ):
+            break
+    return job
+
+
 def test_job_survives_a_killed_server_and_client_waits_for_a_late_one(tmp_path, scene_dir):
     port = free_port()
     first = ServerProcess(tmp_path / "data", port=port).start()
     with DepthClient(first.target) as client:
-        job = client.submit(
-            client.upload(scene_dir),
-            refined(400),
-        )
-        for event in client.watch(job):
-            if event.progress is not None and event.progress.stage == "iterations" and event.progress.iteration >= 3:
-                break
+        job = _submit_and_watch_until(client, scene_dir, refined(400), iteration=3)
     first.kill(signal.SIGKILL)
     record = json.loads((tmp_path / "data" / "jobs" / f"{job}.json").read_text())
     assert record["state"] == "running"
@@ -281,13 +289,7 @@ def test_job_survives_a_killed_server_and_client_waits_for_a_late_one(tmp_path, 
 def test_sigterm_stops_gracefully_and_the_job_resumes(tmp_path, scene_dir):
     server = ServerProcess(tmp_path / "data").start()
     with DepthClient(server.target) as client:
-        job = client.submit(
-            client.upload(scene_dir),
-            refined(400),
-        )
-        for event in client.watch(job):
-            if event.progress is not None and event.progress.stage == "iterations" and event.progress.iteration >= 2:
-                break
+        job = _submit_and_watch_until(client, scene_dir, refined(400), iteration=2)
     assert server.kill(signal.SIGTERM) == 0
     record = json.loads((tmp_path / "data" / "jobs" / f"{job}.json").read_text())
     assert record["state"] == "queued"
@@ -386,7 +388,7 @@ def test_full_queue_and_cancelling_a_running_job(tmp_path, scene_dir):
 
 
 def test_tls_and_mutual_tls(tmp_path, scene_dir, capsys):
-    from tests.certs import make_certificates
+    from tests.support.certs import make_certificates
 
     certs = make_certificates(tmp_path)
     ca = certs["ca"].read_bytes()

@@ -18,9 +18,9 @@ from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy
 from defocus.v1 import depth_service_pb2 as pb
 from defocus_common.ids import IdError, check_name
 from defocus_common.solve_options import SolveOptions, SolveRequest
-from tests.scenes import refined, slanted_plane, texture, write_test_scene
-from tests.server_process import InProcessServer, ServerProcess, free_port
-from tests.service_attack import (
+from tests.support.scenes import refined, slanted_plane, texture, write_test_scene
+from tests.support.server_process import InProcessServer, ServerProcess, free_port
+from tests.support.service_attack import (
     TOKENS,
     auth,
     chunks,

@@ -13,7 +13,7 @@ from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import KINK_LIMIT_PX, inverse_depth_hypotheses
 from depth_server.solver.polish import polish_inverse_depth
 from depth_server.solver.volume_depth import cost_volume_depth, fill_unconfident
-from tests.scenes import slanted_plane, texture
+from tests.support.scenes import slanted_plane, texture
 
 
 def _tensor(image: np.ndarray) -> torch.Tensor:

@@ -13,8 +13,8 @@ from depth_server.prior.marigold import MarigoldLCMPrior, load_marigold
 from depth_server.solver.frames import BlurredFrame
 from depth_server.solver.scene_solve import solve_scene
 from depth_server.solver.solve import solve
-from tests.scenes import LENS, blur, make_scene, slanted_plane, texture
-from tests.tiny_marigold import build_tiny_marigold
+from tests.support.scenes import LENS, blur, make_scene, slanted_plane, texture
+from tests.support.tiny_marigold import build_tiny_marigold
 
 TORCH_DIR = os.path.dirname(torch.__file__)
 
@@ -186,7 +186,7 @@ def test_early_stop_on_a_plateau():
 
 def test_should_stop_ends_the_solve_in_the_cost_volume_or_at_an_iteration_and_nothing_is_written(tmp_path):
     from depth_server.solve_job import solve_scene_dir
-    from tests.scenes import write_test_scene
+    from tests.support.scenes import write_test_scene
 
     scene_dir = write_test_scene(tmp_path / "scene", texture(48, 64), np.full((48, 64), 1.8, np.float32))
     unpolished = {"dfd_polish_px": 1}  # the polish asks too (tests/solver/test_cost_volume.py)

@@ -30,7 +30,7 @@ from depth_server.solver.confidence import confidence_map
 from depth_server.solver.cost_volume import cost_volume
 from depth_server.solver.forward_model import ForwardModel
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from tests.scenes import LENS, blur, texture
+from tests.support.scenes import LENS, blur, texture
 
 H, W = 10, 12
 AIF_LENS, LENS_8 = LENS.at(22.0), LENS.at(8.0)

@@ -15,7 +15,7 @@ from typing import Any
 
 import aiohttp
 
-from tests.server_process import free_port
+from tests.support.server_process import free_port
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 PHONE = {"width": 390, "height": 844, "deviceScaleFactor": 2, "mobile": True}

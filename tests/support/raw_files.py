@@ -10,7 +10,7 @@ from pathlib import Path
 
 import tifffile
 
-CANON_DNG = Path(__file__).parent / "data" / "raw" / "canon550d_colorchart.dng"
+CANON_DNG = Path(__file__).parents[1] / "data" / "raw" / "canon550d_colorchart.dng"
 
 _RATIONAL, _SHORT = 5, 3
 TAG_EXPOSURE, TAG_FNUMBER, TAG_ISO, TAG_FOCAL, TAG_AS_SHOT_NEUTRAL = 33434, 33437, 34855, 37386, 50728
