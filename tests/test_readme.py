@@ -78,3 +78,37 @@ def test_the_walk_through_runs(tmp_path):
         assert result.returncode == 0, (command, result.stderr)
     capture = read_scene(tmp_path / "scenes" / "desk", mmap=True, values=False).info.extra["capture"]
     assert capture["pixel_pitch_source"] == "exif"
+
+
+PACKAGE_FOLDERS = ("defocus_common", "capture_agent", "depth_server", "calib", "proto")
+
+
+def layout_rows() -> dict[str, str]:
+    """The README's Layout table: each row's folder (its first cell, ``folder/``) → the rest of the row."""
+    text = README.read_text()
+    section = text[text.index("\n## Layout\n") :]
+    section = section[: section.index("\n## ", 1)]
+    rows = {}
+    for line in section.splitlines():
+        cells = line.split(" | ", 1)
+        match = re.fullmatch(r"\| `([\w/]+)/`", cells[0])
+        if match and len(cells) == 2:
+            rows[match.group(1)] = cells[1]
+    return rows
+
+
+def test_the_layout_names_every_module_of_every_package_in_its_folders_row():
+    """A module nobody can find on the map is a module a newcomer does not know exists."""
+    root = README.parent
+    rows = layout_rows()
+    missing = []
+    for package in PACKAGE_FOLDERS:
+        for path in sorted((root / package).rglob("*.py")):
+            if path.name == "__init__.py" or path.name.endswith(("_pb2.py", "_pb2_grpc.py")):
+                continue
+            folder = path.parent.relative_to(root).as_posix()
+            if folder.startswith("proto/"):
+                folder = "proto"  # the contract's generated package is described on proto's row
+            if f"`{path.name}`" not in rows.get(folder, ""):
+                missing.append(path.relative_to(root).as_posix())
+    assert missing == [], f"README.md's Layout does not name {missing}"
