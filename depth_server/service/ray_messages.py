@@ -83,7 +83,7 @@ class Stop:
 
 @dataclass(frozen=True)
 class JobProgress:
-    """One progress event of the running solve: :class:`depth_server.solver.solve.Progress`'s fields."""
+    """One progress event of the running solve: :class:`defocus_common.solve_options.Progress`'s fields."""
 
     fields: dict[str, Any]
 

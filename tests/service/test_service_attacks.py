@@ -466,9 +466,10 @@ def test_hostile_strings_get_invalid_argument_with_short_messages(tmp_path, scen
             assert code == grpc.StatusCode.INVALID_ARGUMENT, (code, details[:200])
             assert 0 < len(details) < 400 and str(server.data_dir.resolve()) not in details, details[:200]
         # A window the server would spend gigabytes on, and one that is not odd: refused by name and bound.
-        for name, value, words in (("dfd_median_px", 2**32 - 1, "≤ 161"), ("dfd_median_px", 100_001, "≤ 161"),
-                                   ("dfd_median_px", 42, "odd"), ("dfd_smooth_px", 2**32 - 1, "≤ 481"),
-                                   ("dfd_polish_px", 2**32 - 1, "≤ 241")):  # fmt: skip
+        for name, value, words in (("dfd_median_px", 2**32 - 1, "in [1, 161]"),
+                                   ("dfd_median_px", 100_001, "in [1, 161]"), ("dfd_median_px", 42, "odd"),
+                                   ("dfd_smooth_px", 2**32 - 1, "in [1, 481]"),
+                                   ("dfd_polish_px", 2**32 - 1, "in [1, 241]")):  # fmt: skip
             options = pb.SolveOptions(**{name: value})
             code, details = code_of(lambda o=options: stub.SubmitJob(pb.SubmitJobRequest(scene_id="x", options=o)))
             assert code == grpc.StatusCode.INVALID_ARGUMENT and name in details and words in details, details
