@@ -236,9 +236,9 @@ def cost_volume(
             progress(k + 1, n)
 
     # 3. Each pixel from its best fitting window nearby; depth and confidence.
-    t = tracked
-    lowest, position, best, left, right, second = _best_of_shifted_windows(lowest, position, t.best, t.left, t.right,
-                                                                           t.second)  # fmt: skip
+    lowest, position, best, left, right, second = _best_of_shifted_windows(
+        lowest, position, tracked.best, tracked.left, tracked.right, tracked.second
+    )
     index = position.floor().long().clamp(0, n - 2)
     nodes = u.to(device)
     inverse = (nodes[index] + (position - index) * (nodes[index + 1] - nodes[index])).clamp(float(u[0]), float(u[-1]))

@@ -38,8 +38,9 @@ def estimate_depth(
 ) -> DefocusEstimate:
     """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so;
     ``progress(done, hypotheses)`` after each hypothesis."""
+    # what the volume and the polish read: the same frames and depth range
     inputs = DefocusInputs(aif, tuple(frames), aif_lens, options.side, options.dfd_near_m, options.dfd_far_m,
-                           options.psf)  # what the volume and the polish read  # fmt: skip
+                           options.psf)  # fmt: skip
     volume = cost_volume(inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress)
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
     inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px)
