@@ -7,6 +7,7 @@ Ctrl-C is one line and exit status 130, and nothing captured is lost.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import json
 import sys
@@ -155,7 +156,9 @@ def _si(value: float | None, unit: float) -> float | None:
 
 def _simulate(args: argparse.Namespace) -> int:
     from capture_agent.capture import capture_into, new_scene_folder
+    from capture_agent.sim.body import BODY_TRUTH_FILE
     from capture_agent.sim.rig import SimulateRequest, simulated_rig_for_request
+    from defocus_common.files import write_atomic
 
     bars = Bars()
     with new_scene_folder(args.out) as folder:  # refused before any set-up; removed again if anything fails
@@ -166,15 +169,32 @@ def _simulate(args: argparse.Namespace) -> int:
             base_exposure_s=args.base_exposure_s, pixel_pitch_m=_si(args.pixel_pitch_um, 1e-6),
             realsense=not args.no_realsense, realsense_at=args.realsense_at,
             realsense_rotation_deg=args.realsense_rotation_deg, realsense_in_dslr_view=args.realsense_in_dslr_view,
-            seed=args.seed,
+            seed=args.seed, body=_body(args),
         ))  # fmt: skip
         try:
             report = capture_into(folder, camera, depth, settings, args.name, folder.name, progress=bars,
                                   warnings=notes)  # fmt: skip
         finally:
             bars.close()
+        if not camera.body.is_ideal:  # what a real body hides: kept beside the scene, for benchmarks to score against
+            doc = {"body": camera.body.to_json(), "shots": [truth.to_json() for truth in camera.truths]}
+            write_atomic(report.scene_dir / BODY_TRUTH_FILE, (json.dumps(doc, indent=2) + "\n").encode())
     _print_report(args, report)
     return 0
+
+
+def _body(args: argparse.Namespace):
+    """The simulated body ``--body`` names, with each impairment flag given changing its one setting."""
+    from capture_agent.sim.body import BodyModel
+
+    body = BodyModel.dslr() if args.body == "dslr" else BodyModel.ideal()
+    changes = {
+        "real_stops": None if args.stops is None else args.stops == "real",
+        "exposure_jitter": args.exposure_jitter, "aperture_jitter": args.aperture_jitter,
+        "vignetting": None if args.vignetting is None else args.vignetting == "on",
+        "motion_px": args.motion_px, "motion_deg": args.motion_deg,
+    }  # fmt: skip
+    return dataclasses.replace(body, **{k: v for k, v in changes.items() if v is not None})
 
 
 def _upload(args: argparse.Namespace) -> int:

@@ -60,6 +60,22 @@ def _max_megapixels(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def _body_flags(parser: argparse.ArgumentParser) -> None:
+    """The simulated body and each of its impairments on its own (capture_agent.sim.body.BodyModel)."""
+    parser.add_argument(
+        "--body", choices=("ideal", "dslr"), default="ideal",
+        help="ideal: frames that agree in everything but the aperture; dslr: real stops, exposure and aperture "
+        "jitter, vignetting and motion as a DSLR has them (the flags below change one each)",
+    )  # fmt: skip
+    parser.add_argument("--stops", choices=("marked", "real"), help="expose at the marked stop or the real one "
+                        "(f/22 is 2^4.5 = 22.63; EXIF carries the marked value, APEX the real one)")  # fmt: skip
+    parser.add_argument("--exposure-jitter", type=float, help="relative σ of each shot's exposure time (dslr: 0.015)")
+    parser.add_argument("--aperture-jitter", type=float, help="relative σ of each shot's aperture area (dslr: 0.03)")
+    parser.add_argument("--vignetting", choices=("on", "off"), help="the natural and mechanical falloff (dslr: on)")
+    parser.add_argument("--motion-px", type=float, help="σ of each frame's shift per axis, working px (dslr: 0.5)")
+    parser.add_argument("--motion-deg", type=float, help="σ of each frame's roll, degrees (dslr: 0.03)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = cli_args.parser(PROG, "Capture aperture brackets on the rig and get metric depth.")
     commands = cli_args.subcommands(parser)
@@ -142,7 +158,8 @@ def build_parser() -> argparse.ArgumentParser:
     simulate.add_argument(
         "--realsense-in-dslr-view", action="store_true", help="register the RealSense depth to the DSLR (no pose)"
     )
-    simulate.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    simulate.add_argument("--seed", type=int, default=0, help="sensor noise seed (and the body's impairments')")
+    _body_flags(simulate)
     simulate.add_argument("--name", default="simulated", help="scene name")
     simulate.add_argument("-o", "--out", type=Path, required=True, help="scene directory to create (must not exist)")
     _json_flag(simulate)

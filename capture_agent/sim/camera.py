@@ -11,6 +11,7 @@ import numpy as np
 
 from capture_agent.camera.base import Choices, Exposure, Shot
 from capture_agent.camera.values import nearest
+from capture_agent.sim.body import BodyModel, ShotTruth, real_exposure_s, real_f_number
 from capture_agent.sim.dng import DngExif, write_dng
 from capture_agent.sim.optics import render_defocus
 from capture_agent.sim.scene import SimScene
@@ -60,7 +61,9 @@ class SimulatedCamera:
         report_focus: write the focus distance into EXIF (SubjectDistance) as some bodies do.
         latency_s: extra time a capture takes beyond the exposure (mirror, readout, USB), slept for real.
         pixel_pitch_m: pixel pitch at the working resolution (default f / fx, the pinhole's).
-        seed: noise seed.
+        seed: noise seed (and, drawn apart from the noise, the body's impairments).
+        body: what the body does beyond the ideal (:class:`~capture_agent.sim.body.BodyModel`); what it did to each
+            capture is in :attr:`truths`, in the order of the captures.
     """
 
     def __init__(
@@ -74,6 +77,7 @@ class SimulatedCamera:
         latency_s: float = 0.0,
         pixel_pitch_m: float | None = None,
         seed: int = 0,
+        body: BodyModel | None = None,
     ) -> None:
         self.scene = scene
         self.sensor = sensor or SensorModel()
@@ -86,6 +90,10 @@ class SimulatedCamera:
         self.report_focus = report_focus
         self.latency_s = latency_s
         self._rng = np.random.default_rng(seed)
+        self.body = BodyModel.ideal() if body is None else body
+        self._body_rng = np.random.default_rng([seed, 1])  # apart from the noise: an ideal body's noise is unchanged
+        self.truths: list[ShotTruth] = []
+        """What the body did to each capture, in order (none on an ideal body)."""
         self._renders: dict[float, np.ndarray] = {}
         self._lock = threading.Lock()
         self._exposure = Exposure(8.0, 1.0 / 60.0, 100.0)
@@ -130,10 +138,23 @@ class SimulatedCamera:
 
     def dng(self, exposure: Exposure) -> bytes:
         """The DNG file this camera writes for ``exposure`` (noise drawn anew each call)."""
-        image = self.optical_image(exposure.f_number)
-        plane = np.repeat(np.repeat(image, 2, axis=0), 2, axis=1)
+        return self._shoot(exposure)[0]
+
+    def _shoot(self, exposure: Exposure) -> tuple[bytes, ShotTruth | None]:
+        """The DNG for ``exposure`` and, on a body that is not ideal, what the body did to it."""
         iso = exposure.iso or ISOS[0]
-        mosaic = self.sensor.expose(plane, exposure.exposure_s, exposure.f_number, iso, self._rng)
+        truth, exif_stop = None, {}
+        if self.body.is_ideal:
+            image, f_number, exposure_s = self.optical_image(exposure.f_number), exposure.f_number, exposure.exposure_s
+        else:
+            truth = self.body.shot(exposure.f_number, exposure.exposure_s, self._body_rng)
+            image = self.body.apply(self.optical_image(truth.f_number), truth)
+            f_number, exposure_s = truth.f_number, truth.exposure_s
+            if self.body.real_stops:  # the body's own idea of its stop: the real one, without its jitter
+                exif_stop = {"aperture_value": 2.0 * math.log2(real_f_number(exposure.f_number)),
+                             "shutter_speed_value": -math.log2(real_exposure_s(exposure.exposure_s))}  # fmt: skip
+        plane = np.repeat(np.repeat(image, 2, axis=0), 2, axis=1)
+        mosaic = self.sensor.expose(plane, exposure_s, f_number, iso, self._rng)
         exif = DngExif(
             f_number=exposure.f_number,
             exposure_s=exposure.exposure_s,
@@ -142,23 +163,28 @@ class SimulatedCamera:
             focus_distance_m=self.focus_distance_m if self.report_focus else None,
             taken_at=datetime.now(),
             pixel_pitch_m=self.sensor_pixel_pitch_m,
+            **exif_stop,
         )
-        return write_dng(
+        data = write_dng(
             mosaic,
             black_level=self.sensor.black_level,
             white_level=self.sensor.white_level,
             as_shot_neutral=self.sensor.as_shot_neutral(),
             exif=exif,
         )
+        return data, truth
 
     def capture(self) -> Shot:
         start = time.monotonic()
-        data = self.dng(self._exposure)
+        data, truth = self._shoot(self._exposure)
         self._count += 1
+        filename = f"SIM_{self._count:04d}.DNG"
+        if truth is not None:
+            self.truths.append(truth)
         remaining = self._exposure.exposure_s + self.latency_s - (time.monotonic() - start)
         if self.latency_s > 0 and remaining > 0:
             time.sleep(remaining)
-        return Shot(data=data, filename=f"SIM_{self._count:04d}.DNG", reported=self._exposure)
+        return Shot(data=data, filename=filename, reported=self._exposure)
 
     def close(self) -> None:
         return None

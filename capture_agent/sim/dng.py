@@ -29,6 +29,10 @@ class DngExif:
     focus_distance_m: float | None
     taken_at: datetime
     pixel_pitch_m: float | None = None
+    aperture_value: float | None = None
+    """APEX Av = 2·log2(N) of the real stop, as bodies write it beside the marked FNumber (None: not written)."""
+    shutter_speed_value: float | None = None
+    """APEX Tv = −log2(t) of the real stop, beside the marked ExposureTime (None: not written)."""
 
 
 def _rational(value: float, max_denominator: int = 100000) -> tuple[int, int]:
@@ -74,6 +78,10 @@ def write_dng(
     ]
     if exif.focus_distance_m is not None:
         tags.append((37382, "2I", 1, _rational(exif.focus_distance_m, 1000), True))  # SubjectDistance, m
+    if exif.aperture_value is not None:
+        tags.append((37378, "2I", 1, _rational(exif.aperture_value, 1000), True))  # ApertureValue (APEX)
+    if exif.shutter_speed_value is not None:
+        tags.append((37377, "2i", 1, _rational(exif.shutter_speed_value, 1000), True))  # ShutterSpeedValue (APEX)
     if exif.pixel_pitch_m is not None:  # as bodies write it: pixels per centimetre of the sensor
         per_cm = _rational(0.01 / exif.pixel_pitch_m, 1000)
         tags += [(41486, "2I", 1, per_cm, True), (41487, "2I", 1, per_cm, True), (41488, "H", 1, 3, True)]

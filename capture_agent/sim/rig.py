@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS
 from capture_agent.rig import BracketConfig, CaptureSettings, Rig
+from capture_agent.sim.body import BodyModel
 from capture_agent.sim.camera import SimulatedCamera, check_bracket
 from capture_agent.sim.realsense import RealSensePose, SimulatedRealSense, default_pose
 from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_frame_size, sample_sim_scene
@@ -36,8 +37,10 @@ def simulated_rig_for_scene(
     latency_s: float = 0.0,
     pixel_pitch_m: float | None = None,
     seed: int = 0,
+    body: BodyModel | None = None,
 ) -> tuple[SimulatedCamera, SimulatedRealSense | None, CaptureSettings]:
-    """A simulated DSLR (and RealSense) looking at ``scene``, and settings whose sensor is the simulated one.
+    """A simulated DSLR (and RealSense) looking at ``scene``, and settings whose sensor is the simulated one;
+    ``body`` what the DSLR does beyond the ideal (default: nothing, :meth:`BodyModel.ideal`).
 
     The working resolution is the scene's own (the simulated sensor has twice as many pixels per axis).
     The RealSense sits at ``realsense_pose`` (default :func:`default_pose`, a hot-shoe mount) and the
@@ -46,7 +49,7 @@ def simulated_rig_for_scene(
     """
     camera = SimulatedCamera(
         scene, focal_length_m, focus_distance_m, report_focus=report_focus, latency_s=latency_s,
-        pixel_pitch_m=pixel_pitch_m, seed=seed,
+        pixel_pitch_m=pixel_pitch_m, seed=seed, body=body,
     )  # fmt: skip
     depth, calibration = None, None
     if realsense:
@@ -94,7 +97,8 @@ class SimulateRequest:
     frame) with the colour image's pinhole ``fx``…``cy`` in pixels (``fy`` default ``fx``, centre default the
     image's); ``resolution`` (width, height); the lens in metres; the bracket's ``f_numbers`` (the largest the
     AIF) at ``iso``, ``base_exposure_s`` at the largest; the RealSense at ``realsense_at`` (metres, DSLR axes)
-    rotated by ``realsense_rotation_deg`` (a rotation vector), or in the DSLR's own view, or left out."""
+    rotated by ``realsense_rotation_deg`` (a rotation vector), or in the DSLR's own view, or left out; ``body``
+    what the simulated DSLR does beyond the ideal."""
 
     focal_length_m: float
     focus_m: float
@@ -116,6 +120,7 @@ class SimulateRequest:
     realsense_rotation_deg: Sequence[float] = (1.0, -1.5, 0.5)
     realsense_in_dslr_view: bool = False
     seed: int = 0
+    body: BodyModel = field(default_factory=BodyModel.ideal)
 
 
 def simulated_rig_for_request(
@@ -146,5 +151,6 @@ def simulated_rig_for_request(
     camera, depth, settings = simulated_rig_for_scene(
         scene, sim.focal_length_m, sim.focus_m, bracket, realsense=sim.realsense, realsense_pose=pose,
         realsense_in_dslr_view=sim.realsense_in_dslr_view, seed=sim.seed, pixel_pitch_m=sim.pixel_pitch_m,
+        body=sim.body,
     )  # fmt: skip
     return camera, depth, settings, notes

@@ -1,0 +1,216 @@
+"""What a real camera body does to a bracket that the ideal simulated one does not, each effect on its own.
+
+- **Real stops.** Bodies mark stops rounded: "f/22" is 2^4.5 = 22.63, "1/30 s" is 1/32. The body exposes (and
+  defocuses) at the real stop, 2^(k/6) f-numbers and 2^(−k/3) seconds, while EXIF's FNumber and ExposureTime carry
+  the marked values and the APEX ApertureValue / ShutterSpeedValue the real ones, as bodies write them.
+- **Jitter.** The shutter and the diaphragm repeat only to a few %: each shot's exposure time and aperture area are
+  drawn around the real values (a seeded Gaussian, relative σ).
+- **Vignetting.** The relative illumination falls toward the corners: the natural cos⁴ falloff, the same in every
+  frame, times a mechanical vignetting that only wide apertures have (corners about 0.85 from f/11 on, 0.8 at f/8,
+  0.6 at f/4, relative to the centre).
+- **Motion.** Mirror and shutter vibration, a tripod settling: each frame is moved by a seeded random similarity
+  (a shift and a roll about the image centre) before it reaches the sensor, resampled exactly for a band-limited
+  image (Fourier shifts, the roll as three shears).
+
+:meth:`BodyModel.ideal` has none of these (frames that agree in everything but the aperture); :meth:`BodyModel.dslr`
+has all of them at a DSLR's typical size. What the body applied to each shot is a :class:`ShotTruth`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from defocus_common import validate
+from defocus_common.errors import InputError
+
+BODY_TRUTH_FILE = "simulated_body.json"
+"""Beside a simulated scene (``capture-agent simulate``, a body that is not ideal): the body and what it did to each
+shot (:meth:`ShotTruth.to_json`), in the order of the shots; not part of the scene (it is never uploaded)."""
+NATURAL_CORNER = 0.85
+"""Relative illumination of a corner from the natural cos⁴ falloff alone (a 50 mm lens on a full-frame body)."""
+MECHANICAL_PER_STOP = 0.042
+"""The mechanical vignetting's corner loss is this times ((N_0/N)² − 1) for f-numbers N below N_0 = f/11.31."""
+MECHANICAL_FROM_F = 2**3.5
+"""Wider than this real f-number (f/11.31) the diaphragm's edge starts to cut the corners' light cone."""
+MECHANICAL_LIMIT = 0.9
+"""The mechanical corner loss never exceeds this (a corner keeps a tenth of its light at the widest stops)."""
+
+
+def real_f_number(marked: float) -> float:
+    """The real f-number of a marked one: the nearest sixth stop, 2^(k/6) (f/22 → 22.63, f/5.6 → 5.657)."""
+    marked = validate.positive_finite("f_number", marked)
+    return 2.0 ** (round(6.0 * math.log2(marked)) / 6.0)
+
+
+def real_exposure_s(marked: float) -> float:
+    """The real exposure time of a marked one: the nearest third stop, 2^(−k/3) s (1/30 → 1/32, 1/6 → 1/6.35)."""
+    marked = validate.positive_finite("exposure_s", marked)
+    return 2.0 ** (-round(-3.0 * math.log2(marked)) / 3.0)
+
+
+@dataclass(frozen=True)
+class ShotTruth:
+    """What the body did to one shot: the f-number its optics had (its aperture's real diameter), the exposure
+    time and f-number its exposure had, the relative illumination of its corners, and how it was moved (shift in
+    working pixels, x right and y down; roll in degrees, counter-clockwise as seen in the image)."""
+
+    marked_f_number: float
+    marked_exposure_s: float
+    f_number: float
+    exposure_s: float
+    corner_illumination: float
+    shift_px: tuple[float, float]
+    rotation_deg: float
+
+    @property
+    def energy_error(self) -> float:
+        """The light this shot got over what its marked t/N² promises: 1 on an ideal body."""
+        return (self.exposure_s / self.f_number**2) / (self.marked_exposure_s / self.marked_f_number**2)
+
+    def to_json(self) -> dict[str, Any]:
+        return {**asdict(self), "shift_px": list(self.shift_px), "energy_error": self.energy_error}
+
+
+@dataclass(frozen=True)
+class BodyModel:
+    """The body's impairments. Each can be turned on alone (the sweep in a benchmark does so).
+
+    Attributes:
+        real_stops: expose and defocus at the real stop while EXIF's FNumber and ExposureTime carry the marked one.
+        exposure_jitter: relative σ of each shot's exposure time (the shutter's repeatability).
+        aperture_jitter: relative σ of each shot's aperture area (the diaphragm's repeatability).
+        vignetting: the natural and, at wide apertures, the mechanical falloff toward the corners.
+        motion_px: σ of each frame's shift along each axis, in working pixels.
+        motion_deg: σ of each frame's roll, degrees.
+    """
+
+    real_stops: bool = False
+    exposure_jitter: float = 0.0
+    aperture_jitter: float = 0.0
+    vignetting: bool = False
+    motion_px: float = 0.0
+    motion_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        validate.boolean(self.real_stops, "body.real_stops")
+        validate.boolean(self.vignetting, "body.vignetting")
+        validate.number(self.exposure_jitter, "body.exposure_jitter", minimum=0.0, maximum=0.2)
+        validate.number(self.aperture_jitter, "body.aperture_jitter", minimum=0.0, maximum=0.2)
+        validate.number(self.motion_px, "body.motion_px", minimum=0.0, maximum=20.0, unit="px")
+        validate.number(self.motion_deg, "body.motion_deg", minimum=0.0, maximum=2.0, unit="°")
+
+    @classmethod
+    def ideal(cls) -> BodyModel:
+        """Frames that agree in everything but the aperture: the body today's exact tests need."""
+        return cls()
+
+    @classmethod
+    def dslr(cls) -> BodyModel:
+        """A DSLR's typical impairments: real stops, ±1.5 % exposure and ±3 % aperture area, vignetting, motion
+        of σ 0.5 px and 0.03° a frame."""
+        return cls(real_stops=True, exposure_jitter=0.015, aperture_jitter=0.03, vignetting=True, motion_px=0.5,
+                   motion_deg=0.03)  # fmt: skip
+
+    @property
+    def is_ideal(self) -> bool:
+        return self == BodyModel()
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def shot(self, f_number: float, exposure_s: float, rng: np.random.Generator) -> ShotTruth:
+        """What this body does to one shot at the marked ``f_number`` and ``exposure_s`` (draws from ``rng`` only
+        for the impairments that are on, so that an ideal body draws nothing)."""
+        n = real_f_number(f_number) if self.real_stops else f_number
+        t = real_exposure_s(exposure_s) if self.real_stops else exposure_s
+        if self.exposure_jitter > 0:
+            t *= max(1.0 + self.exposure_jitter * rng.standard_normal(), 0.5)
+        if self.aperture_jitter > 0:  # the aperture's area: N ∝ 1/diameter = 1/sqrt(area)
+            n /= math.sqrt(max(1.0 + self.aperture_jitter * rng.standard_normal(), 0.5))
+        shift = (0.0, 0.0)
+        if self.motion_px > 0:
+            shift = (float(self.motion_px * rng.standard_normal()), float(self.motion_px * rng.standard_normal()))
+        roll = float(self.motion_deg * rng.standard_normal()) if self.motion_deg > 0 else 0.0
+        corner = corner_illumination(n) if self.vignetting else 1.0
+        return ShotTruth(f_number, exposure_s, n, t, corner, shift, roll)
+
+    def apply(self, image: np.ndarray, truth: ShotTruth) -> np.ndarray:
+        """The optical image [H, W, C] (working pixels) as this shot's sensor receives it: moved with the camera,
+        then vignetted (the falloff is the lens's, fixed on the sensor)."""
+        out = np.asarray(image, dtype=np.float64)
+        if truth.shift_px != (0.0, 0.0) or truth.rotation_deg != 0.0:
+            out = move_image(out, truth.shift_px, truth.rotation_deg)
+        if self.vignetting:
+            out = out * relative_illumination(out.shape[:2], truth.f_number)[..., None]
+        return out.astype(np.float32)
+
+
+def corner_illumination(f_number: float) -> float:
+    """Relative illumination of the image's corners at the real ``f_number`` (the centre's is 1)."""
+    return NATURAL_CORNER * (1.0 - _mechanical_loss(f_number))
+
+
+def _mechanical_loss(f_number: float) -> float:
+    wider = max((MECHANICAL_FROM_F / f_number) ** 2 - 1.0, 0.0)
+    return min(MECHANICAL_PER_STOP * wider, MECHANICAL_LIMIT)
+
+
+def relative_illumination(shape: tuple[int, int], f_number: float) -> np.ndarray:
+    """[H, W]: the illumination relative to the centre at the real ``f_number``: cos⁴ of the field angle (the corner's
+    NATURAL_CORNER), times 1 − loss·ρ⁴ for the mechanical vignetting, ρ the distance from the centre over the
+    corner's."""
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w].astype(np.float64)
+    rho = np.hypot(x - (w - 1) / 2.0, y - (h - 1) / 2.0) / math.hypot((w - 1) / 2.0, (h - 1) / 2.0)
+    tan_corner = math.sqrt(NATURAL_CORNER**-0.5 - 1.0)  # cos⁴θ_c = NATURAL_CORNER
+    natural = np.cos(np.arctan(rho * tan_corner)) ** 4
+    return natural * (1.0 - _mechanical_loss(f_number) * rho**4)
+
+
+def move_image(image: np.ndarray, shift_px: tuple[float, float], rotation_deg: float) -> np.ndarray:
+    """``image`` [H, W, C] rolled by ``rotation_deg`` (counter-clockwise as seen, about the centre) and then shifted
+    by ``shift_px`` (x, y), exact for a band-limited image: the roll as three shears (Paeth), each shear and the
+    shift as Fourier phase ramps along one axis. The borders are mirrored for the resampling and cropped after."""
+    image = np.asarray(image, dtype=np.float64)
+    if image.ndim != 3:
+        raise InputError(f"image must have shape [H, W, C], got {list(image.shape)}")
+    h, w = image.shape[:2]
+    pad = math.ceil(abs(math.radians(rotation_deg)) * max(h, w) + max(map(abs, shift_px))) + 8
+    out = np.pad(image, ((pad, pad), (pad, pad), (0, 0)), mode="reflect")
+    theta = math.radians(rotation_deg)
+    if theta != 0.0:
+        # image y points down, so a counter-clockwise roll as seen is clockwise in (x, y): R = [[c, s], [−s, c]]
+        shear = math.tan(theta / 2.0)
+        out = _shear(out, axis=1, factor=shear)  # x += shear·y
+        out = _shear(out, axis=0, factor=-math.sin(theta))  # y −= sin θ·x
+        out = _shear(out, axis=1, factor=shear)
+    dx, dy = shift_px
+    if dx != 0.0:
+        out = _shift_along(out, axis=1, amounts=np.full(out.shape[0], dx))
+    if dy != 0.0:
+        out = _shift_along(out, axis=0, amounts=np.full(out.shape[1], dy))
+    return out[pad : pad + h, pad : pad + w]
+
+
+def _shear(image: np.ndarray, axis: int, factor: float) -> np.ndarray:
+    """Each line along ``axis`` shifted by ``factor`` times its centred coordinate across it."""
+    across = image.shape[1 - axis]
+    coordinate = np.arange(across, dtype=np.float64) - (across - 1) / 2.0
+    return _shift_along(image, axis, factor * coordinate)
+
+
+def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> np.ndarray:
+    """Each line along ``axis`` moved by its own amount (px, toward higher indices), by a Fourier phase ramp."""
+    n = image.shape[axis]
+    frequency = np.fft.rfftfreq(n)  # cycles per pixel
+    spectrum = np.fft.rfft(image, axis=axis)
+    ramp = np.exp(-2j * np.pi * np.multiply.outer(amounts, frequency))  # [lines, frequencies]
+    if axis == 1:
+        spectrum *= ramp[:, :, None]
+    else:
+        spectrum *= ramp.T[:, :, None]
+    return np.fft.irfft(spectrum, n=n, axis=axis)
