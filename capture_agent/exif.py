@@ -46,6 +46,12 @@ class ShotExif:
     implausible: dict[str, str] = field(default_factory=dict)
     """Values the file records outside :data:`PLAUSIBLE` (read as None): key → the message refusing it,
     raised where no other source gives the value."""
+    apex_f_number: float | None = None
+    """The real stop's f-number, 2^(Av/2) from APEX ApertureValue, where the file records one within a sixth of a stop
+    of its FNumber (bodies mark stops rounded: FNumber 22 is the real 2^4.5 = 22.63)."""
+    apex_exposure_s: float | None = None
+    """The real stop's exposure time, 2^(−Tv) from APEX ShutterSpeedValue, where within a sixth of a stop of its
+    ExposureTime (1/30 is the real 1/32)."""
 
 
 PLAUSIBLE = {
@@ -107,6 +113,27 @@ def _number(tags: dict, name: str, where: str) -> float | None:
     except (IndexError, ValueError, TypeError):
         raise RawFileError(f"{where}: EXIF {name} is not a number ({tag.printable!r})") from None
     return number if math.isfinite(number) and number > 0 else None
+
+
+APEX_TOLERANCE_STOPS = 1.0 / 6.0
+"""An APEX value further than this from the marked one (in stops) is not its real stop: it is left unused."""
+
+
+def _apex(tags: dict, name: str, marked: float | None, to_value, stops_per_doubling: float) -> float | None:
+    """The value an APEX tag (``name``) gives through ``to_value``, where it is there, not 0 (unknown), finite and
+    within APEX_TOLERANCE_STOPS of ``marked``; ``stops_per_doubling``: 2 for an f-number, 1 for a time."""
+    tag = _tag(tags, name)
+    if tag is None or marked is None:
+        return None
+    try:
+        value = tag.values[0] if isinstance(tag.values, (list, tuple)) else tag.values
+        apex = float(value.num) / float(value.den) if hasattr(value, "den") else float(value)
+    except (ZeroDivisionError, IndexError, ValueError, TypeError):
+        return None  # an APEX value is a refinement: one that cannot be read is left out, not refused
+    if apex == 0.0 or not math.isfinite(apex) or abs(apex) > 64:
+        return None
+    real = to_value(apex)
+    return real if abs(math.log2(real / marked)) * stops_per_doubling <= APEX_TOLERANCE_STOPS + 1e-9 else None
 
 
 def _canon_focus_distance_m(tags: dict) -> float | None:
@@ -211,4 +238,6 @@ def read_exif(data: bytes, *, name: str = "RAW file", libraw: LibRawReading | No
         pixel_pitch_m=_focal_plane_pitch_m(tags, name),
         sources=sources,
         implausible=refused,
+        apex_f_number=_apex(tags, "ApertureValue", f_number, lambda av: 2.0 ** (av / 2.0), 2.0),
+        apex_exposure_s=_apex(tags, "ShutterSpeedValue", exposure, lambda tv: 2.0**-tv, 1.0),
     )

@@ -178,6 +178,18 @@ def settle_exposure(exif: ShotExif, stated: Stated, where: str, warnings: list[s
     return values
 
 
+def energy_stop(exif: ShotExif, exposure: dict[str, Any]) -> dict[str, Any]:
+    """The f-number and exposure time the frame's energy is normalised with, and ``source``: the real stop where the
+    file's APEX values give it for the values it records (``"apex"``), else the settled ones (``"marked"``: the file's
+    rounded FNumber and ExposureTime, or what a user gave instead)."""
+    from_file = {exposure["sources"].get(key) for key in ("f_number", "exposure_s")} <= {"exif", "libraw"}
+    f_number = exif.apex_f_number if from_file and exposure["f_number"] == exif.f_number else None
+    exposure_s = exif.apex_exposure_s if from_file and exposure["exposure_s"] == exif.exposure_s else None
+    if f_number is None or exposure_s is None:
+        return {"f_number": exposure["f_number"], "exposure_s": exposure["exposure_s"], "source": "marked"}
+    return {"f_number": f_number, "exposure_s": exposure_s, "source": "apex"}
+
+
 def _same_shoot(header: RawHeader, aif: Frame, where: str) -> None:
     first, exif = aif.exif, header.exif
     if exif.camera and first.camera and exif.camera != first.camera:
@@ -218,11 +230,13 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
     linear = taken.decode(white_balance, working_resolution)
     check_frame_values(linear.rgb, f"frame {where}")
     f_number, exposure_s = exposure["f_number"], exposure["exposure_s"]
+    stop = energy_stop(header.exif, exposure)
     if aif is None:
         rgb, factor = linear.rgb, 1.0
     else:
-        rgb = energy_normalise(linear.rgb, exposure_s, f_number, aif.exposure_s, aif.f_number)
-        factor = energy_factor(exposure_s, f_number, aif.exposure_s, aif.f_number)
+        first = aif.record["energy_stop"]
+        rgb = energy_normalise(linear.rgb, stop["exposure_s"], stop["f_number"], first["exposure_s"], first["f_number"])
+        factor = energy_factor(stop["exposure_s"], stop["f_number"], first["exposure_s"], first["f_number"])
     saturated = float(linear.saturated.mean())
     level = float(np.percentile(linear.rgb[::2, ::2], 99))
     flags = []
@@ -243,6 +257,7 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
                                   "iso": taken.stated.iso},
         "exif": asdict(header.exif),
         "exposure_sources": exposure["sources"],
+        "energy_stop": stop,
         "saturated_fraction": saturated,
         "level_p99": level,
         "flags": flags,

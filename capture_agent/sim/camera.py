@@ -63,7 +63,7 @@ class SimulatedCamera:
         pixel_pitch_m: pixel pitch at the working resolution (default f / fx, the pinhole's).
         seed: noise seed (and, drawn apart from the noise, the body's impairments).
         body: what the body does beyond the ideal (:class:`~capture_agent.sim.body.BodyModel`); what it did to each
-            capture is in :attr:`truths`, in the order of the captures.
+            DNG it wrote is in :attr:`truths`, in order.
     """
 
     def __init__(
@@ -93,7 +93,7 @@ class SimulatedCamera:
         self.body = BodyModel.ideal() if body is None else body
         self._body_rng = np.random.default_rng([seed, 1])  # apart from the noise: an ideal body's noise is unchanged
         self.truths: list[ShotTruth] = []
-        """What the body did to each capture, in order (none on an ideal body)."""
+        """What the body did to each DNG written, in order (none on an ideal body)."""
         self._renders: dict[float, np.ndarray] = {}
         self._lock = threading.Lock()
         self._exposure = Exposure(8.0, 1.0 / 60.0, 100.0)
@@ -137,11 +137,8 @@ class SimulatedCamera:
             return self._renders[f_number]
 
     def dng(self, exposure: Exposure) -> bytes:
-        """The DNG file this camera writes for ``exposure`` (noise drawn anew each call)."""
-        return self._shoot(exposure)[0]
-
-    def _shoot(self, exposure: Exposure) -> tuple[bytes, ShotTruth | None]:
-        """The DNG for ``exposure`` and, on a body that is not ideal, what the body did to it."""
+        """The DNG file this camera writes for ``exposure`` (noise drawn anew each call); on a body that is not
+        ideal, what the body did to it is appended to :attr:`truths`."""
         iso = exposure.iso or ISOS[0]
         truth, exif_stop = None, {}
         if self.body.is_ideal:
@@ -172,19 +169,18 @@ class SimulatedCamera:
             as_shot_neutral=self.sensor.as_shot_neutral(),
             exif=exif,
         )
-        return data, truth
+        if truth is not None:
+            self.truths.append(truth)
+        return data
 
     def capture(self) -> Shot:
         start = time.monotonic()
-        data, truth = self._shoot(self._exposure)
+        data = self.dng(self._exposure)
         self._count += 1
-        filename = f"SIM_{self._count:04d}.DNG"
-        if truth is not None:
-            self.truths.append(truth)
         remaining = self._exposure.exposure_s + self.latency_s - (time.monotonic() - start)
         if self.latency_s > 0 and remaining > 0:
             time.sleep(remaining)
-        return Shot(data=data, filename=filename, reported=self._exposure)
+        return Shot(data=data, filename=f"SIM_{self._count:04d}.DNG", reported=self._exposure)
 
     def close(self) -> None:
         return None

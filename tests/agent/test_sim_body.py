@@ -160,3 +160,50 @@ def test_simulate_with_the_dslr_body_keeps_what_it_did_beside_the_scene(tmp_path
     assert main([*base, "--body", "dslr", "--motion-px", "50", "-o", str(tmp_path / "bad")]) == 2
     assert "body.motion_px must be a number in [0, 20] px, got 50.0" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+
+
+def test_the_import_normalises_energy_at_the_real_stop_where_the_files_apex_values_give_it(tmp_path):
+    from capture_agent.capture import capture_into
+    from capture_agent.rig import BracketConfig
+    from capture_agent.sim.rig import simulated_rig_for_scene
+    from defocus_common.scene import read_scene
+
+    bracket = BracketConfig(100.0, (22.0, 5.6), 22.0, 0.25, None)  # 1/4 s at f/22 (real 22.63), 1/60 at f/5.6
+    means = {}
+    for name, body in (("ideal", BodyModel.ideal()), ("real", BodyModel(real_stops=True))):
+        camera, _, settings = simulated_rig_for_scene(flat_scene(24, 32), 0.05, 0.8, bracket, realsense=False,
+                                                      body=body)  # fmt: skip
+        capture_into(tmp_path / name, camera, None, settings, name, name)
+        scene = read_scene(tmp_path / name)
+        records = scene.info.extra["capture"]["frames"]
+        assert [r["energy_stop"]["source"] for r in records] == (["marked"] * 2 if name == "ideal" else ["apex"] * 2)
+        means[name] = [scene.image(f)[6:-6, 6:-6].mean() for f in (scene.info.aif, scene.info.blurred[0])]
+        if name == "real":
+            first, second = (r["energy_stop"] for r in records)
+            assert first["f_number"] == pytest.approx(2**4.5, rel=1e-3) and second["f_number"] == pytest.approx(
+                2**2.5, rel=1e-3)  # fmt: skip
+            assert second["exposure_s"] == pytest.approx(real_exposure_s(records[1]["exif"]["exposure_s"]), rel=1e-3)
+            expected = (first["exposure_s"] / second["exposure_s"]) * (second["f_number"] / first["f_number"]) ** 2
+            assert scene.info.blurred[0].energy_factor == pytest.approx(expected, rel=1e-9)
+    for aif, blurred in means.values():  # the frames agree in energy after the normalisation, on either body
+        assert blurred == pytest.approx(aif, rel=0.01)
+
+
+@pytest.mark.parametrize(
+    ("exif", "f_number", "exposure_s"),
+    [
+        ({"f_number": 22.0, "exposure_s": 1 / 30, "aperture_value": 9.0, "shutter_speed_value": 5.0}, 2**4.5, 1 / 32),
+        ({"f_number": 2.0, "exposure_s": 2.0, "aperture_value": 2.0, "shutter_speed_value": -1.0}, 2.0, 2.0),
+        ({"f_number": 8.0, "exposure_s": 1 / 30, "aperture_value": 7.0, "shutter_speed_value": 3.0}, None, None),
+        ({"f_number": 8.0, "exposure_s": 1 / 30}, None, None),
+    ],
+    ids=["real stops", "a long exposure (Tv < 0)", "a sixth of a stop or more away: not its real stop", "none"],
+)
+def test_apex_values_give_the_real_stop_only_near_the_marked_one(exif, f_number, exposure_s):
+    from capture_agent.exif import read_exif
+    from tests.support.agent_helpers import dng_bytes
+
+    read = read_exif(dng_bytes(np.zeros((4, 4), np.uint16), **exif))
+    assert read.f_number == exif["f_number"] and read.exposure_s == pytest.approx(exif["exposure_s"], rel=1e-4)
+    assert read.apex_f_number == (None if f_number is None else pytest.approx(f_number, rel=1e-3))
+    assert read.apex_exposure_s == (None if exposure_s is None else pytest.approx(exposure_s, rel=1e-3))
