@@ -100,14 +100,20 @@ def _tag(tags: dict, name: str):
     return None
 
 
+def _tag_float(tag) -> float:
+    """A tag's first value as a float (a rational divided out); ZeroDivisionError for 0/0, IndexError, ValueError or
+    TypeError for what is not a number."""
+    value = tag.values[0] if isinstance(tag.values, (list, tuple)) else tag.values
+    return float(value.num) / float(value.den) if hasattr(value, "den") else float(value)
+
+
 def _number(tags: dict, name: str, where: str) -> float | None:
     """The tag's value if it is a finite number > 0; None if missing or 0 (unknown); raises if not a number."""
     tag = _tag(tags, name)
     if tag is None:
         return None
     try:
-        value = tag.values[0] if isinstance(tag.values, (list, tuple)) else tag.values
-        number = float(value.num) / float(value.den) if hasattr(value, "den") else float(value)
+        number = _tag_float(tag)
     except ZeroDivisionError:
         return None  # 0/0: the body did not know
     except (IndexError, ValueError, TypeError):
@@ -126,8 +132,7 @@ def _apex(tags: dict, name: str, marked: float | None, to_value, stops_per_doubl
     if tag is None or marked is None:
         return None
     try:
-        value = tag.values[0] if isinstance(tag.values, (list, tuple)) else tag.values
-        apex = float(value.num) / float(value.den) if hasattr(value, "den") else float(value)
+        apex = _tag_float(tag)
     except (ZeroDivisionError, IndexError, ValueError, TypeError):
         return None  # an APEX value is a refinement: one that cannot be read is left out, not refused
     if apex == 0.0 or not math.isfinite(apex) or abs(apex) > 64:

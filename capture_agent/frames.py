@@ -182,12 +182,11 @@ def energy_stop(exif: ShotExif, exposure: dict[str, Any]) -> dict[str, Any]:
     """The f-number and exposure time the frame's energy is normalised with, and ``source``: the real stop where the
     file's APEX values give it for the values it records (``"apex"``), else the settled ones (``"marked"``: the file's
     rounded FNumber and ExposureTime, or what a user gave instead)."""
+    # settled from the file (its EXIF or LibRaw's reading), the values are the ones the APEX values were checked against
     from_file = {exposure["sources"].get(key) for key in ("f_number", "exposure_s")} <= {"exif", "libraw"}
-    f_number = exif.apex_f_number if from_file and exposure["f_number"] == exif.f_number else None
-    exposure_s = exif.apex_exposure_s if from_file and exposure["exposure_s"] == exif.exposure_s else None
-    if f_number is None or exposure_s is None:
+    if not from_file or exif.apex_f_number is None or exif.apex_exposure_s is None:
         return {"f_number": exposure["f_number"], "exposure_s": exposure["exposure_s"], "source": "marked"}
-    return {"f_number": f_number, "exposure_s": exposure_s, "source": "apex"}
+    return {"f_number": exif.apex_f_number, "exposure_s": exif.apex_exposure_s, "source": "apex"}
 
 
 def _same_shoot(header: RawHeader, aif: Frame, where: str) -> None:
