@@ -29,6 +29,7 @@ import numpy as np
 
 from capture_agent.capture import capture_into
 from capture_agent.rig import BracketConfig
+from capture_agent.sim.body import BodyModel
 from capture_agent.sim.realsense import RealSensePose, default_pose
 from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import SimScene, load_rgbd, make_sim_scene, sample_sim_scene
@@ -54,13 +55,21 @@ def frames() -> dict[str, SimScene]:
     return out
 
 
-def capture(scene: SimScene, out: Path, pitch_m: float | None, f_numbers: tuple[float, ...] = (22.0, 8.0, 4.0)) -> Path:
+def capture(
+    scene: SimScene,
+    out: Path,
+    pitch_m: float | None,
+    f_numbers: tuple[float, ...] = (22.0, 8.0, 4.0),
+    body: BodyModel | None = None,
+) -> Path:
+    """``scene`` captured into ``out`` as `capture-agent simulate` does (``body``: the simulated body, default
+    the ideal one)."""
     bracket = BracketConfig(100.0, f_numbers, 22.0, 0.25, None)
     base = default_pose(scene)
     pose = RealSensePose.mounted((0.03, -0.07, 0.0), (1.0, -1.5, 0.5), base.intrinsics)
     camera, depth, settings = simulated_rig_for_scene(
         scene, 0.05, 0.8, bracket, realsense=True, realsense_pose=pose, realsense_in_dslr_view=True, seed=0,
-        pixel_pitch_m=pitch_m,
+        pixel_pitch_m=pitch_m, body=body,
     )  # fmt: skip
     capture_into(out, camera, depth, settings, out.name, out.name)
     return out

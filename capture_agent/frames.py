@@ -310,8 +310,10 @@ def assemble_scene(
     if not focus > focal:
         raise RawFileError(f"focus distance {focus:g} m must exceed the focal length {focal:g} m")
     infos = tuple(
-        FrameInfo(f.record["file"], f.f_number, f.exposure_s, f.iso, f.taken.role, f.energy_factor) for f in frames
-    )
+        FrameInfo(f.record["file"], f.f_number, f.exposure_s, f.iso, f.taken.role, f.energy_factor,
+                  f.record["energy_stop"]["f_number"] if f.record["energy_stop"]["source"] == "apex" else None)
+        for f in frames
+    )  # fmt: skip
     h, w = aif.rgb.shape[:2]
     capture: dict[str, Any] = {
         "agent": f"defocus-rig capture-agent {__version__}",

@@ -46,7 +46,9 @@ class ResultSummary:
 
     ``alpha_m``/``beta_m`` are the affine depth scale and shift in metres (None without a prior that has
     them); ``metrics`` is metrics.json's content (None when the scene could not be scored); ``timings`` are
-    seconds by stage; ``notes`` say, in words, how the depth was reached.
+    seconds by stage; ``notes`` say, in words, how the depth was reached; ``warnings`` what may be wrong with the
+    frames; ``self_calibration`` each blurred frame's measured gain, vignetting and pose (solve.json's documents,
+    :func:`calibration_line`).
     """
 
     iterations_run: int
@@ -56,6 +58,8 @@ class ResultSummary:
     notes: tuple[str, ...] = ()
     timings: dict[str, float] = field(default_factory=dict)
     metrics: dict[str, Any] | None = None
+    warnings: tuple[str, ...] = ()
+    self_calibration: tuple[dict[str, Any], ...] = ()
 
     @classmethod
     def from_folder(cls, folder: Path) -> ResultSummary:
@@ -66,13 +70,15 @@ class ResultSummary:
         return cls(
             iterations_run=solve["iterations_run"], final_loss=solve["final_loss"], alpha_m=solve["alpha"],
             beta_m=solve["beta"], notes=tuple(solve.get("notes", ())), timings=solve["timings"], metrics=metrics,
+            warnings=tuple(solve.get("warnings", ())), self_calibration=tuple(solve.get("self_calibration", ())),
         )  # fmt: skip
 
     def to_json(self) -> dict[str, Any]:
         """The CLIs' ``--json`` fields."""
         return {"iterations_run": self.iterations_run, "final_loss": self.final_loss, "alpha_m": self.alpha_m,
                 "beta_m": self.beta_m, "metrics": self.metrics, "notes": list(self.notes),
-                "timings": self.timings}  # fmt: skip
+                "timings": self.timings, "warnings": list(self.warnings),
+                "self_calibration": list(self.self_calibration)}  # fmt: skip
 
     def steps_words(self) -> str:
         """``N iterations, final loss …`` (``the cost volume, no iterations`` for an unrefined weight-free solve)."""
@@ -83,6 +89,8 @@ class ResultSummary:
         """The summary for a page, a line each: steps and loss, the scale, the scores beside the baselines
         (:func:`score_lines`) with their warnings, or that it was not scored, then the notes."""
         lines = [self.steps_words(), *([self.scale_words()] if self.alpha_m is not None else [])]
+        lines += [calibration_line(doc) for doc in self.self_calibration]
+        lines += [f"warning: {w}" for w in self.warnings]
         if self.metrics is None:
             lines.append("no metrics (the scene could not be scored)")
         else:
@@ -93,6 +101,22 @@ class ResultSummary:
     def scale_words(self) -> str:
         """``alpha … m, beta … m``, or empty without a scale."""
         return "" if self.alpha_m is None else f"alpha {self.alpha_m:.4f} m, beta {self.beta_m:.4f} m"
+
+
+def calibration_line(doc: dict[str, Any]) -> str:
+    """One blurred frame's self-calibration in words, from its solve.json document: the gain per channel and how
+    far it is from the metadata's, the corners' illumination relative to the AIF's, the shift, roll and scale."""
+    where = f"self-calibration f/{doc['f_number']:g}"
+    if not doc["registered"]:
+        return f"{where}: left out ({doc['reason']})"
+    gains = "/".join(f"{g:.3f}" for g in doc["gain"])
+    off = 100.0 * (sum(doc["gain"]) / len(doc["gain"]) - 1.0)
+    dx, dy = doc["shift_px"]
+    kept = [k for k, v in (doc.get("applied") or {}).items() if v is False]
+    within = f"; left as it was, within the fit's precision: {', '.join(kept)}" if kept else ""
+    return (f"{where}: gain R/G/B {gains} ({off:+.1f} % from the metadata), corners {doc['corner_illumination']:.3f} "
+            f"of the AIF's, shift ({dx:+.2f}, {dy:+.2f}) px, roll {doc['rotation_deg']:+.3f}°, "
+            f"scale {doc['scale']:.5f}{within}")  # fmt: skip
 
 
 def _scores(doc: dict[str, Any]) -> str:
@@ -119,11 +143,16 @@ def print_scores(metrics: dict[str, Any]) -> None:
 
 
 def print_summary(summary: ResultSummary) -> None:
-    """The lines both CLIs end a solve with: the scale (stdout), each note (stderr), the scores."""
-    from defocus_common.cli.args import warn
+    """The lines both CLIs end a solve with: the scale and each frame's self-calibration (stdout), each warning and
+    note (stderr), the scores."""
+    from defocus_common.cli.args import terminal_safe, warn
 
     if summary.alpha_m is not None:
         print(summary.scale_words())
+    for doc in summary.self_calibration:
+        print(terminal_safe(calibration_line(doc)))
+    for warning in summary.warnings:
+        warn(warning)
     for note in summary.notes:
         warn(note, "note")
     if summary.metrics is not None:

@@ -10,9 +10,10 @@ Layout (schema 2; schema-1 scenes still read)::
 
 - ``schema`` (int, 2), ``id`` (a :class:`~defocus_common.ids.SceneId`), ``name`` (str), ``captured_at`` (ISO 8601)
 - ``lens``: ``focal_length_m``, ``focus_distance_m``, ``pixel_pitch_m`` (pitch at the stored resolution)
-- ``frames``: list of ``{file, f_number, exposure_s, iso, role, energy_factor}``; ``role`` is ``aif``
-  (exactly one, ``energy_factor`` 1) or ``blurred``; ``energy_factor`` is the factor already applied
-  to bring the frame to the AIF exposure, (t_aif / t) · (N² / N_aif²)
+- ``frames``: list of ``{file, f_number, exposure_s, iso, role, energy_factor, aperture_f_number}``; ``role`` is
+  ``aif`` (exactly one, ``energy_factor`` 1) or ``blurred``; ``energy_factor`` is the factor already applied
+  to bring the frame to the AIF exposure, (t_aif / t) · (N² / N_aif²); ``f_number`` is the marked stop,
+  ``aperture_f_number`` (optional) the real one the file records (APEX), which the lens model uses
 - ``realsense`` (optional): ``{file, intrinsics: {fx, fy, cx, cy}, depth_units: "m", view, distortion,
   depth_to_color}``; ``view`` is ``"aif"`` when the depth is already registered to the AIF frame (same
   H×W), ``"realsense"`` when it is in the RealSense's own camera and needs the rig calibration.
@@ -29,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import re
 from dataclasses import dataclass, field
@@ -80,12 +82,22 @@ class LensInfo:
 
 @dataclass(frozen=True)
 class FrameInfo:
+    """One frame of ``scene.json`` (the module docstring). ``f_number`` is the marked one (what EXIF's FNumber
+    says, and what ``--blurred`` names); ``aperture_f_number`` the aperture's real one where the file records it
+    (APEX ApertureValue: "f/22" is f/22.63), which the lens model uses."""
+
     file: str
     f_number: float
     exposure_s: float
     iso: float
     role: str
     energy_factor: float
+    aperture_f_number: float | None = None
+
+    @property
+    def optics_f_number(self) -> float:
+        """The f-number the lens model uses: the real one where known, else the marked one."""
+        return self.f_number if self.aperture_f_number is None else self.aperture_f_number
 
 
 @dataclass(frozen=True)
@@ -147,7 +159,7 @@ class SceneInfo:
             name=self.name,
             captured_at=self.captured_at,
             lens=vars(self.lens).copy(),
-            frames=[vars(f).copy() for f in self.frames],
+            frames=[{k: v for k, v in vars(f).items() if v is not None} for f in self.frames],
             realsense=None if self.realsense is None else json.loads(json.dumps(vars(self.realsense))),
             calibration=None if self.calibration is None else self.calibration.doc,
         )
@@ -184,6 +196,18 @@ def _require(doc: dict[str, Any], key: str, where: str) -> Any:
 def _number(value: Any, where: str, *, positive: bool = True) -> float:
     bound = {"minimum": 0.0, "open_min": True} if positive else {}
     return validate.number(value, f"scene.json: {where}", SceneError, **bound)
+
+
+def _aperture(item: dict[str, Any], where: str) -> float | None:
+    """A frame's ``aperture_f_number``: absent, or a positive number within a third of a stop of its f_number."""
+    if item.get("aperture_f_number") is None:
+        return None
+    real = _number(item["aperture_f_number"], where + "aperture_f_number")
+    marked = _number(_require(item, "f_number", where), where + "f_number")
+    if abs(math.log2(real / marked)) > 1.0 / 6.0:
+        raise SceneError(f"scene.json: {where}aperture_f_number must be within a third of a stop of f_number "
+                         f"(f/{marked:g}), got {real:g}")  # fmt: skip
+    return real
 
 
 def _string(value: Any, where: str) -> str:
@@ -282,6 +306,7 @@ def parse_scene_info(doc: Any) -> SceneInfo:
                 iso=_number(_require(item, "iso", where), where + "iso"),
                 role=role,
                 energy_factor=_number(_require(item, "energy_factor", where), where + "energy_factor"),
+                aperture_f_number=_aperture(item, where),
             )
         )
     aifs = [i for i, f in enumerate(frames) if f.role == "aif"]

@@ -20,6 +20,7 @@ SIDES = ("far", "near")
 AIF_BLUR = ("model", "ignore")
 AGGREGATIONS = ("box", "guided")
 INITS = ("dfd", "paper")
+ON_OFF = ("on", "off")
 
 
 EVAL_RANGE_M = (1e-3, math.inf)
@@ -145,6 +146,11 @@ class SolveOptions:
     init: str = option(
         "dfd", "marigold-lcm: start a, b from a fit to the cost volume's depth (dfd) or at 0 (paper)", choices=INITS
     )
+    self_calibrate: str = option(
+        "on", "measure each blurred frame's gain per channel, vignetting and position (shift, roll, scale) against "
+        "the AIF and undo them before the solve; off: trust the metadata's exposure and a still camera",
+        choices=ON_OFF,
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         for f in fields(self):

@@ -259,8 +259,9 @@ def request_from_json(doc: dict[str, Any], marigold: str | None = None) -> Solve
 def summary_to_proto(summary: ResultSummary) -> pb.ResultMetadata:
     message = pb.ResultMetadata(
         final_loss=summary.final_loss, iterations_run=summary.iterations_run,
-        timings_json=json.dumps(summary.timings), notes=summary.notes,
+        timings_json=json.dumps(summary.timings), notes=summary.notes, warnings=summary.warnings,
         metrics_json=json.dumps(summary.metrics) if summary.metrics is not None else "",
+        self_calibration_json=json.dumps(list(summary.self_calibration)) if summary.self_calibration else "",
     )  # fmt: skip
     if summary.alpha_m is not None:
         message.alpha, message.beta = summary.alpha_m, summary.beta_m
@@ -272,11 +273,35 @@ def summary_from_proto(message: pb.ResultMetadata) -> ResultSummary:
     try:
         metrics = json.loads(message.metrics_json) if message.metrics_json else None
         timings = json.loads(message.timings_json) if message.timings_json else {}
+        calibration = json.loads(message.self_calibration_json) if message.self_calibration_json else []
     except ValueError as error:
-        raise WireError(f"ResultMetadata: metrics_json/timings_json is not JSON ({error})") from None
+        raise WireError(f"ResultMetadata: a JSON field is not JSON ({error})") from None
+    if not isinstance(calibration, list) or not all(isinstance(d, dict) and _calibration_doc(d) for d in calibration):
+        raise WireError("ResultMetadata: self_calibration_json must be a list of frame calibrations")
     return ResultSummary(
         iterations_run=message.iterations_run, final_loss=message.final_loss,
         alpha_m=message.alpha if message.HasField("alpha") else None,
         beta_m=message.beta if message.HasField("beta") else None,
-        notes=tuple(message.notes), timings=timings, metrics=metrics,
+        notes=tuple(message.notes), timings=timings, metrics=metrics, warnings=tuple(message.warnings),
+        self_calibration=tuple(calibration),
+    )  # fmt: skip
+
+
+def _calibration_doc(doc: dict[str, Any]) -> bool:
+    """Whether ``doc`` has every field :func:`defocus_common.results.calibration_line` reads, each of its kind:
+    numbers, three gains, two shifts, a registered flag (and a reason where it is False)."""
+
+    def numbers(value: Any, count: int | None = None) -> bool:
+        values = value if isinstance(value, list) else [value]
+        return (count is None or len(values) == count) and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values
+        )
+
+    return (
+        all(numbers(doc.get(k)) for k in ("f_number", "corner_illumination", "rotation_deg", "scale"))
+        and isinstance(doc.get("gain"), list) and numbers(doc["gain"], 3)
+        and isinstance(doc.get("shift_px"), list) and numbers(doc["shift_px"], 2)
+        and isinstance(doc.get("registered"), bool) and (doc["registered"] or isinstance(doc.get("reason"), str))
+        and (doc.get("applied") is None or (isinstance(doc["applied"], dict)
+                                            and all(isinstance(v, bool) for v in doc["applied"].values())))
     )  # fmt: skip

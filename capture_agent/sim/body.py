@@ -10,7 +10,7 @@
   0.6 at f/4, relative to the centre).
 - **Motion.** Mirror and shutter vibration, a tripod settling: each frame is moved by a seeded random similarity
   (a shift and a roll about the image centre) before it reaches the sensor, resampled exactly for a band-limited
-  image (Fourier shifts, the roll as three shears).
+  image (:mod:`defocus_common.resample`).
 
 :meth:`BodyModel.ideal` has none of these (frames that agree in everything but the aperture); :meth:`BodyModel.dslr`
 has all of them at a DSLR's typical size. What the body applied to each shot is a :class:`ShotTruth`.
@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from defocus_common import validate
-from defocus_common.errors import InputError
+from defocus_common.resample import Similarity, sample
 
 BODY_TRUTH_FILE = "simulated_body.json"
 """Beside a simulated scene (``capture-agent simulate``, a body that is not ideal): the body and what it did to each
@@ -65,6 +65,11 @@ class ShotTruth:
     corner_illumination: float
     shift_px: tuple[float, float]
     rotation_deg: float
+
+    @property
+    def motion(self) -> Similarity:
+        """Where a point of the optical image lands on this shot's sensor."""
+        return Similarity(self.shift_px, self.rotation_deg)
 
     @property
     def energy_error(self) -> float:
@@ -142,8 +147,8 @@ class BodyModel:
         """The optical image [H, W, C] (working pixels) as this shot's sensor receives it: moved with the camera,
         then vignetted (the falloff is the lens's, fixed on the sensor)."""
         out = np.asarray(image, dtype=np.float64)
-        if truth.shift_px != (0.0, 0.0) or truth.rotation_deg != 0.0:
-            out = move_image(out, truth.shift_px, truth.rotation_deg)
+        if not truth.motion.is_identity:  # a point at x on the optical image lands at motion(x) on the sensor
+            out = sample(out, truth.motion.inverse())
         if self.vignetting:
             out = out * relative_illumination(out.shape[:2], truth.f_number)[..., None]
         return out.astype(np.float32)
@@ -169,48 +174,3 @@ def relative_illumination(shape: tuple[int, int], f_number: float) -> np.ndarray
     tan_corner = math.sqrt(NATURAL_CORNER**-0.5 - 1.0)  # cos⁴θ_c = NATURAL_CORNER
     natural = np.cos(np.arctan(rho * tan_corner)) ** 4
     return natural * (1.0 - _mechanical_loss(f_number) * rho**4)
-
-
-def move_image(image: np.ndarray, shift_px: tuple[float, float], rotation_deg: float) -> np.ndarray:
-    """``image`` [H, W, C] rolled by ``rotation_deg`` (counter-clockwise as seen, about the centre) and then shifted
-    by ``shift_px`` (x, y), exact for a band-limited image: the roll as three shears (Paeth), each shear and the
-    shift as Fourier phase ramps along one axis. The borders are mirrored for the resampling and cropped after."""
-    image = np.asarray(image, dtype=np.float64)
-    if image.ndim != 3:
-        raise InputError(f"image must have shape [H, W, C], got {list(image.shape)}")
-    h, w = image.shape[:2]
-    pad = math.ceil(abs(math.radians(rotation_deg)) * max(h, w) + max(map(abs, shift_px))) + 8
-    out = np.pad(image, ((pad, pad), (pad, pad), (0, 0)), mode="reflect")
-    theta = math.radians(rotation_deg)
-    if theta != 0.0:
-        # image y points down, so a counter-clockwise roll as seen is clockwise in (x, y): R = [[c, s], [−s, c]]
-        shear = math.tan(theta / 2.0)
-        out = _shear(out, axis=1, factor=shear)  # x += shear·y
-        out = _shear(out, axis=0, factor=-math.sin(theta))  # y −= sin θ·x
-        out = _shear(out, axis=1, factor=shear)
-    dx, dy = shift_px
-    if dx != 0.0:
-        out = _shift_along(out, axis=1, amounts=np.full(out.shape[0], dx))
-    if dy != 0.0:
-        out = _shift_along(out, axis=0, amounts=np.full(out.shape[1], dy))
-    return out[pad : pad + h, pad : pad + w]
-
-
-def _shear(image: np.ndarray, axis: int, factor: float) -> np.ndarray:
-    """Each line along ``axis`` shifted by ``factor`` times its centred coordinate across it."""
-    across = image.shape[1 - axis]
-    coordinate = np.arange(across, dtype=np.float64) - (across - 1) / 2.0
-    return _shift_along(image, axis, factor * coordinate)
-
-
-def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> np.ndarray:
-    """Each line along ``axis`` moved by its own amount (px, toward higher indices), by a Fourier phase ramp."""
-    n = image.shape[axis]
-    frequency = np.fft.rfftfreq(n)  # cycles per pixel
-    spectrum = np.fft.rfft(image, axis=axis)
-    ramp = np.exp(-2j * np.pi * np.multiply.outer(amounts, frequency))  # [lines, frequencies]
-    if axis == 1:
-        spectrum *= ramp[:, :, None]
-    else:
-        spectrum *= ramp.T[:, :, None]
-    return np.fft.irfft(spectrum, n=n, axis=axis)

@@ -159,6 +159,7 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     curves, curves_note = _curve_figures(out, solved.result)
     summary, lens_line = _summary_lines(scene, solved)
     metrics_section = _metrics_section(solved)
+    calibration_section = _calibration_section(solved)
     solve_tables = _solve_tables(solved.result)
     files_note = ", <code>metrics.json</code>" if solved.metrics is not None else ""
     info = scene.info
@@ -179,6 +180,7 @@ table.metrics tbody tr:first-child {{ font-weight: bold; }}
 <p id="image-status"></p>
 <h2>Inputs and depth</h2><div class="grid">{"".join(figures)}</div>
 <h2>Optimisation</h2>{curves_note}<div class="grid">{"".join(curves)}</div>
+{calibration_section}
 {metrics_section}
 {solve_tables}
 <h2>Files</h2><p><code>depth.npy</code> (float32 metres), <code>depth_mm.png</code> (16-bit millimetres),
@@ -305,6 +307,34 @@ rows marked
 D435, not on this scene: they are not comparable with a simulated score.</p>"""
 
 
+def _calibration_section(solved: SceneSolve) -> str:
+    """What the self-calibration measured of each blurred frame against the AIF, and its warnings."""
+    if solved.calibration is None:
+        why = next((n for n in solved.result.notes if n.startswith("self-calibration was skipped")), None)
+        return f"<h2>Self-calibration</h2><p>{html.escape(why or 'Off (--self-calibrate off).')}</p>"
+    rows = []
+    for c in solved.calibration.calibrations:
+        doc = c.to_json(solved.result.depth_m.shape)
+        if not c.registered:
+            rows.append([f"f/{c.f_number:g}", "left out: " + html.escape(c.reason or ""), *[""] * 6])
+            continue
+        off = 100.0 * (float(np.mean(c.gain)) - 1.0)
+        rows.append([
+            f"f/{c.f_number:g}", " / ".join(f"{g:.3f}" for g in c.gain) + f" ({off:+.1f} %)",
+            f"{c.corner_illumination:.3f}", "({:+.2f}, {:+.2f})".format(*doc["shift_px"]),
+            f"{doc['rotation_deg']:+.3f}", f"{doc['scale']:.5f}", f"{100 * c.outlier_fraction:.1f} %",
+            ", ".join(k for k, v in doc["applied"].items() if v) or "none (all within the fit's precision)",
+        ])  # fmt: skip
+    header = ["frame", "gain R / G / B (from the metadata's)", "corners (of the AIF's)", "shift (px)", "roll (°)",
+              "scale", "unexplained", "undone"]  # fmt: skip
+    warnings = "".join(f'<p class="warning">Warning: {html.escape(w)}.</p>' for w in solved.frame_warnings)
+    return f"""<h2>Self-calibration</h2>{_table(rows, header)}
+{warnings}<p>Each blurred frame against the AIF, from their low-passed images (where defocus keeps the local mean):
+the light it got per channel over what its metadata says, the relative illumination of its corners, and where an
+AIF pixel lies in it (x right, y down; roll counter-clockwise as seen). The solve read each frame moved back onto
+the AIF's pixels with these divided out; pixels it could not explain (a subject that moved) have confidence 0.</p>"""
+
+
 def _iterations_stage(result) -> str:
     return "Marigold iterations" if result.alpha_history else "refinement iterations"
 
@@ -315,7 +345,8 @@ def _solve_tables(result) -> str:
     iterations_stage = _iterations_stage(result)
     labels = {"cost_volume_s": "cost volume", "setup_s": "setup (prior, forward model)",
               "iterations_s": f"{iterations_stage} ({result.iterations_run})", "per_iteration_s": "per iteration",
-              "classic_dfd_s": "classic DfD baseline (scoring)", "total_s": "total, solve"}  # fmt: skip
+              "classic_dfd_s": "classic DfD baseline (scoring)", "total_s": "total, solve",
+              "self_calibration_s": "self-calibration"}  # fmt: skip
     timings = [[labels.get(k, k), f"{v:.3f}"] for k, v in result.timings.items()]
     return (f"<h2>Solve options</h2>{_table(options, ['option', 'value'])}\n"
             f"<h2>Timings (s)</h2>{_table(timings, ['stage', 'seconds'])}")  # fmt: skip

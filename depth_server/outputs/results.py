@@ -60,6 +60,8 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
         "alpha_history": result.alpha_history,
         "beta_history": result.beta_history,
         "notes": result.notes,
+        "warnings": solved.frame_warnings,
+        "self_calibration": _calibration_docs(solved),
         "timings": {**result.timings, "writing_s": time.perf_counter() - started},
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")
@@ -71,7 +73,15 @@ def result_summary(solved: SceneSolve) -> ResultSummary:
     return ResultSummary(
         iterations_run=result.iterations_run, final_loss=result.final_loss, alpha_m=result.alpha,
         beta_m=result.beta, notes=tuple(result.notes), timings=dict(result.timings), metrics=metrics_doc(solved),
+        warnings=tuple(solved.frame_warnings), self_calibration=tuple(_calibration_docs(solved)),
     )  # fmt: skip
+
+
+def _calibration_docs(solved: SceneSolve) -> list[dict[str, Any]]:
+    if solved.calibration is None:
+        return []
+    shape = solved.result.depth_m.shape
+    return [c.to_json(shape) for c in solved.calibration.calibrations]
 
 
 def metrics_doc(solved: SceneSolve) -> dict[str, Any] | None:

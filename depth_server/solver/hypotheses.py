@@ -38,6 +38,32 @@ class Hypotheses:
         return len(self.inverse_depth)
 
 
+def depth_bounds_m(focus_m: float, side: str, near_m: float | None, far_m: float | None) -> tuple[float, float]:
+    """The depths (m) the cost volume covers: from the focus distance to infinity on the far side, from a third of
+    it to it on the near side, narrowed to the user's bounds; InputError where they hold nothing on that side."""
+    if side == "far":
+        lo_d = focus_m if near_m is None else max(near_m, focus_m)
+        hi_d = math.inf if far_m is None else far_m
+        if hi_d <= lo_d:
+            raise InputError(
+                f"the depth range [{near_m}, {far_m}] m holds nothing beyond the focus distance {focus_m} m"
+            )
+    else:
+        hi_d = focus_m if far_m is None else min(far_m, focus_m)
+        lo_d = near_m if near_m is not None else focus_m / 3.0
+        if hi_d <= lo_d:
+            raise InputError(
+                f"the depth range [{near_m}, {far_m}] m holds nothing before the focus distance {focus_m} m"
+            )
+    return lo_d, hi_d
+
+
+def widest_coc_px(lenses: Sequence[ThinLens], side: str, near_m: float | None, far_m: float | None) -> float:
+    """The widest CoC diameter (px) any of ``lenses`` gives a depth within :func:`depth_bounds_m`."""
+    lo_d, hi_d = depth_bounds_m(lenses[0].focus_distance_m, side, near_m, far_m)
+    return max(lens.coc_scale_px * abs(1.0 - lens.focus_distance_m / d) for lens in lenses for d in (lo_d, hi_d))
+
+
 def inverse_depth_hypotheses(
     lenses: Sequence[ThinLens],
     side: str,
@@ -54,16 +80,7 @@ def inverse_depth_hypotheses(
     hypotheses are evenly spaced so that no lens's CoC moves by more than ``step_px`` from one to the next, two
     steps at least — ``step_px`` grown by quarters where that would take more than MAX_HYPOTHESES."""
     focus = lenses[0].focus_distance_m
-    if side == "far":
-        lo_d = focus if near_m is None else max(near_m, focus)
-        hi_d = math.inf if far_m is None else far_m
-        if hi_d <= lo_d:
-            raise InputError(f"the depth range [{near_m}, {far_m}] m holds nothing beyond the focus distance {focus} m")
-    else:
-        hi_d = focus if far_m is None else min(far_m, focus)
-        lo_d = near_m if near_m is not None else focus / 3.0
-        if hi_d <= lo_d:
-            raise InputError(f"the depth range [{near_m}, {far_m}] m holds nothing before the focus distance {focus} m")
+    lo_d, hi_d = depth_bounds_m(focus, side, near_m, far_m)
     u_hi, u_lo = 1.0 / lo_d, (0.0 if math.isinf(hi_d) else 1.0 / hi_d)
     edges = {u_lo, u_hi}
     if psf is not None:

@@ -20,6 +20,8 @@ from depth_server.prior.base import DepthPrior
 from depth_server.prior.models import ModelCache
 from depth_server.solver.defocus_depth import estimate_depth
 from depth_server.solver.frames import BlurredFrame, Stopped
+from depth_server.solver.hypotheses import widest_coc_px
+from depth_server.solver.self_calibration import BracketCalibration, calibrate_bracket, too_small_to_calibrate
 from depth_server.solver.solve import SolveResult, solve
 
 
@@ -41,6 +43,13 @@ class SceneSolve:
     """What the reference shows is wrong with the prediction (:func:`score_warnings`)."""
     reference: str = "RealSense"
     """What took the reference depth (:func:`reference_name`), as the scores and the report name it."""
+    calibration: BracketCalibration | None = None
+    """Each blurred frame's gain, vignetting and pose as measured (None with ``self_calibrate`` off)."""
+
+    @property
+    def frame_warnings(self) -> list[str]:
+        """What may be wrong with the frames themselves (a camera that moved, an implausible gain)."""
+        return [] if self.calibration is None else list(self.calibration.warnings)
 
 
 def _tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:
@@ -99,16 +108,38 @@ def solve_scene(
     frames, weights = request.frames_of(scene.info)
     torch_device = resolve_device(device)
     aif = _tensor(scene.aif_image, torch_device)
+    aif_lens = scene.info.lens.at(scene.info.aif.optics_f_number)
+    images = [scene.image(f) for f in frames]
+    calibration, started = None, time.perf_counter()
+    skipped = None
+    if request.options.self_calibrate == "on":
+        widest = widest_coc_px([scene.info.lens.at(f.optics_f_number) for f in (scene.info.aif, *frames)],
+                               request.options.side, request.options.dfd_near_m, request.options.dfd_far_m)  # fmt: skip
+        skipped = too_small_to_calibrate(scene.aif_image.shape[:2], widest)
+    if request.options.self_calibrate == "on" and skipped is None:
+        calibration = calibrate_bracket(scene.aif_image, [(f.file, f.f_number, scene.image(f)) for f in frames],
+                                        widest, scene.info.aif.f_number)  # fmt: skip
+        kept = [i for i, image in enumerate(calibration.images) if image is not None]
+        frames, weights = [frames[i] for i in kept], [weights[i] for i in kept]
+        images = [calibration.images[i] for i in kept]
     observations = [
-        BlurredFrame(_tensor(scene.image(f), torch_device), scene.info.lens.at(f.f_number), w, f.file)
-        for f, w in zip(frames, weights, strict=True)
+        BlurredFrame(_tensor(image, torch_device), scene.info.lens.at(f.optics_f_number), w, f.file)
+        for f, w, image in zip(frames, weights, images, strict=True)
     ]
     prior = build_prior(request, aif, empty_text_embedding, models)
-    aif_lens = scene.info.lens.at(scene.info.aif.f_number)
+    calibrated_s = time.perf_counter() - started
     result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens, should_stop=should_stop)
+    if calibration is not None:
+        result.timings["self_calibration_s"] = calibrated_s
+    if skipped is not None:
+        result.notes.append(skipped)
+    outliers = None if calibration is None else calibration.outliers()
+    if outliers is not None:  # a subject that moved between the frames: its depth is not what they measured
+        result.confidence = np.where(outliers, 0.0, result.confidence).astype(np.float32)
     solved = SceneSolve(
-        result=result, frames=frames, metrics=None, prior=request.prior, reference=reference_name(scene.info)
-    )
+        result=result, frames=frames, metrics=None, prior=request.prior, reference=reference_name(scene.info),
+        calibration=calibration,
+    )  # fmt: skip
     if scene.realsense_depth_m is not None and not result.stopped:
         aligned = align_for_metrics(result.depth_m, scene.info, scene.realsense_depth_m)
         if aligned is None:

@@ -13,7 +13,6 @@ from capture_agent.camera.base import Exposure
 from capture_agent.sim.body import (
     BodyModel,
     corner_illumination,
-    move_image,
     real_exposure_s,
     real_f_number,
     relative_illumination,
@@ -21,6 +20,7 @@ from capture_agent.sim.body import (
 from capture_agent.sim.camera import SimulatedCamera
 from capture_agent.sim.sensor import SensorModel
 from defocus_common.errors import InputError
+from defocus_common.resample import Similarity, sample
 from tests.support.agent_helpers import flat_scene
 
 QUIET = SensorModel(read_noise_e=0.0, photons_per_unit=8.6e9, gain_dn_per_e_iso100=0.0025)  # ~1e-4 noise, no clip
@@ -121,7 +121,7 @@ def _centroid(image: np.ndarray) -> tuple[float, float]:
 @pytest.mark.parametrize(("shift", "roll_deg"), [((0.3, -0.7), 0.0), ((0.0, 0.0), 0.2), ((1.6, 0.4), -0.5)])
 def test_the_motion_moves_a_blob_where_the_similarity_says(shift, roll_deg):
     h, w, x0, y0 = 64, 96, 70.0, 20.0
-    moved = move_image(_blob(h, w, x0, y0), shift, roll_deg)
+    moved = sample(_blob(h, w, x0, y0), Similarity(shift, roll_deg).inverse())  # how the body moves a frame
     cx, cy = (w - 1) / 2, (h - 1) / 2
     theta = math.radians(roll_deg)  # counter-clockwise as seen: with y down, x' = c·x + s·y, y' = −s·x + c·y
     dx, dy = x0 - cx, y0 - cy
@@ -129,13 +129,6 @@ def test_the_motion_moves_a_blob_where_the_similarity_says(shift, roll_deg):
                 cy - math.sin(theta) * dx + math.cos(theta) * dy + shift[1])  # fmt: skip
     assert _centroid(moved) == pytest.approx(expected, abs=0.01)
     assert moved.sum() == pytest.approx(_blob(h, w, x0, y0).sum(), rel=1e-4)  # nothing lost or made
-
-
-def test_an_integer_shift_is_exact_and_no_motion_changes_nothing():
-    image = np.random.default_rng(0).uniform(size=(20, 30, 3))
-    moved = move_image(image, (2.0, -3.0), 0.0)
-    np.testing.assert_allclose(moved[3:-3, 2:-2], image[6:, :-4][:14, :26], atol=1e-9)
-    np.testing.assert_allclose(move_image(image, (0.0, 0.0), 0.0), image, atol=1e-12)
 
 
 def test_simulate_with_the_dslr_body_keeps_what_it_did_beside_the_scene(tmp_path, capsys):
@@ -185,6 +178,11 @@ def test_the_import_normalises_energy_at_the_real_stop_where_the_files_apex_valu
             assert second["exposure_s"] == pytest.approx(real_exposure_s(records[1]["exif"]["exposure_s"]), rel=1e-3)
             expected = (first["exposure_s"] / second["exposure_s"]) * (second["f_number"] / first["f_number"]) ** 2
             assert scene.info.blurred[0].energy_factor == pytest.approx(expected, rel=1e-9)
+            # the lens model reads the real stop; the marked one stays what --blurred names
+            assert [f.optics_f_number for f in scene.info.frames] == [first["f_number"], second["f_number"]]
+            assert [f.f_number for f in scene.info.frames] == [22.0, 5.6]
+        else:
+            assert [f.aperture_f_number for f in scene.info.frames] == [None, None]
     for aif, blurred in means.values():  # the frames agree in energy after the normalisation, on either body
         assert blurred == pytest.approx(aif, rel=0.01)
 

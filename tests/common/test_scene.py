@@ -39,6 +39,16 @@ def test_round_trip_keeps_every_field_and_array(tmp_path, scene):
     assert doc["realsense"]["depth_units"] == "m"
 
 
+def test_a_real_stop_beside_the_marked_one_survives_a_round_trip_and_is_what_the_lens_uses(tmp_path, scene):
+    root = _write(tmp_path, scene)
+    _edit(root, lambda d: d["frames"][0].update(aperture_f_number=22.627))
+    info = read_scene(root).info
+    assert info.aif.f_number == 22.0 and info.aif.optics_f_number == 22.627
+    assert info.blurred[0].aperture_f_number is None and info.blurred[0].optics_f_number == info.blurred[0].f_number
+    again = json.loads((write_scene(tmp_path / "copy", read_scene(root)) / "scene.json").read_text())
+    assert again["frames"][0]["aperture_f_number"] == 22.627 and "aperture_f_number" not in again["frames"][1]
+
+
 def test_unknown_fields_survive_a_round_trip(tmp_path, scene):
     root = _write(tmp_path, scene)
     _edit(root, lambda d: d.update(operator="field team 3"))
@@ -72,6 +82,10 @@ def test_never_overwrites(tmp_path, scene):
          "frames\\[1\\].exposure_s must be a finite number > 0, got 'fast'"),
         (lambda d: d["frames"][1].update(iso=float("nan")), "frames\\[1\\].iso must be a finite number > 0, got nan"),
         (lambda d: d["frames"][0].update(energy_factor=2.0), "energy_factor of the aif frame must be 1"),
+        (lambda d: d["frames"][0].update(aperture_f_number=28.0),
+         "frames\\[0\\].aperture_f_number must be within a third of a stop of f_number \\(f/22\\), got 28"),
+        (lambda d: d["frames"][1].update(aperture_f_number="wide"),
+         "frames\\[1\\].aperture_f_number must be a finite number > 0"),
         (lambda d: d["frames"][1].update(file="../../x.npy"), "frames\\[1\\].file must be a plain file name"),
         (lambda d: d["frames"][2].update(file="f4.npy"), "frames\\[\\].file must be distinct"),
         (lambda d: d.update(frames=[]), "frames must be a non-empty list"),

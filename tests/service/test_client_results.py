@@ -65,6 +65,13 @@ def test_files_arrive_whole_after_a_cut_stream_is_retried(tmp_path):
     assert (tmp_path / "out" / "depth.npy").read_bytes() == b"0123456789"
 
 
+CALIBRATION_DOC = (
+    '[{"file": "f8.npy", "f_number": 8.0, "gain": [1.0, 1.0, 1.0], "corner_illumination": 0.8, "shift_px": [0.5, '
+    '-0.25], "rotation_deg": 0.01, "scale": 1.0, "registered": true, "reason": null, '
+    '"applied": {"pose": true, "gain": false, "vignetting": true}}]'
+)
+
+
 @pytest.mark.parametrize(
     ("stream", "message"),
     [
@@ -74,6 +81,13 @@ def test_files_arrive_whole_after_a_cut_stream_is_retried(tmp_path):
         (lambda: [META, _chunk("depth.npy", b"x")], "outside its file"),
         (lambda: _file("depth.npy", b"x"), "without its metadata"),
         (lambda: [pb.ResultChunk(metadata=pb.ResultMetadata(metrics_json="{")), *_file("depth.npy", b"x")], "JSON"),
+        (lambda: [pb.ResultChunk(metadata=pb.ResultMetadata(self_calibration_json="[1")), *_file("depth.npy", b"x")],
+         "JSON"),
+        *[(lambda doc=doc: [pb.ResultChunk(metadata=pb.ResultMetadata(self_calibration_json=doc)),
+                            *_file("depth.npy", b"x")], "a list of frame calibrations")
+          for doc in ('{"f_number": 8}', "[7]", '[{"f_number": 8}]', CALIBRATION_DOC.replace("[1.0, 1.0, 1.0]", "[]"),
+                      CALIBRATION_DOC.replace("8.0", "NaN"), CALIBRATION_DOC.replace("true", "false"),
+                      CALIBRATION_DOC.replace('"gain": false', '"gain": 0'))],
     ],
 )  # fmt: skip
 def test_damaged_or_hostile_results_leave_nothing(tmp_path, stream, message):
@@ -100,13 +114,21 @@ def test_a_result_folders_summary_travels_the_wire_unchanged(tmp_path):
     from defocus_common.wire import summary_from_proto, summary_to_proto
 
     metrics = {"abs_rel": 0.034, "rmse_m": 0.28, "delta1": 0.97, "valid_pixels": 1200, "view": "DSLR"}
+    calibration = json.loads(CALIBRATION_DOC)
     solve = {"iterations_run": 7, "final_loss": 1.5e-3, "alpha": 0.8, "beta": 0.1, "notes": ["a PSF clamped"],
-             "timings": {"total_s": 2.5}}  # fmt: skip
+             "timings": {"total_s": 2.5}, "warnings": ["the camera moved"],
+             "self_calibration": calibration}  # fmt: skip
     (tmp_path / "solve.json").write_text(json.dumps(solve))
     (tmp_path / "metrics.json").write_text(json.dumps(metrics))
     summary = ResultSummary.from_folder(tmp_path)
-    assert summary == ResultSummary(7, 1.5e-3, 0.8, 0.1, ("a PSF clamped",), {"total_s": 2.5}, metrics)
+    assert summary == ResultSummary(7, 1.5e-3, 0.8, 0.1, ("a PSF clamped",), {"total_s": 2.5}, metrics,
+                                    ("the camera moved",), tuple(calibration))  # fmt: skip
     assert summary_from_proto(summary_to_proto(summary)) == summary
+    lines = summary.lines()
+    assert ("self-calibration f/8: gain R/G/B 1.000/1.000/1.000 (+0.0 % from the metadata), corners 0.800 of the "
+            "AIF's, shift (+0.50, -0.25) px, roll +0.010°, scale 1.00000; left as it was, within the fit's "
+            "precision: gain") in lines  # fmt: skip
+    assert "warning: the camera moved" in lines
     (tmp_path / "metrics.json").unlink()
     (tmp_path / "solve.json").write_text(json.dumps({**solve, "alpha": None, "beta": None}))
     unscored = ResultSummary.from_folder(tmp_path)

@@ -1,0 +1,125 @@
+"""Exact resampling of a band-limited image through a similarity: how the simulated body moves a frame and how the
+solve's self-calibration moves it back.
+
+A :class:`Similarity` maps a pixel x of one frame (x right, y down, origin at the first pixel's centre) to
+``scale · R(θ) · (x − c) + c + shift`` in another, c the image centre and R(θ) the roll counter-clockwise as seen
+(y points down, so R = [[cos θ, sin θ], [−sin θ, cos θ]] in (x, y)). :func:`sample` evaluates an image at those
+points: the shift and the roll's three shears (Paeth) as Fourier phase ramps along one axis, the scale as the
+image's Fourier series evaluated at the scaled positions. Each line is transformed with its mirror image appended,
+so that its period has no jump at the ends to ring from (a jump would spread ripples of a few thousandths over the
+whole frame, as large as what defocus changes). The borders are mirrored for the resampling and cropped after, so
+pixels within the motion of an edge hold mirrored content.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from defocus_common.errors import InputError
+
+SCALE_FLOOR = 1e-7
+"""A scale within this of 1 is resampled as 1: it moves no pixel of a 20-megapixel frame by 0.001 px."""
+
+
+@dataclass(frozen=True)
+class Similarity:
+    """x ↦ scale · R(rotation_deg) · (x − c) + c + shift_px, about the image centre c (module docstring)."""
+
+    shift_px: tuple[float, float] = (0.0, 0.0)
+    rotation_deg: float = 0.0
+    scale: float = 1.0
+
+    @property
+    def is_identity(self) -> bool:
+        return self.shift_px == (0.0, 0.0) and self.rotation_deg == 0.0 and self.scale == 1.0
+
+    def matrix(self) -> np.ndarray:
+        """[2, 2]: scale · R(θ) acting on (x, y)."""
+        t = math.radians(self.rotation_deg)
+        return self.scale * np.array([[math.cos(t), math.sin(t)], [-math.sin(t), math.cos(t)]])
+
+    def inverse(self) -> Similarity:
+        """The similarity that undoes this one: x = A⁻¹ (y − c − shift) + c."""
+        back = -np.linalg.inv(self.matrix()) @ np.asarray(self.shift_px, dtype=np.float64)
+        return Similarity((float(back[0]), float(back[1])), -self.rotation_deg, 1.0 / self.scale)
+
+    def largest_motion_px(self, shape: tuple[int, int]) -> float:
+        """How far this moves the farthest pixel of an image of ``shape`` (H, W): one of the corners."""
+        h, w = shape
+        corners = np.array([[x, y] for x in (-(w - 1) / 2, (w - 1) / 2) for y in (-(h - 1) / 2, (h - 1) / 2)])
+        moved = corners @ self.matrix().T + np.asarray(self.shift_px)
+        return float(np.max(np.hypot(*(moved - corners).T)))
+
+
+def sample(image: np.ndarray, similarity: Similarity) -> np.ndarray:
+    """``image`` [H, W, C] evaluated at ``similarity``(x) for every pixel x: out(x) = image(similarity(x)), exact
+    for a band-limited image (module docstring); float64."""
+    image = np.asarray(image, dtype=np.float64)
+    if image.ndim != 3:
+        raise InputError(f"image must have shape [H, W, C], got {list(image.shape)}")
+    if similarity.is_identity:
+        return image.copy()
+    h, w = image.shape[:2]
+    pad = math.ceil(similarity.largest_motion_px((h, w))) + 8
+    out = np.pad(image, ((pad, pad), (pad, pad), (0, 0)), mode="reflect")
+    dx, dy = similarity.shift_px
+    # out(x) = image(x + shift): the content moves by −shift
+    if dx != 0.0:
+        out = _shift_along(out, axis=1, amounts=np.full(out.shape[0], -dx))
+    if dy != 0.0:
+        out = _shift_along(out, axis=0, amounts=np.full(out.shape[1], -dy))
+    theta = math.radians(similarity.rotation_deg)
+    if theta != 0.0:
+        # out(x) = prev(R(θ)(x − c) + c) is the content rolled by −θ: x-shear, y-shear, x-shear (Paeth)
+        shear = math.tan(-theta / 2.0)
+        out = _shear(out, axis=1, factor=shear)
+        out = _shear(out, axis=0, factor=-math.sin(-theta))
+        out = _shear(out, axis=1, factor=shear)
+    if abs(similarity.scale - 1.0) > SCALE_FLOOR:
+        out = _scale_along(_scale_along(out, 1, similarity.scale), 0, similarity.scale)
+    return out[pad : pad + h, pad : pad + w]
+
+
+def _shear(image: np.ndarray, axis: int, factor: float) -> np.ndarray:
+    """Each line along ``axis`` moved by ``factor`` times its centred coordinate across it."""
+    across = image.shape[1 - axis]
+    coordinate = np.arange(across, dtype=np.float64) - (across - 1) / 2.0
+    return _shift_along(image, axis, factor * coordinate)
+
+
+def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> np.ndarray:
+    """Each line along ``axis`` moved by its own amount (px, toward higher indices), by a Fourier phase ramp on the
+    line's even extension (the line, then itself reversed), whose period has no jump to ring from."""
+    n = image.shape[axis]
+    frequency = np.fft.rfftfreq(2 * n)  # cycles per pixel
+    spectrum = np.fft.rfft(_even(image, axis), axis=axis)
+    ramp = np.exp(-2j * np.pi * np.multiply.outer(amounts, frequency))  # [lines, frequencies]
+    if axis == 1:
+        spectrum *= ramp[:, :, None]
+    else:
+        spectrum *= ramp.T[:, :, None]
+    return np.take(np.fft.irfft(spectrum, n=2 * n, axis=axis), np.arange(n), axis=axis)
+
+
+def _scale_along(image: np.ndarray, axis: int, scale: float) -> np.ndarray:
+    """out[j] = line(scale · (j − c) + c) along ``axis``: the Fourier series of the line's even extension evaluated
+    there."""
+    n = image.shape[axis]
+    centre = (n - 1) / 2.0
+    positions = scale * (np.arange(n, dtype=np.float64) - centre) + centre
+    frequency = np.fft.rfftfreq(2 * n)
+    weights = np.full(frequency.shape, 2.0 / (2 * n))
+    weights[0] = weights[-1] = 1.0 / (2 * n)  # the mean and the Nyquist term (a cosine) appear once
+    basis = np.exp(2j * np.pi * np.multiply.outer(positions, frequency)) * weights  # [n, frequencies]
+    spectrum = np.moveaxis(np.fft.rfft(_even(image, axis), axis=axis), axis, 0)  # [frequencies, ...]
+    spectrum[-1] = spectrum[-1].real  # a cosine at Nyquist: its sine part is not in the samples
+    lines = np.tensordot(basis, spectrum, axes=(1, 0)).real
+    return np.moveaxis(lines, 0, axis)
+
+
+def _even(image: np.ndarray, axis: int) -> np.ndarray:
+    """The image followed by itself reversed along ``axis``: periodic without a jump."""
+    return np.concatenate([image, np.flip(image, axis=axis)], axis=axis)
