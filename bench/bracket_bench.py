@@ -111,11 +111,11 @@ def user_check(scene: Scene) -> None:
 
 
 SWEEPS: dict[str, tuple[list[float], Callable[[float], tuple[Similarity, float, float]]]] = {
-    "shift (px, at 30° from x)": ([0.1, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 40.0, 80.0],
+    "shift (px, at 30° from x)": ([0.1, 0.5, 1.0, 2.0, 3.0, 10.0, 40.0, 80.0, 160.0, 240.0],
                                   lambda v: (Similarity((v * math.cos(0.52), v * math.sin(0.52))), 1.0, 1.0)),
-    "roll (°)": ([0.01, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 4.0], lambda v: (Similarity(rotation_deg=v), 1.0, 1.0)),
-    "gain": ([0.5, 0.7, 0.85, 0.95, 1.05, 1.15, 1.4, 2.0], lambda v: (Similarity(), v, 1.0)),
-    "corner illumination": ([0.95, 0.85, 0.7, 0.55, 0.4, 0.25], lambda v: (Similarity(), 1.0, v)),
+    "roll (°)": ([0.01, 0.05, 0.1, 0.2, 0.5, 2.0, 4.0, 8.0, 15.0], lambda v: (Similarity(rotation_deg=v), 1.0, 1.0)),
+    "gain": ([0.2, 0.5, 0.85, 0.95, 1.05, 1.15, 2.0, 5.0], lambda v: (Similarity(), v, 1.0)),
+    "corner illumination": ([0.95, 0.85, 0.7, 0.55, 0.4, 0.25, 0.1], lambda v: (Similarity(), 1.0, v)),
 }  # fmt: skip
 FLOORS = {"shift (px, at 30° from x)": 0.05, "roll (°)": 0.01, "gain": 0.005, "corner illumination": 0.02}
 

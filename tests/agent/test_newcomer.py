@@ -54,7 +54,11 @@ def test_the_default_solve_uses_every_blurred_frame_and_scores_itself_beside_the
     assert f"flat plane at the reference's median depth: AbsRel {flat['abs_rel']:.3f}" in result.stdout
     assert "warning" not in result.stderr
     # timings named by stage; no iterations ran, so none are timed; an open bound is JSON's null
-    assert set(record["timings"]) == {"cost_volume_s", "setup_s", "total_s", "classic_dfd_s", "writing_s"}
+    assert set(record["timings"]) == {"self_calibration_s", "cost_volume_s", "setup_s", "total_s", "classic_dfd_s",
+                                      "writing_s"}  # fmt: skip
+    # the ideal body's frames need nothing undone, and the last lines say what was measured
+    assert [c["applied"] for c in record["self_calibration"]] == [dict(pose=False, gain=False, vignetting=False)] * 2
+    assert "self-calibration f/8: gain R/G/B 1.000/1.000/1.000" in result.stdout
     assert record["prior"]["cost_volume"]["bounds_m"][1] is None and record["iterations_run"] == 0
     page = (out / "report.html").read_text()
     assert "the cost volume's depth, not refined (the iterations option applies to --dfd-refine)" in page
