@@ -11,7 +11,8 @@ centre over the corner's, the low-passed frame B̄ and AIF Ā satisfy
 for the channel gains g_c (the light the frame got over what its metadata says), a relative illumination field
 (the frame's vignetting over the AIF's; 1 at the centre) and a similarity P (:class:`Similarity`: shift, roll,
 scale). The shift starts from OpenCV's phase correlation of the two frames (so a large shift is found too); a
-robust Gauss–Newton fit over the low-passed, decimated images refines all ten numbers. Saturated pixels and the
+robust Gauss–Newton fit over the low-passed, decimated images refines all ten numbers, and the phase of the
+frames' cross-power spectrum below the widest disc's first zero refines the shift. Saturated pixels and the
 pixels near them are left out, and so are those the fit cannot explain (a subject that moved): those are marked
 (:attr:`FrameCalibration.outliers`) for the confidence map.
 
@@ -51,6 +52,12 @@ CELLS_PER_SIGMA = 2.5
 FINE_CELLS_PER_SIGMA = 5.0
 FINE_ITERATIONS = 4
 """... then takes this many steps on cells half as large, which alias less."""
+SCALE_FLOOR_PX = 0.01
+"""A scale that moves the corners by less than this is taken as 1."""
+PHASE_TRUST_PX = 0.2
+"""The low-pass fit is good to a few hundredths of a pixel: a phase refinement beyond this is not believed."""
+PHASE_BAND_MAX = 0.25
+"""The phase refinement of the shift uses frequencies below this (cycles/px) at most."""
 COARSE_CELLS, FINE_CELLS = 12_000, 40_000
 """At most this many cells a level (larger cells on a larger frame), so that the fit's time stays bounded."""
 EDGE_MARGIN_SIGMAS = 2.0
@@ -186,6 +193,8 @@ def calibrate_frame(
     fine = _Level(aif, frame, usable, sigma_px, FINE_CELLS_PER_SIGMA, FINE_CELLS)
     if fine.q < coarse.q:
         p = fine.fit(p, FINE_ITERATIONS)
+    if abs(math.expm1(p[3])) * math.hypot(h, w) / 2.0 < SCALE_FLOOR_PX:  # resampled as 1: no pixel moves by it
+        p[3] = 0.0
     r, counts, _ = fine.residual(p)
     # over the local light, but never less than a quarter of the mean: a dark corner's few % are not a subject
     relative = np.abs(r) / np.maximum(fine.a_terms[0] / fine.scale, DARK_FLOOR)
@@ -193,13 +202,14 @@ def calibrate_frame(
     bad_cells = (relative > max(OUTLIER_SIGMAS * spread, OUTLIER_FLOOR)).any(-1) & counts
     outlier_fraction = float(bad_cells.sum()) / max(int(counts.sum()), 1)
     median_residual = float(np.median(relative[counts])) if counts.any() else math.inf
-    pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
-    vignetting = tuple(float(b) for b in p[7:])
     outliers = None
     if bad_cells.any():
         q = fine.q
         outliers = np.kron(ndimage.binary_dilation(bad_cells, iterations=1), np.ones((q, q), dtype=bool))
         outliers = np.pad(outliers, ((0, h - outliers.shape[0]), (0, w - outliers.shape[1])), mode="edge")
+    p = _refine_by_phase(aif, frame, p, max_coc_px, outliers)
+    pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
+    vignetting = tuple(float(b) for b in p[7:])
     reason = None
     if not math.isfinite(median_residual) or median_residual > UNREGISTERED_RESIDUAL:
         reason = (f"it does not match the AIF (the best alignment leaves {100 * median_residual:.0f} % of the light "
@@ -383,6 +393,50 @@ def _phase_shift(q: int, aif: np.ndarray, frame: np.ndarray) -> np.ndarray:
     window = cv2.createHanningWindow(a.shape[::-1], cv2.CV_64F)
     (dx, dy), _ = cv2.phaseCorrelate(a, b, window)
     return np.array([dx, dy]) * q
+
+
+def _refine_by_phase(
+    aif: np.ndarray, frame: np.ndarray, p: np.ndarray, max_coc_px: float, outliers: np.ndarray | None
+) -> np.ndarray:
+    """The shift and roll of ``p`` refined by what is left of them once the frame's luminance is moved onto the
+    AIF's and its gain and vignetting divided out: the shift from the whole frame (:func:`_phase_residual`), the
+    roll from how the shift differs between the left and right halves and between the top and bottom ones. The
+    ``outliers`` (what the low-pass fit could not explain) are left out; a refinement beyond PHASE_TRUST_PX
+    is not trusted (the low-pass fit is kept)."""
+    h, w = aif.shape[:2]
+    pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
+    field_ = 1.0 + sum(b * _rho_squared((h, w), np.arange(h), np.arange(w)) ** (k + 1) for k, b in enumerate(p[7:]))
+    moved = sample(frame.mean(-1, keepdims=True), pose)[..., 0] / (field_ * float(np.exp(p[4:7]).mean()))
+    a = aif.mean(-1)
+    if outliers is not None:  # both at the AIF's local mean there: the window sees no edge of its own making
+        a, moved = (np.where(outliers, ndimage.uniform_filter(x, 31), x) for x in (a, moved))
+    halves = (np.s_[:, : w // 2], np.s_[:, w // 2 :], np.s_[: h // 2], np.s_[h // 2 :])  # left, right, top, bottom
+    left, right, top, bottom = (_phase_residual(a[s], moved[s], max_coc_px) for s in halves)
+    shift = _phase_residual(a, moved, max_coc_px)
+    # a residual roll δ moves (x, y) about the centre by (δ·y, −δ·x): the halves' centres sit w/4 and h/4 from it
+    roll = 0.5 * ((left[1] - right[1]) / (w / 2.0) + (bottom[0] - top[0]) / (h / 2.0))
+    if max(np.abs(shift).max(), abs(roll) * math.hypot(w, h) / 2.0) > PHASE_TRUST_PX:
+        return p
+    out = p.copy()
+    out[:2] += shift
+    out[2] += roll
+    return out
+
+
+def _phase_residual(aif: np.ndarray, moved: np.ndarray, max_coc_px: float) -> np.ndarray:
+    """What is left of the shift (x, y) between two luminance images [H, W] once one is moved onto the other: the
+    slope of the phase of their cross-power spectrum, fitted (weighted by its magnitude) below half the first zero
+    of the widest disc's transfer function. That function is real and positive there, so the phase is the shift
+    alone — at frequencies some fifteen times those the low-pass keeps, which is what makes it precise."""
+    h, w = aif.shape
+    window = np.outer(np.hanning(h), np.hanning(w))
+    cross = np.fft.rfft2((aif - aif.mean()) * window) * np.conj(np.fft.rfft2((moved - moved.mean()) * window))
+    fy, fx = np.meshgrid(np.fft.fftfreq(h), np.fft.rfftfreq(w), indexing="ij")
+    radius = np.hypot(fx, fy)
+    band = (radius > 0) & (radius < min(PHASE_BAND_MAX, 0.61 / max(max_coc_px, 1.0)))
+    weight = np.sqrt(np.abs(cross[band]))
+    design = 2.0 * np.pi * np.stack([fx[band], fy[band]], axis=-1) * weight[:, None]
+    return np.linalg.lstsq(design, np.angle(cross[band]) * weight, rcond=None)[0]
 
 
 def _robust_sigma(values: np.ndarray) -> float:

@@ -164,7 +164,7 @@ def test_a_solve_reads_the_frame_moved_back_and_says_what_it_found(bracket, tmp_
     assert doc["file"] == "f4.npy" and doc["shift_px"] == pytest.approx([1.3, -0.8], abs=0.05)
     assert record["warnings"] == [] and record["timings"]["self_calibration_s"] > 0
     report = (tmp_path / "out" / "report.html").read_text()
-    assert "<h2>Self-calibration</h2>" in report and "(+1.30, -0.80)" in report
+    assert "<h2>Self-calibration</h2>" in report and "({:+.2f}, {:+.2f})".format(*doc["shift_px"]) in report
 
 
 def test_a_small_frame_is_solved_without_it_and_the_notes_say_why():
