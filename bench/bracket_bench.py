@@ -3,9 +3,10 @@
 1. **The check a user would run.** The TUM frame captured by the ideal simulated body (`capture-agent simulate`
    with its defaults: f/22 + f/8 + f/4, the RealSense in the DSLR's view), its blurred frames then changed the
    way a real body changes them (shifts, gains, vignetting, a roll), each solved as `depth-server solve` would
-   with no flags, and with ``--self-calibrate off``. Beside them, in the same run: the flat plane at the
-   reference's median depth and the classic DfD, and the ratio of each AbsRel to the unchanged scene's
-   (floor: ≤ 1.1×, δ1 ≥ 0.96).
+   with no flags, with ``--self-calibrate off``, and with the change undone exactly (what a perfect estimate
+   gives back: a fractional Fourier shift of a sampled frame loses its Nyquist content for good). Beside them, in
+   the same run: the flat plane at the reference's median depth and the classic DfD, and the ratio of each AbsRel
+   to the unchanged scene's (floor: ≤ 1.1×, δ1 ≥ 0.96).
 2. **The estimates against what was applied**, one impairment at a time over a sweep (shifts in any direction,
    rolls, gains, corner illumination), and where each estimate fails (floors: 0.05 px, 0.01°, 0.5 %, 2 %).
 3. **Time**: the default solve of the unchanged scene with the self-calibration on and off, in this process.
@@ -83,6 +84,18 @@ def change_scene(scene: Scene, change: Change) -> Scene:
     return replace(scene, frames=arrays)
 
 
+def undone(scene: Scene, change: Change) -> Scene:
+    """``scene`` (changed by ``change``) with the change undone exactly: what the best estimate could give back."""
+    arrays = dict(scene.frames)
+    for frame in scene.info.blurred:
+        if frame.f_number in change:
+            pose, gain, corner = change[frame.f_number]
+            field = vignetting(arrays[frame.file].shape[:2], corner)[..., None] * np.asarray(gain)
+            image = arrays[frame.file] / field
+            arrays[frame.file] = (image if pose.is_identity else sample(image, pose)).astype(np.float32)
+    return replace(scene, frames=arrays)
+
+
 def scores(scene: Scene, request: SolveRequest) -> tuple[dict[str, float], float]:
     """AbsRel and δ1 of the solve and of its flat-plane and classic baselines; the solve's seconds."""
     started = time.perf_counter()
@@ -97,17 +110,19 @@ def scores(scene: Scene, request: SolveRequest) -> tuple[dict[str, float], float
 def user_check(scene: Scene) -> None:
     print("\n## 1. The TUM frame, simulate's defaults (ideal body), its blurred frames changed\n")
     print("| what changed in the blurred frames | AbsRel | δ1 | × unchanged | --self-calibrate off: AbsRel | δ1 | "
-          "flat plane | classic DfD |\n| --- | --- | --- | --- | --- | --- | --- | --- |")  # fmt: skip
+          "the change undone exactly: AbsRel | flat plane | classic DfD |\n"
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- |")  # fmt: skip
     base = None
     for label, change in CHANGES.items():
         variant = change_scene(scene, change)
         on, _ = scores(variant, SolveRequest())
         off, _ = scores(variant, SolveRequest(SolveOptions(self_calibrate="off")))
+        exact, _ = scores(undone(variant, change), SolveRequest(SolveOptions(self_calibrate="off")))
         base = base or on["AbsRel"]
         ratio = on["AbsRel"] / base
         verdict = "" if ratio <= 1.1 and on["δ1"] >= 0.96 else " (floor missed)"
         print(f"| {label} | {on['AbsRel']:.3f} | {on['δ1']:.3f} | {ratio:.2f}×{verdict} | {off['AbsRel']:.3f} | "
-              f"{off['δ1']:.3f} | {on['flat']:.3f} | {on['classic']:.3f} |")  # fmt: skip
+              f"{off['δ1']:.3f} | {exact['AbsRel']:.3f} | {on['flat']:.3f} | {on['classic']:.3f} |")  # fmt: skip
 
 
 SWEEPS: dict[str, tuple[list[float], Callable[[float], tuple[Similarity, float, float]]]] = {

@@ -23,6 +23,8 @@ band-limited resampling, :mod:`defocus_common.resample`) and divides out gain an
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -54,6 +56,8 @@ FINE_ITERATIONS = 4
 """... then takes this many steps on cells half as large, which alias less."""
 SCALE_FLOOR_PX = 0.01
 """A scale that moves the corners by less than this is taken as 1."""
+PHASE_ROLL_PX = 0.25
+"""A roll that moves the corners by more than this is turned back before the phase refinement."""
 PHASE_TRUST_PX = 0.2
 """The low-pass fit is good to a few hundredths of a pixel: a phase refinement beyond this is not believed."""
 PHASE_BAND_MAX = 0.25
@@ -398,28 +402,37 @@ def _phase_shift(q: int, aif: np.ndarray, frame: np.ndarray) -> np.ndarray:
 def _refine_by_phase(
     aif: np.ndarray, frame: np.ndarray, p: np.ndarray, max_coc_px: float, outliers: np.ndarray | None
 ) -> np.ndarray:
-    """The shift and roll of ``p`` refined by what is left of them once the frame's luminance is moved onto the
-    AIF's and its gain and vignetting divided out: the shift from the whole frame (:func:`_phase_residual`), the
-    roll from how the shift differs between the left and right halves and between the top and bottom ones. The
-    ``outliers`` (what the low-pass fit could not explain) are left out; a refinement beyond PHASE_TRUST_PX
-    is not trusted (the low-pass fit is kept)."""
+    """The shift and roll of ``p`` refined from the phase of the cross-power spectrum (:func:`_phase_residual`)
+    between the AIF's luminance and the frame's, the frame rolled by the whole pixels of the shift and its gain
+    and vignetting divided out: the shift from the whole frame, the roll from how the shift differs between the
+    left and right halves and between the top and bottom ones. The ``outliers`` (what the low-pass fit could not
+    explain) are left out; a refinement that moves a corner by more than PHASE_TRUST_PX is not trusted (the
+    low-pass fit is kept: a large roll, or something the phase cannot see)."""
     h, w = aif.shape[:2]
-    pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
+    whole = np.round(p[:2]).astype(int)
     field_ = 1.0 + sum(b * _rho_squared((h, w), np.arange(h), np.arange(w)) ** (k + 1) for k, b in enumerate(p[7:]))
-    moved = sample(frame.mean(-1, keepdims=True), pose)[..., 0] / (field_ * float(np.exp(p[4:7]).mean()))
+    luminance = frame.mean(-1)
+    turned = abs(p[2]) * math.hypot(w, h) / 2.0 > PHASE_ROLL_PX
+    if turned:  # turned back first (exactly), so that what is left is nearly a shift everywhere
+        luminance = sample(luminance[..., None], Similarity((0.0, 0.0), math.degrees(p[2])))[..., 0]
+    # rolled(x) = frame(R(x − c) + c + whole) (R the roll where turned): the AIF's x, up to what is left
+    rolled = np.roll(luminance, (-whole[1], -whole[0]), axis=(0, 1)) / (field_ * float(np.exp(p[4:7]).mean()))
     a = aif.mean(-1)
-    if outliers is not None:  # both at the AIF's local mean there: the window sees no edge of its own making
-        a, moved = (np.where(outliers, ndimage.uniform_filter(x, 31), x) for x in (a, moved))
+    keep = np.ones((h, w), dtype=bool)
+    margin = int(np.abs(whole).max()) + 1
+    keep[:margin], keep[-margin:], keep[:, :margin], keep[:, -margin:] = False, False, False, False
+    if outliers is not None:
+        keep &= ~outliers
+    a, rolled = (np.where(keep, x, ndimage.uniform_filter(x, 31)) for x in (a, rolled))
     halves = (np.s_[:, : w // 2], np.s_[:, w // 2 :], np.s_[: h // 2], np.s_[h // 2 :])  # left, right, top, bottom
-    left, right, top, bottom = (_phase_residual(a[s], moved[s], max_coc_px) for s in halves)
-    shift = _phase_residual(a, moved, max_coc_px)
-    # a residual roll δ moves (x, y) about the centre by (δ·y, −δ·x): the halves' centres sit w/4 and h/4 from it
-    roll = 0.5 * ((left[1] - right[1]) / (w / 2.0) + (bottom[0] - top[0]) / (h / 2.0))
-    if max(np.abs(shift).max(), abs(roll) * math.hypot(w, h) / 2.0) > PHASE_TRUST_PX:
+    left, right, top, bottom = (_phase_residual(a[s], rolled[s], max_coc_px) for s in halves)
+    shift = whole + _phase_residual(a, rolled, max_coc_px)
+    # a roll θ moves (x, y) about the centre by (θ·y, −θ·x): the halves' centres sit w/4 and h/4 from it
+    roll = 0.5 * ((left[1] - right[1]) / (w / 2.0) + (bottom[0] - top[0]) / (h / 2.0)) + (p[2] if turned else 0.0)
+    if max(np.abs(shift - p[:2]).max(), abs(roll - p[2]) * math.hypot(w, h) / 2.0) > PHASE_TRUST_PX:
         return p
     out = p.copy()
-    out[:2] += shift
-    out[2] += roll
+    out[:2], out[2] = shift, roll
     return out
 
 
@@ -466,12 +479,18 @@ def calibrate_bracket(
 ) -> BracketCalibration:
     """Calibrate each of ``frames`` ((file, f-number, [H, W, 3] image)) against ``aif``; InputError in one line
     when none can be registered."""
-    calibrations, images, warnings = [], [], []
-    for name, f_number, image in frames:
+
+    def one(frame: tuple[str, float, np.ndarray]) -> tuple[FrameCalibration, np.ndarray | None]:
+        name, f_number, image = frame
         calibration = calibrate_frame(aif, image, max_coc_px, name=name, f_number=f_number)
-        calibrations.append(calibration)
-        images.append(corrected_frame(image, calibration) if calibration.registered else None)
-        warnings += calibration.warnings(aif_f_number, aif.shape[:2])
+        return calibration, corrected_frame(image, calibration) if calibration.registered else None
+
+    # the frames are independent, and NumPy's FFTs and SciPy's interpolation release the GIL
+    with ThreadPoolExecutor(max_workers=max(1, min(len(frames), os.cpu_count() or 1))) as pool:
+        done = list(pool.map(one, frames))
+    calibrations = [c for c, _ in done]
+    images = [image for _, image in done]
+    warnings = [w for c in calibrations for w in c.warnings(aif_f_number, aif.shape[:2])]
     if not any(c.registered for c in calibrations):
         why = "; ".join(f"f/{c.f_number:g}: {c.reason}" for c in calibrations)
         raise InputError(f"no blurred frame could be registered to the AIF f/{aif_f_number:g}, so the solve was "
