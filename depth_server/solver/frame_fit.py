@@ -112,18 +112,23 @@ class Level:
         columns += [-gain * self.a_terms[k + 1] for k in range(VIGNETTING_TERMS)]  # ∂/∂b_k
         return r, counts, np.stack(columns, axis=-1) / self.scale
 
-    def fit(self, p: np.ndarray, iterations: int) -> np.ndarray:
-        """Robust (Cauchy-weighted) Levenberg–Marquardt steps from ``p``."""
+    def fit(self, p: np.ndarray, iterations: int, free_scale: bool = False) -> np.ndarray:
+        """Robust (Cauchy-weighted) Levenberg–Marquardt steps from ``p``; the scale stays where ``p`` has it unless
+        ``free_scale`` (frames of one focus distance share their magnification: a free scale would only take up
+        what defocus does to the low-pass toward the edges)."""
         damping = 1e-3
+        free = np.ones(p.size, dtype=bool)
+        free[3] = free_scale
         for _ in range(iterations):
             r, counts, jac = self.residual(p, jacobian=True)
-            rv, jv = r[counts].reshape(-1), jac[counts].reshape(-1, p.size)
+            rv, jv = r[counts].reshape(-1), jac[counts].reshape(-1, p.size)[:, free]
             weights = 1.0 / (1.0 + (rv / (2.0 * robust_sigma(rv))) ** 2)  # a moved subject pulls little
             jw = jv * weights[:, None]
             normal, rhs = jw.T @ jv, -(jw.T @ rv)
             current = float((weights * rv * rv).sum())
             while True:
-                step = np.linalg.solve(normal + damping * np.diag(np.diag(normal)), rhs)
+                step = np.zeros(p.size)
+                step[free] = np.linalg.solve(normal + damping * np.diag(np.diag(normal)), rhs)
                 rt, counts_t, _ = self.residual(p + step)
                 kept = (counts_t[counts][:, None] & np.ones(3, dtype=bool)).reshape(-1)
                 if float((weights * rt[counts].reshape(-1) ** 2)[kept].sum()) <= current or damping > 1e6:

@@ -84,6 +84,8 @@ class FrameCalibration:
         residual: the fit's median |residual| over the local light (at least DARK_FLOOR of the mean).
         outliers: [H, W] bool, pixels the fit could not explain; None where there are none.
         registered: False where the frame could not be registered (``reason`` says why).
+        pose_uncertainty_px: how far apart the low-pass fit and the phase refinement put a corner: where the
+            scene's defocus moves the frame's local mean, neither is exact, and a pose within it is not applied.
     """
 
     name: str
@@ -97,6 +99,7 @@ class FrameCalibration:
     outliers: np.ndarray | None = field(default=None, repr=False, compare=False)
     registered: bool = True
     reason: str | None = None
+    pose_uncertainty_px: float = 0.0
 
     def illumination(self, shape: tuple[int, int]) -> np.ndarray:
         """[H, W]: the relative illumination field at every pixel."""
@@ -105,10 +108,10 @@ class FrameCalibration:
 
     def applied(self, shape: tuple[int, int]) -> dict[str, bool]:
         """Which corrections move the frame beyond the fit's own precision (a correction within it would only add
-        its error): a pose that moves some pixel of ``shape`` by POSE_FLOOR_PX, a gain GAIN_FLOOR from 1, corners
-        CORNER_FLOOR from the AIF's."""
+        its error): a pose that moves some pixel of ``shape`` by POSE_FLOOR_PX plus twice its uncertainty, a gain
+        GAIN_FLOOR from 1, corners CORNER_FLOOR from the AIF's."""
         return {
-            "pose": self.pose.largest_motion_px(shape) > POSE_FLOOR_PX,
+            "pose": self.pose.largest_motion_px(shape) > POSE_FLOOR_PX + 2.0 * self.pose_uncertainty_px,
             "gain": max(abs(g - 1.0) for g in self.gain) > GAIN_FLOOR,
             "vignetting": abs(self.corner_illumination - 1.0) > CORNER_FLOOR,
         }
@@ -124,6 +127,7 @@ class FrameCalibration:
             "shift_px": list(s.shift_px), "rotation_deg": s.rotation_deg, "scale": s.scale,
             "residual": self.residual if math.isfinite(self.residual) else None,
             "outlier_fraction": self.outlier_fraction, "registered": self.registered,
+            "pose_uncertainty_px": self.pose_uncertainty_px,
             "reason": self.reason,
         }  # fmt: skip
 
@@ -162,12 +166,19 @@ def too_small_to_calibrate(shape: tuple[int, int], max_coc_px: float) -> str | N
 
 
 def calibrate_frame(
-    aif: np.ndarray, frame: np.ndarray, max_coc_px: float, *, name: str = "", f_number: float = 0.0
+    aif: np.ndarray,
+    frame: np.ndarray,
+    max_coc_px: float,
+    *,
+    name: str = "",
+    f_number: float = 0.0,
+    free_scale: bool = False,
 ) -> FrameCalibration:
     """Measure ``frame``'s gain, vignetting and pose against ``aif`` (both [H, W, 3], linear, energy-normalised by
     their metadata) from their low-passed images (:func:`lowpass_sigma_px` of ``max_coc_px``, the widest CoC the
     depth range allows in either): a fit on coarse cells from the phase correlation's shift, then a few steps on
-    fine ones (the coarse cells alias a little of what the low-pass keeps)."""
+    fine ones (the coarse cells alias a little of what the low-pass keeps). The scale is fitted only with
+    ``free_scale`` (a frame focused elsewhere); a bracket at one focus distance shares its magnification."""
     h, w = aif.shape[:2]
     sigma_px = lowpass_sigma_px(max_coc_px, (h, w))
     p = np.zeros(7 + VIGNETTING_TERMS)
@@ -175,10 +186,10 @@ def calibrate_frame(
     mask = usable(aif, frame, max_coc_px, p[:2])
     coarse = Level(aif, frame, mask, sigma_px, CELLS_PER_SIGMA, COARSE_CELLS)
     p[4:7] = coarse.gain_guess()
-    p = coarse.fit(p, ITERATIONS)
+    p = coarse.fit(p, ITERATIONS, free_scale)
     fine = Level(aif, frame, mask, sigma_px, FINE_CELLS_PER_SIGMA, FINE_CELLS)
     if fine.q < coarse.q:
-        p = fine.fit(p, FINE_ITERATIONS)
+        p = fine.fit(p, FINE_ITERATIONS, free_scale)
     if abs(math.expm1(p[3])) * math.hypot(h, w) / 2.0 < SCALE_FLOOR_PX:  # resampled as 1: no pixel moves by it
         p[3] = 0.0
     r, counts, _ = fine.residual(p)
@@ -193,8 +204,11 @@ def calibrate_frame(
         q = fine.q
         outliers = np.kron(ndimage.binary_dilation(bad_cells, iterations=1), np.ones((q, q), dtype=bool))
         outliers = np.pad(outliers, ((0, h - outliers.shape[0]), (0, w - outliers.shape[1])), mode="edge")
+    lowpass_pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
     p = refine_by_phase(aif, frame, p, max_coc_px, outliers)
     pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
+    # the two estimates see different frequencies: where the scene's defocus moves them apart, neither is exact
+    uncertainty = _disagreement_px(pose, lowpass_pose, (h, w))
     vignetting = tuple(float(b) for b in p[7:])
     reason = None
     if not math.isfinite(median_residual) or median_residual > UNREGISTERED_RESIDUAL:
@@ -204,8 +218,16 @@ def calibrate_frame(
         reason = f"{outlier_fraction:.0%} of it does not match the AIF: the subject or the light changed"
     return FrameCalibration(
         name, f_number, tuple(float(math.exp(g)) for g in p[4:7]), 1.0 + sum(vignetting), vignetting, pose,
-        median_residual, outlier_fraction, outliers, reason is None, reason,
+        median_residual, outlier_fraction, outliers, reason is None, reason, uncertainty,
     )  # fmt: skip
+
+
+def _disagreement_px(a: Similarity, b: Similarity, shape: tuple[int, int]) -> float:
+    """How far apart (px) two poses put the farthest of an image's pixels, one of its corners."""
+    h, w = shape
+    corners = np.array([[x, y] for x in (-(w - 1) / 2, (w - 1) / 2) for y in (-(h - 1) / 2, (h - 1) / 2)])
+    moved = [corners @ s.matrix().T + np.asarray(s.shift_px) for s in (a, b)]
+    return float(np.max(np.hypot(*(moved[0] - moved[1]).T)))
 
 
 def corrected_frame(frame: np.ndarray, calibration: FrameCalibration) -> np.ndarray:
