@@ -48,10 +48,14 @@ class Similarity:
 
     def largest_motion_px(self, shape: tuple[int, int]) -> float:
         """How far this moves the farthest pixel of an image of ``shape`` (H, W): one of the corners."""
+        return self.distance_px(Similarity(), shape)
+
+    def distance_px(self, other: Similarity, shape: tuple[int, int]) -> float:
+        """How far apart this and ``other`` put the farthest pixel of an image of ``shape`` (H, W)."""
         h, w = shape
         corners = np.array([[x, y] for x in (-(w - 1) / 2, (w - 1) / 2) for y in (-(h - 1) / 2, (h - 1) / 2)])
-        moved = corners @ self.matrix().T + np.asarray(self.shift_px)
-        return float(np.max(np.hypot(*(moved - corners).T)))
+        a, b = (corners @ s.matrix().T + np.asarray(s.shift_px) for s in (self, other))
+        return float(np.max(np.hypot(*(a - b).T)))
 
 
 def sample(image: np.ndarray, similarity: Similarity) -> np.ndarray:

@@ -208,7 +208,7 @@ def calibrate_frame(
     p = refine_by_phase(aif, frame, p, max_coc_px, outliers)
     pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
     # the two estimates see different frequencies: where the scene's defocus moves them apart, neither is exact
-    uncertainty = _disagreement_px(pose, lowpass_pose, (h, w))
+    uncertainty = pose.distance_px(lowpass_pose, (h, w))
     vignetting = tuple(float(b) for b in p[7:])
     reason = None
     if not math.isfinite(median_residual) or median_residual > UNREGISTERED_RESIDUAL:
@@ -220,14 +220,6 @@ def calibrate_frame(
         name, f_number, tuple(float(math.exp(g)) for g in p[4:7]), 1.0 + sum(vignetting), vignetting, pose,
         median_residual, outlier_fraction, outliers, reason is None, reason, uncertainty,
     )  # fmt: skip
-
-
-def _disagreement_px(a: Similarity, b: Similarity, shape: tuple[int, int]) -> float:
-    """How far apart (px) two poses put the farthest of an image's pixels, one of its corners."""
-    h, w = shape
-    corners = np.array([[x, y] for x in (-(w - 1) / 2, (w - 1) / 2) for y in (-(h - 1) / 2, (h - 1) / 2)])
-    moved = [corners @ s.matrix().T + np.asarray(s.shift_px) for s in (a, b)]
-    return float(np.max(np.hypot(*(moved[0] - moved[1]).T)))
 
 
 def corrected_frame(frame: np.ndarray, calibration: FrameCalibration) -> np.ndarray:

@@ -76,3 +76,9 @@ def test_largest_motion_is_at_a_corner():
 def test_an_image_without_channels_is_refused():
     with pytest.raises(InputError, match=r"image must have shape \[H, W, C\]"):
         sample(np.zeros((4, 4)), Similarity((1.0, 0.0)))
+
+
+def test_the_distance_of_two_poses_is_that_of_their_farthest_pixel():
+    a, b = Similarity((1.0, 0.0)), Similarity((1.0, 0.0), 0.1)
+    assert a.distance_px(a, (H, W)) == 0.0
+    assert a.distance_px(b, (H, W)) == pytest.approx(Similarity(rotation_deg=0.1).largest_motion_px((H, W)))
