@@ -310,13 +310,13 @@ D435, not on this scene: they are not comparable with a simulated score.</p>"""
 def _calibration_section(solved: SceneSolve) -> str:
     """What the self-calibration measured of each blurred frame against the AIF, and its warnings."""
     if solved.calibration is None:
-        why = next((n for n in solved.result.notes if n.startswith("self-calibration was skipped")), None)
-        return f"<h2>Self-calibration</h2><p>{html.escape(why or 'Off (--self-calibrate off).')}</p>"
+        why = solved.calibration_skipped or "Off (--self-calibrate off)."
+        return f"<h2>Self-calibration</h2><p>{html.escape(why)}</p>"
     rows = []
     for c in solved.calibration.calibrations:
         doc = c.to_json(solved.result.depth_m.shape)
         if not c.registered:
-            rows.append([f"f/{c.f_number:g}", "left out: " + html.escape(c.reason or ""), *[""] * 6])
+            rows.append([f"f/{c.f_number:g}", "left out: " + (c.reason or ""), *[""] * 6])
             continue
         off = 100.0 * (float(np.mean(c.gain)) - 1.0)
         rows.append([

@@ -44,7 +44,9 @@ class SceneSolve:
     reference: str = "RealSense"
     """What took the reference depth (:func:`reference_name`), as the scores and the report name it."""
     calibration: BracketCalibration | None = None
-    """Each blurred frame's gain, vignetting and pose as measured (None with ``self_calibrate`` off)."""
+    """Each blurred frame's gain, vignetting and pose as measured (None when off or ``calibration_skipped``)."""
+    calibration_skipped: str | None = None
+    """Why the self-calibration did not run on frames it was asked for (too small), also among the notes."""
 
     @property
     def frame_warnings(self) -> list[str]:
@@ -110,8 +112,7 @@ def solve_scene(
     aif = _tensor(scene.aif_image, torch_device)
     aif_lens = scene.info.lens.at(scene.info.aif.optics_f_number)
     images = [scene.image(f) for f in frames]
-    calibration, started = None, time.perf_counter()
-    skipped = None
+    calibration, skipped, started = None, None, time.perf_counter()
     if request.options.self_calibrate == "on":
         widest = widest_coc_px([scene.info.lens.at(f.optics_f_number) for f in (scene.info.aif, *frames)],
                                request.options.side, request.options.dfd_near_m, request.options.dfd_far_m)  # fmt: skip
@@ -122,12 +123,12 @@ def solve_scene(
         kept = [i for i, image in enumerate(calibration.images) if image is not None]
         frames, weights = [frames[i] for i in kept], [weights[i] for i in kept]
         images = [calibration.images[i] for i in kept]
+    calibrated_s = time.perf_counter() - started
     observations = [
         BlurredFrame(_tensor(image, torch_device), scene.info.lens.at(f.optics_f_number), w, f.file)
         for f, w, image in zip(frames, weights, images, strict=True)
     ]
     prior = build_prior(request, aif, empty_text_embedding, models)
-    calibrated_s = time.perf_counter() - started
     result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens, should_stop=should_stop)
     if calibration is not None:
         result.timings["self_calibration_s"] = calibrated_s
@@ -138,7 +139,7 @@ def solve_scene(
         result.confidence = np.where(outliers, 0.0, result.confidence).astype(np.float32)
     solved = SceneSolve(
         result=result, frames=frames, metrics=None, prior=request.prior, reference=reference_name(scene.info),
-        calibration=calibration,
+        calibration=calibration, calibration_skipped=skipped,
     )  # fmt: skip
     if scene.realsense_depth_m is not None and not result.stopped:
         aligned = align_for_metrics(result.depth_m, scene.info, scene.realsense_depth_m)
