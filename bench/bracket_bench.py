@@ -14,8 +14,13 @@
 ``--bodies`` instead solves each of `bench.dfd_bench`'s frames captured by the ideal and the DSLR body (floor:
 the DSLR body within 10 % of the ideal body's AbsRel).
 
+``--diffraction`` instead captures the TUM frame at init-rig's 12.82 µm with each bracket twice, its frames with
+and without their apertures' diffraction, and solves the diffracting ones with ``--diffraction on`` and ``off``
+(floor: f/22 + f/8 with diffraction modelled within 15 % of the frames without it).
+
     python -m bench.bracket_bench            # from the repository root
     python -m bench.bracket_bench --bodies
+    python -m bench.bracket_bench --diffraction
 """
 
 from __future__ import annotations
@@ -189,12 +194,44 @@ def bodies() -> None:
                   f"{ratio:.2f}×{'' if ratio <= 1.1 else ' (floor missed)'} | {flat:.3f} |")  # fmt: skip
 
 
+RIG_PITCH_M = 12.82e-6
+"""init-rig's working pixels: the 5D Mark II's 6.41 µm at half the sensor."""
+DIFFRACTION_BRACKETS = ((22.0, 8.0), (22.0, 8.0, 4.0), (22.0, 16.0), (22.0, 11.0), (22.0, 16.0, 11.0))
+
+
+def diffraction(brackets: tuple[tuple[float, ...], ...] = DIFFRACTION_BRACKETS) -> None:
+    print(f"## The TUM frame at {RIG_PITCH_M * 1e6:g} µm, frames with and without their apertures' diffraction\n")
+    print("| bracket | no diffraction: AbsRel | δ1 | diffracting, --diffraction on: AbsRel | δ1 | × none | "
+          "--diffraction off: AbsRel | δ1 | flat plane | classic DfD |\n"
+          "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")  # fmt: skip
+    sim = sample_sim_scene()
+    with tempfile.TemporaryDirectory() as tmp:
+        for bracket in brackets:
+            label = "-".join(f"{n:g}" for n in bracket)
+            runs = {}
+            for diffracts in (False, True):
+                folder = Path(tmp) / f"{label}-{diffracts}"
+                scene = read_scene(capture(sim, folder, RIG_PITCH_M, bracket, BodyModel(diffraction=diffracts)))
+                for mode in ("on", "off") if diffracts else ("auto",):
+                    runs[diffracts, mode], _ = scores(scene, SolveRequest(SolveOptions(diffraction=mode)))
+            none, on, off = runs[False, "auto"], runs[True, "on"], runs[True, "off"]
+            ratio = on["AbsRel"] / none["AbsRel"]
+            verdict = " (floor missed)" if bracket == (22.0, 8.0) and ratio > 1.15 else ""
+            print(f"| {', '.join(f'f/{n:g}' for n in bracket)} | {none['AbsRel']:.3f} | {none['δ1']:.3f} | "
+                  f"{on['AbsRel']:.3f} | {on['δ1']:.3f} | {ratio:.2f}×{verdict} | {off['AbsRel']:.3f} | "
+                  f"{off['δ1']:.3f} | {on['flat']:.3f} | {on['classic']:.3f} |", flush=True)  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bodies", action="store_true", help="instead: dfd_bench's frames, ideal and DSLR body")
+    parser.add_argument("--diffraction", action="store_true", help="instead: brackets at 12.82 µm, with diffraction")
     args = parser.parse_args()
     if args.bodies:
         bodies()
+        return
+    if args.diffraction:
+        diffraction()
         return
     with tempfile.TemporaryDirectory() as tmp:
         scene = read_scene(capture(sample_sim_scene(), Path(tmp) / "tum", None))

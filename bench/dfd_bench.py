@@ -14,6 +14,7 @@ and largest CoC (the TUM frame resampled, simulated at a pitch that gives it), b
 
     python -m bench.dfd_bench [--pitch-um 40] [--f-numbers 22,8] [--iterations 200]   # from the repository root
     python -m bench.dfd_bench --pitch-um 12.82 --brackets '22,8;22,16;22,11,8'   # init-rig's rig at half its sensor
+    python -m bench.dfd_bench --pitch-um 12.82 --brackets '22,8;22,16' --diffraction   # its frames diffracting
 """
 
 from __future__ import annotations
@@ -115,10 +116,13 @@ def main() -> None:
     parser.add_argument(
         "--brackets", help="instead: the default solve of each bracket, e.g. '22,8;22,16' (which bracket to shoot)"
     )
+    parser.add_argument("--diffraction", action="store_true", help="--brackets: frames with their diffraction, "
+                        "as a real lens's (the ideal body otherwise)")  # fmt: skip
     args = parser.parse_args()
     pitch = None if args.pitch_um is None else args.pitch_um * 1e-6
     if args.brackets:
-        brackets([tuple(float(n) for n in b.split(",")) for b in args.brackets.split(";")], pitch)
+        body = BodyModel(diffraction=True) if args.diffraction else None
+        brackets([tuple(float(n) for n in b.split(",")) for b in args.brackets.split(";")], pitch, body)
         return
     f_numbers = tuple(float(n) for n in args.f_numbers.split(","))
     variants = dict(VARIANTS)
@@ -165,9 +169,10 @@ def flat_plane(scene: SimScene) -> np.ndarray:
     return np.full(scene.depth_m.shape, float(np.median(scene.depth_m[scene.measured])), np.float32)
 
 
-def brackets(candidates: list[tuple[float, ...]], pitch_m: float | None) -> None:
+def brackets(candidates: list[tuple[float, ...]], pitch_m: float | None, body: BodyModel | None = None) -> None:
     """AbsRel of the default solve of each bracket on each frame, beside the flat plane's: the bracket to shoot
-    at a working pitch (init-rig's is chosen so, at the pitch its rig.toml describes)."""
+    at a working pitch (init-rig's is chosen so, at the pitch its rig.toml describes); ``body`` the simulated body
+    (default: the ideal one)."""
     names = list(frames())
     print("| bracket | " + " | ".join(names) + " | mean |\n|" + " --- |" * (len(names) + 2))
     scenes = frames()
@@ -178,7 +183,7 @@ def brackets(candidates: list[tuple[float, ...]], pitch_m: float | None) -> None
             values = []
             for name in names:
                 folder = Path(tmp) / f"{name}-{'-'.join(f'{n:g}' for n in bracket)}"
-                data = read_scene(capture(scenes[name], folder, pitch_m, bracket))
+                data = read_scene(capture(scenes[name], folder, pitch_m, bracket, body))
                 values.append(score(solve_scene(data, SolveRequest()).result.depth_m, scenes[name])["AbsRel"])
             label = ", ".join(f"f/{n:g}" for n in bracket)
             print(f"| {label} | " + " | ".join(f"{v:.3f}" for v in values) + f" | {np.mean(values):.3f} |", flush=True)

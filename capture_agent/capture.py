@@ -206,7 +206,8 @@ def capture_into(
             raise depth_result["error"]
         depth = depth_result["capture"]
 
-    scene = assemble_scene(scene_id, name, settings.scene_settings(), frames, depth, notes)
+    scene = assemble_scene(scene_id, name, settings.scene_settings(), frames, depth, notes,
+                           diffraction=camera.diffraction)  # fmt: skip
     write_scene_folder(folder, scene, depth)
     report.timings["total_s"] = time.monotonic() - t0
     return report

@@ -193,6 +193,7 @@ def _body(args: argparse.Namespace):
         "exposure_jitter": args.exposure_jitter, "aperture_jitter": args.aperture_jitter,
         "vignetting": None if args.vignetting is None else args.vignetting == "on",
         "motion_px": args.motion_px, "motion_deg": args.motion_deg,
+        "diffraction": None if args.diffraction is None else args.diffraction == "on",
     }  # fmt: skip
     return dataclasses.replace(body, **{k: v for k, v in changes.items() if v is not None})
 

@@ -65,7 +65,7 @@ def _body_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--body", choices=("ideal", "dslr"), default="ideal",
         help="ideal: frames that agree in everything but the aperture; dslr: real stops, exposure and aperture "
-        "jitter, vignetting and motion as a DSLR has them (the flags below change one each)",
+        "jitter, vignetting, motion and diffraction as a DSLR has them (the flags below change one each)",
     )  # fmt: skip
     parser.add_argument("--stops", choices=("marked", "real"), help="expose at the marked stop or the real one "
                         "(f/22 is 2^4.5 = 22.63; EXIF carries the marked value, APEX the real one)")  # fmt: skip
@@ -74,6 +74,8 @@ def _body_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vignetting", choices=("on", "off"), help="the natural and mechanical falloff (dslr: on)")
     parser.add_argument("--motion-px", type=float, help="σ of each frame's shift per axis, working px (dslr: 0.5)")
     parser.add_argument("--motion-deg", type=float, help="σ of each frame's roll, degrees (dslr: 0.03)")
+    parser.add_argument("--diffraction", choices=("on", "off"), help="each frame's Airy pattern at its real stop, per "
+                        "colour channel (dslr: on); the scene records whether its frames have it")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -285,9 +285,10 @@ def _lens_value(
 
 def assemble_scene(
     scene_id: str, name: str, settings: SceneSettings, frames: list[Frame], depth: DepthCapture | None, notes: Notes,
-    agent_record: dict[str, Any] | None = None,
+    agent_record: dict[str, Any] | None = None, diffraction: bool = True,
 ) -> Scene:  # fmt: skip
-    """The scene from its decoded frames (AIF first) and the optional depth capture."""
+    """The scene from its decoded frames (AIF first) and the optional depth capture; ``diffraction`` whether the
+    frames carry their apertures' (only a simulated body's may lack it)."""
     aif = frames[0]
     focus, focus_source = _lens_value(
         aif.exif.focus_distance_m, settings.focus_distance_m, "focus distance", "--focus-m", settings.source, notes,
@@ -366,6 +367,7 @@ def assemble_scene(
         realsense=realsense,
         calibration=settings.calibration,
         extra={"capture": capture},
+        diffraction=diffraction,
     )
     return Scene(info=info, frames={f.record["file"]: f.rgb for f in frames}, realsense_depth_m=depth_array)
 

@@ -51,3 +51,12 @@ PAPER_SENSOR_PITCH_M = 6.41e-6
 
 PAPER_LENS = ThinLens(focal_length_m=0.050, focus_distance_m=0.80, f_number=8.0, pixel_pitch_m=32e-6)
 """The paper's rig at its working resolution (≈ 1/5 of the sensor, s ≈ 32 µm), focused at 0.8 m, f/8."""
+
+CHANNEL_WAVELENGTHS_M = (0.60e-6, 0.53e-6, 0.46e-6)
+"""The wavelength each colour channel's diffraction is taken at (R, G, B: the middle of a Bayer filter's band)."""
+
+
+def airy_diameter_px(f_number: float, pixel_pitch_m: float, wavelength_m: float = CHANNEL_WAVELENGTHS_M[1]) -> float:
+    """The diameter of the Airy pattern of a circular aperture to its first zero, 2.44·λ·N, in pixels of
+    ``pixel_pitch_m`` (f/22.6 at 12.82 µm, green: 2.3 px)."""
+    return 2.44 * wavelength_m * f_number / pixel_pitch_m

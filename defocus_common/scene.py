@@ -24,6 +24,8 @@ Layout (schema 2; schema-1 scenes still read)::
   and an identity pose. Schema 1 kept them in ``capture.realsense`` (``depth_intrinsics``,
   ``depth_to_color``), where the reader still finds them.
 - ``calibration`` (optional): the rig calibration object (:mod:`defocus_common.calibration`), or null
+- ``diffraction`` (optional, default true): whether the frames carry their apertures' diffraction. Real frames always
+  do; the ideal simulated body renders none and says so (the solve's ``diffraction auto`` reads this)
 """
 
 from __future__ import annotations
@@ -142,6 +144,8 @@ class SceneInfo:
     calibration: RigCalibration | None = None
     schema: int = SCHEMA_VERSION
     extra: dict[str, Any] = field(default_factory=dict)
+    diffraction: bool = True
+    """Whether the frames carry their apertures' diffraction (real frames always do)."""
 
     @property
     def aif(self) -> FrameInfo:
@@ -162,6 +166,7 @@ class SceneInfo:
             frames=[{k: v for k, v in vars(f).items() if v is not None} for f in self.frames],
             realsense=None if self.realsense is None else json.loads(json.dumps(vars(self.realsense))),
             calibration=None if self.calibration is None else self.calibration.doc,
+            diffraction=self.diffraction,
         )
         return doc
 
@@ -377,7 +382,10 @@ def parse_scene_info(doc: Any) -> SceneInfo:
             calibration = parse_calibration(_object(calibration, "calibration"))
         except CalibrationError as error:
             raise SceneError(f"scene.json: {error}") from None
-    known = {"schema", "id", "name", "captured_at", "lens", "frames", "realsense", "calibration"}
+    diffraction = doc.get("diffraction", True)
+    if not isinstance(diffraction, bool):
+        raise SceneError(f"scene.json: diffraction must be true or false, got {diffraction!r}")
+    known = {"schema", "id", "name", "captured_at", "lens", "frames", "realsense", "calibration", "diffraction"}
     return SceneInfo(
         id=scene_id,
         name=name,
@@ -387,6 +395,7 @@ def parse_scene_info(doc: Any) -> SceneInfo:
         realsense=realsense,
         calibration=calibration,
         extra={k: v for k, v in doc.items() if k not in known},
+        diffraction=diffraction,
     )
 
 

@@ -21,6 +21,7 @@ AIF_BLUR = ("model", "ignore")
 AGGREGATIONS = ("box", "guided")
 INITS = ("dfd", "paper")
 ON_OFF = ("on", "off")
+AUTO_ON_OFF = ("auto", "on", "off")
 
 
 EVAL_RANGE_M = (1e-3, math.inf)
@@ -150,6 +151,11 @@ class SolveOptions:
         "on", "measure each blurred frame's gain per channel, vignetting and position (shift, roll, scale) against "
         "the AIF and undo them before the solve; off: trust the metadata's exposure and a still camera",
         choices=ON_OFF,
+    )  # fmt: skip
+    diffraction: str = option(
+        "auto", "each frame's PSF includes its aperture's diffraction (the Airy pattern per colour channel at the "
+        "real stop); auto: as the scene says (real frames have it, the ideal simulated body's none)",
+        choices=AUTO_ON_OFF,
     )  # fmt: skip
 
     def __post_init__(self) -> None:

@@ -46,6 +46,11 @@ class Camera(Protocol):
         """Make and model, and the port, for messages and ``check-camera``."""
         ...
 
+    @property
+    def diffraction(self) -> bool:
+        """Whether its frames carry their aperture's diffraction (a real lens's always do; the scene records it)."""
+        ...
+
     def choices(self) -> Choices: ...
 
     def settings(self) -> dict[str, str]:

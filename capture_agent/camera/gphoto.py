@@ -146,6 +146,10 @@ class GPhotoCamera:
             return "gphoto2 camera"
         return f"{model} on {port}"
 
+    @property
+    def diffraction(self) -> bool:
+        return True
+
     def choices(self) -> Choices:
         config = self._config()
         formats = ()

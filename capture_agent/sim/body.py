@@ -8,6 +8,8 @@
 - **Vignetting.** The relative illumination falls toward the corners: the natural cos⁴ falloff, the same in every
   frame, times a mechanical vignetting that only wide apertures have (corners about 0.85 from f/11 on, 0.8 at f/8,
   0.6 at f/4, relative to the centre).
+- **Diffraction.** Each frame's optical image is blurred by its aperture's Airy pattern at the real stop, per
+  colour channel (:mod:`.diffraction`); the ideal body's frames have none, and its scenes say so.
 - **Motion.** Mirror and shutter vibration, a tripod settling: each frame is moved by a seeded random similarity
   (a shift and a roll about the image centre) before it reaches the sensor, resampled exactly for a band-limited
   image (:mod:`defocus_common.resample`).
@@ -91,6 +93,7 @@ class BodyModel:
         vignetting: the natural and, at wide apertures, the mechanical falloff toward the corners.
         motion_px: σ of each frame's shift along each axis, in working pixels.
         motion_deg: σ of each frame's roll, degrees.
+        diffraction: each frame's optics diffract at its real stop.
     """
 
     real_stops: bool = False
@@ -99,9 +102,11 @@ class BodyModel:
     vignetting: bool = False
     motion_px: float = 0.0
     motion_deg: float = 0.0
+    diffraction: bool = False
 
     def __post_init__(self) -> None:
         validate.boolean(self.real_stops, "body.real_stops")
+        validate.boolean(self.diffraction, "body.diffraction")
         validate.boolean(self.vignetting, "body.vignetting")
         validate.number(self.exposure_jitter, "body.exposure_jitter", minimum=0.0, maximum=0.2)
         validate.number(self.aperture_jitter, "body.aperture_jitter", minimum=0.0, maximum=0.2)
@@ -116,9 +121,9 @@ class BodyModel:
     @classmethod
     def dslr(cls) -> BodyModel:
         """A DSLR's typical impairments: real stops, ±1.5 % exposure and ±3 % aperture area, vignetting, motion
-        of σ 0.5 px and 0.03° a frame."""
+        of σ 0.5 px and 0.03° a frame, diffraction."""
         return cls(real_stops=True, exposure_jitter=0.015, aperture_jitter=0.03, vignetting=True, motion_px=0.5,
-                   motion_deg=0.03)  # fmt: skip
+                   motion_deg=0.03, diffraction=True)  # fmt: skip
 
     @property
     def is_ideal(self) -> bool:

@@ -12,6 +12,7 @@ import numpy as np
 from capture_agent.camera.base import Choices, Exposure, Shot
 from capture_agent.camera.values import nearest
 from capture_agent.sim.body import BodyModel, ShotTruth, real_exposure_s, real_f_number
+from capture_agent.sim.diffraction import diffract
 from capture_agent.sim.dng import DngExif, write_dng
 from capture_agent.sim.optics import render_defocus
 from capture_agent.sim.scene import SimScene
@@ -106,6 +107,10 @@ class SimulatedCamera:
             f"Simulated DSLR ({2 * w}×{2 * h} RGGB, {self.focal_length_m * 1000:g} mm at {self.focus_distance_m:g} m)"
         )
 
+    @property
+    def diffraction(self) -> bool:
+        return self.body.diffraction
+
     def choices(self) -> Choices:
         return Choices(F_NUMBERS, EXPOSURES_S, ISOS, ("RAW",))
 
@@ -129,11 +134,15 @@ class SimulatedCamera:
         return self._exposure
 
     def optical_image(self, f_number: float) -> np.ndarray:
-        """The defocused radiance [H, W, 3] at ``f_number`` (cached: rendering is deterministic)."""
+        """The defocused radiance [H, W, 3] at ``f_number``, diffracted where the body's optics do (cached: rendering
+        is deterministic)."""
         with self._lock:
             if f_number not in self._renders:
                 lens = self.lens.with_f_number(f_number)
-                self._renders[f_number] = render_defocus(self.scene.radiance, self.scene.depth_m, lens)
+                image = render_defocus(self.scene.radiance, self.scene.depth_m, lens)
+                if self.body.diffraction:
+                    image = diffract(image, f_number, lens.pixel_pitch_m)
+                self._renders[f_number] = image
             return self._renders[f_number]
 
     def dng(self, exposure: Exposure) -> bytes:

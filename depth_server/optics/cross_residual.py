@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
+from depth_server.optics.diffraction import Diffraction, psf_energy
 from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
 
 
@@ -39,24 +40,29 @@ def fast_size(n: int) -> int:
 def noise_energy(kernel_blurred: torch.Tensor, kernel_aif: torch.Tensor) -> torch.Tensor:
     """‖h_b‖² + ‖h_aif‖² of normalised kernels [..., K, K] (float64, one per leading index): the residual's noise
     variance over the images' σ²."""
-    return (kernel_blurred.double() ** 2).sum(dim=(-2, -1)) + (kernel_aif.double() ** 2).sum(dim=(-2, -1))
+    return psf_energy(kernel_blurred) + psf_energy(kernel_aif)
 
 
 ENERGY_STEP_PX = 0.01
 
 
 @functools.lru_cache(maxsize=16)
-def _energy_table(psf_name: str, top_px: float) -> torch.Tensor:
+def _energy_table(psf_name: str, top_px: float, diffraction: Diffraction | None, f_number: float) -> torch.Tensor:
     coc = torch.arange(0.0, top_px + 2 * ENERGY_STEP_PX, ENERGY_STEP_PX, dtype=torch.float64)
     reach = math.ceil(get_psf(psf_name).support_px(float(coc[-1])))
-    energies = [(psf_kernels(psf_name, chunk, reach)[0] ** 2).sum(dim=(-2, -1)) for chunk in coc.split(256)]
-    return torch.cat(energies)
+    chunks = coc.split(256)
+    return torch.cat([psf_energy(psf_kernels(psf_name, c, reach)[0], diffraction, f_number) for c in chunks])
 
 
-def kernel_energy(psf: str | RadialPSF, coc_px: torch.Tensor, top_px: float) -> torch.Tensor:
+def kernel_energy(
+    psf: str | RadialPSF, coc_px: torch.Tensor, top_px: float, diffraction: Diffraction | None = None,
+    f_number: float = 0.0,
+) -> torch.Tensor:  # fmt: skip
     """‖h(c)‖² of the normalised kernel at every CoC diameter in ``coc_px`` (any shape, ≤ ``top_px``), from a table
-    every ENERGY_STEP_PX, interpolated linearly: differentiable in c."""
-    table = _energy_table(get_psf(psf).name, float(math.ceil(top_px))).to(coc_px.device, coc_px.dtype)
+    every ENERGY_STEP_PX, interpolated linearly: differentiable in c. With ``diffraction``, ‖h(c) ⊛ D‖² of the
+    aperture ``f_number``'s (:func:`~depth_server.optics.diffraction.psf_energy`)."""
+    key = (get_psf(psf).name, float(math.ceil(top_px)), diffraction, f_number if diffraction is not None else 0.0)
+    table = _energy_table(*key).to(coc_px.device, coc_px.dtype)
     position = (coc_px / ENERGY_STEP_PX).clamp(0.0, len(table) - 1.0)
     below = position.detach().floor().clamp(max=len(table) - 2).long()
     t = position - below
@@ -70,16 +76,20 @@ class CrossResidual:
     source outside the frame contributes nothing, as in the scatter model); each call costs one inverse FFT.
 
     Args:
-        aif: [1, C, H, W] all-in-focus image; images: the blurred frames, same shape.
+        aifs: the all-in-focus image [1, C, H, W], one for every blurred frame (with diffraction, the AIF convolved
+            with that frame's: :meth:`~depth_server.optics.diffraction.Diffraction.crossed`) or one for all.
+        images: the blurred frames, same shape.
         reach: the largest kernel half-width any call will use (kernels are [2·r+1, 2·r+1], r ≤ reach).
     """
 
-    def __init__(self, aif: torch.Tensor, images: Sequence[torch.Tensor], reach: int) -> None:
-        self.height, self.width = aif.shape[-2:]
+    def __init__(self, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor], reach: int) -> None:
+        if len(aifs) not in (1, len(images)):
+            raise ValueError(f"{len(aifs)} AIF images for {len(images)} blurred frames: give one, or one each")
+        self.height, self.width = aifs[0].shape[-2:]
         self.reach = reach
         self.shape = (fast_size(self.height + 2 * reach), fast_size(self.width + 2 * reach))
-        self.device, self.dtype = aif.device, aif.dtype
-        self.aif = self._spectrum(aif)
+        self.device, self.dtype = aifs[0].device, aifs[0].dtype
+        self.aifs = [self._spectrum(aif) for aif in aifs]
         self.images = [self._spectrum(image) for image in images]
 
     def _spectrum(self, image: torch.Tensor) -> torch.Tensor:
@@ -109,6 +119,7 @@ class CrossResidual:
     def __call__(self, frame: int, blurred_spectrum: torch.Tensor, aif_spectrum: torch.Tensor) -> torch.Tensor:
         """The residual [1, C, H, W] of blurred frame ``frame`` for two kernels given as spectra
         (:meth:`kernel_spectrum`, or the real ones of :meth:`symmetric_spectra`)."""
-        crossed = self.aif * blurred_spectrum - self.images[frame] * aif_spectrum
+        aif = self.aifs[frame if len(self.aifs) > 1 else 0]
+        crossed = aif * blurred_spectrum - self.images[frame] * aif_spectrum
         r = self.reach
         return torch.fft.irfft2(crossed, s=self.shape)[..., r : r + self.height, r : r + self.width]

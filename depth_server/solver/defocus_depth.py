@@ -10,6 +10,7 @@ import torch
 
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
+from depth_server.optics.diffraction import Diffraction
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M
@@ -35,12 +36,13 @@ def estimate_depth(
     aif_lens: ThinLens | None,
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    diffraction: Diffraction | None = None,
 ) -> DefocusEstimate:
     """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so;
-    ``progress(done, hypotheses)`` after each hypothesis."""
+    ``progress(done, hypotheses)`` after each hypothesis; ``diffraction`` part of every frame's PSF (None: none)."""
     # what the volume and the polish read: the same frames and depth range
     inputs = DefocusInputs(aif, tuple(frames), aif_lens, options.side, options.dfd_near_m, options.dfd_far_m,
-                           options.psf)  # fmt: skip
+                           options.psf, diffraction)  # fmt: skip
     volume = cost_volume(inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress)
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
     inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px)

@@ -12,6 +12,7 @@ from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics import coc_diameter_px, largest_coc_px, plan_window, render_trusted
 from depth_server.optics.cross_residual import kernel_energy
+from depth_server.optics.diffraction import Diffraction, scored_images
 from depth_server.optics.psf import RadialPSF, get_psf
 from depth_server.solver.depth_maps import AffineDepth, MetricDepth
 from depth_server.solver.frames import BlurredFrame
@@ -45,7 +46,8 @@ class ForwardModel:
     """The data term of one solve, per blurred frame: with the AIF's own lens (``aif_blur="model"``) the
     cross-convolution residual g(x_aif, d, N_b) − g(x_b, d, N_aif) (both scatter renders; zero at the true depth of
     a patch of constant depth whatever the PSF), divided per pixel by sqrt(‖h_b‖² + ‖h_aif‖²) at its depth, the
-    residual's noise over the images'; with a pinhole AIF (the paper's model) g(x_aif, d, N_b) − x_b. Compared
+    residual's noise over the images'; with a pinhole AIF (the paper's model) g(x_aif, d, N_b) − x_b. With
+    ``diffraction`` each side is first convolved with the other frame's (:func:`scored_images`). Compared
     inside the border mask, weighted, normalised by the weights, the masked pixels and the channels.
 
     :meth:`windows` reads the host (the window each render needs); :meth:`residuals` and :meth:`loss` do not, so
@@ -60,8 +62,13 @@ class ForwardModel:
         options: SolveOptions,
         aif_lens: ThinLens | None = None,
         psf: RadialPSF | None = None,
+        diffraction: Diffraction | None = None,
     ) -> None:
         self.aif, self.frames, self.mask, self.options, self.aif_lens = aif, frames, mask, options, aif_lens
+        self.diffraction = diffraction
+        stops = [f.lens.f_number for f in frames]
+        aifs, self.images = scored_images(aif, [f.image for f in frames], stops, diffraction)
+        self.aifs = aifs * len(frames) if len(aifs) == 1 else aifs
         self.psf = psf if psf is not None else get_psf(options.psf)
         self.normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]
         self.lenses = [f.lens for f in frames] + ([aif_lens] if aif_lens is not None else [])
@@ -97,19 +104,22 @@ class ForwardModel:
             raise InputError("depth_m holds non-finite values")
         frame_cocs = max_cocs[: len(self.frames)]
         self.largest_coc_px = max(self.largest_coc_px, *max_cocs)
+        diffraction = self.diffraction
         if self.aif_lens is not None:
             aif_coc, top = max_cocs[-1], max(max_cocs)
-            aif_energy = kernel_energy(self.psf, coc_diameter_px(depth_m, self.aif_lens), top)
+            aif_energy = kernel_energy(self.psf, coc_diameter_px(depth_m, self.aif_lens), top, diffraction,
+                                       self.aif_lens.f_number)  # fmt: skip
         out = []
-        for f, max_coc in zip(self.frames, frame_cocs, strict=True):
-            rendered = render_trusted(self.aif, depth_m, f.lens, psf=self.psf, max_window=o.max_window,
+        for f, aif, image, max_coc in zip(self.frames, self.aifs, self.images, frame_cocs, strict=True):
+            rendered = render_trusted(aif, depth_m, f.lens, psf=self.psf, max_window=o.max_window,
                                       max_coc_px=max_coc, warn=False)  # fmt: skip
             if self.aif_lens is None:
-                out.append(rendered - f.image)
+                out.append(rendered - image)
                 continue
-            seen = render_trusted(f.image, depth_m, self.aif_lens, psf=self.psf, max_window=o.max_window,
+            seen = render_trusted(image, depth_m, self.aif_lens, psf=self.psf, max_window=o.max_window,
                                   max_coc_px=aif_coc, warn=False)  # fmt: skip
-            noise = kernel_energy(self.psf, coc_diameter_px(depth_m, f.lens), top) + aif_energy
+            noise = kernel_energy(self.psf, coc_diameter_px(depth_m, f.lens), top, diffraction, f.lens.f_number)
+            noise = noise + aif_energy
             out.append((rendered - seen) / noise.sqrt())
         return out
 

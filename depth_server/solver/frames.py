@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import torch
 
 from defocus_common.lens import ThinLens
+from depth_server.optics.diffraction import Diffraction, scored_images
 
 
 @dataclass(frozen=True)
@@ -29,7 +30,8 @@ class DefocusInputs:
     """The AIF [1, C, H, W] (linear, energy-normalised like the frames) and the blurred ``frames`` (one focus
     distance); ``aif_lens`` the AIF's lens, or None to treat the AIF as a pinhole image (the paper's model).
     ``side``: which side of the focus plane the scene lies on (blur alone cannot tell); ``near_m``, ``far_m``:
-    depth bounds (None: from the focus distance to infinity on the far side). ``psf``: its name."""
+    depth bounds (None: from the focus distance to infinity on the far side). ``psf``: its name. ``diffraction``: the
+    apertures' diffraction, part of every frame's PSF (None: frames without it, as the ideal simulated body's)."""
 
     aif: torch.Tensor
     frames: tuple[BlurredFrame, ...]
@@ -38,6 +40,11 @@ class DefocusInputs:
     near_m: float | None = None
     far_m: float | None = None
     psf: str = "disc"
+    diffraction: Diffraction | None = None
+
+    def scored_images(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """What the blurred frames are scored with (:func:`~depth_server.optics.diffraction.scored_images`)."""
+        return scored_images(self.aif, self.images, [lens.f_number for lens in self.lenses], self.diffraction)
 
     @property
     def images(self) -> list[torch.Tensor]:

@@ -12,10 +12,12 @@ import numpy as np
 import torch
 
 from defocus_common.errors import InputError
-from defocus_common.scene import FrameInfo, Scene, reference_name
+from defocus_common.lens import airy_diameter_px
+from defocus_common.scene import FrameInfo, Scene, SceneInfo, reference_name
 from defocus_common.solve_options import Progress, SolveOptions, SolveRequest
 from depth_server.evaluation.alignment import AlignedDepth, align_for_metrics
 from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_mask
+from depth_server.optics.diffraction import Diffraction
 from depth_server.prior.base import DepthPrior
 from depth_server.prior.models import ModelCache
 from depth_server.solver.defocus_depth import estimate_depth
@@ -129,7 +131,10 @@ def solve_scene(
         for f, w, image in zip(frames, weights, images, strict=True)
     ]
     prior = build_prior(request, aif, empty_text_embedding, models)
-    result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens, should_stop=should_stop)
+    diffraction, diffraction_note = scene_diffraction(scene.info, request.options)
+    result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens, should_stop=should_stop,
+                   diffraction=diffraction)  # fmt: skip
+    result.notes.append(diffraction_note)
     if calibration is not None:
         result.timings["self_calibration_s"] = calibrated_s
     if skipped is not None:
@@ -164,6 +169,22 @@ def solve_scene(
         solved.baselines = baseline_metrics(aligned, depths, scene, lo, hi)
         solved.warnings = score_warnings(solved, request, scene, aligned, lo, hi)
     return solved
+
+
+def scene_diffraction(info: SceneInfo, options: SolveOptions) -> tuple[Diffraction | None, str]:
+    """The diffraction the solve models (``options.diffraction``; auto: as ``info`` says its frames have it), and a
+    note that says which and why."""
+    on = info.diffraction if options.diffraction == "auto" else options.diffraction == "on"
+    why = ("the scene's frames carry it" if info.diffraction else "the scene says its frames have none") if (
+        options.diffraction == "auto") else f"--diffraction {options.diffraction}"  # fmt: skip
+    if not on:
+        return None, f"diffraction not modelled ({why})"
+    aif = info.aif.optics_f_number
+    widest = airy_diameter_px(aif, info.lens.pixel_pitch_m)
+    return Diffraction(info.lens.pixel_pitch_m, aif), (
+        f"diffraction modelled in every frame's PSF ({why}): the Airy pattern of f/{aif:.3g} is {widest:.2f} px wide "
+        f"to its first zero in green at {info.lens.pixel_pitch_m * 1e6:.3g} µm"
+    )
 
 
 FLAT_BASELINE = "flat plane at the reference's median depth"

@@ -3,6 +3,8 @@ interpolation of that cost along a piece of the hypotheses (shared by the cost v
 
 For a hypothesis u = 1/d every blurred frame's residual r = h(c_b(d)) ⊛ I_aif − h(c_aif(d)) ⊛ I_b
 (:mod:`depth_server.optics.cross_residual`) is divided by ‖h_b‖² + ‖h_aif‖², its noise variance over the images'.
+With diffraction (:mod:`depth_server.optics.diffraction`) each side is first convolved with the other frame's, and
+each h in the noise is the whole PSF.
 Between two kinks the disc's weights and their sum S are linear in c, so S_b·S_aif·r is exactly a quadratic in
 1/d: three hypotheses of a piece interpolate it (by the Lagrange basis, :func:`lagrange`).
 """
@@ -15,7 +17,8 @@ from collections.abc import Sequence
 import torch
 
 from defocus_common.lens import ThinLens
-from depth_server.optics.cross_residual import CrossResidual, noise_energy
+from depth_server.optics.cross_residual import CrossResidual
+from depth_server.optics.diffraction import Diffraction, psf_energy
 from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
 from depth_server.solver.frames import DefocusInputs
 from depth_server.solver.hypotheses import Hypotheses, coc_at_inverse, inverse_depth_hypotheses
@@ -49,22 +52,27 @@ class Scorer:
     """The noise-normalised cross-residual cost of the blurred frames against the AIF, at any inverse depth."""
 
     def __init__(
-        self, aif: torch.Tensor, images: Sequence[torch.Tensor], lenses: Sequence[ThinLens], weights: Sequence[float],
-        aif_lens: ThinLens | None, kernel: RadialPSF, reach: int,
+        self, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor], lenses: Sequence[ThinLens],
+        weights: Sequence[float], aif_lens: ThinLens | None, kernel: RadialPSF, reach: int,
+        diffraction: Diffraction | None = None,
     ) -> None:  # fmt: skip
-        self.residual = CrossResidual(aif, images, reach)
+        self.residual = CrossResidual(aifs, images, reach)
         self.lenses, self.aif_lens, self.kernel, self.reach = list(lenses), aif_lens, kernel, reach
+        self.diffraction = diffraction
         total = float(sum(weights))
         self.shares = [weight / total for weight in weights]
 
     def noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
         """[frames, S]: share_j / ((S_b·S_aif)²·(‖h_b‖² + ‖h_aif‖²)) at the inverse depths [S]: the factor that turns
-        the square of a frame's scaled residual (below) into its share of the noise-normalised cost."""
+        the square of a frame's scaled residual (below) into its share of the noise-normalised cost. With diffraction
+        each h is the whole PSF, the disc convolved with its aperture's Airy pattern."""
+        diffraction = self.diffraction
         h_aif, s_aif = psf_kernels(self.kernel, coc_at_inverse(self.aif_lens, inverse), self.reach)
+        e_aif = psf_energy(h_aif, diffraction, diffraction.aif_f_number if diffraction is not None else 0.0)
         out = []
         for lens, share in zip(self.lenses, self.shares, strict=True):
             h_b, s_b = psf_kernels(self.kernel, coc_at_inverse(lens, inverse), self.reach)
-            out.append(share / ((s_b * s_aif) ** 2 * noise_energy(h_b, h_aif)))
+            out.append(share / ((s_b * s_aif) ** 2 * (psf_energy(h_b, diffraction, lens.f_number) + e_aif)))
         return torch.stack(out)
 
     def scaled_residuals(self, inverse: torch.Tensor) -> list[torch.Tensor]:
@@ -89,5 +97,6 @@ def prepare_scoring(inputs: DefocusInputs, step_px: float) -> tuple[Hypotheses, 
                                           inputs.far_m, step_px, kernel)  # fmt: skip
     largest_coc = float(max(coc_at_inverse(lens, hypotheses.inverse_depth).max() for lens in [*lenses, aif_lens]))
     reach = math.ceil(kernel.support_px(largest_coc))
-    scorer = Scorer(inputs.aif, inputs.images, lenses, inputs.weights, aif_lens, kernel, reach)
+    aifs, images = inputs.scored_images()
+    scorer = Scorer(aifs, images, lenses, inputs.weights, aif_lens, kernel, reach, inputs.diffraction)
     return hypotheses, scorer, largest_coc

@@ -24,6 +24,7 @@ import torch
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import COST_VOLUME_STAGE, Progress, SolveOptions, planned_iterations
+from depth_server.optics.diffraction import Diffraction
 from depth_server.optics.psf import get_psf
 from depth_server.prior.base import DepthPrior
 from depth_server.solver.confidence import confidence_map, identifiable
@@ -191,6 +192,7 @@ def solve(
     progress: Callable[[Progress], None] | None = None,
     aif_lens: ThinLens | None = None,
     should_stop: Callable[[], bool] | None = None,
+    diffraction: Diffraction | None = None,
 ) -> SolveResult:
     """Optimise the prior and the depth map so the forward model reproduces every blurred frame.
 
@@ -205,11 +207,14 @@ def solve(
         should_stop: asked before every hypothesis of the cost volume, once the setup is done and before every
             iteration; True ends the solve there with ``SolveResult.stopped`` set (a cancelled job, a server
             shutting down).
+        diffraction: the apertures' diffraction, part of every frame's PSF in every stage (None: frames without
+            it); :mod:`depth_server.optics.diffraction`.
     """
     start = time.perf_counter()
     # 1. Check the inputs: aif and frames [1, C, H, W], finite, one focus distance.
     modelled_aif = _check_inputs(aif, frames, options, aif_lens)
     device = aif.device
+    diffraction = None if diffraction is None else diffraction.for_channels(aif.shape[1])
 
     # 2. Initialise: the cost volume's depth [1, 1, H, W] (the weight-free start, or init "dfd"), the prior's
     #    parameters (z_T [1, 4, h, w], or the correction grid over the cost volume's start) and the depth mapping
@@ -223,7 +228,7 @@ def solve(
                 progress(Progress(done, total, None, None, None, time.perf_counter() - start, COST_VOLUME_STAGE))
 
         try:
-            estimate = estimate_depth(aif, frames, options, modelled_aif, should_stop, hypothesis_done)
+            estimate = estimate_depth(aif, frames, options, modelled_aif, should_stop, hypothesis_done, diffraction)
         except Stopped:
             return _stopped(aif, options, time.perf_counter() - start)
         cost_volume_s = time.perf_counter() - start
@@ -248,7 +253,7 @@ def solve(
     shape = (aif.shape[-2], aif.shape[-1])
     psf = get_psf(options.psf)  # resolved once: every render and kernel below takes this one
     border = auto_border(mapping, frames, psf, options, shape) if options.border_px is None else options.border_px
-    model = ForwardModel(aif, frames, border_mask(shape, border, device), options, modelled_aif, psf)
+    model = ForwardModel(aif, frames, border_mask(shape, border, device), options, modelled_aif, psf, diffraction)
 
     setup_s = time.perf_counter() - start - cost_volume_s
     iterations = planned_iterations(options, weight_free)

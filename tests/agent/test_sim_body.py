@@ -21,7 +21,7 @@ from capture_agent.sim.camera import SimulatedCamera
 from capture_agent.sim.sensor import SensorModel
 from defocus_common.errors import InputError
 from defocus_common.resample import Similarity, sample
-from tests.support.agent_helpers import flat_scene
+from tests.support.agent_helpers import flat_scene, textured_scene
 
 QUIET = SensorModel(read_noise_e=0.0, photons_per_unit=8.6e9, gain_dn_per_e_iso100=0.0025)  # ~1e-4 noise, no clip
 
@@ -131,6 +131,28 @@ def test_the_motion_moves_a_blob_where_the_similarity_says(shift, roll_deg):
     assert moved.sum() == pytest.approx(_blob(h, w, x0, y0).sum(), rel=1e-4)  # nothing lost or made
 
 
+def test_diffraction_blurs_each_frame_by_its_real_stop_and_the_scene_says_whether_it_did(tmp_path):
+    from capture_agent.sim.diffraction import diffract
+    from capture_agent.sim.optics import render_defocus
+
+    scene = textured_scene(32, 48)
+    body = BodyModel(diffraction=True)
+    camera = SimulatedCamera(scene, 0.05, 0.8, pixel_pitch_m=12.82e-6, body=body)
+    plain = SimulatedCamera(scene, 0.05, 0.8, pixel_pitch_m=12.82e-6)
+    assert camera.diffraction and not plain.diffraction and BodyModel.dslr().diffraction
+    for n in (22.0, 4.0):
+        geometric = render_defocus(scene.radiance, scene.depth_m, plain.lens.with_f_number(n))
+        np.testing.assert_array_equal(plain.optical_image(n), geometric)
+        np.testing.assert_allclose(camera.optical_image(n), diffract(geometric, n, 12.82e-6), atol=1e-6)
+
+    # f/22's Airy pattern (2.3 px) takes more of each frame's finest detail than f/4's (0.4 px)
+    def detail(image: np.ndarray) -> float:
+        return float(np.abs(np.diff(image[8:-8, 8:-8], axis=1)).mean())
+
+    kept = {n: detail(camera.optical_image(n)) / detail(plain.optical_image(n)) for n in (22.0, 4.0)}
+    assert kept[22.0] < kept[4.0] < 1.0
+
+
 def test_simulate_with_the_dslr_body_keeps_what_it_did_beside_the_scene(tmp_path, capsys):
     import json
 
@@ -147,8 +169,12 @@ def test_simulate_with_the_dslr_body_keeps_what_it_did_beside_the_scene(tmp_path
     ]
     assert all(s["rotation_deg"] == 0.0 and s["shift_px"] != [0.0, 0.0] for s in doc["shots"])
     assert doc["shots"][0]["f_number"] == pytest.approx(2**4.5, rel=0.05)  # the AIF at the real f/22.63, jittered
+    assert read_scene(tmp_path / "dslr").info.diffraction is True
     assert main([*base, "-o", str(tmp_path / "ideal")]) == 0
     assert not (tmp_path / "ideal" / BODY_TRUTH_FILE).exists()
+    assert read_scene(tmp_path / "ideal").info.diffraction is False  # the solve's --diffraction auto reads this
+    assert main([*base, "--diffraction", "on", "-o", str(tmp_path / "diffracting")]) == 0
+    assert read_scene(tmp_path / "diffracting").info.diffraction is True
     capsys.readouterr()
     assert main([*base, "--body", "dslr", "--motion-px", "50", "-o", str(tmp_path / "bad")]) == 2
     assert "body.motion_px must be a number in [0, 20] px, got 50.0" in capsys.readouterr().err

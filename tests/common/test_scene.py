@@ -49,6 +49,16 @@ def test_a_real_stop_beside_the_marked_one_survives_a_round_trip_and_is_what_the
     assert again["frames"][0]["aperture_f_number"] == 22.627 and "aperture_f_number" not in again["frames"][1]
 
 
+def test_whether_frames_diffract_is_recorded_and_real_frames_do_unless_told(tmp_path, scene):
+    root = _write(tmp_path, scene)
+    assert read_scene(root).info.diffraction is (scene.info.diffraction)
+    _edit(root, lambda d: d.pop("diffraction"))
+    assert read_scene(root).info.diffraction is True  # a scene that does not say: real frames always diffract
+    _edit(root, lambda d: d.update(diffraction=False))
+    again = json.loads((write_scene(tmp_path / "copy", read_scene(root)) / "scene.json").read_text())
+    assert again["diffraction"] is False and "diffraction" not in again.get("extra", {})
+
+
 def test_unknown_fields_survive_a_round_trip(tmp_path, scene):
     root = _write(tmp_path, scene)
     _edit(root, lambda d: d.update(operator="field team 3"))
@@ -93,6 +103,8 @@ def test_never_overwrites(tmp_path, scene):
         (lambda d: d["realsense"].update(view="side"), "realsense.view must be one of"),
         (lambda d: d["realsense"]["intrinsics"].pop("fx"), "realsense.intrinsics.fx is missing"),
         (lambda d: d.update(calibration=[1, 2]), "calibration must be an object"),
+        (lambda d: d.update(diffraction="yes"), "diffraction must be true or false, got 'yes'"),
+        (lambda d: d.update(diffraction=1), "diffraction must be true or false, got 1"),
         (lambda d: d.update(calibration={"version": 1}), "scene.json: calibration: dslr is missing"),
         (lambda d: d["realsense"].update(view="realsense") or d["realsense"].pop("distortion"),
          "realsense.distortion is missing \\(required when view is 'realsense'\\)"),

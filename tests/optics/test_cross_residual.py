@@ -58,7 +58,7 @@ def _tensor(image: np.ndarray) -> torch.Tensor:
 
 def _residual(aif: np.ndarray, blurred: np.ndarray, kernel_b: np.ndarray, kernel_aif: np.ndarray) -> np.ndarray:
     reach = max(kernel_b.shape[0], kernel_aif.shape[0]) // 2
-    cross = CrossResidual(_tensor(aif), [_tensor(blurred)], reach)
+    cross = CrossResidual([_tensor(aif)], [_tensor(blurred)], reach)
     spectra = [cross.kernel_spectrum(torch.from_numpy(k)) for k in (kernel_b, kernel_aif)]
     return cross(0, *spectra)[0].numpy()
 
@@ -71,8 +71,21 @@ def test_the_residual_equals_brute_force_convolutions_for_any_kernels():
     np.testing.assert_allclose(_residual(aif, blurred, kernel_b, kernel_aif), want, atol=1e-11)
 
 
+def test_each_frame_is_scored_against_its_own_aif_where_it_has_one():
+    rng = np.random.default_rng(4)
+    aifs, images = rng.random((2, 15, 18, 3)), rng.random((2, 15, 18, 3))
+    kernel_b, kernel_aif = rng.random((5, 5)), rng.random((3, 3))
+    cross = CrossResidual([_tensor(a) for a in aifs], [_tensor(b) for b in images], 2)
+    spectra = [cross.kernel_spectrum(torch.from_numpy(k)) for k in (kernel_b, kernel_aif)]
+    for j in range(2):
+        want = convolve(aifs[j].transpose(2, 0, 1), kernel_b) - convolve(images[j].transpose(2, 0, 1), kernel_aif)
+        np.testing.assert_allclose(cross(j, *spectra)[0].numpy(), want, atol=1e-11)
+    with pytest.raises(ValueError, match="give one, or one each"):
+        CrossResidual([_tensor(aifs[0])] * 2, [_tensor(images[0])] * 3, 2)
+
+
 def test_symmetric_spectra_equal_the_fft_of_kernels_even_in_both_axes():
-    cross = CrossResidual(torch.zeros(1, 1, 17, 23), [torch.zeros(1, 1, 17, 23)], 6)
+    cross = CrossResidual([torch.zeros(1, 1, 17, 23)], [torch.zeros(1, 1, 17, 23)], 6)
     kernels = torch.stack([psf_kernels(psf, torch.tensor(c), 6)[0] for psf, c in (("disc", 7.3), ("gaussian", 4.1))])
     fast = cross.symmetric_spectra(kernels)
     for kernel, spectrum in zip(kernels, fast, strict=True):

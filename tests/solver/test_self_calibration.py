@@ -135,7 +135,7 @@ def _scene(aif: np.ndarray, blurred: np.ndarray):
         FrameInfo("aif.npy", 22.0, 0.25, 100.0, "aif", 1.0),
         FrameInfo("f4.npy", 4.0, 0.008, 100.0, "blurred", 1.0),
     )
-    info = SceneInfo("tum-1", "tum", "2026-12-22T10:00:00+00:00", LENS, frames)
+    info = SceneInfo("tum-1", "tum", "2026-12-22T10:00:00+00:00", LENS, frames, diffraction=False)
     return Scene(info, {"aif.npy": aif.astype(np.float32), "f4.npy": blurred}, None)
 
 

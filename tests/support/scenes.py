@@ -37,7 +37,8 @@ def blur(sharp: np.ndarray, depth_m: np.ndarray, f_number: float) -> np.ndarray:
 
 def make_scene(sharp: np.ndarray, depth_m: np.ndarray, f_numbers=(8.0,), *, realsense: bool = True) -> Scene:
     """A scene whose frames, the f/22 AIF and the blurred ones, are rendered from the radiance ``sharp`` at
-    ``depth_m``; RealSense depth = the truth."""
+    ``depth_m`` by the simulator's defocus alone (no diffraction, and the scene says so); RealSense depth = the
+    truth."""
     frames = [FrameInfo("aif.npy", AIF_F, AIF_T, 100.0, "aif", 1.0)]
     arrays = {"aif.npy": blur(sharp, depth_m, AIF_F)}
     aif = sharp
@@ -58,6 +59,7 @@ def make_scene(sharp: np.ndarray, depth_m: np.ndarray, f_numbers=(8.0,), *, real
         lens=LENS,
         frames=tuple(frames),
         realsense=rs,
+        diffraction=False,
     )
     return Scene(info=info, frames=arrays, realsense_depth_m=depth_m.astype(np.float32) if realsense else None)
 
