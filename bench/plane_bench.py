@@ -14,7 +14,10 @@ simplest classic method, the same cost volume with the AIF taken as a pinhole im
 paper's model). A flat plane at the true median depth is the trivial baseline of a scene with relief; here the
 scene *is* that plane, so it is exact and left out.
 
-    python -m bench.plane_bench [--quick]          # from the repository root; about 20 min on 2 cores
+``--body dslr`` captures every plane with the DSLR body instead of the ideal one (real stops, jitter, vignetting,
+motion and diffraction, each plane its own seed); the floor there is |median − 1| ≤ 0.5 %.
+
+    python -m bench.plane_bench [--quick] [--body dslr]   # from the repository root; about 20 min on 2 cores
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import numpy as np
 
 from capture_agent.capture import capture_into
 from capture_agent.rig import BracketConfig
+from capture_agent.sim.body import BodyModel
 from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import SimScene, make_sim_scene, sample_sim_scene
 from defocus_common.lens import ThinLens
@@ -73,13 +77,16 @@ def score(depth: np.ndarray, confidence: np.ndarray, truth: float) -> PlaneScore
     return PlaneScore(median, spread, 1000 * rmse, float(confidence[inner].mean()))
 
 
-def sweep(pitch_m: float, side: str, depths: tuple[float, ...], focus_m: float, root: Path) -> list[dict]:
+def sweep(
+    pitch_m: float, side: str, depths: tuple[float, ...], focus_m: float, root: Path, body: BodyModel
+) -> list[dict]:
     rows = []
-    for depth in depths:
+    for index, depth in enumerate(depths):
         folder = root / f"{side}-{pitch_m * 1e6:.0f}um-{depth:.3f}"
         bracket = BracketConfig(100.0, (22.0, 8.0, 4.0), 22.0, 0.25, None)
         camera, _, settings = simulated_rig_for_scene(plane_scene(depth), FOCAL_M, focus_m, bracket, realsense=False,
-                                                      seed=0, pixel_pitch_m=pitch_m)  # fmt: skip
+                                                      seed=0 if body.is_ideal else index, pixel_pitch_m=pitch_m,
+                                                      body=body)  # fmt: skip
         capture_into(folder, camera, None, settings, folder.name, folder.name)
         scene = read_scene(folder)
         for blurred, widest in (((8.0,), 8.0), ("all", 4.0)):
@@ -96,7 +103,7 @@ def sweep(pitch_m: float, side: str, depths: tuple[float, ...], focus_m: float, 
     return rows
 
 
-def report(rows: list[dict], title: str) -> None:
+def report(rows: list[dict], title: str, floor: float) -> None:
     print(f"\n{title}\n")
     print("| bracket | depth (m) | widest CoC (px) | identifiable | median ratio | spread | RMSE (mm) | confidence "
           "| pinhole AIF: median ratio | no polish: median ratio | seconds |")  # fmt: skip
@@ -113,14 +120,14 @@ def report(rows: list[dict], title: str) -> None:
         if inside:
             worst = max(abs(r["default"][0].ratio - 1) for r in inside)
             spread = max(r["default"][0].spread for r in inside)
-            within = sum(abs(r["default"][0].ratio - 1) <= 3e-3 for r in inside)
+            within = sum(abs(r["default"][0].ratio - 1) <= floor for r in inside)
             classic = max(abs(r["pinhole AIF"][0].ratio - 1) for r in inside)
-            unpolished = sum(abs(r["no polish"][0].ratio - 1) <= 3e-3 for r in inside)
+            unpolished = sum(abs(r["no polish"][0].ratio - 1) <= floor for r in inside)
             confidence = np.mean([r["default"][0].confidence for r in inside])
             print(f"\n{bracket}, identifiable ({len(inside)}): worst |median − 1| {100 * worst:.2f} % "
-                  f"({within}/{len(inside)} within 0.3 %), worst spread {100 * spread:.2f} %, mean confidence "
-                  f"{confidence:.3f}; pinhole AIF worst {100 * classic:.2f} %; without the polish {unpolished}/"
-                  f"{len(inside)} within 0.3 %")  # fmt: skip
+                  f"({within}/{len(inside)} within {100 * floor:g} %), worst spread {100 * spread:.2f} %, mean "
+                  f"confidence {confidence:.3f}; pinhole AIF worst {100 * classic:.2f} %; without the polish "
+                  f"{unpolished}/{len(inside)} within {100 * floor:g} %")  # fmt: skip
         if outside:
             confidence = np.mean([r["default"][0].confidence for r in outside])
             print(f"{bracket}, not identifiable ({len(outside)}): mean confidence {confidence:.3f}")
@@ -129,7 +136,11 @@ def report(rows: list[dict], title: str) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="four far-side depths at the demo's pitch only")
+    parser.add_argument("--body", choices=("ideal", "dslr"), default="ideal", help="the simulated body (default "
+                        "ideal: frames that differ only in the aperture)")  # fmt: skip
     args = parser.parse_args()
+    body = BodyModel.dslr() if args.body == "dslr" else BodyModel.ideal()
+    floor = 3e-3 if body.is_ideal else 5e-3
     demo_pitch = FOCAL_M / sample_sim_scene().fx
     pitches = [demo_pitch] if args.quick else [demo_pitch, 32e-6]
     with tempfile.TemporaryDirectory() as tmp:
@@ -139,8 +150,8 @@ def main() -> None:
                     if side == "near":
                         continue
                     depths = (1.3, 1.6, 2.5, 4.0)
-                rows = sweep(pitch, side, depths, focus, Path(tmp))
-                report(rows, f"{side} side, focus {focus:g} m, pitch {pitch * 1e6:.1f} µm")
+                rows = sweep(pitch, side, depths, focus, Path(tmp), body)
+                report(rows, f"{side} side, focus {focus:g} m, pitch {pitch * 1e6:.1f} µm, {args.body} body", floor)
 
 
 if __name__ == "__main__":

@@ -63,9 +63,9 @@ def _max_megapixels(parser: argparse.ArgumentParser) -> None:
 def _body_flags(parser: argparse.ArgumentParser) -> None:
     """The simulated body and each of its impairments on its own (capture_agent.sim.body.BodyModel)."""
     parser.add_argument(
-        "--body", choices=("ideal", "dslr"), default="ideal",
-        help="ideal: frames that agree in everything but the aperture; dslr: real stops, exposure and aperture "
-        "jitter, vignetting, motion and diffraction as a DSLR has them (the flags below change one each)",
+        "--body", choices=("ideal", "dslr"), default="dslr",
+        help="dslr (the default): real stops, exposure and aperture jitter, vignetting, motion and diffraction as a "
+        "DSLR has them (the flags below change one each); ideal: frames that agree in everything but the aperture",
     )  # fmt: skip
     parser.add_argument("--stops", choices=("marked", "real"), help="expose at the marked stop or the real one "
                         "(f/22 is 2^4.5 = 22.63; EXIF carries the marked value, APEX the real one)")  # fmt: skip

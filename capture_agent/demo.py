@@ -1,9 +1,10 @@
 """The end-to-end field workflow on one machine, with the simulated rig: ``capture-agent demo``.
 
 Starts ``depth-server serve`` on a free loopback port (its own process, data under the run folder),
-captures an aperture bracket of the shipped TUM RGB-D frame with the simulated DSLR and RealSense into
-a spool, uploads it, streams the solve's progress, fetches the result files (depth, confidence,
-point cloud, report.html) and stops the server. Every run writes a new folder::
+captures an aperture bracket of the shipped TUM RGB-D frame with the simulated DSLR (the DSLR body: real
+stops, jitter, vignetting, motion, diffraction) and RealSense into a spool, uploads it, streams the solve's
+progress, fetches the result files (depth, confidence, point cloud, report.html) and stops the server. Every run
+writes a new folder::
 
     OUT/DATE-TIME/spool/        the captured scene (pending/ → done/ once the server verified it)
     OUT/DATE-TIME/server/       the server's data dir (and server.log beside it)
@@ -21,6 +22,7 @@ from pathlib import Path
 from capture_agent.capture import capture_scene
 from capture_agent.local_server import LocalServer
 from capture_agent.rig import BracketConfig
+from capture_agent.sim.body import BodyModel
 from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import sample_sim_scene
 from capture_agent.spool import Spool, upload_pending
@@ -72,7 +74,7 @@ def run_demo(
     with server:
         say(f"depth-server on {server.target}; log {server.log_path}")
         scene = sample_sim_scene(resolution)
-        camera, depth, settings = simulated_rig_for_scene(scene, 0.05, 0.80, DEMO_BRACKET)
+        camera, depth, settings = simulated_rig_for_scene(scene, 0.05, 0.80, DEMO_BRACKET, body=BodyModel.dslr())
         spool = Spool(folder / "spool")
         say(f"capturing f/{', f/'.join(f'{n:g}' for n in DEMO_BRACKET.f_numbers)} of the TUM frame "
             f"({scene.size[0]}×{scene.size[1]}) with the simulated rig …")  # fmt: skip

@@ -72,7 +72,8 @@ def simulated_rig_for_capture(
     rig: Rig, say: Callable[[str], None] = print
 ) -> tuple[SimulatedCamera, SimulatedRealSense | None, CaptureSettings]:
     """The simulated rig with rig.toml's lens, bracket and RealSense, looking at the shipped RGB-D frame
-    (``capture --simulate``); a working resolution larger than the frame is said and left out."""
+    (``capture --simulate``) through the DSLR body (:meth:`BodyModel.dslr`: what a real body does to a bracket);
+    a working resolution larger than the frame is said and left out."""
     resolution = rig.bracket.working_resolution
     native = sample_frame_size()
     if resolution is not None and (resolution[0] > native[0] or resolution[1] > native[1]):
@@ -84,7 +85,7 @@ def simulated_rig_for_capture(
     # frame's CoCs in pixels are those of the rig at half its sensor's resolution.
     camera, depth, settings = simulated_rig_for_scene(
         scene, rig.lens.focal_length_m, rig.lens.focus_distance_m, rig.bracket, realsense=rig.realsense_enabled,
-        realsense_frames=rig.realsense_frames, pixel_pitch_m=2.0 * rig.lens.pixel_pitch_m,
+        realsense_frames=rig.realsense_frames, pixel_pitch_m=2.0 * rig.lens.pixel_pitch_m, body=BodyModel.dslr(),
     )  # fmt: skip
     if rig.calibration_file is not None:  # the rig's own file wins over the simulator's exact one
         settings = dataclasses.replace(settings, calibration=rig.calibration())
@@ -120,7 +121,7 @@ class SimulateRequest:
     realsense_rotation_deg: Sequence[float] = (1.0, -1.5, 0.5)
     realsense_in_dslr_view: bool = False
     seed: int = 0
-    body: BodyModel = field(default_factory=BodyModel.ideal)
+    body: BodyModel = field(default_factory=BodyModel.dslr)
 
 
 def simulated_rig_for_request(

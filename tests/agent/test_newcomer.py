@@ -33,7 +33,8 @@ def one_line(result: subprocess.CompletedProcess, prefix: str) -> str:
 
 @pytest.fixture(scope="module")
 def simulated(tmp_path_factory) -> Path:
-    """``capture-agent simulate -o scenes/sim`` as the README has it: the shipped frame, the default bracket."""
+    """``capture-agent simulate -o scenes/sim`` as the README has it: the shipped frame, the default bracket and
+    body (a DSLR's)."""
     root = tmp_path_factory.mktemp("newcomer")
     result = run("capture-agent", "simulate", "-o", "scenes/sim", cwd=root)
     assert result.returncode == 0, result.stderr
@@ -56,9 +57,11 @@ def test_the_default_solve_uses_every_blurred_frame_and_scores_itself_beside_the
     # timings named by stage; no iterations ran, so none are timed; an open bound is JSON's null
     assert set(record["timings"]) == {"self_calibration_s", "cost_volume_s", "setup_s", "total_s", "classic_dfd_s",
                                       "writing_s"}  # fmt: skip
-    # the ideal body's frames need nothing undone, and the last lines say what was measured
-    assert [c["applied"] for c in record["self_calibration"]] == [dict(pose=False, gain=False, vignetting=False)] * 2
-    assert "self-calibration f/8: gain R/G/B 1.000/1.000/1.000" in result.stdout
+    # the default (DSLR) body's frames were mis-exposed, vignetted and moved: each is measured and undone, and the
+    # last lines say what was found
+    assert [c["applied"] for c in record["self_calibration"]] == [dict(pose=True, gain=True, vignetting=True)] * 2
+    assert "self-calibration f/8: gain R/G/B " in result.stdout and "self-calibration f/4: gain R/G/B " in result.stdout
+    assert "self-calibration f/8: gain R/G/B 1.000/1.000/1.000" not in result.stdout
     assert record["prior"]["cost_volume"]["bounds_m"][1] is None and record["iterations_run"] == 0
     page = (out / "report.html").read_text()
     assert "the cost volume's depth, not refined (the iterations option applies to --dfd-refine)" in page
@@ -154,6 +157,7 @@ def test_capture_simulate_shoots_at_the_rigs_pitch_and_records_it(tmp_path):
     info = read_scene(scene, mmap=True, values=False).info
     assert info.lens.pixel_pitch_m == pytest.approx(2 * 6.41e-6)  # the frame is half the simulated sensor
     assert [f.f_number for f in info.frames] == [22.0, 16.0]
+    assert info.diffraction is True  # the simulated rig's body is a DSLR's: its frames diffract as a real lens's
     capture = info.extra["capture"]
     assert capture["pixel_pitch_source"] == "rig.toml" and capture["sensor_pixel_pitch_m"] == pytest.approx(6.41e-6)
 

@@ -161,7 +161,7 @@ def test_simulate_with_the_dslr_body_keeps_what_it_did_beside_the_scene(tmp_path
     from defocus_common.scene import read_scene
 
     base = ["simulate", "--resolution", "96x72", "--no-realsense"]
-    assert main([*base, "--body", "dslr", "--motion-deg", "0", "-o", str(tmp_path / "dslr")]) == 0
+    assert main([*base, "--motion-deg", "0", "-o", str(tmp_path / "dslr")]) == 0  # the default body: a DSLR's
     doc = json.loads((tmp_path / "dslr" / BODY_TRUTH_FILE).read_text())
     assert doc["body"] == {**BodyModel.dslr().to_json(), "motion_deg": 0.0}  # one flag changes its one setting
     assert [s["marked_f_number"] for s in doc["shots"]] == [
@@ -170,13 +170,13 @@ def test_simulate_with_the_dslr_body_keeps_what_it_did_beside_the_scene(tmp_path
     assert all(s["rotation_deg"] == 0.0 and s["shift_px"] != [0.0, 0.0] for s in doc["shots"])
     assert doc["shots"][0]["f_number"] == pytest.approx(2**4.5, rel=0.05)  # the AIF at the real f/22.63, jittered
     assert read_scene(tmp_path / "dslr").info.diffraction is True
-    assert main([*base, "-o", str(tmp_path / "ideal")]) == 0
+    assert main([*base, "--body", "ideal", "-o", str(tmp_path / "ideal")]) == 0
     assert not (tmp_path / "ideal" / BODY_TRUTH_FILE).exists()
     assert read_scene(tmp_path / "ideal").info.diffraction is False  # the solve's --diffraction auto reads this
-    assert main([*base, "--diffraction", "on", "-o", str(tmp_path / "diffracting")]) == 0
+    assert main([*base, "--body", "ideal", "--diffraction", "on", "-o", str(tmp_path / "diffracting")]) == 0
     assert read_scene(tmp_path / "diffracting").info.diffraction is True
     capsys.readouterr()
-    assert main([*base, "--body", "dslr", "--motion-px", "50", "-o", str(tmp_path / "bad")]) == 2
+    assert main([*base, "--motion-px", "50", "-o", str(tmp_path / "bad")]) == 2
     assert "body.motion_px must be a number in [0, 20] px, got 50.0" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
 
