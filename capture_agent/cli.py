@@ -194,6 +194,7 @@ def _body(args: argparse.Namespace):
         "vignetting": None if args.vignetting is None else args.vignetting == "on",
         "motion_px": args.motion_px, "motion_deg": args.motion_deg,
         "diffraction": None if args.diffraction is None else args.diffraction == "on",
+        "aperture_blades": args.aperture_blades,
     }  # fmt: skip
     return dataclasses.replace(body, **{k: v for k, v in changes.items() if v is not None})
 

@@ -76,6 +76,8 @@ def _body_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--motion-deg", type=float, help="σ of each frame's roll, degrees (dslr: 0.03)")
     parser.add_argument("--diffraction", choices=("on", "off"), help="each frame's Airy pattern at its real stop, per "
                         "colour channel (dslr: on); the scene records whether its frames have it")  # fmt: skip
+    parser.add_argument("--aperture-blades", type=int, help="a diaphragm of this many straight blades (5–32): the "
+                        "defocus through a regular polygon of the disc's area (default 0: round)")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:

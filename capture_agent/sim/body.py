@@ -10,6 +10,9 @@
   0.6 at f/4, relative to the centre).
 - **Diffraction.** Each frame's optical image is blurred by its aperture's Airy pattern at the real stop, per
   colour channel (:mod:`.diffraction`); the ideal body's frames have none, and its scenes say so.
+- **Aperture shape** (off in both presets). A diaphragm of straight blades leaves a regular polygon, not a disc:
+  ``aperture_blades`` renders the defocus through one of that many sides, of the disc's area (the server's model
+  stays a disc; the README says what that costs).
 - **Motion.** Mirror and shutter vibration, a tripod settling: each frame is moved by a seeded random similarity
   (a shift and a roll about the image centre) before it reaches the sensor, resampled exactly for a band-limited
   image (:mod:`defocus_common.resample`).
@@ -94,6 +97,7 @@ class BodyModel:
         motion_px: σ of each frame's shift along each axis, in working pixels.
         motion_deg: σ of each frame's roll, degrees.
         diffraction: each frame's optics diffract at its real stop.
+        aperture_blades: 0 for a round aperture, else the number of straight diaphragm blades (5–32).
     """
 
     real_stops: bool = False
@@ -103,6 +107,7 @@ class BodyModel:
     motion_px: float = 0.0
     motion_deg: float = 0.0
     diffraction: bool = False
+    aperture_blades: int = 0
 
     def __post_init__(self) -> None:
         validate.boolean(self.real_stops, "body.real_stops")
@@ -112,6 +117,9 @@ class BodyModel:
         validate.number(self.aperture_jitter, "body.aperture_jitter", minimum=0.0, maximum=0.2)
         validate.number(self.motion_px, "body.motion_px", minimum=0.0, maximum=20.0, unit="px")
         validate.number(self.motion_deg, "body.motion_deg", minimum=0.0, maximum=2.0, unit="°")
+        if self.aperture_blades != 0:
+            validate.number(self.aperture_blades, "body.aperture_blades (0: round)", minimum=5, maximum=32,
+                            integer=True)  # fmt: skip
 
     @classmethod
     def ideal(cls) -> BodyModel:

@@ -139,7 +139,7 @@ class SimulatedCamera:
         with self._lock:
             if f_number not in self._renders:
                 lens = self.lens.with_f_number(f_number)
-                image = render_defocus(self.scene.radiance, self.scene.depth_m, lens)
+                image = render_defocus(self.scene.radiance, self.scene.depth_m, lens, self.body.aperture_blades)
                 if self.body.diffraction:
                     image = diffract(image, f_number, lens.pixel_pitch_m)
                 self._renders[f_number] = image

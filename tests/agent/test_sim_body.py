@@ -179,6 +179,11 @@ def test_simulate_with_the_dslr_body_keeps_what_it_did_beside_the_scene(tmp_path
     assert main([*base, "--motion-px", "50", "-o", str(tmp_path / "bad")]) == 2
     assert "body.motion_px must be a number in [0, 20] px, got 50.0" in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
+    assert main([*base, "--aperture-blades", "4", "-o", str(tmp_path / "bad")]) == 2
+    assert "body.aperture_blades (0: round) must be an integer in [5, 32], got 4" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    assert main([*base, "--body", "ideal", "--aperture-blades", "9", "-o", str(tmp_path / "bladed")]) == 0
+    assert json.loads((tmp_path / "bladed" / BODY_TRUTH_FILE).read_text())["body"]["aperture_blades"] == 9
 
 
 def test_the_import_normalises_energy_at_the_real_stop_where_the_files_apex_values_give_it(tmp_path):

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from capture_agent.sim.optics import coc_diameter_px, disc_weight, render_defocus
+from defocus_common.errors import InputError
 from defocus_common.lens import PAPER_LENS
 from depth_server.optics import render_defocus as server_render
 from tests.conftest import depth_for_coc
@@ -65,3 +66,50 @@ def test_bad_inputs_are_named():
         render_defocus(np.zeros((4, 4, 3)), np.ones((4, 5)), PAPER_LENS)
     with pytest.raises(ValueError, match=r"\[H, W, C\]"):
         render_defocus(np.zeros((4, 4)), np.ones((4, 4)), PAPER_LENS)
+
+
+def _point_spread(coc_px: float, blades: int) -> np.ndarray:
+    """The simulator's PSF of a single point at the centre of a frame at CoC ``coc_px``."""
+    size = 2 * int(coc_px) + 9
+    point = np.zeros((size, size, 1))
+    point[size // 2, size // 2] = 1.0
+    depth = depth_for_coc(np.full((size, size), coc_px))
+    return render_defocus(point, depth, PAPER_LENS, blades)[..., 0]
+
+
+@pytest.mark.parametrize("blades", [5, 6, 9])
+def test_a_bladed_aperture_spreads_a_point_over_its_polygon_of_the_discs_area(blades):
+    coc = 21.0
+    psf = _point_spread(coc, blades)
+    c = psf.shape[0] // 2
+    assert psf.sum() == pytest.approx(1.0, rel=1e-6)  # the light is kept
+    # the polygon by its vertices (one straight up, image y down), independently of the simulator's support function
+    apothem = (coc / 2) * np.sqrt(np.pi / (blades * np.tan(np.pi / blades)))
+    circumradius = apothem / np.cos(np.pi / blades)
+    vertices = [(c - circumradius * np.cos(2 * np.pi * k / blades), c + circumradius * np.sin(2 * np.pi * k / blades))
+                for k in range(blades)]  # fmt: skip
+    ys, xs = np.mgrid[: psf.shape[0], : psf.shape[1]]
+    inside = np.ones(psf.shape, bool)
+    for (y0, x0), (y1, x1) in zip(vertices, vertices[1:] + vertices[:1], strict=True):
+        # clockwise on screen (x right, y down): the inside lies to the right of each edge, at least a pixel in
+        edge = np.hypot(y1 - y0, x1 - x0)
+        inside &= ((x1 - x0) * (ys - y0) - (y1 - y0) * (xs - x0)) / edge >= 1.0
+    outside = np.ones(psf.shape, bool)
+    for (y0, x0), (y1, x1) in zip(vertices, vertices[1:] + vertices[:1], strict=True):
+        edge = np.hypot(y1 - y0, x1 - x0)
+        outside &= ((x1 - x0) * (ys - y0) - (y1 - y0) * (xs - x0)) / edge > -1.0
+    outside = ~outside
+    level = psf[c, c]
+    np.testing.assert_allclose(psf[inside], level, rtol=1e-6)  # flat over the polygon's inside
+    assert np.all(psf[outside] == 0.0)  # nothing a pixel beyond its edges
+    column = psf[:, c] > 0
+    up, down = column[: c + 1][::-1].argmin(), column[c:].argmin()  # how far the light reaches up and down
+    assert up > down if blades % 2 else up == down  # an odd polygon: a vertex up, an edge down
+    assert psf.sum() / level == pytest.approx(np.pi * (coc / 2) ** 2, rel=0.03)  # the disc's area
+
+
+def test_many_blades_make_the_disc_and_a_bad_count_is_named():
+    np.testing.assert_allclose(_point_spread(15.0, 32), _point_spread(15.0, 0), atol=2e-4)
+    for blades in (3, 4, 33, 2.5):
+        with pytest.raises(InputError, match=r"blades must be 0 \(a round aperture\) or an integer in \[5, 32\]"):
+            _point_spread(5.0, blades)
