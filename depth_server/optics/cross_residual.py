@@ -7,7 +7,8 @@ image, h the PSFs of the two apertures at that depth). Convolution commutes, so
 
 at the true depth for *any* PSF — disc, Gaussian, the polygon of a real aperture — and for any blur the
 two frames share (demosaicing, the lens's own softness). With white noise of variance σ² in both images,
-r carries noise of variance σ²·(‖h_b‖² + ‖h_aif‖²) (:func:`noise_energy`): dividing r² by it makes the
+r carries noise of variance σ²·(‖h_b‖² + ‖h_aif‖²) (each ‖h‖² :func:`~depth_server.optics.diffraction.psf_energy`,
+tabulated over the CoC by :func:`kernel_energy`): dividing r² by it makes the
 expected cost of pure noise the same for every pair of kernels.
 """
 
@@ -35,12 +36,6 @@ def fast_size(n: int) -> int:
         if k == 1:
             return m
         m += 1
-
-
-def noise_energy(kernel_blurred: torch.Tensor, kernel_aif: torch.Tensor) -> torch.Tensor:
-    """‖h_b‖² + ‖h_aif‖² of normalised kernels [..., K, K] (float64, one per leading index): the residual's noise
-    variance over the images' σ²."""
-    return psf_energy(kernel_blurred) + psf_energy(kernel_aif)
 
 
 ENERGY_STEP_PX = 0.01

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from depth_server.optics.cross_residual import CrossResidual, noise_energy
+from depth_server.optics.cross_residual import CrossResidual
+from depth_server.optics.diffraction import psf_energy
 from depth_server.optics.psf import psf_kernels
 from tests.support.scenes import texture
 
@@ -122,6 +123,6 @@ def test_the_normalised_cost_of_pure_noise_is_the_same_for_every_pair_of_kernels
         kernel_aif = psf_kernels("disc", torch.tensor(c_b * 8.0 / 22.0), 7)[0]
         r = _residual(aif, blurred, kernel_b.numpy(), kernel_aif.numpy())[:, 16:-16, 16:-16]
         raw.append(float((r**2).mean()))
-        normalised.append(raw[-1] / float(noise_energy(kernel_b, kernel_aif)))
+        normalised.append(raw[-1] / float(psf_energy(kernel_b) + psf_energy(kernel_aif)))
     np.testing.assert_allclose(normalised, 1.0, rtol=0.03)  # σ² whatever the blur
     assert max(raw) > 1.9 * min(raw)  # without the normalisation, more blur would look better
