@@ -11,10 +11,14 @@ from pathlib import Path
 from typing import Any
 
 RESULT_FILES = (
-    "depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "solve.json", "metrics.json", "points.ply",
-    "report.html",
+    "depth.npy", "depth_mm.png", "depth.png", "confidence.npy", "side.npy", "solve.json", "metrics.json",
+    "points.ply", "report.html",
 )  # fmt: skip
-"""The fixed files, in the order results travel (``metrics.json`` only when the scene was scored)."""
+"""The fixed files, in the order results travel (``metrics.json`` only when the scene was scored, ``side.npy`` only
+when a focus-stepped frame told the sides of focus apart)."""
+SIDE_UNDECIDED, SIDE_NEAR, SIDE_FAR = 0, 1, 2
+"""side.npy's codes (uint8 [H, W]): each pixel's side of the focus distance, where a focus-stepped frame told the
+sides apart; undecided within the depth of field, where both fit alike."""
 REPORT_IMAGES = "report_*.png"
 """report.html's pictures, beside it."""
 EARLIER_RESULTS = ("depth.npy", "solve.json")

@@ -10,8 +10,10 @@ Layout (schema 2; schema-1 scenes still read)::
 
 - ``schema`` (int, 2), ``id`` (a :class:`~defocus_common.ids.SceneId`), ``name`` (str), ``captured_at`` (ISO 8601)
 - ``lens``: ``focal_length_m``, ``focus_distance_m``, ``pixel_pitch_m`` (pitch at the stored resolution)
-- ``frames``: list of ``{file, f_number, exposure_s, iso, role, energy_factor, aperture_f_number}``; ``role`` is
-  ``aif`` (exactly one, ``energy_factor`` 1) or ``blurred``; ``energy_factor`` is the factor already applied
+- ``frames``: list of ``{file, f_number, exposure_s, iso, role, energy_factor, aperture_f_number, focus_step}``;
+  ``role`` is ``aif`` (exactly one, ``energy_factor`` 1), ``blurred``, or ``focus_step`` (at most one: a frame taken
+  after the focus was driven, ``focus_step`` ``"near"`` or ``"far"`` the direction; where to is fitted from the
+  images); ``energy_factor`` is the factor already applied
   to bring the frame to the AIF exposure, (t_aif / t) · (N² / N_aif²); ``f_number`` is the marked stop,
   ``aperture_f_number`` (optional) the real one the file records (APEX), which the lens model uses
 - ``realsense`` (optional): ``{file, intrinsics: {fx, fy, cx, cy}, depth_units: "m", view, distortion,
@@ -62,7 +64,8 @@ DISTORTION_MODELS = (
     "ftheta",
 )  # the SDK's rs2_distortion
 NO_DISTORTION = {"model": "none", "coeffs": [0.0] * 5}
-ROLES = ("aif", "blurred")
+ROLES = ("aif", "blurred", "focus_step")
+FOCUS_STEPS = ("near", "far")
 REALSENSE_VIEWS = ("aif", "realsense")
 _SAFE_FILE = re.compile(r"[A-Za-z0-9._-]{1,128}\.npy")
 
@@ -95,6 +98,8 @@ class FrameInfo:
     role: str
     energy_factor: float
     aperture_f_number: float | None = None
+    focus_step: str | None = None
+    """Role ``focus_step``: the direction the focus was driven before it ("near" or "far"); None otherwise."""
 
     @property
     def optics_f_number(self) -> float:
@@ -155,6 +160,11 @@ class SceneInfo:
     def blurred(self) -> tuple[FrameInfo, ...]:
         return tuple(f for f in self.frames if f.role == "blurred")
 
+    @property
+    def focus_stepped(self) -> FrameInfo | None:
+        """The frame taken after a focus step, if the scene has one."""
+        return next((f for f in self.frames if f.role == "focus_step"), None)
+
     def to_json(self) -> dict[str, Any]:
         doc: dict[str, Any] = dict(self.extra)
         doc.update(
@@ -213,6 +223,18 @@ def _aperture(item: dict[str, Any], where: str) -> float | None:
         raise SceneError(f"scene.json: {where}aperture_f_number must be within a third of a stop of f_number "
                          f"(f/{marked:g}), got {real:g}")  # fmt: skip
     return real
+
+
+def _focus_step(item: dict[str, Any], role: str, where: str) -> str | None:
+    value = item.get("focus_step")
+    if role != "focus_step":
+        if value is not None:
+            raise SceneError(f"scene.json: {where}focus_step belongs to a frame with role 'focus_step', not {role!r}")
+        return None
+    if value not in FOCUS_STEPS:
+        raise SceneError(f"scene.json: {where}focus_step must be one of {FOCUS_STEPS} (the direction the focus was "
+                         f"driven), got {value!r}")  # fmt: skip
+    return value
 
 
 def _string(value: Any, where: str) -> str:
@@ -312,6 +334,7 @@ def parse_scene_info(doc: Any) -> SceneInfo:
                 role=role,
                 energy_factor=_number(_require(item, "energy_factor", where), where + "energy_factor"),
                 aperture_f_number=_aperture(item, where),
+                focus_step=_focus_step(item, role, where),
             )
         )
     aifs = [i for i, f in enumerate(frames) if f.role == "aif"]
@@ -323,11 +346,14 @@ def parse_scene_info(doc: Any) -> SceneInfo:
             f"scene.json: frames[{aifs[0]}].energy_factor of the aif frame must be 1, got {aif.energy_factor}"
         )
     for i, frame in enumerate(frames):
-        if frame.role == "blurred" and frame.f_number == aif.f_number:
+        if frame.role != "aif" and frame.f_number == aif.f_number:
             raise SceneError(
                 f"scene.json: frames[{i}].f_number equals the aif frame's (f/{aif.f_number:g}): "
-                "a blurred frame must be taken at another aperture"
+                f"a {frame.role} frame must be taken at another aperture"
             )
+    stepped = [i for i, f in enumerate(frames) if f.role == "focus_step"]
+    if len(stepped) > 1:
+        raise SceneError(f"scene.json: frames may hold one frame with role 'focus_step', found {len(stepped)}")
     names = [f.file for f in frames]
     if len(set(names)) != len(names):
         raise SceneError(f"scene.json: frames[].file must be distinct, got {names}")

@@ -16,7 +16,7 @@ from defocus_common.scene import FrameInfo, SceneInfo
 
 PRIORS = ("none", "marigold-lcm")
 PSF_NAMES = ("disc", "gaussian")
-SIDES = ("far", "near")
+SIDES = ("auto", "far", "near")
 AIF_BLUR = ("model", "ignore")
 AGGREGATIONS = ("box", "guided")
 INITS = ("dfd", "paper")
@@ -104,7 +104,12 @@ class SolveOptions:
     psf: str = option("disc", "point spread function", choices=PSF_NAMES)
     max_window: int = option(63, "largest PSF window, odd (paper: 63)", unit="px", minimum=1, odd=True)
     fix_latent: bool = option(False, "optimise a and b only, z_T fixed (the paper's ablation)")
-    side: str = option("far", "prior none: the side of the focus distance the scene lies on", choices=SIDES)
+    side: str = option(
+        "auto",
+        "the side of the focus distance the scene lies on; auto: each pixel's own where the "
+        "scene has a focus-stepped frame, else far",
+        choices=SIDES,
+    )
     early_stop_rel: float | None = option(
         None, "stop when the loss improved by less than this fraction over --early-stop-patience iterations",
         kind=float, minimum=0.0, maximum=1.0, open_min=True, open_max=True, flag="--early-stop",

@@ -15,12 +15,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
 from defocus_common.sample import linear_to_srgb8
 from defocus_common.scene import reference_name
 from depth_server.evaluation.realsense_panel import realsense_panel
 
 if TYPE_CHECKING:
-    from defocus_common.scene import Scene
+    from matplotlib.colors import Colormap
+
+    from defocus_common.scene import FrameInfo, Scene
     from depth_server.solver.scene_solve import SceneSolve
 
 PAPER_TABLE1 = (
@@ -67,7 +70,7 @@ def write_map_png(
     title: str,
     label: str,
     *,
-    cmap: str = "turbo_r",
+    cmap: str | Colormap = "turbo_r",
     vmin: float | None = None,
     vmax: float | None = None,
     hide_zero: bool = False,
@@ -82,7 +85,7 @@ def write_map_png(
     shown_values = np.where(np.asarray(values) > 0, values, np.nan) if hide_zero else values
     h, w = np.shape(values)
     fig, ax = plt.subplots(figsize=(8.0, 8.0 * h / w + 0.6), dpi=100)
-    colours = matplotlib.colormaps[cmap]
+    colours = matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap
     if mark_outside:
         colours = colours.with_extremes(under=UNDER, over=OVER)
     shown = ax.imshow(shown_values, cmap=colours, vmin=vmin, vmax=vmax)
@@ -120,7 +123,9 @@ def report_files(scene: Scene, solved: SceneSolve) -> list[str]:
     names = ["report.html", "report_aif.png", "report_depth.png", "report_confidence.png"]
     if solved.result.loss_history:
         names.append("report_loss.png")
-    names += [f"report_blurred_f{f.f_number:g}.png" for f in solved.frames]
+    names += [_input_name(f) for f in solved.frames]
+    if solved.result.side is not None:
+        names.append("report_side.png")
     if solved.result.alpha_history:
         names.append("report_scale.png")
     if scene.realsense_depth_m is not None:
@@ -156,6 +161,7 @@ def write_report(out_dir: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     solve's own files, referenced from the page). Returns the names written."""
     out = Path(out_dir)
     figures = _input_figures(out, scene, solved) + _depth_figures(out, scene, solved)
+    figures += _side_figure(out, solved, scene.info.lens.focus_distance_m)
     curves, curves_note = _curve_figures(out, solved.result)
     summary, lens_line = _summary_lines(scene, solved)
     metrics_section = _metrics_section(solved)
@@ -215,10 +221,38 @@ def _input_figures(out: Path, scene: Scene, solved: SceneSolve) -> list[str]:
     _write_image_png(out / "report_aif.png", scene.aif_image, white)
     figures = [_figure("report_aif.png", f"all-in-focus input, f/{info.aif.f_number:g}, {info.aif.exposure_s:.4g} s")]
     for frame in solved.frames:
-        name = f"report_blurred_f{frame.f_number:g}.png"
+        name = _input_name(frame)
         _write_image_png(out / name, scene.image(frame), white)
-        figures.append(_figure(name, f"blurred input, f/{frame.f_number:g} (energy-normalised to the AIF)"))
+        what = "blurred input" if frame.focus_step is None else f"after a focus step {frame.focus_step}"
+        figures.append(_figure(name, f"{what}, f/{frame.f_number:g} (energy-normalised to the AIF)"))
     return figures
+
+
+def _input_name(frame: FrameInfo) -> str:
+    return f"report_{'blurred' if frame.focus_step is None else 'focus_step'}_f{frame.f_number:g}.png"
+
+
+def _side_figure(out: Path, solved: SceneSolve, focus_m: float) -> list[str]:
+    """Each pixel's side of the focus distance, where a focus-stepped frame told them apart."""
+    side = solved.result.side
+    if side is None:
+        return []
+    from matplotlib.colors import ListedColormap
+
+    colours = ListedColormap(["#bbbbbb", "#d95f02", "#1b9e77"])  # undecided, near, far
+    write_map_png(out / "report_side.png", side.astype(np.float32), f"side of the focus distance {focus_m:g} m",
+                  "0 undecided (depth of field) · 1 near · 2 far", cmap=colours, vmin=-0.5, vmax=2.5)  # fmt: skip
+    counts = side_counts(side)
+    return [_figure("report_side.png", f"side of the focus distance: near {counts['near']:.1%}, far "
+                    f"{counts['far']:.1%}, undecided {counts['undecided']:.1%} of the pixels (grey: within the "
+                    "depth of field, where both sides fit alike)")]  # fmt: skip
+
+
+def side_counts(side: np.ndarray) -> dict[str, float]:
+    """The share of pixels on each side (side.npy's codes)."""
+    total = max(side.size, 1)
+    return {name: float(np.count_nonzero(side == code)) / total
+            for code, name in ((SIDE_NEAR, "near"), (SIDE_FAR, "far"), (SIDE_UNDECIDED, "undecided"))}  # fmt: skip
 
 
 def _depth_figures(out: Path, scene: Scene, solved: SceneSolve) -> list[str]:

@@ -16,13 +16,13 @@ from defocus_common.files import refuse_overwrite
 from defocus_common.results import RESULT_FILES, ResultSummary
 from defocus_common.scene import Scene
 from depth_server.outputs.export import dslr_camera, write_ply
-from depth_server.outputs.report import report_files, robust_range, write_map_png, write_report
+from depth_server.outputs.report import report_files, robust_range, side_counts, write_map_png, write_report
 from depth_server.solver.scene_solve import SceneSolve
 
 
 def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     """Write depth.npy, depth_mm.png, depth.png, confidence.npy, solve.json, points.ply, report.html and its
-    PNGs (and metrics.json). Never overwrites."""
+    PNGs (and metrics.json; side.npy where a focus-stepped frame told the sides of focus apart). Never overwrites."""
     from PIL import Image
 
     started = time.perf_counter()
@@ -32,6 +32,8 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     result = solved.result
     np.save(out_dir / "depth.npy", result.depth_m.astype(np.float32))
     np.save(out_dir / "confidence.npy", result.confidence.astype(np.float32))
+    if result.side is not None:
+        np.save(out_dir / "side.npy", result.side.astype(np.uint8))
     millimetres = np.round(result.depth_m.astype(np.float64) * 1000.0)
     if millimetres.max() > np.iinfo(np.uint16).max:
         raise InputError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
@@ -62,6 +64,7 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
         "notes": result.notes,
         "warnings": solved.frame_warnings,
         "self_calibration": _calibration_docs(solved),
+        **({} if result.side is None else {"side": side_counts(result.side)}),
         "timings": {**result.timings, "writing_s": time.perf_counter() - started},
     }
     (out_dir / "solve.json").write_text(json.dumps(record, indent=2) + "\n")

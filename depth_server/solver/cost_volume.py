@@ -69,6 +69,11 @@ class CostVolumeResult:
     where the range would otherwise need more than MAX_HYPOTHESES)."""
     notes: tuple[str, ...] = ()
     """What a person should know about how this volume was built (a step grown to fit the hypotheses' cap)."""
+    cost: torch.Tensor | None = None
+    """[1, 1, H, W]: each pixel's lowest cost (the fit of its best window), what a global fit sums."""
+    side_margin: torch.Tensor | None = None
+    """[1, 1, H, W] where the hypotheses cover both sides of the focus distance (side "both"), else None:
+    (far − near) / max(far, near) of each side's lowest cost, in [−1, 1]: > 0 where the near side fits better."""
 
     def describe(self) -> dict[str, object]:
         return {
@@ -220,6 +225,10 @@ def cost_volume(
     # and the lowest point of the interpolated cost curve (the depth) and its value.
     tracked = _BestHypothesis(torch.zeros((1, 1, h, w), device=device, dtype=dtype))
     lowest, position = torch.full_like(tracked.best, math.inf), torch.zeros_like(tracked.best)
+    # with both sides, the focus distance is a break: no piece straddles it, and a piece ending at or before it
+    # lies on the far side (u ≤ 1/F)
+    focus_index = _focus_index(u, inputs) if inputs.side == "both" else None
+    per_side = [torch.full_like(lowest, math.inf), torch.full_like(lowest, math.inf)]  # far, near
     for k in range(n):
         if should_stop is not None and should_stop():
             raise Stopped(f"stopped at hypothesis {k} of {n}")
@@ -231,14 +240,20 @@ def cost_volume(
             lower = value < lowest
             lowest = torch.where(lower, value, lowest)
             position = torch.where(lower, (k - 2) + where, position)
+            if focus_index is not None:
+                near = int(k > focus_index)
+                per_side[near] = torch.minimum(per_side[near], value)
         tracked.update(k, cost)
         if progress is not None:
             progress(k + 1, n)
 
     # 3. Each pixel from its best fitting window nearby; depth and confidence.
-    lowest, position, best, left, right, second = _best_of_shifted_windows(
-        lowest, position, tracked.best, tracked.left, tracked.right, tracked.second
+    lowest, position, best, left, right, second, far_cost, near_cost = _best_of_shifted_windows(
+        lowest, position, tracked.best, tracked.left, tracked.right, tracked.second, *per_side
     )
+    side_margin = None
+    if focus_index is not None:
+        side_margin = ((far_cost - near_cost) / torch.maximum(far_cost, near_cost).clamp_min(1e-30)).nan_to_num(0.0)
     index = position.floor().long().clamp(0, n - 2)
     nodes = u.to(device)
     inverse = (nodes[index] + (position - index) * (nodes[index + 1] - nodes[index])).clamp(float(u[0]), float(u[-1]))
@@ -259,4 +274,18 @@ def cost_volume(
         aggregation=aggregation,
         step_px=hypotheses.step_px,
         notes=_step_notes(hypotheses.step_px, step_px, largest_coc),
+        cost=lowest.to(dtype),
+        side_margin=None if side_margin is None else side_margin.to(dtype),
     )
+
+
+def _focus_index(u: torch.Tensor, inputs: DefocusInputs) -> int | None:
+    """The index of the hypothesis at the bracket's focus distance (a break of side "both"'s hypotheses); None where
+    the depth range lies on one side of it (the user's bounds)."""
+    at = 1.0 / inputs.focus_distance_m
+    if not float(u[0]) < at < float(u[-1]):
+        return None
+    index = int(torch.argmin((u - at).abs()))
+    if not math.isclose(float(u[index]), at, rel_tol=1e-9):
+        raise AssertionError("side 'both': the focus distance must be one of the hypotheses")
+    return index

@@ -12,8 +12,9 @@ from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics.diffraction import Diffraction
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
+from depth_server.solver.focus_step import side_map
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from depth_server.solver.hypotheses import FAR_LIMIT_M
+from depth_server.solver.hypotheses import FAR_LIMIT_M, resolved_side
 from depth_server.solver.polish import polish_inverse_depth
 from depth_server.solver.volume_depth import cost_volume_depth
 
@@ -27,6 +28,8 @@ class DefocusEstimate:
     volume: CostVolumeResult
     depth_m: torch.Tensor
     bounds_m: tuple[float, float]
+    side: torch.Tensor | None = None
+    """[1, 1, H, W] uint8 (:func:`~.focus_step.side_map`) where the volume covered both sides of the focus distance."""
 
 
 def estimate_depth(
@@ -39,9 +42,11 @@ def estimate_depth(
     diffraction: Diffraction | None = None,
 ) -> DefocusEstimate:
     """The cost volume over the frames and its depth; :class:`Stopped` when ``should_stop`` says so;
-    ``progress(done, hypotheses)`` after each hypothesis; ``diffraction`` part of every frame's PSF (None: none)."""
+    ``progress(done, hypotheses)`` after each hypothesis; ``diffraction`` part of every frame's PSF (None: none).
+    A focus-stepped frame's lens must already hold its fitted focus distance (:func:`~.focus_step.fit_focus_step`)."""
     # what the volume and the polish read: the same frames and depth range
-    inputs = DefocusInputs(aif, tuple(frames), aif_lens, options.side, options.dfd_near_m, options.dfd_far_m,
+    side = resolved_side(options.side, any(f.focus_step is not None for f in frames))
+    inputs = DefocusInputs(aif, tuple(frames), aif_lens, side, options.dfd_near_m, options.dfd_far_m,
                            options.psf, diffraction)  # fmt: skip
     volume = cost_volume(inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress)
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
@@ -49,4 +54,6 @@ def estimate_depth(
     if options.dfd_polish_px > 1 and bool(smooth.any()):
         inverse = polish_inverse_depth(inputs, inverse, smooth, window=options.dfd_polish_px,
                                        smooth_px=options.dfd_smooth_px, should_stop=should_stop)  # fmt: skip
-    return DefocusEstimate(volume, 1.0 / inverse.clamp(1.0 / hi, 1.0 / lo), (lo, hi))
+    depth = 1.0 / inverse.clamp(1.0 / hi, 1.0 / lo)
+    sides = None if volume.side_margin is None else side_map(depth, volume.side_margin, inputs.focus_distance_m)
+    return DefocusEstimate(volume, depth, (lo, hi), sides)

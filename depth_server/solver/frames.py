@@ -17,19 +17,23 @@ from depth_server.optics.diffraction import Diffraction, scored_images
 
 @dataclass(frozen=True)
 class BlurredFrame:
-    """One defocused observation: image [1, C, H, W] (energy-normalised to the AIF), its lens, its loss weight."""
+    """One defocused observation: image [1, C, H, W] (energy-normalised to the AIF), its lens, its loss weight.
+    ``focus_step``: "near" or "far" for a frame taken after the focus was driven that way (its lens's focus
+    distance is then where it was fitted to, :mod:`.focus_step`), None for the bracket's frames."""
 
     image: torch.Tensor
     lens: ThinLens
     weight: float = 1.0
     name: str = ""
+    focus_step: str | None = None
 
 
 @dataclass(frozen=True)
 class DefocusInputs:
     """The AIF [1, C, H, W] (linear, energy-normalised like the frames) and the blurred ``frames`` (one focus
     distance); ``aif_lens`` the AIF's lens, or None to treat the AIF as a pinhole image (the paper's model).
-    ``side``: which side of the focus plane the scene lies on (blur alone cannot tell); ``near_m``, ``far_m``:
+    ``side``: which side of the focus plane the scene lies on (blur alone cannot tell), or "both" where a focus-stepped
+    frame tells them apart; ``near_m``, ``far_m``:
     depth bounds (None: from the focus distance to infinity on the far side). ``psf``: its name. ``diffraction``: the
     apertures' diffraction, part of every frame's PSF (None: frames without it, as the ideal simulated body's)."""
 
@@ -45,6 +49,11 @@ class DefocusInputs:
     def scored_images(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """What the blurred frames are scored with (:func:`~depth_server.optics.diffraction.scored_images`)."""
         return scored_images(self.aif, self.images, [lens.f_number for lens in self.lenses], self.diffraction)
+
+    @property
+    def focus_distance_m(self) -> float:
+        """The bracket's focus distance (a focus-stepped frame has its own)."""
+        return next(f.lens.focus_distance_m for f in self.frames if f.focus_step is None)
 
     @property
     def images(self) -> list[torch.Tensor]:

@@ -38,10 +38,28 @@ class Hypotheses:
         return len(self.inverse_depth)
 
 
+SIDES = ("far", "near", "both")
+"""Which side of the focus distance the hypotheses cover: ``both`` once a frame focused elsewhere tells them apart."""
+
+
+def resolved_side(side: str, stepped: bool) -> str:
+    """The hypotheses' side for the option ``side``: "auto" is both sides where a focus-stepped frame tells them
+    apart (``stepped``), else the far side."""
+    return ("both" if stepped else "far") if side == "auto" else side
+
+
 def depth_bounds_m(focus_m: float, side: str, near_m: float | None, far_m: float | None) -> tuple[float, float]:
     """The depths (m) the cost volume covers: from the focus distance to infinity on the far side, from a third of
-    it to it on the near side, narrowed to the user's bounds; InputError where they hold nothing on that side."""
-    if side == "far":
+    it to it on the near side, both of those for ``both``, narrowed to the user's bounds; InputError where they hold
+    nothing on that side."""
+    if side not in SIDES:
+        raise InputError(f"side must be one of {SIDES}, got {side!r}")
+    if side == "both":
+        lo_d = near_m if near_m is not None else focus_m / 3.0
+        hi_d = math.inf if far_m is None else far_m
+        if hi_d <= lo_d:
+            raise InputError(f"the depth range [{near_m}, {far_m}] m is empty")
+    elif side == "far":
         lo_d = focus_m if near_m is None else max(near_m, focus_m)
         hi_d = math.inf if far_m is None else far_m
         if hi_d <= lo_d:
@@ -73,25 +91,26 @@ def inverse_depth_hypotheses(
     psf: RadialPSF | None = None,
 ) -> Hypotheses:
     """Inverse depths between the focus distance and infinity on the far side (or the user's bounds), between
-    the bounds and the focus distance on the near side.
+    the bounds and the focus distance on the near side, over both for ``both``.
 
-    Every kink of ``psf`` (:meth:`RadialPSF.kinks_px`, up to KINK_LIMIT_PX) for any of ``lenses`` (every kernel the
-    residual uses) is a hypothesis, so that between two breaks each kernel is smooth in 1/d; in between,
+    Each lens's own focus distance (a frame focused elsewhere has its zero of blur elsewhere) and every kink of
+    ``psf`` (:meth:`RadialPSF.kinks_px`, up to KINK_LIMIT_PX) for any of ``lenses`` (every kernel the residual
+    uses, ``lenses[0]`` one of the bracket) is a hypothesis, so that between two breaks each kernel is smooth in
+    1/d; in between,
     hypotheses are evenly spaced so that no lens's CoC moves by more than ``step_px`` from one to the next, two
     steps at least — ``step_px`` grown by quarters where that would take more than MAX_HYPOTHESES."""
-    focus = lenses[0].focus_distance_m
-    lo_d, hi_d = depth_bounds_m(focus, side, near_m, far_m)
+    lo_d, hi_d = depth_bounds_m(lenses[0].focus_distance_m, side, near_m, far_m)
     u_hi, u_lo = 1.0 / lo_d, (0.0 if math.isinf(hi_d) else 1.0 / hi_d)
     edges = {u_lo, u_hi}
-    if psf is not None:
-        for lens in lenses:
-            k = lens.coc_scale_px
-            for c in psf.kinks_px(min(max(k * abs(1.0 - focus * u) for u in (u_lo, u_hi)), KINK_LIMIT_PX)):
-                u = (1.0 - c / k if side == "far" else 1.0 + c / k) / focus
-                if u_lo < u < u_hi:
-                    edges.add(u)
+    for lens in lenses:
+        k, at = lens.coc_scale_px, lens.focus_distance_m
+        candidates = [1.0 / at]  # where its CoC is zero: the kink of |1 − F·u|
+        if psf is not None:
+            for c in psf.kinks_px(min(max(k * abs(1.0 - at * u) for u in (u_lo, u_hi)), KINK_LIMIT_PX)):
+                candidates += [(1.0 - c / k) / at, (1.0 + c / k) / at]
+        edges.update(u for u in candidates if u_lo < u < u_hi)
     ordered = sorted(edges)
-    scale = max(lens.coc_scale_px for lens in lenses) * focus  # |dc/du| = k·F
+    scale = max(lens.coc_scale_px * lens.focus_distance_m for lens in lenses)  # |dc/du| = k·F
 
     def split(step: float) -> list[int]:
         return [max(math.ceil((b - a) * scale / step), 2) for a, b in itertools.pairwise(ordered)]

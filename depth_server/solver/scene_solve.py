@@ -22,7 +22,7 @@ from depth_server.prior.base import DepthPrior
 from depth_server.prior.models import ModelCache
 from depth_server.solver.defocus_depth import estimate_depth
 from depth_server.solver.frames import BlurredFrame, Stopped
-from depth_server.solver.hypotheses import widest_coc_px
+from depth_server.solver.hypotheses import resolved_side, widest_coc_px
 from depth_server.solver.self_calibration import BracketCalibration, calibrate_bracket, too_small_to_calibrate
 from depth_server.solver.solve import SolveResult, solve
 
@@ -110,24 +110,28 @@ def solve_scene(
     """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view, or in the
     RealSense's own view together with a rig calibration (:mod:`depth_server.evaluation.alignment`)."""
     frames, weights = request.frames_of(scene.info)
+    if scene.info.focus_stepped is not None:  # after the bracket's frames: it tells the sides of focus apart
+        frames, weights = [*frames, scene.info.focus_stepped], [*weights, 1.0]
     torch_device = resolve_device(device)
     aif = _tensor(scene.aif_image, torch_device)
     aif_lens = scene.info.lens.at(scene.info.aif.optics_f_number)
     images = [scene.image(f) for f in frames]
     calibration, skipped, started = None, None, time.perf_counter()
     if request.options.self_calibrate == "on":
+        side = resolved_side(request.options.side, scene.info.focus_stepped is not None)
         widest = widest_coc_px([scene.info.lens.at(f.optics_f_number) for f in (scene.info.aif, *frames)],
-                               request.options.side, request.options.dfd_near_m, request.options.dfd_far_m)  # fmt: skip
+                               side, request.options.dfd_near_m, request.options.dfd_far_m)  # fmt: skip
         skipped = too_small_to_calibrate(scene.aif_image.shape[:2], widest)
     if request.options.self_calibrate == "on" and skipped is None:
+        refocused = frozenset(f.file for f in frames if f.focus_step is not None)
         calibration = calibrate_bracket(scene.aif_image, [(f.file, f.f_number, scene.image(f)) for f in frames],
-                                        widest, scene.info.aif.f_number)  # fmt: skip
+                                        widest, scene.info.aif.f_number, refocused)  # fmt: skip
         kept = [i for i, image in enumerate(calibration.images) if image is not None]
         frames, weights = [frames[i] for i in kept], [weights[i] for i in kept]
         images = [calibration.images[i] for i in kept]
     calibrated_s = time.perf_counter() - started
     observations = [
-        BlurredFrame(_tensor(image, torch_device), scene.info.lens.at(f.optics_f_number), w, f.file)
+        BlurredFrame(_tensor(image, torch_device), scene.info.lens.at(f.optics_f_number), w, f.file, f.focus_step)
         for f, w, image in zip(frames, weights, images, strict=True)
     ]
     prior = build_prior(request, aif, empty_text_embedding, models)
@@ -157,7 +161,8 @@ def solve_scene(
         solved.aligned = aligned
         started = time.perf_counter()
         try:
-            classic = estimate_depth(aif, observations, classic_options(request.options), None, should_stop)
+            bracket = [o for o in observations if o.focus_step is None]  # the classic method has one focus
+            classic = estimate_depth(aif, bracket, classic_options(request.options), None, should_stop)
         except Stopped:  # asked to stop while scoring: the solve as a whole stopped, nothing is an answer
             result.stopped = True
             solved.metrics = solved.aligned = None
@@ -231,12 +236,12 @@ def score_warnings(
         valid = valid_mask(aligned.pred_m, aligned.reference_m, lo, hi)
         focus = scene.info.lens.focus_distance_m
         nearer = float((aligned.reference_m[valid] < focus).mean()) if valid.any() else 0.0
-        side = request.options.side
+        side = resolved_side(request.options.side, scene.info.focus_stepped is not None)
         if (side == "far" and nearer > 0.5) or (side == "near" and nearer < 0.5):
             share, where, other = (nearer, "nearer", "near") if side == "far" else (1 - nearer, "farther", "far")
             out.append(
                 f"{share:.0%} of the reference depth lies {where} than the focus distance {focus:g} m, but the solve "
-                f"took the scene to lie on the {side} side (--side {side}): blur alone cannot tell the sides apart; "
-                f"solve again with --side {other}"
+                f"took the scene to lie on the {side} side (--side {request.options.side}): an aperture bracket alone "
+                f"cannot tell the sides apart; solve again with --side {other}, or add a focus-stepped frame"
             )
     return out

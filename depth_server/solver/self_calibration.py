@@ -136,7 +136,8 @@ class FrameCalibration:
         if not self.registered:
             return [f"f/{self.f_number:g} was left out: {self.reason}"]
         out = []
-        motion = self.pose.largest_motion_px(shape)
+        # the camera's motion: a frame after a focus step also breathes (its scale), which is not the camera's
+        motion = Similarity(self.pose.shift_px, self.pose.rotation_deg).largest_motion_px(shape)
         if motion > LARGE_MOTION_PX:
             out.append(
                 f"f/{self.f_number:g} sits up to {motion:.1f} px from f/{aif_f_number:g}: the camera moved between "
@@ -250,14 +251,20 @@ class BracketCalibration:
 
 
 def calibrate_bracket(
-    aif: np.ndarray, frames: list[tuple[str, float, np.ndarray]], max_coc_px: float, aif_f_number: float
+    aif: np.ndarray,
+    frames: list[tuple[str, float, np.ndarray]],
+    max_coc_px: float,
+    aif_f_number: float,
+    refocused: frozenset[str] = frozenset(),
 ) -> BracketCalibration:
-    """Calibrate each of ``frames`` ((file, f-number, [H, W, 3] image)) against ``aif``; InputError in one line
-    when none can be registered."""
+    """Calibrate each of ``frames`` ((file, f-number, [H, W, 3] image)) against ``aif``, the scale free for those
+    named in ``refocused`` (taken after a focus step: they breathe); InputError in one line when none can be
+    registered."""
 
     def one(frame: tuple[str, float, np.ndarray]) -> tuple[FrameCalibration, np.ndarray | None]:
         name, f_number, image = frame
-        calibration = calibrate_frame(aif, image, max_coc_px, name=name, f_number=f_number)
+        calibration = calibrate_frame(aif, image, max_coc_px, name=name, f_number=f_number,
+                                      free_scale=name in refocused)  # fmt: skip
         return calibration, corrected_frame(image, calibration) if calibration.registered else None
 
     # the frames are independent, and NumPy's FFTs and SciPy's interpolation release the GIL

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -30,8 +30,9 @@ from depth_server.prior.base import DepthPrior
 from depth_server.solver.confidence import confidence_map, identifiable
 from depth_server.solver.defocus_depth import estimate_depth
 from depth_server.solver.depth_maps import AffineDepth, MetricDepth, fit_affine
+from depth_server.solver.focus_step import fit_focus_step, step_note, stepped_lens
 from depth_server.solver.forward_model import ForwardModel, auto_border, border_mask
-from depth_server.solver.frames import BlurredFrame, Stopped
+from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 
 
 @dataclass
@@ -63,6 +64,9 @@ class SolveResult:
     notes: list[str] = field(default_factory=list)
     """What a person should know about how the depth was reached, each once, in words (a PSF clamped to the
     render window, a cost volume stepped coarser than asked)."""
+    side: np.ndarray | None = None
+    """[H, W] uint8 where a focus-stepped frame let the cost volume cover both sides of the focus distance: each
+    pixel's side (:data:`~.focus_step.SIDE_NEAR`, ``SIDE_FAR``, ``SIDE_UNDECIDED``), else None."""
 
 
 DFD_EARLY_STOP_REL = 1e-3  # prior none stops on this plateau unless the options give another
@@ -107,9 +111,16 @@ def _check_inputs(
     for name, image in (("aif", aif), *((f"frames[{k}]", f.image) for k, f in enumerate(frames))):
         if not image.dtype.is_floating_point or not bool(torch.isfinite(image).all()):
             raise InputError(f"{name} must be a floating-point image holding only finite values")
-    focus = frames[0].lens.focus_distance_m
-    if any(frame.lens.focus_distance_m != focus for frame in frames):
-        raise InputError("all blurred frames must share one focus distance")
+    bracket = [frame for frame in frames if frame.focus_step is None]
+    if not bracket:
+        raise InputError("frames must hold at least one frame of the bracket besides a focus-stepped one")
+    if len(bracket) < len(frames) - 1:
+        raise InputError(f"frames may hold one focus-stepped frame, got {len(frames) - len(bracket)}")
+    if frames[0].focus_step is not None:
+        raise InputError("frames[0] must be a frame of the bracket (the focus-stepped frame comes after them)")
+    focus = bracket[0].lens.focus_distance_m
+    if any(frame.lens.focus_distance_m != focus for frame in bracket):
+        raise InputError("all blurred frames of the bracket must share one focus distance")
     modelled_aif = aif_lens if options.aif_blur == "model" else None
     if modelled_aif is not None and any(f.lens.f_number >= modelled_aif.f_number for f in frames):
         raise InputError("every blurred frame needs a lower f-number than the AIF's (or aif_blur='ignore')")
@@ -219,7 +230,15 @@ def solve(
     # 2. Initialise: the cost volume's depth [1, 1, H, W] (the weight-free start, or init "dfd"), the prior's
     #    parameters (z_T [1, 4, h, w], or the correction grid over the cost volume's start) and the depth mapping
     #    (a, b for an affine prior), the optimiser, the forward model.
-    estimate, cost_volume_s = None, 0.0
+    estimate, cost_volume_s, step, volume_options = None, 0.0, None, options
+    if any(f.focus_step is not None for f in frames):  # its focus distance, from the images
+        inputs = DefocusInputs(aif, tuple(frames), modelled_aif, "both", options.dfd_near_m, options.dfd_far_m,
+                               options.psf, diffraction)  # fmt: skip
+        step = fit_focus_step(inputs)
+        frames = [replace(f, lens=stepped_lens(f.lens, inputs.focus_distance_m, step.diopters)) if f.focus_step
+                  else f for f in frames]  # fmt: skip
+        near_m, far_m = step.depth_range_m  # both sides: no wider than the fit found (the user's bounds within)
+        volume_options = replace(options, dfd_near_m=near_m, dfd_far_m=far_m)
     weight_free = not prior.affine
     if weight_free or options.init == "dfd":
 
@@ -228,7 +247,8 @@ def solve(
                 progress(Progress(done, total, None, None, None, time.perf_counter() - start, COST_VOLUME_STAGE))
 
         try:
-            estimate = estimate_depth(aif, frames, options, modelled_aif, should_stop, hypothesis_done, diffraction)
+            estimate = estimate_depth(aif, frames, volume_options, modelled_aif, should_stop, hypothesis_done,
+                                      diffraction)  # fmt: skip
         except Stopped:
             return _stopped(aif, options, time.perf_counter() - start)
         cost_volume_s = time.perf_counter() - start
@@ -305,7 +325,7 @@ def solve(
             cues = estimate.volume.confidence
             curve = cues / torch.quantile(cues.flatten().float(), 0.95).clamp_min(1e-12)
             confidence = torch.sqrt(confidence * curve.clamp(0.0, 1.0))
-        confidence = confidence * identifiable(depth, frames)
+        confidence = confidence * identifiable(depth, [f for f in frames if f.focus_step is None])
     alpha, beta = mapping.alpha_beta()
     return SolveResult(
         depth_m=depth[0, 0].float().cpu().numpy(),
@@ -330,9 +350,15 @@ def solve(
             depth_range_m=list(mapping.depth_range()),
             aif_blur=options.aif_blur if aif_lens is not None else "ignore (no AIF lens given)",
             **({} if estimate is None else {"cost_volume": estimate.volume.describe()}),
+            **({} if step is None else {"focus_step": step.describe()}),
         ),
+        side=None if estimate is None or estimate.side is None else estimate.side[0, 0].cpu().numpy(),
         initial_depth_m=None if estimate is None else estimate.depth_m[0, 0].float().cpu().numpy(),
         options=asdict(options),
         stopped=stopped,
-        notes=[*(estimate.volume.notes if estimate is not None else ()), *model.clamp_note()],
+        notes=[
+            *(estimate.volume.notes if estimate is not None else ()),
+            *model.clamp_note(),
+            *([] if step is None else [step_note(step, estimate.side if estimate is not None else None)]),
+        ],
     )

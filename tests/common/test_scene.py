@@ -88,6 +88,13 @@ def test_never_overwrites(tmp_path, scene):
         (lambda d: d["frames"][1].update(role="aif"), "exactly one frame with role 'aif', found 2"),
         (lambda d: d["frames"][1].update(role="dark"), "frames\\[1\\].role must be one of"),
         (lambda d: d["frames"][2].update(f_number=22), "frames\\[2\\].f_number equals the aif frame's"),
+        (lambda d: d["frames"][2].update(role="focus_step"), "frames\\[2\\].focus_step must be one of \\('near', "
+         "'far'\\) \\(the direction the focus was driven\\), got None"),
+        (lambda d: d["frames"][2].update(role="focus_step", focus_step="up"), "focus_step must be one of"),
+        (lambda d: d["frames"][2].update(focus_step="near"), "frames\\[2\\].focus_step belongs to a frame with role "
+         "'focus_step', not 'blurred'"),
+        (lambda d: [f.update(role="focus_step", focus_step="near") for f in d["frames"][1:]],
+         "frames may hold one frame with role 'focus_step', found 2"),
         (lambda d: d["frames"][1].update(exposure_s="fast"),
          "frames\\[1\\].exposure_s must be a finite number > 0, got 'fast'"),
         (lambda d: d["frames"][1].update(iso=float("nan")), "frames\\[1\\].iso must be a finite number > 0, got nan"),
@@ -124,6 +131,17 @@ def test_bad_metadata_is_named(tmp_path, scene, change, message):
     _edit(root, change)
     with pytest.raises(SceneError, match=message):
         read_scene(root)
+
+
+def test_a_focus_stepped_frame_round_trips(tmp_path, scene):
+    root = _write(tmp_path, scene)
+    _edit(root, lambda d: d["frames"][2].update(role="focus_step", focus_step="far"))
+    info = read_scene(root).info
+    assert info.focus_stepped is not None and info.focus_stepped.focus_step == "far"
+    assert [f.role for f in info.blurred] == ["blurred"] and info.focus_stepped.file == info.frames[2].file
+    again = read_scene(write_scene(tmp_path / "copy", read_scene(root))).info
+    assert again.focus_stepped == info.focus_stepped
+    assert "focus_step" not in json.loads((root / "scene.json").read_text())["frames"][1]
 
 
 def test_bad_arrays_are_named(tmp_path, scene):

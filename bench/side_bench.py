@@ -1,0 +1,108 @@
+"""Both sides of focus: scenes that straddle the focus distance, solved with a focus-stepped frame.
+
+Each scene is rendered by the simulator's thin-lens defocus (f/22 AIF, f/8, f/4, sensor-like noise of σ 0.002) and
+once more at f/4 focused ``--step`` diopters nearer, then solved weight-free four ways in one run: the default
+(``--side auto``: the step fitted from the images, each pixel's side chosen), ``--side far`` and ``--side near``
+without the extra frame, and an oracle side map (each pixel taken from the one-sided solve of its true side).
+Beside them the flat plane at the true median depth. Scenes: the TUM frame's own depth focused at 2.4 m at 32 µm,
+a textured slant from 1.2 to 5 m focused at 2.2 m, a step 1.5 | 3.5 m focused at 2.3 m. Per scene: AbsRel of
+each, the fitted Δ against the true one, and where the widest frame's CoC is ≥ 2 px and the confidence is not low
+(above its 10th percentile), the share of pixels whose depth lies on the right side; the time of each solve.
+
+    python -m bench.side_bench [--step 0.2]   # from the repository root; about 8 min on 2 cores
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from capture_agent.sim.optics import render_defocus
+from capture_agent.sim.scene import sample_sim_scene
+from defocus_common.lens import ThinLens
+from defocus_common.solve_options import SolveOptions
+from depth_server.prior import SmoothDepthPrior
+from depth_server.solver.focus_step import SIDE_UNDECIDED, stepped_lens
+from depth_server.solver.frames import BlurredFrame
+from depth_server.solver.solve import solve
+
+PITCH_M, BORDER, NOISE = 32e-6, 16, 0.002
+
+
+def scenes() -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+    """name: (radiance [H, W, 3], depth [H, W] m, focus distance m)."""
+    tum = sample_sim_scene()
+    h, w = tum.depth_m.shape
+    slant = np.tile(np.linspace(1.2, 5.0, w, dtype=np.float32), (h, 1))
+    step = np.where(np.arange(w)[None, :] < w // 2, 1.5, 3.5).repeat(h, 0).astype(np.float32)
+    return {
+        "TUM depth, focus 2.4 m": (tum.radiance, tum.depth_m, 2.4),
+        "slant 1.2–5 m, focus 2.2 m": (tum.radiance, slant, 2.2),
+        "step 1.5 | 3.5 m, focus 2.3 m": (tum.radiance, step, 2.3),
+    }
+
+
+def abs_rel(pred: np.ndarray, truth: np.ndarray) -> float:
+    inner = (slice(BORDER, -BORDER), slice(BORDER, -BORDER))
+    return float(np.mean(np.abs(pred[inner] - truth[inner]) / truth[inner]))
+
+
+def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d: float) -> None:
+    rng = np.random.default_rng(0)
+
+    def lens(n: float, at: float = focus) -> ThinLens:
+        return ThinLens(0.05, at, n, PITCH_M)
+
+    def frame(optics: ThinLens) -> torch.Tensor:
+        image = render_defocus(radiance, depth, optics) + rng.normal(0.0, NOISE, radiance.shape)
+        return torch.from_numpy(np.ascontiguousarray(image, np.float32)).permute(2, 0, 1)[None]
+
+    aif = frame(lens(22.0))
+    bracket = [BlurredFrame(frame(lens(n)), lens(n)) for n in (8.0, 4.0)]
+    stepped = BlurredFrame(frame(stepped_lens(lens(4.0), focus, step_d)), lens(4.0), focus_step="near")
+    h, w = depth.shape
+    solved, seconds = {}, {}
+    for label, frames, side in (("auto", [*bracket, stepped], "auto"), ("far", bracket, "far"),
+                                ("near", bracket, "near")):  # fmt: skip
+        start = time.perf_counter()
+        solved[label] = solve(aif, frames, SmoothDepthPrior(h, w), SolveOptions(side=side), aif_lens=lens(22.0))
+        seconds[label] = time.perf_counter() - start
+    auto = solved["auto"]
+    truth_near = depth < focus
+    oracle = np.where(truth_near, solved["near"].depth_m, solved["far"].depth_m)
+    flat = np.full_like(depth, float(np.median(depth)))
+    coc = lens(4.0).coc_scale_px * np.abs(1.0 - focus / depth)
+    judged = (coc >= 2.0) & (auto.confidence > np.quantile(auto.confidence, 0.1))
+    inner = np.zeros_like(judged)
+    inner[BORDER:-BORDER, BORDER:-BORDER] = True
+    judged &= inner
+    right = ((auto.depth_m < focus) == truth_near)[judged].mean()
+    fit = auto.prior["focus_step"]
+    undecided = float(np.mean(auto.side == SIDE_UNDECIDED))
+    print(f"\n{name} ({w}×{h}; step {step_d:g} D, f/4's CoC step {fit['coc_step_px']:.2f} px)\n")
+    print("| estimate | AbsRel | time (s) |\n| --- | --- | --- |")
+    print(
+        f"| default (`--side auto`, focus-stepped frame) | {abs_rel(auto.depth_m, depth):.3f} | {seconds['auto']:.1f} |"
+    )
+    print(f"| oracle side map | {abs_rel(oracle, depth):.3f} | |")
+    print(f"| `--side far`, bracket alone | {abs_rel(solved['far'].depth_m, depth):.3f} | {seconds['far']:.1f} |")
+    print(f"| `--side near`, bracket alone | {abs_rel(solved['near'].depth_m, depth):.3f} | {seconds['near']:.1f} |")
+    print(f"| flat plane at the median depth | {abs_rel(flat, depth):.3f} | |")
+    print(f"\nfitted Δ {fit['diopters']:.4f} D (true {step_d:g}, {fit['diopters'] / step_d - 1:+.1%}; "
+          f"{fit['seconds']:.1f} s); side right on {right:.2%} of {judged.sum()} pixels with CoC ≥ 2 px and "
+          f"confidence not low; {undecided:.1%} of all pixels undecided", flush=True)  # fmt: skip
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--step", type=float, default=0.2, help="the focus step, diopters nearer (default 0.2)")
+    args = parser.parse_args()
+    for name, (radiance, depth, focus) in scenes().items():
+        run(name, radiance, depth, focus, args.step)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,133 @@
+"""Both sides of focus: the hypotheses over both, the focus step fitted from the images, the side map, against a
+scene rendered by the simulator's own defocus with a frame focused elsewhere."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from capture_agent.sim.optics import render_defocus as sim_render
+from defocus_common.errors import InputError
+from defocus_common.lens import ThinLens
+from defocus_common.solve_options import SolveOptions
+from depth_server.optics import DiscPSF
+from depth_server.prior import SmoothDepthPrior
+from depth_server.solver.focus_step import (
+    SIDE_FAR,
+    SIDE_NEAR,
+    SIDE_UNDECIDED,
+    coc_per_diopter_px,
+    fit_focus_step,
+    side_map,
+    stepped_lens,
+)
+from depth_server.solver.frames import BlurredFrame, DefocusInputs
+from depth_server.solver.hypotheses import inverse_depth_hypotheses, resolved_side
+from depth_server.solver.solve import solve
+from tests.support.scenes import texture
+
+FOCUS_M, PITCH_M, STEP_D = 2.3, 32e-6, 0.2
+NEAR_M, FAR_M = 1.2, 6.0  # the volumes' range: fewer hypotheses than the default's F/3 to infinity
+
+
+def _lens(f_number: float, focus_m: float = FOCUS_M) -> ThinLens:
+    return ThinLens(0.05, focus_m, f_number, PITCH_M)
+
+
+def _tensor(image: np.ndarray, rng: np.random.Generator) -> torch.Tensor:
+    noisy = image + rng.normal(0.0, 0.002, image.shape)
+    return torch.from_numpy(np.ascontiguousarray(noisy, dtype=np.float32)).permute(2, 0, 1)[None]
+
+
+@pytest.fixture(scope="module")
+def straddling():
+    """A step 1.5 | 3.5 m focused at 2.3 m (f/22 AIF, f/8 and f/4), and f/4 again focused STEP_D diopters nearer."""
+    rng = np.random.default_rng(3)
+    sharp = texture(64, 96)
+    depth = np.where(np.arange(96)[None, :] < 48, 1.5, 3.5).repeat(64, 0).astype(np.float32)
+    aif = _tensor(sim_render(sharp, depth, _lens(22.0)), rng)
+    frames = [BlurredFrame(_tensor(sim_render(sharp, depth, _lens(n)), rng), _lens(n)) for n in (8.0, 4.0)]
+    moved = stepped_lens(_lens(4.0), FOCUS_M, STEP_D)
+    stepped = BlurredFrame(_tensor(sim_render(sharp, depth, moved), rng), _lens(4.0), focus_step="near")
+    return aif, frames, stepped, depth
+
+
+def test_both_sides_hold_each_lens_zero_and_kinks_on_either_side():
+    bracket = [_lens(22.0), _lens(8.0), _lens(4.0)]
+    moved = stepped_lens(_lens(4.0), FOCUS_M, STEP_D)
+    psf = DiscPSF()
+    both = inverse_depth_hypotheses([*bracket, moved], "both", None, None, psf=psf)
+    u = both.inverse_depth.numpy()
+    assert np.all(np.diff(u) > 0)
+    assert u[0] == 0.0 and u[-1] == pytest.approx(3.0 / FOCUS_M)
+    for lens in (*bracket, moved):
+        k, at = lens.coc_scale_px, lens.focus_distance_m
+        expected = [1.0 / at] + [(1.0 + sign * c / k) / at for c in psf.kinks_px(8.0) for sign in (-1, 1)]
+        for value in expected:
+            if 0.0 < value < 3.0 / FOCUS_M:
+                index = int(np.argmin(np.abs(u - value)))
+                assert u[index] == pytest.approx(value, rel=1e-12) and index in both.breaks
+    # one side is what it was: nothing of the other side, the focus distance at its end
+    far = inverse_depth_hypotheses(bracket, "far", None, None, psf=psf).inverse_depth.numpy()
+    assert far[-1] == pytest.approx(1.0 / FOCUS_M) and far[0] == 0.0
+    assert resolved_side("auto", True) == "both" and resolved_side("auto", False) == "far"
+    assert resolved_side("near", True) == "near"
+
+
+def test_side_map_marks_only_what_the_costs_decided():
+    depth = torch.tensor([1.0, 1.0, 3.0, 3.0, 3.0]).reshape(1, 1, 1, 5)
+    margin = torch.tensor([0.5, 0.05, -0.5, 0.5, -0.1]).reshape(1, 1, 1, 5)
+    codes = side_map(depth, margin, 2.0).flatten().tolist()
+    assert codes == [SIDE_NEAR, SIDE_UNDECIDED, SIDE_FAR, SIDE_UNDECIDED, SIDE_UNDECIDED]
+
+
+def test_the_step_is_fitted_and_each_side_decided(straddling):
+    aif, frames, stepped, depth = straddling
+    h, w = depth.shape
+    options = SolveOptions(dfd_near_m=NEAR_M, dfd_far_m=FAR_M)
+    result = solve(aif, [*frames, stepped], SmoothDepthPrior(h, w), options, aif_lens=_lens(22.0))
+    fit = result.prior["focus_step"]
+    assert fit["direction"] == "near" and fit["diopters"] == pytest.approx(STEP_D, rel=0.05)
+    assert fit["focus_distance_m"] == pytest.approx(1.0 / (1.0 / FOCUS_M + STEP_D), rel=0.02)
+    assert fit["coc_step_px"] == pytest.approx(coc_per_diopter_px(_lens(4.0)) * STEP_D, rel=0.05)
+    inner = (slice(6, -6), slice(6, 40)), (slice(6, -6), slice(56, -6))  # away from the step and the border
+    for (rows, cols), code in zip(inner, (SIDE_NEAR, SIDE_FAR), strict=True):
+        side = result.side[rows, cols]
+        assert np.mean(side == code) >= 0.75
+        assert np.mean(side == (SIDE_FAR if code == SIDE_NEAR else SIDE_NEAR)) <= 0.01
+    abs_rel = np.mean(np.abs(result.depth_m - depth)[6:-6, 6:-6] / depth[6:-6, 6:-6])
+    far_only = solve(aif, frames, SmoothDepthPrior(h, w), replace(options, side="far"), aif_lens=_lens(22.0))
+    folded = np.mean(np.abs(far_only.depth_m - depth)[6:-6, 6:-6] / depth[6:-6, 6:-6])
+    assert abs_rel < 0.05 < folded and far_only.side is None
+
+
+def test_a_far_step_is_fitted_with_its_sign():
+    rng = np.random.default_rng(4)
+    sharp = texture(64, 64)
+    depth = np.tile(np.linspace(1.4, 4.0, 64, dtype=np.float32), (64, 1))
+    moved = stepped_lens(_lens(4.0), FOCUS_M, -0.15)
+    inputs = DefocusInputs(
+        _tensor(sim_render(sharp, depth, _lens(22.0)), rng),
+        (BlurredFrame(_tensor(sim_render(sharp, depth, _lens(4.0)), rng), _lens(4.0)),
+         BlurredFrame(_tensor(sim_render(sharp, depth, moved), rng), _lens(4.0), focus_step="far")),
+        _lens(22.0), "both", NEAR_M, FAR_M,
+    )  # fmt: skip
+    fit = fit_focus_step(inputs)
+    assert fit.diopters == pytest.approx(-0.15, rel=0.05) and fit.focus_distance_m > FOCUS_M
+
+
+def test_the_solve_refuses_frames_it_cannot_place(straddling):
+    aif, frames, stepped, _ = straddling
+    prior = SmoothDepthPrior(*aif.shape[-2:])
+    with pytest.raises(InputError, match="one focus-stepped frame"):
+        solve(aif, [*frames, stepped, stepped], prior, aif_lens=_lens(22.0))
+    with pytest.raises(InputError, match=r"frames\[0\] must be a frame of the bracket"):
+        solve(aif, [stepped, *frames], prior, aif_lens=_lens(22.0))
+    with pytest.raises(InputError, match="focus_step must be one of"):
+        fit_focus_step(DefocusInputs(aif, (frames[0], BlurredFrame(stepped.image, stepped.lens, focus_step="up")),
+                                     _lens(22.0), "both"))  # fmt: skip
+    with pytest.raises(InputError, match="leaves no focus distance"):
+        stepped_lens(_lens(4.0), FOCUS_M, 1.0 / 0.05)
+    assert math.isclose(stepped_lens(_lens(4.0), FOCUS_M, 0.0).focus_distance_m, FOCUS_M)
