@@ -7,13 +7,14 @@ reports, and what the RAW file's EXIF says, are recorded — never the plan.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 from capture_agent.camera.base import Camera, CameraError, Choices, Exposure, Shot
 from capture_agent.camera.values import nearest
-from capture_agent.rig import BracketConfig
+from capture_agent.rig import BracketConfig, FocusStep
 
 
 @dataclass(frozen=True)
@@ -25,6 +26,8 @@ class PlannedFrame:
     exposure_s: float
     ideal_exposure_s: float
     iso: float | None
+    focus_step: FocusStep | None = None
+    """Role ``focus_step``: the focus move made before it."""
 
     @property
     def snap_error_stops(self) -> float:
@@ -59,12 +62,32 @@ def plan_bracket(config: BracketConfig, choices: Choices) -> list[PlannedFrame]:
                 iso=iso,
             )
         )
+    step = config.focus_step
+    if step is not None:
+        n = min(config.f_numbers) if step.f_number is None else step.f_number
+        like = next((f for f in frames if math.isclose(f.f_number, n, rel_tol=1e-6)), None)
+        if like is None or like.role == "aif":
+            raise CameraError(f"the focus step's f/{n:g} must be one of the bracket's blurred apertures")
+        frames.append(dataclasses.replace(like, role="focus_step", focus_step=step))
     return frames
 
 
-def run_bracket(camera: Camera, plan: list[PlannedFrame]) -> Iterator[tuple[PlannedFrame, Exposure, Shot]]:
-    """Set each planned exposure, capture, and yield (plan, what the body reported after setting, shot)."""
+def run_bracket(
+    camera: Camera, plan: list[PlannedFrame], say: Callable[[str], None] = print
+) -> Iterator[tuple[PlannedFrame, Exposure, Shot]]:
+    """Set each planned exposure, capture, and yield (plan, what the body reported after setting, shot). Before a
+    focus-step frame, the focus is driven (and left there, which ``say`` tells); where the body cannot drive it,
+    ``say`` tells why and what to do instead, and the frame is not taken (the bracket is kept)."""
     camera.set_raw()
     for frame in plan:
+        if frame.focus_step is not None:
+            try:
+                camera.drive_focus(frame.focus_step.direction, frame.focus_step.steps)
+            except CameraError as error:
+                say(f"no focus-step frame: {error}. Without it, near and far cannot be told apart: focus in front "
+                    "of the nearest object, or give --side when solving")  # fmt: skip
+                return
+            say(f"the focus was driven {frame.focus_step} for the last frame and left there: refocus before the "
+                "next scene")  # fmt: skip
         reported = camera.set_exposure(Exposure(frame.f_number, frame.exposure_s, frame.iso))
         yield frame, reported, camera.capture()

@@ -165,14 +165,16 @@ def capture_into(
 
     def camera_job() -> None:
         try:
-            for i, (planned, reported, shot) in enumerate(run_bracket(camera, plan)):
+            for i, (planned, reported, shot) in enumerate(run_bracket(camera, plan, report.warnings.append)):
                 suffix = Path(shot.filename).suffix.lower() or ".raw"
                 raw_file = f"raw/{i + 1:02d}_f{planned.f_number:g}{suffix}"
                 write_atomic(folder / raw_file, shot.data)
                 notify("capture", i + 1, len(plan))
                 stated = Stated(reported.f_number, reported.exposure_s, reported.iso, "the camera",
                                 record_key="reported_by_camera")  # fmt: skip
-                hand_over(Taken(planned.role, shot.data, raw_file, shot.filename, stated, asdict(planned)))
+                step = None if planned.focus_step is None else planned.focus_step.direction
+                hand_over(Taken(planned.role, shot.data, raw_file, shot.filename, stated, asdict(planned),
+                                focus_step=step))  # fmt: skip
                 if stop.is_set():
                     return
                 if check_space is not None and i + 1 < len(plan):

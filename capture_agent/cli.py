@@ -96,6 +96,8 @@ def _capture(args: argparse.Namespace) -> int:
     from capture_agent.spool import Spool
 
     rig = read_rig(args.rig)
+    if hasattr(args, "focus_step"):  # the flag wins over rig.toml
+        rig = dataclasses.replace(rig, bracket=dataclasses.replace(rig.bracket, focus_step=args.focus_step))
     spool = Spool(rig.spool_dir)
     bars = Bars()
     camera, depth, settings = open_devices(rig, simulate=args.simulate, say=bars.say)
@@ -169,7 +171,7 @@ def _simulate(args: argparse.Namespace) -> int:
             base_exposure_s=args.base_exposure_s, pixel_pitch_m=_si(args.pixel_pitch_um, 1e-6),
             realsense=not args.no_realsense, realsense_at=args.realsense_at,
             realsense_rotation_deg=args.realsense_rotation_deg, realsense_in_dslr_view=args.realsense_in_dslr_view,
-            seed=args.seed, body=_body(args),
+            seed=args.seed, body=_body(args), focus_step=args.focus_step,
         ))  # fmt: skip
         try:
             report = capture_into(folder, camera, depth, settings, args.name, folder.name, progress=bars,

@@ -8,6 +8,7 @@ from pathlib import Path
 from defocus_common.cli import args as cli_args
 from defocus_common.cli.args import host_port, numbers, positive, size
 from defocus_common.cli.solve_flags import add_solve_arguments
+from defocus_common.errors import InputError
 from defocus_common.ids import TOKEN_MIN_CHARS
 
 PROG = "capture-agent"
@@ -60,6 +61,24 @@ def _max_megapixels(parser: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def _focus_step_flag(parser: argparse.ArgumentParser, default: str) -> None:
+    def parsed(text: str):
+        from capture_agent.rig import parse_focus_step
+
+        try:
+            return parse_focus_step(text, "--focus-step")
+        except InputError as error:
+            raise argparse.ArgumentTypeError(str(error)) from None
+
+    parser.add_argument(
+        "--focus-step", type=parsed, metavar="near:N|far:N|off",
+        default=argparse.SUPPRESS if default == "rig" else None,
+        help="after the bracket, drive the focus one step (N 1–3, the body's step size) and take one more frame at the "
+        "widest blurred aperture: it tells near from far (solve --side auto)" + (
+            " (default: rig.toml's bracket.focus_step)" if default == "rig" else " (default: off)"),
+    )  # fmt: skip
+
+
 def _body_flags(parser: argparse.ArgumentParser) -> None:
     """The simulated body and each of its impairments on its own (capture_agent.sim.body.BodyModel)."""
     parser.add_argument(
@@ -91,6 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--simulate", action="store_true", help="use the simulated rig on the shipped RGB-D frame instead of hardware"
     )
     capture.add_argument("--upload", action="store_true", help="then upload pending scenes to the depth server")
+    _focus_step_flag(capture, "rig")
     _connection(capture, rig=False)
     _json_flag(capture)
 
@@ -148,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="the bracket, distinct f-numbers of the simulated body's third stops (f/1.4–f/22), the largest the AIF",
     )  # fmt: skip
     simulate.add_argument("--base-exposure-s", type=positive, default=0.25, help="exposure at the largest f-number")
+    _focus_step_flag(simulate, "off")
     simulate.add_argument(
         "--pixel-pitch-um", type=positive, help="pixel pitch at the working resolution, µm (default: focal length / fx)"
     )

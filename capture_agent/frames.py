@@ -67,7 +67,8 @@ class Taken:
     """One RAW file, already on disk in the scene's ``raw/`` folder.
 
     Attributes:
-        role: ``"aif"`` (the first frame, the largest f-number) or ``"blurred"``.
+        role: ``"aif"`` (the first frame, the largest f-number), ``"blurred"``, or ``"focus_step"`` (after the focus
+            was driven ``focus_step``).
         raw_file: its path relative to the scene folder.
         source_file: where it came from (the camera's file name, or the imported file's path).
         planned: the bracket's plan for it (JSON-ready), None for imported files.
@@ -87,6 +88,8 @@ class Taken:
     kind: str = "raw"
     label: str = ""
     max_megapixels: float = DEFAULT_MAX_MEGAPIXELS
+    focus_step: str | None = None
+    """Role ``focus_step``: the direction the focus was driven before it ("near" or "far")."""
 
     @property
     def shown(self) -> str:
@@ -189,7 +192,8 @@ def energy_stop(exif: ShotExif, exposure: dict[str, Any]) -> dict[str, Any]:
     return {"f_number": exif.apex_f_number, "exposure_s": exif.apex_exposure_s, "source": "apex"}
 
 
-def _same_shoot(header: RawHeader, aif: Frame, where: str) -> None:
+def _same_shoot(header: RawHeader, aif: Frame, where: str, refocused: bool = False) -> None:
+    """RawFileError unless the file comes from the AIF's body, mode and lens (and, unless ``refocused``, its focus)."""
     first, exif = aif.exif, header.exif
     if exif.camera and first.camera and exif.camera != first.camera:
         raise RawFileError(f"{where}: taken with {exif.camera}, but {aif.taken.shown} with {first.camera}")
@@ -199,8 +203,10 @@ def _same_shoot(header: RawHeader, aif: Frame, where: str) -> None:
             f"{where}: is {w}×{h} pixels, {aif.taken.shown} is "
             f"{aif.linear.sensor_size[0]}×{aif.linear.sensor_size[1]}: the frames must come from one body and mode"
         )
-    for key, label, rel in (("focal_length_m", "focal length", FOCAL_TOLERANCE),
-                            ("focus_distance_m", "focus distance", FOCUS_TOLERANCE)):  # fmt: skip
+    checked = [("focal_length_m", "focal length", FOCAL_TOLERANCE)]
+    if not refocused:
+        checked.append(("focus_distance_m", "focus distance", FOCUS_TOLERANCE))
+    for key, label, rel in checked:
         a, b = getattr(exif, key), getattr(first, key)
         if a is not None and b is not None and not _close(a, b, rel):
             raise RawFileError(
@@ -214,7 +220,7 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
     where = taken.shown
     header = taken.read_header()
     if aif is not None:
-        _same_shoot(header, aif, where)
+        _same_shoot(header, aif, where, refocused=taken.role == "focus_step")
     exposure = settle_exposure(header.exif, taken.stated, where, notes.warnings)
     if aif is not None and not _close(exposure["iso"], aif.iso, 1e-3):
         raise RawFileError(
@@ -312,7 +318,8 @@ def assemble_scene(
         raise RawFileError(f"focus distance {focus:g} m must exceed the focal length {focal:g} m")
     infos = tuple(
         FrameInfo(f.record["file"], f.f_number, f.exposure_s, f.iso, f.taken.role, f.energy_factor,
-                  f.record["energy_stop"]["f_number"] if f.record["energy_stop"]["source"] == "apex" else None)
+                  f.record["energy_stop"]["f_number"] if f.record["energy_stop"]["source"] == "apex" else None,
+                  f.taken.focus_step)
         for f in frames
     )  # fmt: skip
     h, w = aif.rgb.shape[:2]

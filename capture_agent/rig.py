@@ -33,6 +33,7 @@ f_numbers = [22, 16]           # the largest is the all-in-focus frame; see READ
 base_f_number = 22             # the exposure below is right at this f-number
 base_exposure_s = 0.25
 # working_resolution = [1126, 750]   # width, height in pixels; default half the sensor
+# focus_step = "near 2"        # one focus move and one more frame after the bracket: near and far apart
 
 [realsense]
 enabled = false                # true with a RealSense on USB 3
@@ -55,6 +56,38 @@ class RigFileError(InputError):
     """rig.toml broke a rule; the message names the key."""
 
 
+FOCUS_DIRECTIONS = ("near", "far")
+FOCUS_STEPS_MAX = 3
+
+
+@dataclass(frozen=True)
+class FocusStep:
+    """One move of the focus drive after the aperture bracket, then one more frame: ``direction`` "near" or "far",
+    ``steps`` the drive's step size (Canon EOS: Near/Far 1, 2, 3; Nikon: that many of its steps), ``f_number`` the
+    frame's aperture (None: the bracket's widest)."""
+
+    direction: str
+    steps: int
+    f_number: float | None = None
+
+    def __str__(self) -> str:
+        return f"{self.direction} {self.steps}"
+
+
+def parse_focus_step(text: object, where: str) -> FocusStep | None:
+    """ "near 2", "far:1" or "off" (None); InputError naming ``where`` otherwise."""
+    if not isinstance(text, str):
+        raise InputError(f"{where} must be 'near N', 'far N' or 'off', got {text!r}")
+    words = text.replace(":", " ").split()
+    if words == ["off"]:
+        return None
+    if len(words) != 2 or words[0] not in FOCUS_DIRECTIONS or not words[1].isdigit() or not (
+            1 <= int(words[1]) <= FOCUS_STEPS_MAX):  # fmt: skip
+        raise InputError(f"{where} must be 'near N', 'far N' (N 1–{FOCUS_STEPS_MAX}, the drive's step size) or "
+                         f"'off', got {text!r}")  # fmt: skip
+    return FocusStep(words[0], int(words[1]))
+
+
 @dataclass(frozen=True)
 class BracketConfig:
     iso: float
@@ -62,6 +95,8 @@ class BracketConfig:
     base_f_number: float
     base_exposure_s: float
     working_resolution: tuple[int, int] | None
+    focus_step: FocusStep | None = None
+    """After the bracket, one focus move and one more frame (None: off, the default)."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +150,13 @@ def _path(base: Path, value: Any, where: str) -> Path:
     return path if path.is_absolute() else base / path
 
 
+def _focus_step(doc: dict) -> FocusStep | None:
+    try:
+        return parse_focus_step(_get(doc, "bracket", "focus_step", "off"), "rig.toml: bracket.focus_step")
+    except InputError as error:
+        raise RigFileError(str(error)) from None
+
+
 def parse_rig(doc: dict[str, Any], path: Path) -> Rig:
     """Validate a decoded rig document; relative paths are taken from ``path``'s folder."""
     base = path.parent
@@ -150,6 +192,7 @@ def parse_rig(doc: dict[str, Any], path: Path) -> Rig:
         base_f_number=_positive(doc, "bracket", "base_f_number", max(numbers), upper=128),
         base_exposure_s=_positive(doc, "bracket", "base_exposure_s", upper=3600),
         working_resolution=resolution,
+        focus_step=_focus_step(doc),
     )
     enabled = validate.boolean(_get(doc, "realsense", "enabled", "realsense" in doc), "rig.toml: realsense.enabled",
                                RigFileError)  # fmt: skip

@@ -21,6 +21,13 @@ WIDGETS = {
     "format": ("imageformat", "imagequality"),
 }
 PARSERS = {"f_number": parse_f_number, "exposure_s": parse_shutter_s, "iso": parse_iso}
+FOCUS_DRIVE = "manualfocusdrive"
+"""The tethered focus drive: Canon EOS a choice of "Near 1/2/3", "Far 1/2/3" and "None" (a move is taken when the
+value changes, so it goes back to "None" after each), Nikon a signed range (negative nearer)."""
+LIVE_VIEW = "viewfinder"
+"""Live view on (1) and off (0): Canon EOS and Nikon bodies drive focus only in live view."""
+NIKON_DRIVE_UNITS = {1: 20, 2: 200, 3: 2000}
+"""A Nikon body's drive units for the step sizes 1, 2, 3 (Canon's Near/Far 1, 2, 3 are its own)."""
 RETRIED = {"GP_ERROR_CAMERA_BUSY": "camera busy", "GP_ERROR_IO": "I/O error", "GP_ERROR_TIMEOUT": "timeout",
            "GP_ERROR_IO_READ": "read error", "GP_ERROR_IO_WRITE": "write error"}  # fmt: skip
 """libgphoto2's errors that a retry may clear (by their names in the gphoto2 module), as messages say them."""
@@ -207,6 +214,45 @@ class GPhotoCamera:
         if values["f_number"] is None or values["exposure_s"] is None:
             raise CameraError(f"the camera reports no usable f-number/shutter speed ({values}); set the mode dial to M")
         return Exposure(values["f_number"], values["exposure_s"], values["iso"])
+
+    def drive_focus(self, direction: str, steps: int) -> None:
+        """One move of the focus drive (:data:`FOCUS_DRIVE`) in live view, which is turned on for it and off again;
+        the lens stays where the move left it. CameraError where the body has no such control or refuses the move
+        (the lens's AF/MF switch on MF, the focus at its limit, live view refused)."""
+        if direction not in ("near", "far") or steps not in NIKON_DRIVE_UNITS:
+            raise CameraError(f"a focus move is near or far by 1–3 steps, not {direction} {steps}")
+        leaves = self._walk(self._config(), {})
+        if FOCUS_DRIVE not in leaves:
+            raise CameraError(f"this body or lens offers no tethered focus drive (no {FOCUS_DRIVE} control)")
+        live = LIVE_VIEW in leaves
+        if live:
+            self._set(LIVE_VIEW, 1, "live view was refused (is the body in a mode that allows it?)")
+        try:
+            widget = self._config().get_child_by_name(FOCUS_DRIVE)
+            if widget.get_type() == self._gp.GP_WIDGET_RANGE:
+                sign = -1 if direction == "near" else 1
+                self._set(FOCUS_DRIVE, float(sign * NIKON_DRIVE_UNITS[steps]), self._refused)
+            else:
+                choices = [widget.get_choice(i) for i in range(widget.count_choices())]
+                move = f"{direction.capitalize()} {steps}"
+                if move not in choices:
+                    raise CameraError(f"the body's {FOCUS_DRIVE} offers {choices}, not {move!r}")
+                self._set(FOCUS_DRIVE, move, self._refused)
+                if "None" in choices:  # the next move is only taken after a change of value
+                    self._set(FOCUS_DRIVE, "None", self._refused)
+        finally:
+            if live:
+                self._set(LIVE_VIEW, 0, "live view could not be turned off")
+
+    _refused = "the body refused the focus move (is the lens's AF/MF switch on AF, and the focus not at its limit?)"
+
+    def _set(self, name: str, value: object, refused: str) -> None:
+        config = self._config()
+        config.get_child_by_name(name).set_value(value)
+        try:
+            self._call(self._camera.set_config, config)
+        except CameraError as error:
+            raise CameraError(f"{refused}: {error}") from None
 
     def capture(self) -> Shot:
         gp = self._gp

@@ -13,6 +13,10 @@
 - **Aperture shape** (off in both presets). A diaphragm of straight blades leaves a regular polygon, not a disc:
   ``aperture_blades`` renders the defocus through one of that many sides, of the disc's area (the server's model
   stays a disc; the README says what that costs).
+- **Focus drive** (``focus_jitter``, ``focus_hysteresis_d``). A tethered focus move (:meth:`SimulatedCamera.drive_focus
+  <capture_agent.sim.camera.SimulatedCamera.drive_focus>`) repeats only to some 10 %, and a move against the last
+  one's direction first takes up the drive's backlash. Its frame breathes whatever the body: the thin lens's image
+  distance, and with it the image's scale, changes with the focus.
 - **Motion.** Mirror and shutter vibration, a tripod settling: each frame is moved by a seeded random similarity
   (a shift and a roll about the image centre) before it reaches the sensor, resampled exactly for a band-limited
   image (:mod:`defocus_common.resample`).
@@ -70,11 +74,15 @@ class ShotTruth:
     corner_illumination: float
     shift_px: tuple[float, float]
     rotation_deg: float
+    magnification: float = 1.0
+    """The image's scale against the bracket's: a frame focused elsewhere breathes (the thin lens's image distance)."""
+    focus_distance_m: float | None = None
+    """Where a frame taken after a focus step was focused (None: the bracket's focus)."""
 
     @property
     def motion(self) -> Similarity:
         """Where a point of the optical image lands on this shot's sensor."""
-        return Similarity(self.shift_px, self.rotation_deg)
+        return Similarity(self.shift_px, self.rotation_deg, self.magnification)
 
     @property
     def energy_error(self) -> float:
@@ -98,6 +106,8 @@ class BodyModel:
         motion_deg: σ of each frame's roll, degrees.
         diffraction: each frame's optics diffract at its real stop.
         aperture_blades: 0 for a round aperture, else the number of straight diaphragm blades (5–32).
+        focus_jitter: relative σ of each focus move's size (the drive's repeatability).
+        focus_hysteresis_d: what a move against the previous one's direction loses (the drive's backlash), diopters.
     """
 
     real_stops: bool = False
@@ -108,6 +118,8 @@ class BodyModel:
     motion_deg: float = 0.0
     diffraction: bool = False
     aperture_blades: int = 0
+    focus_jitter: float = 0.0
+    focus_hysteresis_d: float = 0.0
 
     def __post_init__(self) -> None:
         validate.boolean(self.real_stops, "body.real_stops")
@@ -117,6 +129,8 @@ class BodyModel:
         validate.number(self.aperture_jitter, "body.aperture_jitter", minimum=0.0, maximum=0.2)
         validate.number(self.motion_px, "body.motion_px", minimum=0.0, maximum=20.0, unit="px")
         validate.number(self.motion_deg, "body.motion_deg", minimum=0.0, maximum=2.0, unit="°")
+        validate.number(self.focus_jitter, "body.focus_jitter", minimum=0.0, maximum=0.5)
+        validate.number(self.focus_hysteresis_d, "body.focus_hysteresis_d", minimum=0.0, maximum=0.5, unit="D")
         if self.aperture_blades != 0:
             validate.number(self.aperture_blades, "body.aperture_blades (0: round)", minimum=5, maximum=32,
                             integer=True)  # fmt: skip
@@ -129,9 +143,9 @@ class BodyModel:
     @classmethod
     def dslr(cls) -> BodyModel:
         """A DSLR's typical impairments: real stops, ±1.5 % exposure and ±3 % aperture area, vignetting, motion
-        of σ 0.5 px and 0.03° a frame, diffraction."""
+        of σ 0.5 px and 0.03° a frame, diffraction, and a focus drive repeating to ±10 % with 0.01 D of backlash."""
         return cls(real_stops=True, exposure_jitter=0.015, aperture_jitter=0.03, vignetting=True, motion_px=0.5,
-                   motion_deg=0.03, diffraction=True)  # fmt: skip
+                   motion_deg=0.03, diffraction=True, focus_jitter=0.1, focus_hysteresis_d=0.01)  # fmt: skip
 
     @property
     def is_ideal(self) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -9,7 +10,7 @@ from datetime import datetime
 
 import numpy as np
 
-from capture_agent.camera.base import Choices, Exposure, Shot
+from capture_agent.camera.base import CameraError, Choices, Exposure, Shot
 from capture_agent.camera.values import nearest
 from capture_agent.sim.body import BodyModel, ShotTruth, real_exposure_s, real_f_number
 from capture_agent.sim.diffraction import diffract
@@ -19,6 +20,7 @@ from capture_agent.sim.scene import SimScene
 from capture_agent.sim.sensor import SensorModel
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
+from defocus_common.resample import Similarity, sample
 
 # A Canon-like body in third stops.
 F_NUMBERS = (1.4, 1.6, 1.8, 2.0, 2.2, 2.5, 2.8, 3.2, 3.5, 4.0, 4.5, 5.0, 5.6, 6.3, 7.1, 8.0, 9.0, 10.0, 11.0,
@@ -44,6 +46,10 @@ def check_bracket(f_numbers: tuple[float, ...], flag: str) -> None:
         raise InputError(f"{flag}: the apertures must be distinct, got {','.join(f'{n:g}' for n in f_numbers)}")
 
 
+FOCUS_STEP_DIOPTERS = {1: 0.04, 2: 0.2, 3: 1.0}
+"""The simulated lens's focus move per drive step size (Canon's Near/Far 1, 2, 3), diopters."""
+FOCUS_NEAR_LIMIT_F = 8.0
+"""The simulated lens focuses no nearer than this many focal lengths (0.4 m for 50 mm)."""
 ISOS = (100.0, 125.0, 160.0, 200.0, 250.0, 320.0, 400.0, 500.0, 640.0, 800.0, 1000.0, 1250.0, 1600.0, 3200.0, 6400.0)
 
 
@@ -95,7 +101,10 @@ class SimulatedCamera:
         self._body_rng = np.random.default_rng([seed, 1])  # apart from the noise: an ideal body's noise is unchanged
         self.truths: list[ShotTruth] = []
         """What the body did to each DNG written, in order (none on an ideal body)."""
-        self._renders: dict[float, np.ndarray] = {}
+        self._renders: dict[tuple[float, float], np.ndarray] = {}
+        self.bracket_focus_m = focus_distance_m
+        self._focus_rng = np.random.default_rng([seed, 2])
+        self._last_direction: str | None = None
         self._lock = threading.Lock()
         self._exposure = Exposure(8.0, 1.0 / 60.0, 100.0)
         self._count = 0
@@ -134,26 +143,61 @@ class SimulatedCamera:
         return self._exposure
 
     def optical_image(self, f_number: float) -> np.ndarray:
-        """The defocused radiance [H, W, 3] at ``f_number``, diffracted where the body's optics do (cached: rendering
-        is deterministic)."""
+        """The defocused radiance [H, W, 3] at ``f_number`` and the current focus, diffracted where the body's optics
+        do (cached: rendering is deterministic)."""
+        key = (f_number, self.lens.focus_distance_m)
         with self._lock:
-            if f_number not in self._renders:
+            if key not in self._renders:
                 lens = self.lens.with_f_number(f_number)
                 image = render_defocus(self.scene.radiance, self.scene.depth_m, lens, self.body.aperture_blades)
                 if self.body.diffraction:
                     image = diffract(image, f_number, lens.pixel_pitch_m)
-                self._renders[f_number] = image
-            return self._renders[f_number]
+                self._renders[key] = image
+            return self._renders[key]
+
+    @property
+    def magnification(self) -> float:
+        """The image's scale at the current focus against the bracket's: v(F) / v(F₀), v = f·F / (F − f)."""
+        f = self.focal_length_m
+        return (self.focus_distance_m / (self.focus_distance_m - f)) / (
+            self.bracket_focus_m / (self.bracket_focus_m - f)
+        )
+
+    def drive_focus(self, direction: str, steps: int) -> None:
+        """One move of the focus drive: FOCUS_STEP_DIOPTERS[steps] diopters ``direction``, varied by the body's
+        ``focus_jitter``, less its ``focus_hysteresis_d`` where the last move went the other way; CameraError at
+        the lens's near limit (FOCUS_NEAR_LIMIT_F focal lengths) or past infinity."""
+        if direction not in ("near", "far") or steps not in FOCUS_STEP_DIOPTERS:
+            raise CameraError(f"the simulated body drives focus near or far by 1–3 steps, not {direction} {steps}")
+        size = FOCUS_STEP_DIOPTERS[steps]
+        if self.body.focus_jitter > 0:
+            size *= max(1.0 + self.body.focus_jitter * float(self._focus_rng.standard_normal()), 0.2)
+        if self._last_direction not in (None, direction):
+            size = max(size - self.body.focus_hysteresis_d, 0.0)
+        inverse = 1.0 / self.focus_distance_m + (size if direction == "near" else -size)
+        if inverse <= 0.0:
+            raise CameraError("the lens is at its far limit (infinity): the focus cannot move farther")
+        if 1.0 / inverse < FOCUS_NEAR_LIMIT_F * self.focal_length_m:
+            raise CameraError("the lens is at its near limit: the focus cannot move nearer")
+        self._last_direction = direction
+        self.focus_distance_m = 1.0 / inverse
+        self.lens = dataclasses.replace(self.lens, focus_distance_m=self.focus_distance_m)
 
     def dng(self, exposure: Exposure) -> bytes:
         """The DNG file this camera writes for ``exposure`` (noise drawn anew each call); on a body that is not
         ideal, what the body did to it is appended to :attr:`truths`."""
         iso = exposure.iso or ISOS[0]
         truth, exif_stop = None, {}
+        refocused = self.focus_distance_m != self.bracket_focus_m
         if self.body.is_ideal:
             image, f_number, exposure_s = self.optical_image(exposure.f_number), exposure.f_number, exposure.exposure_s
+            if refocused:  # the frame breathes
+                image = sample(image, Similarity(scale=self.magnification).inverse()).astype(np.float32)
         else:
             truth = self.body.shot(exposure.f_number, exposure.exposure_s, self._body_rng)
+            if refocused:
+                truth = dataclasses.replace(truth, magnification=self.magnification,
+                                            focus_distance_m=self.focus_distance_m)  # fmt: skip
             image = self.body.apply(self.optical_image(truth.f_number), truth)
             f_number, exposure_s = truth.f_number, truth.exposure_s
             if self.body.real_stops:  # the body's own idea of its stop: the real one, without its jitter

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from capture_agent.raw import DEFAULT_MAX_MEGAPIXELS
-from capture_agent.rig import BracketConfig, CaptureSettings, Rig
+from capture_agent.rig import BracketConfig, CaptureSettings, FocusStep, Rig
 from capture_agent.sim.body import BodyModel
 from capture_agent.sim.camera import SimulatedCamera, check_bracket
 from capture_agent.sim.realsense import RealSensePose, SimulatedRealSense, default_pose
@@ -99,7 +99,8 @@ class SimulateRequest:
     image's); ``resolution`` (width, height); the lens in metres; the bracket's ``f_numbers`` (the largest the
     AIF) at ``iso``, ``base_exposure_s`` at the largest; the RealSense at ``realsense_at`` (metres, DSLR axes)
     rotated by ``realsense_rotation_deg`` (a rotation vector), or in the DSLR's own view, or left out; ``body``
-    what the simulated DSLR does beyond the ideal."""
+    what the simulated DSLR does beyond the ideal; ``focus_step`` one focus move and one more frame after the
+    bracket (None: none)."""
 
     focal_length_m: float
     focus_m: float
@@ -122,6 +123,7 @@ class SimulateRequest:
     realsense_in_dslr_view: bool = False
     seed: int = 0
     body: BodyModel = field(default_factory=BodyModel.dslr)
+    focus_step: FocusStep | None = None
 
 
 def simulated_rig_for_request(
@@ -145,7 +147,8 @@ def simulated_rig_for_request(
                 "sizes): ground truth from the uncropped depth no longer lines up on the last row/column"
             )
     check_bracket(sim.f_numbers, "--f-numbers")
-    bracket = BracketConfig(sim.iso, tuple(sim.f_numbers), max(sim.f_numbers), sim.base_exposure_s, None)
+    bracket = BracketConfig(sim.iso, tuple(sim.f_numbers), max(sim.f_numbers), sim.base_exposure_s, None,
+                            sim.focus_step)  # fmt: skip
     if len(sim.realsense_at) != 3 or len(sim.realsense_rotation_deg) != 3:
         raise InputError("--realsense-at and --realsense-rotation-deg take three numbers each")
     pose = RealSensePose.mounted(sim.realsense_at, sim.realsense_rotation_deg, default_pose(scene).intrinsics)

@@ -130,3 +130,101 @@ def test_check_camera_and_status_see_the_virtual_body(sim, capsys):
     assert "isos: (no control)" in out and "f-number = " in out
     assert main(["status"]) == 0
     assert "camera: " in capsys.readouterr().out
+
+
+class _Widget:
+    """A leaf of a PTP config tree as python-gphoto2 gives it: name, type, value, choices or range."""
+
+    def __init__(self, name, kind, value, choices=(), span=None):
+        self.name, self.kind, self.value, self.choices, self.span = name, kind, value, list(choices), span
+
+    def get_name(self):
+        return self.name
+
+    def get_type(self):
+        return self.kind
+
+    def get_value(self):
+        return self.value
+
+    def set_value(self, value):
+        self.value = value
+
+    def count_children(self):
+        return 0
+
+    def count_choices(self):
+        return len(self.choices)
+
+    def get_choice(self, i):
+        return self.choices[i]
+
+    def get_range(self):
+        return self.span
+
+
+class _Tree:
+    def __init__(self, leaves):
+        self.leaves = leaves
+
+    def count_children(self):
+        return len(self.leaves)
+
+    def get_child(self, i):
+        return self.leaves[i]
+
+    def get_child_by_name(self, name):
+        return next(w for w in self.leaves if w.name == name)
+
+
+class FocusBody:
+    """A body's config as libgphoto2 hands it out (a fresh copy per get_config), recording every set_config as the
+    values that changed; ``refuse`` makes set_config of the focus drive fail as a lens on MF does."""
+
+    def __init__(self, drive, refuse=False):
+        self.values = {"f-number": "f/8", "shutterspeed": "1/60", "viewfinder": 0, "manualfocusdrive": drive[1]}
+        self.drive, self.refuse, self.sent = drive, refuse, []
+
+    def get_config(self):
+        kind, _, choices, span = self.drive
+        return _Tree([_Widget("f-number", gp.GP_WIDGET_RADIO, self.values["f-number"], ["f/8", "f/22"]),
+                      _Widget("shutterspeed", gp.GP_WIDGET_RADIO, self.values["shutterspeed"], ["1/60"]),
+                      _Widget("viewfinder", gp.GP_WIDGET_TOGGLE, self.values["viewfinder"]),
+                      _Widget("manualfocusdrive", kind, self.values["manualfocusdrive"], choices, span)])  # fmt: skip
+
+    def set_config(self, config):
+        changed = {w.name: w.value for w in config.leaves if w.value != self.values[w.name]}
+        if self.refuse and "manualfocusdrive" in changed:
+            raise gp.GPhoto2Error(gp.GP_ERROR)
+        self.values.update(changed)
+        self.sent.append(changed)
+
+
+CANON = (gp.GP_WIDGET_RADIO, "None", ["Near 1", "Near 2", "Near 3", "None", "Far 1", "Far 2", "Far 3"], None)
+NIKON = (gp.GP_WIDGET_RANGE, 0.0, (), (-32767.0, 32767.0, 1.0))
+
+
+def test_a_focus_move_sends_the_bodys_command_sequence_in_live_view():
+    body = FocusBody(CANON)
+    GPhotoCamera(body).drive_focus("near", 2)
+    assert body.sent == [{"viewfinder": 1}, {"manualfocusdrive": "Near 2"}, {"manualfocusdrive": "None"},
+                         {"viewfinder": 0}]  # fmt: skip
+    nikon = FocusBody(NIKON)
+    GPhotoCamera(nikon).drive_focus("far", 1)
+    assert nikon.sent == [{"viewfinder": 1}, {"manualfocusdrive": 20.0}, {"viewfinder": 0}]
+
+
+def test_a_body_that_cannot_drive_focus_says_so_and_leaves_live_view():
+    body = FocusBody(CANON, refuse=True)
+    with pytest.raises(CameraError, match="the body refused the focus move \\(is the lens's AF/MF switch on AF"):
+        GPhotoCamera(body, retries=0).drive_focus("far", 3)
+    assert body.sent == [{"viewfinder": 1}, {"viewfinder": 0}]  # live view off again, nothing else changed
+    small = FocusBody((gp.GP_WIDGET_RADIO, "None", ["None", "Near 1", "Far 1"], None))
+    with pytest.raises(CameraError, match="offers \\['None', 'Near 1', 'Far 1'\\], not 'Near 2'"):
+        GPhotoCamera(small).drive_focus("near", 2)
+    camera = GPhotoCamera()  # libgphoto2's virtual body has no focus drive
+    try:
+        with pytest.raises(CameraError, match="offers no tethered focus drive \\(no manualfocusdrive control\\)"):
+            camera.drive_focus("near", 1)
+    finally:
+        camera.close()
