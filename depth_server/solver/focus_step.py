@@ -8,10 +8,11 @@ both sides (:mod:`.cost_volume`, side "both") picks each pixel's side wherever t
 depth of field the two sides fit alike; there the pixel is *undecided* (and choosing either costs little depth).
 
 Δ is one number for the whole image, fitted here: the drive's direction gives its sign, and the lowest cost of the
-cost volume, summed over the image, is lowest at the true Δ (a wrong one leaves the stepped frame's blur
-disagreeing with the bracket's on either side). The volume is evaluated at a reduced resolution (CoCs shrink with
-it) over a geometric grid of the stepped frame's CoC at the bracket's focus distance, then refined by a
-golden-section search in log Δ at a finer one.
+cost volume, summed over the pixels, is lowest at the true Δ (a wrong one leaves the stepped frame's blur
+disagreeing with the bracket's on either side). The volume is evaluated on the image's best-textured window at full
+resolution over a geometric grid of the stepped frame's CoC at the bracket's focus distance, then refined by a
+golden-section search in log Δ. One volume over the whole image at a reduced resolution then says which depths
+the solve's volume need cover.
 """
 
 from __future__ import annotations
@@ -146,10 +147,11 @@ def _cropped(inputs: DefocusInputs, pixels: int, margin: int) -> tuple[DefocusIn
 def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     """Δ of ``inputs``' focus-stepped frame (exactly one, its ``focus_step`` the drive's direction), side "both".
 
-    The mean lowest cost of the cost volume at a reduced resolution (FIT_MIN_SHORT_SIDE_PX, FIT_MIN_COC_PX) over a
-    geometric grid of the stepped frame's CoC at the bracket's focus distance in STEP_RANGE_PX, then a golden-section
-    search in log Δ between the lowest point's neighbours (the volumes now over the depths the grid's best found),
-    ended by the parabola through its lowest three."""
+    The mean lowest cost of the cost volume on the best-textured window of about FIT_PIXELS over a geometric grid of
+    the stepped frame's CoC at the bracket's focus distance in STEP_RANGE_PX, then a golden-section search in log Δ
+    between the lowest point's neighbours (the volumes now over the depths the grid's best found), ended by the
+    parabola through its lowest three; then the depth range of one volume over the whole image at about
+    OVERVIEW_SHORT_PX (:attr:`FocusStepFit.depth_range_m`)."""
     stepped = [i for i, f in enumerate(inputs.frames) if f.focus_step is not None]
     if len(stepped) != 1:
         raise InputError(f"a focus-step fit needs exactly one focus-stepped frame, got {len(stepped)}")
@@ -183,25 +185,25 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     hi = min(hi, math.log(0.95 * limit))
     margin = math.ceil(widest_coc_px([*inputs.lenses, *([inputs.aif_lens] if inputs.aif_lens else [])], "both",
                                       inputs.near_m, inputs.far_m) / 2) + 2  # fmt: skip
-    reduced, inner = _cropped(replace(inputs, side="both"), FIT_PIXELS, margin)
+    window, inner = _cropped(replace(inputs, side="both"), FIT_PIXELS, margin)
     grid = [lo + (hi - lo) * i / (GRID - 1) for i in range(GRID)]
-    values = [objective(reduced, x, record=True) for x in grid]
+    values = [objective(window, x, record=True) for x in grid]
     best = min(range(GRID), key=values.__getitem__)
     near_m, far_m = seen_range_m(best_volume[1], inputs)  # what the search's volumes on this window need cover
-    fine = replace(reduced, near_m=near_m, far_m=far_m)
+    narrowed = replace(window, near_m=near_m, far_m=far_m)
     a, b = grid[max(best - 1, 0)], grid[min(best + 1, GRID - 1)]
     ratio = (math.sqrt(5.0) - 1.0) / 2.0
     c, d = b - ratio * (b - a), a + ratio * (b - a)
-    fc, fd = objective(fine, c, record=True), objective(fine, d, record=True)
+    fc, fd = objective(narrowed, c, record=True), objective(narrowed, d, record=True)
     for _ in range(GOLDEN_STEPS - 2):  # the minimum of a unimodal curve stays within [a, b]
         if fc <= fd:
             b, d, fd = d, c, fc
             c = b - ratio * (b - a)
-            fc = objective(fine, c, record=True)
+            fc = objective(narrowed, c, record=True)
         else:
             a, c, fc = c, d, fd
             d = a + ratio * (b - a)
-            fd = objective(fine, d, record=True)
+            fd = objective(narrowed, d, record=True)
     ranked = sorted(seen, key=seen.__getitem__)[:3]
     x = _parabola_minimum(sorted(ranked), [seen[p] for p in sorted(ranked)])
     delta = sign * math.exp(x)
@@ -212,8 +214,8 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     frames = list(overview.frames)
     frames[index] = replace(frames[index], lens=stepped_lens(frames[index].lens, focus, delta))
     depth_range = seen_range_m(cost_volume(replace(overview, frames=tuple(frames)), step_px=FIT_STEP_PX), inputs)
-    window = (reduced.aif.shape[-1], reduced.aif.shape[-2])
-    return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, window,
+    size = (window.aif.shape[-1], window.aif.shape[-2])
+    return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, size,
                         time.perf_counter() - start, depth_range)  # fmt: skip
 
 
