@@ -25,6 +25,7 @@ from capture_agent.frames import (
     Stated,
     Taken,
     assemble_scene,
+    frame_entry,
     process_frame,
     write_scene_folder,
 )
@@ -49,6 +50,8 @@ class CaptureReport:
     scene_id: str
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
+    frames: list[dict[str, Any]] = field(default_factory=list)
+    """Each frame as stored (:func:`~capture_agent.frames.frame_entry`)."""
 
 
 Progress = Callable[[str, int, int], None]
@@ -167,12 +170,12 @@ def capture_into(
         try:
             for i, (planned, reported, shot) in enumerate(run_bracket(camera, plan, report.warnings.append)):
                 suffix = Path(shot.filename).suffix.lower() or ".raw"
-                raw_file = f"raw/{i + 1:02d}_f{planned.f_number:g}{suffix}"
+                step = None if planned.focus_step is None else planned.focus_step.direction
+                raw_file = f"raw/{i + 1:02d}_f{planned.f_number:g}{f'_focus-{step}' if step else ''}{suffix}"
                 write_atomic(folder / raw_file, shot.data)
                 notify("capture", i + 1, len(plan))
                 stated = Stated(reported.f_number, reported.exposure_s, reported.iso, "the camera",
                                 record_key="reported_by_camera")  # fmt: skip
-                step = None if planned.focus_step is None else planned.focus_step.direction
                 hand_over(Taken(planned.role, shot.data, raw_file, shot.filename, stated, asdict(planned),
                                 focus_step=step))  # fmt: skip
                 if stop.is_set():
@@ -210,6 +213,7 @@ def capture_into(
 
     scene = assemble_scene(scene_id, name, settings.scene_settings(), frames, depth, notes,
                            diffraction=camera.diffraction)  # fmt: skip
+    report.frames = [frame_entry(f) for f in frames]
     write_scene_folder(folder, scene, depth)
     report.timings["total_s"] = time.monotonic() - t0
     return report

@@ -62,10 +62,17 @@ def _print_report(args: argparse.Namespace, report, verb: str = "captured") -> N
     for warning in [] if args.json else report.warnings:
         cli_args.warn(warning)
     doc = {"scene_id": report.scene_id, "scene_dir": str(report.scene_dir), "warnings": report.warnings,
-           "timings": report.timings}  # fmt: skip
-    _emit(
-        args, doc, f"{verb} scene {report.scene_id} in {doc['timings'].get('total_s', 0):.1f} s → {report.scene_dir}/"
-    )
+           "timings": report.timings, "frames": report.frames}  # fmt: skip
+    lines = [f"{verb} scene {report.scene_id} in {doc['timings'].get('total_s', 0):.1f} s → {report.scene_dir}/"]
+    for frame in report.frames:
+        if "focus_step" in frame:
+            hint = frame["exif_focus_distance_m"]
+            lines.append(
+                f"focus-stepped frame (focus driven {frame['focus_step']}, f/{frame['f_number']:g}): "
+                f"{frame['raw_file']} ← {cli_args.terminal_safe(frame['source_file'])}"
+                + (f"; its EXIF records focus at {hint:.3g} m (a hint; the solve fits the step)" if hint else "")
+            )
+    _emit(args, doc, "\n".join(lines))
 
 
 def _print_result(args: argparse.Namespace, job_id: str, summary) -> None:
@@ -123,12 +130,13 @@ def _import(args: argparse.Namespace) -> int:
         raise InputError("--upload goes with --spool (a scene folder made with -o uploads with 'upload SCENE')")
     rig = read_rig(args.rig) if args.rig is not None else None
     kind = "srgb" if args.srgb else "linear" if args.linear else "raw"
-    files = find_files(args.files, kind)
+    step = None if args.focus_step_frame is None else (args.focus_step_frame[0], Path(args.focus_step_frame[1]))
+    files = find_files(args.files, kind, step[1] if step else None)
     options = import_options(
         kind, rig=rig, calibration_file=args.calibration, focal_length_m=_si(args.focal_length_mm, 1e-3),
         focus_distance_m=args.focus_m, sensor_pixel_pitch_m=_si(args.pixel_pitch_um, 1e-6),
         working_resolution=args.resolution, f_numbers=args.f_numbers, exposures_s=args.exposures_s, iso=args.iso,
-        over_exif=args.override_exif, max_megapixels=args.max_megapixels,
+        over_exif=args.override_exif, max_megapixels=args.max_megapixels, focus_step=step,
     )  # fmt: skip
     depth = None
     if args.depth is not None:

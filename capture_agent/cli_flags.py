@@ -123,6 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
     where.add_argument("--spool", type=Path, help="spool folder: queue the scene in pending/ for upload")
     imp.add_argument("--name", help="scene name (default: the -o folder's name, or 'imported')")
     imp.add_argument("--rig", type=Path, help="rig.toml: lens, sensor and calibration where the flags leave them out")
+    imp.add_argument(
+        "--focus-step-frame", nargs=2, metavar=("near|far", "FILE"),
+        help="a frame shot after the focus was driven near or far, at one of the blurred apertures: the solve then "
+        "tells the sides of the focus apart (it comes last in --f-numbers and --exposures-s)",
+    )  # fmt: skip
     imp.add_argument("--f-numbers", type=numbers, help="f-number of each file, in order, where its EXIF has none")
     imp.add_argument("--exposures-s", type=numbers, help="exposure time of each file, seconds, where EXIF has none")
     _lens_flags(imp, defaults=False)

@@ -270,6 +270,17 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
     return Frame(taken, header.exif, f_number, exposure_s, exposure["iso"], white_balance, linear, rgb, factor, record)
 
 
+def frame_entry(frame: Frame) -> dict[str, Any]:
+    """What a capture's or an import's report says of one frame: its role, f-number, file in ``raw/`` and where it
+    came from; a focus-stepped frame adds the direction it was driven and the focus distance its EXIF records
+    (metres, None where it records none), a hint the solve's fitted step can be read against."""
+    entry = {"role": frame.taken.role, "f_number": frame.f_number, "raw_file": frame.taken.raw_file,
+             "source_file": frame.taken.source_file}  # fmt: skip
+    if frame.taken.focus_step is not None:
+        entry |= {"focus_step": frame.taken.focus_step, "exif_focus_distance_m": frame.exif.focus_distance_m}
+    return entry
+
+
 def _lens_value(
     recorded: float | None, given: float | None, label: str, flag: str, source: str, notes: Notes, wins: bool = False
 ):

@@ -2,8 +2,10 @@
 earlier shoot — decoded and energy-normalised exactly as a live capture is (``capture_agent.frames``).
 
 The files are grouped by the f-number they record (or the one given for each file where they record
-none); the largest is the all-in-focus frame. Each file is copied into the scene's ``raw/`` folder
-first, under a name of the import's own making (never the user's file name); the originals are only read.
+none); the largest is the all-in-focus frame. A frame shot after the focus was driven (``--focus-step-frame
+near|far FILE``) joins the scene as its focus-stepped frame (role ``focus_step``), which lets the solve tell the
+sides of the focus apart. Each file is copied into the scene's ``raw/`` folder first, under a name of the import's
+own making (never the user's file name); the originals are only read.
 
 The scene is built in a private staging folder (``mkdtemp`` beside the destination: unique, 0700) and appears
 by one rename once complete, under a lock on the destination's folder, never over anything: of imports racing
@@ -33,6 +35,7 @@ from capture_agent.frames import (
     Taken,
     assemble_scene,
     file_header,
+    frame_entry,
     process_frame,
     write_scene_folder,
 )
@@ -45,7 +48,7 @@ from defocus_common.calibration import read_calibration
 from defocus_common.errors import InputError
 from defocus_common.files import FOLDER_MODE, RAW_SUFFIXES, publish_dir, write_atomic
 from defocus_common.ids import SceneId
-from defocus_common.scene import read_scene
+from defocus_common.scene import FOCUS_STEPS, read_scene
 
 IMAGE_SUFFIXES = {SRGB: frozenset(".jpg .jpeg .png .tif .tiff".split()), LINEAR: frozenset(".png .tif .tiff".split())}
 """The image files a folder is searched for, per kind."""
@@ -66,6 +69,8 @@ class ImportOptions:
         f_numbers, exposures_s: one per file, None to leave to the files.
         iso: one ISO for all files.
         max_megapixels: the largest image a file may hold (checked from its header, before decoding).
+        focus_step: the focus-stepped frame, if any: the direction the focus was driven before it and its file
+            (last in the per-file lists).
     """
 
     settings: SceneSettings
@@ -74,6 +79,7 @@ class ImportOptions:
     exposures_s: tuple[float, ...] | None = None
     iso: float | None = None
     max_megapixels: float = DEFAULT_MAX_MEGAPIXELS
+    focus_step: tuple[str, Path] | None = None
 
 
 def import_options(
@@ -82,10 +88,15 @@ def import_options(
     sensor_pixel_pitch_m: float | None = None, working_resolution: tuple[int, int] | None = None,
     f_numbers: tuple[float, ...] | None = None, exposures_s: tuple[float, ...] | None = None,
     iso: float | None = None, over_exif: bool = False, max_megapixels: float = DEFAULT_MAX_MEGAPIXELS,
+    focus_step: tuple[str, Path] | None = None,
 ) -> ImportOptions:  # fmt: skip
     """The command line's values, then rig.toml's (``rig``) where they leave a gap; the calibration from
     ``calibration_file`` (rig-calib's rig.json), else the rig's. ``over_exif``: the focus, f-numbers, exposures
-    and ISO given win over the files' EXIF (recorded as such) instead of filling its gaps."""
+    and ISO given win over the files' EXIF (recorded as such) instead of filling its gaps. ``focus_step``:
+    (``"near"`` or ``"far"``, file) for a frame shot after the focus was driven that way."""
+    if focus_step is not None and focus_step[0] not in FOCUS_STEPS:
+        raise InputError(f"--focus-step-frame: the direction must be one of {', '.join(FOCUS_STEPS)}, "
+                         f"got {focus_step[0]!r}")  # fmt: skip
     if calibration_file is not None:
         calibration = read_calibration(calibration_file)
     else:
@@ -104,21 +115,27 @@ def import_options(
         radiometry=RADIOMETRY[kind],
         over_exif=over_exif,
     )
-    return ImportOptions(settings, kind, f_numbers, exposures_s, iso, max_megapixels=max_megapixels)
+    return ImportOptions(settings, kind, f_numbers, exposures_s, iso, max_megapixels=max_megapixels,
+                         focus_step=focus_step)  # fmt: skip
 
 
-def find_files(paths: Sequence[Path], kind: str = "raw") -> list[Path]:
-    """The files to import: each path given, or a folder's files of ``kind`` (by suffix), sorted by name."""
+def find_files(paths: Sequence[Path], kind: str = "raw", focus_step_file: Path | None = None) -> list[Path]:
+    """The bracket's files to import: each path given, or a folder's files of ``kind`` (by suffix), sorted by
+    name; ``focus_step_file`` (the focus-stepped frame, imported apart) is left out of a folder's files and refused
+    among the files named."""
     suffixes = IMAGE_SUFFIXES.get(kind, RAW_SUFFIXES)
     kind = "RAW" if kind == "raw" else f"{kind} image"
     found: list[Path] = []
     for path in paths:
         if path.is_dir():
-            inside = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes)
+            inside = sorted(p for p in path.iterdir() if p.is_file() and p.suffix.lower() in suffixes
+                            and not _same_file(p, focus_step_file))  # fmt: skip
             if not inside:
                 raise FileNotFoundError(f"{path}: holds no {kind} files ({', '.join(sorted(suffixes))})")
             found.extend(inside)
         elif path.is_file():
+            if _same_file(path, focus_step_file):
+                raise InputError(f"{path}: is the --focus-step-frame; name it there only, not among the bracket")
             found.append(path)
         else:
             raise FileNotFoundError(f"{path}: no such file or folder")
@@ -127,6 +144,10 @@ def find_files(paths: Sequence[Path], kind: str = "raw") -> list[Path]:
     if len(set(p.resolve() for p in found)) != len(found):
         raise InputError("the same file was given twice")
     return found
+
+
+def _same_file(a: Path, b: Path | None) -> bool:
+    return b is not None and b.exists() and a.resolve() == b.resolve()
 
 
 def _per_file(values: tuple[float, ...] | None, files: list[Path], flag: str) -> list[float | None]:
@@ -175,13 +196,15 @@ def _read(path: Path) -> bytes:
 
 
 def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:
-    """Read every file's header and order them as a bracket: all-in-focus (largest f-number) first.
-    Raises naming the file for an unreadable file, a missing f-number, or two files at one f-number."""
-    f_numbers = _per_file(options.f_numbers, files, "--f-numbers")
-    exposures = _per_file(options.exposures_s, files, "--exposures-s")
+    """Read every file's header and order them as a bracket: all-in-focus (largest f-number) first, the
+    focus-stepped frame (``options.focus_step``) last. Raises naming the file for an unreadable file, a missing
+    f-number, two bracket files at one f-number, or a focus-stepped frame not at a blurred frame's aperture."""
+    every = [*files, options.focus_step[1]] if options.focus_step is not None else list(files)
+    f_numbers = _per_file(options.f_numbers, every, "--f-numbers")
+    exposures = _per_file(options.exposures_s, every, "--exposures-s")
     over = options.settings.over_exif
     entries, missing = [], {"f_number": [], "exposure_s": [], "iso": []}
-    for path, f_number, exposure in zip(files, f_numbers, exposures, strict=True):
+    for path, f_number, exposure in zip(every, f_numbers, exposures, strict=True):
         data = _read(path)
         header = file_header(data, str(path), options.kind, options.max_megapixels)
         for key, given in (("f_number", f_number), ("exposure_s", exposure), ("iso", options.iso)):
@@ -195,23 +218,41 @@ def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:
             record_key="given_on_command_line", wins=over,
         )  # fmt: skip
         entries.append((n, path, data, header, stated))
+    stepped = entries.pop() if options.focus_step is not None else None
     entries.sort(key=lambda e: -(e[0] or 0.0))
     aif, settings = entries[0][3].exif, options.settings
     for key, _label, _flag, setting in LENS_VALUES:
         missing[key] = getattr(aif, key) is None and getattr(settings, setting) is None
         if missing[key] and key in aif.implausible:
             raise RawFileError(aif.implausible[key])
-    _refuse_missing(missing, files)
+    _refuse_missing(missing, every)
     for (a, pa, *_), (b, pb, *_) in itertools.pairwise(entries):
         if abs(a - b) <= 1e-3 * a:
             raise RawFileError(f"{pa} and {pb} were both taken at f/{a:g}: import one file per aperture")
+    if stepped is not None:
+        _check_stepped_aperture(stepped[0], stepped[1], [e[0] for e in entries[1:]])
     bracket = []
     for i, (n, path, data, header, stated) in enumerate(entries):
         raw_file = f"raw/{i + 1:02d}_f{n:g}{stored_suffix(path)}"
         role = "aif" if i == 0 else "blurred"
         bracket.append(Taken(role, data, raw_file, str(path), stated, header=header, kind=options.kind,
                              label=str(path), max_megapixels=options.max_megapixels))  # fmt: skip
+    if stepped is not None:
+        n, path, data, header, stated = stepped
+        direction = options.focus_step[0]
+        raw_file = f"raw/{len(bracket) + 1:02d}_f{n:g}_focus-{direction}{stored_suffix(path)}"
+        bracket.append(Taken("focus_step", data, raw_file, str(path), stated, header=header, kind=options.kind,
+                             label=str(path), max_megapixels=options.max_megapixels, focus_step=direction))  # fmt: skip
     return bracket
+
+
+def _check_stepped_aperture(n: float, path: Path, blurred: list[float]) -> None:
+    """The focus-stepped frame is shot at one of the bracket's blurred apertures: its defocus is then compared
+    with a frame that differs from it in the focus alone."""
+    if not any(abs(n - b) <= 1e-3 * b for b in blurred):
+        shown = ", ".join(f"f/{b:g}" for b in blurred)
+        raise RawFileError(f"{path}: the focus-stepped frame was taken at f/{n:g}; it must be taken at one of the "
+                           f"bracket's blurred apertures ({shown})")  # fmt: skip
 
 
 def stored_suffix(path: Path) -> str:
@@ -252,6 +293,7 @@ def import_into(
         frames.append(process_frame(taken, frames[0] if frames else None, options.settings.working_resolution, notes))
         notify("decode", len(frames), len(bracket))
     scene = assemble_scene(scene_id, name, options.settings, frames, depth, notes, agent_record={"imported": True})
+    report.frames = [frame_entry(f) for f in frames]
     write_scene_folder(folder, scene, depth)
     report.timings["total_s"] = time.monotonic() - t0
     return report
@@ -303,7 +345,8 @@ def import_to_spool(
     progress: Progress | None = None,
 ) -> CaptureReport:
     """:func:`import_into` a fresh folder of ``spool`` and queue it in pending/ for upload."""
-    spool.check_space(sum(p.stat().st_size for p in files) * 4)
+    stepped = [options.focus_step[1]] if options.focus_step is not None else []
+    spool.check_space(sum(p.stat().st_size for p in [*files, *stepped]) * 4)
     scene_id = spool.new_id(name)
     build = functools.partial(import_into, files=files, options=options, name=name, scene_id=scene_id, depth=depth,
                               progress=progress)  # fmt: skip

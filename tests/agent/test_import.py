@@ -243,3 +243,53 @@ def test_an_output_that_is_a_symlink_is_refused_and_a_hostile_file_name_never_re
     hostile.write_bytes(b"not a raw file")
     err = one_line_error(agent("import", str(canon_bracket[0]), str(hostile), "-o", str(tmp_path / "u"), *LENS))
     assert "IMG_0003.dng\\nINJECT \\x1b[31m: not a RAW file LibRaw can read" in err
+
+
+def test_a_focus_stepped_frame_imports_as_the_simulator_captured_it(tmp_path):
+    captured = tmp_path / "captured"
+    assert agent("simulate", "-o", str(captured), "--resolution", "96x72", "--f-numbers", "22,8,4",
+                 "--focus-step", "near:2").returncode == 0  # fmt: skip
+    original = read_scene(captured)
+    (step_file,) = (captured / "raw").glob("*_focus-near.dng")
+    pitch_um = f"{original.info.extra['capture']['sensor_pixel_pitch_m'] * 1e6!r}"
+    # a folder's files: the stepped one is taken out of the bracket, whatever its name
+    out = tmp_path / "imported"
+    result = agent("import", str(captured / "raw"), "--focus-step-frame", "near", str(step_file), "-o", str(out),
+                   "--pixel-pitch-um", pitch_um)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    line = result.stdout.splitlines()[1]
+    assert line.startswith(f"focus-stepped frame (focus driven near, f/4): raw/04_f4_focus-near.dng ← {step_file}")
+    hint = original.info.extra["capture"]["frames"][3]["exif"]["focus_distance_m"]
+    assert f"its EXIF records focus at {hint:.3g} m" in line
+    imported = read_scene(out)
+    assert [(f.role, f.f_number, f.focus_step) for f in imported.info.frames] == [
+        ("aif", 22.0, None), ("blurred", 8.0, None), ("blurred", 4.0, None), ("focus_step", 4.0, "near")]  # fmt: skip
+    assert imported.info.lens == original.info.lens  # the bracket's focus, not the stepped frame's
+    for a, b in zip(original.info.frames, imported.info.frames, strict=True):
+        np.testing.assert_array_equal(original.image(a), imported.image(b))
+        assert a.energy_factor == b.energy_factor
+    manifest = json.loads(agent("import", *(str(p) for p in sorted((captured / "raw").glob("0[123]_*.dng"))),
+                                "--focus-step-frame", "near", str(step_file), "-o", str(tmp_path / "again"),
+                                "--pixel-pitch-um", pitch_um, "--json").stdout)["frames"]  # fmt: skip
+    assert [(f["role"], f["source_file"]) for f in manifest][-1] == ("focus_step", str(step_file))
+    assert manifest[-1]["exif_focus_distance_m"] == pytest.approx(hint)
+
+
+def test_a_focus_stepped_frame_that_is_not_one_is_refused(tmp_path, canon_bracket):
+    step = tmp_path / "step.dng"
+    step.write_bytes(with_exif(canon_bytes(), f_number=5.6, exposure_s=1 / 60, iso=100))
+    bracket = [str(p) for p in canon_bracket]
+    err = one_line_error(agent("import", *bracket, "--focus-step-frame", "near", str(step), "-o",
+                               str(tmp_path / "s"), *LENS))  # fmt: skip
+    assert (f"{step}: the focus-stepped frame was taken at f/5.6; it must be taken at one of the bracket's blurred "
+            "apertures (f/8)") in err  # fmt: skip
+    err = one_line_error(agent("import", *bracket, "--focus-step-frame", "sideways", str(step), "-o",
+                               str(tmp_path / "s"), *LENS))  # fmt: skip
+    assert "--focus-step-frame: the direction must be one of near, far, got 'sideways'" in err
+    err = one_line_error(agent("import", *bracket, "--focus-step-frame", "far", bracket[1], "-o",
+                               str(tmp_path / "s"), *LENS))  # fmt: skip
+    assert "is the --focus-step-frame; name it there only, not among the bracket" in err
+    err = one_line_error(agent("import", *bracket, "--focus-step-frame", "far", str(tmp_path / "none.dng"), "-o",
+                               str(tmp_path / "s"), *LENS))  # fmt: skip
+    assert "none.dng: no such file" in err
+    assert not (tmp_path / "s").exists()
