@@ -9,13 +9,19 @@ a textured slant from 1.2 to 5 m focused at 2.2 m, a step 1.5 | 3.5 m focused at
 each, the fitted Δ against the true one, and where the widest frame's CoC is ≥ 2 px and the confidence is not low
 (above its 10th percentile), the share of pixels whose depth lies on the right side; the time of each solve.
 
+``--warning`` instead solves twelve scenes with the bracket alone (the three above, a vertical slant through the
+focus, and eight that lie on one side of it) and prints whether each got the warning that the scene probably
+straddles the focus (:mod:`depth_server.solver.straddle`).
+
     python -m bench.side_bench [--step 0.2]   # from the repository root; about 8 min on 2 cores
+    python -m bench.side_bench --warning      # about 1 min
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -45,20 +51,28 @@ def scenes() -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
     }
 
 
+def renderer(radiance: np.ndarray, depth: np.ndarray, seed: int = 0) -> Callable[[ThinLens], torch.Tensor]:
+    """frame(lens): the scene rendered through ``lens`` by the simulator's defocus, with noise of σ NOISE, as
+    [1, 3, H, W] (each call draws fresh noise from one seeded generator)."""
+    rng = np.random.default_rng(seed)
+
+    def frame(optics: ThinLens) -> torch.Tensor:
+        image = render_defocus(radiance, depth, optics) + rng.normal(0.0, NOISE, radiance.shape)
+        return torch.from_numpy(np.ascontiguousarray(image, np.float32)).permute(2, 0, 1)[None]
+
+    return frame
+
+
 def abs_rel(pred: np.ndarray, truth: np.ndarray) -> float:
     inner = (slice(BORDER, -BORDER), slice(BORDER, -BORDER))
     return float(np.mean(np.abs(pred[inner] - truth[inner]) / truth[inner]))
 
 
 def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d: float) -> None:
-    rng = np.random.default_rng(0)
+    frame = renderer(radiance, depth)
 
     def lens(n: float, at: float = focus) -> ThinLens:
         return ThinLens(0.05, at, n, PITCH_M)
-
-    def frame(optics: ThinLens) -> torch.Tensor:
-        image = render_defocus(radiance, depth, optics) + rng.normal(0.0, NOISE, radiance.shape)
-        return torch.from_numpy(np.ascontiguousarray(image, np.float32)).permute(2, 0, 1)[None]
 
     aif = frame(lens(22.0))
     bracket = [BlurredFrame(frame(lens(n)), lens(n)) for n in (8.0, 4.0)]
@@ -96,10 +110,50 @@ def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d
           f"confidence not low; {undecided:.1%} of all pixels undecided", flush=True)  # fmt: skip
 
 
+def warning_cases() -> list[tuple[str, np.ndarray, float, str, bool]]:
+    """(name, depth [H, W] m, focus distance m, side solved, whether the scene straddles the focus)."""
+    tum = sample_sim_scene().depth_m
+    h, w = tum.shape
+    slant = np.tile(np.linspace(1.2, 5.0, w, dtype=np.float32), (h, 1))
+    vertical = np.tile(np.linspace(5.0, 1.2, h, dtype=np.float32)[:, None], (1, w))
+    step = np.where(np.arange(w)[None, :] < w // 2, 1.5, 3.5).repeat(h, 0).astype(np.float32)
+    plane = np.full((h, w), 2.0, np.float32)
+    return [
+        ("TUM depth, focus 2.4 m", tum, 2.4, "far", True),
+        ("slant 1.2–5 m, focus 2.2 m", slant, 2.2, "far", True),
+        ("step 1.5 | 3.5 m, focus 2.3 m", step, 2.3, "far", True),
+        ("vertical slant 5–1.2 m, focus 2.2 m", vertical, 2.2, "far", True),
+        ("TUM depth, focus 0.8 m", tum, 0.8, "far", False),
+        ("TUM depth, focus 1.3 m", tum, 1.3, "far", False),
+        ("TUM depth, focus 1.5 m (its nearest)", tum, 1.5, "far", False),
+        ("TUM depth, focus 7.3 m (its farthest), --side near", tum, 7.3, "near", False),
+        ("slant 1.2–5 m, focus 1.2 m (its nearest)", slant, 1.2, "far", False),
+        ("slant 1.2–5 m, focus 1.0 m", slant, 1.0, "far", False),
+        ("plane at 2 m, focus 1.0 m", plane, 1.0, "far", False),
+        ("step 1.5 | 3.5 m, focus 1.5 m (its near half)", step, 1.5, "far", False),
+    ]
+
+
+def warnings_run() -> None:
+    radiance = sample_sim_scene().radiance
+    print("| scene | straddles | warned |\n| --- | --- | --- |")
+    for name, depth, focus, side, straddles in warning_cases():
+        frame = renderer(radiance, depth)
+        lenses = [ThinLens(0.05, focus, n, PITCH_M) for n in (22.0, 8.0, 4.0)]
+        aif, bracket = frame(lenses[0]), [BlurredFrame(frame(lens), lens) for lens in lenses[1:]]
+        h, w = depth.shape
+        result = solve(aif, bracket, SmoothDepthPrior(h, w), SolveOptions(side=side), aif_lens=lenses[0])
+        said = result.warnings[0].split(": ")[1].split(" of ")[0] if result.warnings else "no"
+        print(f"| {name} | {'yes' if straddles else 'no'} | {said} |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--step", type=float, default=0.2, help="the focus step, diopters nearer (default 0.2)")
+    parser.add_argument("--warning", action="store_true", help="the straddle warning on twelve bracket-only solves")
     args = parser.parse_args()
+    if args.warning:
+        return warnings_run()
     for name, (radiance, depth, focus) in scenes().items():
         run(name, radiance, depth, focus, args.step)
 

@@ -184,6 +184,7 @@ table.metrics tbody tr:first-child {{ font-weight: bold; }}
 <p>{summary}</p>
 <p>{lens_line}</p>
 <p id="image-status"></p>
+{"".join(f'<p class="warning">Warning: {html.escape(w)}.</p>' for w in solved.result.warnings)}
 <h2>Inputs and depth</h2><div class="grid">{"".join(figures)}</div>
 <h2>Optimisation</h2>{curves_note}<div class="grid">{"".join(curves)}</div>
 {calibration_section}
@@ -361,7 +362,7 @@ def _calibration_section(solved: SceneSolve) -> str:
         ])  # fmt: skip
     header = ["frame", "gain R / G / B (from the metadata's)", "corners (of the AIF's)", "shift (px)", "roll (°)",
               "scale", "unexplained", "undone"]  # fmt: skip
-    warnings = "".join(f'<p class="warning">Warning: {html.escape(w)}.</p>' for w in solved.frame_warnings)
+    warnings = "".join(f'<p class="warning">Warning: {html.escape(w)}.</p>' for w in solved.calibration.warnings)
     return f"""<h2>Self-calibration</h2>{_table(rows, header)}
 {warnings}<p>Each blurred frame against the AIF, from their low-passed images (where defocus keeps the local mean):
 the light it got per channel over what its metadata says, the relative illumination of its corners, and where an

@@ -52,8 +52,9 @@ class SceneSolve:
 
     @property
     def frame_warnings(self) -> list[str]:
-        """What may be wrong with the frames themselves (a camera that moved, an implausible gain)."""
-        return [] if self.calibration is None else list(self.calibration.warnings)
+        """What may be wrong with the frames themselves (a camera that moved, an implausible gain, a scene that
+        straddles the focus without a focus-stepped frame)."""
+        return [*([] if self.calibration is None else self.calibration.warnings), *self.result.warnings]
 
 
 def _tensor(image: np.ndarray, device: torch.device) -> torch.Tensor:

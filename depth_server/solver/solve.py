@@ -33,6 +33,8 @@ from depth_server.solver.depth_maps import AffineDepth, MetricDepth, fit_affine
 from depth_server.solver.focus_step import fit_focus_step, step_note, stepped_lens
 from depth_server.solver.forward_model import ForwardModel, auto_border, border_mask
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
+from depth_server.solver.hypotheses import resolved_side
+from depth_server.solver.straddle import straddle_warning
 
 
 @dataclass
@@ -67,6 +69,9 @@ class SolveResult:
     side: np.ndarray | None = None
     """[H, W] uint8 where a focus-stepped frame let the cost volume cover both sides of the focus distance: each
     pixel's side (:data:`~.focus_step.SIDE_NEAR`, ``SIDE_FAR``, ``SIDE_UNDECIDED``), else None."""
+    warnings: list[str] = field(default_factory=list)
+    """What the solve's own evidence says may be wrong with the capture (a scene that straddles the focus
+    distance without a focus-stepped frame, :mod:`.straddle`)."""
 
 
 DFD_EARLY_STOP_REL = 1e-3  # prior none stops on this plateau unless the options give another
@@ -326,6 +331,8 @@ def solve(
             curve = cues / torch.quantile(cues.flatten().float(), 0.95).clamp_min(1e-12)
             confidence = torch.sqrt(confidence * curve.clamp(0.0, 1.0))
         confidence = confidence * identifiable(depth, [f for f in frames if f.focus_step is None])
+        straddles = None if estimate is None or step is not None else straddle_warning(
+            depth, aif, frames, resolved_side(options.side, False))  # fmt: skip
     alpha, beta = mapping.alpha_beta()
     return SolveResult(
         depth_m=depth[0, 0].float().cpu().numpy(),
@@ -361,4 +368,5 @@ def solve(
             *model.clamp_note(),
             *([] if step is None else [step_note(step, estimate.side if estimate is not None else None)]),
         ],
+        warnings=[] if straddles is None else [straddles],
     )

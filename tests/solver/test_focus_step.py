@@ -26,6 +26,7 @@ from depth_server.solver.focus_step import (
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import inverse_depth_hypotheses, resolved_side
 from depth_server.solver.solve import solve
+from depth_server.solver.straddle import IN_FOCUS_PX, straddle_warning
 from tests.support.scenes import texture
 
 FOCUS_M, PITCH_M, STEP_D = 2.3, 32e-6, 0.2
@@ -131,3 +132,45 @@ def test_the_solve_refuses_frames_it_cannot_place(straddling):
     with pytest.raises(InputError, match="leaves no focus distance"):
         stepped_lens(_lens(4.0), FOCUS_M, 1.0 / 0.05)
     assert math.isclose(stepped_lens(_lens(4.0), FOCUS_M, 0.0).focus_distance_m, FOCUS_M)
+
+
+def _folded(depth: np.ndarray, focus_m: float) -> np.ndarray:
+    """What a far-side solve makes of ``depth``: a point in front of the focus plane goes where its blur would be
+    behind it, 1/d' = 2/F − 1/d."""
+    return np.where(depth < focus_m, 1.0 / (2.0 / focus_m - 1.0 / depth), depth).astype(np.float32)
+
+
+def test_a_fold_is_read_from_the_depth_where_the_scene_crosses_the_focus():
+    sharp = torch.from_numpy(texture(64, 96)).permute(2, 0, 1)[None]
+    bracket = [BlurredFrame(sharp, _lens(n, 2.2)) for n in (8.0, 4.0)]
+    crossing = _folded(np.tile(np.linspace(1.2, 5.0, 96, dtype=np.float32), (64, 1)), 2.2)
+    warning = straddle_warning(torch.from_numpy(crossing)[None, None], sharp, bracket, "far")
+    assert warning is not None and warning.startswith("the scene probably straddles the focus distance 2.2 m: ")
+    assert "folded onto the far side" in warning and "capture --focus-step near:2" in warning
+    in_focus = _lens(4.0, 2.2).coc_scale_px * np.abs(1.0 - 2.2 / crossing) < IN_FOCUS_PX
+    share = int(warning.split(": ")[1].split("%")[0]) / 100
+    assert share == pytest.approx(in_focus.mean(), abs=0.05)  # the band, wherever it has texture
+    # one-sided: the slant starts at the focus distance (in focus at the left edge only), or never reaches it
+    for start in (2.2, 2.6):
+        behind = np.tile(np.linspace(start, 5.0, 96, dtype=np.float32), (64, 1))
+        assert straddle_warning(torch.from_numpy(behind)[None, None], sharp, bracket, "far") is None
+    flat = torch.full_like(sharp, 0.4)  # no texture: blur says nothing, nor does the warning
+    assert straddle_warning(torch.from_numpy(crossing)[None, None], flat, bracket, "far") is None
+
+
+def test_a_solve_without_a_stepped_frame_warns_of_a_scene_that_crosses_the_focus():
+    rng = np.random.default_rng(5)
+    sharp = texture(64, 96)
+    depth = np.tile(np.linspace(1.2, 5.0, 96, dtype=np.float32), (64, 1))
+
+    def frame(optics: ThinLens) -> torch.Tensor:
+        return _tensor(sim_render(sharp, depth, optics), rng)
+
+    aif, lenses = frame(_lens(22.0, 2.2)), [_lens(n, 2.2) for n in (8.0, 4.0)]
+    bracket = [BlurredFrame(frame(lens), lens) for lens in lenses]
+    options = SolveOptions(dfd_near_m=NEAR_M, dfd_far_m=FAR_M)
+    alone = solve(aif, bracket, SmoothDepthPrior(64, 96), options, aif_lens=_lens(22.0, 2.2))
+    assert len(alone.warnings) == 1 and "probably straddles the focus distance 2.2 m" in alone.warnings[0]
+    stepped = BlurredFrame(frame(stepped_lens(lenses[1], 2.2, STEP_D)), lenses[1], focus_step="near")
+    told = solve(aif, [*bracket, stepped], SmoothDepthPrior(64, 96), options, aif_lens=_lens(22.0, 2.2))
+    assert told.warnings == []
