@@ -25,6 +25,14 @@ async function call(method, path, body) {
   return doc;
 }
 
+// Both pages' result: the side picture (<figure id="result-side-figure">) where the result has one, which is where a
+// focus-stepped frame told the sides of the focus apart.
+function showSide(files, base) {
+  const sided = files.includes("report_side.png");
+  $("result-side-figure").hidden = !sided;
+  if (sided) $("result-side").src = base + "report_side.png"; else $("result-side").removeAttribute("src");
+}
+
 function showLogin(message) {
   session.csrf = null;
   $("console").hidden = true;

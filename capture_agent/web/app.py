@@ -15,6 +15,7 @@ from typing import Any
 
 from aiohttp import web
 
+from capture_agent.rig import parse_focus_step
 from capture_agent.web.console import FieldConsole
 from capture_agent.web.thumbnails import thumbnail_png
 from defocus_common.errors import InputError
@@ -90,10 +91,14 @@ def _start(request: web.Request, what: str, work: Callable[[], Any]) -> web.Resp
 
 
 async def _capture(request: web.Request) -> web.Response:
-    name = (await json_body(request)).get("scene")
+    body = await json_body(request)
+    name, focus_step = body.get("scene"), body.get("focus_step")
     if not isinstance(name, str) or not name.strip() or len(name) > 64:
         raise InputError("scene: give the scene a name of 1 to 64 characters")
-    return _start(request, "capture", lambda: request.app[CONSOLE].capture(name, reserved=True))
+    if focus_step is not None:
+        parse_focus_step(focus_step, "focus_step")  # refused here, before the capture is reserved
+    return _start(request, "capture",
+                  lambda: request.app[CONSOLE].capture(name, focus_step=focus_step, reserved=True))  # fmt: skip
 
 
 async def _upload(request: web.Request) -> web.Response:

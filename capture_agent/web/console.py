@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 from capture_agent.client import DepthClient, RetryPolicy
 from capture_agent.connection import ConnectionOptions, ServerRefused, connect
 from capture_agent.job_status import JobNotFinished, JobState
-from capture_agent.rig import Rig
+from capture_agent.rig import Rig, parse_focus_step
 from capture_agent.spool import Spool, upload_pending
 from capture_agent.web.thumbnails import thumbnail_kinds
 from defocus_common.cli.args import describe
@@ -111,7 +111,8 @@ class FieldConsole:
             "devices": devices,
             "bracket": {"f_numbers": list(bracket.f_numbers), "iso": bracket.iso,
                         "base_exposure_s": bracket.base_exposure_s,
-                        "lens_mm": self.rig.lens.focal_length_m * 1000, "focus_m": self.rig.lens.focus_distance_m},
+                        "lens_mm": self.rig.lens.focal_length_m * 1000, "focus_m": self.rig.lens.focus_distance_m,
+                        "focus_step": str(bracket.focus_step or "off")},
             "spool": {"dir": str(self.spool.root), **spool.to_json()},
             "activity": dataclasses.asdict(self.activity),
             "last_capture": self.last_capture,
@@ -158,18 +159,23 @@ class FieldConsole:
         self.activity.stage, self.activity.done, self.activity.total = stage, done, total
         self._emit({"kind": "progress", "stage": stage, "done": done, "total": total})
 
-    def capture(self, name: str, *, reserved: bool = False) -> dict[str, Any]:
-        """Bracket one scene into the spool, as ``capture-agent capture`` does (blocking: run it in a thread)."""
+    def capture(self, name: str, *, focus_step: str | None = None, reserved: bool = False) -> dict[str, Any]:
+        """Bracket one scene into the spool, as ``capture-agent capture`` does (blocking: run it in a thread).
+        ``focus_step``: "near 2", "far 1", "off", … as ``--focus-step`` takes it (None: rig.toml's)."""
         from capture_agent.capture import capture_scene, left_by_interrupt
         from capture_agent.devices import open_devices
 
         if not isinstance(name, str) or not name.strip():
             raise InputError("scene: a name for the scene is needed (letters, digits, . _ -)")
+        rig = self.rig
+        if focus_step is not None:
+            step = parse_focus_step(focus_step, "focus_step")
+            rig = dataclasses.replace(rig, bracket=dataclasses.replace(rig.bracket, focus_step=step))
         if not reserved:
             self.reserve("capture")
         before = set(self.spool.state().partial)
         try:
-            camera, depth, settings = open_devices(self.rig, simulate=self.simulate, say=lambda line: None)
+            camera, depth, settings = open_devices(rig, simulate=self.simulate, say=lambda line: None)
             try:
                 report = capture_scene(camera, depth, settings, self.spool, name, progress=self._progress)
             finally:

@@ -10,7 +10,8 @@ function render(state) {
   definitions("devices", Object.entries(state.devices));
   const b = state.bracket;
   text("bracket", `bracket f/${b.f_numbers.join(", f/")} at ISO ${b.iso}, ${b.base_exposure_s} s at f/${b.f_numbers[0]}; ` +
-    `${b.lens_mm} mm focused at ${b.focus_m} m`);
+    `${b.lens_mm} mm focused at ${b.focus_m} m; focus step (rig.toml) ${b.focus_step}`);
+  if (!stepChosen) { $("focus-step").value = b.focus_step; stepChosen = true; }  // the rig's, until the user picks
   const a = state.activity;
   $("capture").disabled = $("upload").disabled = Boolean(a.running);
   text("activity", a.running ? `${a.running}: ${a.stage} ${a.done}/${a.total}` : "idle");
@@ -28,7 +29,7 @@ function render(state) {
   else text("server", "depth server: not asked yet", "");
 }
 
-let shownCapture = null;
+let shownCapture = null, stepChosen = false;
 function showOutcome(last) {
   if (!last || !last.what) { text("outcome", ""); return; }
   if (!last.ok) { text("outcome", `${last.what} failed: ${last.error}${last.kept ? "; " + last.kept : ""}`, "error"); return; }
@@ -50,7 +51,8 @@ function showCapture(last) {
     img.alt = kind;
     img.src = `/thumb/${encodeURIComponent(last.scene_id)}/${encodeURIComponent(kind)}`;
     const caption = document.createElement("figcaption");
-    caption.textContent = kind === "depth" ? "RealSense depth" : kind;
+    caption.textContent = kind === "depth" ? "RealSense depth"
+      : kind.startsWith("focus-step-") ? `${kind.slice(11)} after the focus step` : kind;
     figure.append(img, caption);
     return figure;
   }));
@@ -125,6 +127,7 @@ async function showResult(jobId) {
     const base = `/results/${encodeURIComponent(jobId)}/`;
     text("result-title", `job ${jobId}`);
     $("result-depth").src = base + "depth.png";
+    showSide(doc.files, base);
     const lines = doc.lines;  // the summary in words, as the CLIs say it (ResultSummary.lines)
     list("result-lines", lines);
     $("result-report").href = base + "report.html";
@@ -161,9 +164,10 @@ function ready() {
 }
 
 window.addEventListener("DOMContentLoaded", () => {
+  $("focus-step").addEventListener("change", () => { stepChosen = true; });
   $("capture-form").addEventListener("submit", async (event) => {
     event.preventDefault();
-    try { await call("POST", "/api/capture", { scene: $("scene").value }); refresh(); }
+    try { await call("POST", "/api/capture", { scene: $("scene").value, focus_step: $("focus-step").value }); refresh(); }
     catch (e) { text("outcome", e.message, "error"); }
   });
   $("upload").addEventListener("click", async () => {

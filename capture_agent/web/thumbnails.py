@@ -16,19 +16,22 @@ from defocus_common.scene import read_scene
 
 THUMBNAIL_WIDTH = 320
 """Pixels across a thumbnail (a phone shows two side by side)."""
-KIND = re.compile(r"aif|depth|blurred-f(\d+(?:\.\d+)?)")
+KIND = re.compile(r"aif|depth|(blurred|focus-step)-f(\d+(?:\.\d+)?)")
 
 
 def thumbnail_kinds(scene_dir: Path) -> list[str]:
-    """The thumbnails a scene offers: ``aif``, ``blurred-f<N>`` per blurred frame, ``depth`` with RealSense depth."""
+    """The thumbnails a scene offers: ``aif``, ``blurred-f<N>`` per blurred frame, ``focus-step-f<N>`` for a
+    focus-stepped frame, ``depth`` with RealSense depth."""
     info = read_scene(scene_dir, mmap=True, values=False).info
     kinds = ["aif", *(f"blurred-f{f.f_number:g}" for f in info.blurred)]
+    if info.focus_stepped is not None:
+        kinds.append(f"focus-step-f{info.focus_stepped.f_number:g}")
     return kinds + (["depth"] if info.realsense is not None else [])
 
 
 def thumbnail_png(scene_dir: Path, kind: str) -> bytes | None:
-    """The PNG of ``kind`` (``aif``, ``blurred-f<N>``, ``depth``) of the scene in ``scene_dir``; None when the scene
-    has no such frame."""
+    """The PNG of ``kind`` (``aif``, ``blurred-f<N>``, ``focus-step-f<N>``, ``depth``) of the scene in
+    ``scene_dir``; None when the scene has no such frame."""
     match = KIND.fullmatch(kind)
     if match is None:
         return None
@@ -41,7 +44,8 @@ def thumbnail_png(scene_dir: Path, kind: str) -> bytes | None:
     if kind == "aif":
         frame = info.aif
     else:
-        frame = next((f for f in info.blurred if f"{f.f_number:g}" == match.group(1)), None)
+        role = "blurred" if match.group(1) == "blurred" else "focus_step"
+        frame = next((f for f in info.frames if f.role == role and f"{f.f_number:g}" == match.group(2)), None)
         if frame is None:
             return None
     white = max(float(np.percentile(scene.aif_image[::4, ::4], 99.5)), 1e-6)

@@ -1,9 +1,10 @@
 """Does a one-sided solve's scene straddle its focus distance? An aperture bracket cannot tell a point in front of
 the focus plane from one behind it, so a solve without a focus-stepped frame takes one side (``--side far`` by
 default) and folds whatever lies on the other onto it. Where a surface crosses the focus plane, the fold leaves a
-trace in the solve's own depth: textured pixels in focus (the widest frame's CoC near zero) with blurred pixels on
-both sides of them, one side the folded one. A scene focused in front of its nearest object has none in focus; one
-focused on a flat nearest object has them at an edge of the blurred region, not between blurred pixels.
+trace in the solve's own depth: textured pixels in focus (the widest frame's CoC near zero, and that frame as sharp
+there as the AIF) with blurred pixels on both sides of them, one side the folded one. A scene focused in front of
+its nearest object has none in focus; one focused on a flat nearest object has them at an edge of the blurred
+region, not between blurred pixels.
 
 Evidence, not proof: a scene that jumps across the focus plane (a step from in front of it to behind it) has no
 pixel in focus and goes unseen, and a subject focused on in front of a blurred background is reported, rightly, as
@@ -31,6 +32,10 @@ texture, blur says nothing of depth. (The cost curve's own confidence will not d
 field, where every CoC under a pixel looks alike.)"""
 TEXTURE_PX = 7
 """The box the gradient energy is averaged over."""
+SHARP = 0.5
+"""... and an in-focus pixel must be one the widest frame kept sharp: its gradient energy at least this share of
+the AIF's. The solve's depth alone will not do: where every frame is blurred far beyond what the frame size can
+tell (a CoC of tens of pixels), the cost curve flattens and its minimum can fall at the focus distance."""
 MIN_SHARE = 0.05
 """The warning is given where at least this share of the textured pixels is in focus with blurred pixels on both
 sides of it (left and right in its row, or above and below in its column)."""
@@ -53,18 +58,19 @@ def straddle_warning(depth_m: torch.Tensor, aif: torch.Tensor, frames: Sequence[
     """A warning where ``depth_m`` ([1, 1, H, W], metres, solved on ``side`` "far" or "near") shows the scene
     probably straddles the focus distance, else None. ``aif`` [1, C, H, W]: the all-in-focus frame (where it has
     texture, the depth counts); ``frames``: the bracket's blurred frames."""
-    widest = max((f.lens for f in frames), key=lambda lens: lens.coc_scale_px)
-    coc = coc_diameter_px(depth_m, widest)[0, 0]
+    widest = max(frames, key=lambda frame: frame.lens.coc_scale_px)
+    coc = coc_diameter_px(depth_m, widest.lens)[0, 0]
     cues = texture(aif)[0, 0]
     counted = cues >= TEXTURED * torch.quantile(cues.flatten(), 0.95).clamp_min(1e-12)
-    in_focus, blurred = counted & (coc < IN_FOCUS_PX), counted & (coc >= BLURRED_PX)
+    sharp = texture(widest.image)[0, 0] >= SHARP * cues
+    in_focus, blurred = counted & sharp & (coc < IN_FOCUS_PX), counted & (coc >= BLURRED_PX)
     total = int(counted.sum())
     between = in_focus & (_both_sides(blurred, 0) | _both_sides(blurred, 1))
     share = float(between.sum()) / max(total, 1)
     if share < MIN_SHARE:
         return None
     other = "near" if side == "far" else "far"
-    focus = widest.focus_distance_m
+    focus = widest.lens.focus_distance_m
     return (
         f"the scene probably straddles the focus distance {focus:g} m: {share:.0%} of its textured pixels are in "
         "focus between blurred ones. An aperture bracket alone cannot tell the sides "

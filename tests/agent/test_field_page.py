@@ -21,19 +21,20 @@ from tests.support.server_process import free_port
 TOKEN = "field-page-token-0123456789"
 
 
-def write_rig(tmp_path, server_port: int):
+def write_rig(tmp_path, server_port: int, *, focus_m: float = 0.8, pitch_um: float = 16, f_numbers: str = "22, 8",
+              resolution: str = "160, 120"):  # fmt: skip
     rig = tmp_path / "rig.toml"
     rig.write_text(f"""
 [lens]
 focal_length_mm = 50
-focus_distance_m = 0.8
+focus_distance_m = {focus_m}
 [sensor]
-pixel_pitch_um = 16
+pixel_pitch_um = {pitch_um}
 [bracket]
-f_numbers = [22, 8]
+f_numbers = [{f_numbers}]
 iso = 100
 base_exposure_s = 0.25
-working_resolution = [160, 120]
+working_resolution = [{resolution}]
 [realsense]
 enabled = true
 frames = 5
@@ -174,5 +175,29 @@ def test_camera_details_from_the_virtual_body_and_the_simulated_one(tmp_path):
         await login(client)
         reply = await (await client.get("/api/camera")).json()
         assert reply["ok"] and reply["details"]["camera"].startswith("simulated DSLR")
+
+    run(tmp_path, body)
+
+
+def test_the_focus_step_is_set_on_the_page_and_its_frame_shown(tmp_path):
+    async def body(client):
+        headers = await login(client)
+        state = await (await client.get("/api/state")).json()
+        assert state["bracket"]["focus_step"] == "off"  # rig.toml's, which the page starts from
+        for bad in ("up 2", "near 9", 2, ["near", 2]):
+            refused = await client.post("/api/capture", json={"scene": "hall", "focus_step": bad}, headers=headers)
+            assert refused.status == 400 and "focus_step must be 'near N', 'far N'" in (await refused.json())["error"]
+        state = await (await client.get("/api/state")).json()
+        assert not state["activity"]["running"]  # a refused setting reserves nothing
+        started = await client.post("/api/capture", json={"scene": "hall", "focus_step": "near 2"}, headers=headers)
+        assert started.status == 202
+        last = (await wait_for_end(client, "capture"))["activity"]["last"]
+        assert last["ok"] and last["frames"] == ["aif", "blurred-f8", "focus-step-f8", "depth"], last
+        assert any("the focus was driven near 2 for the last frame and left there" in w for w in last["warnings"])
+        a, b = [
+            await (await client.get(f"/thumb/{last['scene_id']}/{k}")).read() for k in ("blurred-f8", "focus-step-f8")
+        ]
+        assert a != b  # the stepped frame's own pixels, not the blurred frame's again
+        assert (await client.get(f"/thumb/{last['scene_id']}/focus-step-f22")).status == 404
 
     run(tmp_path, body)

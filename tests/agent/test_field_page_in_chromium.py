@@ -66,7 +66,8 @@ class PeakRss:
 @pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (make test installs it)")
 def test_the_field_page_from_login_to_thumbnails_and_an_upload_through_a_server_that_comes_back(tmp_path, capsys):
     server_port = free_port()
-    rig = write_rig(tmp_path, server_port)
+    # The TUM frame straddling the focus, at a size the self-calibration works on (the CoC is ≤ 5.6 px)
+    rig = write_rig(tmp_path, server_port, focus_m=2.4, pitch_um=32, f_numbers="22, 8, 4", resolution="320, 240")
     (tmp_path / "spool" / "pending" / HOSTILE).mkdir(parents=True)
     ui_port = free_port()
     env = dict(os.environ, DEFOCUS_TOKEN=TOKEN, PYTHONUNBUFFERED="1")
@@ -105,16 +106,24 @@ async def _drive(url: str, tmp_path: Path, server_port: int, pid: int, shots: Pa
         await page.evaluate("document.getElementById('camera-details').click(); true")
         await page.wait_for("document.getElementById('camera').textContent.includes('simulated DSLR')")
 
+        # The focus step starts as rig.toml's (off) and is chosen on the page.
+        assert await page.evaluate("document.getElementById('focus-step').value") == "off"
+        await page.evaluate("const step = document.getElementById('focus-step'); step.value = 'near 2'; "
+                            "step.dispatchEvent(new Event('change')); true")  # fmt: skip
+        await asyncio.sleep(5.5)  # one periodic refresh of the state: the choice stays
+        assert await page.evaluate("document.getElementById('focus-step').value") == "near 2"
         with PeakRss(pid) as rss:
             await page.evaluate("document.getElementById('scene').value = 'desk'; "
                                 "document.getElementById('capture').click(); true")  # fmt: skip
             await page.wait_for(
-                "[...document.querySelectorAll('img.thumb')].length === 3 && "
+                "[...document.querySelectorAll('img.thumb')].length === 5 && "
                 "[...document.querySelectorAll('img.thumb')].every(i => i.complete && i.naturalWidth > 0)",
                 timeout_s=120,
             )
         outcome = await page.evaluate("document.getElementById('outcome').textContent")
-        assert outcome.startswith("captured desk-"), outcome
+        assert outcome.startswith("captured desk-") and "the focus was driven near 2" in outcome, outcome
+        captions = await page.evaluate("[...document.querySelectorAll('#thumbs figcaption')].map(c => c.textContent)")
+        assert captions == ["aif", "blurred-f8", "blurred-f4", "f4 after the focus step", "RealSense depth"], captions
 
         await page.evaluate("document.getElementById('upload').click(); true")
         await page.wait_for("document.getElementById('server').className === 'away' && "
@@ -135,6 +144,9 @@ async def _drive(url: str, tmp_path: Path, server_port: int, pid: int, shots: Pa
                                 "document.getElementById('result-depth').naturalWidth > 0", timeout_s=60)  # fmt: skip
             lines = await page.evaluate("document.getElementById('result-lines').textContent")
             assert "AbsRel" in lines and "flat plane" in lines, lines  # scored, beside the baselines
+            assert "focus step near: fitted" in lines, lines
+            await page.wait_for("!document.getElementById('result-side-figure').hidden && "
+                                "document.getElementById('result-side').naturalWidth > 0")  # fmt: skip
             await page.screenshot(shots / "field-page-phone.png", PHONE)
             await page.screenshot(shots / "field-page-desktop.png", DESKTOP)
             report = await page.evaluate("document.getElementById('result-report').href")
@@ -142,5 +154,5 @@ async def _drive(url: str, tmp_path: Path, server_port: int, pid: int, shots: Pa
             assert "Metric depth from defocus" in await page.evaluate("document.body.innerText")
             await page.goto(url)  # a reload shows the last capture again
             await page.wait_for("!document.getElementById('console').hidden && "
-                                "document.querySelectorAll('img.thumb').length === 3")  # fmt: skip
+                                "document.querySelectorAll('img.thumb').length === 5")  # fmt: skip
     return rss.peak

@@ -18,9 +18,25 @@ from tests.support.server_process import InProcessServer, free_port
 TOKEN_A, TOKEN_B = "a" * 20, "b" * 20
 
 
+def _stepped_scene(folder):
+    """A scene the simulated rig captured with a focus step (48×64, f/22 + f/8 + f/4, f/4 again after "near 2")."""
+    import dataclasses
+
+    from capture_agent.capture import capture_into
+    from capture_agent.rig import FocusStep
+    from capture_agent.sim.rig import simulated_rig_for_scene
+    from tests.support.agent_helpers import BRACKET, textured_scene
+
+    bracket = dataclasses.replace(BRACKET, f_numbers=(22.0, 8.0, 4.0), focus_step=FocusStep("near", 2))
+    camera, depth, settings = simulated_rig_for_scene(textured_scene(48, 64), 0.05, 1.5, bracket, realsense=False)
+    capture_into(folder, camera, depth, settings, "stepped", "stepped-1")
+    return folder
+
+
 @pytest.fixture(scope="module")
 def served(tmp_path_factory, scene_dir):
-    """A server with two rigs and its results page; rig-a has one finished job."""
+    """A server with two rigs and its results page; rig-a has two finished jobs: the first one-sided, the second
+    a scene with a focus-stepped frame."""
     root = tmp_path_factory.mktemp("results-page")
     (root / "tokens.txt").write_text(f"rig-a {TOKEN_A}\nrig-b {TOKEN_B}\n")
     (root / "secret.txt").write_text("not for the page")
@@ -29,11 +45,12 @@ def served(tmp_path_factory, scene_dir):
     with InProcessServer(root / "data", *args) as server:
         with DepthClient(server.target, token=TOKEN_A) as client:
             job = client.submit(client.upload(scene_dir), SolveRequest())
+            stepped = client.submit(client.upload(_stepped_scene(root / "stepped")), SolveRequest())
             deadline = time.monotonic() + 120
-            while client.status(job).state.label != "finished":
+            while {client.status(j).state.label for j in (job, stepped)} != {"finished"}:
                 assert time.monotonic() < deadline, client.status(job)
                 time.sleep(0.2)
-        yield f"http://127.0.0.1:{web_port}", job
+        yield f"http://127.0.0.1:{web_port}", job, stepped
 
 
 async def _session(base: str, token: str | None) -> tuple[aiohttp.ClientSession, dict[str, str]]:
@@ -46,7 +63,7 @@ async def _session(base: str, token: str | None) -> tuple[aiohttp.ClientSession,
 
 
 def test_a_rig_sees_its_own_jobs_and_results_and_nothing_else(served):
-    base, job = served
+    base, job, stepped = served
 
     async def main():
         a, a_csrf = await _session(base, TOKEN_A)
@@ -54,15 +71,17 @@ def test_a_rig_sees_its_own_jobs_and_results_and_nothing_else(served):
         anonymous, _ = await _session(base, None)
         try:
             jobs = await (await a.get("/api/jobs")).json()
-            assert jobs["rig"] == "rig-a" and [j["job_id"] for j in jobs["jobs"]] == [job]
-            assert {"depth.png", "report.html", "solve.json"} <= set(jobs["jobs"][0]["files"])
+            assert jobs["rig"] == "rig-a" and {j["job_id"] for j in jobs["jobs"]} == {job, stepped}
+            files = {j["job_id"]: set(j["files"]) for j in jobs["jobs"]}
+            assert {"depth.png", "report.html", "solve.json"} <= files[job] and "report_side.png" not in files[job]
+            assert {"side.npy", "report_side.png"} <= files[stepped]
             depth = await a.get(f"/results/{job}/depth.png")
             assert depth.status == 200 and depth.content_type == "image/png" and len(await depth.read()) > 1000
             report = await a.get(f"/results/{job}/report.html")
             assert report.status == 200 and "script-src" not in report.headers["Content-Security-Policy"]
             summary = await (await a.get(f"/api/jobs/{job}/summary")).json()
             assert summary["iterations_run"] == 0 and summary["metrics"]["abs_rel"] > 0
-            assert (await (await a.get("/api/scenes")).json())["scenes"] == ["synthetic-1"]
+            assert sorted((await (await a.get("/api/scenes")).json())["scenes"]) == ["stepped-1", "synthetic-1"]
             # rig-b: none of it, not even that it exists
             assert (await (await b.get("/api/jobs")).json())["jobs"] == []
             assert (await (await b.get("/api/scenes")).json())["scenes"] == []
@@ -99,7 +118,7 @@ def test_web_needs_a_token_file(tmp_path):
 
 @pytest.mark.skipif(CHROMIUM is None, reason="needs Debian's chromium (make test installs it)")
 def test_the_results_page_in_chromium(served, tmp_path):
-    base, _ = served
+    base, _, _ = served
 
     async def main():
         async with Chromium(tmp_path / "profile") as page:
@@ -109,9 +128,16 @@ def test_the_results_page_in_chromium(served, tmp_path):
                                 "document.getElementById('login-form').requestSubmit(); true")  # fmt: skip
             await page.wait_for("document.querySelector('button.show-result') !== null")
             assert await page.evaluate("document.getElementById('rig').textContent") == "rig rig-a"
-            await page.evaluate("document.querySelector('button.show-result').click(); true")
-            await page.wait_for("document.getElementById('result-depth').complete && "
-                                "document.getElementById('result-depth').naturalWidth > 0")  # fmt: skip
+            await page.wait_for("document.querySelectorAll('button.show-result').length === 2")
+            shown = "document.getElementById('{0}').complete && document.getElementById('{0}').naturalWidth > 0"
+            for scene, sided in (("stepped-1", True), ("synthetic-1", False)):
+                await page.evaluate("[...document.querySelectorAll('#jobs tr')].find((tr) => tr.cells[1].textContent "
+                                    f"=== '{scene}').querySelector('button.show-result').click(); true")  # fmt: skip
+                await page.wait_for(f"document.getElementById('result-title').textContent.includes('{scene}')")
+                await page.wait_for(shown.format("result-depth"))
+                if sided:  # the side picture, where a focus-stepped frame told the sides apart
+                    await page.wait_for(shown.format("result-side"))
+                assert await page.evaluate("document.getElementById('result-side-figure').hidden") is not sided
             assert "AbsRel" in await page.evaluate("document.getElementById('result-lines').textContent")
             await page.goto(await page.evaluate("document.getElementById('result-report').href"))
             assert "Metric depth from defocus" in await page.evaluate("document.body.innerText")

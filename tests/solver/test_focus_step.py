@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.errors import InputError
@@ -156,6 +157,10 @@ def test_a_fold_is_read_from_the_depth_where_the_scene_crosses_the_focus():
         assert straddle_warning(torch.from_numpy(behind)[None, None], sharp, bracket, "far") is None
     flat = torch.full_like(sharp, 0.4)  # no texture: blur says nothing, nor does the warning
     assert straddle_warning(torch.from_numpy(crossing)[None, None], flat, bracket, "far") is None
+    # a depth "in focus" where the widest frame is blurred everywhere is a failed solve, not a fold
+    smeared = [BlurredFrame(F.avg_pool2d(sharp, 9, stride=1, padding=4, count_include_pad=False), f.lens)
+               for f in bracket]  # fmt: skip
+    assert straddle_warning(torch.from_numpy(crossing)[None, None], sharp, smeared, "far") is None
 
 
 def test_a_solve_without_a_stepped_frame_warns_of_a_scene_that_crosses_the_focus():

@@ -39,6 +39,7 @@ async function showResult(job) {
     const base = `/results/${encodeURIComponent(job.job_id)}/`;
     text("result-title", `job ${job.job_id} (scene ${job.scene_id})`);
     $("result-depth").src = base + "depth.png";
+    showSide(job.files, base);
     const lines = doc.lines;  // the summary in words, as the CLIs say it (ResultSummary.lines)
     $("result-lines").replaceChildren(...lines.map((line) => { const li = document.createElement("li"); li.textContent = line; return li; }));
     $("result-report").href = base + "report.html";
