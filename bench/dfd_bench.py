@@ -11,6 +11,8 @@ each solve and its peak memory (RSS above the start). Then the time of the defau
 and largest CoC (the TUM frame resampled, simulated at a pitch that gives it), beside one median alone.
 
 ``--brackets`` compares brackets instead (the default solve of each): which to shoot at a working pitch.
+``--focus-step near:2`` adds a focus-stepped frame to every capture (each frame lies beyond the focus, so its
+figures should equal those without).
 
     python -m bench.dfd_bench [--pitch-um 40] [--f-numbers 22,8] [--iterations 200]   # from the repository root
     python -m bench.dfd_bench --pitch-um 12.82 --brackets '22,8;22,16;22,11,8'   # init-rig's rig at half its sensor
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from capture_agent.capture import capture_into
-from capture_agent.rig import BracketConfig
+from capture_agent.rig import BracketConfig, FocusStep, parse_focus_step
 from capture_agent.sim.body import BodyModel
 from capture_agent.sim.realsense import RealSensePose, default_pose
 from capture_agent.sim.rig import simulated_rig_for_scene
@@ -62,10 +64,11 @@ def capture(
     pitch_m: float | None,
     f_numbers: tuple[float, ...] = (22.0, 8.0, 4.0),
     body: BodyModel | None = None,
+    focus_step: FocusStep | None = None,
 ) -> Path:
     """``scene`` captured into ``out`` as `capture-agent simulate` does (``body``: the simulated body, default
-    the ideal one)."""
-    bracket = BracketConfig(100.0, f_numbers, 22.0, 0.25, None)
+    the ideal one; ``focus_step``: a focus-stepped frame after the bracket)."""
+    bracket = BracketConfig(100.0, f_numbers, 22.0, 0.25, None, focus_step=focus_step)
     base = default_pose(scene)
     pose = RealSensePose.mounted((0.03, -0.07, 0.0), (1.0, -1.5, 0.5), base.intrinsics)
     camera, depth, settings = simulated_rig_for_scene(
@@ -118,6 +121,8 @@ def main() -> None:
     )
     parser.add_argument("--diffraction", action="store_true", help="--brackets: frames with their diffraction, "
                         "as a real lens's (the ideal body otherwise)")  # fmt: skip
+    parser.add_argument("--focus-step", type=lambda text: parse_focus_step(text, "--focus-step"), default=None,
+                        metavar="near:N|far:N", help="add a focus-stepped frame to every capture")  # fmt: skip
     args = parser.parse_args()
     pitch = None if args.pitch_um is None else args.pitch_um * 1e-6
     if args.brackets:
@@ -132,7 +137,7 @@ def main() -> None:
         variants["--dfd-refine"] = SolveRequest(SolveOptions(iterations=args.iterations, dfd_refine=True))
     with tempfile.TemporaryDirectory() as tmp:
         for name, scene in frames().items():
-            data = read_scene(capture(scene, Path(tmp) / name, pitch, f_numbers))
+            data = read_scene(capture(scene, Path(tmp) / name, pitch, f_numbers, focus_step=args.focus_step))
             results = {"flat plane at the ground truth's median": score(flat_plane(scene), scene)}
             for label, request in variants.items():
                 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss

@@ -17,7 +17,10 @@ scene *is* that plane, so it is exact and left out.
 ``--body dslr`` captures every plane with the DSLR body instead of the ideal one (real stops, jitter, vignetting,
 motion and diffraction, each plane its own seed); the floor there is |median − 1| ≤ 0.5 %.
 
-    python -m bench.plane_bench [--quick] [--body dslr]   # from the repository root; about 20 min on 2 cores
+``--focus-step near:2`` adds a focus-stepped frame to every capture and solves with ``--side auto`` (the default
+with such a frame), which must find each plane's side itself.
+
+    python -m bench.plane_bench [--quick] [--body dslr] [--focus-step near:2]   # about 20 min on 2 cores
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from capture_agent.capture import capture_into
-from capture_agent.rig import BracketConfig
+from capture_agent.rig import BracketConfig, FocusStep, parse_focus_step
 from capture_agent.sim.body import BodyModel
 from capture_agent.sim.rig import simulated_rig_for_scene
 from capture_agent.sim.scene import SimScene, make_sim_scene, sample_sim_scene
@@ -78,12 +81,13 @@ def score(depth: np.ndarray, confidence: np.ndarray, truth: float) -> PlaneScore
 
 
 def sweep(
-    pitch_m: float, side: str, depths: tuple[float, ...], focus_m: float, root: Path, body: BodyModel
-) -> list[dict]:
+    pitch_m: float, side: str, depths: tuple[float, ...], focus_m: float, root: Path, body: BodyModel,
+    focus_step: FocusStep | None = None,
+) -> list[dict]:  # fmt: skip
     rows = []
     for index, depth in enumerate(depths):
         folder = root / f"{side}-{pitch_m * 1e6:.0f}um-{depth:.3f}"
-        bracket = BracketConfig(100.0, (22.0, 8.0, 4.0), 22.0, 0.25, None)
+        bracket = BracketConfig(100.0, (22.0, 8.0, 4.0), 22.0, 0.25, None, focus_step=focus_step)
         camera, _, settings = simulated_rig_for_scene(plane_scene(depth), FOCAL_M, focus_m, bracket, realsense=False,
                                                       seed=0 if body.is_ideal else index, pixel_pitch_m=pitch_m,
                                                       body=body)  # fmt: skip
@@ -95,7 +99,8 @@ def sweep(
             variants = {"default": {}, "pinhole AIF": {"aif_blur": "ignore"}, "no polish": {"dfd_polish_px": 1}}
             for label, changes in variants.items():
                 start = time.perf_counter()
-                request = SolveRequest(SolveOptions(side=side, **changes), prior="none", blurred=blurred)
+                options = SolveOptions(side="auto" if focus_step else side, **changes)
+                request = SolveRequest(options, prior="none", blurred=blurred)
                 result = solve_scene(scene, request).result
                 found[label] = (score(result.depth_m, result.confidence, depth), time.perf_counter() - start)
             rows.append({"depth": depth, "bracket": "f/22+f/8" if widest == 8.0 else "f/22+f/8+f/4", "coc": coc,
@@ -138,6 +143,8 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="four far-side depths at the demo's pitch only")
     parser.add_argument("--body", choices=("ideal", "dslr"), default="ideal", help="the simulated body (default "
                         "ideal: frames that differ only in the aperture)")  # fmt: skip
+    parser.add_argument("--focus-step", type=lambda text: parse_focus_step(text, "--focus-step"), default=None,
+                        metavar="near:N|far:N", help="add a focus-stepped frame and solve --side auto")  # fmt: skip
     args = parser.parse_args()
     body = BodyModel.dslr() if args.body == "dslr" else BodyModel.ideal()
     floor = 3e-3 if body.is_ideal else 5e-3
@@ -150,8 +157,10 @@ def main() -> None:
                     if side == "near":
                         continue
                     depths = (1.3, 1.6, 2.5, 4.0)
-                rows = sweep(pitch, side, depths, focus, Path(tmp), body)
-                report(rows, f"{side} side, focus {focus:g} m, pitch {pitch * 1e6:.1f} µm, {args.body} body", floor)
+                rows = sweep(pitch, side, depths, focus, Path(tmp), body, args.focus_step)
+                stepped = f", focus step {args.focus_step}" if args.focus_step else ""
+                report(rows, f"{side} side, focus {focus:g} m, pitch {pitch * 1e6:.1f} µm, {args.body} body{stepped}",
+                       floor)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
-from depth_server.solver.frames import DefocusInputs
+from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, widest_coc_px
 
 DIRECTIONS = ("near", "far")
@@ -45,8 +45,20 @@ GOLDEN_STEPS = 6
 FIT_STEP_PX = 0.5
 """The CoC step between the fit's hypotheses (px at its resolution)."""
 RANGE_QUANTILES = (0.002, 0.998)
-RANGE_MARGIN = 1.25
-"""The depth range the fit's volume found, this much wider at either end (a factor in depth), bounds the next."""
+RANGE_MARGIN_PX = 3.0
+"""The depth range a coarser volume found, widened at either end by this much of the widest frame's CoC (px at the
+working resolution), bounds the next. A margin in CoC, not in depth: far beyond the focus the CoC nears its value
+at infinity, and a coarse volume that sees 6.6 m for 9.3 m is off by under a pixel there."""
+LONE_SHARE = 0.01
+"""Where fewer than this share of the coarse volume's confident pixels lie on one side of the focus (beyond
+RANGE_MARGIN_PX of CoC from it), the scene lies on the other side alone, and its depth is solved there from the
+bracket alone: on a one-sided scene both sides cost precision (each pixel's mirror on the other side competes with
+it), and so does the stepped frame itself (a near step adds blur to a far scene)."""
+SMALL_STEP_PX = 2.0
+"""A fitted step under this CoC (px) is said to be too small: the README's advice is 3–5 px."""
+HINT_FACTOR = 2.0
+"""Where the body recorded the stepped frame's focus distance, the fit searches Δ within this factor of the step it
+implies: a body's focus distance is coarse, but the mirror solution of a scene of one depth lies further off."""
 SIDE_MARGIN = 0.2
 """A pixel's side is decided where one side's lowest cost is below the other's by more than this fraction."""
 
@@ -66,6 +78,13 @@ class FocusStepFit:
     seconds: float
     depth_range_m: tuple[float | None, float | None] = (None, None)
     """The depths the fit's volumes found (:func:`seen_range_m`; None: unbounded): what the solve's volume covers."""
+    lone_side: str | None = None
+    """"far" or "near" where the whole scene lies on that side of the focus distance (:func:`lone_side`), else None."""
+
+    @property
+    def bracket_focus_m(self) -> float:
+        """The bracket's focus distance F (m): 1/F = 1/F₂ − Δ."""
+        return 1.0 / (1.0 / self.focus_distance_m - self.diopters)
 
     def describe(self) -> dict[str, object]:
         return {
@@ -76,8 +95,16 @@ class FocusStepFit:
             "evaluations": len(self.evaluations),
             "fit_window_px": list(self.window_px),
             "depth_range_m": list(self.depth_range_m),
+            "lone_side": self.lone_side,
             "seconds": round(self.seconds, 3),
         }
+
+
+def hinted_diopters(frame: BlurredFrame, bracket_focus_m: float) -> float | None:
+    """The step Δ (1/m) the body's recorded focus distance of ``frame`` implies, None without one."""
+    if frame.focus_hint_m is None or not frame.focus_hint_m > 0:
+        return None
+    return 1.0 / frame.focus_hint_m - 1.0 / bracket_focus_m
 
 
 def stepped_lens(lens: ThinLens, bracket_focus_m: float, diopters: float) -> ThinLens:
@@ -183,6 +210,12 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     # a near step cannot focus inside the focal length, a far one beyond infinity
     limit = 1.0 / base.focal_length_m - 1.0 / focus if sign > 0 else 1.0 / focus
     hi = min(hi, math.log(0.95 * limit))
+    hint = hinted_diopters(frame, focus)
+    if hint is not None and sign * hint > 0:  # a single depth fits two steps (its side's and its mirror's)
+        lo, hi = max(lo, math.log(abs(hint) / HINT_FACTOR)), min(hi, math.log(abs(hint) * HINT_FACTOR))
+        if lo >= hi:  # the hint and the CoC range disagree: the images decide
+            lo, hi = (math.log(px / per_diopter) for px in STEP_RANGE_PX)
+            hi = min(hi, math.log(0.95 * limit))
     margin = math.ceil(widest_coc_px([*inputs.lenses, *([inputs.aif_lens] if inputs.aif_lens else [])], "both",
                                       inputs.near_m, inputs.far_m) / 2) + 2  # fmt: skip
     window, inner = _cropped(replace(inputs, side="both"), FIT_PIXELS, margin)
@@ -213,23 +246,48 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     overview = _reduced(replace(inputs, side="both"), max(1, round(min(inputs.aif.shape[-2:]) / OVERVIEW_SHORT_PX)))
     frames = list(overview.frames)
     frames[index] = replace(frames[index], lens=stepped_lens(frames[index].lens, focus, delta))
-    depth_range = seen_range_m(cost_volume(replace(overview, frames=tuple(frames)), step_px=FIT_STEP_PX), inputs)
+    whole = cost_volume(replace(overview, frames=tuple(frames)), step_px=FIT_STEP_PX)
     size = (window.aif.shape[-1], window.aif.shape[-2])
     return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, size,
-                        time.perf_counter() - start, depth_range)  # fmt: skip
+                        time.perf_counter() - start, seen_range_m(whole, inputs), lone_side(whole, inputs))  # fmt: skip
+
+
+def _confident_inverse(volume: CostVolumeResult) -> torch.Tensor:
+    """The inverse depths (1/m) of the volume's more confident half of the pixels, flat."""
+    inverse, confidence = volume.inverse_depth.flatten().double(), volume.confidence.flatten().double()
+    return inverse[confidence >= confidence.median()]
+
+
+def _margin_diopters(inputs: DefocusInputs) -> float:
+    """RANGE_MARGIN_PX of the widest bracket frame's CoC, in diopters."""
+    return RANGE_MARGIN_PX / max(coc_per_diopter_px(f.lens) for f in inputs.frames if f.focus_step is None)
+
+
+def lone_side(volume: CostVolumeResult, inputs: DefocusInputs) -> str | None:
+    """ "far" ("near") where under LONE_SHARE of ``volume``'s (side "both") confident pixels lie nearer (farther)
+    than the focus distance by more than RANGE_MARGIN_PX of CoC; None where the scene holds both sides."""
+    kept = _confident_inverse(volume)
+    if kept.numel() < 16:
+        return None
+    at, margin = 1.0 / inputs.focus_distance_m, _margin_diopters(inputs)
+    nearer, farther = (float(share.double().mean()) for share in (kept > at + margin, kept < at - margin))
+    if max(nearer, farther) < 0.5:  # most of the scene within the depth of field: nothing says it is one-sided
+        return None
+    return "far" if nearer < LONE_SHARE else "near" if farther < LONE_SHARE else None
 
 
 def seen_range_m(volume: CostVolumeResult, inputs: DefocusInputs) -> tuple[float | None, float | None]:
-    """The depths (m) a volume's more confident half of the pixels found, widened by RANGE_MARGIN (None: the
-    inputs' own bound), within the inputs' bounds and holding the focus distance: what a finer volume need cover."""
-    depth, confidence = volume.depth_m.flatten().double(), volume.confidence.flatten().double()
-    kept = depth[confidence >= confidence.median()]
+    """The depths (m) a volume's more confident half of the pixels found, widened by RANGE_MARGIN_PX (None:
+    unbounded, or the inputs' own bound), within the inputs' bounds and holding the focus distance: what a finer
+    volume need cover."""
+    kept = _confident_inverse(volume)
     if kept.numel() < 16:
         return inputs.near_m, inputs.far_m
-    low, high = (float(torch.quantile(kept, q)) for q in RANGE_QUANTILES)
-    focus = inputs.focus_distance_m
-    near = min(low / RANGE_MARGIN, focus / RANGE_MARGIN)
-    far = None if high * RANGE_MARGIN >= FAR_LIMIT_M / 2 else max(high * RANGE_MARGIN, focus * RANGE_MARGIN)
+    low, high = (float(torch.quantile(kept, q)) for q in RANGE_QUANTILES)  # 1/m
+    at, margin = 1.0 / inputs.focus_distance_m, _margin_diopters(inputs)
+    near = 1.0 / (max(high, at) + margin)
+    farthest = min(low, at) - margin
+    far = None if farthest <= 2.0 / FAR_LIMIT_M else 1.0 / farthest
     near = near if inputs.near_m is None else max(near, inputs.near_m)
     if inputs.far_m is not None:
         far = inputs.far_m if far is None else min(far, inputs.far_m)
@@ -257,6 +315,14 @@ def side_map(depth_m: torch.Tensor, side_margin: torch.Tensor, focus_distance_m:
     return torch.where(decided, side, torch.full_like(side, SIDE_UNDECIDED))
 
 
+def lone_side_map(depth_m: torch.Tensor, side: str, lens: ThinLens) -> torch.Tensor:
+    """[1, 1, H, W] uint8 for a scene that lies on ``side`` alone (:func:`lone_side`): that side's code, and
+    SIDE_UNDECIDED where ``lens`` (the bracket's widest) blurs by under a pixel (the depth of field)."""
+    code = SIDE_FAR if side == "far" else SIDE_NEAR
+    blurred = lens.coc_scale_px * (1.0 - lens.focus_distance_m / depth_m).abs() >= 1.0
+    return torch.where(blurred, code, SIDE_UNDECIDED).to(torch.uint8)
+
+
 def step_note(fit: FocusStepFit, side: torch.Tensor | None) -> str:
     """What the fit found, and (``side``: the side map) how many pixels each side holds, in words."""
     text = (
@@ -264,9 +330,19 @@ def step_note(fit: FocusStepFit, side: torch.Tensor | None) -> str:
         f"{fit.focus_distance_m:.3f} m ({fit.coc_step_px:.2f} px of CoC at the bracket's focus distance)"
     )
     near, far = fit.depth_range_m
+    if fit.lone_side == "far":  # the volume then covered that side alone
+        near = max(near or 0.0, fit.bracket_focus_m)
+    elif fit.lone_side == "near":
+        far = fit.bracket_focus_m if far is None else min(far, fit.bracket_focus_m)
     if near is not None or far is not None:
         shown = "∞" if far is None else f"{far:.2f}"
         text += f"; the cost volume covered {near or 0:.2f}–{shown} m, what a coarser volume found"
+    if fit.coc_step_px < SMALL_STEP_PX:
+        text += (f"; a step of under {SMALL_STEP_PX:g} px of CoC is fitted poorly (on a scene of little relief it "
+                 "can cost a few % of depth): step the focus further")  # fmt: skip
+    if fit.lone_side is not None:
+        text += (f"; it found the whole scene {'beyond' if fit.lone_side == 'far' else 'in front of'} the focus "
+                 f"distance, so its depth was solved from the bracket alone, on the {fit.lone_side} side")  # fmt: skip
     if side is None:
         return text
     total = side.numel()

@@ -26,6 +26,9 @@ class BlurredFrame:
     weight: float = 1.0
     name: str = ""
     focus_step: str | None = None
+    focus_hint_m: float | None = None
+    """A focus-stepped frame's focus distance as its body recorded it (EXIF; coarse), m: it bounds the fit of the
+    step (:func:`~.focus_step.fit_focus_step`); None where the body recorded none."""
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ result folder)."""
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -111,15 +112,16 @@ def solve_scene(
     """Solve one scene; metrics too when it carries RealSense depth registered to the AIF view, or in the
     RealSense's own view together with a rig calibration (:mod:`depth_server.evaluation.alignment`)."""
     frames, weights = request.frames_of(scene.info)
-    if scene.info.focus_stepped is not None:  # after the bracket's frames: it tells the sides of focus apart
-        frames, weights = [*frames, scene.info.focus_stepped], [*weights, 1.0]
+    stepped, stepped_note = _focus_stepped(scene.info, frames)
+    if stepped is not None:  # after the bracket's frames: it tells the sides of focus apart
+        frames, weights = [*frames, stepped], [*weights, 1.0]
     torch_device = resolve_device(device)
     aif = _tensor(scene.aif_image, torch_device)
     aif_lens = scene.info.lens.at(scene.info.aif.optics_f_number)
     images = [scene.image(f) for f in frames]
     calibration, skipped, started = None, None, time.perf_counter()
     if request.options.self_calibrate == "on":
-        side = resolved_side(request.options.side, scene.info.focus_stepped is not None)
+        side = resolved_side(request.options.side, stepped is not None)
         widest = widest_coc_px([scene.info.lens.at(f.optics_f_number) for f in (scene.info.aif, *frames)],
                                side, request.options.dfd_near_m, request.options.dfd_far_m)  # fmt: skip
         skipped = too_small_to_calibrate(scene.aif_image.shape[:2], widest)
@@ -132,14 +134,17 @@ def solve_scene(
         images = [calibration.images[i] for i in kept]
     calibrated_s = time.perf_counter() - started
     observations = [
-        BlurredFrame(_tensor(image, torch_device), scene.info.lens.at(f.optics_f_number), w, f.file, f.focus_step)
+        BlurredFrame(_tensor(image, torch_device), scene.info.lens.at(f.optics_f_number), w, f.file, f.focus_step,
+                     recorded_focus_m(scene.info, f) if f.focus_step else None)
         for f, w, image in zip(frames, weights, images, strict=True)
-    ]
+    ]  # fmt: skip
     prior = build_prior(request, aif, empty_text_embedding, models)
     diffraction, diffraction_note = scene_diffraction(scene.info, request.options)
     result = solve(aif, observations, prior, request.options, progress, aif_lens=aif_lens, should_stop=should_stop,
                    diffraction=diffraction)  # fmt: skip
     result.notes.append(diffraction_note)
+    if stepped_note is not None:
+        result.notes.append(stepped_note)
     if calibration is not None:
         result.timings["self_calibration_s"] = calibrated_s
     if skipped is not None:
@@ -175,6 +180,27 @@ def solve_scene(
         solved.baselines = baseline_metrics(aligned, depths, scene, lo, hi)
         solved.warnings = score_warnings(solved, request, scene, aligned, lo, hi)
     return solved
+
+
+def recorded_focus_m(info: SceneInfo, frame: FrameInfo) -> float | None:
+    """The focus distance (m) the body recorded in ``frame``'s EXIF (scene.json's capture record), None where none."""
+    records = info.extra.get("capture", {}).get("frames", []) if isinstance(info.extra.get("capture"), dict) else []
+    for record in records if isinstance(records, list) else []:
+        if isinstance(record, dict) and record.get("file") == frame.file:
+            value = (record.get("exif") or {}).get("focus_distance_m") if isinstance(record.get("exif"), dict) else None
+            return float(value) if isinstance(value, int | float) and math.isfinite(value) and value > 0 else None
+    return None
+
+
+def _focus_stepped(info: SceneInfo, frames: list[FrameInfo]) -> tuple[FrameInfo | None, str | None]:
+    """The scene's focus-stepped frame where one of the ``frames`` solved has its aperture (it is read against the
+    frame that differs from it in the focus alone), else None and why it was left out."""
+    stepped = info.focus_stepped
+    if stepped is None or any(f.f_number == stepped.f_number for f in frames):
+        return stepped, None
+    solved = ", ".join(f"f/{f.f_number:g}" for f in frames)
+    return None, (f"the focus-stepped frame (f/{stepped.f_number:g}) was left out: none of the frames solved "
+                  f"({solved}) has its aperture, so the sides of the focus were not told apart")  # fmt: skip
 
 
 def scene_diffraction(info: SceneInfo, options: SolveOptions) -> tuple[Diffraction | None, str]:
@@ -237,7 +263,7 @@ def score_warnings(
         valid = valid_mask(aligned.pred_m, aligned.reference_m, lo, hi)
         focus = scene.info.lens.focus_distance_m
         nearer = float((aligned.reference_m[valid] < focus).mean()) if valid.any() else 0.0
-        side = resolved_side(request.options.side, scene.info.focus_stepped is not None)
+        side = resolved_side(request.options.side, any(f.role == "focus_step" for f in solved.frames))
         if (side == "far" and nearer > 0.5) or (side == "near" and nearer < 0.5):
             share, where, other = (nearer, "nearer", "near") if side == "far" else (1 - nearer, "farther", "far")
             out.append(

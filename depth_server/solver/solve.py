@@ -30,7 +30,7 @@ from depth_server.prior.base import DepthPrior
 from depth_server.solver.confidence import confidence_map, identifiable
 from depth_server.solver.defocus_depth import estimate_depth
 from depth_server.solver.depth_maps import AffineDepth, MetricDepth, fit_affine
-from depth_server.solver.focus_step import fit_focus_step, step_note, stepped_lens
+from depth_server.solver.focus_step import fit_focus_step, lone_side_map, step_note, stepped_lens
 from depth_server.solver.forward_model import ForwardModel, auto_border, border_mask
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import resolved_side
@@ -67,8 +67,9 @@ class SolveResult:
     """What a person should know about how the depth was reached, each once, in words (a PSF clamped to the
     render window, a cost volume stepped coarser than asked)."""
     side: np.ndarray | None = None
-    """[H, W] uint8 where a focus-stepped frame let the cost volume cover both sides of the focus distance: each
-    pixel's side (:data:`~.focus_step.SIDE_NEAR`, ``SIDE_FAR``, ``SIDE_UNDECIDED``), else None."""
+    """[H, W] uint8 where a focus-stepped frame told the sides of the focus distance apart (``side`` auto): each
+    pixel's side (:data:`~.focus_step.SIDE_NEAR`, ``SIDE_FAR``, ``SIDE_UNDECIDED``), from the volume over both sides
+    or, where the fit found the whole scene on one side (:func:`~.focus_step.lone_side`), that side; else None."""
     warnings: list[str] = field(default_factory=list)
     """What the solve's own evidence says may be wrong with the capture (a scene that straddles the focus
     distance without a focus-stepped frame, :mod:`.straddle`)."""
@@ -235,7 +236,12 @@ def solve(
     # 2. Initialise: the cost volume's depth [1, 1, H, W] (the weight-free start, or init "dfd"), the prior's
     #    parameters (z_T [1, 4, h, w], or the correction grid over the cost volume's start) and the depth mapping
     #    (a, b for an affine prior), the optimiser, the forward model.
-    estimate, cost_volume_s, step, volume_options = None, 0.0, None, options
+    estimate, cost_volume_s, step, volume_options, left_out = None, 0.0, None, options, []
+    if any(f.focus_step is not None for f in frames) and options.side != "auto":
+        # a focus-stepped frame tells the sides apart; given the side, the bracket alone gives the better depth
+        frames = [f for f in frames if f.focus_step is None]
+        left_out = [f"the focus-stepped frame was left out: --side {options.side} gives the side, and the depth "
+                    "comes from the bracket alone"]  # fmt: skip
     if any(f.focus_step is not None for f in frames):  # its focus distance, from the images
         inputs = DefocusInputs(aif, tuple(frames), modelled_aif, "both", options.dfd_near_m, options.dfd_far_m,
                                options.psf, diffraction)  # fmt: skip
@@ -244,6 +250,9 @@ def solve(
                   else f for f in frames]  # fmt: skip
         near_m, far_m = step.depth_range_m  # both sides: no wider than the fit found (the user's bounds within)
         volume_options = replace(options, dfd_near_m=near_m, dfd_far_m=far_m)
+        if options.side == "auto" and step.lone_side is not None:  # the frame told the side; the bracket, the depth
+            frames = [f for f in frames if f.focus_step is None]
+            volume_options = replace(volume_options, side=step.lone_side)
     weight_free = not prior.affine
     if weight_free or options.init == "dfd":
 
@@ -331,6 +340,9 @@ def solve(
             curve = cues / torch.quantile(cues.flatten().float(), 0.95).clamp_min(1e-12)
             confidence = torch.sqrt(confidence * curve.clamp(0.0, 1.0))
         confidence = confidence * identifiable(depth, [f for f in frames if f.focus_step is None])
+        sides = None if estimate is None else estimate.side
+        if sides is None and step is not None and options.side == "auto" and step.lone_side is not None:
+            sides = lone_side_map(depth, step.lone_side, max((f.lens for f in frames), key=lambda x: x.coc_scale_px))
         straddles = None if estimate is None or step is not None else straddle_warning(
             depth, aif, frames, resolved_side(options.side, False))  # fmt: skip
     alpha, beta = mapping.alpha_beta()
@@ -359,14 +371,15 @@ def solve(
             **({} if estimate is None else {"cost_volume": estimate.volume.describe()}),
             **({} if step is None else {"focus_step": step.describe()}),
         ),
-        side=None if estimate is None or estimate.side is None else estimate.side[0, 0].cpu().numpy(),
+        side=None if sides is None else sides[0, 0].cpu().numpy(),
         initial_depth_m=None if estimate is None else estimate.depth_m[0, 0].float().cpu().numpy(),
         options=asdict(options),
         stopped=stopped,
         notes=[
             *(estimate.volume.notes if estimate is not None else ()),
             *model.clamp_note(),
-            *([] if step is None else [step_note(step, estimate.side if estimate is not None else None)]),
+            *([] if step is None else [step_note(step, sides)]),
+            *left_out,
         ],
         warnings=[] if straddles is None else [straddles],
     )

@@ -179,3 +179,49 @@ def test_a_solve_without_a_stepped_frame_warns_of_a_scene_that_crosses_the_focus
     stepped = BlurredFrame(frame(stepped_lens(lenses[1], 2.2, STEP_D)), lenses[1], focus_step="near")
     told = solve(aif, [*bracket, stepped], SmoothDepthPrior(64, 96), options, aif_lens=_lens(22.0, 2.2))
     assert told.warnings == []
+
+
+def test_a_scene_on_one_side_is_solved_from_the_bracket_and_a_given_side_leaves_the_frame_out():
+    rng = np.random.default_rng(6)
+    sharp = texture(64, 96)
+    depth = np.tile(np.linspace(3.0, 6.0, 96, dtype=np.float32), (64, 1))  # all beyond the focus at 2.3 m
+
+    def frame(optics: ThinLens) -> torch.Tensor:
+        return _tensor(sim_render(sharp, depth, optics), rng)
+
+    aif, bracket = frame(_lens(22.0)), [BlurredFrame(frame(_lens(n)), _lens(n)) for n in (8.0, 4.0)]
+    stepped = BlurredFrame(frame(stepped_lens(_lens(4.0), FOCUS_M, STEP_D)), _lens(4.0), focus_step="near")
+    prior = SmoothDepthPrior(64, 96)
+    alone = solve(aif, bracket, prior, SolveOptions(side="far"), aif_lens=_lens(22.0))
+    auto = solve(aif, [*bracket, stepped], prior, SolveOptions(), aif_lens=_lens(22.0))
+    assert auto.prior["focus_step"]["lone_side"] == "far"
+    assert set(np.unique(auto.side)) <= {SIDE_FAR, SIDE_UNDECIDED} and np.mean(auto.side == SIDE_FAR) > 0.99
+    assert "solved from the bracket alone, on the far side" in auto.notes[0]
+    error = [np.mean(np.abs(r.depth_m - depth)[6:-6, 6:-6] / depth[6:-6, 6:-6]) for r in (alone, auto)]
+    assert error[1] == pytest.approx(error[0], rel=0.02)  # the frame told the side and cost nothing
+    forced = solve(aif, [*bracket, stepped], prior, SolveOptions(side="far"), aif_lens=_lens(22.0))
+    np.testing.assert_array_equal(forced.depth_m, alone.depth_m)
+    assert forced.side is None and "focus_step" not in forced.prior
+    assert "the focus-stepped frame was left out: --side far gives the side" in " ".join(forced.notes)
+
+
+def test_a_plane_fits_two_steps_and_the_bodys_recorded_focus_picks_its_own():
+    """One depth fits the true step and its mirror's (the plane in front of the focus, another step): the focus
+    distance the body recorded, however coarse, bounds the search to the true one."""
+    from depth_server.solver.focus_step import hinted_diopters
+
+    rng = np.random.default_rng(7)
+    sharp = texture(64, 96)
+    depth = np.full((64, 96), 1.6, np.float32)
+    focus, step = 0.8, 1.0  # at 95 µm: the stepped frame's CoC moves 7 px
+    lens = [ThinLens(0.05, focus, n, 95e-6) for n in (22.0, 8.0, 4.0)]
+    moved = stepped_lens(lens[2], focus, step)
+    images = [_tensor(sim_render(sharp, depth, optics), rng) for optics in (*lens, moved)]
+    frames = (BlurredFrame(images[1], lens[1]), BlurredFrame(images[2], lens[2]))
+    coarse = 1.0 / (1.0 / moved.focus_distance_m * 1.3)  # a body's reading, 30 % off in diopters
+    stepped = BlurredFrame(images[3], lens[2], focus_step="near", focus_hint_m=coarse)
+    assert hinted_diopters(stepped, focus) == pytest.approx(1.3 / moved.focus_distance_m - 1.0 / focus)
+    hinted = fit_focus_step(DefocusInputs(images[0], (*frames, stepped), lens[0], "both"))
+    assert hinted.diopters == pytest.approx(step, rel=0.05)
+    assert stepped_lens(lens[2], focus, hinted.diopters).focus_distance_m == pytest.approx(moved.focus_distance_m,
+                                                                                          rel=0.02)  # fmt: skip
