@@ -8,6 +8,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 import torch
@@ -135,7 +136,7 @@ def solve_scene(
     calibrated_s = time.perf_counter() - started
     observations = [
         BlurredFrame(_tensor(image, torch_device), scene.info.lens.at(f.optics_f_number), w, f.file, f.focus_step,
-                     recorded_focus_m(scene.info, f) if f.focus_step else None)
+                     recorded_focus_m(scene.info.extra, f.file) if f.focus_step else None)
         for f, w, image in zip(frames, weights, images, strict=True)
     ]  # fmt: skip
     prior = build_prior(request, aif, empty_text_embedding, models)
@@ -182,13 +183,17 @@ def solve_scene(
     return solved
 
 
-def recorded_focus_m(info: SceneInfo, frame: FrameInfo) -> float | None:
-    """The focus distance (m) the body recorded in ``frame``'s EXIF (scene.json's capture record), None where none."""
-    records = info.extra.get("capture", {}).get("frames", []) if isinstance(info.extra.get("capture"), dict) else []
+def recorded_focus_m(extra: dict[str, Any], file: str) -> float | None:
+    """The focus distance (m) the body recorded in the EXIF of the frame stored as ``file``, from the capture record
+    in scene.json's fields beyond the format (``extra``; unvalidated: anything but a positive finite number is
+    None)."""
+    capture = extra.get("capture")
+    records = capture.get("frames") if isinstance(capture, dict) else None
     for record in records if isinstance(records, list) else []:
-        if isinstance(record, dict) and record.get("file") == frame.file:
-            value = (record.get("exif") or {}).get("focus_distance_m") if isinstance(record.get("exif"), dict) else None
-            return float(value) if isinstance(value, int | float) and math.isfinite(value) and value > 0 else None
+        if isinstance(record, dict) and record.get("file") == file and isinstance(record.get("exif"), dict):
+            value = record["exif"].get("focus_distance_m")
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            return float(value) if number and math.isfinite(value) and value > 0 else None
     return None
 
 

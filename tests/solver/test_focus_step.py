@@ -225,3 +225,16 @@ def test_a_plane_fits_two_steps_and_the_bodys_recorded_focus_picks_its_own():
     assert hinted.diopters == pytest.approx(step, rel=0.05)
     assert stepped_lens(lens[2], focus, hinted.diopters).focus_distance_m == pytest.approx(moved.focus_distance_m,
                                                                                           rel=0.02)  # fmt: skip
+
+
+@pytest.mark.parametrize(("exif", "expected"), [({"focus_distance_m": 1.65}, 1.65), ({"focus_distance_m": None}, None),
+                                                ({"focus_distance_m": "1.6"}, None), ({"focus_distance_m": -2}, None),
+                                                ({"focus_distance_m": float("nan")}, None),
+                                                ({"focus_distance_m": True}, None), ("not a dict", None)])  # fmt: skip
+def test_the_recorded_focus_is_read_from_the_capture_record_and_nothing_else(exif, expected):
+    from depth_server.solver.scene_solve import recorded_focus_m
+
+    frames = [{"file": "blurred_f4.npy", "exif": {"focus_distance_m": 9}}, {"file": "focus_step_f4.npy", "exif": exif}]
+    assert recorded_focus_m({"capture": {"frames": frames}}, "focus_step_f4.npy") == expected
+    for extra in ({}, {"capture": []}, {"capture": {"frames": "x"}}, {"capture": {"frames": [7, None]}}):
+        assert recorded_focus_m(extra, "focus_step_f4.npy") is None
