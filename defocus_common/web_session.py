@@ -12,7 +12,10 @@ from __future__ import annotations
 import asyncio
 import hmac
 import json
+import logging
+import math
 import secrets
+import time
 from collections.abc import Awaitable, Callable
 from importlib import resources
 from pathlib import Path
@@ -22,6 +25,8 @@ from aiohttp import web
 
 from defocus_common.cli.args import describe
 from defocus_common.errors import InputError
+
+logger = logging.getLogger(__name__)
 
 SESSION_COOKIE = "defocus_session"
 CSRF_HEADER = "X-CSRF-Token"
@@ -37,6 +42,8 @@ HEADERS = {
 REPORT_POLICY = "default-src 'none'; img-src 'self'; style-src 'unsafe-inline'; frame-ancestors 'none'"
 """A result's report.html is the depth server's page: its own styles, none of its scripts."""
 FAILED_LOGIN_DELAY_S = 0.5
+MALFORMED_LOG_EVERY_S = 60.0
+"""Malformed logins are logged in one line at most this often (the rig's log lives on an SD card)."""
 SESSION_SCRIPT = "session.js"
 """The pages' shared script (login form, fetch with the CSRF token), served beside each page's own."""
 
@@ -47,6 +54,9 @@ LOGIN = web.AppKey("login", object)
 """token → the rig it is for, or None."""
 LOOPBACK = web.AppKey("loopback", bool)
 PUBLIC = web.AppKey("public", frozenset)
+MALFORMED_LOGINS = web.AppKey("malformed_logins", dict)
+"""``logged_at``: when the last line about a malformed login was logged (monotonic s); ``untold``: how many came
+since."""
 """(method, path) pairs open without a session: the page, its static files, the login."""
 
 
@@ -62,6 +72,7 @@ def session_app(
     for (None: refused); ``loopback``: the listener is on a loopback address."""
     app = web.Application(middlewares=[_guard])
     app[SESSIONS], app[LOGIN], app[LOOPBACK] = {}, login, loopback
+    app[MALFORMED_LOGINS] = {"logged_at": -math.inf, "untold": 0}
     files = (*static, SESSION_SCRIPT)
     app[PUBLIC] = frozenset({("GET", "/"), ("POST", "/api/login"), *(("GET", f"/static/{n}") for n in files)})
 
@@ -171,9 +182,28 @@ def _check(request: web.Request) -> None:
         raise refused(web.HTTPForbidden, f"missing or wrong {CSRF_HEADER} (reload the page)")
 
 
+def _token_text(given: object, app: web.Application) -> str | None:
+    """The token a login offers, where it is one: a non-empty string that UTF-8 can encode. Anything else (a lone
+    surrogate, a number) is refused as a wrong token is, and the log says so in at most one line a minute."""
+    if isinstance(given, str) and given:
+        try:
+            given.encode("utf-8")
+            return given
+        except UnicodeEncodeError:
+            pass
+    record, now = app[MALFORMED_LOGINS], time.monotonic()
+    if now - record["logged_at"] < MALFORMED_LOG_EVERY_S:
+        record["untold"] += 1
+    else:
+        more = f" (and {record['untold']} more since the last line)" if record["untold"] else ""
+        logger.warning("a login offered a malformed token (not a UTF-8 string)%s; refused as a wrong one", more)
+        record.update(logged_at=now, untold=0)
+    return None
+
+
 async def _login(request: web.Request) -> web.Response:
-    given = (await json_body(request)).get("token")
-    rig = request.app[LOGIN](given) if isinstance(given, str) and given else None
+    token = _token_text((await json_body(request)).get("token"), request.app)
+    rig = request.app[LOGIN](token) if token is not None else None
     if rig is None:
         await asyncio.sleep(FAILED_LOGIN_DELAY_S)
         raise refused(web.HTTPUnauthorized, "that is not a rig's token here")

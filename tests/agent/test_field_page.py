@@ -201,3 +201,21 @@ def test_the_focus_step_is_set_on_the_page_and_its_frame_shown(tmp_path):
         assert (await client.get(f"/thumb/{last['scene_id']}/focus-step-f22")).status == 404
 
     run(tmp_path, body)
+
+
+def test_a_malformed_token_is_a_plain_refusal_after_the_delay_and_one_log_line(tmp_path, caplog):
+    async def body(client):
+        for given in ("\ud800" + TOKEN, "\udfff", 7, None, ""):
+            started = time.monotonic()
+            response = await client.post("/api/login", json={"token": given})
+            assert response.status == 401 and time.monotonic() - started >= 0.45, given
+            assert (await response.json())["error"] == "that is not a rig's token here"
+            assert response.headers["X-Content-Type-Options"] == "nosniff"
+            assert "default-src 'none'" in response.headers["Content-Security-Policy"]
+        assert (await client.post("/api/login", json={"token": TOKEN})).status == 200  # the right one still works
+
+    with caplog.at_level("WARNING", logger="defocus_common.web_session"):
+        run(tmp_path, body)
+    lines = [r for r in caplog.records if r.name == "defocus_common.web_session"]
+    assert len(lines) == 1 and "malformed token" in lines[0].getMessage()
+    assert not [r for r in caplog.records if r.exc_info]  # no traceback anywhere

@@ -88,6 +88,9 @@ def test_a_rig_sees_its_own_jobs_and_results_and_nothing_else(served):
             for path in (f"/results/{job}/depth.png", f"/api/jobs/{job}/summary"):
                 assert (await b.get(path)).status == 404, path
             assert (await b.post(f"/api/jobs/{job}/cancel", headers=b_csrf)).status == 404
+            # a malformed token (a lone surrogate) is refused as a wrong one, not a server error
+            async with anonymous.post("/api/login", json={"token": "\ud800" + TOKEN_A}) as reply:
+                assert reply.status == 401 and (await reply.json())["error"] == "that is not a rig's token here"
             # no session, no CSRF, another site
             for path in ("/api/jobs", "/api/scenes", f"/results/{job}/depth.png", f"/api/jobs/{job}/summary"):
                 assert (await anonymous.get(path)).status == 401, path
