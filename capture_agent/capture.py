@@ -27,6 +27,7 @@ from capture_agent.frames import (
     assemble_scene,
     frame_entry,
     process_frame,
+    raw_file_name,
     write_scene_folder,
 )
 from capture_agent.realsense import DepthCamera, DepthCapture, capture_depth
@@ -171,7 +172,7 @@ def capture_into(
             for i, (planned, reported, shot) in enumerate(run_bracket(camera, plan, report.warnings.append)):
                 suffix = Path(shot.filename).suffix.lower() or ".raw"
                 step = None if planned.focus_step is None else planned.focus_step.direction
-                raw_file = f"raw/{i + 1:02d}_f{planned.f_number:g}{f'_focus-{step}' if step else ''}{suffix}"
+                raw_file = raw_file_name(i + 1, planned.f_number, suffix, step)
                 write_atomic(folder / raw_file, shot.data)
                 notify("capture", i + 1, len(plan))
                 stated = Stated(reported.f_number, reported.exposure_s, reported.iso, "the camera",

@@ -270,6 +270,12 @@ def process_frame(taken: Taken, aif: Frame | None, working_resolution: tuple[int
     return Frame(taken, header.exif, f_number, exposure_s, exposure["iso"], white_balance, linear, rgb, factor, record)
 
 
+def raw_file_name(number: int, f_number: float, suffix: str, focus_step: str | None = None) -> str:
+    """Where a scene keeps its ``number``-th RAW file (from 1): ``raw/02_f8.cr2``, or for a focus-stepped frame
+    ``raw/04_f4_focus-near.cr2``."""
+    return f"raw/{number:02d}_f{f_number:g}{f'_focus-{focus_step}' if focus_step else ''}{suffix}"
+
+
 def frame_entry(frame: Frame) -> dict[str, Any]:
     """What a capture's or an import's report says of one frame: its role, f-number, file in ``raw/`` and where it
     came from; a focus-stepped frame adds the direction it was driven and the focus distance its EXIF records

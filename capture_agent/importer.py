@@ -37,6 +37,7 @@ from capture_agent.frames import (
     file_header,
     frame_entry,
     process_frame,
+    raw_file_name,
     write_scene_folder,
 )
 from capture_agent.images import LINEAR, SRGB
@@ -233,14 +234,14 @@ def plan_import(files: list[Path], options: ImportOptions) -> list[Taken]:
         _check_stepped_aperture(stepped[0], stepped[1], [e[0] for e in entries[1:]])
     bracket = []
     for i, (n, path, data, header, stated) in enumerate(entries):
-        raw_file = f"raw/{i + 1:02d}_f{n:g}{stored_suffix(path)}"
+        raw_file = raw_file_name(i + 1, n, stored_suffix(path))
         role = "aif" if i == 0 else "blurred"
         bracket.append(Taken(role, data, raw_file, str(path), stated, header=header, kind=options.kind,
                              label=str(path), max_megapixels=options.max_megapixels))  # fmt: skip
     if stepped is not None:
         n, path, data, header, stated = stepped
         direction = options.focus_step[0]
-        raw_file = f"raw/{len(bracket) + 1:02d}_f{n:g}_focus-{direction}{stored_suffix(path)}"
+        raw_file = raw_file_name(len(bracket) + 1, n, stored_suffix(path), direction)
         bracket.append(Taken("focus_step", data, raw_file, str(path), stated, header=header, kind=options.kind,
                              label=str(path), max_megapixels=options.max_megapixels, focus_step=direction))  # fmt: skip
     return bracket

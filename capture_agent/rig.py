@@ -16,7 +16,7 @@ from defocus_common import validate
 from defocus_common.calibration import CalibrationError, RigCalibration, read_calibration
 from defocus_common.documents import parse_toml, read_text
 from defocus_common.errors import InputError
-from defocus_common.scene import LensInfo
+from defocus_common.scene import FOCUS_STEPS, LensInfo
 
 EXAMPLE_RIG_TOML = """\
 # rig.toml: the rig's lens, sensor, bracket, RealSense, calibration and spool (capture-agent init-rig).
@@ -56,7 +56,6 @@ class RigFileError(InputError):
     """rig.toml broke a rule; the message names the key."""
 
 
-FOCUS_DIRECTIONS = ("near", "far")
 FOCUS_STEPS_MAX = 3
 
 
@@ -81,7 +80,7 @@ def parse_focus_step(text: object, where: str) -> FocusStep | None:
     words = text.replace(":", " ").split()
     if words == ["off"]:
         return None
-    if len(words) != 2 or words[0] not in FOCUS_DIRECTIONS or not words[1].isdigit() or not (
+    if len(words) != 2 or words[0] not in FOCUS_STEPS or not words[1].isdigit() or not (
             1 <= int(words[1]) <= FOCUS_STEPS_MAX):  # fmt: skip
         raise InputError(f"{where} must be 'near N', 'far N' (N 1–{FOCUS_STEPS_MAX}, the drive's step size) or "
                          f"'off', got {text!r}")  # fmt: skip

@@ -13,6 +13,7 @@ from typing import Any
 
 from capture_agent.camera.base import CameraError, Choices, Exposure, Shot
 from capture_agent.camera.values import parse_f_number, parse_iso, parse_shutter_s
+from defocus_common.scene import FOCUS_STEPS
 
 WIDGETS = {
     "f_number": ("aperture", "f-number", "fnumber"),
@@ -219,7 +220,7 @@ class GPhotoCamera:
         """One move of the focus drive (:data:`FOCUS_DRIVE`) in live view, which is turned on for it and off again;
         the lens stays where the move left it. CameraError where the body has no such control or refuses the move
         (the lens's AF/MF switch on MF, the focus at its limit, live view refused)."""
-        if direction not in ("near", "far") or steps not in NIKON_DRIVE_UNITS:
+        if direction not in FOCUS_STEPS or steps not in NIKON_DRIVE_UNITS:
             raise CameraError(f"a focus move is near or far by 1–3 steps, not {direction} {steps}")
         leaves = self._walk(self._config(), {})
         if FOCUS_DRIVE not in leaves:

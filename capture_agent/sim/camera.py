@@ -21,6 +21,7 @@ from capture_agent.sim.sensor import SensorModel
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.resample import Similarity, sample
+from defocus_common.scene import FOCUS_STEPS
 
 # A Canon-like body in third stops.
 F_NUMBERS = (1.4, 1.6, 1.8, 2.0, 2.2, 2.5, 2.8, 3.2, 3.5, 4.0, 4.5, 5.0, 5.6, 6.3, 7.1, 8.0, 9.0, 10.0, 11.0,
@@ -167,7 +168,7 @@ class SimulatedCamera:
         """One move of the focus drive: FOCUS_STEP_DIOPTERS[steps] diopters ``direction``, varied by the body's
         ``focus_jitter``, less its ``focus_hysteresis_d`` where the last move went the other way; CameraError at
         the lens's near limit (FOCUS_NEAR_LIMIT_F focal lengths) or past infinity."""
-        if direction not in ("near", "far") or steps not in FOCUS_STEP_DIOPTERS:
+        if direction not in FOCUS_STEPS or steps not in FOCUS_STEP_DIOPTERS:
             raise CameraError(f"the simulated body drives focus near or far by 1–3 steps, not {direction} {steps}")
         size = FOCUS_STEP_DIOPTERS[steps]
         if self.body.focus_jitter > 0:

@@ -27,11 +27,11 @@ import torch.nn.functional as F
 from defocus_common.errors import InputError
 from defocus_common.lens import ThinLens
 from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
+from defocus_common.scene import FOCUS_STEPS
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, widest_coc_px
 
-DIRECTIONS = ("near", "far")
 FIT_PIXELS = 30_000
 """The fit's volumes run on a window of about this many pixels, the image's best-textured, at full resolution (a
 volume at a reduced one lands up to 25 % off on a step scene: decimation aliases what small CoCs tell apart)."""
@@ -184,8 +184,8 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
         raise InputError(f"a focus-step fit needs exactly one focus-stepped frame, got {len(stepped)}")
     index = stepped[0]
     frame = inputs.frames[index]
-    if frame.focus_step not in DIRECTIONS:
-        raise InputError(f"focus_step must be one of {DIRECTIONS}, got {frame.focus_step!r}")
+    if frame.focus_step not in FOCUS_STEPS:
+        raise InputError(f"focus_step must be one of {FOCUS_STEPS}, got {frame.focus_step!r}")
     start = time.perf_counter()
     focus = inputs.focus_distance_m
     sign = 1.0 if frame.focus_step == "near" else -1.0
