@@ -112,16 +112,13 @@ def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d
 
 def warning_cases() -> list[tuple[str, np.ndarray, float, str, bool]]:
     """(name, depth [H, W] m, focus distance m, side solved, whether the scene straddles the focus)."""
-    tum = sample_sim_scene().depth_m
+    straddling = scenes()
+    (_, tum, _), (_, slant, _), (_, step, _) = straddling.values()
     h, w = tum.shape
-    slant = np.tile(np.linspace(1.2, 5.0, w, dtype=np.float32), (h, 1))
     vertical = np.tile(np.linspace(5.0, 1.2, h, dtype=np.float32)[:, None], (1, w))
-    step = np.where(np.arange(w)[None, :] < w // 2, 1.5, 3.5).repeat(h, 0).astype(np.float32)
     plane = np.full((h, w), 2.0, np.float32)
     return [
-        ("TUM depth, focus 2.4 m", tum, 2.4, "far", True),
-        ("slant 1.2–5 m, focus 2.2 m", slant, 2.2, "far", True),
-        ("step 1.5 | 3.5 m, focus 2.3 m", step, 2.3, "far", True),
+        *((name, depth, focus, "far", True) for name, (_, depth, focus) in straddling.items()),
         ("vertical slant 5–1.2 m, focus 2.2 m", vertical, 2.2, "far", True),
         ("TUM depth, focus 0.8 m", tum, 0.8, "far", False),
         ("TUM depth, focus 1.3 m", tum, 1.3, "far", False),

@@ -250,7 +250,7 @@ def solve(
                   else f for f in frames]  # fmt: skip
         near_m, far_m = step.depth_range_m  # both sides: no wider than the fit found (the user's bounds within)
         volume_options = replace(options, dfd_near_m=near_m, dfd_far_m=far_m)
-        if options.side == "auto" and step.lone_side is not None:  # the frame told the side; the bracket, the depth
+        if step.lone_side is not None:  # the frame told the side; the bracket, the depth
             frames = [f for f in frames if f.focus_step is None]
             volume_options = replace(volume_options, side=step.lone_side)
     weight_free = not prior.affine
@@ -341,7 +341,7 @@ def solve(
             confidence = torch.sqrt(confidence * curve.clamp(0.0, 1.0))
         confidence = confidence * identifiable(depth, [f for f in frames if f.focus_step is None])
         sides = None if estimate is None else estimate.side
-        if sides is None and step is not None and options.side == "auto" and step.lone_side is not None:
+        if step is not None and step.lone_side is not None:  # the volume covered that side alone
             sides = lone_side_map(depth, step.lone_side, max((f.lens for f in frames), key=lambda x: x.coc_scale_px))
         straddles = None if estimate is None or step is not None else straddle_warning(
             depth, aif, frames, resolved_side(options.side, False))  # fmt: skip
