@@ -20,7 +20,7 @@ from defocus_common.cli import args as cli_args
 from defocus_common.cli.progress import Bars
 from defocus_common.cli.solve_flags import solve_request_from_args
 from defocus_common.errors import InputError
-from defocus_common.files import output_folder
+from defocus_common.files import output_folder, private_files
 
 __all__ = ["build_parser", "main"]
 
@@ -243,15 +243,23 @@ def _upload_spool(args: argparse.Namespace, spool, rig=None) -> int:
         if not args.json:
             print(f"uploaded {path.name} as scene {scene_id}", flush=True)
 
+    skipped = []
+
+    def skip(path: Path, reason: str) -> None:
+        skipped.append({"scene": path.name, "reason": reason})
+        if not args.json:
+            cli_args.warn(f"pending/{path.name} skipped, not a readable scene ({reason}); the others go on")
+
     with _connected(args, bars, rig) as client:
         try:
             upload_pending(
-                spool, lambda path: client.upload(path, functools.partial(bars, f"upload {path.name}")), done
+                spool, lambda path: client.upload(path, functools.partial(bars, f"upload {path.name}")), done, skip
             )
         finally:
             bars.close()
     pending = len(spool.state().pending)
-    _emit(args, {"uploaded": uploaded, "pending": pending}, f"{len(uploaded)} scene(s) uploaded; {pending} pending")
+    _emit(args, {"uploaded": uploaded, "skipped": skipped, "pending": pending},
+          f"{len(uploaded)} scene(s) uploaded; {pending} pending")  # fmt: skip
     return 0
 
 
@@ -386,8 +394,11 @@ def _init_rig(args: argparse.Namespace) -> int:
 
 def _ui(args: argparse.Namespace) -> int:
     from capture_agent.web.app import serve_page
+    from defocus_common.web_session import session_policy
 
-    serve_page(args.rig, args.listen, simulate=args.simulate)
+    policy = session_policy(args.session_idle_h, args.session_max_h)
+    serve_page(args.rig, args.listen, simulate=args.simulate, policy=policy, tls_cert=args.tls_cert,
+               tls_key=args.tls_key, warn=cli_args.warn)  # fmt: skip
     return 0
 
 
@@ -407,6 +418,7 @@ COMMANDS = {"capture": _capture, "import": _import, "simulate": _simulate, "stat
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    private_files()  # the spool, its results and logs: the rig user's alone
     from capture_agent.camera.base import CameraError
     from capture_agent.client import DepthServiceError
     from capture_agent.connection import ServerRefused

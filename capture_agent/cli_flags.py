@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from defocus_common.cli import args as cli_args
-from defocus_common.cli.args import host_port, numbers, positive, size
+from defocus_common.cli.args import add_session_arguments, host_port, numbers, positive, size
 from defocus_common.cli.solve_flags import add_solve_arguments
 from defocus_common.errors import InputError
 from defocus_common.ids import TOKEN_MIN_CHARS
@@ -243,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="HOST:PORT to serve on (default %(default)s, this machine only; 0.0.0.0:8470 for the rig's Wi-Fi)",
     )  # fmt: skip
     ui.add_argument("--simulate", action="store_true", help="the simulated rig on the shipped RGB-D frame")
+    ui.add_argument("--tls-cert", type=Path, help="PEM certificate chain: serve the page over HTTPS (with --tls-key)")
+    ui.add_argument("--tls-key", type=Path, help="PEM private key of --tls-cert")
+    add_session_arguments(ui)
 
     init = commands.add_parser("init-rig", help="write an example rig.toml to edit (every key, commented)")
     init.add_argument("-o", "--out", type=Path, default=Path("rig.toml"), help="file to write (never overwritten)")

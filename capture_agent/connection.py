@@ -18,6 +18,7 @@ from capture_agent.client import DepthClient, DepthServiceError, RetryPolicy, Tl
 from capture_agent.rig import Rig, read_rig
 from defocus_common.cli.args import host_port, quiet_grpc_core
 from defocus_common.errors import InputError
+from defocus_common.files import refuse_open_to_others
 from defocus_common.ids import TOKEN_MIN_CHARS
 
 
@@ -68,6 +69,7 @@ def read_token(token_file: Path | None) -> str | None:
     if token_file is None:
         return os.environ.get("DEFOCUS_TOKEN") or None
     try:
+        refuse_open_to_others(token_file, "the rig's token file (--token-file, rig.toml's [server] token_file)")
         token = token_file.read_text(encoding="utf-8").strip()
     except FileNotFoundError:
         raise FileNotFoundError(f"{token_file}: no such file (--token-file)") from None

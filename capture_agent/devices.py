@@ -8,6 +8,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from defocus_common.cli.args import terminal_safe
+
 if TYPE_CHECKING:
     from capture_agent.camera.base import Camera
     from capture_agent.realsense import DepthCamera
@@ -42,10 +44,9 @@ def status_lines(doc: dict[str, Any]) -> list[str]:
     elif spool is not None:
         lines.append(f"spool {spool['dir']}: {len(spool['pending'])} pending, {len(spool['done'])} uploaded, "
                      f"{len(spool['partial'])} interrupted, {spool['free_bytes'] / 2**30:.1f} GiB free")  # fmt: skip
-        lines += [
-            f"  interrupted capture kept in .partial/{name} (its RAW files are in raw/)" for name in spool["partial"]
-        ]
-        lines += [f"  pending {name}" for name in spool["pending"]]
+        lines += [f"  interrupted capture kept in .partial/{terminal_safe(name)} (its RAW files are in raw/)"
+                  for name in spool["partial"]]  # fmt: skip
+        lines += [f"  pending {terminal_safe(name)}" for name in spool["pending"]]
     return [*lines, f"camera: {doc['camera']}", f"realsense: {doc['realsense']}"]
 
 

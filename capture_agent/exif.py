@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import logging
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 
 import exifread
@@ -75,6 +76,17 @@ def implausible(key: str, value: float, name: str, source: str = "EXIF") -> str 
         f"{name}: {source} {tag} is {shown.format(value)}, outside the plausible {shown.format(low)} to "
         f"{shown.format(high)}: the file is damaged; give the value with {flag}"
     )
+
+
+def check_given(key: str, values: Iterable[float] | float | None) -> None:
+    """Refuse a value given on the command line (``key`` of :data:`PLAUSIBLE`, in metres where it is a length)
+    outside the bounds a file's EXIF is held to, naming the flag and the bounds."""
+    _tag, low, high, shown, flag = PLAUSIBLE[key]
+    scale = 1000.0 if key == "focal_length_m" else 1.0  # the bounds are in mm, as EXIF records it
+    for value in [] if values is None else [values] if isinstance(values, int | float) else values:
+        if not low <= value * scale <= high:
+            raise InputError(f"{flag}: {shown.format(value * scale)} is outside the plausible {shown.format(low)} "
+                             f"to {shown.format(high)}")  # fmt: skip
 
 
 @dataclass(frozen=True)

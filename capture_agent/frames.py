@@ -385,7 +385,7 @@ def assemble_scene(
     info = SceneInfo(
         id=scene_id,
         name=name,
-        captured_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        captured_at=datetime.now(timezone.utc).isoformat(timespec="milliseconds"),
         lens=LensInfo(focal, focus, pitch * aif.linear.downsample),
         frames=infos,
         realsense=realsense,

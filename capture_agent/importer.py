@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from capture_agent.capture import CaptureReport, Progress
-from capture_agent.exif import RawFileError
+from capture_agent.exif import RawFileError, check_given
 from capture_agent.frames import (
     Notes,
     SceneSettings,
@@ -47,7 +47,7 @@ from capture_agent.rig import Rig
 from capture_agent.spool import Spool
 from defocus_common.calibration import read_calibration
 from defocus_common.errors import InputError
-from defocus_common.files import FOLDER_MODE, RAW_SUFFIXES, publish_dir, write_atomic
+from defocus_common.files import RAW_SUFFIXES, publish_dir, umask, write_atomic
 from defocus_common.ids import SceneId
 from defocus_common.scene import FOCUS_STEPS, read_scene
 
@@ -98,6 +98,9 @@ def import_options(
     if focus_step is not None and focus_step[0] not in FOCUS_STEPS:
         raise InputError(f"--focus-step-frame: the direction must be one of {', '.join(FOCUS_STEPS)}, "
                          f"got {focus_step[0]!r}")  # fmt: skip
+    for key, given in (("f_number", f_numbers), ("exposure_s", exposures_s), ("iso", iso),
+                       ("focal_length_m", focal_length_m), ("focus_distance_m", focus_distance_m)):  # fmt: skip
+        check_given(key, given)
     if calibration_file is not None:
         calibration = read_calibration(calibration_file)
     else:
@@ -306,7 +309,7 @@ def _staged(staging: Path, build: Callable[[Path], CaptureReport], publish: Call
     try:
         report = build(staging)
         read_scene(staging)
-        os.chmod(staging, FOLDER_MODE)
+        os.chmod(staging, 0o777 & ~umask())  # what mkdir would give (mkdtemp's are 0700)
         report.scene_dir = publish(staging)
         return report
     except BaseException:

@@ -42,6 +42,9 @@ FAR_BELOW_LIMIT = 0.25
 NO_PICTURE_FRACTION = 0.002
 """A mosaic whose brightest 0.1 % of values stay within this × (white − black) (at least 16 codes) of the black
 level holds no picture: read noise only (pixels never written, a frame with the lens cap on)."""
+EMPTY_ROWS_LIMIT = 0.05
+"""A mosaic with more than this fraction of its rows holding one value each, below saturation, has rows no sensor
+wrote: a short compressed stream that the decoder filled out (no sensor's noise leaves a row constant)."""
 DEFAULT_MAX_MEGAPIXELS = 64.0
 """The largest image an import decodes unless told otherwise (``--max-megapixels``): a decoded frame takes
 about 20 bytes per pixel at its peak, so 64 MP stays within a 2 GB single-board computer."""
@@ -261,6 +264,14 @@ def _check_picture(mosaic: np.ndarray, black: np.ndarray, white: float, name: st
         raise RawFileError(
             f"{name}: {100 * far:.0f} % of raw values lie far below the black level {level:g}: the image data "
             "is damaged or truncated"
+        )
+    top, low = mosaic.max(axis=1), mosaic.min(axis=1)
+    empty = (top == low) & (top < level + SATURATION_FRACTION * (white - level))
+    if float(np.mean(empty)) > EMPTY_ROWS_LIMIT:
+        rows = np.flatnonzero(empty)
+        raise RawFileError(
+            f"{name}: no signal in {rows.size} of its {mosaic.shape[0]} rows (each holds one value, e.g. row "
+            f"{rows[0]}: {int(top[rows[0]])} throughout): the image data is truncated or damaged"
         )
     bright = float(np.quantile(sample, 0.999)) - float(black.max())
     noise = max(16.0, NO_PICTURE_FRACTION * (white - level))

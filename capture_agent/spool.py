@@ -13,6 +13,7 @@ scene moves to done/ only after the server has verified every array's checksum.
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import shutil
@@ -23,8 +24,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from defocus_common.files import fsync_dir, publish_dir, write_atomic
+from defocus_common.files import fsync_dir, make_folder_private, publish_dir, write_atomic
 from defocus_common.ids import SceneId
+from defocus_common.scene import SceneError
 
 SPACE_MARGIN_BYTES = 64 * 2**20
 """Free space always left on the spool's disk, beyond a scene's estimate."""
@@ -66,6 +68,7 @@ class Spool:
             return
         for sub in (".partial", "pending", "done"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
+        make_folder_private(self.root)
 
     def _list(self, sub: str) -> list[Path]:
         folder = self.root / sub
@@ -120,9 +123,22 @@ class Spool:
         write_atomic(scene_dir / RECEIPT, (json.dumps(receipt, indent=2) + "\n").encode())
         return self._move(scene_dir, "done")
 
+    def pending_by_capture(self) -> list[Path]:
+        """The pending scenes, oldest capture first (scene.json's ``captured_at``; a folder without a readable one
+        comes last, by name)."""
+
+        def captured(folder: Path) -> tuple[float, str]:
+            try:
+                doc = json.loads((folder / "scene.json").read_text(encoding="utf-8"))
+                return datetime.fromisoformat(doc["captured_at"]).timestamp(), folder.name
+            except (OSError, ValueError, TypeError, KeyError):
+                return math.inf, folder.name
+
+        return sorted(self.state().pending, key=captured)
+
     def uploaded(self) -> list[tuple[Path, str]]:
-        """The uploaded scenes (done/, by name) with the id the server gave each, from their receipts; a folder
-        whose receipt cannot be read is left out."""
+        """The uploaded scenes (done/), oldest upload first by their receipts' times, with the id the server gave
+        each; a folder whose receipt cannot be read is left out."""
         found = []
         for folder in self.state().done:
             try:
@@ -130,21 +146,39 @@ class Spool:
             except (OSError, ValueError):
                 continue
             if isinstance(receipt, dict) and isinstance(receipt.get("server_scene_id"), str):
-                found.append((folder, receipt["server_scene_id"]))
-        return found
+                found.append((_receipt_time(receipt), folder, receipt["server_scene_id"]))
+        return [(folder, scene_id) for _, folder, scene_id in sorted(found, key=lambda f: f[0])]
+
+
+def _receipt_time(receipt: dict[str, Any]) -> float:
+    """When a receipt says the server acknowledged the upload (Unix s); 0 where it does not say."""
+    try:
+        return datetime.fromisoformat(receipt.get("uploaded_at")).timestamp()
+    except (TypeError, ValueError):
+        return 0.0
 
 
 def upload_pending(
-    spool: Spool, upload: Callable[[Path], str], on_done: Callable[[Path, str], None] | None = None
+    spool: Spool,
+    upload: Callable[[Path], str],
+    on_done: Callable[[Path, str], None] | None = None,
+    on_skip: Callable[[Path, str], None] | None = None,
 ) -> list[tuple[Path, str]]:
-    """Upload every pending scene with ``upload`` (scene dir → server scene id, raising on failure).
+    """Upload every pending scene with ``upload`` (scene dir → server scene id, raising on failure), in the order
+    they were captured.
 
-    A scene moves to done/ only once ``upload`` returned, i.e. the server acknowledged its checksums.
-    The first failure stops the loop and propagates; scenes not yet sent stay pending.
+    A scene moves to done/ only once ``upload`` returned, i.e. the server acknowledged its checksums. A folder
+    that is not a readable scene (no scene.json, a damaged one: :class:`SceneError`) stays pending and is passed
+    to ``on_skip`` with the reason; the others go on. Any other failure (the server away or refusing) stops the
+    loop and propagates; scenes not yet sent stay pending.
     """
     sent = []
-    for scene_dir in spool.state().pending:
-        sent.append(upload_pending_one(spool, scene_dir, upload, on_done))
+    for scene_dir in spool.pending_by_capture():
+        try:
+            sent.append(upload_pending_one(spool, scene_dir, upload, on_done))
+        except SceneError as error:
+            if on_skip is not None:
+                on_skip(scene_dir, str(error))
     return sent
 
 
@@ -162,7 +196,7 @@ def watch_spool(
     round; the others go on. Returns how many scenes were uploaded."""
     uploaded = 0
     while not stop.is_set():
-        for scene_dir in spool.state().pending:
+        for scene_dir in spool.pending_by_capture():
             if stop.is_set():
                 break
             try:

@@ -60,15 +60,37 @@ def publish_dir(staging: Path, target: Path) -> None:
         fsync_dir(staging.parent)
 
 
-def _read_umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
+def umask() -> int:
+    """This process's umask, read without changing it (``/proc/self/status``), so that no other thread ever creates
+    a file under a briefly different one."""
+    for line in Path("/proc/self/status").read_text(encoding="ascii").splitlines():
+        if line.startswith("Umask:"):
+            return int(line.split()[1], 8)
+    raise OSError("/proc/self/status: no Umask line")
 
 
-_FILE_MODE = 0o666 & ~_read_umask()  # what open() would give a new file (mkstemp's are private, 0600)
-FOLDER_MODE = 0o777 & ~_read_umask()
-"""What mkdir would give a new folder (mkdtemp's are private, 0700)."""
+def private_files() -> None:
+    """From now on every file and folder this process creates is its user's alone (0600, 0700), whatever the
+    umask it started with: the spool, the server's data folder, the results and their logs hold the rig's
+    captures and tokens' listings."""
+    os.umask(0o077)
+
+
+def make_folder_private(folder: Path) -> bool:
+    """Close ``folder`` (a spool's or a data folder's root, perhaps made by an older version) to other users, so
+    that nothing below it is reachable whatever its own modes; True when it was open."""
+    mode = folder.stat().st_mode & 0o777
+    if mode & 0o077:
+        os.chmod(folder, mode & 0o700)
+        return True
+    return False
+
+
+def refuse_open_to_others(path: Path, what: str) -> None:
+    """Refuse (as ssh refuses a key) a secret file that users other than its owner may read or write."""
+    mode = os.stat(path).st_mode & 0o777
+    if mode & 0o077:
+        raise InputError(f"{path}: {what} is open to other users (mode {mode:04o}); run 'chmod 600 {path}'")
 
 
 def write_atomic(path: Path, content: bytes | Callable[[BinaryIO], object]) -> None:
@@ -78,7 +100,7 @@ def write_atomic(path: Path, content: bytes | Callable[[BinaryIO], object]) -> N
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        os.fchmod(fd, _FILE_MODE)
+        os.fchmod(fd, 0o666 & ~umask())  # what open() would give a new file (mkstemp's are private, 0600)
         with os.fdopen(fd, "wb") as handle:
             if isinstance(content, bytes):
                 handle.write(content)

@@ -52,7 +52,8 @@ class ResultSummary:
     them); ``metrics`` is metrics.json's content (None when the scene could not be scored); ``timings`` are
     seconds by stage; ``notes`` say, in words, how the depth was reached; ``warnings`` what may be wrong with the
     frames; ``self_calibration`` each blurred frame's measured gain, vignetting and pose (solve.json's documents,
-    :func:`calibration_line`).
+    :func:`calibration_line`); ``blurred_f_numbers`` the blurred frames solved beside the all-in-focus frame,
+    ``prior`` the prior the iterations ran with.
     """
 
     iterations_run: int
@@ -64,6 +65,8 @@ class ResultSummary:
     metrics: dict[str, Any] | None = None
     warnings: tuple[str, ...] = ()
     self_calibration: tuple[dict[str, Any], ...] = ()
+    blurred_f_numbers: tuple[float, ...] = ()
+    prior: str = ""
 
     @classmethod
     def from_folder(cls, folder: Path) -> ResultSummary:
@@ -75,6 +78,8 @@ class ResultSummary:
             iterations_run=solve["iterations_run"], final_loss=solve["final_loss"], alpha_m=solve["alpha"],
             beta_m=solve["beta"], notes=tuple(solve.get("notes", ())), timings=solve["timings"], metrics=metrics,
             warnings=tuple(solve.get("warnings", ())), self_calibration=tuple(solve.get("self_calibration", ())),
+            blurred_f_numbers=tuple(f["f_number"] for f in solve.get("frames", ())),
+            prior=_prior_name(solve.get("prior")),
         )  # fmt: skip
 
     def to_json(self) -> dict[str, Any]:
@@ -82,12 +87,19 @@ class ResultSummary:
         return {"iterations_run": self.iterations_run, "final_loss": self.final_loss, "alpha_m": self.alpha_m,
                 "beta_m": self.beta_m, "metrics": self.metrics, "notes": list(self.notes),
                 "timings": self.timings, "warnings": list(self.warnings),
-                "self_calibration": list(self.self_calibration)}  # fmt: skip
+                "self_calibration": list(self.self_calibration), "blurred_f_numbers": list(self.blurred_f_numbers),
+                "prior": self.prior}  # fmt: skip
 
     def steps_words(self) -> str:
-        """``N iterations, final loss …`` (``the cost volume, no iterations`` for an unrefined weight-free solve)."""
-        steps = f"{self.iterations_run} iterations" if self.iterations_run else "the cost volume, no iterations"
-        return f"{steps}, final loss {self.final_loss:.3e}"
+        """What was solved, for a person in the field: ``depth from the cost volume of the all-in-focus frame and 2
+        blurred (f/8, f/4)``, then ``, refined by N iterations of the … prior`` where iterations ran."""
+        said = "depth from the cost volume"
+        if self.blurred_f_numbers:
+            shown = ", ".join(f"f/{n:g}" for n in self.blurred_f_numbers)
+            said += f" of the all-in-focus frame and {len(self.blurred_f_numbers)} blurred ({shown})"
+        if self.iterations_run:
+            said += f", refined by {self.iterations_run} iterations of the {self.prior or 'depth'} prior"
+        return said
 
     def lines(self) -> list[str]:
         """The summary for a page, a line each: steps and loss, the scale, the scores beside the baselines
@@ -105,6 +117,12 @@ class ResultSummary:
     def scale_words(self) -> str:
         """``alpha … m, beta … m``, or empty without a scale."""
         return "" if self.alpha_m is None else f"alpha {self.alpha_m:.4f} m, beta {self.beta_m:.4f} m"
+
+
+def _prior_name(described: Any) -> str:
+    """The prior's name from solve.json's description of it (``{"prior": "smooth", …}``), "" where it has none."""
+    name = described.get("prior") if isinstance(described, dict) else None
+    return name if isinstance(name, str) else ""
 
 
 def calibration_line(doc: dict[str, Any]) -> str:

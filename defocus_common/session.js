@@ -25,6 +25,13 @@ async function call(method, path, body) {
   return doc;
 }
 
+// Both pages' job tables: each cell named by its column's heading (data-label), for the cards of a narrow screen
+// (session.css).
+function labelColumns(tbody) {
+  const names = [...tbody.closest("table").querySelectorAll("thead th")].map((th) => th.textContent);
+  for (const tr of tbody.rows) [...tr.cells].forEach((td, i) => { if (names[i]) td.dataset.label = names[i]; });
+}
+
 // Both pages' result: the side picture (<figure id="result-side-figure">) where the result has one, which is where a
 // focus-stepped frame told the sides of the focus apart.
 function showSide(files, base) {

@@ -262,6 +262,7 @@ def summary_to_proto(summary: ResultSummary) -> pb.ResultMetadata:
         timings_json=json.dumps(summary.timings), notes=summary.notes, warnings=summary.warnings,
         metrics_json=json.dumps(summary.metrics) if summary.metrics is not None else "",
         self_calibration_json=json.dumps(list(summary.self_calibration)) if summary.self_calibration else "",
+        blurred_f_numbers=summary.blurred_f_numbers, prior=summary.prior,
     )  # fmt: skip
     if summary.alpha_m is not None:
         message.alpha, message.beta = summary.alpha_m, summary.beta_m
@@ -276,6 +277,9 @@ def summary_from_proto(message: pb.ResultMetadata) -> ResultSummary:
         calibration = json.loads(message.self_calibration_json) if message.self_calibration_json else []
     except ValueError as error:
         raise WireError(f"ResultMetadata: a JSON field is not JSON ({error})") from None
+    if not all(math.isfinite(n) and n > 0 for n in message.blurred_f_numbers):
+        given = list(message.blurred_f_numbers)
+        raise WireError(f"ResultMetadata: blurred_f_numbers must be finite and > 0, got {given}")
     if not isinstance(calibration, list) or not all(isinstance(d, dict) and _calibration_doc(d) for d in calibration):
         raise WireError("ResultMetadata: self_calibration_json must be a list of frame calibrations")
     return ResultSummary(
@@ -283,7 +287,7 @@ def summary_from_proto(message: pb.ResultMetadata) -> ResultSummary:
         alpha_m=message.alpha if message.HasField("alpha") else None,
         beta_m=message.beta if message.HasField("beta") else None,
         notes=tuple(message.notes), timings=timings, metrics=metrics, warnings=tuple(message.warnings),
-        self_calibration=tuple(calibration),
+        self_calibration=tuple(calibration), blurred_f_numbers=tuple(message.blurred_f_numbers), prior=message.prior,
     )  # fmt: skip
 
 

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from defocus_common.cli import args as cli_args
-from defocus_common.cli.args import host_port, numbers, positive
+from defocus_common.cli.args import add_session_arguments, host_port, numbers, positive
 from defocus_common.cli.progress import Bars
 from defocus_common.cli.solve_flags import add_solve_arguments, solve_request_from_args
 from defocus_common.errors import InputError
@@ -89,7 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     serve.add_argument("--max-queue", type=int, default=64, help="queued jobs before RESOURCE_EXHAUSTED")
     serve.add_argument(
-        "--max-rig-queue", type=int, default=16, help="queued and running jobs of one rig (its share of the queue)"
+        "--max-rig-queue",
+        type=int,
+        help="queued and running jobs of one rig, its share of the queue (at most --max-queue; by default a quarter of "
+        "it, 16 of 64, where --token-file names two rigs or more)",
     )
     serve.add_argument("--marigold", metavar="PATH_OR_ID", help="Marigold-LCM weights for jobs with prior marigold-lcm")
     serve.add_argument("--token-file", type=Path, help="'RIG TOKEN' lines; without it every caller is rig 'default'")
@@ -98,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="also serve the results page there (off by default; needs --token-file: a browser logs in with a "
         "rig's token and sees that rig's scenes, jobs and results)",
     )  # fmt: skip
-    serve.add_argument("--tls-cert", type=Path, help="PEM certificate chain")
+    add_session_arguments(serve)
+    serve.add_argument("--tls-cert", type=Path, help="PEM certificate chain (gRPC and the --web page)")
     serve.add_argument("--tls-key", type=Path, help="PEM private key")
     serve.add_argument("--client-ca", type=Path, help="PEM CA bundle: require client certificates (mutual TLS)")
     serve.add_argument(
@@ -189,6 +193,7 @@ def serve_config(args: argparse.Namespace):
         client_ca=args.client_ca,
         marigold=args.marigold,
         web=args.web,
+        web_sessions=(args.session_idle_h, args.session_max_h),
     )
 
 

@@ -19,16 +19,30 @@ from capture_agent.rig import parse_focus_step
 from capture_agent.web.console import FieldConsole
 from capture_agent.web.thumbnails import thumbnail_png
 from defocus_common.errors import InputError
-from defocus_common.web_session import HEADERS, json_body, result_file_response, session_app
+from defocus_common.web_session import (
+    DEFAULT_POLICY,
+    HEADERS,
+    SessionPolicy,
+    json_body,
+    result_file_response,
+    session_app,
+)
 
 CONSOLE = web.AppKey("console", FieldConsole)
 TASKS = web.AppKey("tasks", set)
 """The captures and uploads running (kept referenced until they end)."""
 
 
-def make_app(console: FieldConsole, token: str, *, loopback: bool = True) -> web.Application:
+def make_app(
+    console: FieldConsole,
+    token: str,
+    *,
+    loopback: bool = True,
+    policy: SessionPolicy = DEFAULT_POLICY,
+    secure: bool = False,
+) -> web.Application:
     """The field page's application. ``token``: what a browser presents to log in (the rig's); ``loopback``: the
-    listener is on a loopback address, so only loopback host names are answered."""
+    listener is on a loopback address, so only loopback host names are answered; ``secure``: served over TLS."""
     if len(token) < 16:
         raise InputError("the page's token must be at least 16 characters")
 
@@ -36,7 +50,7 @@ def make_app(console: FieldConsole, token: str, *, loopback: bool = True) -> web
         return "rig" if hmac.compare_digest(given.encode(), token.encode()) else None
 
     app = session_app(login, loopback=loopback, page_package="capture_agent.web", page="page.html",
-                      static=("page.js", "page.css"))  # fmt: skip
+                      static=("page.js", "page.css"), policy=policy, secure=secure)  # fmt: skip
     app[CONSOLE], app[TASKS] = console, set()
     app.router.add_get("/api/state", _state)
     app.router.add_get("/api/events", _events)
@@ -78,7 +92,8 @@ async def _events(request: web.Request) -> web.StreamResponse:
     await response.prepare(request)
     await response.write(b": connected\n\n")
     async for event in request.app[CONSOLE].subscribe():
-        await response.write(f"data: {json.dumps(event)}\n\n".encode())
+        heartbeat = event["kind"] == "heartbeat"
+        await response.write(b": heartbeat\n\n" if heartbeat else f"data: {json.dumps(event)}\n\n".encode())
     return response
 
 
@@ -130,21 +145,37 @@ async def _result_file(request: web.Request) -> web.StreamResponse:
     return result_file_response(path)
 
 
-def serve_page(rig_file: Path, listen: str, *, simulate: bool = False, say: Callable[[str], None] = print) -> None:
-    """Serve the field page of the rig in ``rig_file`` on ``listen`` (``HOST:PORT``) until Ctrl-C or SIGTERM. The
-    page's token is the rig's (rig.toml's [server] token_file, else $DEFOCUS_TOKEN); a rig without one gets a new
-    token, said once."""
+def serve_page(
+    rig_file: Path,
+    listen: str,
+    *,
+    simulate: bool = False,
+    policy: SessionPolicy = DEFAULT_POLICY,
+    tls_cert: Path | None = None,
+    tls_key: Path | None = None,
+    say: Callable[[str], None] = print,
+    warn: Callable[[str], None] = print,
+) -> None:
+    """Serve the field page of the rig in ``rig_file`` on ``listen`` (``HOST:PORT``) until Ctrl-C or SIGTERM, over
+    TLS when given ``tls_cert`` and ``tls_key``. The page's token is the rig's (rig.toml's [server] token_file, else
+    $DEFOCUS_TOKEN); a rig without one gets a new token, said once."""
     from capture_agent.connection import read_token
     from capture_agent.rig import read_rig
-    from defocus_common.web_session import listen_address
+    from defocus_common.web_session import listen_address, page_tls, page_url, plaintext_warning
 
     rig = read_rig(rig_file)
+    tls = page_tls(tls_cert, tls_key)
     token, source = read_token(rig.token_file), str(rig.token_file or "$DEFOCUS_TOKEN")
     if token is None:
         token, source = secrets.token_urlsafe(18), "this run (printed here once)"
         say(f"token for the page: {token}")
     host, port, loopback = listen_address(listen)
-    app = make_app(FieldConsole(rig, simulate=simulate), token, loopback=loopback)
-    shown = f"[{host}]" if ":" in host else host
-    say(f"field page on http://{shown}:{port}/ (log in with the token from {source}; Ctrl-C stops)")
-    web.run_app(app, host=host, port=port, print=None, handle_signals=True)
+    app = make_app(FieldConsole(rig, simulate=simulate), token, loopback=loopback, policy=policy,
+                   secure=tls is not None)  # fmt: skip
+    if (warning := plaintext_warning(listen, loopback, tls is not None)) is not None:
+        warn(warning)
+    say(f"field page on {page_url(host, port, tls is not None)} (log in with the token from {source}; Ctrl-C stops)")
+    # handler_cancellation: a closed connection ends its handler at once, so a closed event stream drops its
+    # subscriber then, not at its next event
+    web.run_app(app, host=host, port=port, ssl_context=tls, print=None, handle_signals=True,
+                handler_cancellation=True)  # fmt: skip

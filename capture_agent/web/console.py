@@ -32,6 +32,11 @@ SERVER_TIMEOUT_S = 5.0
 page asks again at its next refresh or button."""
 
 
+EVENT_HEARTBEAT_S = 15.0
+"""An event stream with nothing to say writes a comment this often: a reader gone without closing (a phone that
+left the Wi-Fi) is found by the write that fails."""
+
+
 class ServerAway(Exception):
     """The depth server did not answer or refused; the message says why, in the user's words."""
 
@@ -65,6 +70,11 @@ class FieldConsole:
         self.last_capture: dict[str, Any] = {}
         self.server_state: dict[str, Any] = {"reachable": None, "detail": "not asked yet"}
         self._lock = threading.Lock()
+        self._solve_lock = threading.Lock()
+        self._solves: dict[str, str] = {}
+        """Server scene id → the job this page last submitted for its default solve."""
+        self._fetching: dict[str, threading.Lock] = {}
+        """Job id → the lock its result's fetch holds."""
         self._subscribers: set[asyncio.Queue[dict[str, Any] | None]] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
 
@@ -74,15 +84,27 @@ class FieldConsole:
         """The loop whose subscribers get events sent from worker threads."""
         self._loop = loop
 
-    async def subscribe(self) -> AsyncIterator[dict[str, Any]]:
-        """Every event from now on: ``{"kind": "progress"|"state", ...}``."""
+    async def subscribe(self, heartbeat_s: float = EVENT_HEARTBEAT_S) -> AsyncIterator[dict[str, Any]]:
+        """Every event from now on: ``{"kind": "progress"|"state", ...}``, and ``{"kind": "heartbeat"}`` after
+        ``heartbeat_s`` without one (so that a stream whose reader has gone is found by its next write)."""
         queue: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue(maxsize=256)
         self._subscribers.add(queue)
         try:
-            while (event := await queue.get()) is not None:
+            while True:
+                try:
+                    event = await asyncio.wait_for(queue.get(), heartbeat_s)
+                except TimeoutError:
+                    event = {"kind": "heartbeat"}
+                if event is None:
+                    return
                 yield event
         finally:
             self._subscribers.discard(queue)
+
+    @property
+    def subscribers(self) -> int:
+        """How many event streams are open."""
+        return len(self._subscribers)
 
     def close(self) -> None:
         """End every subscription (the server is stopping); call it on the loop."""
@@ -197,19 +219,21 @@ class FieldConsole:
         if not reserved:
             self.reserve("upload")
         sent: list[dict[str, str]] = []
+        skipped: list[dict[str, str]] = []
 
         def upload_all(client: DepthClient) -> None:
             def send(path: Path) -> str:
                 return client.upload(path, lambda done, total: self._progress(f"upload {path.name}", done, total))
 
-            upload_pending(self.spool, send, lambda path, sid: sent.append({"scene": path.name, "scene_id": sid}))
+            upload_pending(self.spool, send, lambda path, sid: sent.append({"scene": path.name, "scene_id": sid}),
+                           lambda path, reason: skipped.append({"scene": path.name, "reason": reason}))  # fmt: skip
 
         try:
             self._ask(upload_all, lambda _: "upload accepted")
         except ServerAway as away:
-            outcome = {"what": "upload", "ok": False, "error": str(away), "uploaded": sent}
+            outcome = {"what": "upload", "ok": False, "error": str(away), "uploaded": sent, "skipped": skipped}
         else:
-            outcome = {"what": "upload", "ok": True, "uploaded": sent}
+            outcome = {"what": "upload", "ok": True, "uploaded": sent, "skipped": skipped}
         self._end(outcome)
         return outcome
 
@@ -222,35 +246,49 @@ class FieldConsole:
         return {"reachable": True, "jobs": statuses}
 
     def solve(self) -> dict[str, Any]:
-        """Submit the default solve of the latest uploaded scene (blocking); its job id, or why not."""
-        uploaded = self.spool.uploaded()
-        if not uploaded:
-            raise InputError("nothing uploaded yet: capture, then Upload now")
-        scene_id = uploaded[-1][1]
-        try:
-            job_id = self._ask(lambda client: client.submit(scene_id, SolveRequest()), lambda j: f"job {j} submitted")
-        except ServerAway as away:
-            return {"ok": False, "error": str(away)}
-        return {"ok": True, "job_id": job_id, "scene_id": scene_id}
+        """Submit the default solve of the most recent upload (blocking); its job id, or why not. While the job this
+        page submitted for that scene is queued or running, a repeated click gets the same job."""
+        with self._solve_lock:
+            uploaded = self.spool.uploaded()
+            if not uploaded:
+                raise InputError("nothing uploaded yet: capture, then Upload now")
+            scene_id = uploaded[-1][1]
+            known = self._solves.get(scene_id)
+
+            def submit(client: DepthClient) -> tuple[str, bool]:
+                if known is not None and not client.status(known).state.ended:
+                    return known, False
+                return client.submit(scene_id, SolveRequest()), True
+
+            try:
+                job_id, new = self._ask(submit, lambda j: f"job {j[0]} {'submitted' if j[1] else 'still on its way'}")
+            except ServerAway as away:
+                return {"ok": False, "error": str(away)}
+            self._solves[scene_id] = job_id
+        return {"ok": True, "job_id": job_id, "scene_id": scene_id, "new": new}
 
     def result(self, job_id: str) -> dict[str, Any]:
         """A finished job's result files, fetched once into the spool's ``results/<job id>/`` (blocking); their
-        summary. Refused for an id that is not a job id, or a job that has not finished."""
+        summary. Refused for an id that is not a job id, or a job that has not finished. Concurrent calls for one
+        job fetch it once: the others wait for that fetch."""
         if not JOB_ID.fullmatch(job_id):
             raise InputError("job: a job id is 32 hex digits")
         folder = self._results / job_id
-        if not (folder / "solve.json").is_file():
+        with self._lock:
+            job_lock = self._fetching.setdefault(job_id, threading.Lock())
+        with job_lock:
+            if not (folder / "solve.json").is_file():
 
-            def fetch(client: DepthClient) -> None:
-                status = client.status(job_id)
-                if status.state != JobState.FINISHED:
-                    raise JobNotFinished(job_id, status)
-                client.result(job_id, folder)
+                def fetch(client: DepthClient) -> None:
+                    status = client.status(job_id)
+                    if status.state != JobState.FINISHED:
+                        raise JobNotFinished(job_id, status)
+                    client.result(job_id, folder)
 
-            try:
-                self._ask(fetch, lambda _: f"result of {job_id} fetched")
-            except (ServerAway, JobNotFinished) as error:
-                return {"ok": False, "error": describe(error)}
+                try:
+                    self._ask(fetch, lambda _: f"result of {job_id} fetched")
+                except (ServerAway, JobNotFinished) as error:
+                    return {"ok": False, "error": describe(error)}
         summary = ResultSummary.from_folder(folder)
         return {"ok": True, "job_id": job_id, "files": [p.name for p in result_paths(folder)], **summary.to_json(),
                 "lines": summary.lines()}  # fmt: skip

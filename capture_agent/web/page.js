@@ -34,7 +34,9 @@ function showOutcome(last) {
   if (!last || !last.what) { text("outcome", ""); return; }
   if (!last.ok) { text("outcome", `${last.what} failed: ${last.error}${last.kept ? "; " + last.kept : ""}`, "error"); return; }
   if (last.what === "upload") {
-    text("outcome", `uploaded ${last.uploaded.length} scene(s)` + last.uploaded.map((u) => ` ${u.scene} → ${u.scene_id}`).join(","), "ok");
+    const skipped = (last.skipped || []).map((k) => `; ${k.scene} skipped (${k.reason})`).join("");
+    text("outcome", `uploaded ${last.uploaded.length} scene(s)` + last.uploaded.map((u) => ` ${u.scene} → ${u.scene_id}`).join(",") +
+      skipped, skipped ? "error" : "ok");
     return;
   }
   text("outcome", `captured ${last.scene_id} in ${last.seconds.toFixed(1)} s` +
@@ -102,6 +104,7 @@ async function refreshJobs() {
       tr.append(cell);
       return tr;
     }));
+    labelColumns($("jobs"));
     if (doc.jobs.some((j) => j.state === "queued" || j.state === "running")) setTimeout(refreshJobs, 2000);
     refresh();
   } catch (e) { text("jobs-status", e.message, "error"); }
@@ -179,7 +182,8 @@ window.addEventListener("DOMContentLoaded", () => {
     try {
       const doc = await call("POST", "/api/solve");
       if (!doc.ok) { text("jobs-status", doc.error, "error"); return; }
-      text("jobs-status", `job ${doc.job_id} submitted for ${doc.scene_id}`, "ok");
+      const said = doc.new ? "submitted" : "is already queued or running";
+      text("jobs-status", `job ${doc.job_id} ${said} for ${doc.scene_id}`, "ok");
       refreshJobs();
     } catch (e) { text("jobs-status", e.message, "error"); }
   });

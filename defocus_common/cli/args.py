@@ -108,6 +108,14 @@ def positive(text: str) -> float:
     return value
 
 
+def add_session_arguments(parser: argparse.ArgumentParser) -> None:
+    """A browser page's session lifetimes: ``--session-idle-h`` and ``--session-max-h``."""
+    parser.add_argument("--session-idle-h", type=positive, default=8.0,
+                        help="a browser's login ends after this many hours unused (default %(default)s)")  # fmt: skip
+    parser.add_argument("--session-max-h", type=positive, default=24.0,
+                        help="and this many hours after it logged in, used or not (default %(default)s)")  # fmt: skip
+
+
 def host_port(text: str) -> str:
     """A server address ``HOST:PORT`` (``[::1]:50051`` for IPv6, ``unix:PATH`` for a socket); a bare host is
     refused rather than silently taking port 443."""

@@ -77,6 +77,7 @@ def result_summary(solved: SceneSolve) -> ResultSummary:
         iterations_run=result.iterations_run, final_loss=result.final_loss, alpha_m=result.alpha,
         beta_m=result.beta, notes=tuple(result.notes), timings=dict(result.timings), metrics=metrics_doc(solved),
         warnings=tuple(solved.frame_warnings), self_calibration=tuple(_calibration_docs(solved)),
+        blurred_f_numbers=tuple(f.f_number for f in solved.frames), prior=solved.prior,
     )  # fmt: skip
 
 

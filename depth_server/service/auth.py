@@ -9,6 +9,7 @@ from pathlib import Path
 import grpc
 
 from defocus_common.errors import InputError
+from defocus_common.files import refuse_open_to_others
 from defocus_common.ids import TOKEN_MIN_CHARS, IdError, RigName
 
 ANONYMOUS_RIG = "default"
@@ -17,6 +18,7 @@ OPEN_PREFIXES = ("/grpc.health.v1.Health/", "/grpc.reflection.")
 
 def load_tokens(path: Path) -> dict[str, str]:
     """Read ``RIG TOKEN`` lines (``#`` comments, blank lines allowed); return token → rig."""
+    refuse_open_to_others(Path(path), "the token file (--token-file)")
     tokens: dict[str, str] = {}
     for number, line in enumerate(Path(path).read_text(encoding="utf-8").splitlines(), start=1):
         line = line.strip()

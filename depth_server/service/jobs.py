@@ -62,7 +62,7 @@ class JobQueue:
         executor: Executor,
         *,
         max_queue: int = 64,
-        max_rig_queue: int = 16,
+        max_rig_queue: int | None = 16,
         marigold: str | None = None,
         max_attempts: int = 3,
         retry_wait_s: float = 2.0,
@@ -231,7 +231,7 @@ class JobQueue:
         self.scenes.check_result_room(rig, scene_id)
         with self._cond:
             own = sum(1 for j in self._by_rig.get(rig, ()) if self._jobs[j].state.waiting_or_running)
-            if own >= self.max_rig_queue:
+            if self.max_rig_queue is not None and own >= self.max_rig_queue:
                 raise ResourceExhausted(
                     f"rig {rig} has {own} jobs queued or running (--max-rig-queue {self.max_rig_queue}), its share of "
                     "the queue; retry when one has ended"

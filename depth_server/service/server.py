@@ -8,6 +8,7 @@ import logging
 import os
 import shutil
 import signal
+import threading
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -18,6 +19,7 @@ from grpc_reflection.v1alpha import reflection
 from defocus.v1 import depth_service_pb2 as pb
 from defocus.v1 import depth_service_pb2_grpc as pb_grpc
 from defocus_common.errors import InputError
+from defocus_common.files import make_folder_private, private_files
 from depth_server.service.auth import Authenticator, AuthInterceptor, load_tokens
 from depth_server.service.executors import Executor, LocalExecutor
 from depth_server.service.guard import DecodeGuard
@@ -38,7 +40,7 @@ class ServerConfig:
     ray_address: str | None = None  # an existing cluster's HOST:PORT; None starts a Ray instance of the front's own
     ray_workers: int = 1  # actors, each owning one device (a GPU where the cluster has them)
     max_queue: int = 64
-    max_rig_queue: int = 16  # one rig's queued and running jobs: its share of the queue
+    max_rig_queue: int | None = None  # one rig's queued and running jobs, its share; None: rig_share()
     limits: Limits = field(default_factory=Limits)
     token_file: Path | None = None
     tls_cert: Path | None = None
@@ -50,6 +52,7 @@ class ServerConfig:
     max_attempts: int = 3  # runs of one job before a job that keeps stopping the server is failed
     keepalive_s: float = 30.0  # ping each client this often; one that does not answer in keepalive_s/3 is dropped
     web: str | None = None  # HOST:PORT of the results page (depth_server.service.web); None: no page
+    web_sessions: tuple[float, float] = (8.0, 24.0)  # the page's session idle time and lifetime, hours
 
 
 HEALTH_POLL_S = 0.5
@@ -59,7 +62,6 @@ def check_config(config: ServerConfig) -> None:
     """Every numeric setting in its bounds, or a ValueError naming its flag."""
     positive = {
         "--max-queue": config.max_queue,
-        "--max-rig-queue": config.max_rig_queue,
         "--grace-s": config.grace_s,
         "--stream-idle-s": config.stream_idle_s,
         "--max-attempts": config.max_attempts,
@@ -67,12 +69,26 @@ def check_config(config: ServerConfig) -> None:
         "--ray-workers": config.ray_workers,
     }
     positive |= {f"--{f.name.replace('_', '-')}": getattr(config.limits, f.name) for f in fields(config.limits)}
+    if config.max_rig_queue is not None and config.max_rig_queue <= 0:
+        raise InputError(f"--max-rig-queue must be > 0, got {config.max_rig_queue}")
+    if config.max_rig_queue is not None and config.max_rig_queue > config.max_queue > 0:
+        raise InputError(f"--max-rig-queue {config.max_rig_queue} is above --max-queue {config.max_queue}: one rig "
+                         f"could fill the whole queue; give --max-rig-queue {config.max_queue} or less")  # fmt: skip
     if config.web is not None and config.token_file is None:
         raise InputError("--web needs --token-file: the browser logs in with a rig's token")
     may_be_zero = ("--min-free-bytes", "--min-upload-bytes-per-s")
     for flag, value in positive.items():
         if value < 0 or (value == 0 and flag not in may_be_zero):
             raise InputError(f"{flag} must be {'≥ 0' if flag in may_be_zero else '> 0'}, got {value}")
+
+
+def rig_share(config: ServerConfig, tokens: dict[str, str] | None) -> int | None:
+    """One rig's share of the queue: ``--max-rig-queue`` where given, else a quarter of ``--max-queue`` (16 of 64)
+    where the token file names two rigs or more, else none (one rig has the whole queue)."""
+    if config.max_rig_queue is not None:
+        return config.max_rig_queue
+    rigs = set(tokens.values()) if tokens else set()
+    return max(1, config.max_queue // 4) if len(rigs) > 1 else None
 
 
 _LOCKS: list = []  # open lock files, held for the life of the process
@@ -114,10 +130,13 @@ async def start(config: ServerConfig) -> tuple[grpc.aio.Server, JobQueue, int]:
             root_certificates=Path(config.client_ca).read_bytes() if config.client_ca else None,
             require_client_auth=config.client_ca is not None,
         )
+    private_files()  # the data folder holds the rigs' scenes, results and job records: this user's alone
     data = Path(config.data_dir)
     executor = make_executor(config)  # a Ray cluster that does not answer is refused before the folder is made
     created = [p for p in (data, *data.parents) if not p.exists()]
     data.mkdir(parents=True, exist_ok=True)
+    if make_folder_private(data):
+        log.warning("--data-dir %s was open to other users; it is now 0700", data)
     try:
         return await _start_in(config, data, tokens, credentials, executor)
     except BaseException:
@@ -149,7 +168,7 @@ async def _start_in(
         scenes,
         executor,
         max_queue=config.max_queue,
-        max_rig_queue=config.max_rig_queue,
+        max_rig_queue=rig_share(config, tokens),
         marigold=config.marigold,
         max_attempts=config.max_attempts,
     )
@@ -186,7 +205,7 @@ async def _start_in(
         raise InputError(f"--listen {config.listen}: cannot bind (address in use or not local)")
     await server.start()
     if config.web is not None:
-        _WEB[id(server)] = await _start_web(config.web, jobs, scenes, auth)
+        _WEB[id(server)] = await _start_web(config, jobs, scenes, auth)
     jobs.start()
     serving = await update_health(jobs, health_servicer, None)
     monitor = asyncio.get_running_loop().create_task(watch_health(jobs, health_servicer, serving))
@@ -195,38 +214,93 @@ async def _start_in(
 
 
 _TASKS: list[asyncio.Task] = []
-_WEB: dict[int, object] = {}  # the results page's aiohttp runner, by its gRPC server's id
+_WEB: dict[int, PageThread] = {}  # the results page, by its gRPC server's id
 
 
-async def _start_web(listen: str, jobs: JobQueue, scenes: SceneStore, auth: Authenticator):
-    """The results page on ``listen`` (``HOST:PORT``), on this loop; InputError when it cannot bind."""
-    from aiohttp import web
+class PageThread:
+    """The results page served by its own thread and event loop, so that no flood of page requests can hold up
+    the gRPC server's loop (its health checks, uploads and job streams)."""
 
-    from defocus_common.web_session import listen_address
+    def __init__(self, app, host: str, port: int, tls) -> None:
+        self.app, self.host, self.port, self.tls = app, host, port, tls
+        self.loop = asyncio.new_event_loop()
+        self.runner = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="results page", daemon=True)
+
+    def _run(self) -> None:
+        from aiohttp import web
+
+        asyncio.set_event_loop(self.loop)
+
+        async def begin() -> None:
+            self.runner = web.AppRunner(self.app, handler_cancellation=True)
+            await self.runner.setup()
+            try:
+                await web.TCPSite(self.runner, self.host, self.port, ssl_context=self.tls).start()
+            except BaseException:
+                await self.runner.cleanup()
+                raise
+
+        try:
+            self.loop.run_until_complete(begin())
+        except BaseException as error:  # said by start(), on the caller's thread
+            self._error = error
+            self._ready.set()
+            self.loop.close()
+            return
+        self._ready.set()
+        self.loop.run_forever()
+        self.loop.run_until_complete(self.runner.cleanup())
+        self.loop.close()
+
+    def start(self) -> PageThread:
+        """Bind and serve; the bind's error (an OSError) is raised here."""
+        self._thread.start()
+        self._ready.wait()
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def address(self) -> str:
+        return "{}:{}".format(*self.runner.addresses[0][:2])
+
+    def stop(self) -> None:
+        """Stop serving and wait for the page's thread to end (blocking)."""
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(30)
+
+
+async def _start_web(config: ServerConfig, jobs: JobQueue, scenes: SceneStore, auth: Authenticator) -> PageThread:
+    """The results page on ``config.web`` (``HOST:PORT``), over TLS with the server's certificate where it has one,
+    in a thread of its own; InputError when it cannot bind."""
+    from defocus_common.web_session import listen_address, page_tls, plaintext_warning, session_policy
     from depth_server.service.web.app import make_app
 
-    host, port, loopback = listen_address(listen)
-    runner = web.AppRunner(make_app(jobs, scenes, auth, loopback=loopback))
-    await runner.setup()
+    host, port, loopback = listen_address(config.web)
+    tls = page_tls(config.tls_cert, config.tls_key)
+    if (warning := plaintext_warning(config.web, loopback, tls is not None)) is not None:
+        log.warning("--web: %s", warning)
+    app = make_app(jobs, scenes, auth, loopback=loopback, policy=session_policy(*config.web_sessions),
+                   secure=tls is not None)  # fmt: skip
     try:
-        await web.TCPSite(runner, host, port).start()
+        return await asyncio.to_thread(PageThread(app, host, port, tls).start)
     except OSError as error:
-        await runner.cleanup()
-        raise InputError(f"--web {listen}: cannot bind ({error.strerror or error})") from None
-    return runner
+        raise InputError(f"--web {config.web}: cannot bind ({error.strerror or error})") from None
 
 
 async def stop_web(server: grpc.aio.Server) -> None:
     """Stop the results page of ``server`` (nothing without one)."""
-    runner = _WEB.pop(id(server), None)
-    if runner is not None:
-        await runner.cleanup()
+    page = _WEB.pop(id(server), None)
+    if page is not None:
+        await asyncio.to_thread(page.stop)
 
 
 def web_address(server: grpc.aio.Server) -> str | None:
     """The results page's ``HOST:PORT`` as bound, or None without one."""
-    runner = _WEB.get(id(server))
-    return None if runner is None else "{}:{}".format(*runner.addresses[0][:2])
+    page = _WEB.get(id(server))
+    return None if page is None else page.address()
 
 
 async def update_health(jobs: JobQueue, health_servicer: health.aio.HealthServicer, serving: bool | None) -> bool:
@@ -256,7 +330,8 @@ async def serve(config: ServerConfig, *, announce=print) -> None:
     workers = ", ".join(jobs.executor.where(slot) for slot in jobs.executor.slots)
     announce(f"depth-server listening on {host}:{port} (data {config.data_dir}, {config.executor} workers: {workers})")
     if (page := web_address(server)) is not None:
-        announce(f"results page on http://{page}/ (log in with a rig's token from {config.token_file})")
+        scheme = "https" if config.tls_cert is not None else "http"
+        announce(f"results page on {scheme}://{page}/ (log in with a rig's token from {config.token_file})")
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

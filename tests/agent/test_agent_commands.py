@@ -176,3 +176,20 @@ def test_watching_uploader_waits_for_a_late_server(tmp_path):
     assert watcher.returncode == 0, err
     assert (spool / "done" / "scene" / "upload.json").is_file()
     assert "uploaded scene as scene" in out and "1 scene(s) uploaded, 0 pending" in out
+
+
+def test_a_folder_that_is_no_scene_is_skipped_by_upload_and_status_prints_names_safely(tmp_path, capsys):
+    rig = _rig(tmp_path)
+    assert main(["capture", "--rig", str(rig), "--scene", "desk", "--simulate", "--json"]) == 0
+    scene_id = json.loads(capsys.readouterr().out)["scene_id"]
+    hostile = "x\x1b[31m\nFAKE line"
+    (tmp_path / "spool" / "pending" / hostile).mkdir()
+    assert main(["status", "--rig", str(rig)]) == 0
+    out = capsys.readouterr().out
+    assert "\x1b" not in out and "\nFAKE line" not in out and "pending x\\x1b[31m\\nFAKE line" in out
+    with InProcessServer(tmp_path / "data") as server:
+        assert main(["upload", "--spool", str(tmp_path / "spool"), "--server", server.target]) == 0
+    captured = capsys.readouterr()
+    assert f"uploaded {scene_id}" in captured.out and "1 scene(s) uploaded; 1 pending" in captured.out
+    assert "pending/x\\x1b[31m\\nFAKE line skipped, not a readable scene" in captured.err and "\x1b" not in captured.err
+    assert (tmp_path / "spool" / "pending" / hostile).is_dir()

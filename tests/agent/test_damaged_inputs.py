@@ -85,9 +85,19 @@ def raw_damage() -> dict[str, bytes]:
         "all-zero pixels": data[:start] + bytes(len(data) - start),
         "near-black pixels": data[:start] + (black + (mosaic & 0x07)).astype("<u2").tobytes(),
         "unsupported mosaic": _with_cfa(data, (1, 1, 1, 1)),
+        "rows never written": _rows_at(data, start, black, keep=0.4),
         "f-number 1/1000000": with_exif(data, f_number=(1, 1000000), exposure_s=0.25, iso=100, focal_length_mm=50),
         "f-number 2^32-1": with_exif(data, f_number=(2**32 - 1, 1), exposure_s=0.25, iso=100, focal_length_mm=50),
     }
+
+
+def _rows_at(data: bytes, start: int, value: int, keep: float) -> bytes:
+    """The crop's first ``keep`` of rows, then every row at ``value``, as a decoder fills out a short stream (its
+    pixels are 14-bit, packed most significant bit first: four pixels a 7-byte group, 1888 a row)."""
+    row_bytes = 1888 * 14 // 8
+    group = int(format(value, "014b") * 4, 2).to_bytes(7, "big")
+    kept = start + int(keep * 1182) * row_bytes
+    return data[:kept] + group * ((len(data) - kept) // 7)
 
 
 def _with_cfa(data: bytes, pattern: tuple[int, int, int, int]) -> bytes:
@@ -215,6 +225,7 @@ def test_every_damaged_raw_file_is_refused_in_one_line(label, capfd):
         "all-zero pixels": "holds no image data",
         "near-zero pixels": "holds no picture",
         "unsupported mosaic": "unsupported colour filter",
+        "rows never written": "no signal in 710 of its 1156 rows (each holds one value, e.g. row 446: 2056",
         "f-number 1/1000000": "EXIF FNumber is f/1e-06, outside the plausible f/0.5 to f/256",
         "f-number 2^32-1": "EXIF FNumber is f/4.29497e+09, outside the plausible f/0.5 to f/256",
     }

@@ -8,6 +8,7 @@ import asyncio
 import io
 import time
 
+import aiohttp
 import pytest
 from aiohttp.test_utils import TestClient, TestServer
 from PIL import Image
@@ -15,7 +16,7 @@ from PIL import Image
 from capture_agent.rig import read_rig
 from capture_agent.web.app import make_app
 from capture_agent.web.console import FieldConsole
-from defocus_common.web_session import CSRF_HEADER, SESSION_COOKIE
+from defocus_common.web_session import CSRF_HEADER, DEFAULT_POLICY, SESSION_COOKIE, SessionPolicy
 from tests.support.server_process import free_port
 
 TOKEN = "field-page-token-0123456789"
@@ -46,12 +47,12 @@ target = "127.0.0.1:{server_port}"
     return rig
 
 
-def run(tmp_path, body, *, host: str | None = None):
+def run(tmp_path, body, *, policy: SessionPolicy = DEFAULT_POLICY):
     """``body(client)`` against the page's application on a simulated rig whose server is away."""
     console = FieldConsole(read_rig(write_rig(tmp_path, free_port())), simulate=True)
 
     async def main():
-        server = TestServer(make_app(console, TOKEN), host="127.0.0.1")
+        server = TestServer(make_app(console, TOKEN, policy=policy), host="127.0.0.1")
         async with TestClient(server) as client:
             return await body(client)
 
@@ -219,3 +220,41 @@ def test_a_malformed_token_is_a_plain_refusal_after_the_delay_and_one_log_line(t
     lines = [r for r in caplog.records if r.name == "defocus_common.web_session"]
     assert len(lines) == 1 and "malformed token" in lines[0].getMessage()
     assert not [r for r in caplog.records if r.exc_info]  # no traceback anywhere
+
+
+def test_a_session_ends_when_idle_or_old_and_its_cookie_says_how_long_it_lives(tmp_path):
+    async def body(client):
+        response = await client.post("/api/login", json={"token": f" {TOKEN}\r\n"})  # pasted with its line end
+        assert response.status == 200 and response.cookies[SESSION_COOKIE]["max-age"] == "2"
+        assert not response.cookies[SESSION_COOKIE]["secure"]  # plain HTTP here
+        assert (await client.get("/api/session")).status == 200
+        await asyncio.sleep(0.7)  # idle beyond 0.5 s
+        expired = await client.get("/api/session")
+        assert expired.status == 401 and "expired" in (await expired.json())["error"]
+        await login(client)
+        started = time.monotonic()
+        while time.monotonic() - started < 1.9:  # used all along, but older than its 2 s lifetime at the end
+            assert (await client.get("/api/session")).status == 200
+            await asyncio.sleep(0.3)
+        await asyncio.sleep(0.3)
+        assert (await client.get("/api/session")).status == 401
+
+    run(tmp_path, body, policy=SessionPolicy(idle_s=0.5, lifetime_s=2.0))
+
+
+def test_a_flooding_session_waits_its_turn_and_another_session_does_not(tmp_path):
+    async def body(client):
+        await login(client)
+        # a second browser on the same listener, with its own cookie
+        other = aiohttp.ClientSession(str(client.make_url("/")), cookie_jar=aiohttp.CookieJar(unsafe=True))
+        assert (await other.post("/api/login", json={"token": TOKEN})).status == 200
+        started = time.monotonic()
+        flood = asyncio.gather(*[client.get("/api/session") for _ in range(60)])
+        await asyncio.sleep(0.3)
+        alone = time.monotonic()
+        assert (await other.get("/api/session")).status == 200 and time.monotonic() - alone < 0.5
+        assert all(r.status == 200 for r in await flood)
+        assert time.monotonic() - started >= (60 - 20) / 20 * 0.95  # 20 a second beyond a burst of 20
+        await other.close()
+
+    run(tmp_path, body, policy=SessionPolicy(per_s=20.0, concurrent=2))

@@ -147,6 +147,7 @@ async def _drive(url: str, tmp_path: Path, server_port: int, pid: int, shots: Pa
             assert "focus step near: fitted" in lines, lines
             await page.wait_for("!document.getElementById('result-side-figure').hidden && "
                                 "document.getElementById('result-side').naturalWidth > 0")  # fmt: skip
+            assert await page.layout_problems(PHONE) == []  # the jobs are cards, every button's label on one line
             await page.screenshot(shots / "field-page-phone.png", PHONE)
             await page.screenshot(shots / "field-page-desktop.png", DESKTOP)
             report = await page.evaluate("document.getElementById('result-report').href")

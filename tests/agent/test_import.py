@@ -175,6 +175,18 @@ def test_srgb_pairs_are_linearised_and_marked_approximate(tmp_path):
     err = one_line_error(agent("import", str(tmp_path / "f22.png"), str(tmp_path / "f8.png"), "-o",
                                str(tmp_path / "t"), *flags))  # fmt: skip
     assert "25.0 % of its pixels are transparent" in err
+    Image.fromarray(base).save(tmp_path / "f8.png")
+    refusals = [
+        (["--f-numbers", "0.1,900"], "--f-numbers: f/0.1 is outside the plausible f/0.5 to f/256"),
+        (["--exposures-s", "1e9,0.25"], "--exposures-s: 1e+09 s is outside the plausible 1e-06 s"),
+        (["--iso", "1e8"], "--iso: ISO 1e+08 is outside the plausible ISO 1 to"),
+        (["--focus-m", "1e6"], "--focus-m: 1e+06 m is outside the plausible 0.01 m to 100000 m"),
+        (["--focal-length-mm", "0.01"], "--focal-length-mm: 0.01 mm is outside the plausible"),
+    ]
+    for given, said in refusals:
+        err = one_line_error(agent("import", str(tmp_path / "f22.png"), str(tmp_path / "f8.png"), "-o",
+                                   str(tmp_path / "u"), *flags, *given))  # fmt: skip
+        assert said in err and not (tmp_path / "u").exists(), err
 
 
 def test_paths_that_are_not_there_are_named(tmp_path, canon_bracket):

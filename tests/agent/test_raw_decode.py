@@ -33,7 +33,7 @@ def test_decode_matches_a_hand_computed_half_size_image():
 
 def test_area_downsampling_keeps_the_mean_and_saturation_is_tracked():
     sensor = SensorModel()
-    mosaic = np.full((40, 60), 5000, np.uint16)
+    mosaic = (5000 + np.add.outer(np.arange(40) % 5, np.arange(60) % 7)).astype(np.uint16)  # a sensor's rows vary
     mosaic[0:2, 0:2] = sensor.white_level
     frame = decode_raw(dng_bytes(mosaic, sensor), (1.0, 1.0, 1.0), (10, 6))
     assert frame.rgb.shape == (6, 10, 3) and frame.downsample == 6.0

@@ -182,3 +182,21 @@ def test_watching_uploader_retries_and_picks_up_new_scenes(tmp_path):
     assert not watcher.is_alive()
     assert sorted(p.name for p in spool.state().done) == sorted([first.scene_id, second.scene_id])
     assert attempts == {first.scene_id: 2, second.scene_id: 2} and (first.scene_id, "server restarting") in errors
+
+
+def test_uploads_go_in_capture_order_and_a_folder_that_is_no_scene_is_skipped_not_blocking(tmp_path):
+    spool = Spool(tmp_path / "spool")
+    first, second = _capture(spool, "zzz-first"), _capture(spool, "aaa-second")
+    (spool.root / "pending" / "broken").mkdir()  # no scene.json: sorts between the two by name
+    calls, skipped = [], []
+
+    def upload(path: Path) -> str:  # reads the folder as the client's encoder does
+        calls.append(read_scene(path).info.id)
+        return "server-" + path.name
+
+    sent = upload_pending(spool, upload, None, lambda path, reason: skipped.append((path.name, reason)))
+    assert calls == [first.scene_id, second.scene_id] and len(sent) == 2
+    broken = spool.root / "pending" / "broken"
+    assert skipped == [("broken", f"{broken} is not a scene directory: scene.json is missing")]
+    assert [p.name for p in spool.state().pending] == ["broken"]  # kept, never dropped
+    assert [p.name for p, _ in spool.uploaded()] == [first.scene_id, second.scene_id]  # by the receipts' times

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from tests.support.server_process import InProcessServer
+from tests.support.service_attack import write_secret
 
 ROOT = Path(__file__).parents[2]
 TOOLS = {"capture-agent": "capture_agent.cli", "depth-server": "depth_server.cli", "rig-calib": "calib.cli"}
@@ -80,7 +81,7 @@ def test_mistakes_are_answered_in_the_users_words(tmp_path, scene):
     assert "cannot resolve host 'no-such-host.invalid'" in err and time.monotonic() - started < 30
     err = one_line(run("capture-agent", "upload", str(scene), *nowhere, "--token-file", str(tmp_path / "t")), "ca")
     assert f"{tmp_path / 't'}: no such file (--token-file)" in err
-    (tmp_path / "short").write_text("abc\n")
+    write_secret(tmp_path / "short", "abc\n")
     err = one_line(run("capture-agent", "upload", str(scene), *nowhere, "--token-file", str(tmp_path / "short")), "c")
     assert "at least 16 characters; this one has 3" in err
     for command in (["status", "--spool", str(tmp_path / "typo")], ["upload", "--spool", str(tmp_path / "typo"),
@@ -125,8 +126,8 @@ def test_init_rig_writes_a_rig_that_captures(tmp_path):
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     folder = tmp_path_factory.mktemp("server")
-    (folder / "tokens.txt").write_text(f"rig-a {TOKEN}\n")
-    (folder / "rig.token").write_text(TOKEN + "\n")
+    write_secret(folder / "tokens.txt", f"rig-a {TOKEN}\n")
+    write_secret(folder / "rig.token", TOKEN + "\n")
     with InProcessServer(folder / "data", "--token-file", str(folder / "tokens.txt")) as process:
         yield process, folder / "rig.token"
 

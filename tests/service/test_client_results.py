@@ -134,6 +134,14 @@ def test_a_result_folders_summary_travels_the_wire_unchanged(tmp_path):
     unscored = ResultSummary.from_folder(tmp_path)
     assert unscored.metrics is None and unscored.alpha_m is None and unscored.scale_words() == ""
     assert summary_from_proto(summary_to_proto(unscored)) == unscored
+    said = ResultSummary(0, 1.557e-4, blurred_f_numbers=(8.0, 4.0), prior="none")  # what a field user reads:
+    assert said.steps_words() == "depth from the cost volume of the all-in-focus frame and 2 blurred (f/8, f/4)"
+    assert summary_from_proto(summary_to_proto(said)) == said
+    refined = ResultSummary(200, 1e-3, blurred_f_numbers=(8.0,), prior="marigold-lcm").steps_words()
+    assert refined == (
+        "depth from the cost volume of the all-in-focus frame and 1 blurred (f/8), refined by 200 iterations of the "
+        "marigold-lcm prior"
+    )
 
 
 def test_job_statuses_and_events_read_from_the_wire():

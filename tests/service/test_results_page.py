@@ -12,8 +12,9 @@ import pytest
 from capture_agent.client import DepthClient
 from defocus_common.solve_options import SolveRequest
 from defocus_common.web_session import CSRF_HEADER
-from tests.support.browser import CHROMIUM, Chromium
+from tests.support.browser import CHROMIUM, PHONE, Chromium
 from tests.support.server_process import InProcessServer, free_port
+from tests.support.service_attack import write_secret
 
 TOKEN_A, TOKEN_B = "a" * 20, "b" * 20
 
@@ -38,7 +39,7 @@ def served(tmp_path_factory, scene_dir):
     """A server with two rigs and its results page; rig-a has two finished jobs: the first one-sided, the second
     a scene with a focus-stepped frame."""
     root = tmp_path_factory.mktemp("results-page")
-    (root / "tokens.txt").write_text(f"rig-a {TOKEN_A}\nrig-b {TOKEN_B}\n")
+    write_secret(root / "tokens.txt", f"rig-a {TOKEN_A}\nrig-b {TOKEN_B}\n")
     (root / "secret.txt").write_text("not for the page")
     web_port = free_port()
     args = ("--token-file", str(root / "tokens.txt"), "--web", f"127.0.0.1:{web_port}")
@@ -78,7 +79,9 @@ def test_a_rig_sees_its_own_jobs_and_results_and_nothing_else(served):
             depth = await a.get(f"/results/{job}/depth.png")
             assert depth.status == 200 and depth.content_type == "image/png" and len(await depth.read()) > 1000
             report = await a.get(f"/results/{job}/report.html")
-            assert report.status == 200 and "script-src" not in report.headers["Content-Security-Policy"]
+            policy = report.headers["Content-Security-Policy"]
+            assert report.status == 200 and "script-src" not in policy
+            assert "form-action 'none'" in policy and "base-uri 'none'" in policy  # no form or base to hijack
             summary = await (await a.get(f"/api/jobs/{job}/summary")).json()
             assert summary["iterations_run"] == 0 and summary["metrics"]["abs_rel"] > 0
             assert sorted((await (await a.get("/api/scenes")).json())["scenes"]) == ["stepped-1", "synthetic-1"]
@@ -141,8 +144,41 @@ def test_the_results_page_in_chromium(served, tmp_path):
                 if sided:  # the side picture, where a focus-stepped frame told the sides apart
                     await page.wait_for(shown.format("result-side"))
                 assert await page.evaluate("document.getElementById('result-side-figure').hidden") is not sided
-            assert "AbsRel" in await page.evaluate("document.getElementById('result-lines').textContent")
+            lines = await page.evaluate("document.getElementById('result-lines').textContent")
+            assert "AbsRel" in lines and "cost volume of the all-in-focus frame and 1 blurred (f/8)" in lines, lines
+            assert await page.layout_problems(PHONE) == []  # the jobs are cards, every button's label on one line
             await page.goto(await page.evaluate("document.getElementById('result-report').href"))
             assert "Metric depth from defocus" in await page.evaluate("document.body.innerText")
 
     asyncio.run(main())
+
+
+def test_the_page_over_tls_with_a_secure_cookie_answers_while_the_grpc_loop_is_held(tmp_path):
+    import ssl
+
+    from tests.support.certs import make_certificates
+
+    certs = make_certificates(tmp_path)
+    write_secret(tmp_path / "tokens.txt", f"rig-a {TOKEN_A}\n")
+    web_port = free_port()
+    args = ("--token-file", str(tmp_path / "tokens.txt"), "--web", f"127.0.0.1:{web_port}",
+            "--tls-cert", str(certs["server"]), "--tls-key", str(certs["server_key"]))  # fmt: skip
+    trust = ssl.create_default_context(cafile=str(certs["ca"]))
+
+    async def main(server) -> None:
+        async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as session:
+            with pytest.raises(aiohttp.ClientError):  # no plain HTTP beside it
+                async with session.get(f"http://127.0.0.1:{web_port}/"):
+                    pass
+            base = f"https://127.0.0.1:{web_port}"
+            async with session.post(f"{base}/api/login", json={"token": f"{TOKEN_A}\n"}, ssl=trust) as reply:
+                assert reply.status == 200 and reply.cookies["defocus_session"]["secure"]
+            server._loop.call_soon_threadsafe(time.sleep, 1.5)  # the gRPC loop held, as a flood once held it
+            await asyncio.sleep(0.1)
+            started = time.monotonic()
+            async with session.get(f"{base}/api/jobs", ssl=trust) as reply:
+                assert reply.status == 200 and (await reply.json())["rig"] == "rig-a"
+            assert time.monotonic() - started < 0.5
+
+    with InProcessServer(tmp_path / "data", *args) as server:
+        asyncio.run(main(server))

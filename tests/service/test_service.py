@@ -20,6 +20,7 @@ from defocus_common.wire import encode_array
 from depth_server.cli import main as depth_server_main
 from tests.support.scenes import refined
 from tests.support.server_process import InProcessServer, ServerProcess, free_port
+from tests.support.service_attack import write_secret
 
 REQUEST = SolveRequest(SolveOptions(iterations=25, dfd_refine=True))  # the same as the local CLI below
 
@@ -201,7 +202,7 @@ def test_unknown_ids_and_unfinished_results(stub, server, scene_dir):
 
 def test_tokens_separate_rigs(tmp_path, scene_dir):
     tokens = tmp_path / "tokens.txt"
-    tokens.write_text("# rig token\nrig-a aaaaaaaaaaaaaaaaaaaa\nrig-b bbbbbbbbbbbbbbbbbbbb\n")
+    write_secret(tokens, "# rig token\nrig-a aaaaaaaaaaaaaaaaaaaa\nrig-b bbbbbbbbbbbbbbbbbbbb\n")
     with InProcessServer(tmp_path / "data", "--token-file", str(tokens)) as server:
         assert server.healthy()  # health checking needs no token
         with grpc.insecure_channel(server.target) as channel:

@@ -31,6 +31,7 @@ from tests.support.service_attack import (
     raw_stub,
     small_disk,
     upload,
+    write_secret,
     write_tokens,
 )
 
@@ -139,7 +140,7 @@ def test_the_token_file_refuses_bad_rig_names(tmp_path, rig, capsys):
     from depth_server.cli import main
 
     tokens = tmp_path / "tokens.txt"
-    tokens.write_text(f"{rig} {'t' * 20}\n")
+    write_secret(tokens, f"{rig} {'t' * 20}\n")
     argv = ["serve", "--listen", "127.0.0.1:0", "--data-dir", str(tmp_path / "d"), "--token-file", str(tokens)]
     assert main(argv) == 2
     assert "the rig must be 1–64 characters" in capsys.readouterr().err
@@ -730,6 +731,22 @@ def test_a_stream_below_the_rate_floor_is_closed_and_a_fast_one_is_not(monkeypat
             clock[0] += 4
             slow.add(1)
     assert clock[0] == pytest.approx(60 + 32)  # closed at the first look past the window
+
+
+def test_a_rigs_share_is_a_quarter_of_the_queue_by_default_and_above_the_queue_is_refused(tmp_path, capsys):
+    from depth_server.cli import build_parser, main, serve_config
+    from depth_server.service.server import rig_share
+
+    def share(*flags: str, rigs: int = 2) -> int | None:
+        tokens = {f"token-{n:016d}": f"rig-{n}" for n in range(rigs)}
+        return rig_share(serve_config(build_parser().parse_args(["serve", *flags])), tokens)
+
+    assert share() == 16 and share("--max-queue", "8") == 2 and share("--max-queue", "8", "--max-rig-queue", "8") == 8
+    assert share("--max-queue", "8", rigs=1) is None and share(rigs=0) is None  # one rig: the whole queue is its
+    argv = ["serve", "--listen", "127.0.0.1:0", "--data-dir", str(tmp_path / "d"), "--max-queue", "8"]
+    assert main([*argv, "--max-rig-queue", "16"]) == 2
+    assert "--max-rig-queue 16 is above --max-queue 8: one rig could fill the whole queue" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
 
 
 def test_results_count_in_the_rigs_quota_and_each_rig_has_its_share_of_the_queue(tmp_path, scene_dir):

@@ -98,6 +98,31 @@ class Chromium:
         shown = await self.evaluate("document.body ? document.body.innerText : ''")
         raise BrowserError(f"waited {timeout_s:g} s for {expression}; the page shows: {shown[:2000]}")
 
+    async def layout_problems(self, window: dict[str, Any]) -> list[str]:
+        """What breaks the page's layout at ``window``'s size: a page wider than the screen (it scrolls sideways),
+        a button whose label wraps onto a second line. Empty when none."""
+        await self.send("Emulation.setDeviceMetricsOverride", **window)
+        await asyncio.sleep(0.5)
+        problems = await self.evaluate("""(() => {
+          const out = [], width = document.documentElement.clientWidth;
+          if (document.documentElement.scrollWidth > width) {
+            const wide = [...document.body.querySelectorAll("*")].filter((e) => e.scrollWidth > e.clientWidth + 1
+              && ![...e.children].some((c) => c.scrollWidth > c.clientWidth + 1));
+            const named = wide.slice(0, 5).map((e) => e.tagName.toLowerCase() + (e.id ? "#" + e.id : "")).join(", ");
+            out.push(`the page is ${document.documentElement.scrollWidth} px wide on a ${width} px screen (${named})`);
+          }
+          for (const b of document.querySelectorAll("button")) {
+            if (!b.offsetParent || !b.textContent) continue;
+            const range = document.createRange(); range.selectNodeContents(b);
+            const lines = new Set([...range.getClientRects()].map((r) => Math.round(r.top)));
+            if (lines.size > 1) out.push(`button "${b.textContent}" wraps over ${lines.size} lines`);
+            if (b.getBoundingClientRect().right > width + 1) out.push(`button "${b.textContent}" runs off the screen`);
+          }
+          return out;
+        })()""")
+        await self.send("Emulation.clearDeviceMetricsOverride")
+        return problems
+
     async def screenshot(self, path: Path, window: dict[str, Any]) -> None:
         """A PNG of the whole page at ``window``'s size (:data:`PHONE`, :data:`DESKTOP`)."""
         await self.send("Emulation.setDeviceMetricsOverride", **window)

@@ -21,9 +21,15 @@ from defocus_common.wire import EncodedArray, encode_array
 TOKENS = {"rig-a": "a" * 24, "rig-b": "b" * 24}
 
 
-def write_tokens(path: Path, tokens: dict[str, str] = TOKENS) -> Path:
-    path.write_text("".join(f"{rig} {token}\n" for rig, token in tokens.items()))
+def write_secret(path: Path, text: str) -> Path:
+    """A token file as its owner keeps it: readable and writable by them alone (0600)."""
+    path.write_text(text)
+    path.chmod(0o600)
     return path
+
+
+def write_tokens(path: Path, tokens: dict[str, str] = TOKENS) -> Path:
+    return write_secret(path, "".join(f"{rig} {token}\n" for rig, token in tokens.items()))
 
 
 def auth(rig: str) -> tuple[tuple[str, str], ...]:

@@ -12,7 +12,14 @@ from aiohttp import web
 
 from defocus_common.ids import RigName
 from defocus_common.results import ResultSummary, result_file, result_paths
-from defocus_common.web_session import Conflict, result_file_response, rig_of, session_app
+from defocus_common.web_session import (
+    DEFAULT_POLICY,
+    Conflict,
+    SessionPolicy,
+    result_file_response,
+    rig_of,
+    session_app,
+)
 from depth_server.service.auth import Authenticator
 from depth_server.service.errors import FailedPrecondition, InvalidArgument, NotFound, PermissionDenied
 from depth_server.service.job_record import JobRecord, JobState
@@ -23,14 +30,23 @@ JOBS = web.AppKey("jobs", JobQueue)
 SCENES = web.AppKey("scenes", SceneStore)
 
 
-def make_app(jobs: JobQueue, scenes: SceneStore, auth: Authenticator, *, loopback: bool) -> web.Application:
-    """The results page over the server's own job queue and scene store; ``auth`` maps a token to its rig."""
+def make_app(
+    jobs: JobQueue,
+    scenes: SceneStore,
+    auth: Authenticator,
+    *,
+    loopback: bool,
+    policy: SessionPolicy = DEFAULT_POLICY,
+    secure: bool = False,
+) -> web.Application:
+    """The results page over the server's own job queue and scene store; ``auth`` maps a token to its rig;
+    ``secure``: served over TLS."""
 
     def login(token: str) -> str | None:
         return auth.rig([("authorization", f"Bearer {token}")])
 
     app = session_app(login, loopback=loopback, page_package="depth_server.service.web", page="page.html",
-                      static=("page.js", "page.css"))  # fmt: skip
+                      static=("page.js", "page.css"), policy=policy, secure=secure)  # fmt: skip
     app[JOBS], app[SCENES] = jobs, scenes
     app.router.add_get("/api/jobs", _jobs)
     app.router.add_get("/api/scenes", _scenes)

@@ -22,6 +22,7 @@ async function refresh() {
       if (j.state === "queued" || j.state === "running") actions.append(button("cancel", "cancel", () => cancel(j.job_id)));
       return tr;
     }));
+    labelColumns($("jobs"));
     const scenes = await call("GET", "/api/scenes");
     $("scenes").replaceChildren(...scenes.scenes.map((name) => { const li = document.createElement("li"); li.textContent = name; return li; }));
     if (doc.jobs.some((j) => j.state === "queued" || j.state === "running")) setTimeout(refresh, 2000);
