@@ -4,16 +4,23 @@ The UNet (Stable Diffusion 2 layout, 8 input channels) and the VAE are instantia
 configs with random weights, so speed and memory are real without the checkpoint. A 750×1126 scene
 (the shipped TUM frame upsampled, blurred at f/8 by the forward model) is solved at processing
 resolutions 768 and 1152, in fp32 (TF32 matmuls) and bf16 autocast, with and without torch.compile
-and channels-last. FLOPs of one iteration (10.5 TFLOP at 768, 26.7 at 1152) are counted with torch's FlopCounterMode
-on the meta device; the achieved fraction is against --peak-tflops (H100 SXM dense bf16 by default).
+and channels-last. FLOPs of one iteration (10.5 TFLOP at 768, 26.7 at 1152) are counted with torch's
+FlopCounterMode on the meta device; the achieved fraction is against --peak-tflops (H100 SXM dense bf16 by
+default). Peak memory is the GPU's allocations; on the CPU, the process's peak RSS.
 
-    python bench/marigold_bench.py                      # on a CUDA machine
-    python bench/marigold_bench.py --dry-run            # tiny config on the CPU: checks the script runs
+Seconds per iteration are timed from the iterations' own progress calls only (the cost volume that initialises
+α, β reports each of its hypotheses through the same callback); the initialisation (the prior's set-up, the cost
+volume, until the first iteration starts) is timed apart and printed beside them.
+
+    python -m bench.marigold_bench                      # on a CUDA machine, from the repository root
+    python -m bench.marigold_bench --cpu                # the full-size architecture on the CPU, 256 px, 2 iterations
+    python -m bench.marigold_bench --dry-run            # tiny config on the CPU: checks the script runs
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import sys
 import time
@@ -22,7 +29,7 @@ import torch
 
 from bench.sample_inputs import paper_range_sample
 from defocus_common.lens import PAPER_LENS
-from defocus_common.solve_options import SolveOptions
+from defocus_common.solve_options import ITERATIONS_STAGE, Progress, SolveOptions
 from depth_server.optics import render_defocus
 from depth_server.prior.marigold import MarigoldComponents, MarigoldLCMPrior
 from depth_server.solver.frames import BlurredFrame
@@ -127,6 +134,12 @@ def count_tflop(latent_shape: tuple[int, ...], tiny: bool) -> float:
     return counter.get_total_flops() / 1e12
 
 
+def iteration_seconds(begun: float, stamps: list[float]) -> list[float]:
+    """Each iteration's seconds from the moments its progress call came (``stamps``), the first counted from
+    ``begun`` (the end of the initialisation)."""
+    return [b - a for a, b in zip([begun, *stamps[:-1]], stamps, strict=True)]
+
+
 def run_variant(components, aif, frame, resolution, precision, compiled, channels_last, iterations, warmup) -> dict:
     device = aif.device
     if channels_last:
@@ -138,22 +151,25 @@ def run_variant(components, aif, frame, resolution, precision, compiled, channel
         components.vae.decoder = torch.compile(decoder)
     autocast = torch.bfloat16 if precision == "bf16" else None
     try:
-        prior = MarigoldLCMPrior(components, aif, processing_resolution=resolution, autocast_dtype=autocast)
-        stamps: list[float] = []
-
-        def progress(_):
-            sync(device)
-            stamps.append(time.perf_counter())
-
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats()
         sync(device)
         start = time.perf_counter()
+        prior = MarigoldLCMPrior(components, aif, processing_resolution=resolution, autocast_dtype=autocast)
+        initialised = [start]  # the last moment before the iterations: the prior built, each hypothesis done
+        stamps: list[float] = []
+
+        def progress(step: Progress) -> None:
+            sync(device)
+            (stamps if step.stage == ITERATIONS_STAGE else initialised).append(time.perf_counter())
+
         solve(aif, [frame], prior, SolveOptions(iterations=warmup + iterations), progress)
-        steps = [b - a for a, b in zip([start, *stamps[:-1]], stamps, strict=True)][warmup:]
-        per_iteration = statistics.median(steps)
-        peak = torch.cuda.max_memory_allocated() / 2**30 if device.type == "cuda" else float("nan")
-        return {"s_per_it": per_iteration, "peak_gib": peak, "latent": list(prior.z_T.shape[-2:])}
+        steps = iteration_seconds(initialised[-1], stamps)[warmup:]
+        # on the CPU, the process's peak resident memory so far
+        peak = torch.cuda.max_memory_allocated() if device.type == "cuda" else resource.getrusage(
+            resource.RUSAGE_SELF).ru_maxrss * 1024  # fmt: skip
+        return {"s_per_it": statistics.median(steps), "iterations_timed": len(steps), "init_s": initialised[-1] - start,
+                "peak_gib": peak / 2**30, "latent": list(prior.z_T.shape[-2:])}  # fmt: skip
     finally:
         components.unet, components.vae.decoder = unet, decoder
         components.unet.to(memory_format=torch.contiguous_format)
@@ -163,6 +179,9 @@ def run_variant(components, aif, frame, resolution, precision, compiled, channel
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dry-run", action="store_true", help="tiny config, small scene, CPU")
+    parser.add_argument(
+        "--cpu", action="store_true", help="the full-size architecture on the CPU: 256 px, 2 iterations, fp32"
+    )
     parser.add_argument("--resolutions", type=int, nargs="+", default=[768, 1152])
     parser.add_argument("--iterations", type=int, default=20, help="timed iterations per variant")
     parser.add_argument("--warmup", type=int, default=5)
@@ -170,25 +189,29 @@ def main() -> None:
     parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile variants")
     args = parser.parse_args()
 
-    device = torch.device("cpu" if args.dry_run or not torch.cuda.is_available() else "cuda")
-    if device.type == "cpu" and not args.dry_run:
-        sys.exit("marigold_bench: no CUDA GPU here; use --dry-run to check the script on the CPU")
+    on_cpu = args.dry_run or args.cpu
+    device = torch.device("cpu" if on_cpu or not torch.cuda.is_available() else "cuda")
+    if device.type == "cpu" and not on_cpu:
+        sys.exit("marigold_bench: no CUDA GPU here; use --cpu or --dry-run to check the script on the CPU")
     torch.backends.cuda.matmul.allow_tf32 = True
     torch.backends.cudnn.allow_tf32 = True
-    size = (60, 90) if args.dry_run else (750, 1126)
-    resolutions = [64] if args.dry_run else args.resolutions
-    iterations, warmup = (2, 1) if args.dry_run else (args.iterations, args.warmup)
+    size = (60, 90) if args.dry_run else (240, 360) if args.cpu else (750, 1126)
+    resolutions = [64] if args.dry_run else [256] if args.cpu else args.resolutions
+    iterations, warmup = (2, 1) if args.dry_run else (2, 0) if args.cpu else (args.iterations, args.warmup)
     components = build_components(device, tiny=args.dry_run)
     aif, blurred = scene(*size, device)
     frame = BlurredFrame(blurred, PAPER_LENS)
-    name = torch.cuda.get_device_name() if device.type == "cuda" else "CPU (dry run, tiny config)"
+    name = torch.cuda.get_device_name() if device.type == "cuda" else (
+        "CPU (dry run, tiny config)" if args.dry_run else "CPU (full-size architecture)")  # fmt: skip
     print(f"{name}; torch {torch.__version__}; scene {size[0]}×{size[1]}, f/8, {iterations} timed its after {warmup}")
-    variants = [("fp32", False, False), ("bf16", False, False), ("bf16", False, True)]
-    if not args.no_compile:
-        variants += [("fp32", True, False), ("bf16", True, False), ("bf16", True, True)]
+    variants = [("fp32", False, False)]
+    if device.type == "cuda" or args.dry_run:  # the dry run takes every path the GPU run takes
+        variants += [("bf16", False, False), ("bf16", False, True)]
+        if not args.no_compile:
+            variants += [("fp32", True, False), ("bf16", True, False), ("bf16", True, True)]
     print(
-        f"{'res':>5} {'latent':>8} {'precision':>9} {'compile':>7} {'ch-last':>7} {'s/it':>8} {'peak GiB':>8} "
-        f"{'TFLOP/it':>8} {'% peak':>7}"
+        f"{'res':>5} {'latent':>8} {'precision':>9} {'compile':>7} {'ch-last':>7} {'init s':>7} {'s/it':>8} "
+        f"{'its':>4} {'peak GiB':>8} {'TFLOP/it':>8} {'% peak':>7}"
     )
     for resolution in resolutions:
         # FLOPs depend on neither precision nor compilation: counted once per resolution.
@@ -209,8 +232,8 @@ def main() -> None:
             achieved = tflop / r["s_per_it"] / args.peak_tflops * 100
             print(
                 f"{resolution:>5} {'×'.join(map(str, r['latent'])):>8} {precision:>9} {compiled!s:>7} "
-                f"{channels_last!s:>7} {r['s_per_it']:>8.4f} {r['peak_gib']:>8.2f} {tflop:>8.2f} "
-                f"{achieved:>6.1f}%",
+                f"{channels_last!s:>7} {r['init_s']:>7.2f} {r['s_per_it']:>8.4f} {r['iterations_timed']:>4} "
+                f"{r['peak_gib']:>8.2f} {tflop:>8.2f} {achieved:>6.1f}%",
                 flush=True,
             )
 

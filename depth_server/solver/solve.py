@@ -278,7 +278,6 @@ def solve(
     groups = prior.param_groups(options.fix_latent) + mapping.param_groups()
     if not groups:
         raise InputError(f"fix_latent leaves prior {prior.name!r} with nothing to optimise")
-    optimiser = torch.optim.Adam(groups)
     fixed_relative = None
     if options.fix_latent:
         with torch.no_grad():
@@ -292,6 +291,8 @@ def solve(
     setup_s = time.perf_counter() - start - cost_volume_s
     iterations = planned_iterations(options, weight_free)
     record = _Iterates(options, weight_free, iterations, progress, start)
+    # built only where it will step: torch's optimisers import torch._dynamo on first use (a second or more)
+    optimiser = torch.optim.Adam(groups) if iterations else None
 
     # 3. Iterate: render → loss → backward → step → project. Decisions on a loss (progress, the plateau,
     #    divergence) come one iteration late: _Iterates reads it with the next iteration's windows.

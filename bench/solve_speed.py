@@ -1,0 +1,130 @@
+"""The weight-free default solve's speed as a user meets it: ``depth-server solve`` timed as a whole process, from
+its start to its last line, with its own accounting (solve.json's timings) and its peak resident memory.
+
+Scenes: the demo scene (the shipped TUM frame captured by the simulated DSLR at f/22 + f/8 + f/4, 640×480, with its
+RealSense depth), and the same frame upscaled to each larger size asked for (``simulate --color/--depth`` with the
+focal length in pixels scaled alike, so the same scene in more pixels). Each size is solved scored (with the
+reference depth) and unscored (without it). ``--baseline REF`` runs the same commands from a checkout of REF (a git
+worktree, its gRPC code generated) in the same run, interleaved, and prints the ratios: on a noisy machine the
+ratio is the figure that counts. ``--device cuda`` solves on a GPU (the time at 2808×1872 is what
+``bench/gpu_check.sh`` prints).
+
+    python -m bench.solve_speed                                  # 640×480 and 1126×750, this tree only
+    python -m bench.solve_speed --baseline f2c32d3 --repeats 3   # beside an earlier commit
+    python -m bench.solve_speed --sizes 2808x1872 --device cuda  # a full working frame on a GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from defocus_common.sample import sample_dir
+
+ROOT = Path(__file__).resolve().parents[1]
+DEMO_SIZE = (640, 480)
+TUM_FX = 525.0
+
+
+def make_scene(folder: Path, size: tuple[int, int], scored: bool) -> Path:
+    """The demo scene at ``size`` (width, height): the shipped frame, upscaled where larger, captured by the
+    simulated DSLR at f/22 + f/8 + f/4 (without its RealSense depth where not ``scored``)."""
+    out = folder / f"scene-{size[0]}x{size[1]}-{'scored' if scored else 'unscored'}"
+    flags = [] if scored else ["--no-realsense"]
+    if size != DEMO_SIZE:
+        scale = size[0] / DEMO_SIZE[0]
+        color = Image.open(sample_dir() / "color.png").convert("RGB").resize(size, Image.Resampling.LANCZOS)
+        depth_mm = np.asarray(Image.open(sample_dir() / "depth.png"), dtype=np.float32) / 5.0  # TUM: 5000 per m
+        depth = Image.fromarray(depth_mm).resize(size, Image.Resampling.NEAREST)  # 0 stays "no depth"
+        color.save(folder / "color.png")
+        Image.fromarray(np.asarray(depth).round().astype(np.uint16)).save(folder / "depth.png")
+        flags += ["--color", str(folder / "color.png"), "--depth", str(folder / "depth.png"), "--depth-scale",
+                  "1000", "--fx", str(TUM_FX * scale), "--max-megapixels", "64"]  # fmt: skip
+    subprocess.run([sys.executable, "-m", "capture_agent.cli", "simulate", "-o", str(out), *flags], check=True,
+                   capture_output=True)  # fmt: skip
+    return out
+
+
+def baseline_tree(ref: str, folder: Path) -> Path:
+    """A checkout of ``ref`` with its gRPC code generated: what ``--baseline`` runs."""
+    tree = folder / f"baseline-{ref}"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), ref], check=True,
+                   capture_output=True)  # fmt: skip
+    subprocess.run([sys.executable, "proto/generate.py"], cwd=tree, check=True, capture_output=True)
+    return tree
+
+
+def timed_solve(tree: Path, scene: Path, out: Path, device: str) -> dict[str, float]:
+    """``depth-server solve`` of ``tree``'s code: wall seconds from process start to exit, solve.json's own
+    total and its stages, and the process's peak RSS (MB, from its own resource usage)."""
+    env = dict(os.environ, PYTHONPATH=f"{tree}{os.pathsep}{tree / 'proto'}")  # its own code, gRPC code included
+    with tempfile.TemporaryFile() as err:
+        start = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "depth_server.cli", "solve", str(scene), "-o", str(out),
+                                 "--device", device], cwd=tree, env=env, stdout=subprocess.DEVNULL,
+                                stderr=err)  # fmt: skip
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - start
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        if proc.returncode != 0:
+            err.seek(0)
+            raise RuntimeError(f"depth-server solve failed in {tree}: {err.read().decode()[-2000:]}")
+    timings = json.loads((out / "solve.json").read_text())["timings"]
+    shutil.rmtree(out)
+    return {"wall_s": wall, "peak_mb": usage.ru_maxrss / 1024, **timings}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--sizes", nargs="+", default=["640x480", "1126x750"], help="WIDTHxHEIGHT, each")
+    parser.add_argument("--baseline", metavar="REF", help="also run this git commit's code, interleaved")
+    parser.add_argument("--repeats", type=int, default=1, help="runs of each case (the median is printed)")
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args()
+    sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        trees = {"this tree": ROOT}
+        if args.baseline:
+            trees[args.baseline] = baseline_tree(args.baseline, folder)
+        try:
+            print(f"weight-free default solve, {args.device}, median of {args.repeats}; cpu count {os.cpu_count()}")
+            print(f"{'size':>10} {'scored':>6} {'code':>10} {'wall s':>7} {'solve s':>7} {'cost vol':>8} "
+                  f"{'classic':>7} {'writing':>7} {'peak MB':>8}")  # fmt: skip
+            for size in sizes:
+                for scored in (True, False):
+                    scene = make_scene(folder, size, scored)
+                    runs: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
+                    for _ in range(args.repeats):
+                        for name, tree in trees.items():
+                            runs[name].append(timed_solve(tree, scene, folder / "out", args.device))
+                    medians = {name: {k: statistics.median(r.get(k, 0.0) for r in rs) for k in rs[0]}
+                               for name, rs in runs.items()}  # fmt: skip
+                    for name, m in medians.items():
+                        print(f"{size[0]:>5}×{size[1]:<4} {'yes' if scored else 'no':>6} {name[:10]:>10} "
+                              f"{m['wall_s']:>7.2f} {m['total_s']:>7.2f} {m.get('cost_volume_s', 0):>8.2f} "
+                              f"{m.get('classic_dfd_s', 0):>7.2f} {m.get('writing_s', 0):>7.2f} "
+                              f"{m['peak_mb']:>8.0f}")  # fmt: skip
+                    if args.baseline:
+                        now, then = medians["this tree"], medians[args.baseline]
+                        print(f"{'':>10} {'':>6} {'ratio':>10} {now['wall_s'] / then['wall_s']:>7.2f} "
+                              f"{now['total_s'] / then['total_s']:>7.2f}")  # fmt: skip
+        finally:
+            if args.baseline:
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[args.baseline])],
+                               capture_output=True)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
