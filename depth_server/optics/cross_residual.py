@@ -115,6 +115,7 @@ class CrossResidual:
         """The residual [1, C, H, W] of blurred frame ``frame`` for two kernels given as spectra
         (:meth:`kernel_spectrum`, or the real ones of :meth:`symmetric_spectra`)."""
         aif = self.aifs[frame if len(self.aifs) > 1 else 0]
-        crossed = aif * blurred_spectrum - self.images[frame] * aif_spectrum
+        crossed = aif * blurred_spectrum
+        crossed.sub_(self.images[frame] * aif_spectrum)  # in place: one frame-sized temporary fewer
         r = self.reach
         return torch.fft.irfft2(crossed, s=self.shape)[..., r : r + self.height, r : r + self.width]

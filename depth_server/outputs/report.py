@@ -48,6 +48,8 @@ def _pyplot():
 
 UNDER, OVER = "black", "magenta"
 """The colours of values below and above a map's colour range (:func:`write_map_png`'s ``mark_outside``)."""
+PNG_OPTIONS = {"compress_level": 1}
+"""Every picture's PNG compression: zlib's fastest (a third less time per figure for a third more bytes)."""
 ERROR_SCALE = 0.25
 """The error map's colour bar spans 0 to this fraction of the depth colour range: the same scale for every report
 of a scene, whatever its errors."""
@@ -92,14 +94,14 @@ def write_map_png(
     ax.set_axis_off()
     ax.set_title(title, fontsize=10)
     fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label=label, extend="both" if mark_outside else "neither")
-    fig.savefig(path, bbox_inches="tight")
+    fig.savefig(path, bbox_inches="tight", pil_kwargs=PNG_OPTIONS)
     plt.close(fig)
 
 
 def _write_image_png(path: Path, linear: np.ndarray, white: float) -> None:
     from PIL import Image
 
-    Image.fromarray(linear_to_srgb8(np.asarray(linear) / white)).save(path)
+    Image.fromarray(linear_to_srgb8(np.asarray(linear) / white)).save(path, **PNG_OPTIONS)
 
 
 def _write_curves(path: Path, series: list[tuple[str, list[float]]], title: str, log: bool) -> None:
@@ -114,7 +116,7 @@ def _write_curves(path: Path, series: list[tuple[str, list[float]]], title: str,
     ax.grid(alpha=0.3)
     if len(series) > 1:
         ax.legend()
-    fig.savefig(path, bbox_inches="tight")
+    fig.savefig(path, bbox_inches="tight", pil_kwargs=PNG_OPTIONS)
     plt.close(fig)
 
 

@@ -16,7 +16,14 @@ from defocus_common.files import refuse_overwrite
 from defocus_common.results import RESULT_FILES, ResultSummary
 from defocus_common.scene import Scene
 from depth_server.outputs.export import dslr_camera, write_ply
-from depth_server.outputs.report import report_files, robust_range, side_counts, write_map_png, write_report
+from depth_server.outputs.report import (
+    PNG_OPTIONS,
+    report_files,
+    robust_range,
+    side_counts,
+    write_map_png,
+    write_report,
+)
 from depth_server.solver.scene_solve import SceneSolve
 
 
@@ -37,7 +44,7 @@ def write_outputs(out_dir: Path, scene: Scene, solved: SceneSolve) -> None:
     millimetres = np.round(result.depth_m.astype(np.float64) * 1000.0)
     if millimetres.max() > np.iinfo(np.uint16).max:
         raise InputError(f"depth up to {result.depth_m.max():.1f} m does not fit a 16-bit millimetre PNG")
-    Image.fromarray(millimetres.astype(np.uint16)).save(out_dir / "depth_mm.png")
+    Image.fromarray(millimetres.astype(np.uint16)).save(out_dir / "depth_mm.png", **PNG_OPTIONS)
     lo, hi = robust_range(result.depth_m)
     title = f"{scene.info.name or scene.info.id} — prior {solved.prior}; colours span the 1st–99th percentile"
     write_map_png(out_dir / "depth.png", result.depth_m, title, f"depth (m), {lo:.2f}–{hi:.2f}", vmin=lo, vmax=hi)
