@@ -4,8 +4,8 @@
 lens at f/8 (CoC up to 21.7 px), max_window 21 and 63. Median of ≥ 20 timed passes after warm-up,
 CUDA events; peak memory above what the inputs occupy; Triton checked against the PyTorch path.
 
-    python bench/optics_gpu_bench.py             # on a CUDA machine
-    python bench/optics_gpu_bench.py --dry-run   # CPU, TRITON_INTERPRET=1, a tiny frame: checks the script
+    python -m bench.optics_gpu_bench             # on a CUDA machine, from the repository root
+    python -m bench.optics_gpu_bench --dry-run   # CPU, TRITON_INTERPRET=1, a tiny frame: checks the script
 """
 
 from __future__ import annotations
