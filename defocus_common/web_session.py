@@ -104,6 +104,10 @@ class Session:
     """Requests this session may start now without waiting (refills at the policy's ``per_s``)."""
     counted_at: float
 
+    def expired(self, policy: SessionPolicy, now: float) -> bool:
+        """Unused for longer than the policy's idle time, or older than its lifetime."""
+        return now - self.used > policy.idle_s or now - self.created > policy.lifetime_s
+
     async def turn(self, policy: SessionPolicy) -> None:
         """Wait until this session may start one more request."""
         now = time.monotonic()
@@ -227,18 +231,18 @@ def listen_address(listen: str) -> tuple[str, int, bool]:
     return host, int(port), loopback
 
 
-def page_tls(cert: Path | None, key: Path | None, flags: str = "--tls-cert and --tls-key") -> ssl.SSLContext | None:
-    """The TLS context of a page served with ``cert`` and ``key`` (PEM files), None for plain HTTP; an InputError
-    naming ``flags`` when only one is given or they cannot be loaded."""
+def page_tls(cert: Path | None, key: Path | None) -> ssl.SSLContext | None:
+    """The TLS context of a page served with ``cert`` and ``key`` (PEM files, ``--tls-cert`` and ``--tls-key``), None
+    for plain HTTP; an InputError naming the flags when only one is given or they cannot be loaded."""
     if cert is None and key is None:
         return None
     if cert is None or key is None:
-        raise InputError(f"{flags} go together")
+        raise InputError("--tls-cert and --tls-key go together")
     context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
     try:
         context.load_cert_chain(cert, key)
     except (OSError, ssl.SSLError) as error:
-        raise InputError(f"{flags}: cannot load {cert} and {key} ({describe(error)})") from None
+        raise InputError(f"--tls-cert, --tls-key: cannot load {cert} and {key} ({describe(error)})") from None
     return context
 
 
@@ -248,12 +252,13 @@ def page_url(host: str, port: int, tls: bool) -> str:
     return f"{'https' if tls else 'http'}://{shown}:{port}/"
 
 
-def plaintext_warning(listen: str, loopback: bool, tls: bool, flags: str = "--tls-cert and --tls-key") -> str | None:
+def plaintext_warning(listen: str, loopback: bool, tls: bool) -> str | None:
     """A warning for a page that listens beyond this machine without TLS (None where it does not)."""
     if loopback or tls:
         return None
     return (f"the page on {listen} speaks plain HTTP beyond this machine: anyone on that network can read the "
-            f"rig's token as a browser logs in, and then use it on the depth server; give {flags}")  # fmt: skip
+            "rig's token as a browser logs in, and then use it on the depth server; give --tls-cert and "
+            "--tls-key")  # fmt: skip
 
 
 def rig_of(request: web.Request) -> str:
@@ -321,7 +326,7 @@ def _check(request: web.Request) -> Session | None:
     if session is None:
         raise refused(web.HTTPUnauthorized, "log in with the rig's token first")
     now, policy = time.monotonic(), app[POLICY]
-    if now - session.used > policy.idle_s or now - session.created > policy.lifetime_s:
+    if session.expired(policy, now):
         del app[SESSIONS][key]
         raise refused(web.HTTPUnauthorized, "the session has expired; log in with the rig's token again")
     if request.method not in ("GET", "HEAD") and not hmac.compare_digest(
@@ -368,7 +373,7 @@ async def _login(request: web.Request) -> web.Response:
         await asyncio.sleep(FAILED_LOGIN_DELAY_S)
         raise refused(web.HTTPUnauthorized, "that is not a rig's token here")
     policy, sessions = app[POLICY], app[SESSIONS]
-    for key in [k for k, s in sessions.items() if now - s.used > policy.idle_s or now - s.created > policy.lifetime_s]:
+    for key in [k for k, s in sessions.items() if s.expired(policy, now)]:  # the ended ones go at each login
         del sessions[key]
     key, csrf = secrets.token_urlsafe(32), secrets.token_urlsafe(32)
     sessions[key] = Session(rig, csrf, now, now, asyncio.Semaphore(policy.concurrent), policy.per_s, now)
