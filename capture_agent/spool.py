@@ -130,9 +130,9 @@ class Spool:
         def captured(folder: Path) -> tuple[float, str]:
             try:
                 doc = json.loads((folder / "scene.json").read_text(encoding="utf-8"))
-                return datetime.fromisoformat(doc["captured_at"]).timestamp(), folder.name
-            except (OSError, ValueError, TypeError, KeyError):
-                return math.inf, folder.name
+            except (OSError, ValueError):
+                doc = None
+            return _time_of(doc, "captured_at", math.inf), folder.name
 
         return sorted(self.state().pending, key=captured)
 
@@ -146,16 +146,17 @@ class Spool:
             except (OSError, ValueError):
                 continue
             if isinstance(receipt, dict) and isinstance(receipt.get("server_scene_id"), str):
-                found.append((_receipt_time(receipt), folder, receipt["server_scene_id"]))
+                found.append((_time_of(receipt, "uploaded_at", 0.0), folder, receipt["server_scene_id"]))
         return [(folder, scene_id) for _, folder, scene_id in sorted(found, key=lambda f: f[0])]
 
 
-def _receipt_time(receipt: dict[str, Any]) -> float:
-    """When a receipt says the server acknowledged the upload (Unix s); 0 where it does not say."""
+def _time_of(doc: Any, key: str, missing: float) -> float:
+    """The ISO 8601 time ``doc[key]`` says (a scene.json's capture, a receipt's upload) in Unix s; ``missing`` where
+    ``doc`` is no object or says none."""
     try:
-        return datetime.fromisoformat(receipt.get("uploaded_at")).timestamp()
-    except (TypeError, ValueError):
-        return 0.0
+        return datetime.fromisoformat(doc[key]).timestamp()
+    except (TypeError, ValueError, KeyError):
+        return missing
 
 
 def upload_pending(

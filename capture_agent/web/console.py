@@ -101,11 +101,6 @@ class FieldConsole:
         finally:
             self._subscribers.discard(queue)
 
-    @property
-    def subscribers(self) -> int:
-        """How many event streams are open."""
-        return len(self._subscribers)
-
     def close(self) -> None:
         """End every subscription (the server is stopping); call it on the loop."""
         for queue in list(self._subscribers):

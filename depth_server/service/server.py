@@ -67,10 +67,9 @@ def check_config(config: ServerConfig) -> None:
         "--max-attempts": config.max_attempts,
         "--keepalive-s": config.keepalive_s,
         "--ray-workers": config.ray_workers,
+        **({} if config.max_rig_queue is None else {"--max-rig-queue": config.max_rig_queue}),
     }
     positive |= {f"--{f.name.replace('_', '-')}": getattr(config.limits, f.name) for f in fields(config.limits)}
-    if config.max_rig_queue is not None and config.max_rig_queue <= 0:
-        raise InputError(f"--max-rig-queue must be > 0, got {config.max_rig_queue}")
     if config.max_rig_queue is not None and config.max_rig_queue > config.max_queue > 0:
         raise InputError(f"--max-rig-queue {config.max_rig_queue} is above --max-queue {config.max_queue}: one rig "
                          f"could fill the whole queue; give --max-rig-queue {config.max_queue} or less")  # fmt: skip
@@ -263,8 +262,11 @@ class PageThread:
             raise self._error
         return self
 
-    def address(self) -> str:
-        return "{}:{}".format(*self.runner.addresses[0][:2])
+    def url(self) -> str:
+        """How a browser reaches the page, as bound."""
+        from defocus_common.web_session import page_url
+
+        return page_url(*self.runner.addresses[0][:2], self.tls is not None)
 
     def stop(self) -> None:
         """Stop serving and wait for the page's thread to end (blocking)."""
@@ -297,10 +299,10 @@ async def stop_web(server: grpc.aio.Server) -> None:
         await asyncio.to_thread(page.stop)
 
 
-def web_address(server: grpc.aio.Server) -> str | None:
-    """The results page's ``HOST:PORT`` as bound, or None without one."""
+def web_url(server: grpc.aio.Server) -> str | None:
+    """The results page's URL as bound, or None without one."""
     page = _WEB.get(id(server))
-    return None if page is None else page.address()
+    return None if page is None else page.url()
 
 
 async def update_health(jobs: JobQueue, health_servicer: health.aio.HealthServicer, serving: bool | None) -> bool:
@@ -329,9 +331,8 @@ async def serve(config: ServerConfig, *, announce=print) -> None:
     host = config.listen.rsplit(":", 1)[0]
     workers = ", ".join(jobs.executor.where(slot) for slot in jobs.executor.slots)
     announce(f"depth-server listening on {host}:{port} (data {config.data_dir}, {config.executor} workers: {workers})")
-    if (page := web_address(server)) is not None:
-        scheme = "https" if config.tls_cert is not None else "http"
-        announce(f"results page on {scheme}://{page}/ (log in with a rig's token from {config.token_file})")
+    if (page := web_url(server)) is not None:
+        announce(f"results page on {page} (log in with a rig's token from {config.token_file})")
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
