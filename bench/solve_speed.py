@@ -6,12 +6,14 @@ RealSense depth), and the same frame upscaled to each larger size asked for (``s
 focal length in pixels scaled alike, so the same scene in more pixels). Each size is solved scored (with the
 reference depth) and unscored (without it). ``--baseline REF`` runs the same commands from a checkout of REF (a git
 worktree, its gRPC code generated) in the same run, interleaved, and prints the ratios: on a noisy machine the
-ratio is the figure that counts. ``--device cuda`` solves on a GPU (the time at 2808×1872 is what
-``bench/gpu_check.sh`` prints).
+ratio is the figure that counts. ``--variant FLAGS`` runs this tree with other solve flags beside (a scored
+solve prints its AbsRel and RMSE, so what a flag costs in accuracy shows beside its time). ``--device cuda``
+solves on a GPU (the time at 2808×1872 is what ``bench/gpu_check.sh`` prints).
 
     python -m bench.solve_speed                                  # 640×480 and 1126×750, this tree only
     python -m bench.solve_speed --baseline f2c32d3 --repeats 3   # beside an earlier commit
     python -m bench.solve_speed --sizes 2808x1872 --device cuda  # a full working frame on a GPU
+    python -m bench.solve_speed --sizes 2808x1872 --variant '--dfd-coarse-to-fine off' --unscored no
 """
 
 from __future__ import annotations
@@ -65,14 +67,15 @@ def baseline_tree(ref: str, folder: Path) -> Path:
     return tree
 
 
-def timed_solve(tree: Path, scene: Path, out: Path, device: str) -> dict[str, float]:
-    """``depth-server solve`` of ``tree``'s code: wall seconds from process start to exit, solve.json's own
-    total and its stages, and the process's peak RSS (MB, from its own resource usage)."""
+def timed_solve(tree: Path, scene: Path, out: Path, device: str, flags: list[str]) -> dict[str, float]:
+    """``depth-server solve`` (with ``flags``) of ``tree``'s code: wall seconds from process start to exit,
+    solve.json's own total and its stages, the process's peak RSS (MB, from its own resource usage), and where the
+    scene is scored the depth's AbsRel and RMSE (m)."""
     env = dict(os.environ, PYTHONPATH=f"{tree}{os.pathsep}{tree / 'proto'}")  # its own code, gRPC code included
     with tempfile.TemporaryFile() as err:
         start = time.perf_counter()
         proc = subprocess.Popen([sys.executable, "-m", "depth_server.cli", "solve", str(scene), "-o", str(out),
-                                 "--device", device], cwd=tree, env=env, stdout=subprocess.DEVNULL,
+                                 "--device", device, *flags], cwd=tree, env=env, stdout=subprocess.DEVNULL,
                                 stderr=err)  # fmt: skip
         _, status, usage = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - start
@@ -81,8 +84,12 @@ def timed_solve(tree: Path, scene: Path, out: Path, device: str) -> dict[str, fl
             err.seek(0)
             raise RuntimeError(f"depth-server solve failed in {tree}: {err.read().decode()[-2000:]}")
     timings = json.loads((out / "solve.json").read_text())["timings"]
+    scores = {}
+    if (out / "metrics.json").exists():
+        metrics = json.loads((out / "metrics.json").read_text())
+        scores = {"abs_rel": metrics["abs_rel"], "rmse_m": metrics["rmse_m"]}
     shutil.rmtree(out)
-    return {"wall_s": wall, "peak_mb": usage.ru_maxrss / 1024, **timings}
+    return {"wall_s": wall, "peak_mb": usage.ru_maxrss / 1024, **timings, **scores}
 
 
 def main() -> None:
@@ -91,38 +98,44 @@ def main() -> None:
     parser.add_argument("--baseline", metavar="REF", help="also run this git commit's code, interleaved")
     parser.add_argument("--repeats", type=int, default=1, help="runs of each case (the median is printed)")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--variant", action="append", default=[], metavar="FLAGS",
+                        help="also run this tree with these solve flags, e.g. '--dfd-coarse-to-fine off'")  # fmt: skip
+    parser.add_argument("--unscored", choices=("yes", "no"), default="yes", help="solve each size unscored too")
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        trees = {"this tree": ROOT}
+        trees: dict[str, tuple[Path, list[str]]] = {"this tree": (ROOT, [])}
+        for flags in args.variant:
+            trees[flags] = (ROOT, flags.split())
         if args.baseline:
-            trees[args.baseline] = baseline_tree(args.baseline, folder)
+            trees[args.baseline] = (baseline_tree(args.baseline, folder), [])
         try:
             print(f"weight-free default solve, {args.device}, median of {args.repeats}; cpu count {os.cpu_count()}")
-            print(f"{'size':>10} {'scored':>6} {'code':>10} {'wall s':>7} {'solve s':>7} {'cost vol':>8} "
-                  f"{'classic':>7} {'writing':>7} {'peak MB':>8}")  # fmt: skip
+            print(f"{'size':>10} {'scored':>6} {'code':>24} {'wall s':>7} {'solve s':>7} {'cost vol':>8} "
+                  f"{'classic':>7} {'writing':>7} {'peak MB':>8} {'AbsRel':>7} {'RMSE m':>7}")  # fmt: skip
             for size in sizes:
-                for scored in (True, False):
+                for scored in (True, False) if args.unscored == "yes" else (True,):
                     scene = make_scene(folder, size, scored)
                     runs: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
                     for _ in range(args.repeats):
-                        for name, tree in trees.items():
-                            runs[name].append(timed_solve(tree, scene, folder / "out", args.device))
+                        for name, (tree, flags) in trees.items():
+                            runs[name].append(timed_solve(tree, scene, folder / "out", args.device, flags))
                     medians = {name: {k: statistics.median(r.get(k, 0.0) for r in rs) for k in rs[0]}
                                for name, rs in runs.items()}  # fmt: skip
                     for name, m in medians.items():
-                        print(f"{size[0]:>5}×{size[1]:<4} {'yes' if scored else 'no':>6} {name[:10]:>10} "
+                        accuracy = f"{m['abs_rel']:>7.4f} {m['rmse_m']:>7.4f}" if "abs_rel" in m else ""
+                        print(f"{size[0]:>5}×{size[1]:<4} {'yes' if scored else 'no':>6} {name[:24]:>24} "
                               f"{m['wall_s']:>7.2f} {m['total_s']:>7.2f} {m.get('cost_volume_s', 0):>8.2f} "
                               f"{m.get('classic_dfd_s', 0):>7.2f} {m.get('writing_s', 0):>7.2f} "
-                              f"{m['peak_mb']:>8.0f}")  # fmt: skip
+                              f"{m['peak_mb']:>8.0f} {accuracy}", flush=True)  # fmt: skip
                     if args.baseline:
                         now, then = medians["this tree"], medians[args.baseline]
-                        print(f"{'':>10} {'':>6} {'ratio':>10} {now['wall_s'] / then['wall_s']:>7.2f} "
+                        print(f"{'':>10} {'':>6} {'ratio':>24} {now['wall_s'] / then['wall_s']:>7.2f} "
                               f"{now['total_s'] / then['total_s']:>7.2f}")  # fmt: skip
         finally:
             if args.baseline:
-                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[args.baseline])],
+                subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(trees[args.baseline][0])],
                                capture_output=True)  # fmt: skip
 
 

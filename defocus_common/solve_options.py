@@ -146,6 +146,11 @@ class SolveOptions:
         "over this window (a local plane moved to fit them best), odd; 1 turns it off",
         unit="px", minimum=1, maximum=241, odd=True,
     )  # fmt: skip
+    dfd_coarse_to_fine: str = option(
+        "auto", "prior none: sweep each tile of the frame only over the depths a half-resolution pass finds in it "
+        "(each pixel's within 1.5 px of CoC); off: every depth at every pixel (exact, slower); auto: on frames of "
+        "1.2 MP or more with one side of the focus", choices=AUTO_ON_OFF,
+    )  # fmt: skip
     dfd_refine: bool = option(
         False, "prior none: refine the cost volume's depth through the scatter model (iterations steps)"
     )

@@ -75,12 +75,18 @@ class CrossResidual:
             with that frame's: :meth:`~depth_server.optics.diffraction.Diffraction.crossed`) or one for all.
         images: the blurred frames, same shape.
         reach: the largest kernel half-width any call will use (kernels are [2·r+1, 2·r+1], r ≤ reach).
+        padded: the images already carry ``reach`` px around what is scored (a crop of a larger frame, or zeros
+            at its edges), which the residual leaves out: it is then [H − 2·reach, W − 2·reach].
     """
 
-    def __init__(self, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor], reach: int) -> None:
+    def __init__(
+        self, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor], reach: int, padded: bool = False
+    ) -> None:
         if len(aifs) not in (1, len(images)):
             raise ValueError(f"{len(aifs)} AIF images for {len(images)} blurred frames: give one, or one each")
-        self.height, self.width = aifs[0].shape[-2:]
+        height, width = aifs[0].shape[-2:]
+        self.padded = padded
+        self.height, self.width = (height - 2 * reach, width - 2 * reach) if padded else (height, width)
         self.reach = reach
         self.shape = (fast_size(self.height + 2 * reach), fast_size(self.width + 2 * reach))
         self.device, self.dtype = aifs[0].device, aifs[0].dtype
@@ -89,7 +95,9 @@ class CrossResidual:
 
     def _spectrum(self, image: torch.Tensor) -> torch.Tensor:
         (sh, sw), r = self.shape, self.reach
-        return torch.fft.rfft2(F.pad(image, (r, sw - self.width - r, r, sh - self.height - r)))
+        before = 0 if self.padded else r  # the zeros before the frame (a padded one carries its own)
+        h, w = image.shape[-2:]
+        return torch.fft.rfft2(F.pad(image, (before, sw - w - before, before, sh - h - before)))
 
     def kernel_spectrum(self, kernel: torch.Tensor) -> torch.Tensor:
         """rfft2 of a centred kernel [2·r+1, 2·r+1] placed with its centre at (0, 0) of the padded frame."""

@@ -35,6 +35,7 @@ and the uniqueness of the minimum (the best cost against the best one at least t
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -45,10 +46,12 @@ import torch.nn.functional as F
 
 from defocus_common.errors import InputError
 from defocus_common.solve_options import AGGREGATIONS
+from depth_server.solver import volume_tiles
 from depth_server.solver.filters import aggregate
 from depth_server.solver.frames import DefocusInputs, Stopped
-from depth_server.solver.hypotheses import FAR_LIMIT_M, MAX_HYPOTHESES, depth_of_inverse
-from depth_server.solver.scorer import PAIRS, SAMPLES_PER_STEP, Scorer, lagrange, prepare_scoring, refine_sampled
+from depth_server.solver.hypotheses import FAR_LIMIT_M, MAX_HYPOTHESES, Hypotheses, depth_of_inverse
+from depth_server.solver.scorer import PAIRS, SAMPLES_PER_STEP, Scorer, lagrange, plan_scoring, refine_sampled
+from depth_server.solver.volume_tiles import Band, bands, halved, plan_tiles, tile_scorers, tile_size, upsampled
 
 SHIFT_PX = 1  # each pixel takes the best fitting of the windows centred within this many pixels of it
 
@@ -71,6 +74,10 @@ class CostVolumeResult:
     """What a person should know about how this volume was built (a step grown to fit the hypotheses' cap)."""
     cost: torch.Tensor | None = None
     """[1, 1, H, W]: each pixel's lowest cost (the fit of its best window), what a global fit sums."""
+    coarse_hypotheses: int | None = None
+    """The half-resolution pass's hypotheses where the volume was built coarse to fine, else None."""
+    swept_share: float = 1.0
+    """The pixel-hypotheses swept (tiles' margins included) over those of every hypothesis at every pixel."""
     side_margin: torch.Tensor | None = None
     """[1, 1, H, W] where the hypotheses cover both sides of the focus distance (side "both"), else None:
     (far − near) / max(far, near) of each side's lowest cost, in [−1, 1]: > 0 where the near side fits better."""
@@ -82,7 +89,10 @@ class CostVolumeResult:
             "bounds_m": [self.bounds_m[0], self.bounds_m[1] if math.isfinite(self.bounds_m[1]) else None],  # None: ∞
             "aggregation": self.aggregation,
             "seconds": round(self.seconds, 3),
-        }
+            **({"coarse_to_fine": {"half_resolution_hypotheses": self.coarse_hypotheses,
+                                   "swept_share": round(self.swept_share, 3)}}
+               if self.coarse_hypotheses is not None else {}),
+        }  # fmt: skip
 
 
 class _Stream:
@@ -184,6 +194,43 @@ def _best_of_shifted_windows(lowest: torch.Tensor, *fields: torch.Tensor) -> lis
     return [x.flatten().gather(0, index).reshape(x.shape) for x in (lowest, *fields)]
 
 
+def _sweep(
+    scorer: Scorer, hypotheses: Hypotheses, runs: list[Band], aggregate: Callable[[torch.Tensor], torch.Tensor],
+    focus_index: int | None, tick: Callable[[int], None],
+) -> list[torch.Tensor]:  # fmt: skip
+    """Stream over each run of hypotheses (first and last indices of ``hypotheses``, ascending) on ``scorer``'s frame
+    (or crop). Per pixel: the lowest point of the interpolated cost curve (the depth) and its value, the best
+    hypothesis and the costs beside it (for the confidence), and with ``focus_index`` each side's lowest cost.
+    ``tick(k)`` before hypothesis k."""
+    u = hypotheses.inverse_depth
+    tracked: _BestHypothesis | None = None
+    for first, last in runs:
+        stream = _Stream(scorer, u, aggregate)
+        starts = hypotheses.breaks | {first}  # a run's first hypothesis starts its first piece
+        for k in range(first, last + 1):
+            tick(k)
+            cost = stream.push(k)
+            if tracked is None:
+                tracked = _BestHypothesis(cost)
+                lowest, position = torch.full_like(cost, math.inf), torch.zeros_like(cost)
+                per_side = [torch.full_like(cost, math.inf), torch.full_like(cost, math.inf)]  # far, near
+            if k == first:
+                tracked.previous_cost = None  # the hypothesis before is not swept
+            if k >= first + 2 and k - 1 not in hypotheses.breaks:
+                # (k−2, k−1, k) lie in one piece: they interpolate its segment [k−1, k], and [k−2, k−1] too when
+                # that is the piece's first.
+                value, where = stream.segment_minimum(k, 0.0 if k - 2 in starts else 1.0)
+                lower = value < lowest
+                lowest = torch.where(lower, value, lowest)
+                position = torch.where(lower, (k - 2) + where, position)
+                if focus_index is not None:
+                    near = int(k > focus_index)
+                    per_side[near] = torch.minimum(per_side[near], value)
+            tracked.update(k, cost)
+    assert tracked is not None  # a run holds three hypotheses at least
+    return [lowest, position, tracked.best, tracked.left, tracked.right, tracked.second, *per_side]
+
+
 def cost_volume(
     inputs: DefocusInputs,
     *,
@@ -193,6 +240,7 @@ def cost_volume(
     step_px: float = 0.25,
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    coarse_to_fine: bool | None = None,
 ) -> CostVolumeResult:
     """Per-pixel depth from ``inputs``' blurred frames and AIF (all [1, C, H, W], linear, energy-normalised), each
     frame's share of the cost its weight.
@@ -201,8 +249,11 @@ def cost_volume(
         aggregation: ``"guided"`` (guided filter, the AIF's luminance as guide) or ``"box"``; ``window`` px.
         step_px: the largest change of any lens's CoC between two hypotheses (grown where the range needs more
             than MAX_HYPOTHESES; a note says so).
-        should_stop: asked before every hypothesis; True raises :class:`Stopped` (a cancelled job).
-        progress: ``progress(done, hypotheses)`` after every hypothesis.
+        should_stop: asked before every hypothesis of every tile; True raises :class:`Stopped` (a cancelled job).
+        progress: ``progress(done, total)`` after every hypothesis of every tile (of the half-resolution pass first,
+            then of this one's).
+        coarse_to_fine: sweep each tile only over the hypotheses a half-resolution pass puts its pixels in
+            (:mod:`.volume_tiles`); None: where the frame has COARSE_MIN_PIXELS. Never on both sides of the focus.
     """
     if aggregation not in AGGREGATIONS:
         raise InputError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
@@ -210,47 +261,60 @@ def cost_volume(
     aif = inputs.aif
     device, dtype = aif.device, aif.dtype
     h, w = aif.shape[-2:]
+    if coarse_to_fine is None:
+        coarse_to_fine = h * w >= volume_tiles.COARSE_MIN_PIXELS
+    coarse_to_fine = coarse_to_fine and inputs.side != "both"  # a coarse side may be the wrong one: both swept whole
 
-    # 1. Hypotheses, and every kernel's reach.
-    hypotheses, scorer, largest_coc = prepare_scoring(inputs, step_px)
+    # 1. Hypotheses, every kernel's reach, the tiles and the hypotheses each sweeps.
+    plan = plan_scoring(inputs, step_px)
+    hypotheses = plan.hypotheses
     u = hypotheses.inverse_depth
     n = len(u)
+    margin = window  # the aggregation's reach (a guided filter's box is subsampled, so twice its half-width)
+    tiles = plan_tiles(h, w, margin, tile_size(h * w, coarse_to_fine))
+    runs, coarse_hypotheses = [[(0, n - 1)]] * len(tiles), None
+    if coarse_to_fine:
+        rough = cost_volume(halved(inputs), aggregation=aggregation, window=window, guided_eps=guided_eps,
+                            step_px=step_px, should_stop=should_stop, progress=progress)  # fmt: skip
+        scale = max(lens.coc_scale_px * lens.focus_distance_m for lens in [*inputs.lenses, inputs.aif_lens] if lens)
+        runs = bands(tiles, hypotheses, upsampled(rough.inverse_depth, h, w), upsampled(rough.confidence, h, w),
+                     scale, SHIFT_PX + 1)  # fmt: skip
+        coarse_hypotheses = rough.hypotheses
+    total, done = sum(last - first + 1 for tile_runs in runs for first, last in tile_runs), 0
+    swept = sum(tile.region_pixels * (last - first + 1) for tile, tile_runs in zip(tiles, runs, strict=True)
+                for first, last in tile_runs)  # fmt: skip
     guide = None
     if aggregation == "guided":
         guide = aif.mean(dim=1, keepdim=True)
         guide = guide / guide.amax().clamp_min(1e-12)
-    stream = _Stream(scorer, u, lambda x: aggregate(x, guide, window, guided_eps))
-
-    # 2. Stream over the hypotheses. Per pixel: the best hypothesis and the costs beside it (for the confidence),
-    # and the lowest point of the interpolated cost curve (the depth) and its value.
-    tracked = _BestHypothesis(torch.zeros((1, 1, h, w), device=device, dtype=dtype))
-    lowest, position = torch.full_like(tracked.best, math.inf), torch.zeros_like(tracked.best)
     # with both sides, the focus distance is a break: no piece straddles it, and a piece ending at or before it
     # lies on the far side (u ≤ 1/F)
     focus_index = _focus_index(u, inputs) if inputs.side == "both" else None
-    per_side = [torch.full_like(lowest, math.inf), torch.full_like(lowest, math.inf)]  # far, near
-    for k in range(n):
+
+    # 2. Sweep each tile on its crop, keep the tile's part of the fields.
+    fields = [torch.full((1, 1, h, w), math.inf, device=device, dtype=dtype) for _ in range(8)]
+    fields[1] = torch.zeros_like(fields[1])  # the position of the lowest point
+
+    def tick(k: int) -> None:
+        nonlocal done
         if should_stop is not None and should_stop():
             raise Stopped(f"stopped at hypothesis {k} of {n}")
-        cost = stream.push(k)
-        if k >= 2 and k - 1 not in hypotheses.breaks:
-            # (k−2, k−1, k) lie in one piece: they interpolate its segment [k−1, k], and [k−2, k−1] too when that is
-            # the piece's first.
-            value, where = stream.segment_minimum(k, 0.0 if k - 2 in hypotheses.breaks else 1.0)
-            lower = value < lowest
-            lowest = torch.where(lower, value, lowest)
-            position = torch.where(lower, (k - 2) + where, position)
-            if focus_index is not None:
-                near = int(k > focus_index)
-                per_side[near] = torch.minimum(per_side[near], value)
-        tracked.update(k, cost)
-        if progress is not None:
-            progress(k + 1, n)
+        if progress is not None and done:
+            progress(done, total)
+        done += 1
+
+    for (tile, scorer), tile_runs in zip(tile_scorers(inputs, plan, tiles), runs, strict=True):
+        region_guide = None if guide is None else tile.region(guide)
+        tile_fields = _sweep(scorer, hypotheses, tile_runs, functools.partial(aggregate, guide=region_guide,
+                             window=window, eps=guided_eps), focus_index, tick)  # fmt: skip
+        rows, cols = tile.inner()
+        for whole, part in zip(fields, tile_fields, strict=True):
+            whole[..., tile.rows, tile.cols] = part[..., rows, cols]
+    if progress is not None:
+        progress(done, total)
 
     # 3. Each pixel from its best fitting window nearby; depth and confidence.
-    lowest, position, best, left, right, second, far_cost, near_cost = _best_of_shifted_windows(
-        lowest, position, tracked.best, tracked.left, tracked.right, tracked.second, *per_side
-    )
+    lowest, position, best, left, right, second, far_cost, near_cost = _best_of_shifted_windows(*fields)
     side_margin = None
     if focus_index is not None:
         side_margin = ((far_cost - near_cost) / torch.maximum(far_cost, near_cost).clamp_min(1e-30)).nan_to_num(0.0)
@@ -273,8 +337,10 @@ def cost_volume(
         seconds=time.perf_counter() - start,
         aggregation=aggregation,
         step_px=hypotheses.step_px,
-        notes=_step_notes(hypotheses.step_px, step_px, largest_coc),
+        notes=_step_notes(hypotheses.step_px, step_px, plan.largest_coc),
         cost=lowest.to(dtype),
+        coarse_hypotheses=coarse_hypotheses,
+        swept_share=swept / (h * w * n),
         side_margin=None if side_margin is None else side_margin.to(dtype),
     )
 

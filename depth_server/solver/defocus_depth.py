@@ -48,7 +48,9 @@ def estimate_depth(
     side = resolved_side(options.side, any(f.focus_step is not None for f in frames))
     inputs = DefocusInputs(aif, tuple(frames), aif_lens, side, options.dfd_near_m, options.dfd_far_m,
                            options.psf, diffraction)  # fmt: skip
-    volume = cost_volume(inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress)
+    coarse_to_fine = {"auto": None, "on": True, "off": False}[options.dfd_coarse_to_fine]
+    volume = cost_volume(inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress,
+                         coarse_to_fine=coarse_to_fine)  # fmt: skip
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
     inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px)
     if options.dfd_polish_px > 1 and bool(smooth.any()):

@@ -15,8 +15,9 @@ import torch
 from depth_server.solver.filters import box_filter, local_plane, separable_median
 from depth_server.solver.frames import DefocusInputs, Stopped
 from depth_server.solver.hypotheses import Hypotheses
-from depth_server.solver.scorer import SAMPLES_PER_STEP, Scorer, lagrange, prepare_scoring, refine_sampled
+from depth_server.solver.scorer import SAMPLES_PER_STEP, Scorer, lagrange, plan_scoring, refine_sampled
 from depth_server.solver.volume_depth import SMOOTH_STEP
+from depth_server.solver.volume_tiles import plan_tiles, tile_scorers, tile_size
 
 POLISH_SPAN = 0.12  # the offsets reach ±12 % of the inverse depth: a window whose median sits in a textureless
 POLISH_SAMPLES = 25  # patch can be that far off, and a span that stops short leaves the window there
@@ -45,15 +46,19 @@ def polish_inverse_depth(
     is what the window takes, without asking the scene to be one plane. Streams over the hypotheses as the volume
     does (the residuals of three hypotheses interpolate any depth of their piece); :class:`Stopped` when
     ``should_stop`` says so."""
-    hypotheses, scorer, _ = prepare_scoring(inputs, step_px)
-    u = hypotheses.inverse_depth
+    plan = plan_scoring(inputs, step_px)
+    hypotheses, u = plan.hypotheses, plan.hypotheses.inverse_depth
     share = smooth.to(inverse.dtype)
     area = box_filter(share, window)
     base = torch.where(smooth, local_plane(inverse, smooth, window).to(inverse.dtype), inverse)
     offsets = torch.linspace(-POLISH_SPAN, POLISH_SPAN, samples, dtype=torch.float64)  # relative to the plane
-    cost = _offset_costs(scorer, hypotheses, base, smooth, offsets, should_stop)  # [samples, 1, H, W]
-    fit = box_filter(cost, window) / area.clamp_min(1e-12)  # the cost is 0 off the smooth region
     h, w = inverse.shape[-2:]
+    cost = torch.zeros((samples, 1, h, w), dtype=inverse.dtype, device=inverse.device)  # 0 off the smooth region
+    tiles = plan_tiles(h, w, 0, tile_size(h * w, banded=False))  # each pixel's cost is its own: no margin
+    for tile, scorer in tile_scorers(inputs, plan, tiles):
+        at = (..., tile.rows, tile.cols)
+        cost[at] = _offset_costs(scorer, hypotheses, base[at], smooth[at], offsets, should_stop)
+    fit = torch.cat([box_filter(part, window) for part in cost.split(FIT_CHUNK)]) / area.clamp_min(1e-12)
     _, where = refine_sampled(fit.reshape(samples, h * w), torch.arange(samples, dtype=torch.float64))
     factor = 1.0 + (offsets[0] + where.double() * float(offsets[1] - offsets[0])).reshape(1, 1, h, w)
     moved = (base.double() * factor).clamp(float(u[0]), float(u[-1])).to(inverse.dtype)
@@ -61,7 +66,8 @@ def polish_inverse_depth(
     return torch.where(smooth, separable_median(polished, smooth_px, SMOOTH_STEP), inverse)
 
 
-OFFSET_CHUNK = 1 << 16  # pixels scored at once: the temporaries are [C, offsets, chunk]
+OFFSET_CHUNK = 1 << 18  # (offset, pixel) pairs scored at once: the temporaries are [C, chunk]
+FIT_CHUNK = 5  # offsets summed over their windows at once: the box filter's temporaries are theirs
 
 
 def _offset_costs(
@@ -69,9 +75,9 @@ def _offset_costs(
     should_stop: Callable[[], bool] | None,
 ) -> torch.Tensor:  # fmt: skip
     """[len(offsets), 1, H, W]: each pixel's noise-normalised cost (the frames' shares, the channels' mean) at its
-    inverse depth ``base`` [1, 1, H, W] × (1 + each offset), from the residuals of the three hypotheses of the piece
-    that holds it (computed once each, in order, only where some pixel needs them); only ``where`` ([1, 1, H, W]
-    bool) is scored, 0 elsewhere."""
+    inverse depth ``base`` [1, 1, H, W] (the scorer's frame or tile) × (1 + each offset), from the residuals of the
+    three hypotheses of the piece that holds it (computed once each, in order, only where some pair needs them: each
+    pair is scored once, by its own triple); only ``where`` ([1, 1, H, W] bool) is scored, 0 elsewhere."""
     u = hypotheses.inverse_depth
     n, (h, w), j = len(u), base.shape[-2:], len(offsets)
     dtype, device = base.dtype, base.device
@@ -79,7 +85,6 @@ def _offset_costs(
     plane = base.flatten()[pixels].double()
     factors = (1.0 + offsets).to(device)
     targets = (plane[None, :] * factors[:, None]).clamp(float(u[0]), float(u[-1]))  # [J, P]
-    lowest, highest = targets[0], targets[-1]
     # Triple a (hypotheses a, a+1, a+2 of one piece) scores the segment [u_a, u_a+1) when a starts a piece and
     # [u_a+1, u_a+2) when a+1 does not: the segments it interpolates exactly.
     spans = {}
@@ -89,12 +94,20 @@ def _offset_costs(
         lo, hi = float(u[a]) if a in hypotheses.breaks else float(u[a + 1]), float(u[a + 2])
         spans[a] = (-math.inf if a == 0 else lo, math.inf if hi >= float(u[-1]) else hi)
     grid = torch.linspace(0.0, 2.0, 2 * SAMPLES_PER_STEP + 1, dtype=torch.float64)
-    cost = torch.zeros((j, len(pixels)), dtype=dtype, device=device)
+    # each (offset, pixel) pair's triple: the one whose span holds its target (the spans are contiguous, ascending)
+    triples = sorted(spans)
+    starts = torch.tensor([spans[a][0] for a in triples], dtype=torch.float64, device=device)
+    flat = targets.flatten()  # [J·P]: offset-major
+    which = torch.searchsorted(starts, flat.contiguous(), right=True) - 1
+    order = torch.argsort(which, stable=True)
+    counts = torch.bincount(which, minlength=len(triples)).tolist()
+    cost = torch.zeros(flat.shape, dtype=dtype, device=device)
     residuals: dict[int, list[torch.Tensor]] = {}  # hypothesis → each frame's scaled residual [C, H·W]
-    for a, (lo, hi) in spans.items():
-        chosen = ((highest >= lo) & (lowest < hi)).nonzero()[:, 0]
-        if len(chosen) == 0:
+    done = 0
+    for a, count in zip(triples, counts, strict=True):
+        if count == 0:
             continue
+        chosen, done = order[done : done + count], done + count
         if should_stop is not None and should_stop():
             raise Stopped(f"stopped refining at hypothesis {a} of {n}")
         for k in range(a, a + 3):
@@ -106,20 +119,18 @@ def _offset_costs(
         table = scorer.noise_weights(u[a] + grid * (u[a + 1] - u[a])).to(device, dtype)  # [frames, G]
         step = float(u[a + 1] - u[a])
         for part in chosen.split(OFFSET_CHUNK):
-            at = targets[:, part]
-            inside = (at >= lo) & (at < hi)
-            t = ((at - float(u[a])) / step).to(dtype)  # [J, m], in [0, 2] where inside
-            basis = lagrange(t)  # [J, m, 3]
+            t = ((flat[part] - float(u[a])) / step).to(dtype)  # [m], in [0, 2]
+            basis = lagrange(t)  # [m, 3]
             position = (t * SAMPLES_PER_STEP).clamp(0, len(grid) - 1)
             below = position.floor().long().clamp(max=len(grid) - 2)
             frac = position - below
             total = torch.zeros_like(t)
-            source = pixels[part]
+            source = pixels[part % len(pixels)]
             for f in range(len(scorer.lenses)):
-                r = sum(basis[..., i][None] * residuals[a + i][f][:, source][:, None, :] for i in range(3))  # [C, J, m]
+                r = sum(basis[:, i] * residuals[a + i][f][:, source] for i in range(3))  # [C, m]
                 weight = table[f, below] * (1 - frac) + table[f, below + 1] * frac
                 total += weight * (r * r).mean(dim=0)
-            cost[:, part] += torch.where(inside, total, 0.0)
+            cost[part] = total
     out = torch.zeros((j, h * w), dtype=dtype, device=device)
-    out[:, pixels] = cost
+    out[:, pixels] = cost.reshape(j, len(pixels))
     return out.reshape(j, 1, h, w)

@@ -22,8 +22,9 @@ from depth_server.evaluation.metrics import DepthMetrics, depth_metrics, valid_m
 from depth_server.optics.diffraction import Diffraction
 from depth_server.prior.base import DepthPrior
 from depth_server.prior.models import ModelCache
+from depth_server.solver import volume_tiles
 from depth_server.solver.defocus_depth import estimate_depth
-from depth_server.solver.frames import BlurredFrame, Stopped
+from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import resolved_side, widest_coc_px
 from depth_server.solver.self_calibration import BracketCalibration, calibrate_bracket, too_small_to_calibrate
 from depth_server.solver.solve import SolveResult, solve
@@ -169,13 +170,13 @@ def solve_scene(
         started = time.perf_counter()
         try:
             bracket = [o for o in observations if o.focus_step is None]  # the classic method has one focus
-            classic = estimate_depth(aif, bracket, classic_options(request.options), None, should_stop)
+            classic_depth, classic_name = classic_baseline(aif, bracket, request.options, should_stop)
         except Stopped:  # asked to stop while scoring: the solve as a whole stopped, nothing is an answer
             result.stopped = True
             solved.metrics = solved.aligned = None
             return solved
         result.timings["classic_dfd_s"] = time.perf_counter() - started
-        depths = {CLASSIC_BASELINE: classic.depth_m[0, 0].float().cpu().numpy()}
+        depths = {classic_name: classic_depth}
         if result.initial_depth_m is not None and result.iterations_run:  # else it is the prediction itself
             depths[COST_VOLUME_BASELINE] = result.initial_depth_m
         solved.baselines = baseline_metrics(aligned, depths, scene, lo, hi)
@@ -226,6 +227,7 @@ def scene_diffraction(info: SceneInfo, options: SolveOptions) -> tuple[Diffracti
 
 FLAT_BASELINE = "flat plane at the reference's median depth"
 CLASSIC_BASELINE = "classic DfD: the cost volume with the AIF taken as sharp"
+HALF_RESOLUTION = ", at half resolution"
 COST_VOLUME_BASELINE = "the cost volume alone"
 
 
@@ -233,6 +235,22 @@ def classic_options(options: SolveOptions) -> SolveOptions:
     """The simplest classic depth from defocus, for a baseline: the cost volume of :func:`estimate_depth` with the
     AIF taken as a pinhole image (the paper's model), a box window and no median over the depth."""
     return replace(options, aif_blur="ignore", dfd_aggregation="box", dfd_median_px=1)
+
+
+def classic_baseline(
+    aif: torch.Tensor, bracket: list[BlurredFrame], options: SolveOptions, should_stop: Callable[[], bool] | None
+) -> tuple[np.ndarray, str]:
+    """The classic baseline's depth [H, W] (m, at the AIF's resolution) and its name: on a frame of
+    COARSE_MIN_PIXELS or more solved at half resolution (2×2 bins, the pitch doubled) and scaled up, and named so."""
+    h, w = aif.shape[-2:]
+    half = h * w >= volume_tiles.COARSE_MIN_PIXELS
+    inputs = DefocusInputs(aif, tuple(bracket), None)
+    if half:
+        inputs = volume_tiles.halved(inputs)
+    depth = estimate_depth(inputs.aif, list(inputs.frames), classic_options(options), None, should_stop).depth_m
+    if half:
+        depth = volume_tiles.upsampled(depth, h, w)
+    return depth[0, 0].float().cpu().numpy(), CLASSIC_BASELINE + (HALF_RESOLUTION if half else "")
 
 
 def baseline_metrics(

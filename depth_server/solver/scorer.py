@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import torch
 
@@ -54,18 +55,26 @@ class Scorer:
     def __init__(
         self, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor], lenses: Sequence[ThinLens],
         weights: Sequence[float], aif_lens: ThinLens | None, kernel: RadialPSF, reach: int,
-        diffraction: Diffraction | None = None,
+        diffraction: Diffraction | None = None, padded: bool = False,
+        noise_memo: dict[tuple[float, ...], torch.Tensor] | None = None,
     ) -> None:  # fmt: skip
-        self.residual = CrossResidual(aifs, images, reach)
+        self.residual = CrossResidual(aifs, images, reach, padded)
         self.lenses, self.aif_lens, self.kernel, self.reach = list(lenses), aif_lens, kernel, reach
         self.diffraction = diffraction
         total = float(sum(weights))
         self.shares = [weight / total for weight in weights]
+        self.noise_memo = {} if noise_memo is None else noise_memo  # shared by the scorers of one frame's tiles
 
     def noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
         """[frames, S]: share_j / ((S_b·S_aif)²·(‖h_b‖² + ‖h_aif‖²)) at the inverse depths [S]: the factor that turns
         the square of a frame's scaled residual (below) into its share of the noise-normalised cost. With diffraction
         each h is the whole PSF, the disc convolved with its aperture's Airy pattern."""
+        key = tuple(inverse.tolist())
+        if key not in self.noise_memo:
+            self.noise_memo[key] = self._noise_weights(inverse)
+        return self.noise_memo[key]
+
+    def _noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
         diffraction = self.diffraction
         h_aif, s_aif = psf_kernels(self.kernel, coc_at_inverse(self.aif_lens, inverse), self.reach)
         e_aif = psf_energy(h_aif, diffraction, diffraction.aif_f_number if diffraction is not None else 0.0)
@@ -88,15 +97,29 @@ class Scorer:
         return out
 
 
-def prepare_scoring(inputs: DefocusInputs, step_px: float) -> tuple[Hypotheses, Scorer, float]:
-    """The hypotheses of ``inputs``' depth range (a CoC step of ``step_px``), the scorer whose kernels reach every
-    CoC of them, and the largest CoC (px)."""
+@dataclass(frozen=True)
+class ScoringPlan:
+    """The hypotheses of a depth range, the PSF, how far its kernels reach (px) and the largest CoC (px)."""
+
+    hypotheses: Hypotheses
+    kernel: RadialPSF
+    reach: int
+    largest_coc: float
+    noise_memo: dict[tuple[float, ...], torch.Tensor] = field(default_factory=dict, compare=False, repr=False)
+
+    def scorer(self, inputs: DefocusInputs, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor],
+               padded: bool = False) -> Scorer:  # fmt: skip
+        """The scorer of ``inputs``' frames, scored as ``aifs`` and ``images`` (whole, or crops: ``padded``); every
+        scorer of this plan shares the noise weights it has computed."""
+        return Scorer(aifs, images, inputs.lenses, inputs.weights, inputs.aif_lens, self.kernel, self.reach,
+                      inputs.diffraction, padded, self.noise_memo)  # fmt: skip
+
+
+def plan_scoring(inputs: DefocusInputs, step_px: float) -> ScoringPlan:
+    """The hypotheses of ``inputs``' depth range (a CoC step of ``step_px``) and the reach of every kernel of them."""
     lenses, aif_lens = inputs.lenses, inputs.aif_lens
     kernel = get_psf(inputs.psf)
     hypotheses = inverse_depth_hypotheses([*lenses, *([aif_lens] if aif_lens else [])], inputs.side, inputs.near_m,
                                           inputs.far_m, step_px, kernel)  # fmt: skip
     largest_coc = float(max(coc_at_inverse(lens, hypotheses.inverse_depth).max() for lens in [*lenses, aif_lens]))
-    reach = math.ceil(kernel.support_px(largest_coc))
-    aifs, images = inputs.scored_images()
-    scorer = Scorer(aifs, images, lenses, inputs.weights, aif_lens, kernel, reach, inputs.diffraction)
-    return hypotheses, scorer, largest_coc
+    return ScoringPlan(hypotheses, kernel, math.ceil(kernel.support_px(largest_coc)), largest_coc)

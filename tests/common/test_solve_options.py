@@ -18,7 +18,7 @@ CHANGED = {
     "border_px": 5, "seed": 11, "confidence_ref_m": 0.12, "aif_blur": "ignore", "dfd_near_m": 0.6,
     "dfd_far_m": 9.0, "dfd_aggregation": "guided", "dfd_median_px": 121, "dfd_smooth_px": 201, "dfd_polish_px": 31,
     "dfd_refine": True,
-    "init": "paper", "self_calibrate": "off", "diffraction": "on",
+    "init": "paper", "self_calibrate": "off", "diffraction": "on", "dfd_coarse_to_fine": "off",
 }  # fmt: skip
 
 
