@@ -292,8 +292,7 @@ def cost_volume(
     focus_index = _focus_index(u, inputs) if inputs.side == "both" else None
 
     # 2. Sweep each tile on its crop, keep the tile's part of the fields.
-    fields = [torch.full((1, 1, h, w), math.inf, device=device, dtype=dtype) for _ in range(8)]
-    fields[1] = torch.zeros_like(fields[1])  # the position of the lowest point
+    fields: list[torch.Tensor] = []  # each as its sweep gives it (the position is float64, as the samples' t)
 
     def tick(k: int) -> None:
         nonlocal done
@@ -308,6 +307,7 @@ def cost_volume(
         tile_fields = _sweep(scorer, hypotheses, tile_runs, functools.partial(aggregate, guide=region_guide,
                              window=window, eps=guided_eps), focus_index, tick)  # fmt: skip
         rows, cols = tile.inner()
+        fields = fields or [torch.empty((1, 1, h, w), device=device, dtype=part.dtype) for part in tile_fields]
         for whole, part in zip(fields, tile_fields, strict=True):
             whole[..., tile.rows, tile.cols] = part[..., rows, cols]
     if progress is not None:

@@ -9,12 +9,14 @@ import torch
 
 from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS
+from defocus_common.solve_options import SolveOptions
 from depth_server.optics.diffraction import Diffraction
 from depth_server.solver import volume_tiles
 from depth_server.solver.cost_volume import cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import coc_at_inverse, inverse_depth_hypotheses
 from depth_server.solver.polish import polish_inverse_depth
+from depth_server.solver.scene_solve import CLASSIC_BASELINE, HALF_RESOLUTION, classic_baseline
 from depth_server.solver.volume_tiles import _runs, bands, halved, plan_tiles, upsampled
 from tests.support.scenes import texture
 
@@ -194,3 +196,16 @@ def test_the_volume_is_coarse_to_fine_by_default_from_its_size_and_never_on_both
     assert large.swept_share < 1.0
     both = cost_volume(dataclasses.replace(inputs, side="both", near_m=0.5))
     assert both.coarse_hypotheses is None
+
+
+def test_the_classic_baseline_of_a_large_frame_is_solved_at_half_resolution_and_named_so(monkeypatch):
+    inputs = _step_scene(96, 128, torch.float32)
+    frames = list(inputs.frames)
+    full, name = classic_baseline(inputs.aif, frames, SolveOptions(), None)
+    assert name == CLASSIC_BASELINE and full.shape == (96, 128)
+    monkeypatch.setattr(volume_tiles, "COARSE_MIN_PIXELS", 96 * 128)
+    half, name = classic_baseline(inputs.aif, frames, SolveOptions(), None)
+    assert name == CLASSIC_BASELINE + HALF_RESOLUTION and half.shape == (96, 128)
+    for columns, truth in ((slice(6, 36), 1.0), (slice(50, -8), 2.2)):  # the AIF taken as sharp: biased short
+        for depth in (full, half):
+            assert float(np.median(depth[8:-8, columns])) == pytest.approx(truth, rel=0.15), (truth, depth is half)
