@@ -8,12 +8,14 @@ reference depth) and unscored (without it). ``--baseline REF`` runs the same com
 worktree, its gRPC code generated) in the same run, interleaved, and prints the ratios: on a noisy machine the
 ratio is the figure that counts. ``--variant FLAGS`` runs this tree with other solve flags beside (a scored
 solve prints its AbsRel and RMSE, so what a flag costs in accuracy shows beside its time). ``--device cuda``
-solves on a GPU (the time at 2808×1872 is what ``bench/gpu_check.sh`` prints).
+solves on a GPU (the time at 2808×1872 is what ``bench/gpu_check.sh`` prints). ``--cancel-after S…`` instead
+cancels a scored solve S seconds in (as a cancelled job's ``should_stop`` does) and prints how soon it stopped.
 
     python -m bench.solve_speed                                  # 640×480 and 1126×750, this tree only
     python -m bench.solve_speed --baseline f2c32d3 --repeats 3   # beside an earlier commit
     python -m bench.solve_speed --sizes 2808x1872 --device cuda  # a full working frame on a GPU
     python -m bench.solve_speed --sizes 2808x1872 --variant '--dfd-coarse-to-fine off' --unscored no
+    python -m bench.solve_speed --sizes 2808x1872 --cancel-after 20 40 70   # how soon a cancel stops it
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -92,6 +95,26 @@ def timed_solve(tree: Path, scene: Path, out: Path, device: str, flags: list[str
     return {"wall_s": wall, "peak_mb": usage.ru_maxrss / 1024, **timings, **scores}
 
 
+def cancel_latency(scene: Path, after_s: float, device: str) -> tuple[float, str]:
+    """Seconds from a cancel (``should_stop`` turning True ``after_s`` into the solve, in this process) to the solve
+    returning stopped, and the last progress report before it (stage, step of steps)."""
+    from defocus_common.scene import read_scene
+    from depth_server.solver.scene_solve import solve_scene
+
+    asked: list[float] = []
+    stages = ["no progress yet"]
+    timer = threading.Timer(after_s, lambda: asked.append(time.perf_counter()))
+    timer.start()
+    try:
+        solved = solve_scene(read_scene(scene), device=device, should_stop=lambda: bool(asked),
+                             progress=lambda p: stages.append(f"{p.stage} {p.iteration}/{p.iterations}"))  # fmt: skip
+    finally:
+        timer.cancel()
+    if not solved.result.stopped or not asked:
+        raise RuntimeError(f"the solve of {scene} ended before the cancel at {after_s} s")
+    return time.perf_counter() - asked[0], stages[-1]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--sizes", nargs="+", default=["640x480", "1126x750"], help="WIDTHxHEIGHT, each")
@@ -101,10 +124,21 @@ def main() -> None:
     parser.add_argument("--variant", action="append", default=[], metavar="FLAGS",
                         help="also run this tree with these solve flags, e.g. '--dfd-coarse-to-fine off'")  # fmt: skip
     parser.add_argument("--unscored", choices=("yes", "no"), default="yes", help="solve each size unscored too")
+    parser.add_argument("--cancel-after", nargs="+", type=float, metavar="S",
+                        help="instead: cancel this tree's scored solve of each size this many seconds in, each, and "
+                        "print how long it took to stop")  # fmt: skip
     args = parser.parse_args()
     sizes = [tuple(int(v) for v in s.split("x")) for s in args.sizes]
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
+        if args.cancel_after:
+            for size in sizes:
+                scene = make_scene(folder, size, True)
+                for after in args.cancel_after:
+                    latency, stage = cancel_latency(scene, after, args.device)
+                    print(f"{size[0]}×{size[1]}: cancelled {after:g} s in ({stage}), stopped {latency:.3f} s later",
+                          flush=True)  # fmt: skip
+            return
         trees: dict[str, tuple[Path, list[str]]] = {"this tree": (ROOT, [])}
         for flags in args.variant:
             trees[flags] = (ROOT, flags.split())

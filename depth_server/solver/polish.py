@@ -54,7 +54,7 @@ def polish_inverse_depth(
     offsets = torch.linspace(-POLISH_SPAN, POLISH_SPAN, samples, dtype=torch.float64)  # relative to the plane
     h, w = inverse.shape[-2:]
     cost = torch.zeros((samples, 1, h, w), dtype=inverse.dtype, device=inverse.device)  # 0 off the smooth region
-    tiles = plan_tiles(h, w, 0, tile_size(h * w, banded=False))  # each pixel's cost is its own: no margin
+    tiles = plan_tiles(h, w, 0, tile_size(h * w, False, POLISH_WHOLE_PIXELS))  # a pixel's cost is its own: no margin
     for tile, scorer in tile_scorers(inputs, plan, tiles):
         at = (..., tile.rows, tile.cols)
         cost[at] = _offset_costs(scorer, hypotheses, base[at], smooth[at], offsets, should_stop)
@@ -67,6 +67,7 @@ def polish_inverse_depth(
 
 
 OFFSET_CHUNK = 1 << 18  # (offset, pixel) pairs scored at once: the temporaries are [C, chunk]
+POLISH_WHOLE_PIXELS = 500_000  # beyond, the polish goes by tiles: its (offset, pixel) pairs are 25 per pixel
 FIT_CHUNK = 5  # offsets summed over their windows at once: the box filter's temporaries are theirs
 
 

@@ -228,6 +228,7 @@ def scene_diffraction(info: SceneInfo, options: SolveOptions) -> tuple[Diffracti
 FLAT_BASELINE = "flat plane at the reference's median depth"
 CLASSIC_BASELINE = "classic DfD: the cost volume with the AIF taken as sharp"
 HALF_RESOLUTION = ", at half resolution"
+CLASSIC_HALF_PIXELS = 1_200_000  # from this size the classic baseline is solved at half resolution
 COST_VOLUME_BASELINE = "the cost volume alone"
 
 
@@ -241,9 +242,9 @@ def classic_baseline(
     aif: torch.Tensor, bracket: list[BlurredFrame], options: SolveOptions, should_stop: Callable[[], bool] | None
 ) -> tuple[np.ndarray, str]:
     """The classic baseline's depth [H, W] (m, at the AIF's resolution) and its name: on a frame of
-    COARSE_MIN_PIXELS or more solved at half resolution (2×2 bins, the pitch doubled) and scaled up, and named so."""
+    CLASSIC_HALF_PIXELS or more solved at half resolution (2×2 bins, the pitch doubled) and scaled up, and named so."""
     h, w = aif.shape[-2:]
-    half = h * w >= volume_tiles.COARSE_MIN_PIXELS
+    half = h * w >= CLASSIC_HALF_PIXELS
     inputs = DefocusInputs(aif, tuple(bracket), None)
     if half:
         inputs = volume_tiles.halved(inputs)

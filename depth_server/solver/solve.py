@@ -62,7 +62,8 @@ class SolveResult:
     """The cost volume's depth alone (unconfident pixels filled) [H, W]: the weight-free path's start, and
     what Marigold's α, β are fitted to with ``init="dfd"``; None when no cost volume ran."""
     stopped: bool = False
-    """``should_stop`` asked the solve to stop: the result is the state it stopped in, not an answer."""
+    """``should_stop`` asked the solve to stop: no answer (the depth is empty; the iterations run and their losses
+    are kept)."""
     notes: list[str] = field(default_factory=list)
     """What a person should know about how the depth was reached, each once, in words (a PSF clamped to the
     render window, a cost volume stepped coarser than asked)."""
@@ -321,6 +322,9 @@ def solve(
         prior.project()  # ‖z_T‖ = √M for Marigold; nothing for the others
         record.defer(iteration + 1, torch.cat([loss.detach().reshape(1), mapping.scalars().to(device)]), depth)
     last = record.flush()
+    if stopped:  # a stopped solve writes nothing: no final evaluation (at 2808×1872 it would take seconds)
+        return replace(_stopped(aif, options, time.perf_counter() - start), iterations_run=len(record.history),
+                       loss_history=record.history)  # fmt: skip
     stopped_early = stopped_early if last is None else last
     solve_s = time.perf_counter() - loop_start
     history, alphas, betas, best = record.history, record.alphas, record.betas, record.best
@@ -375,7 +379,6 @@ def solve(
         side=None if sides is None else sides[0, 0].cpu().numpy(),
         initial_depth_m=None if estimate is None else estimate.depth_m[0, 0].float().cpu().numpy(),
         options=asdict(options),
-        stopped=stopped,
         notes=[
             *(estimate.volume.notes if estimate is not None else ()),
             *model.clamp_note(),

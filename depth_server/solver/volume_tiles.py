@@ -85,9 +85,9 @@ def plan_tiles(height: int, width: int, margin: int, tile_px: int | None) -> lis
     ]  # fmt: skip
 
 
-def tile_size(pixels: int, banded: bool) -> int | None:
-    """The tiles' size for a frame of ``pixels``: None (whole) where it is small and has no bands."""
-    return TILE_PX if banded or pixels > TILE_PIXELS else None
+def tile_size(pixels: int, banded: bool, whole_up_to: int = TILE_PIXELS) -> int | None:
+    """The tiles' size for a frame of ``pixels``: None (whole) where it has no bands and at most ``whole_up_to``."""
+    return TILE_PX if banded or pixels > whole_up_to else None
 
 
 def tile_scorers(inputs: DefocusInputs, plan: ScoringPlan, tiles: list[Tile]) -> Iterator[tuple[Tile, Scorer]]:

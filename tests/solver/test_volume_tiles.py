@@ -66,6 +66,7 @@ def test_the_polish_in_tiles_is_the_whole_frames(monkeypatch):
     smooth[..., 20:30] = False  # the step: left as it is
     whole = polish_inverse_depth(inputs, inverse, smooth, window=15, smooth_px=21)
     _tiled(monkeypatch, 24)
+    monkeypatch.setattr("depth_server.solver.polish.POLISH_WHOLE_PIXELS", 0)
     tiled = polish_inverse_depth(inputs, inverse, smooth, window=15, smooth_px=21)
     np.testing.assert_allclose(tiled.numpy(), whole.numpy(), rtol=1e-9)
     assert float((whole - inverse).abs().max()) > 1e-3  # it moved the depth
@@ -203,7 +204,7 @@ def test_the_classic_baseline_of_a_large_frame_is_solved_at_half_resolution_and_
     frames = list(inputs.frames)
     full, name = classic_baseline(inputs.aif, frames, SolveOptions(), None)
     assert name == CLASSIC_BASELINE and full.shape == (96, 128)
-    monkeypatch.setattr(volume_tiles, "COARSE_MIN_PIXELS", 96 * 128)
+    monkeypatch.setattr("depth_server.solver.scene_solve.CLASSIC_HALF_PIXELS", 96 * 128)
     half, name = classic_baseline(inputs.aif, frames, SolveOptions(), None)
     assert name == CLASSIC_BASELINE + HALF_RESOLUTION and half.shape == (96, 128)
     for columns, truth in ((slice(6, 36), 1.0), (slice(50, -8), 2.2)):  # the AIF taken as sharp: biased short
