@@ -24,7 +24,8 @@ sampled finely with its exact noise normalisation; the lowest point of that curv
 is each pixel's depth. (A parabola through three costs is not the curve's shape; the rim makes it
 piecewise.) Each pixel then takes the result of the best fitting window centred within SHIFT_PX of it,
 so that near a depth edge its window lies on its own side. Everything streams over the hypotheses:
-memory is O(H·W) whatever their number.
+memory is O(H·W) whatever their number; a large frame goes by tiles, and from COARSE_MIN_PIXELS coarse to fine, each
+tile over the hypotheses a half-resolution pass puts its pixels at (:mod:`.volume_tiles`).
 
 Confidence comes from the cost curve: its curvature at the best hypothesis against the cost itself,
 and the uniqueness of the minimum (the best cost against the best one at least two hypotheses away).
@@ -49,7 +50,7 @@ from defocus_common.solve_options import AGGREGATIONS
 from depth_server.solver import volume_tiles
 from depth_server.solver.filters import aggregate
 from depth_server.solver.frames import DefocusInputs, Stopped
-from depth_server.solver.hypotheses import FAR_LIMIT_M, MAX_HYPOTHESES, Hypotheses, depth_of_inverse
+from depth_server.solver.hypotheses import FAR_LIMIT_M, MAX_HYPOTHESES, Hypotheses, coc_slope_px, depth_of_inverse
 from depth_server.solver.scorer import PAIRS, SAMPLES_PER_STEP, Scorer, lagrange, plan_scoring, refine_sampled
 from depth_server.solver.volume_tiles import Band, bands, halved, plan_tiles, tile_scorers, tile_size, upsampled
 
@@ -276,9 +277,8 @@ def cost_volume(
     if coarse_to_fine:
         rough = cost_volume(halved(inputs), aggregation=aggregation, window=window, guided_eps=guided_eps,
                             step_px=step_px, should_stop=should_stop, progress=progress)  # fmt: skip
-        scale = max(lens.coc_scale_px * lens.focus_distance_m for lens in [*inputs.lenses, inputs.aif_lens] if lens)
-        runs = bands(tiles, hypotheses, upsampled(rough.inverse_depth, h, w), upsampled(rough.confidence, h, w),
-                     scale, SHIFT_PX + 1)  # fmt: skip
+        slope = coc_slope_px([*inputs.lenses, *([inputs.aif_lens] if inputs.aif_lens else [])])
+        runs = bands(tiles, hypotheses, upsampled(rough.inverse_depth, h, w), slope, SHIFT_PX + 1)
         coarse_hypotheses = rough.hypotheses
     total, done = sum(last - first + 1 for tile_runs in runs for first, last in tile_runs), 0
     swept = sum(tile.region_pixels * (last - first + 1) for tile, tile_runs in zip(tiles, runs, strict=True)

@@ -76,6 +76,11 @@ def depth_bounds_m(focus_m: float, side: str, near_m: float | None, far_m: float
     return lo_d, hi_d
 
 
+def coc_slope_px(lenses: Sequence[ThinLens]) -> float:
+    """|dc/du| = k·F of the lens whose CoC moves fastest with the inverse depth u, px·m."""
+    return max(lens.coc_scale_px * lens.focus_distance_m for lens in lenses)
+
+
 def widest_coc_px(lenses: Sequence[ThinLens], side: str, near_m: float | None, far_m: float | None) -> float:
     """The widest CoC diameter (px) any of ``lenses`` gives a depth within :func:`depth_bounds_m`."""
     lo_d, hi_d = depth_bounds_m(lenses[0].focus_distance_m, side, near_m, far_m)
@@ -110,7 +115,7 @@ def inverse_depth_hypotheses(
                 candidates += [(1.0 - c / k) / at, (1.0 + c / k) / at]
         edges.update(u for u in candidates if u_lo < u < u_hi)
     ordered = sorted(edges)
-    scale = max(lens.coc_scale_px * lens.focus_distance_m for lens in lenses)  # |dc/du| = k·F
+    scale = coc_slope_px(lenses)
 
     def split(step: float) -> list[int]:
         return [max(math.ceil((b - a) * scale / step), 2) for a, b in itertools.pairwise(ordered)]

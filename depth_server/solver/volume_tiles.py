@@ -7,7 +7,7 @@ whole frame's exactly, and memory is a tile's.
 
 Bands: a frame of at least COARSE_MIN_PIXELS is first solved at half resolution (:func:`halved`: 2×2 bins, the pixel
 pitch doubled, so every CoC halves and so does the number of hypotheses). Each tile is then swept only over the
-hypotheses between its pixels' coarse inverse depths, BAND_MARGIN_PX of CoC wider on each side (:func:`bands`).
+hypotheses within BAND_MARGIN_PX of CoC of any of its pixels' coarse inverse depths (:func:`bands`: runs of them).
 Where a pixel's minimum lies in that band its result is the whole volume's; where the band cuts its cost curve
 the best hypothesis lies on the band's edge, has no neighbour there and its confidence is zero (it is filled from
 its neighbours, as a textureless pixel is).
@@ -32,7 +32,6 @@ TILE_PX = 384
 TILE_PIXELS = 1_500_000  # a frame of at most this many pixels is swept whole where it has no bands
 COARSE_MIN_PIXELS = 1_200_000
 BAND_MARGIN_PX = 1.5
-BAND_QUANTILE = 0.0
 
 
 @dataclass(frozen=True)
@@ -85,9 +84,10 @@ def plan_tiles(height: int, width: int, margin: int, tile_px: int | None) -> lis
     ]  # fmt: skip
 
 
-def tile_size(pixels: int, banded: bool, whole_up_to: int = TILE_PIXELS) -> int | None:
-    """The tiles' size for a frame of ``pixels``: None (whole) where it has no bands and at most ``whole_up_to``."""
-    return TILE_PX if banded or pixels > whole_up_to else None
+def tile_size(pixels: int, banded: bool, whole_up_to: int | None = None) -> int | None:
+    """The tiles' size for a frame of ``pixels``: None (whole) where it has no bands and at most ``whole_up_to``
+    (None: TILE_PIXELS)."""
+    return TILE_PX if banded or pixels > (TILE_PIXELS if whole_up_to is None else whole_up_to) else None
 
 
 def tile_scorers(inputs: DefocusInputs, plan: ScoringPlan, tiles: list[Tile]) -> Iterator[tuple[Tile, Scorer]]:
@@ -135,38 +135,27 @@ Band = tuple[int, int]
 
 
 def bands(
-    tiles: list[Tile], hypotheses: Hypotheses, inverse: torch.Tensor, confidence: torch.Tensor, scale_px: float,
-    reach_px: int = 1,
-) -> list[list[Band]]:  # fmt: skip
-    """Each tile's runs of hypotheses (indices of ``hypotheses``): those within BAND_MARGIN_PX of CoC (``scale_px`` =
-    |dc/du| of the widest lens, px·m) of the coarse inverse depth (``inverse``, 1/m, [1, 1, H, W] at the frame's
-    resolution) of any pixel within ``reach_px`` of the tile whose ``confidence`` is not in the lowest
-    BAND_QUANTILE; all of them where it has none. Runs closer than three hypotheses are joined (each run's first two
-    only start its stream), and each run begins and ends so that the segments it holds are those the whole sweep
-    interpolates (a piece's first segment with the hypothesis after it, its last with the one before)."""
-    u = hypotheses.inverse_depth
-    n, breaks = len(u), hypotheses.breaks
-    trusted = (confidence >= torch.quantile(confidence.flatten().float(), BAND_QUANTILE).to(confidence.dtype)).flatten()
-    margin = BAND_MARGIN_PX / scale_px
-    at = inverse.double().flatten()[trusted]
-    # each trusted pixel's run: from the hypothesis below its inverse depth − margin to the one above its + margin
+    tiles: list[Tile], hypotheses: Hypotheses, inverse: torch.Tensor, slope_px: float, reach_px: int = 1
+) -> list[list[Band]]:
+    """Each tile's runs of hypotheses (indices of ``hypotheses``): those within BAND_MARGIN_PX of CoC (``slope_px`` =
+    |dc/du| of the fastest lens, px·m) of the coarse inverse depth (``inverse``, 1/m, [1, 1, H, W] at the frame's
+    resolution) of any pixel within ``reach_px`` of the tile. Runs closer than three hypotheses are joined (each
+    run's first two only start its stream), and each run begins and ends so that the segments it holds are those
+    the whole sweep interpolates (a piece's first segment with the hypothesis after it, its last with the one
+    before)."""
+    u = hypotheses.inverse_depth.to(inverse.device)
+    n, margin = len(u), BAND_MARGIN_PX / slope_px
+    at = inverse.double()[0, 0]
+    # each pixel's run: from the hypothesis below its inverse depth − margin to the one above its + margin
     below = (torch.searchsorted(u, (at - margin).contiguous()) - 1).clamp(0, n - 1)
     above = torch.searchsorted(u, (at + margin).contiguous()).clamp(0, n - 1)
-    rows, cols = (
-        x.flatten()[trusted]
-        for x in torch.meshgrid(torch.arange(inverse.shape[-2]), torch.arange(inverse.shape[-1]), indexing="ij")
-    )
     out = []
     for tile in tiles:
-        near = ((rows >= tile.rows.start - reach_px) & (rows < tile.rows.stop + reach_px)
-                & (cols >= tile.cols.start - reach_px) & (cols < tile.cols.stop + reach_px))  # fmt: skip
-        if not bool(near.any()):
-            out.append([(0, n - 1)])
-            continue
-        opened = torch.bincount(below[near], minlength=n + 1)
-        closed = torch.bincount(above[near] + 1, minlength=n + 1)
-        needed = (opened - closed).cumsum(0)[:n] > 0
-        out.append(_runs(needed.tolist(), breaks))
+        near = (slice(max(0, tile.rows.start - reach_px), tile.rows.stop + reach_px),
+                slice(max(0, tile.cols.start - reach_px), tile.cols.stop + reach_px))  # fmt: skip
+        opened = torch.bincount(below[near].flatten(), minlength=n + 1)
+        closed = torch.bincount(above[near].flatten() + 1, minlength=n + 1)
+        out.append(_runs(((opened - closed).cumsum(0)[:n] > 0).tolist(), hypotheses.breaks))
     return out
 
 

@@ -115,15 +115,14 @@ def test_bands_take_each_tiles_depths_and_skip_what_lies_between():
     n = len(u)
     inverse = torch.full((1, 1, 40, 80), float(u[n // 5]), dtype=torch.float64)
     inverse[..., 40:] = float(u[4 * n // 5])  # the right half far from the left: the tile across both has two runs
-    confidence = torch.ones_like(inverse)
     tiles = plan_tiles(40, 80, 7, 40)
     scale = LENS.coc_scale_px * LENS.focus_distance_m
-    assert len(bands(tiles, hypotheses, inverse, confidence, scale, reach_px=1)[0]) == 2  # column 40 is within reach
-    left, right = bands(tiles, hypotheses, inverse, confidence, scale, reach_px=0)
+    assert len(bands(tiles, hypotheses, inverse, scale, reach_px=1)[0]) == 2  # column 40 is within reach
+    left, right = bands(tiles, hypotheses, inverse, scale, reach_px=0)
     assert len(left) == 1 and left[0][0] <= n // 5 <= left[0][1] and left[0][1] < 4 * n // 5
     assert len(right) == 1 and right[0][0] <= 4 * n // 5 <= right[0][1] and right[0][0] > n // 5
     tiles = plan_tiles(40, 80, 7, None)
-    (both,) = bands(tiles, hypotheses, inverse, confidence, scale)
+    (both,) = bands(tiles, hypotheses, inverse, scale)
     assert len(both) == 2 and both[0][1] < both[1][0]
     widths = [hi - lo for lo, hi in both]
     coc_width = [float(coc_at_inverse(LENS, u[hi : hi + 1]) - coc_at_inverse(LENS, u[lo : lo + 1])) for lo, hi in both]
