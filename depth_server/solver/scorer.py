@@ -55,10 +55,9 @@ class Scorer:
     def __init__(
         self, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor], lenses: Sequence[ThinLens],
         weights: Sequence[float], aif_lens: ThinLens | None, kernel: RadialPSF, reach: int,
-        diffraction: Diffraction | None = None, padded: bool = False,
-        noise_memo: dict[tuple[float, ...], torch.Tensor] | None = None,
+        diffraction: Diffraction | None = None, noise_memo: dict[tuple[float, ...], torch.Tensor] | None = None,
     ) -> None:  # fmt: skip
-        self.residual = CrossResidual(aifs, images, reach, padded)
+        self.residual = CrossResidual(aifs, images, reach, padded=True)  # crops carrying the kernels' reach
         self.lenses, self.aif_lens, self.kernel, self.reach = list(lenses), aif_lens, kernel, reach
         self.diffraction = diffraction
         total = float(sum(weights))
@@ -107,12 +106,12 @@ class ScoringPlan:
     largest_coc: float
     noise_memo: dict[tuple[float, ...], torch.Tensor] = field(default_factory=dict, compare=False, repr=False)
 
-    def scorer(self, inputs: DefocusInputs, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor],
-               padded: bool = False) -> Scorer:  # fmt: skip
-        """The scorer of ``inputs``' frames, scored as ``aifs`` and ``images`` (whole, or crops: ``padded``); every
-        scorer of this plan shares the noise weights it has computed."""
+    def scorer(self, inputs: DefocusInputs, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor]) -> Scorer:
+        """The scorer of ``inputs``' frames, scored as ``aifs`` and ``images`` (crops of the frame padded by the
+        kernels' reach, :func:`~.volume_tiles.tile_scorers`); every scorer of this plan shares the noise weights it
+        has computed."""
         return Scorer(aifs, images, inputs.lenses, inputs.weights, inputs.aif_lens, self.kernel, self.reach,
-                      inputs.diffraction, padded, self.noise_memo)  # fmt: skip
+                      inputs.diffraction, self.noise_memo)  # fmt: skip
 
 
 def plan_scoring(inputs: DefocusInputs, step_px: float) -> ScoringPlan:

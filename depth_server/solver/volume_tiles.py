@@ -98,7 +98,7 @@ def tile_scorers(inputs: DefocusInputs, plan: ScoringPlan, tiles: list[Tile]) ->
     aifs, images = ([F.pad(x, (reach,) * 4) for x in xs] for xs in (aifs, images))
     for tile in tiles:
         crops = [tile.crop(x, reach) for x in aifs], [tile.crop(x, reach) for x in images]
-        yield tile, plan.scorer(inputs, *crops, padded=True)
+        yield tile, plan.scorer(inputs, *crops)
 
 
 def _coarser(lens: ThinLens) -> ThinLens:

@@ -72,6 +72,18 @@ def test_the_residual_equals_brute_force_convolutions_for_any_kernels():
     np.testing.assert_allclose(_residual(aif, blurred, kernel_b, kernel_aif), want, atol=1e-11)
 
 
+def test_a_padded_crop_gives_the_brute_force_residual_of_its_inner_part():
+    rng = np.random.default_rng(5)
+    aif, blurred = rng.random((30, 34, 3)), rng.random((30, 34, 3))
+    kernel_b, kernel_aif = rng.random((7, 7)), rng.random((5, 5))
+    want = convolve(aif.transpose(2, 0, 1), kernel_b) - convolve(blurred.transpose(2, 0, 1), kernel_aif)
+    rows, cols = slice(4, 23), slice(9, 31)  # a crop carrying 3 px of its frame around what it scores
+    cross = CrossResidual([_tensor(aif[rows, cols])], [_tensor(blurred[rows, cols])], 3, padded=True)
+    assert (cross.height, cross.width) == (19 - 6, 22 - 6)
+    spectra = [cross.kernel_spectrum(torch.from_numpy(k)) for k in (kernel_b, kernel_aif)]
+    np.testing.assert_allclose(cross(0, *spectra)[0].numpy(), want[:, 7:20, 12:28], atol=1e-11)
+
+
 def test_each_frame_is_scored_against_its_own_aif_where_it_has_one():
     rng = np.random.default_rng(4)
     aifs, images = rng.random((2, 15, 18, 3)), rng.random((2, 15, 18, 3))
