@@ -493,7 +493,8 @@ def _valid_name(value: str) -> bool:
     return True
 
 
-STRING_FIELDS = ("scene_id", "job_id", "page_token", "prior", "psf", "side", "scene_json_id", "array_name", "dtype")
+OPTION_FIELDS = ("prior", "psf", "side", "dfd_coarse_to_fine")  # string solve options, each with its choices
+STRING_FIELDS = ("scene_id", "job_id", "page_token", *OPTION_FIELDS, "scene_json_id", "array_name", "dtype")
 
 
 def test_fuzzed_string_fields_of_every_request(tmp_path, scene_dir):
@@ -552,7 +553,7 @@ def test_fuzzed_string_fields_of_every_request(tmp_path, scene_dir):
                 ]
             elif field == "page_token":
                 calls = [lambda: stub.ListJobs(pb.ListJobsRequest(page_token=value), metadata=md, timeout=10)]
-            elif field in ("prior", "psf", "side"):
+            elif field in OPTION_FIELDS:
                 options = pb.SolveOptions(**{field: value})
                 calls = [
                     lambda: stub.SubmitJob(
@@ -579,7 +580,7 @@ def test_fuzzed_string_fields_of_every_request(tmp_path, scene_dir):
                     assert ok, (field, value[:80], code, details[:200])
                     assert 0 < len(details) < 1100 and str(server.data_dir.resolve()) not in details
                 else:  # only a valid value may succeed: a name the rig has used, a known option, a page of its jobs
-                    assert field in ("prior", "psf", "side", "page_token") or _valid_name(value), (field, value)
+                    assert field in (*OPTION_FIELDS, "page_token") or _valid_name(value), (field, value)
 
         case()
         assert server.healthy()
