@@ -92,6 +92,7 @@ class CrossResidual:
         self.device, self.dtype = aifs[0].device, aifs[0].dtype
         self.aifs = [self._spectrum(aif) for aif in aifs]
         self.images = [self._spectrum(image) for image in images]
+        self._cosines: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}  # per half-width: symmetric_spectra's bases
 
     def _spectrum(self, image: torch.Tensor) -> torch.Tensor:
         (sh, sw), r = self.shape, self.reach
@@ -113,11 +114,14 @@ class CrossResidual:
         (radial PSFs on the pixel grid): then the DFT is Σ h(i, j)·cos(ω_y i)·cos(ω_x j), two small matrix
         products instead of one FFT of the padded frame per kernel. Equal to :meth:`kernel_spectrum`'s real part."""
         r = kernels.shape[-1] // 2
-        offsets = torch.arange(-r, r + 1, dtype=torch.float64)
-        (sh, sw), half = self.shape, self.shape[1] // 2 + 1
-        cos_y = torch.cos(2 * torch.pi * torch.outer(offsets, torch.arange(sh, dtype=torch.float64)) / sh)
-        cos_x = torch.cos(2 * torch.pi * torch.outer(offsets, torch.arange(half, dtype=torch.float64)) / sw)
-        return (cos_y.T @ kernels.to(torch.float64) @ cos_x).to(self.device, self.dtype)
+        if r not in self._cosines:
+            offsets = torch.arange(-r, r + 1, dtype=torch.float64)
+            (sh, sw), half = self.shape, self.shape[1] // 2 + 1
+            cos_y = torch.cos(2 * torch.pi * torch.outer(offsets, torch.arange(sh, dtype=torch.float64)) / sh)
+            cos_x = torch.cos(2 * torch.pi * torch.outer(offsets, torch.arange(half, dtype=torch.float64)) / sw)
+            self._cosines[r] = (cos_y.T.contiguous(), cos_x)
+        cos_y_t, cos_x = self._cosines[r]
+        return (cos_y_t @ kernels.to(torch.float64) @ cos_x).to(self.device, self.dtype)
 
     def __call__(self, frame: int, blurred_spectrum: torch.Tensor, aif_spectrum: torch.Tensor) -> torch.Tensor:
         """The residual [1, C, H, W] of blurred frame ``frame`` for two kernels given as spectra

@@ -21,6 +21,7 @@ it is not modelled (a real sensor and the simulator both have it).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -108,8 +109,15 @@ class Diffraction:
         diffraction of the real ``f_number`` (Parseval on a grid wide enough for both): [...]."""
         size = kernels.shape[-1] + 2 * self.pad_px(f_number)
         spectrum = torch.fft.fft2(kernels.to(torch.float64), s=(size, size)).abs() ** 2
-        weight = (self.transfer(f_number, (size, size), onesided=False) ** 2).mean(dim=0).to(kernels.device)
+        weight = _mean_power(self, f_number, size).to(kernels.device)
         return (spectrum * weight).sum(dim=(-2, -1)) / (size * size)
+
+
+@functools.lru_cache(maxsize=32)
+def _mean_power(diffraction: Diffraction, f_number: float, size: int) -> torch.Tensor:
+    """[size, size]: |D|² of ``f_number`` at each frequency of fft2's size×size grid, the channels' mean (asked once
+    per hypothesis of every frame: computed once)."""
+    return (diffraction.transfer(f_number, (size, size), onesided=False) ** 2).mean(dim=0)
 
 
 def scored_images(

@@ -17,7 +17,7 @@ from depth_server.solver.frames import DefocusInputs, Stopped
 from depth_server.solver.hypotheses import Hypotheses
 from depth_server.solver.scorer import SAMPLES_PER_STEP, Scorer, lagrange, plan_scoring, refine_sampled
 from depth_server.solver.volume_depth import SMOOTH_STEP
-from depth_server.solver.volume_tiles import plan_tiles, tile_scorers, tile_size
+from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 
 POLISH_SPAN = 0.12  # the offsets reach ±12 % of the inverse depth: a window whose median sits in a textureless
 POLISH_SAMPLES = 25  # patch can be that far off, and a span that stops short leaves the window there
@@ -54,7 +54,7 @@ def polish_inverse_depth(
     offsets = torch.linspace(-POLISH_SPAN, POLISH_SPAN, samples, dtype=torch.float64)  # relative to the plane
     h, w = inverse.shape[-2:]
     cost = torch.zeros((samples, 1, h, w), dtype=inverse.dtype, device=inverse.device)  # 0 off the smooth region
-    tiles = plan_tiles(h, w, 0, tile_size(h * w, False, POLISH_WHOLE_PIXELS))  # a pixel's cost is its own: no margin
+    tiles = plan_tiles(h, w, 0, POLISH_TILE_PX)  # a pixel's cost is its own: no margin
     for tile, scorer in tile_scorers(inputs, plan, tiles):
         at = (..., tile.rows, tile.cols)
         cost[at] = _offset_costs(scorer, hypotheses, base[at], smooth[at], offsets, should_stop)
@@ -67,7 +67,9 @@ def polish_inverse_depth(
 
 
 OFFSET_CHUNK = 1 << 18  # (offset, pixel) pairs scored at once: the temporaries are [C, chunk]
-POLISH_WHOLE_PIXELS = 500_000  # beyond, the polish goes by tiles: its (offset, pixel) pairs are 25 per pixel
+POLISH_TILE_PX = 256  # the polish goes by tiles of about this size: each computes only the residuals of the
+# hypotheses its own pixels' offsets reach (640×480: 2 × 2 tiles take 0.46 s, the whole frame 0.66 s), and the memory
+# of its (offset, pixel) pairs, 25 per pixel, is a tile's
 FIT_CHUNK = 5  # offsets summed over their windows at once: the box filter's temporaries are theirs
 
 

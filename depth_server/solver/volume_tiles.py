@@ -84,10 +84,10 @@ def plan_tiles(height: int, width: int, margin: int, tile_px: int | None) -> lis
     ]  # fmt: skip
 
 
-def tile_size(pixels: int, banded: bool, whole_up_to: int | None = None) -> int | None:
-    """The tiles' size for a frame of ``pixels``: None (whole) where it has no bands and at most ``whole_up_to``
-    (None: TILE_PIXELS)."""
-    return TILE_PX if banded or pixels > (TILE_PIXELS if whole_up_to is None else whole_up_to) else None
+def tile_size(pixels: int, banded: bool) -> int | None:
+    """The cost volume's tiles' size for a frame of ``pixels``: None (whole) where it has no bands and at most
+    TILE_PIXELS."""
+    return TILE_PX if banded or pixels > TILE_PIXELS else None
 
 
 def tile_scorers(inputs: DefocusInputs, plan: ScoringPlan, tiles: list[Tile]) -> Iterator[tuple[Tile, Scorer]]:

@@ -64,9 +64,9 @@ def test_the_polish_in_tiles_is_the_whole_frames(monkeypatch):
     inverse[..., : 80 // 3] = 1 / 1.05
     smooth = torch.ones_like(inverse, dtype=torch.bool)
     smooth[..., 20:30] = False  # the step: left as it is
+    monkeypatch.setattr("depth_server.solver.polish.POLISH_TILE_PX", 1000)  # one tile: the whole frame
     whole = polish_inverse_depth(inputs, inverse, smooth, window=15, smooth_px=21)
-    _tiled(monkeypatch, 24)
-    monkeypatch.setattr("depth_server.solver.polish.POLISH_WHOLE_PIXELS", 0)
+    monkeypatch.setattr("depth_server.solver.polish.POLISH_TILE_PX", 24)
     tiled = polish_inverse_depth(inputs, inverse, smooth, window=15, smooth_px=21)
     np.testing.assert_allclose(tiled.numpy(), whole.numpy(), rtol=1e-9)
     assert float((whole - inverse).abs().max()) > 1e-3  # it moved the depth
