@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import fft
 
 from defocus_common.errors import InputError
 
@@ -67,31 +68,40 @@ def sample(image: np.ndarray, similarity: Similarity) -> np.ndarray:
     if similarity.is_identity:
         return image.copy()
     h, w = image.shape[:2]
-    pad = math.ceil(similarity.largest_motion_px((h, w))) + 8
-    out = np.pad(image, ((pad, pad), (pad, pad), (0, 0)), mode="reflect")
+    least = math.ceil(similarity.largest_motion_px((h, w))) + 8
+    pad_y, pad_x = _fast_padding(h, least), _fast_padding(w, least)
+    out = np.pad(image, ((pad_y, pad_y), (pad_x, pad_x), (0, 0)), mode="reflect")
     dx, dy = similarity.shift_px
-    # out(x) = image(x + shift): the content moves by −shift
-    if dx != 0.0:
-        out = _shift_along(out, axis=1, amounts=np.full(out.shape[0], -dx))
+    # out(x) = image(x + shift): the content moves by −shift (y first: the x-shift then joins the first x-shear)
     if dy != 0.0:
         out = _shift_along(out, axis=0, amounts=np.full(out.shape[1], -dy))
     theta = math.radians(similarity.rotation_deg)
+    shear = math.tan(-theta / 2.0)
+    if dx != 0.0 or theta != 0.0:
+        out = _shift_along(out, axis=1, amounts=_across(out, 1) * shear - dx)
     if theta != 0.0:
         # out(x) = prev(R(θ)(x − c) + c) is the content rolled by −θ: x-shear, y-shear, x-shear (Paeth)
-        shear = math.tan(-theta / 2.0)
-        out = _shear(out, axis=1, factor=shear)
-        out = _shear(out, axis=0, factor=-math.sin(-theta))
-        out = _shear(out, axis=1, factor=shear)
+        out = _shift_along(out, axis=0, amounts=_across(out, 0) * -math.sin(-theta))
+        out = _shift_along(out, axis=1, amounts=_across(out, 1) * shear)
     if abs(similarity.scale - 1.0) > SCALE_FLOOR:
         out = _scale_along(_scale_along(out, 1, similarity.scale), 0, similarity.scale)
-    return out[pad : pad + h, pad : pad + w]
+    return out[pad_y : pad_y + h, pad_x : pad_x + w]
 
 
-def _shear(image: np.ndarray, axis: int, factor: float) -> np.ndarray:
-    """Each line along ``axis`` moved by ``factor`` times its centred coordinate across it."""
+def _fast_padding(n: int, least: int) -> int:
+    """The padding p ≥ ``least`` on each side of a line of ``n`` pixels whose even extension, 2·(n + 2p) long, has a
+    fast FFT length (factors 2, 3, 5): one with a large prime factor takes several times longer (2808 px padded by
+    11 px: 5660 = 4·5·283, 6× slower than 5760)."""
+    pad = least
+    while fft.next_fast_len(2 * (n + 2 * pad), real=True) != 2 * (n + 2 * pad):
+        pad += 1
+    return pad
+
+
+def _across(image: np.ndarray, axis: int) -> np.ndarray:
+    """The centred coordinate of each line along ``axis`` (px): a shear moves each line by a multiple of it."""
     across = image.shape[1 - axis]
-    coordinate = np.arange(across, dtype=np.float64) - (across - 1) / 2.0
-    return _shift_along(image, axis, factor * coordinate)
+    return np.arange(across, dtype=np.float64) - (across - 1) / 2.0
 
 
 def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> np.ndarray:
@@ -99,13 +109,14 @@ def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> np.ndarra
     line's even extension (the line, then itself reversed), whose period has no jump to ring from."""
     n = image.shape[axis]
     frequency = np.fft.rfftfreq(2 * n)  # cycles per pixel
-    spectrum = np.fft.rfft(_even(image, axis), axis=axis)
+    spectrum = fft.rfft(_even(image, axis), axis=axis, workers=-1)
     ramp = np.exp(-2j * np.pi * np.multiply.outer(amounts, frequency))  # [lines, frequencies]
     if axis == 1:
         spectrum *= ramp[:, :, None]
     else:
         spectrum *= ramp.T[:, :, None]
-    return np.take(np.fft.irfft(spectrum, n=2 * n, axis=axis), np.arange(n), axis=axis)
+    lines = fft.irfft(spectrum, n=2 * n, axis=axis, workers=-1)
+    return lines[:n] if axis == 0 else lines[:, :n]  # the line itself, without its mirror image
 
 
 def _scale_along(image: np.ndarray, axis: int, scale: float) -> np.ndarray:
@@ -118,7 +129,7 @@ def _scale_along(image: np.ndarray, axis: int, scale: float) -> np.ndarray:
     weights = np.full(frequency.shape, 2.0 / (2 * n))
     weights[0] = weights[-1] = 1.0 / (2 * n)  # the mean and the Nyquist term (a cosine) appear once
     basis = np.exp(2j * np.pi * np.multiply.outer(positions, frequency)) * weights  # [n, frequencies]
-    spectrum = np.moveaxis(np.fft.rfft(_even(image, axis), axis=axis), axis, 0)  # [frequencies, ...]
+    spectrum = np.moveaxis(fft.rfft(_even(image, axis), axis=axis, workers=-1), axis, 0)  # [frequencies, ...]
     spectrum[-1] = spectrum[-1].real  # a cosine at Nyquist: its sine part is not in the samples
     lines = np.tensordot(basis, spectrum, axes=(1, 0)).real
     return np.moveaxis(lines, 0, axis)
