@@ -27,7 +27,7 @@ from depth_server.solver.defocus_depth import estimate_depth
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import resolved_side, widest_coc_px
 from depth_server.solver.self_calibration import BracketCalibration, calibrate_bracket, too_small_to_calibrate
-from depth_server.solver.solve import SolveResult, solve
+from depth_server.solver.solve import SolveResult, solve, stopped_result
 
 
 @dataclass
@@ -129,8 +129,13 @@ def solve_scene(
         skipped = too_small_to_calibrate(scene.aif_image.shape[:2], widest)
     if request.options.self_calibrate == "on" and skipped is None:
         refocused = frozenset(f.file for f in frames if f.focus_step is not None)
-        calibration = calibrate_bracket(scene.aif_image, [(f.file, f.f_number, scene.image(f)) for f in frames],
-                                        widest, scene.info.aif.f_number, refocused)  # fmt: skip
+        try:
+            calibration = calibrate_bracket(scene.aif_image, [(f.file, f.f_number, scene.image(f)) for f in frames],
+                                            widest, scene.info.aif.f_number, refocused, should_stop)  # fmt: skip
+        except Stopped:  # asked to stop before the solve began: nothing is an answer
+            stopped = stopped_result(aif, request.options, time.perf_counter() - started, "self_calibration_s")
+            return SceneSolve(result=stopped, frames=frames, metrics=None, prior=request.prior,
+                              reference=reference_name(scene.info))  # fmt: skip
         kept = [i for i, image in enumerate(calibration.images) if image is not None]
         frames, weights = [frames[i] for i in kept], [weights[i] for i in kept]
         images = [calibration.images[i] for i in kept]

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -52,6 +53,7 @@ from depth_server.solver.frame_fit import (
     robust_sigma,
     usable,
 )  # fmt: skip
+from depth_server.solver.frames import Stopped
 
 OUTLIER_SIGMAS = 5.0
 """A cell whose residual is beyond this many robust standard deviations is an outlier (a moved subject)."""
@@ -174,23 +176,35 @@ def calibrate_frame(
     name: str = "",
     f_number: float = 0.0,
     free_scale: bool = False,
+    should_stop: Callable[[], bool] | None = None,
 ) -> FrameCalibration:
     """Measure ``frame``'s gain, vignetting and pose against ``aif`` (both [H, W, 3], linear, energy-normalised by
     their metadata) from their low-passed images (:func:`lowpass_sigma_px` of ``max_coc_px``, the widest CoC the
     depth range allows in either): a fit on coarse cells from the phase correlation's shift, then a few steps on
     fine ones (the coarse cells alias a little of what the low-pass keeps). The scale is fitted only with
-    ``free_scale`` (a frame focused elsewhere); a bracket at one focus distance shares its magnification."""
+    ``free_scale`` (a frame focused elsewhere); a bracket at one focus distance shares its magnification.
+    :class:`Stopped` where ``should_stop``, asked before each stage, says so."""
+
+    def stage() -> None:
+        if should_stop is not None and should_stop():
+            raise Stopped(f"stopped while calibrating {name or 'a frame'}")
+
     h, w = aif.shape[:2]
     sigma_px = lowpass_sigma_px(max_coc_px, (h, w))
     p = np.zeros(7 + VIGNETTING_TERMS)
     p[:2] = phase_shift(cell_size(sigma_px, CELLS_PER_SIGMA, COARSE_CELLS, (h, w)), aif, frame)
     mask = usable(aif, frame, max_coc_px, p[:2])
+    stage()
     coarse = Level(aif, frame, mask, sigma_px, CELLS_PER_SIGMA, COARSE_CELLS)
     p[4:7] = coarse.gain_guess()
+    stage()
     p = coarse.fit(p, ITERATIONS, free_scale)
+    stage()
     fine = Level(aif, frame, mask, sigma_px, FINE_CELLS_PER_SIGMA, FINE_CELLS)
+    stage()
     if fine.q < coarse.q:
         p = fine.fit(p, FINE_ITERATIONS, free_scale)
+    stage()
     if abs(math.expm1(p[3])) * math.hypot(h, w) / 2.0 < SCALE_FLOOR_PX:  # resampled as 1: no pixel moves by it
         p[3] = 0.0
     r, counts, _ = fine.residual(p)
@@ -206,6 +220,7 @@ def calibrate_frame(
         outliers = np.kron(ndimage.binary_dilation(bad_cells, iterations=1), np.ones((q, q), dtype=bool))
         outliers = np.pad(outliers, ((0, h - outliers.shape[0]), (0, w - outliers.shape[1])), mode="edge")
     lowpass_pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
+    stage()
     p = refine_by_phase(aif, frame, p, max_coc_px, outliers)
     pose = Similarity((float(p[0]), float(p[1])), math.degrees(p[2]), math.exp(p[3]))
     # the two estimates see different frequencies: where the scene's defocus moves them apart, neither is exact
@@ -256,15 +271,18 @@ def calibrate_bracket(
     max_coc_px: float,
     aif_f_number: float,
     refocused: frozenset[str] = frozenset(),
+    should_stop: Callable[[], bool] | None = None,
 ) -> BracketCalibration:
     """Calibrate each of ``frames`` ((file, f-number, [H, W, 3] image)) against ``aif``, the scale free for those
     named in ``refocused`` (taken after a focus step: they breathe); InputError in one line when none can be
-    registered."""
+    registered; :class:`Stopped` where ``should_stop``, asked before each stage of each frame, says so."""
 
     def one(frame: tuple[str, float, np.ndarray]) -> tuple[FrameCalibration, np.ndarray | None]:
         name, f_number, image = frame
         calibration = calibrate_frame(aif, image, max_coc_px, name=name, f_number=f_number,
-                                      free_scale=name in refocused)  # fmt: skip
+                                      free_scale=name in refocused, should_stop=should_stop)  # fmt: skip
+        if should_stop is not None and should_stop():
+            raise Stopped(f"stopped while calibrating {name}")
         return calibration, corrected_frame(image, calibration) if calibration.registered else None
 
     # the frames are independent, and NumPy's FFTs and SciPy's interpolation release the GIL

@@ -79,8 +79,11 @@ class SolveResult:
 DFD_EARLY_STOP_REL = 1e-3  # prior none stops on this plateau unless the options give another
 
 
-def _stopped(aif: torch.Tensor, options: SolveOptions, seconds: float) -> SolveResult:
-    """What a solve stopped before it had a depth returns: ``stopped`` set, nothing to write."""
+def stopped_result(
+    aif: torch.Tensor, options: SolveOptions, seconds: float, stage: str = "cost_volume_s"
+) -> SolveResult:
+    """What a solve stopped before it had a depth returns: ``stopped`` set, nothing to write; ``seconds`` spent, in
+    ``stage`` (a timing's name)."""
     empty = np.zeros(aif.shape[-2:], np.float32)
     return SolveResult(
         depth_m=empty,
@@ -91,7 +94,7 @@ def _stopped(aif: torch.Tensor, options: SolveOptions, seconds: float) -> SolveR
         final_loss=math.nan,
         iterations_run=0,
         stopped_early=False,
-        timings={"cost_volume_s": seconds, "total_s": seconds},
+        timings={stage: seconds, "total_s": seconds},
         prior={},
         options=asdict(options),
         stopped=True,
@@ -265,7 +268,7 @@ def solve(
             estimate = estimate_depth(aif, frames, volume_options, modelled_aif, should_stop, hypothesis_done,
                                       diffraction)  # fmt: skip
         except Stopped:
-            return _stopped(aif, options, time.perf_counter() - start)
+            return stopped_result(aif, options, time.perf_counter() - start)
         cost_volume_s = time.perf_counter() - start
     if prior.affine:
         mapping: AffineDepth | MetricDepth = AffineDepth(options.s_min, options.s_max, options.lr_scale, device)
@@ -323,7 +326,7 @@ def solve(
         record.defer(iteration + 1, torch.cat([loss.detach().reshape(1), mapping.scalars().to(device)]), depth)
     last = record.flush()
     if stopped:  # a stopped solve writes nothing: no final evaluation (at 2808×1872 it would take seconds)
-        return replace(_stopped(aif, options, time.perf_counter() - start), iterations_run=len(record.history),
+        return replace(stopped_result(aif, options, time.perf_counter() - start), iterations_run=len(record.history),
                        loss_history=record.history)  # fmt: skip
     stopped_early = stopped_early if last is None else last
     solve_s = time.perf_counter() - loop_start

@@ -179,3 +179,32 @@ def test_a_small_frame_is_solved_without_it_and_the_notes_say_why():
     assert solved.calibration is None
     (note,) = [n for n in solved.result.notes if n.startswith("self-calibration was skipped")]
     assert "frames of 80×60 px are too small to low-pass beyond the widest CoC (8.8 px" in note
+
+
+def test_a_stop_asked_while_calibrating_ends_the_solve_there(bracket):
+    from depth_server.solver.frames import Stopped
+    from depth_server.solver.scene_solve import solve_scene
+
+    aif, blurred, widest = bracket
+    frame = _changed(blurred, Similarity((0.6, -0.35)))
+    asked: list[int] = []
+
+    def after(n: int):
+        def should_stop() -> bool:
+            asked.append(1)
+            return len(asked) >= n
+
+        return should_stop
+
+    calibrate_frame(aif, frame, widest, should_stop=after(10**6))
+    stages, asked[:] = len(asked), []
+    assert stages >= 5  # asked between the levels, their fits and the phase refinement
+    for n in (1, stages, stages + 1):
+        asked.clear()
+        with pytest.raises(Stopped, match="stopped while calibrating f4.npy"):
+            calibrate_bracket(aif, [("f4.npy", 4.0, frame)], widest, 22.0, should_stop=after(n))
+        assert len(asked) == n  # the bracket asks once more, before moving the frame back
+    asked.clear()
+    solved = solve_scene(_scene(aif, frame), should_stop=after(1))
+    assert solved.result.stopped and solved.calibration is None and solved.metrics is None
+    assert list(solved.result.timings) == ["self_calibration_s", "total_s"] and len(asked) == 1
