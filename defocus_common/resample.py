@@ -61,30 +61,31 @@ class Similarity:
 
 def sample(image: np.ndarray, similarity: Similarity) -> np.ndarray:
     """``image`` [H, W, C] evaluated at ``similarity``(x) for every pixel x: out(x) = image(similarity(x)), exact
-    for a band-limited image (module docstring); float64."""
-    image = np.asarray(image, dtype=np.float64)
-    if image.ndim != 3:
-        raise InputError(f"image must have shape [H, W, C], got {list(image.shape)}")
+    for a band-limited image (module docstring); float64, a new array."""
+    if np.ndim(image) != 3:
+        raise InputError(f"image must have shape [H, W, C], got {list(np.shape(image))}")
     if similarity.is_identity:
-        return image.copy()
-    h, w = image.shape[:2]
+        return np.array(image, dtype=np.float64)
+    h, w = np.shape(image)[:2]
     least = math.ceil(similarity.largest_motion_px((h, w))) + 8
     pad_y, pad_x = _fast_padding(h, least), _fast_padding(w, least)
-    out = np.pad(image, ((pad_y, pad_y), (pad_x, pad_x), (0, 0)), mode="reflect")
+    out = np.pad(np.asarray(image, dtype=np.float64), ((pad_y, pad_y), (pad_x, pad_x), (0, 0)), mode="reflect")
     dx, dy = similarity.shift_px
-    # out(x) = image(x + shift): the content moves by −shift (y first: the x-shift then joins the first x-shear)
+    # out(x) = image(x + shift): the content moves by −shift (y first: the x-shift then joins the first x-shear).
+    # Each pass works on ``out`` in place.
     if dy != 0.0:
-        out = _shift_along(out, axis=0, amounts=np.full(out.shape[1], -dy))
+        _shift_along(out, axis=0, amounts=np.full(out.shape[1], -dy))
     theta = math.radians(similarity.rotation_deg)
     shear = math.tan(-theta / 2.0)
     if dx != 0.0 or theta != 0.0:
-        out = _shift_along(out, axis=1, amounts=_across(out, 1) * shear - dx)
+        _shift_along(out, axis=1, amounts=_across(out, 1) * shear - dx)
     if theta != 0.0:
         # out(x) = prev(R(θ)(x − c) + c) is the content rolled by −θ: x-shear, y-shear, x-shear (Paeth)
-        out = _shift_along(out, axis=0, amounts=_across(out, 0) * -math.sin(-theta))
-        out = _shift_along(out, axis=1, amounts=_across(out, 1) * shear)
+        _shift_along(out, axis=0, amounts=_across(out, 0) * -math.sin(-theta))
+        _shift_along(out, axis=1, amounts=_across(out, 1) * shear)
     if abs(similarity.scale - 1.0) > SCALE_FLOOR:
-        out = _scale_along(_scale_along(out, 1, similarity.scale), 0, similarity.scale)
+        _scale_along(out, 1, similarity.scale)
+        _scale_along(out, 0, similarity.scale)
     return out[pad_y : pad_y + h, pad_x : pad_x + w]
 
 
@@ -104,24 +105,25 @@ def _across(image: np.ndarray, axis: int) -> np.ndarray:
     return np.arange(across, dtype=np.float64) - (across - 1) / 2.0
 
 
-def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> np.ndarray:
-    """Each line along ``axis`` moved by its own amount (px, toward higher indices), by a Fourier phase ramp on the
-    line's even extension (the line, then itself reversed), whose period has no jump to ring from."""
+def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> None:
+    """Each line along ``axis`` of ``image`` [H, W, C] (float64, in place) moved by its own amount (px, toward higher
+    indices), by a Fourier phase ramp on the line's even extension (the line, then itself reversed), whose period has
+    no jump to ring from. A channel at a time: the spectra of a 20-megapixel frame's three channels at once take a
+    gigabyte."""
     n = image.shape[axis]
     frequency = np.fft.rfftfreq(2 * n)  # cycles per pixel
-    spectrum = fft.rfft(_even(image, axis), axis=axis, workers=-1)
     ramp = np.exp(-2j * np.pi * np.multiply.outer(amounts, frequency))  # [lines, frequencies]
-    if axis == 1:
-        spectrum *= ramp[:, :, None]
-    else:
-        spectrum *= ramp.T[:, :, None]
-    lines = fft.irfft(spectrum, n=2 * n, axis=axis, workers=-1)
-    return lines[:n] if axis == 0 else lines[:, :n]  # the line itself, without its mirror image
+    ramp = ramp if axis == 1 else ramp.T
+    for c in range(image.shape[2]):
+        spectrum = fft.rfft(_even(image[..., c], axis), axis=axis, workers=-1)
+        spectrum *= ramp
+        lines = fft.irfft(spectrum, n=2 * n, axis=axis, workers=-1)
+        image[..., c] = lines[:n] if axis == 0 else lines[:, :n]  # the line itself, without its mirror image
 
 
-def _scale_along(image: np.ndarray, axis: int, scale: float) -> np.ndarray:
-    """out[j] = line(scale · (j − c) + c) along ``axis``: the Fourier series of the line's even extension evaluated
-    there."""
+def _scale_along(image: np.ndarray, axis: int, scale: float) -> None:
+    """line[j] ← line(scale · (j − c) + c) along ``axis`` of ``image`` [H, W, C] (float64, in place): the Fourier
+    series of the line's even extension evaluated there."""
     n = image.shape[axis]
     centre = (n - 1) / 2.0
     positions = scale * (np.arange(n, dtype=np.float64) - centre) + centre
@@ -129,10 +131,10 @@ def _scale_along(image: np.ndarray, axis: int, scale: float) -> np.ndarray:
     weights = np.full(frequency.shape, 2.0 / (2 * n))
     weights[0] = weights[-1] = 1.0 / (2 * n)  # the mean and the Nyquist term (a cosine) appear once
     basis = np.exp(2j * np.pi * np.multiply.outer(positions, frequency)) * weights  # [n, frequencies]
-    spectrum = np.moveaxis(fft.rfft(_even(image, axis), axis=axis, workers=-1), axis, 0)  # [frequencies, ...]
-    spectrum[-1] = spectrum[-1].real  # a cosine at Nyquist: its sine part is not in the samples
-    lines = np.tensordot(basis, spectrum, axes=(1, 0)).real
-    return np.moveaxis(lines, 0, axis)
+    for c in range(image.shape[2]):  # a channel at a time, as _shift_along
+        spectrum = np.moveaxis(fft.rfft(_even(image[..., c], axis), axis=axis, workers=-1), axis, 0)  # [freq., line]
+        spectrum[-1] = spectrum[-1].real  # a cosine at Nyquist: its sine part is not in the samples
+        image[..., c] = np.moveaxis(np.tensordot(basis, spectrum, axes=(1, 0)).real, 0, axis)
 
 
 def _even(image: np.ndarray, axis: int) -> np.ndarray:

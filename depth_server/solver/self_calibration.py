@@ -242,11 +242,11 @@ def corrected_frame(frame: np.ndarray, calibration: FrameCalibration) -> np.ndar
     """``frame`` [H, W, 3] on the AIF's pixels, with its gain and vignetting divided out (float32): each of the
     three where it exceeds what the fit can tell from none (:meth:`FrameCalibration.applied`)."""
     applied = calibration.applied(frame.shape[:2])
-    out = sample(frame, calibration.pose) if applied["pose"] else np.asarray(frame, dtype=np.float64)
-    if applied["vignetting"]:
-        out = out / calibration.illumination(frame.shape[:2])[..., None]
+    out = sample(frame, calibration.pose) if applied["pose"] else np.array(frame, dtype=np.float64)
+    if applied["vignetting"]:  # in place: a 20-megapixel frame's float64 copies are 0.5 GB each
+        out /= calibration.illumination(frame.shape[:2])[..., None]
     if applied["gain"]:
-        out = out / np.asarray(calibration.gain)
+        out /= np.asarray(calibration.gain)
     return out.astype(np.float32)
 
 
