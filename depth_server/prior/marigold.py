@@ -24,6 +24,7 @@ from typing import Any
 import torch
 
 from defocus_common.errors import InputError
+from depth_server.solver.filters import quantile
 
 LAYOUT = ("model_index.json", "unet", "vae", "scheduler")
 DEFAULT_PROCESSING_RESOLUTION = 768
@@ -148,7 +149,7 @@ def prior_input(aif_linear: torch.Tensor) -> torch.Tensor:
     """
     from kornia.color import linear_rgb_to_rgb  # the sRGB transfer curve, differentiable
 
-    scale = torch.quantile(aif_linear.detach().flatten().float(), 0.999).clamp_min(1e-12)
+    scale = quantile(aif_linear.detach().float(), 0.999).clamp_min(1e-12)
     return linear_rgb_to_rgb((aif_linear / scale).clamp(0.0, 1.0)) * 2.0 - 1.0
 
 

@@ -8,6 +8,8 @@ from typing import Any
 
 import torch
 
+from depth_server.solver.filters import quantile
+
 
 class AffineDepth:
     """The paper's d_m = s_max·σ(a)·d + s_min·σ(b), with a = b = 0 at the start."""
@@ -61,7 +63,7 @@ class MetricDepth:
 def fit_affine(mapping: AffineDepth, relative: torch.Tensor, depth_m: torch.Tensor, confidence: torch.Tensor) -> None:
     """Start a, b from the least-squares fit depth_m ≈ α·relative + β on the more confident half of the
     pixels (α, β kept inside the affine map's open ranges (0, s_max) and (0, s_min))."""
-    mask = (confidence >= torch.quantile(confidence.flatten().float(), 0.5).to(confidence.dtype)).flatten()
+    mask = (confidence >= quantile(confidence.float(), 0.5).to(confidence.dtype)).flatten()
     x, y = relative.flatten()[mask].double(), depth_m.flatten()[mask].double()
     design = torch.stack([x, torch.ones_like(x)], dim=1)
     alpha, beta = torch.linalg.lstsq(design, y[:, None]).solution[:, 0].tolist()

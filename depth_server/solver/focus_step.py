@@ -29,6 +29,7 @@ from defocus_common.lens import ThinLens
 from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
 from defocus_common.scene import FOCUS_STEPS
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
+from depth_server.solver.filters import quantile
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, widest_coc_px
 
@@ -283,7 +284,7 @@ def seen_range_m(volume: CostVolumeResult, inputs: DefocusInputs) -> tuple[float
     kept = _confident_inverse(volume)
     if kept.numel() < 16:
         return inputs.near_m, inputs.far_m
-    low, high = (float(torch.quantile(kept, q)) for q in RANGE_QUANTILES)  # 1/m
+    low, high = (float(quantile(kept, q)) for q in RANGE_QUANTILES)  # 1/m
     at, margin = 1.0 / inputs.focus_distance_m, _margin_diopters(inputs)
     near = 1.0 / (max(high, at) + margin)
     farthest = min(low, at) - margin

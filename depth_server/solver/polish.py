@@ -58,7 +58,9 @@ def polish_inverse_depth(
     for tile, scorer in tile_scorers(inputs, plan, tiles):
         at = (..., tile.rows, tile.cols)
         cost[at] = _offset_costs(scorer, hypotheses, base[at], smooth[at], offsets, should_stop)
-    fit = torch.cat([box_filter(part, window) for part in cost.split(FIT_CHUNK)]) / area.clamp_min(1e-12)
+    for part in cost.split(FIT_CHUNK):  # in place: a full working frame's [samples, 1, H, W] costs are 0.5 GB
+        part.copy_(box_filter(part, window))
+    fit = cost.div_(area.clamp_min(1e-12))
     _, where = refine_sampled(fit.reshape(samples, h * w), torch.arange(samples, dtype=torch.float64))
     factor = 1.0 + (offsets[0] + where.double() * float(offsets[1] - offsets[0])).reshape(1, 1, h, w)
     moved = (base.double() * factor).clamp(float(u[0]), float(u[-1])).to(inverse.dtype)

@@ -30,6 +30,7 @@ from depth_server.prior.base import DepthPrior
 from depth_server.solver.confidence import confidence_map, identifiable
 from depth_server.solver.defocus_depth import estimate_depth
 from depth_server.solver.depth_maps import AffineDepth, MetricDepth, fit_affine
+from depth_server.solver.filters import quantile
 from depth_server.solver.focus_step import fit_focus_step, lone_side_map, step_note, stepped_lens
 from depth_server.solver.forward_model import ForwardModel, auto_border, border_mask
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
@@ -345,7 +346,7 @@ def solve(
         confidence = confidence_map(depth, frames, residuals, options)
         if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless
             cues = estimate.volume.confidence
-            curve = cues / torch.quantile(cues.flatten().float(), 0.95).clamp_min(1e-12)
+            curve = cues / quantile(cues.float(), 0.95).clamp_min(1e-12)
             confidence = torch.sqrt(confidence * curve.clamp(0.0, 1.0))
         confidence = confidence * identifiable(depth, [f for f in frames if f.focus_step is None])
         sides = None if estimate is None else estimate.side

@@ -19,6 +19,7 @@ import kornia
 import torch
 
 from depth_server.optics.coc import coc_diameter_px
+from depth_server.solver.filters import quantile
 from depth_server.solver.frames import BlurredFrame
 
 IN_FOCUS_PX = 1.75
@@ -61,7 +62,7 @@ def straddle_warning(depth_m: torch.Tensor, aif: torch.Tensor, frames: Sequence[
     widest = max(frames, key=lambda frame: frame.lens.coc_scale_px)
     coc = coc_diameter_px(depth_m, widest.lens)[0, 0]
     cues = texture(aif)[0, 0]
-    counted = cues >= TEXTURED * torch.quantile(cues.flatten(), 0.95).clamp_min(1e-12)
+    counted = cues >= TEXTURED * quantile(cues, 0.95).clamp_min(1e-12)
     sharp = texture(widest.image)[0, 0] >= SHARP * cues
     in_focus, blurred = counted & sharp & (coc < IN_FOCUS_PX), counted & (coc >= BLURRED_PX)
     total = int(counted.sum())

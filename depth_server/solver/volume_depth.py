@@ -7,6 +7,7 @@ import torch
 
 from depth_server.solver.cost_volume import CostVolumeResult
 from depth_server.solver.filters import box_filter, separable_median
+from depth_server.solver.filters import quantile as quantile_of
 
 FILL_QUANTILE = 0.1
 SMOOTH_TOLERANCE = 0.3
@@ -21,7 +22,7 @@ def fill_unconfident(
 
     Textureless regions have no defocus cue; their cost curves are flat and their minima arbitrary (often
     the last hypothesis, at infinity). Averaging in inverse depth keeps far values from dominating."""
-    threshold = torch.quantile(confidence.flatten().float(), quantile).to(confidence.dtype)
+    threshold = quantile_of(confidence.float(), quantile).to(confidence.dtype)
     trusted = confidence >= threshold
     weight = torch.where(trusted, confidence, torch.zeros_like(confidence)).to(torch.float64)
     filled = inverse_depth.to(torch.float64).clone()

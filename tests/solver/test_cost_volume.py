@@ -8,7 +8,7 @@ from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.optics import DiscPSF, coc_diameter_px
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
-from depth_server.solver.filters import box_filter, local_plane, separable_median
+from depth_server.solver.filters import box_filter, local_plane, quantile, separable_median
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import KINK_LIMIT_PX, inverse_depth_hypotheses
 from depth_server.solver.polish import polish_inverse_depth
@@ -71,6 +71,20 @@ def test_the_separable_median_matches_a_loop_in_bands_and_on_a_coarse_grid(monke
     ramp = torch.linspace(0.2, 0.9, 61, dtype=torch.float64)[None, None, :, None] + torch.zeros(1, 1, 61, 45)
     inner = (..., slice(12, -12), slice(12, -12))  # a plane's windows are symmetric away from the borders: kept
     np.testing.assert_allclose(separable_median(ramp, 21, 4)[inner].numpy(), ramp[inner].numpy(), rtol=0, atol=1e-12)
+
+
+def test_quantile_is_numpys_linear_one_also_beyond_torch_quantiles_limit():
+    x = torch.from_numpy(np.random.default_rng(3).normal(size=(7, 11, 13)))
+    for q in (0.0, 0.1, 0.5, 0.95, 0.999, 1.0):
+        assert float(quantile(x, q)) == pytest.approx(float(np.quantile(x.numpy(), q)), rel=0, abs=1e-12)
+    assert float(quantile(torch.tensor([2.0]), 0.7)) == 2.0
+    many = torch.rand((1 << 24) + 5)  # torch.quantile refuses this many (a 21-megapixel frame's RGB is 63 million)
+    with pytest.raises(RuntimeError):
+        torch.quantile(many, 0.5)
+    assert float(quantile(many, 0.95)) == pytest.approx(float(np.quantile(many.numpy(), 0.95)), abs=1e-6)
+    for bad, q in ((torch.zeros(0), 0.5), (x, 1.5)):
+        with pytest.raises(ValueError, match="needs 0 ≤ q ≤ 1 and at least one value"):
+            quantile(bad, q)
 
 
 def _volume(inverse_depth: torch.Tensor) -> CostVolumeResult:
