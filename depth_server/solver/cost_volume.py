@@ -115,7 +115,7 @@ class _Stream:
         weight is followed exactly along the curve."""
         ratios = (weights / weights[0]).tolist()
         out = None
-        for ratio, (a, b) in zip(ratios, pairs, strict=True):  # one fused multiply-add per channel: 8× the ops'
+        for ratio, (a, b) in zip(ratios, pairs, strict=True):  # a fused multiply-add a channel: 8× a mean a frame
             share = ratio / a.shape[1]
             for c in range(a.shape[1]):
                 x, y = a[:, c : c + 1], b[:, c : c + 1]

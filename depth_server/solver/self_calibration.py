@@ -186,8 +186,7 @@ def calibrate_frame(
     :class:`Stopped` where ``should_stop``, asked before each stage, says so."""
 
     def stage() -> None:
-        if should_stop is not None and should_stop():
-            raise Stopped(f"stopped while calibrating {name or 'a frame'}")
+        _ask(should_stop, name or "a frame")
 
     h, w = aif.shape[:2]
     sigma_px = lowpass_sigma_px(max_coc_px, (h, w))
@@ -238,6 +237,12 @@ def calibrate_frame(
     )  # fmt: skip
 
 
+def _ask(should_stop: Callable[[], bool] | None, name: str) -> None:
+    """:class:`Stopped` where ``should_stop`` says so, while calibrating the frame ``name``."""
+    if should_stop is not None and should_stop():
+        raise Stopped(f"stopped while calibrating {name}")
+
+
 def corrected_frame(frame: np.ndarray, calibration: FrameCalibration) -> np.ndarray:
     """``frame`` [H, W, 3] on the AIF's pixels, with its gain and vignetting divided out (float32): each of the
     three where it exceeds what the fit can tell from none (:meth:`FrameCalibration.applied`)."""
@@ -281,8 +286,7 @@ def calibrate_bracket(
         name, f_number, image = frame
         calibration = calibrate_frame(aif, image, max_coc_px, name=name, f_number=f_number,
                                       free_scale=name in refocused, should_stop=should_stop)  # fmt: skip
-        if should_stop is not None and should_stop():
-            raise Stopped(f"stopped while calibrating {name}")
+        _ask(should_stop, name)
         return calibration, corrected_frame(image, calibration) if calibration.registered else None
 
     # the frames are independent, and NumPy's FFTs and SciPy's interpolation release the GIL
