@@ -21,7 +21,9 @@ from defocus_common.scene import reference_name
 from depth_server.evaluation.realsense_panel import realsense_panel
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
     from matplotlib.colors import Colormap
+    from matplotlib.figure import Figure
 
     from defocus_common.scene import FrameInfo, Scene
     from depth_server.solver.scene_solve import SceneSolve
@@ -37,13 +39,14 @@ PAPER_TABLE1 = (
 """The paper's Table 1 (7 real indoor scenes, f/8): RMSE (m), AbsRel, log10, δ1, δ2, δ3."""
 
 
-def _pyplot():
-    import matplotlib
+def _plot(width_in: float, height_in: float) -> tuple[Figure, Axes]:
+    """A figure of ``width_in`` × ``height_in`` inches at 100 dpi and its axes: matplotlib's Figure without pyplot,
+    which keeps no global state (a server writes reports from its workers' threads) and takes a third less to
+    import."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=(width_in, height_in), dpi=100)
+    return fig, fig.subplots()
 
 
 UNDER, OVER = "black", "magenta"
@@ -83,10 +86,9 @@ def write_map_png(
     bar's end arrows) instead of clipping them to the ends of the scale."""
     import matplotlib
 
-    plt = _pyplot()
     shown_values = np.where(np.asarray(values) > 0, values, np.nan) if hide_zero else values
     h, w = np.shape(values)
-    fig, ax = plt.subplots(figsize=(8.0, 8.0 * h / w + 0.6), dpi=100)
+    fig, ax = _plot(8.0, 8.0 * h / w + 0.6)
     colours = matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap
     if mark_outside:
         colours = colours.with_extremes(under=UNDER, over=OVER)
@@ -95,7 +97,6 @@ def write_map_png(
     ax.set_title(title, fontsize=10)
     fig.colorbar(shown, ax=ax, fraction=0.046, pad=0.02, label=label, extend="both" if mark_outside else "neither")
     fig.savefig(path, bbox_inches="tight", pil_kwargs=PNG_OPTIONS)
-    plt.close(fig)
 
 
 def _write_image_png(path: Path, linear: np.ndarray, white: float) -> None:
@@ -105,8 +106,7 @@ def _write_image_png(path: Path, linear: np.ndarray, white: float) -> None:
 
 
 def _write_curves(path: Path, series: list[tuple[str, list[float]]], title: str, log: bool) -> None:
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7.0, 3.2), dpi=100)
+    fig, ax = _plot(7.0, 3.2)
     for name, values in series:
         ax.plot(np.arange(1, len(values) + 1), values, label=name)
     if log:
@@ -117,7 +117,6 @@ def _write_curves(path: Path, series: list[tuple[str, list[float]]], title: str,
     if len(series) > 1:
         ax.legend()
     fig.savefig(path, bbox_inches="tight", pil_kwargs=PNG_OPTIONS)
-    plt.close(fig)
 
 
 def report_files(scene: Scene, solved: SceneSolve) -> list[str]:
