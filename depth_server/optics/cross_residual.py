@@ -20,23 +20,10 @@ from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+from scipy import fft
 
 from depth_server.optics.diffraction import Diffraction, psf_energy
 from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
-
-
-def fast_size(n: int) -> int:
-    """The smallest m ≥ n whose prime factors are 2, 3 and 5 (fast FFT sizes)."""
-    m = n
-    while True:
-        k = m
-        for p in (2, 3, 5):
-            while k % p == 0:
-                k //= p
-        if k == 1:
-            return m
-        m += 1
-
 
 ENERGY_STEP_PX = 0.01
 
@@ -88,7 +75,11 @@ class CrossResidual:
         self.padded = padded
         self.height, self.width = (height - 2 * reach, width - 2 * reach) if padded else (height, width)
         self.reach = reach
-        self.shape = (fast_size(self.height + 2 * reach), fast_size(self.width + 2 * reach))
+        # fast FFT lengths (factors 2, 3, 5), as the resampler's
+        self.shape = (
+            fft.next_fast_len(self.height + 2 * reach, real=True),
+            fft.next_fast_len(self.width + 2 * reach, real=True),
+        )
         self.device, self.dtype = aifs[0].device, aifs[0].dtype
         self.aifs = [self._spectrum(aif) for aif in aifs]
         self.images = [self._spectrum(image) for image in images]
