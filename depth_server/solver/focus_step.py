@@ -7,12 +7,15 @@ it blur alike in every frame. A frame focused at F₂ blurs k₂·|1 − F₂·u
 both sides (:mod:`.cost_volume`, side "both") picks each pixel's side wherever the bracket sees blur. Inside the
 depth of field the two sides fit alike; there the pixel is *undecided* (and choosing either costs little depth).
 
-Δ is one number for the whole image, fitted here: the drive's direction gives its sign, and the lowest cost of the
-cost volume, summed over the pixels, is lowest at the true Δ (a wrong one leaves the stepped frame's blur
-disagreeing with the bracket's on either side). The volume is evaluated on the image's best-textured window at full
-resolution over a geometric grid of the stepped frame's CoC at the bracket's focus distance, then refined by a
-golden-section search in log Δ. One volume over the whole image at a reduced resolution then says which depths
-the solve's volume need cover.
+Δ is one number for the whole image, fitted here (the drive's direction gives its sign) on the image's best-textured
+window at full resolution. The bracket's frames share one focus distance, so they tell each pixel's defocus
+|u − 1/F| but not its sign: 1/F ± |u − 1/F| fit them alike. At the true Δ the stepped frame fits one of the two at
+every pixel. So a grid over the stepped frame's CoC at the bracket's focus distance first scores every frame at
+each pixel's two depths, from one cost volume of the bracket alone (each evaluation then scores one frame at a band
+of depths a pixel, not a volume). That brackets Δ. A golden-section search in log Δ then takes the lowest cost of the
+cost volume over both sides, summed over the window (a wrong Δ leaves the stepped frame's blur disagreeing with the
+bracket's on either side), over the depths the bracket's defocus reaches. One volume over the whole image at a
+reduced resolution then says which depths the solve's volume need cover.
 """
 
 from __future__ import annotations
@@ -29,22 +32,33 @@ from defocus_common.lens import ThinLens
 from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
 from defocus_common.scene import FOCUS_STEPS
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
-from depth_server.solver.filters import quantile
+from depth_server.solver.filters import box_filter, quantile
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from depth_server.solver.hypotheses import FAR_LIMIT_M, widest_coc_px
+from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m, widest_coc_px
+from depth_server.solver.polish import offset_costs
+from depth_server.solver.scorer import plan_scoring
+from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 
 FIT_PIXELS = 30_000
-"""The fit's volumes run on a window of about this many pixels, the image's best-textured, at full resolution (a
-volume at a reduced one lands up to 25 % off on a step scene: decimation aliases what small CoCs tell apart)."""
+"""The fit runs on a window of about this many pixels, the image's best-textured, at full resolution (a volume at a
+reduced one lands up to 25 % off on a step scene: decimation aliases what small CoCs tell apart)."""
 OVERVIEW_SHORT_PX = 120
 """The depth range the solve's volume covers comes from one volume at about this many pixels on the shorter side."""
 STEP_RANGE_PX = (0.5, 16.0)
 """The stepped frame's CoC at the bracket's focus distance searched over (px at the working resolution)."""
-GRID = 7
-GOLDEN_STEPS = 6
-"""Evaluations of the golden-section search (its bracket shrinks to 0.618⁴ of two grid steps)."""
+GRID = 9
+BRACKET_STEPS = 2
+"""The search runs between the grid points this many steps either side of the grid's lowest: the grid's objective
+is flat near the true step, and on a scene with textureless parts its lowest point lies up to a step off."""
+GOLDEN_STEPS = 7
+"""Evaluations of the golden-section search (its bracket shrinks to 0.618⁵ of four grid steps)."""
 FIT_STEP_PX = 0.5
-"""The CoC step between the fit's hypotheses (px at its resolution)."""
+"""The CoC step between the hypotheses of the overview's volume and of the stepped frame's scoring (px)."""
+FIT_WINDOW_PX = 7
+"""The box each pixel's costs are averaged over (the cost volume's)."""
+BAND_STEP_PX, BAND_STEPS = 0.25, 4
+"""Each pixel's defocus is tried within BAND_STEPS steps of BAND_STEP_PX of the widest bracket frame's CoC around
+the bracket's own estimate."""
 RANGE_QUANTILES = (0.002, 0.998)
 RANGE_MARGIN_PX = 3.0
 """The depth range a coarser volume found, widened at either end by this much of the widest frame's CoC (px at the
@@ -67,8 +81,9 @@ SIDE_MARGIN = 0.2
 @dataclass(frozen=True)
 class FocusStepFit:
     """The fitted step: ``diopters`` Δ = 1/F₂ − 1/F (1/m; > 0 when the focus moved nearer), ``focus_distance_m`` F₂,
-    ``coc_step_px`` the stepped frame's CoC at the bracket's focus distance (px, working resolution), and the fit's
-    ``evaluations`` ((Δ, mean lowest cost), in the order taken) on a window of ``window_px`` (w, h)."""
+    ``coc_step_px`` the stepped frame's CoC at the bracket's focus distance (px, working resolution), and the
+    golden-section search's ``evaluations`` ((Δ, the cost volume's mean lowest cost), in the order taken) on a window
+    of ``window_px`` (w, h)."""
 
     direction: str
     diopters: float
@@ -175,11 +190,12 @@ def _cropped(inputs: DefocusInputs, pixels: int, margin: int) -> tuple[DefocusIn
 def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     """Δ of ``inputs``' focus-stepped frame (exactly one, its ``focus_step`` the drive's direction), side "both".
 
-    The mean lowest cost of the cost volume on the best-textured window of about FIT_PIXELS over a geometric grid of
-    the stepped frame's CoC at the bracket's focus distance in STEP_RANGE_PX, then a golden-section search in log Δ
-    between the lowest point's neighbours (the volumes now over the depths the grid's best found), ended by the
-    parabola through its lowest three; then the depth range of one volume over the whole image at about
-    OVERVIEW_SHORT_PX (:attr:`FocusStepFit.depth_range_m`)."""
+    On the best-textured window of about FIT_PIXELS: over a geometric grid of the stepped frame's CoC at the bracket's
+    focus distance in STEP_RANGE_PX, each pixel's lowest cost at the depths the bracket gives it
+    (:func:`_defocus_band`, :func:`_lowest_joint_cost`); then between the grid's lowest point's neighbours a
+    golden-section search in log Δ over the mean lowest cost of the cost volume over both sides (within the depths
+    the bracket's defocus reaches), ended by the parabola through its lowest three; then the depth range of one volume
+    over the whole image at about OVERVIEW_SHORT_PX (:attr:`FocusStepFit.depth_range_m`)."""
     stepped = [i for i, f in enumerate(inputs.frames) if f.focus_step is not None]
     if len(stepped) != 1:
         raise InputError(f"a focus-step fit needs exactly one focus-stepped frame, got {len(stepped)}")
@@ -192,21 +208,6 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     sign = 1.0 if frame.focus_step == "near" else -1.0
     base = replace(frame.lens, focus_distance_m=focus)
     per_diopter = coc_per_diopter_px(base)
-    seen: dict[float, float] = {}
-    best_volume: list = []  # the lowest evaluation's value and volume
-
-    def objective(at: DefocusInputs, log_delta: float, record: bool = False) -> float:
-        lens = stepped_lens(at.frames[index].lens, focus, sign * math.exp(log_delta))
-        frames = list(at.frames)
-        frames[index] = replace(frames[index], lens=lens)
-        volume = cost_volume(replace(at, frames=tuple(frames)), step_px=FIT_STEP_PX)
-        value = float(volume.cost[..., inner[0], inner[1]].mean())
-        if not best_volume or value < best_volume[0]:
-            best_volume[:] = [value, volume]
-        if record:
-            seen[log_delta] = value
-        return value
-
     lo, hi = (math.log(px / per_diopter) for px in STEP_RANGE_PX)
     # a near step cannot focus inside the focal length, a far one beyond infinity
     limit = 1.0 / base.focal_length_m - 1.0 / focus if sign > 0 else 1.0 / focus
@@ -220,26 +221,43 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     margin = math.ceil(widest_coc_px([*inputs.lenses, *([inputs.aif_lens] if inputs.aif_lens else [])], "both",
                                       inputs.near_m, inputs.far_m) / 2) + 2  # fmt: skip
     window, inner = _cropped(replace(inputs, side="both"), FIT_PIXELS, margin)
+    band = _defocus_band(window)
+
+    def trial(at: DefocusInputs, log_delta: float) -> DefocusInputs:
+        frames = list(at.frames)
+        frames[index] = replace(frames[index], lens=stepped_lens(frames[index].lens, focus, sign * math.exp(log_delta)))
+        return replace(at, frames=tuple(frames))
+
+    def rough(log_delta: float) -> float:  # the grid's: each pixel at the depths the bracket gives it
+        cost = _lowest_joint_cost(trial(window, log_delta), index, band)[..., inner[0], inner[1]]
+        return float(cost[torch.isfinite(cost)].mean())
+
+    narrowed = replace(window, near_m=band.range_m[0], far_m=band.range_m[1])
+    seen: dict[float, float] = {}
+
+    def objective(log_delta: float) -> float:  # the search's: the cost volume over both sides of the focus
+        volume = cost_volume(trial(narrowed, log_delta), step_px=FIT_STEP_PX)
+        seen[log_delta] = float(volume.cost[..., inner[0], inner[1]].mean())
+        return seen[log_delta]
+
     grid = [lo + (hi - lo) * i / (GRID - 1) for i in range(GRID)]
-    values = [objective(window, x, record=True) for x in grid]
+    values = [rough(x) for x in grid]
     best = min(range(GRID), key=values.__getitem__)
-    near_m, far_m = seen_range_m(best_volume[1], inputs)  # what the search's volumes on this window need cover
-    narrowed = replace(window, near_m=near_m, far_m=far_m)
-    a, b = grid[max(best - 1, 0)], grid[min(best + 1, GRID - 1)]
+    a, b = grid[max(best - BRACKET_STEPS, 0)], grid[min(best + BRACKET_STEPS, GRID - 1)]
     ratio = (math.sqrt(5.0) - 1.0) / 2.0
     c, d = b - ratio * (b - a), a + ratio * (b - a)
-    fc, fd = objective(narrowed, c, record=True), objective(narrowed, d, record=True)
+    fc, fd = objective(c), objective(d)
     for _ in range(GOLDEN_STEPS - 2):  # the minimum of a unimodal curve stays within [a, b]
         if fc <= fd:
             b, d, fd = d, c, fc
             c = b - ratio * (b - a)
-            fc = objective(narrowed, c, record=True)
+            fc = objective(c)
         else:
             a, c, fc = c, d, fd
             d = a + ratio * (b - a)
-            fd = objective(narrowed, d, record=True)
-    ranked = sorted(seen, key=seen.__getitem__)[:3]
-    x = _parabola_minimum(sorted(ranked), [seen[p] for p in sorted(ranked)])
+            fd = objective(d)
+    ranked = sorted(sorted(seen, key=seen.__getitem__)[:3])
+    x = _parabola_minimum(ranked, [seen[p] for p in ranked])
     delta = sign * math.exp(x)
     lens = stepped_lens(frame.lens, focus, delta)
     evaluations = tuple((sign * math.exp(k), v) for k, v in seen.items())
@@ -251,6 +269,60 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     size = (window.aif.shape[-1], window.aif.shape[-2])
     return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, size,
                         time.perf_counter() - start, seen_range_m(whole, inputs), lone_side(whole, inputs))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _Band:
+    """Each pixel's trial depths: ``near`` and ``far`` [J, 1, H, W] the inverse depths 1/F ± m_j (1/m, float64) for
+    defocus m_j within BAND_STEPS steps of the bracket's estimate, ``valid`` [2·J, 1, H, W] (near first) where each
+    lies within the depth range, ``bracket`` [J, 1, H, W] the bracket's cost at m_j, alike on either side."""
+
+    near: torch.Tensor
+    far: torch.Tensor
+    valid: torch.Tensor
+    bracket: torch.Tensor
+    range_m: tuple[float | None, float | None]
+    """The depths either side of F that the bracket's defocus reaches (:func:`mirrored_range_m`)."""
+
+
+def _defocus_band(inputs: DefocusInputs) -> _Band:
+    """The trial depths of ``inputs``' pixels (:class:`_Band`): the bracket's frames share one focus distance F, so
+    its cost is the same at 1/F + m and 1/F − m; its cost volume over the larger of the two sides' defocus ranges
+    gives each pixel's m, and the band around it allows for that estimate's error."""
+    at = 1.0 / inputs.focus_distance_m
+    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
+    u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
+    widest = max(u_near - at, at - u_far)  # the defocus |u − 1/F| either side reaches
+    bracket = replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None), side="near",
+                      near_m=1.0 / (at + widest), far_m=None)  # fmt: skip
+    volume = cost_volume(bracket, window=FIT_WINDOW_PX)
+    step = BAND_STEP_PX / coc_slope_px(bracket.lenses)  # diopters
+    offsets = step * torch.arange(-BAND_STEPS, BAND_STEPS + 1, dtype=torch.float64).reshape(-1, 1, 1, 1)
+    defocus = ((volume.inverse_depth.double() - at) + offsets).clamp(0.0, widest)  # [J, 1, H, W]
+    near, far = at + defocus, at - defocus
+    valid = torch.cat([near <= u_near * (1 + 1e-12), far >= u_far * (1 - 1e-12)])
+    return _Band(near, far, valid, _box_costs(bracket, near), mirrored_range_m(volume, inputs))
+
+
+def _box_costs(inputs: DefocusInputs, targets: torch.Tensor) -> torch.Tensor:
+    """[J, 1, H, W]: the noise-normalised cost of ``inputs``' frames at each pixel's inverse depths ``targets``
+    ([J, 1, H, W], 1/m), averaged over FIT_WINDOW_PX around it (the cost volume's box)."""
+    plan = plan_scoring(inputs, FIT_STEP_PX)
+    h, w = inputs.aif.shape[-2:]
+    (_, scorer), = tile_scorers(inputs, plan, plan_tiles(h, w, 0, max(h, w)))  # fmt: skip
+    everywhere = torch.ones((1, 1, h, w), dtype=torch.bool, device=targets.device)
+    return box_filter(offset_costs(scorer, plan.hypotheses, targets, everywhere, None), FIT_WINDOW_PX)
+
+
+def _lowest_joint_cost(inputs: DefocusInputs, index: int, band: _Band) -> torch.Tensor:
+    """[1, 1, H, W]: each pixel's lowest cost of all of ``inputs``' frames (the stepped frame, ``index``, at its
+    trial lens) over its trial depths ``band``, on either side; inf where none is in the depth range."""
+    stepped = inputs.frames[index]
+    alone = replace(inputs, frames=(stepped,), side="both")
+    costs = _box_costs(alone, torch.cat([band.near, band.far]))  # [2·J, 1, H, W]
+    share = stepped.weight / sum(inputs.weights)  # the stepped frame's share of the volume's cost
+    joint = (1.0 - share) * torch.cat([band.bracket, band.bracket]) + share * costs
+    return torch.where(band.valid, joint, math.inf).amin(dim=0, keepdim=True)
 
 
 def _confident_inverse(volume: CostVolumeResult) -> torch.Tensor:
@@ -285,10 +357,27 @@ def seen_range_m(volume: CostVolumeResult, inputs: DefocusInputs) -> tuple[float
     if kept.numel() < 16:
         return inputs.near_m, inputs.far_m
     low, high = (float(quantile(kept, q)) for q in RANGE_QUANTILES)  # 1/m
-    at, margin = 1.0 / inputs.focus_distance_m, _margin_diopters(inputs)
-    near = 1.0 / (max(high, at) + margin)
-    farthest = min(low, at) - margin
-    far = None if farthest <= 2.0 / FAR_LIMIT_M else 1.0 / farthest
+    at = 1.0 / inputs.focus_distance_m
+    return _widened_range_m(max(high, at), min(low, at), inputs)
+
+
+def mirrored_range_m(volume: CostVolumeResult, inputs: DefocusInputs) -> tuple[float | None, float | None]:
+    """As :func:`seen_range_m`, for a volume of the bracket alone (one focus distance F, side "near"): the defocus
+    |u − 1/F| its confident pixels found, taken on both sides of F (it cannot tell which)."""
+    kept = _confident_inverse(volume)
+    if kept.numel() < 16:
+        return inputs.near_m, inputs.far_m
+    at = 1.0 / inputs.focus_distance_m
+    reach = float(quantile((kept - at).abs(), RANGE_QUANTILES[1]))
+    return _widened_range_m(at + reach, at - reach, inputs)
+
+
+def _widened_range_m(nearest: float, farthest: float, inputs: DefocusInputs) -> tuple[float | None, float | None]:
+    """The depths (m) from inverse depth ``nearest`` to ``farthest`` (1/m), each widened by RANGE_MARGIN_PX of the
+    widest bracket frame's CoC, within ``inputs``' bounds; None for a far end at infinity."""
+    margin = _margin_diopters(inputs)
+    near = 1.0 / (nearest + margin)
+    far = None if farthest - margin <= 2.0 / FAR_LIMIT_M else 1.0 / (farthest - margin)
     near = near if inputs.near_m is None else max(near, inputs.near_m)
     if inputs.far_m is not None:
         far = inputs.far_m if far is None else min(far, inputs.far_m)

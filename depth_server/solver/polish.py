@@ -57,7 +57,8 @@ def polish_inverse_depth(
     tiles = plan_tiles(h, w, 0, POLISH_TILE_PX)  # a pixel's cost is its own: no margin
     for tile, scorer in tile_scorers(inputs, plan, tiles):
         at = (..., tile.rows, tile.cols)
-        cost[at] = _offset_costs(scorer, hypotheses, base[at], smooth[at], offsets, should_stop)
+        targets = base[at].double() * (1.0 + offsets).to(base.device).reshape(-1, 1, 1, 1)
+        cost[at] = offset_costs(scorer, hypotheses, targets, smooth[at], should_stop)
     for part in cost.split(FIT_CHUNK):  # in place: a full working frame's [samples, 1, H, W] costs are 0.5 GB
         part.copy_(box_filter(part, window))
     fit = cost.div_(area.clamp_min(1e-12))
@@ -75,21 +76,20 @@ POLISH_TILE_PX = 256  # the polish goes by tiles of about this size: each comput
 FIT_CHUNK = 5  # offsets summed over their windows at once: the box filter's temporaries are theirs
 
 
-def _offset_costs(
-    scorer: Scorer, hypotheses: Hypotheses, base: torch.Tensor, where: torch.Tensor, offsets: torch.Tensor,
+def offset_costs(
+    scorer: Scorer, hypotheses: Hypotheses, targets: torch.Tensor, where: torch.Tensor,
     should_stop: Callable[[], bool] | None,
 ) -> torch.Tensor:  # fmt: skip
-    """[len(offsets), 1, H, W]: each pixel's noise-normalised cost (the frames' shares, the channels' mean) at its
-    inverse depth ``base`` [1, 1, H, W] (the scorer's frame or tile) × (1 + each offset), from the residuals of the
-    three hypotheses of the piece that holds it (computed once each, in order, only where some pair needs them: each
-    pair is scored once, by its own triple); only ``where`` ([1, 1, H, W] bool) is scored, 0 elsewhere."""
+    """[J, 1, H, W]: each pixel's noise-normalised cost (the frames' shares, the channels' mean) at each of its
+    inverse depths ``targets`` [J, 1, H, W] (1/m, float64; the scorer's frame or tile, clamped to the hypotheses), from
+    the residuals of the three hypotheses of the piece that holds it (computed once each, in order, only where some
+    pair needs them: each pair is scored once, by its own triple); only ``where`` ([1, 1, H, W] bool) is scored, 0
+    elsewhere."""
     u = hypotheses.inverse_depth
-    n, (h, w), j = len(u), base.shape[-2:], len(offsets)
-    dtype, device = base.dtype, base.device
+    n, (j, _, h, w) = len(u), targets.shape
+    dtype, device = scorer.residual.dtype, targets.device
     pixels = where.flatten().nonzero()[:, 0]
-    plane = base.flatten()[pixels].double()
-    factors = (1.0 + offsets).to(device)
-    targets = (plane[None, :] * factors[:, None]).clamp(float(u[0]), float(u[-1]))  # [J, P]
+    targets = targets.flatten(1)[:, pixels].double().clamp(float(u[0]), float(u[-1]))  # [J, P]
     # Triple a (hypotheses a, a+1, a+2 of one piece) scores the segment [u_a, u_a+1) when a starts a piece and
     # [u_a+1, u_a+2) when a+1 does not: the segments it interpolates exactly.
     spans = {}

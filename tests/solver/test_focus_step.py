@@ -105,6 +105,46 @@ def test_the_step_is_fitted_and_each_side_decided(straddling):
     assert abs_rel < 0.05 < folded and far_only.side is None
 
 
+def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_the_true_step(straddling):
+    """The grid's objective: each pixel at the two depths 1/F ± m its bracket allows. The bracket's cost is the same
+    at both (one focus distance: the same CoCs), so only the stepped frame tells them apart; the objective's lowest
+    point over the fit's grid lies within the bracket the golden-section search then runs in."""
+    from depth_server.solver.focus_step import (
+        BRACKET_STEPS,
+        GRID,
+        STEP_RANGE_PX,
+        _box_costs,
+        _defocus_band,
+        _lowest_joint_cost,
+    )
+
+    aif, frames, stepped, _ = straddling
+    inputs = DefocusInputs(aif, (*frames, stepped), _lens(22.0), "both", NEAR_M, FAR_M)
+    band = _defocus_band(inputs)
+    np.testing.assert_allclose(band.near + band.far, 2.0 / FOCUS_M, rtol=1e-12)
+    bracket = replace(inputs, frames=tuple(frames), side="both")
+    both = (band.valid[: len(band.near)] & band.valid[len(band.near) :]).double()
+    valid = F.avg_pool2d(both, 7, stride=1, padding=3) > 1 - 1e-9  # a box of pixels whose mirror is in the range
+    mirrored = _box_costs(bracket, band.far)  # the far-side depths, scored over both sides' hypotheses
+    assert valid.float().mean() > 0.5
+    np.testing.assert_allclose(mirrored[valid].numpy(), band.bracket[valid].numpy(), rtol=2e-3, atol=1e-9)
+    near_m, far_m = band.range_m
+    assert NEAR_M <= near_m < 1.5 and 3.5 < far_m <= FAR_M  # the defocus of 1.5 m and 3.5 m, either side
+
+    def cost(delta: float) -> float:
+        trial = replace(stepped, lens=stepped_lens(stepped.lens, FOCUS_M, delta))
+        return float(_lowest_joint_cost(replace(inputs, frames=(*frames, trial)), 2, band).mean())
+
+    # the fit's grid (over STEP_RANGE_PX of the stepped CoC): its lowest point lies within the search's bracket
+    per_diopter = coc_per_diopter_px(_lens(4.0))
+    lo, hi = (math.log(px / per_diopter) for px in STEP_RANGE_PX)
+    grid = [math.exp(lo + (hi - lo) * i / (GRID - 1)) for i in range(GRID)]
+    values = [cost(delta) for delta in grid]
+    best = min(range(GRID), key=values.__getitem__)
+    assert grid[max(best - BRACKET_STEPS, 0)] < STEP_D < grid[min(best + BRACKET_STEPS, GRID - 1)]
+    assert values[-1] > 3 * values[best]  # a step far beyond the true one fits far worse
+
+
 def test_a_far_step_is_fitted_with_its_sign():
     rng = np.random.default_rng(4)
     sharp = texture(64, 64)
