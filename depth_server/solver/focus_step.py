@@ -266,9 +266,14 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     frames = list(overview.frames)
     frames[index] = replace(frames[index], lens=stepped_lens(frames[index].lens, focus, delta))
     whole = cost_volume(replace(overview, frames=tuple(frames)), step_px=FIT_STEP_PX)
+    # light from beyond the frame's edge, and the stepped frame's registration, reach in as far as the widest blur
+    widest = widest_coc_px([*overview.lenses, *([overview.aif_lens] if overview.aif_lens else [])], "both",
+                           inputs.near_m, inputs.far_m)  # fmt: skip
+    edge = math.ceil(widest) + 2
     size = (window.aif.shape[-1], window.aif.shape[-2])
     return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, size,
-                        time.perf_counter() - start, seen_range_m(whole, inputs), lone_side(whole, inputs))  # fmt: skip
+                        time.perf_counter() - start, seen_range_m(whole, inputs, edge),
+                        lone_side(whole, inputs, edge))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -325,9 +330,16 @@ def _lowest_joint_cost(inputs: DefocusInputs, index: int, band: _Band) -> torch.
     return torch.where(band.valid, joint, math.inf).amin(dim=0, keepdim=True)
 
 
-def _confident_inverse(volume: CostVolumeResult) -> torch.Tensor:
-    """The inverse depths (1/m) of the volume's more confident half of the pixels, flat."""
-    inverse, confidence = volume.inverse_depth.flatten().double(), volume.confidence.flatten().double()
+def _confident_inverse(volume: CostVolumeResult, edge: int = 0) -> torch.Tensor:
+    """The inverse depths (1/m) of the volume's more confident half of the pixels ``edge`` px or more inside the
+    frame's edges (where the frame is too small for that, all of it), flat."""
+    h, w = volume.inverse_depth.shape[-2:]
+    if min(h, w) > 4 * edge:
+        inside = (..., slice(edge, h - edge), slice(edge, w - edge))
+    else:
+        inside = (...,)
+    inverse = volume.inverse_depth[inside].flatten().double()
+    confidence = volume.confidence[inside].flatten().double()
     return inverse[confidence >= confidence.median()]
 
 
@@ -336,10 +348,13 @@ def _margin_diopters(inputs: DefocusInputs) -> float:
     return RANGE_MARGIN_PX / max(coc_per_diopter_px(f.lens) for f in inputs.frames if f.focus_step is None)
 
 
-def lone_side(volume: CostVolumeResult, inputs: DefocusInputs) -> str | None:
-    """ "far" ("near") where under LONE_SHARE of ``volume``'s (side "both") confident pixels lie nearer (farther)
-    than the focus distance by more than RANGE_MARGIN_PX of CoC; None where the scene holds both sides."""
-    kept = _confident_inverse(volume)
+def lone_side(volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0) -> str | None:
+    """ "far" ("near") where under LONE_SHARE of ``volume``'s (side "both") confident pixels ``edge`` px or more
+    inside the frame's edges lie nearer (farther) than the focus distance by more than RANGE_MARGIN_PX of CoC; None
+    where the scene holds both sides. Near an edge the frames hold light from beyond it that the model has not (and a
+    focus-stepped frame, registered with a scale, lacks some): a scene wholly beyond the focus had 5 % of its
+    confident pixels found near, nearly all within its widest blur of the edge."""
+    kept = _confident_inverse(volume, edge)
     if kept.numel() < 16:
         return None
     at, margin = 1.0 / inputs.focus_distance_m, _margin_diopters(inputs)
@@ -349,11 +364,11 @@ def lone_side(volume: CostVolumeResult, inputs: DefocusInputs) -> str | None:
     return "far" if nearer < LONE_SHARE else "near" if farther < LONE_SHARE else None
 
 
-def seen_range_m(volume: CostVolumeResult, inputs: DefocusInputs) -> tuple[float | None, float | None]:
-    """The depths (m) a volume's more confident half of the pixels found, widened by RANGE_MARGIN_PX (None:
-    unbounded, or the inputs' own bound), within the inputs' bounds and holding the focus distance: what a finer
-    volume need cover."""
-    kept = _confident_inverse(volume)
+def seen_range_m(volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0) -> tuple[float | None, float | None]:
+    """The depths (m) a volume's more confident half of the pixels (``edge`` px or more inside the frame's edges)
+    found, widened by RANGE_MARGIN_PX (None: unbounded, or the inputs' own bound), within the inputs' bounds and
+    holding the focus distance: what a finer volume need cover."""
+    kept = _confident_inverse(volume, edge)
     if kept.numel() < 16:
         return inputs.near_m, inputs.far_m
     low, high = (float(quantile(kept, q)) for q in RANGE_QUANTILES)  # 1/m

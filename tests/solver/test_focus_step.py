@@ -145,6 +145,26 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
     assert values[-1] > 3 * values[best]  # a step far beyond the true one fits far worse
 
 
+def test_the_edge_of_the_frame_does_not_say_a_scene_holds_both_sides():
+    """Within its widest blur of the frame's edge a frame holds light from beyond it, which the model has not: a scene
+    wholly beyond the focus found near there is still one-sided."""
+    from depth_server.solver.cost_volume import CostVolumeResult
+    from depth_server.solver.focus_step import lone_side, seen_range_m
+
+    h, w, edge = 60, 80, 5
+    inverse = torch.full((1, 1, h, w), 1.0 / 4.0, dtype=torch.float64)  # 4 m, beyond the focus at 2.3 m
+    inverse[..., :3, :] = inverse[..., :, -2:] = 1.0 / 1.2  # a rim found near
+    confidence = torch.rand((1, 1, h, w), generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    volume = CostVolumeResult(1.0 / inverse, inverse, confidence, 64, (0.8, math.inf), 0.0)
+    image = torch.zeros((1, 3, h, w))
+    inputs = DefocusInputs(
+        image, (BlurredFrame(image, _lens(8.0)), BlurredFrame(image, _lens(4.0))), _lens(22.0), "both"
+    )
+    assert lone_side(volume, inputs) is None  # the rim is more than LONE_SHARE of the confident pixels
+    assert lone_side(volume, inputs, edge) == "far"
+    assert seen_range_m(volume, inputs)[0] < 1.2 < seen_range_m(volume, inputs, edge)[0]
+
+
 def test_a_far_step_is_fitted_with_its_sign():
     rng = np.random.default_rng(4)
     sharp = texture(64, 64)
