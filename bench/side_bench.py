@@ -108,6 +108,9 @@ def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d
     print(f"\nfitted Δ {fit['diopters']:.4f} D (true {step_d:g}, {fit['diopters'] / step_d - 1:+.1%}; "
           f"{fit['seconds']:.1f} s); side right on {right:.2%} of {judged.sum()} pixels with CoC ≥ 2 px and "
           f"confidence not low; {undecided:.1%} of all pixels undecided", flush=True)  # fmt: skip
+    ratio = abs_rel(auto.depth_m, depth) / abs_rel(oracle, depth)
+    print(f"the default's AbsRel {ratio:.2f}× the oracle's (floor 1.1×); its time "
+          f"{seconds['auto'] / seconds['far']:.1f}× `--side far`'s (floor 1.5×)", flush=True)  # fmt: skip
 
 
 def warning_cases() -> list[tuple[str, np.ndarray, float, str, bool]]:

@@ -38,7 +38,8 @@ def polish_inverse_depth(
     depth ``inverse`` ([1, 1, H, W], 1/m) re-estimated from ``inputs``' frames' cost summed over each ``window``: the
     :func:`local_plane` through it, scaled by the factor that fits the frames best over the window (each pixel's cost
     taken at its own depth on the scaled plane, the factors ``samples`` steps within 1 ± POLISH_SPAN), then the
-    ``smooth_px`` separable median; elsewhere ``inverse`` as it is.
+    ``smooth_px`` separable median; elsewhere ``inverse`` as it is. Over both sides of the focus (side "both") the
+    pixels before and beyond the focus distance each get their own planes and factors.
 
     Why: each pixel's own minimum gathers on the kinks of the disc's rim (its cost curve has a corner there and noise
     makes the corner the minimum), and a median over such estimates lands on the kink (a plane at 2.5 m, f/22 + f/8:
@@ -48,9 +49,13 @@ def polish_inverse_depth(
     ``should_stop`` says so."""
     plan = plan_scoring(inputs, step_px)
     hypotheses, u = plan.hypotheses, plan.hypotheses.inverse_depth
-    share = smooth.to(inverse.dtype)
-    area = box_filter(share, window)
-    base = torch.where(smooth, local_plane(inverse, smooth, window).to(inverse.dtype), inverse)
+    groups = [smooth]
+    if inputs.side == "both":  # a plane through both sides of the focus would carry one side into the other
+        nearer = inverse > 1.0 / inputs.focus_distance_m
+        groups = [smooth & nearer, smooth & ~nearer]
+    base = inverse
+    for group in groups:
+        base = torch.where(group, local_plane(inverse, group, window).to(inverse.dtype), base)
     offsets = torch.linspace(-POLISH_SPAN, POLISH_SPAN, samples, dtype=torch.float64)  # relative to the plane
     h, w = inverse.shape[-2:]
     cost = torch.zeros((samples, 1, h, w), dtype=inverse.dtype, device=inverse.device)  # 0 off the smooth region
@@ -59,11 +64,15 @@ def polish_inverse_depth(
         at = (..., tile.rows, tile.cols)
         targets = base[at].double() * (1.0 + offsets).to(base.device).reshape(-1, 1, 1, 1)
         cost[at] = offset_costs(scorer, hypotheses, targets, smooth[at], should_stop)
-    for part in cost.split(FIT_CHUNK):  # in place: a full working frame's [samples, 1, H, W] costs are 0.5 GB
-        part.copy_(box_filter(part, window))
-    fit = cost.div_(area.clamp_min(1e-12))
-    _, where = refine_sampled(fit.reshape(samples, h * w), torch.arange(samples, dtype=torch.float64))
-    factor = 1.0 + (offsets[0] + where.double() * float(offsets[1] - offsets[0])).reshape(1, 1, h, w)
+    factor = torch.ones((1, 1, h, w), dtype=torch.float64, device=inverse.device)
+    for group in groups:  # each group's windows sum its own pixels' costs (0 off the smooth region)
+        fit = cost if len(groups) == 1 else cost * group
+        for part in fit.split(FIT_CHUNK):  # in place: a full working frame's [samples, 1, H, W] costs are 0.5 GB
+            part.copy_(box_filter(part, window))
+        fit.div_(box_filter(group.to(inverse.dtype), window).clamp_min(1e-12))
+        _, where = refine_sampled(fit.reshape(samples, h * w), torch.arange(samples, dtype=torch.float64))
+        best = 1.0 + (offsets[0] + where.double() * float(offsets[1] - offsets[0])).reshape(1, 1, h, w)
+        factor = torch.where(group, best, factor)
     moved = (base.double() * factor).clamp(float(u[0]), float(u[-1])).to(inverse.dtype)
     polished = torch.where(smooth, moved, inverse)
     return torch.where(smooth, separable_median(polished, smooth_px, SMOOTH_STEP), inverse)

@@ -165,6 +165,23 @@ def test_the_edge_of_the_frame_does_not_say_a_scene_holds_both_sides():
     assert seen_range_m(volume, inputs)[0] < 1.2 < seen_range_m(volume, inputs, edge)[0]
 
 
+def test_the_polish_keeps_each_side_of_the_focus_to_itself(straddling):
+    """Over both sides the polish fits its local planes and scale factors to each side's pixels apart: a plane through
+    a step across the focus would carry the near side's depth into the far one."""
+    from depth_server.solver.polish import polish_inverse_depth
+
+    aif, frames, stepped, depth = straddling
+    moved = replace(stepped, lens=stepped_lens(stepped.lens, FOCUS_M, STEP_D))
+    inputs = DefocusInputs(aif, (*frames, moved), _lens(22.0), "both", NEAR_M, FAR_M)
+    truth = torch.from_numpy(1.0 / depth)[None, None]
+    everywhere = torch.ones_like(truth, dtype=torch.bool)
+    polished = polish_inverse_depth(inputs, truth, everywhere, window=31, smooth_px=1)[0, 0].numpy()
+    rows, reach = slice(4, -4), 4  # the final median is taken at every 4th pixel and interpolated
+    assert np.all(polished[rows, : 48 - reach] > 1.0 / FOCUS_M) and np.all(polished[rows, 48 + reach :] < 1.0 / FOCUS_M)
+    error = np.abs(1.0 / polished - depth) / depth
+    assert np.median(error[rows, 4:-4]) < 0.01
+
+
 def test_a_far_step_is_fitted_with_its_sign():
     rng = np.random.default_rng(4)
     sharp = texture(64, 64)
