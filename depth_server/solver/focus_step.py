@@ -53,7 +53,7 @@ is flat near the true step, and on a scene with textureless parts its lowest poi
 GOLDEN_STEPS = 7
 """Evaluations of the golden-section search (its bracket shrinks to 0.618⁵ of four grid steps)."""
 FIT_STEP_PX = 0.5
-"""The CoC step between the hypotheses of the overview's volume and of the stepped frame's scoring (px)."""
+"""The CoC step between the hypotheses of the fit's cost volumes and of its scoring at each pixel's own depths (px)."""
 FIT_WINDOW_PX = 7
 """The box each pixel's costs are averaged over (the cost volume's)."""
 BAND_STEP_PX, BAND_STEPS = 0.25, 4
@@ -192,10 +192,10 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
 
     On the best-textured window of about FIT_PIXELS: over a geometric grid of the stepped frame's CoC at the bracket's
     focus distance in STEP_RANGE_PX, each pixel's lowest cost at the depths the bracket gives it
-    (:func:`_defocus_band`, :func:`_lowest_joint_cost`); then between the grid's lowest point's neighbours a
-    golden-section search in log Δ over the mean lowest cost of the cost volume over both sides (within the depths
-    the bracket's defocus reaches), ended by the parabola through its lowest three; then the depth range of one volume
-    over the whole image at about OVERVIEW_SHORT_PX (:attr:`FocusStepFit.depth_range_m`)."""
+    (:func:`_defocus_band`, :func:`_lowest_joint_cost`); then between the grid points BRACKET_STEPS either side of
+    its lowest a golden-section search in log Δ over the mean lowest cost of the cost volume over both sides (within
+    the depths the bracket's defocus reaches), ended by the parabola through its lowest three; then the depth range of
+    one volume over the whole image at about OVERVIEW_SHORT_PX (:attr:`FocusStepFit.depth_range_m`)."""
     stepped = [i for i, f in enumerate(inputs.frames) if f.focus_step is not None]
     if len(stepped) != 1:
         raise InputError(f"a focus-step fit needs exactly one focus-stepped frame, got {len(stepped)}")
