@@ -284,7 +284,7 @@ def cost_volume(
     if coarse_to_fine:
         rough = cost_volume(halved(inputs), aggregation=aggregation, window=window, guided_eps=guided_eps,
                             step_px=step_px, should_stop=should_stop, progress=progress)  # fmt: skip
-        slope = coc_slope_px([*inputs.lenses, *([inputs.aif_lens] if inputs.aif_lens else [])])
+        slope = coc_slope_px(inputs.kernel_lenses)
         runs = bands(tiles, hypotheses, upsampled(rough.inverse_depth, h, w), slope, SHIFT_PX + 1)
         coarse_hypotheses = rough.hypotheses
     total, done = sum(last - first + 1 for tile_runs in runs for first, last in tile_runs), 0

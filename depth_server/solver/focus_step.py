@@ -218,8 +218,7 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
         if lo >= hi:  # the hint and the CoC range disagree: the images decide
             lo, hi = (math.log(px / per_diopter) for px in STEP_RANGE_PX)
             hi = min(hi, math.log(0.95 * limit))
-    margin = math.ceil(widest_coc_px([*inputs.lenses, *([inputs.aif_lens] if inputs.aif_lens else [])], "both",
-                                      inputs.near_m, inputs.far_m) / 2) + 2  # fmt: skip
+    margin = math.ceil(widest_coc_px(inputs.kernel_lenses, "both", inputs.near_m, inputs.far_m) / 2) + 2
     window, inner = _cropped(replace(inputs, side="both"), FIT_PIXELS, margin)
     band = _defocus_band(window)
 
@@ -267,9 +266,7 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     frames[index] = replace(frames[index], lens=stepped_lens(frames[index].lens, focus, delta))
     whole = cost_volume(replace(overview, frames=tuple(frames)), step_px=FIT_STEP_PX)
     # light from beyond the frame's edge, and the stepped frame's registration, reach in as far as the widest blur
-    widest = widest_coc_px([*overview.lenses, *([overview.aif_lens] if overview.aif_lens else [])], "both",
-                           inputs.near_m, inputs.far_m)  # fmt: skip
-    edge = math.ceil(widest) + 2
+    edge = math.ceil(widest_coc_px(overview.kernel_lenses, "both", inputs.near_m, inputs.far_m)) + 2
     size = (window.aif.shape[-1], window.aif.shape[-2])
     return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, size,
                         time.perf_counter() - start, seen_range_m(whole, inputs, edge),

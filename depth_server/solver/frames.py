@@ -70,6 +70,11 @@ class DefocusInputs:
     def weights(self) -> list[float]:
         return [frame.weight for frame in self.frames]
 
+    @property
+    def kernel_lenses(self) -> list[ThinLens]:
+        """Every lens whose kernel the residual uses: the frames', then the AIF's where it is not a pinhole."""
+        return [*self.lenses, *([self.aif_lens] if self.aif_lens else [])]
+
 
 class Stopped(Exception):
     """``should_stop`` answered True between two hypotheses: the cost volume (or the polish) was left unfinished."""

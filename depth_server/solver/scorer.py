@@ -118,7 +118,8 @@ def plan_scoring(inputs: DefocusInputs, step_px: float) -> ScoringPlan:
     """The hypotheses of ``inputs``' depth range (a CoC step of ``step_px``) and the reach of every kernel of them."""
     lenses, aif_lens = inputs.lenses, inputs.aif_lens
     kernel = get_psf(inputs.psf)
-    hypotheses = inverse_depth_hypotheses([*lenses, *([aif_lens] if aif_lens else [])], inputs.side, inputs.near_m,
-                                          inputs.far_m, step_px, kernel)  # fmt: skip
+    hypotheses = inverse_depth_hypotheses(
+        inputs.kernel_lenses, inputs.side, inputs.near_m, inputs.far_m, step_px, kernel
+    )
     largest_coc = float(max(coc_at_inverse(lens, hypotheses.inverse_depth).max() for lens in [*lenses, aif_lens]))
     return ScoringPlan(hypotheses, kernel, math.ceil(kernel.support_px(largest_coc)), largest_coc)
