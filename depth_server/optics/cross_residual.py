@@ -103,16 +103,22 @@ class CrossResidual:
     def symmetric_spectra(self, kernels: torch.Tensor) -> torch.Tensor:
         """The spectra [N, Hs, Ws/2+1] (real) of centred kernels [N, 2·r+1, 2·r+1] that are even in both axes
         (radial PSFs on the pixel grid): then the DFT is Σ h(i, j)·cos(ω_y i)·cos(ω_x j), two small matrix
-        products instead of one FFT of the padded frame per kernel. Equal to :meth:`kernel_spectrum`'s real part."""
+        products instead of one FFT of the padded frame per kernel, over the offsets 0…r once the kernel is folded
+        onto them (cos is even). Equal to :meth:`kernel_spectrum`'s real part."""
         r = kernels.shape[-1] // 2
         if r not in self._cosines:
-            offsets = torch.arange(-r, r + 1, dtype=torch.float64)
+            offsets = torch.arange(0, r + 1, dtype=torch.float64)
             (sh, sw), half = self.shape, self.shape[1] // 2 + 1
             cos_y = torch.cos(2 * torch.pi * torch.outer(offsets, torch.arange(sh, dtype=torch.float64)) / sh)
             cos_x = torch.cos(2 * torch.pi * torch.outer(offsets, torch.arange(half, dtype=torch.float64)) / sw)
             self._cosines[r] = (cos_y.T.contiguous(), cos_x)
         cos_y_t, cos_x = self._cosines[r]
-        return (cos_y_t @ kernels.to(torch.float64) @ cos_x).to(self.device, self.dtype)
+        full = kernels.to(torch.float64)
+        rows = full[..., r:, :].clone()  # offsets 0…r, each row −i added to row i
+        rows[..., 1:, :] += full[..., :r, :].flip(-2)
+        folded = rows[..., r:].clone()
+        folded[..., 1:] += rows[..., :r].flip(-1)
+        return (cos_y_t @ folded @ cos_x).to(self.device, self.dtype)
 
     def __call__(self, frame: int, blurred_spectrum: torch.Tensor, aif_spectrum: torch.Tensor) -> torch.Tensor:
         """The residual [1, C, H, W] of blurred frame ``frame`` for two kernels given as spectra

@@ -51,6 +51,9 @@ def _plot(width_in: float, height_in: float) -> tuple[Figure, Axes]:
 
 UNDER, OVER = "black", "magenta"
 """The colours of values below and above a map's colour range (:func:`write_map_png`'s ``mark_outside``)."""
+MAP_SHOWN_PX = 800
+"""A map is drawn from every k-th pixel of it, k = its width // this (at least 1): its figure shows about 700 px
+across, and matplotlib resamples all it is given on both of its renders (a 2808 px wide map took 0.55 s a figure)."""
 PNG_OPTIONS = {"compress_level": 1}
 """Every picture's PNG compression: zlib's fastest (a third less time per figure for a third more bytes)."""
 ERROR_SCALE = 0.25
@@ -86,8 +89,10 @@ def write_map_png(
     bar's end arrows) instead of clipping them to the ends of the scale."""
     import matplotlib
 
-    shown_values = np.where(np.asarray(values) > 0, values, np.nan) if hide_zero else values
     h, w = np.shape(values)
+    step = max(1, w // MAP_SHOWN_PX)
+    values = np.asarray(values)[step // 2 :: step, step // 2 :: step]  # what the figure can show of it
+    shown_values = np.where(values > 0, values, np.nan) if hide_zero else values
     fig, ax = _plot(8.0, 8.0 * h / w + 0.6)
     colours = matplotlib.colormaps[cmap] if isinstance(cmap, str) else cmap
     if mark_outside:

@@ -23,11 +23,12 @@ from depth_server.solver.volume_depth import cost_volume_depth
 class DefocusEstimate:
     """The weight-free depth before any refinement: ``volume`` the cost volume's per-pixel result, ``depth_m`` its
     depth (unconfident pixels filled, median filtered; [1, 1, H, W] in metres) within ``bounds_m`` (far capped at
-    FAR_LIMIT_M)."""
+    FAR_LIMIT_M); ``inputs`` what the volume and the polish read."""
 
     volume: CostVolumeResult
     depth_m: torch.Tensor
     bounds_m: tuple[float, float]
+    inputs: DefocusInputs
     side: torch.Tensor | None = None
     """[1, 1, H, W] uint8 (:func:`~.focus_step.side_map`) where the volume covered both sides of the focus distance."""
 
@@ -58,4 +59,4 @@ def estimate_depth(
                                        smooth_px=options.dfd_smooth_px, should_stop=should_stop)  # fmt: skip
     depth = 1.0 / inverse.clamp(1.0 / hi, 1.0 / lo)
     sides = None if volume.side_margin is None else side_map(depth, volume.side_margin, inputs.focus_distance_m)
-    return DefocusEstimate(volume, depth, (lo, hi), sides)
+    return DefocusEstimate(volume, depth, (lo, hi), inputs, sides)

@@ -63,11 +63,13 @@ class ForwardModel:
         aif_lens: ThinLens | None = None,
         psf: RadialPSF | None = None,
         diffraction: Diffraction | None = None,
+        scored: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None,
     ) -> None:
         self.aif, self.frames, self.mask, self.options, self.aif_lens = aif, frames, mask, options, aif_lens
         self.diffraction = diffraction
         stops = [f.lens.f_number for f in frames]
-        aifs, self.images = scored_images(aif, [f.image for f in frames], stops, diffraction)
+        # what the frames are scored with: ``scored`` where the caller has them already (the cost volume's)
+        aifs, self.images = scored or scored_images(aif, [f.image for f in frames], stops, diffraction)
         self.aifs = aifs * len(frames) if len(aifs) == 1 else aifs
         self.psf = psf if psf is not None else get_psf(options.psf)
         self.normaliser = sum(frame.weight for frame in frames) * float(mask.sum()) * aif.shape[1]

@@ -7,6 +7,7 @@ one. :class:`Stopped` is how a stage says that ``should_stop`` ended it.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -49,8 +50,11 @@ class DefocusInputs:
     psf: str = "disc"
     diffraction: Diffraction | None = None
 
+    @functools.cached_property
     def scored_images(self) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-        """What the blurred frames are scored with (:func:`~depth_server.optics.diffraction.scored_images`)."""
+        """What the blurred frames are scored with (:func:`~depth_server.optics.diffraction.scored_images`), computed
+        once: the volume, the polish and the forward model read the same (with diffraction, four FFT convolutions
+        of the whole frame)."""
         return scored_images(self.aif, self.images, [lens.f_number for lens in self.lenses], self.diffraction)
 
     @property

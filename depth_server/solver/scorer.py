@@ -36,10 +36,22 @@ def lagrange(t: torch.Tensor) -> torch.Tensor:
     return torch.stack([(t - 1) * (t - 2) / 2, -t * (t - 2), t * (t - 1) / 2], dim=-1)
 
 
+def lowest_sample(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``values.min(dim=0)`` of [S, N] (the lowest of each column and the first index where it lies; S ≥ 2), by a
+    comparison a row: on the CPU torch's reduction along the first dimension takes 10–20× as long as its value alone."""
+    best = values.amin(dim=0)
+    before = values[0] != best  # the lowest is not yet reached at this row
+    index = before.to(torch.uint8 if len(values) <= 256 else torch.int64)  # counts the rows before the lowest
+    for row in values[1:-1]:
+        before &= row != best
+        index += before
+    return best, index.long()
+
+
 def refine_sampled(values: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The minimum of a curve sampled at evenly spaced ``t`` ([S]) per pixel (``values`` [S, H·W]): the lowest
     sample, moved by a parabola through it and its neighbours where both exist; its value and where it is."""
-    best, index = values.min(dim=0)
+    best, index = lowest_sample(values)
     inner = index.clamp(1, len(t) - 2)
     below, at, above = (values.gather(0, (inner + d)[None])[0] for d in (-1, 0, 1))
     bend = below - 2 * at + above
@@ -86,14 +98,20 @@ class Scorer:
     def scaled_residuals(self, inverse: torch.Tensor) -> list[torch.Tensor]:
         """Each frame's residual [1, C, H, W] at one inverse depth ([1]) times both kernels' weight sums, S_b·S_aif·r:
         within a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c)."""
-        h_aif, s_aif = psf_kernels(self.kernel, coc_at_inverse(self.aif_lens, inverse), self.reach)
+        h_aif, s_aif = self._own_kernel(self.aif_lens, inverse)
         aif_spectrum = self.residual.symmetric_spectra(h_aif)[0]
         out = []
         for j, lens in enumerate(self.lenses):
-            h_b, s_b = psf_kernels(self.kernel, coc_at_inverse(lens, inverse), self.reach)
+            h_b, s_b = self._own_kernel(lens, inverse)
             r = self.residual(j, self.residual.symmetric_spectra(h_b)[0], aif_spectrum)
             out.append(r * float(s_b * s_aif))
         return out
+
+    def _own_kernel(self, lens: ThinLens | None, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`psf_kernels` of ``lens`` at one inverse depth ([1]), as wide as its own support (not the reach
+        of the widest): the weights beyond it are zero, and its spectrum costs its width."""
+        coc = coc_at_inverse(lens, inverse)
+        return psf_kernels(self.kernel, coc, min(self.reach, math.ceil(self.kernel.support_px(float(coc[0])))))
 
 
 @dataclass(frozen=True)

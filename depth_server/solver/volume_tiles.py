@@ -45,10 +45,14 @@ class Tile:
     region_rows: slice
     region_cols: slice
 
-    def crop(self, padded: torch.Tensor, reach: int) -> torch.Tensor:
-        """The crop of a frame [..., H + 2·reach, W + 2·reach] padded by ``reach`` that scores the region."""
-        r0, r1, c0, c1 = self.region_rows.start, self.region_rows.stop, self.region_cols.start, self.region_cols.stop
-        return padded[..., r0 : r1 + 2 * reach, c0 : c1 + 2 * reach]
+    def crop(self, frame: torch.Tensor, reach: int) -> torch.Tensor:
+        """The crop of a frame [..., H, W] that scores the region: the region and ``reach`` px around it, zeros
+        beyond the frame's edges (as the frame padded by ``reach`` would give, without the padded copy)."""
+        h, w = frame.shape[-2:]
+        r0, r1 = self.region_rows.start - reach, self.region_rows.stop + reach
+        c0, c1 = self.region_cols.start - reach, self.region_cols.stop + reach
+        inside = frame[..., max(r0, 0) : min(r1, h), max(c0, 0) : min(c1, w)]
+        return F.pad(inside, (max(-c0, 0), max(c1 - w, 0), max(-r0, 0), max(r1 - h, 0)))
 
     def region(self, frame: torch.Tensor) -> torch.Tensor:
         """The region of a field of the whole frame [..., H, W]."""
@@ -94,8 +98,7 @@ def tile_scorers(inputs: DefocusInputs, plan: ScoringPlan, tiles: list[Tile]) ->
     """Each tile and the scorer of its crop of ``inputs``' frames (scored as the whole frame is, then padded by the
     kernels' reach), in order."""
     reach = plan.reach
-    aifs, images = inputs.scored_images()
-    aifs, images = ([F.pad(x, (reach,) * 4) for x in xs] for xs in (aifs, images))
+    aifs, images = inputs.scored_images
     for tile in tiles:
         crops = [tile.crop(x, reach) for x in aifs], [tile.crop(x, reach) for x in images]
         yield tile, plan.scorer(inputs, *crops)

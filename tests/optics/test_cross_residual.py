@@ -104,6 +104,11 @@ def test_symmetric_spectra_equal_the_fft_of_kernels_even_in_both_axes():
     for kernel, spectrum in zip(kernels, fast, strict=True):
         full = cross.kernel_spectrum(kernel.float())
         assert torch.allclose(spectrum, full.real, atol=1e-6) and float(full.imag.abs().max()) < 1e-6
+    # folded onto the offsets 0…r, any kernel gives the spectrum of its mean over the four mirror images
+    uneven = torch.rand(2, 9, 9, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    for kernel, spectrum in zip(uneven, cross.symmetric_spectra(uneven), strict=True):
+        mirrored = (kernel + kernel.flip(-1) + kernel.flip(-2) + kernel.flip(-2, -1)) / 4
+        assert torch.allclose(spectrum, cross.kernel_spectrum(mirrored).real, atol=1e-5)
 
 
 @pytest.mark.parametrize("aperture", ["disc", "gaussian", "octagon"])

@@ -12,6 +12,7 @@ from depth_server.solver.filters import box_filter, local_plane, quantile, separ
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import KINK_LIMIT_PX, inverse_depth_hypotheses
 from depth_server.solver.polish import polish_inverse_depth
+from depth_server.solver.scorer import lowest_sample
 from depth_server.solver.volume_depth import cost_volume_depth, fill_unconfident
 from tests.support.scenes import slanted_plane, texture
 
@@ -281,3 +282,14 @@ def test_should_stop_reaches_the_polish():
         polish_inverse_depth(inputs, start, torch.ones_like(start, dtype=torch.bool), window=9, smooth_px=11,
                              should_stop=lambda: asked.append(1) or True)  # fmt: skip
     assert len(asked) == 1  # before the first residual
+
+
+@pytest.mark.parametrize("rows", [2, 3, 17, 300])
+def test_the_lowest_sample_is_torchs_minimum_and_its_first_index(rows):
+    rng = np.random.default_rng(rows)
+    values = torch.from_numpy(rng.integers(0, 5, (rows, 4000)).astype(np.float32))  # many ties
+    best, index = lowest_sample(values)
+    want_best, want_index = values.min(dim=0)
+    assert torch.equal(best, want_best) and torch.equal(index, want_index)
+    assert bool((values[index, torch.arange(4000)] == best).all())  # the first row that holds it
+    assert all(bool((values[:i, c] > best[c]).all()) for c, i in enumerate(index.tolist()[:200]))

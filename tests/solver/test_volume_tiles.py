@@ -6,6 +6,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS
@@ -82,10 +83,11 @@ def test_a_tiles_margin_covers_the_kernels_and_the_window():
         rows, cols = tile.inner()
         region = np.arange(100 * 130).reshape(100, 130)[tile.region_rows, tile.region_cols]
         np.testing.assert_array_equal(region[rows, cols], np.arange(100 * 130).reshape(100, 130)[tile.rows, tile.cols])
-        padded = torch.zeros(1, 1, 100 + 2 * 5, 130 + 2 * 5)
-        crop = tile.crop(padded, 5)
-        assert crop.shape[-2:] == (tile.region_rows.stop - tile.region_rows.start + 10,
-                                   tile.region_cols.stop - tile.region_cols.start + 10)  # fmt: skip
+        frame = torch.arange(1.0, 100 * 130 + 1).reshape(1, 1, 100, 130)
+        padded = F.pad(frame, (5, 5, 5, 5))  # the crop is the frame zero padded by the reach, cut to the region
+        expected = padded[..., tile.region_rows.start : tile.region_rows.stop + 10,
+                          tile.region_cols.start : tile.region_cols.stop + 10]  # fmt: skip
+        assert torch.equal(tile.crop(frame, 5), expected)
     np.testing.assert_array_equal(covered, 1)  # every pixel in exactly one tile
 
 
