@@ -78,8 +78,13 @@ def local_plane(inverse: torch.Tensor, mask: torch.Tensor, window: int, ridge_px
         indexing="ij",
     )
     x, y = x.expand_as(u), y.expand_as(u)
-    moments = box_filter(torch.cat([m, m * x, m * y, m * u, m * x * x, m * y * y, m * x * y, m * x * u, m * y * u], 1),
-                         window)  # fmt: skip
+    factors = ((), (x,), (y,), (u,), (x, x), (y, y), (x, y), (x, u), (y, u))
+    moments = torch.empty((u.shape[0], len(factors), h, w), dtype=torch.float64, device=u.device)
+    for i, product in enumerate(factors):  # one at a time: the nine filtered at once took 1 GB more at 5 MP
+        term = m
+        for factor in product:
+            term = term * factor
+        moments[:, i : i + 1] = box_filter(term, window)
     share, sums = moments[:, :1], moments[:, 1:]
     mx, my, mu, xx, yy, xy, xu, yu = (sums / share).unbind(1)
     cxx, cyy, cxy = xx - mx * mx + ridge_px2, yy - my * my + ridge_px2, xy - mx * my
