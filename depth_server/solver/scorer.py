@@ -53,12 +53,14 @@ def refine_sampled(values: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor,
     sample, moved by a parabola through it and its neighbours where both exist; its value and where it is."""
     best, index = lowest_sample(values)
     inner = index.clamp(1, len(t) - 2)
-    below, at, above = (values.gather(0, (inner + d)[None])[0] for d in (-1, 0, 1))
-    bend = below - 2 * at + above
-    usable = (index == inner) & (bend > 0)
-    shift = torch.where(usable, 0.5 * (below - above) / bend.where(usable, torch.ones_like(bend)), 0.0).clamp(-1, 1)
+    below, above = (values.gather(0, (inner + d)[None])[0] for d in (-1, 1))
+    usable = index == inner  # the lowest sample is the middle of the three
+    bend = below - 2 * best + above
+    usable &= bend > 0
+    half = (below - above).mul_(0.5)
+    shift = torch.where(usable, half / bend.where(usable, 1.0), 0.0).clamp_(-1, 1)
     where = t.to(values.device)[index] + shift * float(t[1] - t[0])
-    return torch.where(usable, at - 0.25 * (below - above) * shift, best), where
+    return torch.where(usable, best - half.mul_(0.5).mul_(shift), best), where
 
 
 class Scorer:
