@@ -291,11 +291,9 @@ def solve(
     shape = (aif.shape[-2], aif.shape[-1])
     psf = get_psf(options.psf)  # resolved once: every render and kernel below takes this one
     border = auto_border(mapping, frames, psf, options, shape) if options.border_px is None else options.border_px
-    # the volume's frames scored as the model scores them: the same images, unless a stage left one out
-    same = estimate is not None and len(estimate.inputs.frames) == len(frames) and all(
-        a is b for a, b in zip(estimate.inputs.frames, frames, strict=True))  # fmt: skip
+    scored = None if estimate is None else estimate.inputs.scored_images  # the same frames, as the volume scored them
     model = ForwardModel(aif, frames, border_mask(shape, border, device), options, modelled_aif, psf, diffraction,
-                         estimate.inputs.scored_images if same else None)  # fmt: skip
+                         scored)  # fmt: skip
 
     setup_s = time.perf_counter() - start - cost_volume_s
     iterations = planned_iterations(options, weight_free)
