@@ -13,9 +13,9 @@ window at full resolution. The bracket's frames share one focus distance, so the
 every pixel. So a grid over the stepped frame's CoC at the bracket's focus distance first scores every frame at
 each pixel's two depths, from one cost volume of the bracket alone (each evaluation then scores one frame at a band
 of depths a pixel, not a volume). That brackets Δ. A golden-section search in log Δ then takes the lowest cost of the
-cost volume over both sides, summed over the window (a wrong Δ leaves the stepped frame's blur disagreeing with the
-bracket's on either side), over the depths the bracket's defocus reaches. One volume over the whole image at a
-reduced resolution then says which depths the solve's volume need cover.
+cost volume over both sides, its log averaged over the window (a wrong Δ leaves the stepped frame's blur
+disagreeing with the bracket's on either side), over the depths the bracket's defocus reaches. One volume over the
+whole image at a reduced resolution then says which depths the solve's volume need cover.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m, widest_coc_px
 from depth_server.solver.polish import offset_costs
 from depth_server.solver.scorer import plan_scoring
+from depth_server.solver.volume_depth import FILL_QUANTILE
 from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 
 FIT_PIXELS = 30_000
@@ -60,6 +61,13 @@ BAND_STEP_PX, BAND_STEPS = 0.25, 4
 """Each pixel's defocus is tried within BAND_STEPS steps of BAND_STEP_PX of the widest bracket frame's CoC around
 the bracket's own estimate."""
 RANGE_QUANTILES = (0.002, 0.998)
+TRUSTED_SHARE = 1.0 - FILL_QUANTILE
+"""The depth range and the lone side are read from the pixels the depth map trusts
+(:func:`~.volume_depth.fill_unconfident`), not from the more confident half. Over both sides whole parts of a scene
+share a low confidence: where the mirror on the other side fits nearly as well, or where every frame blurs and the
+cost curve is flat. On a slant from 1.2 m the range read from that half ended at 1.35 m or at 2.2 m as Δ moved by
+0.2 % (the solve's AbsRel 0.004 → 0.017). On a step 1.5 | 3.5 m the far half's confidence was a fiftieth of the
+near half's, and the scene was taken to lie wholly in front of the focus."""
 RANGE_MARGIN_PX = 3.0
 """The depth range a coarser volume found, widened at either end by this much of the widest frame's CoC (px at the
 working resolution), bounds the next. A margin in CoC, not in depth: far beyond the focus the CoC nears its value
@@ -82,8 +90,8 @@ SIDE_MARGIN = 0.2
 class FocusStepFit:
     """The fitted step: ``diopters`` Δ = 1/F₂ − 1/F (1/m; > 0 when the focus moved nearer), ``focus_distance_m`` F₂,
     ``coc_step_px`` the stepped frame's CoC at the bracket's focus distance (px, working resolution), and the
-    golden-section search's ``evaluations`` ((Δ, the cost volume's mean lowest cost), in the order taken) on a window
-    of ``window_px`` (w, h)."""
+    golden-section search's ``evaluations`` ((Δ, :func:`_log_mean` of the cost volume's lowest cost), in the order
+    taken) on a window of ``window_px`` (w, h)."""
 
     direction: str
     diopters: float
@@ -193,7 +201,7 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     On the best-textured window of about FIT_PIXELS: over a geometric grid of the stepped frame's CoC at the bracket's
     focus distance in STEP_RANGE_PX, each pixel's lowest cost at the depths the bracket gives it
     (:func:`_defocus_band`, :func:`_lowest_joint_cost`); then between the grid points BRACKET_STEPS either side of
-    its lowest a golden-section search in log Δ over the mean lowest cost of the cost volume over both sides (within
+    its lowest a golden-section search in log Δ over the log mean lowest cost of the volume over both sides (within
     the depths the bracket's defocus reaches), ended by the parabola through its lowest three; then the depth range of
     one volume over the whole image at about OVERVIEW_SHORT_PX (:attr:`FocusStepFit.depth_range_m`)."""
     stepped = [i for i, f in enumerate(inputs.frames) if f.focus_step is not None]
@@ -228,15 +236,14 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
         return replace(at, frames=tuple(frames))
 
     def rough(log_delta: float) -> float:  # the grid's: each pixel at the depths the bracket gives it
-        cost = _lowest_joint_cost(trial(window, log_delta), index, band)[..., inner[0], inner[1]]
-        return float(cost[torch.isfinite(cost)].mean())
+        return _log_mean(_lowest_joint_cost(trial(window, log_delta), index, band)[..., inner[0], inner[1]])
 
     narrowed = replace(window, near_m=band.range_m[0], far_m=band.range_m[1])
     seen: dict[float, float] = {}
 
     def objective(log_delta: float) -> float:  # the search's: the cost volume over both sides of the focus
         volume = cost_volume(trial(narrowed, log_delta), step_px=FIT_STEP_PX)
-        seen[log_delta] = float(volume.cost[..., inner[0], inner[1]].mean())
+        seen[log_delta] = _log_mean(volume.cost[..., inner[0], inner[1]])
         return seen[log_delta]
 
     grid = [lo + (hi - lo) * i / (GRID - 1) for i in range(GRID)]
@@ -271,6 +278,14 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, size,
                         time.perf_counter() - start, seen_range_m(whole, inputs, edge),
                         lone_side(whole, inputs, edge))  # fmt: skip
+
+
+def _log_mean(cost: torch.Tensor) -> float:
+    """The mean log of the finite ``cost`` values: what the fit minimises. Each pixel has its say alike; the plain mean
+    is a few pixels' (where nothing fits well, at depth edges: it is 30× the median on a step scene), and they fit a
+    step 1 % off where the rest fit the true one (which sets the far side's depth 0.5 % off)."""
+    finite = cost[torch.isfinite(cost)].double()
+    return float(finite.clamp_min(1e-30).log().mean())
 
 
 @dataclass(frozen=True)
@@ -328,7 +343,7 @@ def _lowest_joint_cost(inputs: DefocusInputs, index: int, band: _Band) -> torch.
 
 
 def _confident_inverse(volume: CostVolumeResult, edge: int = 0) -> torch.Tensor:
-    """The inverse depths (1/m) of the volume's more confident half of the pixels ``edge`` px or more inside the
+    """The inverse depths (1/m) of the volume's TRUSTED_SHARE most confident pixels ``edge`` px or more inside the
     frame's edges (where the frame is too small for that, all of it), flat."""
     h, w = volume.inverse_depth.shape[-2:]
     if min(h, w) > 4 * edge:
@@ -337,7 +352,7 @@ def _confident_inverse(volume: CostVolumeResult, edge: int = 0) -> torch.Tensor:
         inside = (...,)
     inverse = volume.inverse_depth[inside].flatten().double()
     confidence = volume.confidence[inside].flatten().double()
-    return inverse[confidence >= confidence.median()]
+    return inverse[confidence >= quantile(confidence, 1.0 - TRUSTED_SHARE)]
 
 
 def _margin_diopters(inputs: DefocusInputs) -> float:
@@ -346,11 +361,11 @@ def _margin_diopters(inputs: DefocusInputs) -> float:
 
 
 def lone_side(volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0) -> str | None:
-    """ "far" ("near") where under LONE_SHARE of ``volume``'s (side "both") confident pixels ``edge`` px or more
-    inside the frame's edges lie nearer (farther) than the focus distance by more than RANGE_MARGIN_PX of CoC; None
-    where the scene holds both sides. Near an edge the frames hold light from beyond it that the model has not (and a
-    focus-stepped frame, registered with a scale, lacks some): a scene wholly beyond the focus had 5 % of its
-    confident pixels found near, nearly all within its widest blur of the edge."""
+    """ "far" ("near") where under LONE_SHARE of ``volume``'s (side "both") trusted pixels (:func:`_confident_inverse`)
+    ``edge`` px or more inside the frame's edges lie nearer (farther) than the focus distance by more than
+    RANGE_MARGIN_PX of CoC; None where the scene holds both sides. Near an edge the frames hold light from beyond it
+    that the model has not (and a focus-stepped frame, registered with a scale, lacks some): a scene wholly beyond
+    the focus had 5 % of its confident pixels found near, nearly all within its widest blur of the edge."""
     kept = _confident_inverse(volume, edge)
     if kept.numel() < 16:
         return None
@@ -362,8 +377,8 @@ def lone_side(volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0) ->
 
 
 def seen_range_m(volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0) -> tuple[float | None, float | None]:
-    """The depths (m) a volume's more confident half of the pixels (``edge`` px or more inside the frame's edges)
-    found, widened by RANGE_MARGIN_PX (None: unbounded, or the inputs' own bound), within the inputs' bounds and
+    """The depths (m) a volume's trusted pixels (:func:`_confident_inverse`, ``edge`` px or more inside the frame's
+    edges) found, widened by RANGE_MARGIN_PX (None: unbounded, or the inputs' own bound), within the inputs' bounds and
     holding the focus distance: what a finer volume need cover."""
     kept = _confident_inverse(volume, edge)
     if kept.numel() < 16:

@@ -91,9 +91,10 @@ def test_the_step_is_fitted_and_each_side_decided(straddling):
     options = SolveOptions(dfd_near_m=NEAR_M, dfd_far_m=FAR_M)
     result = solve(aif, [*frames, stepped], SmoothDepthPrior(h, w), options, aif_lens=_lens(22.0))
     fit = result.prior["focus_step"]
-    assert fit["direction"] == "near" and fit["diopters"] == pytest.approx(STEP_D, rel=0.05)
-    assert fit["focus_distance_m"] == pytest.approx(1.0 / (1.0 / FOCUS_M + STEP_D), rel=0.02)
-    assert fit["coc_step_px"] == pytest.approx(coc_per_diopter_px(_lens(4.0)) * STEP_D, rel=0.05)
+    assert fit["direction"] == "near" and fit["diopters"] == pytest.approx(STEP_D, rel=0.01)
+    assert fit["focus_distance_m"] == pytest.approx(1.0 / (1.0 / FOCUS_M + STEP_D), rel=0.005)
+    assert fit["coc_step_px"] == pytest.approx(coc_per_diopter_px(_lens(4.0)) * STEP_D, rel=0.01)
+    assert fit["lone_side"] is None  # the far half's confidence is a fiftieth of the near half's: both still count
     inner = (slice(6, -6), slice(6, 40)), (slice(6, -6), slice(56, -6))  # away from the step and the border
     for (rows, cols), code in zip(inner, (SIDE_NEAR, SIDE_FAR), strict=True):
         side = result.side[rows, cols]
@@ -163,6 +164,28 @@ def test_the_edge_of_the_frame_does_not_say_a_scene_holds_both_sides():
     assert lone_side(volume, inputs) is None  # the rim is more than LONE_SHARE of the confident pixels
     assert lone_side(volume, inputs, edge) == "far"
     assert seen_range_m(volume, inputs)[0] < 1.2 < seen_range_m(volume, inputs, edge)[0]
+
+
+def test_the_depth_range_holds_a_part_of_the_scene_whose_mirror_keeps_its_confidence_low():
+    """Over both sides a pixel whose mirror fits nearly as well has a low confidence, and a whole part of the scene
+    can share it (a slant's near end): the range is read from the pixels the depth map trusts, not from the more
+    confident half; the least confident tenth (a textureless patch's arbitrary depths) still stays out."""
+    from depth_server.solver.cost_volume import CostVolumeResult
+    from depth_server.solver.focus_step import seen_range_m
+
+    h, w = 60, 80
+    rng = torch.Generator().manual_seed(1)
+    part = torch.rand((1, 1, h, w), generator=rng, dtype=torch.float64)
+    inverse = torch.where(part < 0.25, 1.0 / 1.4, 1.0 / 4.0)  # a quarter at 1.4 m, the rest at 4 m
+    confidence = torch.where(part < 0.25, 0.3 + 0.15 * part, 0.5 + 0.5 * part)
+    inverse[part > 0.95], confidence[part > 0.95] = 1.0 / 0.5, 0.01  # and a twentieth found at 0.5 m, unconfident
+    volume = CostVolumeResult(1.0 / inverse, inverse, confidence, 64, (0.8, math.inf), 0.0)
+    image = torch.zeros((1, 3, h, w))
+    inputs = DefocusInputs(
+        image, (BlurredFrame(image, _lens(8.0)), BlurredFrame(image, _lens(4.0))), _lens(22.0), "both"
+    )
+    near_m, far_m = seen_range_m(volume, inputs)
+    assert 1.0 < near_m < 1.4 and far_m > 4.0
 
 
 def test_the_polish_keeps_each_side_of_the_focus_to_itself(straddling):
