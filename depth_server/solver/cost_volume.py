@@ -22,10 +22,11 @@ S_b·S_aif·r is exactly a quadratic in 1/d: three hypotheses of a piece interpo
 aggregated cost anywhere between them (from the aggregated products of the three residuals), which is
 sampled finely with its exact noise normalisation; the lowest point of that curve over the whole range
 is each pixel's depth. (A parabola through three costs is not the curve's shape; the rim makes it
-piecewise.) Each pixel then takes the result of the best fitting window centred within SHIFT_PX of it,
-so that near a depth edge its window lies on its own side. Everything streams over the hypotheses:
-memory is O(H·W) whatever their number; a large frame goes by tiles, and from COARSE_MIN_PIXELS coarse to fine, each
-tile over the hypotheses a half-resolution pass puts its pixels at (:mod:`.volume_tiles`).
+piecewise.) Each pixel then takes the result of the best fitting window centred within SHIFT_PX of it (or
+FAR_SHIFT_PX, where that fits clearly better), so that near a depth edge its window lies on its own side.
+Everything streams over the hypotheses: memory is O(H·W) whatever their number; a large frame goes by tiles, and from
+COARSE_MIN_PIXELS coarse to fine, each tile over the hypotheses a half-resolution pass puts its pixels at
+(:mod:`.volume_tiles`).
 
 Confidence comes from the cost curve: its curvature at the best hypothesis against the cost itself,
 and the uniqueness of the minimum (the best cost against the best one at least two hypotheses away).
@@ -55,6 +56,12 @@ from depth_server.solver.scorer import PAIRS, SAMPLES_PER_STEP, Scorer, lagrange
 from depth_server.solver.volume_tiles import Band, bands, halved, plan_tiles, tile_scorers, tile_size, upsampled
 
 SHIFT_PX = 1  # each pixel takes the best fitting of the windows centred within this many pixels of it
+FAR_SHIFT_PX, FAR_SHIFT_GAIN = 3, 0.3
+"""A window centred up to FAR_SHIFT_PX away is taken instead where its cost is under 1 − FAR_SHIFT_GAIN of the best
+within SHIFT_PX: at a depth edge a 7 px window must move 3 px to lie on one side, and a mixed window fits far worse
+(the benchmark frames' RMSE 0.287 → 0.229 m on TUM's). On a plane the costs of nearby windows differ by noise alone,
+and the lowest of more of them is a biased pick: taken without the gain, a plane at 2.5 m by f/22 + f/8 came out
+0.60 % off instead of 0.27 %."""
 
 
 @dataclass(frozen=True)
@@ -195,11 +202,21 @@ def _step_notes(taken_px: float, asked_px: float, largest_coc: float) -> tuple[s
 
 
 def _best_of_shifted_windows(lowest: torch.Tensor, *fields: torch.Tensor) -> list[torch.Tensor]:
-    """Each pixel's ``fields`` taken from the pixel within SHIFT_PX of it whose window fits best (lowest cost):
-    near a depth edge, a window wholly on the pixel's own side of it."""
-    _, pick = F.max_pool2d(-lowest.float(), 2 * SHIFT_PX + 1, 1, SHIFT_PX, return_indices=True)
-    index = pick.flatten()
+    """Each pixel's ``fields`` taken from the pixel within SHIFT_PX of it whose window fits best (lowest cost), or
+    within FAR_SHIFT_PX where that one fits better by FAR_SHIFT_GAIN: near a depth edge, a window wholly on the
+    pixel's own side of it."""
+    flat = lowest.flatten()
+    index = _lowest_within(lowest, SHIFT_PX)
+    further = _lowest_within(lowest, FAR_SHIFT_PX)
+    index = torch.where(flat[further] < (1.0 - FAR_SHIFT_GAIN) * flat[index], further, index)
     return [x.flatten().gather(0, index).reshape(x.shape) for x in (lowest, *fields)]
+
+
+def _lowest_within(cost: torch.Tensor, reach: int) -> torch.Tensor:
+    """[H·W]: the flat index of the pixel within ``reach`` px (a square) of each pixel of ``cost`` [1, 1, H, W] where
+    it is lowest."""
+    _, pick = F.max_pool2d(-cost.float(), 2 * reach + 1, 1, reach, return_indices=True)
+    return pick.flatten()
 
 
 def _sweep(
@@ -285,7 +302,7 @@ def cost_volume(
         rough = cost_volume(halved(inputs), aggregation=aggregation, window=window, guided_eps=guided_eps,
                             step_px=step_px, should_stop=should_stop, progress=progress)  # fmt: skip
         slope = coc_slope_px(inputs.kernel_lenses)
-        runs = bands(tiles, hypotheses, upsampled(rough.inverse_depth, h, w), slope, SHIFT_PX + 1)
+        runs = bands(tiles, hypotheses, upsampled(rough.inverse_depth, h, w), slope, FAR_SHIFT_PX + 1)
         coarse_hypotheses = rough.hypotheses
     total, done = sum(last - first + 1 for tile_runs in runs for first, last in tile_runs), 0
     swept = sum(tile.region_pixels * (last - first + 1) for tile, tile_runs in zip(tiles, runs, strict=True)

@@ -7,6 +7,7 @@ import torch
 from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.optics import DiscPSF, coc_diameter_px
+from depth_server.solver import cost_volume as cost_volume_module
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import box_filter, local_plane, quantile, separable_median
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
@@ -293,3 +294,30 @@ def test_the_lowest_sample_is_torchs_minimum_and_its_first_index(rows):
     assert torch.equal(best, want_best) and torch.equal(index, want_index)
     assert bool((values[index, torch.arange(4000)] == best).all())  # the first row that holds it
     assert all(bool((values[:i, c] > best[c]).all()) for c, i in enumerate(index.tolist()[:200]))
+
+
+def test_each_pixel_takes_the_window_nearby_that_fits_best_and_one_further_only_where_it_fits_clearly_better():
+    """Against a loop: the lowest cost within SHIFT_PX of each pixel (a square, the frame's edge cut off), replaced
+    by the lowest within FAR_SHIFT_PX where that one is under 1 − FAR_SHIFT_GAIN of it; every field follows."""
+    rng = np.random.default_rng(5)
+    h, w = 23, 31
+    lowest = rng.uniform(0.5, 1.0, (h, w))
+    lowest[rng.random((h, w)) < 0.05] = 0.1  # a few clearly better windows, as beside a depth edge
+    field = rng.normal(size=(h, w))
+    got_lowest, got_field = cost_volume_module._best_of_shifted_windows(
+        torch.from_numpy(lowest)[None, None], torch.from_numpy(field)[None, None]
+    )
+
+    def best_within(y: int, x: int, reach: int) -> tuple[int, int]:
+        rows, cols = range(max(0, y - reach), min(h, y + reach + 1)), range(max(0, x - reach), min(w, x + reach + 1))
+        return min(((r, c) for r in rows for c in cols), key=lambda rc: lowest[rc])
+
+    taken_further = 0
+    for y in range(h):
+        for x in range(w):
+            near = best_within(y, x, cost_volume_module.SHIFT_PX)
+            further = best_within(y, x, cost_volume_module.FAR_SHIFT_PX)
+            pick = further if lowest[further] < (1 - cost_volume_module.FAR_SHIFT_GAIN) * lowest[near] else near
+            taken_further += pick != near
+            assert got_lowest[0, 0, y, x] == lowest[pick] and got_field[0, 0, y, x] == field[pick]
+    assert taken_further > 0  # the rule's second half was exercised
