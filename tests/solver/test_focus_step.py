@@ -116,6 +116,7 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
         STEP_RANGE_PX,
         _box_costs,
         _defocus_band,
+        _log_mean,
         _lowest_joint_cost,
     )
 
@@ -134,7 +135,7 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
 
     def cost(delta: float) -> float:
         trial = replace(stepped, lens=stepped_lens(stepped.lens, FOCUS_M, delta))
-        return float(_lowest_joint_cost(replace(inputs, frames=(*frames, trial)), 2, band).mean())
+        return _log_mean(_lowest_joint_cost(replace(inputs, frames=(*frames, trial)), 2, band))
 
     # the fit's grid (over STEP_RANGE_PX of the stepped CoC): its lowest point lies within the search's bracket
     per_diopter = coc_per_diopter_px(_lens(4.0))
@@ -143,7 +144,7 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
     values = [cost(delta) for delta in grid]
     best = min(range(GRID), key=values.__getitem__)
     assert grid[max(best - BRACKET_STEPS, 0)] < STEP_D < grid[min(best + BRACKET_STEPS, GRID - 1)]
-    assert values[-1] > 3 * values[best]  # a step far beyond the true one fits far worse
+    assert values[-1] > values[best] + math.log(3.0)  # a step far beyond the true one fits far worse
 
 
 def test_the_edge_of_the_frame_does_not_say_a_scene_holds_both_sides():
