@@ -343,8 +343,8 @@ def solve(
         final_loss = float(data + prior.regulariser())
         if best is not None and best[0] < final_loss:
             depth = best[1]
-            residuals, data = model.evaluate(depth)
-            final_loss = float(data + prior.regulariser())
+            residuals, _ = model.evaluate(depth)
+            final_loss = float(best[0])  # its own loss: the prior's regulariser has moved on with its parameters since
         confidence = confidence_map(depth, frames, residuals, options)
         if estimate is not None:  # the cost curve's own confidence: low where the scene is textureless
             cues = estimate.volume.confidence
