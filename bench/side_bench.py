@@ -14,6 +14,7 @@ focus, and eight that lie on one side of it) and prints whether each got the war
 straddles the focus (:mod:`depth_server.solver.straddle`).
 
     python -m bench.side_bench [--step 0.2]   # from the repository root; about 8 min on 2 cores
+    python -m bench.side_bench --size 1600x1200   # the same field of view at a working frame's pitch; about 20 min
     python -m bench.side_bench --warning      # about 1 min
 """
 
@@ -23,6 +24,7 @@ import argparse
 import time
 from collections.abc import Callable
 
+import cv2
 import numpy as np
 import torch
 
@@ -68,11 +70,19 @@ def abs_rel(pred: np.ndarray, truth: np.ndarray) -> float:
     return float(np.mean(np.abs(pred[inner] - truth[inner]) / truth[inner]))
 
 
-def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d: float) -> None:
+def resized(radiance: np.ndarray, depth: np.ndarray, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+    """The scene at ``width``×``height``: radiance by bicubic interpolation (clipped at 0), depth by the nearest
+    pixel (an edge stays a step)."""
+    radiance = cv2.resize(radiance, (width, height), interpolation=cv2.INTER_CUBIC).clip(0.0, None)
+    return radiance, cv2.resize(depth, (width, height), interpolation=cv2.INTER_NEAREST)
+
+
+def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d: float, pitch_m: float = PITCH_M
+        ) -> None:  # fmt: skip
     frame = renderer(radiance, depth)
 
     def lens(n: float, at: float = focus) -> ThinLens:
-        return ThinLens(0.05, at, n, PITCH_M)
+        return ThinLens(0.05, at, n, pitch_m)
 
     aif = frame(lens(22.0))
     bracket = [BlurredFrame(frame(lens(n)), lens(n)) for n in (8.0, 4.0)]
@@ -151,11 +161,28 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--step", type=float, default=0.2, help="the focus step, diopters nearer (default 0.2)")
     parser.add_argument("--warning", action="store_true", help="the straddle warning on twelve bracket-only solves")
+    parser.add_argument("--size", type=size_arg, default=None, metavar="WxH",
+                        help="each scene resampled to W×H, the pitch scaled to keep the field of view (1600x1200: "
+                        "12.8 µm, a 21 MP body's working frame at half its sensor)")  # fmt: skip
     args = parser.parse_args()
     if args.warning:
         return warnings_run()
     for name, (radiance, depth, focus) in scenes().items():
-        run(name, radiance, depth, focus, args.step)
+        pitch = PITCH_M
+        if args.size is not None:
+            radiance, depth = resized(radiance, depth, *args.size)
+            pitch = PITCH_M * 640 / args.size[0]
+        run(name, radiance, depth, focus, args.step, pitch)
+
+
+def size_arg(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--size must be WxH, e.g. 1600x1200, got {text!r}") from None
+    if not (64 <= width <= 8192 and 64 <= height <= 8192):
+        raise argparse.ArgumentTypeError(f"--size must be 64–8192 px a side, got {text!r}")
+    return width, height
 
 
 if __name__ == "__main__":

@@ -12,16 +12,18 @@ window at full resolution. The bracket's frames share one focus distance, so the
 |u − 1/F| but not its sign: 1/F ± |u − 1/F| fit them alike. At the true Δ the stepped frame fits one of the two at
 every pixel. So a grid over the stepped frame's CoC at the bracket's focus distance first scores every frame at
 each pixel's two depths, from one cost volume of the bracket alone (each evaluation then scores one frame at a band
-of depths a pixel, not a volume). That brackets Δ. A golden-section search in log Δ then takes the lowest cost of the
-cost volume over both sides, its log averaged over the window (a wrong Δ leaves the stepped frame's blur
-disagreeing with the bracket's on either side), over the depths the bracket's defocus reaches. One volume over the
-whole image at a reduced resolution then says which depths the solve's volume need cover.
+of depths a pixel, not a volume). That brackets Δ. A golden-section search in log Δ narrows it, each pixel at its
+bracket's own depth on either side. The cost volume over both sides ends it: its lowest cost, the log averaged over
+the window (a wrong Δ leaves the stepped frame's blur disagreeing with the bracket's on either side), over the depths
+the bracket's defocus reaches, at a few Δ around the search's, and the parabola through the lowest three. One volume
+over the whole image at a reduced resolution then says which depths the solve's volume need cover.
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import torch
@@ -52,7 +54,14 @@ BRACKET_STEPS = 2
 """The search runs between the grid points this many steps either side of the grid's lowest: the grid's objective
 is flat near the true step, and on a scene with textureless parts its lowest point lies up to a step off."""
 GOLDEN_STEPS = 7
-"""Evaluations of the golden-section search (its bracket shrinks to 0.618⁵ of four grid steps)."""
+"""Evaluations of the golden-section search (its bracket shrinks to 0.618⁵ of four grid steps). It scores each pixel
+at the bracket's own estimate of its depth, either side: a tenth of a volume's time, and on the TUM frame up to 6 %
+short of the step (where the bracket's depth is poor the stepped frame fits a shorter one)."""
+VOLUME_SPACING, VOLUME_WALK = 0.03, 5
+"""Then the cost volume over both sides at the search's Δ and VOLUME_SPACING (in log Δ, 3 %) either side, and on by
+that spacing (at most VOLUME_WALK more) until its lowest has one either side: 3–6 volumes where a golden-section
+search of the volume took 7, and the fit's Δ as close (at 0.14 / 0.2 / 0.26 D: the step scene +0.1 / +0.2 / +0.4 %,
+the golden section's +0.5 / +0.2 / +0.6 %; the TUM frame +2.9 / −0.6 / −0.1 %, against −0.4 / −1.3 / −0.6 %)."""
 FIT_STEP_PX = 0.5
 """The CoC step between the hypotheses of the fit's cost volumes and of its scoring at each pixel's own depths (px)."""
 FIT_WINDOW_PX = 7
@@ -90,7 +99,7 @@ SIDE_MARGIN = 0.2
 class FocusStepFit:
     """The fitted step: ``diopters`` Δ = 1/F₂ − 1/F (1/m; > 0 when the focus moved nearer), ``focus_distance_m`` F₂,
     ``coc_step_px`` the stepped frame's CoC at the bracket's focus distance (px, working resolution), and the
-    golden-section search's ``evaluations`` ((Δ, :func:`_log_mean` of the cost volume's lowest cost), in the order
+    cost volumes' ``evaluations`` ((Δ, :func:`_log_mean` of the volume's lowest cost), in the order
     taken) on a window of ``window_px`` (w, h)."""
 
     direction: str
@@ -201,9 +210,11 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     On the best-textured window of about FIT_PIXELS: over a geometric grid of the stepped frame's CoC at the bracket's
     focus distance in STEP_RANGE_PX, each pixel's lowest cost at the depths the bracket gives it
     (:func:`_defocus_band`, :func:`_lowest_joint_cost`); then between the grid points BRACKET_STEPS either side of
-    its lowest a golden-section search in log Δ over the log mean lowest cost of the volume over both sides (within
-    the depths the bracket's defocus reaches), ended by the parabola through its lowest three; then the depth range of
-    one volume over the whole image at about OVERVIEW_SHORT_PX (:attr:`FocusStepFit.depth_range_m`)."""
+    its lowest a golden-section search in log Δ, each pixel at the bracket's own estimate (:meth:`_Band.at_estimate`);
+    then the log mean lowest cost of the volume over both sides (within the depths the bracket's defocus reaches) at
+    the search's Δ and VOLUME_SPACING apart until the lowest lies between two, and the parabola through the lowest
+    three; then the depth range of one volume over the whole image at about OVERVIEW_SHORT_PX
+    (:attr:`FocusStepFit.depth_range_m`)."""
     stepped = [i for i, f in enumerate(inputs.frames) if f.focus_step is not None]
     if len(stepped) != 1:
         raise InputError(f"a focus-step fit needs exactly one focus-stepped frame, got {len(stepped)}")
@@ -250,20 +261,20 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     values = [rough(x) for x in grid]
     best = min(range(GRID), key=values.__getitem__)
     a, b = grid[max(best - BRACKET_STEPS, 0)], grid[min(best + BRACKET_STEPS, GRID - 1)]
-    ratio = (math.sqrt(5.0) - 1.0) / 2.0
-    c, d = b - ratio * (b - a), a + ratio * (b - a)
-    fc, fd = objective(c), objective(d)
-    for _ in range(GOLDEN_STEPS - 2):  # the minimum of a unimodal curve stays within [a, b]
-        if fc <= fd:
-            b, d, fd = d, c, fc
-            c = b - ratio * (b - a)
-            fc = objective(c)
-        else:
-            a, c, fc = c, d, fd
-            d = a + ratio * (b - a)
-            fd = objective(d)
-    ranked = sorted(sorted(seen, key=seen.__getitem__)[:3])
-    x = _parabola_minimum(ranked, [seen[p] for p in ranked])
+    estimate = band.at_estimate()
+
+    def centred(log_delta: float) -> float:  # each pixel at the bracket's own estimate of its depth, either side
+        return _log_mean(_lowest_joint_cost(trial(window, log_delta), index, estimate)[..., inner[0], inner[1]])
+
+    x = _lowest_of(_golden_section(centred, a, b, GOLDEN_STEPS))
+    for step in (-VOLUME_SPACING, 0.0, VOLUME_SPACING):
+        objective(x + step)
+    for _ in range(VOLUME_WALK):  # on until the lowest volume has one on either side
+        low = min(seen, key=seen.__getitem__)
+        if min(seen) < low < max(seen):
+            break
+        objective(low + (VOLUME_SPACING if low == max(seen) else -VOLUME_SPACING))
+    x = _lowest_of(seen)
     delta = sign * math.exp(x)
     lens = stepped_lens(frame.lens, focus, delta)
     evaluations = tuple((sign * math.exp(k), v) for k, v in seen.items())
@@ -278,6 +289,35 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, size,
                         time.perf_counter() - start, seen_range_m(whole, inputs, edge),
                         lone_side(whole, inputs, edge))  # fmt: skip
+
+
+def _golden_section(objective: Callable[[float], float], a: float, b: float, steps: int) -> dict[float, float]:
+    """``steps`` evaluations of a golden-section search for the minimum of ``objective`` in [a, b]: {x: value}."""
+    seen: dict[float, float] = {}
+
+    def value(x: float) -> float:
+        seen[x] = objective(x)
+        return seen[x]
+
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = value(c), value(d)
+    for _ in range(steps - 2):  # the minimum of a unimodal curve stays within [a, b]
+        if fc <= fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = value(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = value(d)
+    return seen
+
+
+def _lowest_of(seen: dict[float, float]) -> float:
+    """The minimum of the parabola through the lowest three of ``seen`` ({x: value})."""
+    ranked = sorted(sorted(seen, key=seen.__getitem__)[:3])
+    return _parabola_minimum(ranked, [seen[p] for p in ranked])
 
 
 def _log_mean(cost: torch.Tensor) -> float:
@@ -300,6 +340,12 @@ class _Band:
     bracket: torch.Tensor
     range_m: tuple[float | None, float | None]
     """The depths either side of F that the bracket's defocus reaches (:func:`mirrored_range_m`)."""
+
+    def at_estimate(self) -> _Band:
+        """The band of the bracket's own estimate alone (J = 1)."""
+        j, mid = self.near.shape[0], slice(BAND_STEPS, BAND_STEPS + 1)
+        valid = torch.cat([self.valid[:j][mid], self.valid[j:][mid]])
+        return replace(self, near=self.near[mid], far=self.far[mid], valid=valid, bracket=self.bracket[mid])
 
 
 def _defocus_band(inputs: DefocusInputs) -> _Band:
