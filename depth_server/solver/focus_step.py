@@ -39,7 +39,7 @@ from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m, widest_coc_px
 from depth_server.solver.polish import offset_costs
 from depth_server.solver.scorer import plan_scoring
-from depth_server.solver.volume_depth import FILL_QUANTILE
+from depth_server.solver.volume_depth import FILL_QUANTILE, SIDE_MARGIN
 from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 
 FIT_PIXELS = 30_000
@@ -91,8 +91,6 @@ SMALL_STEP_PX = 2.0
 HINT_FACTOR = 2.0
 """Where the body recorded the stepped frame's focus distance, the fit searches Δ within this factor of the step it
 implies: a body's focus distance is coarse, but the mirror solution of a scene of one depth lies further off."""
-SIDE_MARGIN = 0.2
-"""A pixel's side is decided where one side's lowest cost is below the other's by more than this fraction."""
 
 
 @dataclass(frozen=True)

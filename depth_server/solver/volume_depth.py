@@ -1,7 +1,14 @@
 """The cost volume's per-pixel estimate made a depth map: unconfident pixels filled from their neighbours, then a
-separable median, wider where the surface is smooth (and where that is, which the polish reads)."""
+separable median, wider where the surface is smooth (and where that is, which the polish reads).
+
+Over both sides of the focus (a focus-stepped frame) two steps come first. A pixel whose side the volume left
+undecided, though its blur is wide enough that the two sides' predictions differ, takes the side of the decided
+pixels around it, keeping its own defocus |u − 1/F| (which the bracket measures whatever the side). And a filled
+pixel is filled from the trusted pixels of one side only, the side that holds most of their confidence around it."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 
@@ -10,26 +17,47 @@ from depth_server.solver.filters import box_filter, separable_median
 from depth_server.solver.filters import quantile as quantile_of
 
 FILL_QUANTILE = 0.1
+SIDE_MARGIN = 0.2
+"""A pixel's side is decided where one side's lowest cost is below the other's by more than this fraction."""
+SIDED_PX = 4.0
+"""An undecided pixel takes its side from its decided neighbours where its defocus gives the widest bracket frame a
+CoC of at least this much (px). Then the stepped frame's two predictions differ by 2·min(c, k₂·|Δ|), several pixels,
+and a pixel that cannot tell them apart has too little texture for its own choice to count (weakly textured blobs
+on a step at 1600×1200 came out on the wrong side, 60 % off). Nearer the focus its own weak preference is the better
+guess: between 1 and 2 px on the TUM frame it was right nine times out of ten where its neighbours' side was."""
 SMOOTH_TOLERANCE = 0.3
 SMOOTH_STEP = 4  # the wide median and both fits are smooth fields: taken at every 4th pixel, interpolated
 
 
 def fill_unconfident(
-    inverse_depth: torch.Tensor, confidence: torch.Tensor, quantile: float = FILL_QUANTILE
-) -> torch.Tensor:
+    inverse_depth: torch.Tensor, confidence: torch.Tensor, quantile: float = FILL_QUANTILE,
+    focus_inverse: float | None = None,
+) -> torch.Tensor:  # fmt: skip
     """Replace the least confident ``quantile`` of the pixels by the confidence-weighted mean inverse depth of
-    the confident ones around them, in windows growing until one holds any ([1, 1, H, W] in and out).
+    the confident ones around them, in windows growing until one holds any ([1, 1, H, W] in and out). With
+    ``focus_inverse`` (1/m: the volume covered both sides of that focus distance) the mean of one side's trusted
+    pixels only, the side with the more confidence in the window: across a depth edge through the focus a mean of
+    both lies between them, on neither surface.
 
     Textureless regions have no defocus cue; their cost curves are flat and their minima arbitrary (often
     the last hypothesis, at infinity). Averaging in inverse depth keeps far values from dominating."""
     threshold = quantile_of(confidence.float(), quantile).to(confidence.dtype)
     trusted = confidence >= threshold
     weight = torch.where(trusted, confidence, torch.zeros_like(confidence)).to(torch.float64)
+    weights = [weight]
+    if focus_inverse is not None:
+        near = inverse_depth > focus_inverse
+        weights = [torch.where(near, weight, 0.0), torch.where(near, 0.0, weight)]
     filled = inverse_depth.to(torch.float64).clone()
     done = trusted.clone()
     window = 15
     while not bool(done.all()) and window < 2 * max(inverse_depth.shape[-2:]):
-        num, den = box_filter(weight * inverse_depth, window), box_filter(weight, window)
+        num, den = None, None
+        for side_weight in weights:
+            side_num, side_den = box_filter(side_weight * inverse_depth, window), box_filter(side_weight, window)
+            more = side_den > den if den is not None else torch.ones_like(side_den, dtype=torch.bool)
+            num = side_num if num is None else torch.where(more, side_num, num)
+            den = side_den if den is None else torch.where(more, side_den, den)
         new = (den > 1e-12) & ~done
         filled = torch.where(new, num / den.clamp_min(1e-300), filled)
         done |= new
@@ -37,7 +65,36 @@ def fill_unconfident(
     return filled.to(inverse_depth.dtype)
 
 
-def cost_volume_depth(estimate: CostVolumeResult, median_px: int, smooth_px: int) -> tuple[torch.Tensor, torch.Tensor]:
+def sides_from_neighbours(
+    inverse_depth: torch.Tensor, confidence: torch.Tensor, side_margin: torch.Tensor, focus_inverse: float,
+    min_defocus: float, bounds: tuple[float, float],
+) -> torch.Tensor:  # fmt: skip
+    """[1, 1, H, W] inverse depth (1/m): each pixel whose ``side_margin`` (the volume's, [1, 1, H, W]) is within
+    SIDE_MARGIN and whose defocus |u − ``focus_inverse``| is at least ``min_defocus`` (1/m) moved to 1/F ± its
+    defocus on the side where its decided neighbours hold the more confidence, in windows growing until one holds
+    any; within ``bounds`` (the hypotheses' inverse depths, 1/m). Every other pixel as it was."""
+    decided = side_margin.abs() > SIDE_MARGIN
+    weight = torch.where(decided, confidence, torch.zeros_like(confidence)).to(torch.float64)
+    nearer, farther = torch.where(side_margin > 0, weight, 0.0), torch.where(side_margin < 0, weight, 0.0)
+    inverse = inverse_depth.to(torch.float64)
+    defocus = (inverse - focus_inverse).abs()
+    moved = inverse.clone()
+    done = decided | (defocus < min_defocus)
+    window = 15
+    while not bool(done.all()) and window < 2 * max(inverse_depth.shape[-2:]):
+        near, far = box_filter(nearer, window), box_filter(farther, window)
+        new = (near + far > 1e-12) & ~done
+        side = torch.where(near > far, focus_inverse + defocus, focus_inverse - defocus).clamp(*bounds)
+        moved = torch.where(new, side, moved)
+        done |= new
+        window = 2 * window + 1
+    return moved.to(inverse_depth.dtype)
+
+
+def cost_volume_depth(
+    estimate: CostVolumeResult, median_px: int, smooth_px: int, focus_distance_m: float | None = None,
+    coc_per_diopter_px: float | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """The estimator's inverse depth (1/m, [1, 1, H, W]): unconfident pixels filled from their neighbours, then
     a ``median_px`` separable median, which removes wrong minima (isolated or in patches of a few pixels), averages
     the noise of the rest and keeps edges; and where the surface is smooth ([1, 1, H, W], bool).
@@ -46,8 +103,19 @@ def cost_volume_depth(estimate: CostVolumeResult, median_px: int, smooth_px: int
     explains the filled depth around a pixel (the ``median_px`` median of |filled − that median|) within
     SMOOTH_TOLERANCE of how well the narrow one does, nothing between the two scales is lost by it, and its value
     is quieter (on a plane at 1.6 m, RMSE 4.2 mm against 15.7 mm); at edges, small objects and bending surfaces the
-    wide median fits worse and the narrow one is kept (the benchmark frames' AbsRel is unchanged or lower)."""
-    filled = fill_unconfident(estimate.inverse_depth, estimate.confidence)
+    wide median fits worse and the narrow one is kept (the benchmark frames' AbsRel is unchanged or lower).
+
+    Where the volume covered both sides of ``focus_distance_m`` (its ``side_margin`` set), undecided pixels first
+    take their neighbours' side (:func:`sides_from_neighbours`, from SIDED_PX of the widest bracket frame's CoC:
+    ``coc_per_diopter_px`` its px per diopter of defocus), and each side is filled from its own pixels."""
+    inverse, focus_inverse = estimate.inverse_depth, None
+    if estimate.side_margin is not None and focus_distance_m is not None and coc_per_diopter_px is not None:
+        focus_inverse = 1.0 / focus_distance_m
+        lo, hi = estimate.bounds_m
+        bounds = (1.0 / hi if math.isfinite(hi) else 0.0, 1.0 / lo)
+        inverse = sides_from_neighbours(inverse, estimate.confidence, estimate.side_margin, focus_inverse,
+                                        SIDED_PX / coc_per_diopter_px, bounds)  # fmt: skip
+    filled = fill_unconfident(inverse, estimate.confidence, focus_inverse=focus_inverse)
     nowhere = torch.zeros_like(filled, dtype=torch.bool)
     if median_px <= 1:
         return filled, nowhere

@@ -14,7 +14,7 @@ from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import KINK_LIMIT_PX, inverse_depth_hypotheses
 from depth_server.solver.polish import polish_inverse_depth
 from depth_server.solver.scorer import lowest_sample
-from depth_server.solver.volume_depth import cost_volume_depth, fill_unconfident
+from depth_server.solver.volume_depth import cost_volume_depth, fill_unconfident, sides_from_neighbours
 from tests.support.scenes import slanted_plane, texture
 
 
@@ -132,6 +132,55 @@ def test_fill_keeps_trusted_pixels_and_gives_the_rest_the_weighted_mean_of_their
         block_u = u[0, 0, max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1]
         block_c = confidence[0, 0, max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1]
         assert float(filled[0, 0, i, j]) == pytest.approx(float((block_u * block_c).sum() / block_c.sum()))
+
+
+def _box_sum(x: torch.Tensor, i: int, j: int, window: int) -> float:
+    r = window // 2
+    return float(x[0, 0, max(0, i - r) : i + r + 1, max(0, j - r) : j + r + 1].sum())
+
+
+def test_over_both_sides_a_fill_takes_the_side_with_more_confidence_around_it():
+    """A step through the focus (2 m): near 1.25 m (u 0.8) left of column 7, far 4 m (u 0.25) beyond. A hole across it
+    is filled from one side's trusted pixels, the side with the more confidence in its window, never their mix."""
+    focus_inverse = 0.5
+    u = torch.full((1, 1, 24, 30), 0.25, dtype=torch.float64)
+    u[..., :, :7] = 0.8
+    confidence = torch.rand(u.shape, generator=torch.Generator().manual_seed(1), dtype=torch.float64) + 0.5
+    confidence[..., 8:14, 5:12] = 0.0
+    u[..., 8:14, 5:12] = 3.0
+    filled = fill_unconfident(u, confidence, quantile=42 / u.numel(), focus_inverse=focus_inverse)
+    mixed = fill_unconfident(u, confidence, quantile=42 / u.numel())
+    assert torch.equal(filled[confidence > 0], u[confidence > 0])
+    for i in range(8, 14):
+        for j in range(5, 12):  # the first window (15 px) holds trusted pixels of both sides
+            near, far = (torch.where(confidence > 0, confidence, 0.0) * (u > focus_inverse if s else u <= focus_inverse)
+                         for s in (1, 0))  # fmt: skip
+            side = near if _box_sum(near, i, j, 15) > _box_sum(far, i, j, 15) else far
+            expected = _box_sum(side * u, i, j, 15) / _box_sum(side, i, j, 15)
+            assert float(filled[0, 0, i, j]) == pytest.approx(expected, rel=1e-12)
+            assert float(filled[0, 0, i, j]) in (pytest.approx(0.8), pytest.approx(0.25))
+    assert 0.3 < float(mixed[0, 0, 10, 7]) < 0.75  # one mean over both: on neither surface
+
+
+def test_an_undecided_pixel_takes_its_decided_neighbours_side_where_its_blur_tells_the_sides_apart():
+    """Far at 4 m (u 0.25, defocus 0.25 D from the focus at 2 m) decided; a weakly textured patch inside it left
+    undecided, its minima on the wrong side at the mirrored depth; beside it, pixels near the focus left as they are."""
+    focus_inverse, min_defocus = 0.5, 0.1
+    u = torch.full((1, 1, 40, 40), 0.25, dtype=torch.float64)
+    margin = torch.full_like(u, -0.6)  # the far side fits 60 % better
+    confidence = torch.full_like(u, 0.3)
+    u[..., 10:30, 10:30] = 0.75 + 0.01 * torch.arange(20, dtype=torch.float64)  # the mirror of 0.25 and around it
+    margin[..., 10:30, 10:30] = 0.05  # undecided, the wrong side barely ahead
+    u[..., 0:4, 0:4] = 0.55  # near the focus (defocus 0.05 D, under min_defocus): its own side kept
+    margin[..., 0:4, 0:4] = 0.1
+    moved = sides_from_neighbours(u, confidence, margin, focus_inverse, min_defocus, (0.0, 1.5))
+    patch = (..., slice(10, 30), slice(10, 30))
+    np.testing.assert_allclose(moved[patch].numpy(), (2 * focus_inverse - u[patch]).clamp_min(0.0).numpy(), atol=1e-12)
+    untouched = torch.ones_like(u, dtype=torch.bool)
+    untouched[patch] = False
+    assert torch.equal(moved[untouched], u[untouched])
+    # the patch's centre is 10 px from any decided pixel: only the second window (31 px) reaches them
+    assert float(moved[0, 0, 20, 20]) == pytest.approx(0.25 - 0.1, abs=1e-12)
 
 
 def test_hypotheses_hold_every_kink_are_even_between_them_fine_enough_and_bounded():
