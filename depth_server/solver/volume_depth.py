@@ -9,6 +9,7 @@ pixel is filled from the trusted pixels of one side only, the side that holds mo
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import torch
 
@@ -50,19 +51,26 @@ def fill_unconfident(
         weights = [torch.where(near, weight, 0.0), torch.where(near, 0.0, weight)]
     filled = inverse_depth.to(torch.float64).clone()
     done = trusted.clone()
-    window = 15
-    while not bool(done.all()) and window < 2 * max(inverse_depth.shape[-2:]):
-        num, den = None, None
-        for side_weight in weights:
-            side_num, side_den = box_filter(side_weight * inverse_depth, window), box_filter(side_weight, window)
-            more = side_den > den if den is not None else torch.ones_like(side_den, dtype=torch.bool)
-            num = side_num if num is None else torch.where(more, side_num, num)
-            den = side_den if den is None else torch.where(more, side_den, den)
+    for window in _growing_windows(inverse_depth.shape[-2:]):
+        if bool(done.all()):
+            break
+        sums = [(box_filter(w * inverse_depth, window), box_filter(w, window)) for w in weights]
+        num, den = sums[0]
+        for other_num, other_den in sums[1:]:  # the side with the more confidence here
+            more = other_den > den
+            num, den = torch.where(more, other_num, num), torch.where(more, other_den, den)
         new = (den > 1e-12) & ~done
         filled = torch.where(new, num / den.clamp_min(1e-300), filled)
         done |= new
-        window = 2 * window + 1
     return filled.to(inverse_depth.dtype)
+
+
+def _growing_windows(shape: torch.Size) -> Iterator[int]:
+    """Box widths 15, 31, 63, … (px), below twice the frame's larger side."""
+    window = 15
+    while window < 2 * max(shape):
+        yield window
+        window = 2 * window + 1
 
 
 def sides_from_neighbours(
@@ -80,14 +88,14 @@ def sides_from_neighbours(
     defocus = (inverse - focus_inverse).abs()
     moved = inverse.clone()
     done = decided | (defocus < min_defocus)
-    window = 15
-    while not bool(done.all()) and window < 2 * max(inverse_depth.shape[-2:]):
+    for window in _growing_windows(inverse_depth.shape[-2:]):
+        if bool(done.all()):
+            break
         near, far = box_filter(nearer, window), box_filter(farther, window)
         new = (near + far > 1e-12) & ~done
         side = torch.where(near > far, focus_inverse + defocus, focus_inverse - defocus).clamp(*bounds)
         moved = torch.where(new, side, moved)
         done |= new
-        window = 2 * window + 1
     return moved.to(inverse_depth.dtype)
 
 
