@@ -81,6 +81,11 @@ RANGE_MARGIN_PX = 3.0
 """The depth range a coarser volume found, widened at either end by this much of the widest frame's CoC (px at the
 working resolution), bounds the next. A margin in CoC, not in depth: far beyond the focus the CoC nears its value
 at infinity, and a coarse volume that sees 6.6 m for 9.3 m is off by under a pixel there."""
+OVERVIEW_MARGIN_PX = 0.75
+"""The whole image's volume (at about OVERVIEW_SHORT_PX) is off by a share of its own pixels of CoC, whatever the
+working resolution: its range is widened by at least this much of its own CoC (RANGE_MARGIN_PX at 640×480, where it
+is a quarter of the resolution; at 1600×1200, a tenth, 7.5 px of the working CoC). At 3 px there the range of a
+slant from 1.2 m began at 1.29 m, and its nearest 2 % came out 7 % off."""
 LONE_SHARE = 0.01
 """Where fewer than this share of the coarse volume's confident pixels lie on one side of the focus (beyond
 RANGE_MARGIN_PX of CoC from it), the scene lies on the other side alone, and its depth is solved there from the
@@ -277,16 +282,18 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     lens = stepped_lens(frame.lens, focus, delta)
     evaluations = tuple((sign * math.exp(k), v) for k, v in seen.items())
     # the depths the whole image holds, from one volume at a reduced resolution: what the solve's volume need cover
-    overview = _reduced(replace(inputs, side="both"), max(1, round(min(inputs.aif.shape[-2:]) / OVERVIEW_SHORT_PX)))
+    scale = max(1, round(min(inputs.aif.shape[-2:]) / OVERVIEW_SHORT_PX))
+    overview = _reduced(replace(inputs, side="both"), scale)
     frames = list(overview.frames)
     frames[index] = replace(frames[index], lens=stepped_lens(frames[index].lens, focus, delta))
     whole = cost_volume(replace(overview, frames=tuple(frames)), step_px=FIT_STEP_PX)
     # light from beyond the frame's edge, and the stepped frame's registration, reach in as far as the widest blur
     edge = math.ceil(widest_coc_px(overview.kernel_lenses, "both", inputs.near_m, inputs.far_m)) + 2
+    margin_px = max(RANGE_MARGIN_PX, OVERVIEW_MARGIN_PX * scale)
     size = (window.aif.shape[-1], window.aif.shape[-2])
     return FocusStepFit(frame.focus_step, delta, lens.focus_distance_m, per_diopter * abs(delta), evaluations, size,
-                        time.perf_counter() - start, seen_range_m(whole, inputs, edge),
-                        lone_side(whole, inputs, edge))  # fmt: skip
+                        time.perf_counter() - start, seen_range_m(whole, inputs, edge, margin_px),
+                        lone_side(whole, inputs, edge, margin_px))  # fmt: skip
 
 
 def _golden_section(objective: Callable[[float], float], a: float, b: float, steps: int) -> dict[float, float]:
@@ -399,37 +406,41 @@ def _confident_inverse(volume: CostVolumeResult, edge: int = 0) -> torch.Tensor:
     return inverse[confidence >= quantile(confidence, 1.0 - TRUSTED_SHARE)]
 
 
-def _margin_diopters(inputs: DefocusInputs) -> float:
-    """RANGE_MARGIN_PX of the widest bracket frame's CoC, in diopters."""
-    return RANGE_MARGIN_PX / max(coc_per_diopter_px(f.lens) for f in inputs.frames if f.focus_step is None)
+def _margin_diopters(inputs: DefocusInputs, margin_px: float) -> float:
+    """``margin_px`` of the widest bracket frame's CoC, in diopters."""
+    return margin_px / max(coc_per_diopter_px(f.lens) for f in inputs.frames if f.focus_step is None)
 
 
-def lone_side(volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0) -> str | None:
+def lone_side(
+    volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0, margin_px: float = RANGE_MARGIN_PX
+) -> str | None:
     """ "far" ("near") where under LONE_SHARE of ``volume``'s (side "both") trusted pixels (:func:`_confident_inverse`)
     ``edge`` px or more inside the frame's edges lie nearer (farther) than the focus distance by more than
-    RANGE_MARGIN_PX of CoC; None where the scene holds both sides. Near an edge the frames hold light from beyond it
+    ``margin_px`` of CoC; None where the scene holds both sides. Near an edge the frames hold light from beyond it
     that the model has not (and a focus-stepped frame, registered with a scale, lacks some): a scene wholly beyond
     the focus had 5 % of its confident pixels found near, nearly all within its widest blur of the edge."""
     kept = _confident_inverse(volume, edge)
     if kept.numel() < 16:
         return None
-    at, margin = 1.0 / inputs.focus_distance_m, _margin_diopters(inputs)
+    at, margin = 1.0 / inputs.focus_distance_m, _margin_diopters(inputs, margin_px)
     nearer, farther = (float(share.double().mean()) for share in (kept > at + margin, kept < at - margin))
     if max(nearer, farther) < 0.5:  # most of the scene within the depth of field: nothing says it is one-sided
         return None
     return "far" if nearer < LONE_SHARE else "near" if farther < LONE_SHARE else None
 
 
-def seen_range_m(volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0) -> tuple[float | None, float | None]:
+def seen_range_m(
+    volume: CostVolumeResult, inputs: DefocusInputs, edge: int = 0, margin_px: float = RANGE_MARGIN_PX
+) -> tuple[float | None, float | None]:
     """The depths (m) a volume's trusted pixels (:func:`_confident_inverse`, ``edge`` px or more inside the frame's
-    edges) found, widened by RANGE_MARGIN_PX (None: unbounded, or the inputs' own bound), within the inputs' bounds and
-    holding the focus distance: what a finer volume need cover."""
+    edges) found, widened by ``margin_px`` of CoC (None: unbounded, or the inputs' own bound), within the inputs'
+    bounds and holding the focus distance: what a finer volume need cover."""
     kept = _confident_inverse(volume, edge)
     if kept.numel() < 16:
         return inputs.near_m, inputs.far_m
     low, high = (float(quantile(kept, q)) for q in RANGE_QUANTILES)  # 1/m
     at = 1.0 / inputs.focus_distance_m
-    return _widened_range_m(max(high, at), min(low, at), inputs)
+    return _widened_range_m(max(high, at), min(low, at), inputs, margin_px)
 
 
 def mirrored_range_m(volume: CostVolumeResult, inputs: DefocusInputs) -> tuple[float | None, float | None]:
@@ -440,13 +451,15 @@ def mirrored_range_m(volume: CostVolumeResult, inputs: DefocusInputs) -> tuple[f
         return inputs.near_m, inputs.far_m
     at = 1.0 / inputs.focus_distance_m
     reach = float(quantile((kept - at).abs(), RANGE_QUANTILES[1]))
-    return _widened_range_m(at + reach, at - reach, inputs)
+    return _widened_range_m(at + reach, at - reach, inputs, RANGE_MARGIN_PX)
 
 
-def _widened_range_m(nearest: float, farthest: float, inputs: DefocusInputs) -> tuple[float | None, float | None]:
-    """The depths (m) from inverse depth ``nearest`` to ``farthest`` (1/m), each widened by RANGE_MARGIN_PX of the
+def _widened_range_m(
+    nearest: float, farthest: float, inputs: DefocusInputs, margin_px: float
+) -> tuple[float | None, float | None]:
+    """The depths (m) from inverse depth ``nearest`` to ``farthest`` (1/m), each widened by ``margin_px`` of the
     widest bracket frame's CoC, within ``inputs``' bounds; None for a far end at infinity."""
-    margin = _margin_diopters(inputs)
+    margin = _margin_diopters(inputs, margin_px)
     near = 1.0 / (nearest + margin)
     far = None if farthest - margin <= 2.0 / FAR_LIMIT_M else 1.0 / (farthest - margin)
     near = near if inputs.near_m is None else max(near, inputs.near_m)

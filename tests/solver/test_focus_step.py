@@ -189,6 +189,23 @@ def test_the_depth_range_holds_a_part_of_the_scene_whose_mirror_keeps_its_confid
     assert 1.0 < near_m < 1.4 and far_m > 4.0
 
 
+def test_the_range_of_a_coarser_overview_is_widened_by_a_share_of_its_own_pixels(straddling, monkeypatch):
+    """The whole image's volume is off by a share of its own CoC: the coarser it is against the working resolution,
+    the wider the margin in working pixels (OVERVIEW_MARGIN_PX of its own, RANGE_MARGIN_PX at least)."""
+    from depth_server.solver import focus_step
+
+    aif, frames, stepped, _ = straddling
+    inputs = DefocusInputs(aif, (*frames, stepped), _lens(22.0), "both", None, FAR_M)
+    monkeypatch.setattr(focus_step, "OVERVIEW_SHORT_PX", 10)  # 64 px: the overview at a sixth of the resolution
+    wide = fit_focus_step(inputs)
+    monkeypatch.setattr(focus_step, "OVERVIEW_MARGIN_PX", 0.0)
+    narrow = fit_focus_step(inputs)
+    assert wide.diopters == narrow.diopters
+    extra_px = 6 * 0.75 - focus_step.RANGE_MARGIN_PX
+    widest = max(coc_per_diopter_px(f.lens) for f in frames)
+    assert 1.0 / wide.depth_range_m[0] - 1.0 / narrow.depth_range_m[0] == pytest.approx(extra_px / widest, rel=1e-9)
+
+
 def test_the_polish_keeps_each_side_of_the_focus_to_itself(straddling):
     """Over both sides the polish fits its local planes and scale factors to each side's pixels apart: a plane through
     a step across the focus would carry the near side's depth into the far one."""
