@@ -12,7 +12,7 @@ from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics.diffraction import Diffraction
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
-from depth_server.solver.focus_step import coc_per_diopter_px, side_map
+from depth_server.solver.focus_step import bracket_coc_per_diopter_px, side_map
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, resolved_side
 from depth_server.solver.polish import polish_inverse_depth
@@ -53,9 +53,8 @@ def estimate_depth(
     volume = cost_volume(inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress,
                          coarse_to_fine=coarse_to_fine)  # fmt: skip
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
-    widest = max(coc_per_diopter_px(f.lens) for f in frames if f.focus_step is None)
     inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px,
-                                        inputs.focus_distance_m, widest)  # fmt: skip
+                                        inputs.focus_distance_m, bracket_coc_per_diopter_px(inputs))  # fmt: skip
     if options.dfd_polish_px > 1 and bool(smooth.any()):
         inverse = polish_inverse_depth(inputs, inverse, smooth, window=options.dfd_polish_px,
                                        smooth_px=options.dfd_smooth_px, should_stop=should_stop)  # fmt: skip

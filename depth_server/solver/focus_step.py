@@ -406,9 +406,14 @@ def _confident_inverse(volume: CostVolumeResult, edge: int = 0) -> torch.Tensor:
     return inverse[confidence >= quantile(confidence, 1.0 - TRUSTED_SHARE)]
 
 
+def bracket_coc_per_diopter_px(inputs: DefocusInputs) -> float:
+    """The widest bracket frame's :func:`coc_per_diopter_px` (a focus-stepped frame left out)."""
+    return max(coc_per_diopter_px(f.lens) for f in inputs.frames if f.focus_step is None)
+
+
 def _margin_diopters(inputs: DefocusInputs, margin_px: float) -> float:
     """``margin_px`` of the widest bracket frame's CoC, in diopters."""
-    return margin_px / max(coc_per_diopter_px(f.lens) for f in inputs.frames if f.focus_step is None)
+    return margin_px / bracket_coc_per_diopter_px(inputs)
 
 
 def lone_side(
