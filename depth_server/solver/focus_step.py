@@ -34,13 +34,11 @@ from defocus_common.lens import ThinLens
 from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
 from defocus_common.scene import FOCUS_STEPS
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
-from depth_server.solver.filters import box_filter, quantile
+from depth_server.solver.filters import quantile
+from depth_server.solver.folded_volume import costs_at
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m, widest_coc_px
-from depth_server.solver.polish import offset_costs
-from depth_server.solver.scorer import plan_scoring
 from depth_server.solver.volume_depth import FILL_QUANTILE, SIDE_MARGIN
-from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 
 FIT_PIXELS = 30_000
 """The fit runs on a window of about this many pixels, the image's best-textured, at full resolution (a volume at a
@@ -63,7 +61,7 @@ that spacing (at most VOLUME_WALK more) until its lowest has one either side: 3�
 search of the volume took 7, and the fit's Δ as close (at 0.14 / 0.2 / 0.26 D: the step scene +0.1 / +0.2 / +0.4 %,
 the golden section's +0.5 / +0.2 / +0.6 %; the TUM frame +2.9 / −0.6 / −0.1 %, against −0.4 / −1.3 / −0.6 %)."""
 FIT_STEP_PX = 0.5
-"""The CoC step between the hypotheses of the fit's cost volumes and of its scoring at each pixel's own depths (px)."""
+"""The CoC step between the hypotheses of the fit's cost volumes (px)."""
 FIT_WINDOW_PX = 7
 """The box each pixel's costs are averaged over (the cost volume's)."""
 BAND_STEP_PX, BAND_STEPS = 0.25, 4
@@ -369,17 +367,7 @@ def _defocus_band(inputs: DefocusInputs) -> _Band:
     defocus = ((volume.inverse_depth.double() - at) + offsets).clamp(0.0, widest)  # [J, 1, H, W]
     near, far = at + defocus, at - defocus
     valid = torch.cat([near <= u_near * (1 + 1e-12), far >= u_far * (1 - 1e-12)])
-    return _Band(near, far, valid, _box_costs(bracket, near), mirrored_range_m(volume, inputs))
-
-
-def _box_costs(inputs: DefocusInputs, targets: torch.Tensor) -> torch.Tensor:
-    """[J, 1, H, W]: the noise-normalised cost of ``inputs``' frames at each pixel's inverse depths ``targets``
-    ([J, 1, H, W], 1/m), averaged over FIT_WINDOW_PX around it (the cost volume's box)."""
-    plan = plan_scoring(inputs, FIT_STEP_PX)
-    h, w = inputs.aif.shape[-2:]
-    (_, scorer), = tile_scorers(inputs, plan, plan_tiles(h, w, 0, max(h, w)))  # fmt: skip
-    everywhere = torch.ones((1, 1, h, w), dtype=torch.bool, device=targets.device)
-    return box_filter(offset_costs(scorer, plan.hypotheses, targets, everywhere, None), FIT_WINDOW_PX)
+    return _Band(near, far, valid, costs_at(bracket, near, FIT_WINDOW_PX), mirrored_range_m(volume, inputs))
 
 
 def _lowest_joint_cost(inputs: DefocusInputs, index: int, band: _Band) -> torch.Tensor:
@@ -387,7 +375,7 @@ def _lowest_joint_cost(inputs: DefocusInputs, index: int, band: _Band) -> torch.
     trial lens) over its trial depths ``band``, on either side; inf where none is in the depth range."""
     stepped = inputs.frames[index]
     alone = replace(inputs, frames=(stepped,), side="both")
-    costs = _box_costs(alone, torch.cat([band.near, band.far]))  # [2·J, 1, H, W]
+    costs = costs_at(alone, torch.cat([band.near, band.far]), FIT_WINDOW_PX)  # [2·J, 1, H, W]
     share = stepped.weight / sum(inputs.weights)  # the stepped frame's share of the volume's cost
     joint = (1.0 - share) * torch.cat([band.bracket, band.bracket]) + share * costs
     return torch.where(band.valid, joint, math.inf).amin(dim=0, keepdim=True)

@@ -15,6 +15,7 @@ from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics import DiscPSF
 from depth_server.prior import SmoothDepthPrior
+from depth_server.solver.cost_volume import cost_volume
 from depth_server.solver.focus_step import (
     SIDE_FAR,
     SIDE_NEAR,
@@ -24,8 +25,9 @@ from depth_server.solver.focus_step import (
     side_map,
     stepped_lens,
 )
+from depth_server.solver.folded_volume import FOCUS_BAND_PX, costs_at, folded_cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from depth_server.solver.hypotheses import inverse_depth_hypotheses, resolved_side
+from depth_server.solver.hypotheses import coc_slope_px, inverse_depth_hypotheses, resolved_side
 from depth_server.solver.solve import solve
 from depth_server.solver.straddle import IN_FOCUS_PX, straddle_warning
 from tests.support.scenes import texture
@@ -114,7 +116,6 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
         BRACKET_STEPS,
         GRID,
         STEP_RANGE_PX,
-        _box_costs,
         _defocus_band,
         _log_mean,
         _lowest_joint_cost,
@@ -127,7 +128,7 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
     bracket = replace(inputs, frames=tuple(frames), side="both")
     both = (band.valid[: len(band.near)] & band.valid[len(band.near) :]).double()
     valid = F.avg_pool2d(both, 7, stride=1, padding=3) > 1 - 1e-9  # a box of pixels whose mirror is in the range
-    mirrored = _box_costs(bracket, band.far)  # the far-side depths, scored over both sides' hypotheses
+    mirrored = costs_at(bracket, band.far, 7)  # the far-side depths, scored over both sides' hypotheses
     assert valid.float().mean() > 0.5
     np.testing.assert_allclose(mirrored[valid].numpy(), band.bracket[valid].numpy(), rtol=2e-3, atol=1e-9)
     near_m, far_m = band.range_m
@@ -145,6 +146,55 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
     best = min(range(GRID), key=values.__getitem__)
     assert grid[max(best - BRACKET_STEPS, 0)] < STEP_D < grid[min(best + BRACKET_STEPS, GRID - 1)]
     assert values[-1] > values[best] + math.log(3.0)  # a step far beyond the true one fits far worse
+
+
+def test_a_frames_costs_at_given_depths_are_zero_at_the_true_depth_and_the_same_by_tiles(monkeypatch):
+    """The cross residual is exact: on a noiseless plane the cost at its own depth is nought beside the cost a
+    hypothesis step away. Tiles each compute their own residuals: the same costs as the whole frame at once."""
+    import depth_server.solver.folded_volume as folded
+
+    sharp = texture(48, 64)
+    depth = np.full((48, 64), 3.0, np.float32)
+    image = lambda lens: torch.from_numpy(np.ascontiguousarray(sim_render(sharp, depth, lens), np.float32))  # noqa: E731
+    frame = BlurredFrame(image(_lens(4.0)).permute(2, 0, 1)[None], _lens(4.0))
+    inputs = DefocusInputs(image(_lens(22.0)).permute(2, 0, 1)[None], (frame,), _lens(22.0), "far", NEAR_M, FAR_M)
+    targets = torch.tensor([1 / 3.0, 1 / 3.0 + 0.02, 1 / 3.0 - 0.02], dtype=torch.float64)
+    targets = targets.reshape(3, 1, 1, 1).expand(3, 1, 48, 64).contiguous()
+    whole = costs_at(inputs, targets, 7)
+    inner = (..., slice(12, -12), slice(12, -12))  # light from beyond the edge is not in the scatter model's frame
+    assert whole.shape == (3, 1, 48, 64)
+    assert float(whole[0][inner].max()) < 0.02 * float(whole[1:][inner].min())
+    monkeypatch.setattr(folded, "POLISH_TILE_PX", 20)
+    np.testing.assert_allclose(costs_at(inputs, targets, 7).numpy(), whole.numpy(), rtol=1e-4, atol=1e-9)
+
+
+def test_the_folded_volume_mirrors_the_brackets_defocus_and_takes_the_side_the_stepped_frame_fits(straddling):
+    """Beyond the band around the focus a pixel's defocus |u − 1/F| is the bracket's own one-sided volume's, on
+    the side its stepped frame fits; inside it, the volume of all the frames. Each half of the step lies on its true
+    side, and where the full volume over both sides decides a side, the folded one decides the same."""
+    aif, frames, stepped, _ = straddling
+    moved = replace(stepped, lens=stepped_lens(stepped.lens, FOCUS_M, STEP_D))
+    inputs = DefocusInputs(aif, (*frames, moved), _lens(22.0), "both", NEAR_M, FAR_M)
+    folded = folded_cost_volume(inputs)
+    at = 1.0 / FOCUS_M
+    widest = max(1.0 / NEAR_M - at, at - 1.0 / FAR_M)
+    bracket = replace(inputs, frames=tuple(frames), side="near", near_m=1.0 / (at + widest), far_m=None)
+    one_side = cost_volume(bracket).inverse_depth - at
+    defocus = (folded.inverse_depth - at).abs()
+    band = FOCUS_BAND_PX / coc_slope_px(bracket.lenses)
+    beyond = defocus > band * 1.01  # the band's volume holds no such depth: the bracket's volume gave it
+    assert beyond.float().mean() > 0.5
+    torch.testing.assert_close(defocus[beyond], one_side[beyond], rtol=1e-5, atol=1e-7)
+    u = folded.inverse_depth[0, 0].numpy()
+    assert np.mean(u[6:-6, 6:40] > at) > 0.97 and np.mean(u[6:-6, 56:-6] < at) > 0.97
+    full = cost_volume(inputs)
+    decided = (folded.side_margin.abs() > 0.2) & (full.side_margin.abs() > 0.2)
+    assert decided.float().mean() > 0.5
+    agree = (folded.side_margin[decided] > 0) == (full.side_margin[decided] > 0)
+    assert agree.float().mean() > 0.99
+    assert folded.bounds_m == (NEAR_M, FAR_M) and folded.side_margin.abs().max() <= 1.0
+    with pytest.raises(ValueError, match="one focus-stepped frame"):
+        folded_cost_volume(replace(inputs, frames=tuple(frames)))
 
 
 def test_the_edge_of_the_frame_does_not_say_a_scene_holds_both_sides():

@@ -1,0 +1,129 @@
+"""The cost volume over both sides of the focus, from the bracket's volume folded at the focus distance.
+
+The bracket's frames share one focus distance F and the blur is c = k·|u − 1/F| (u = 1/d), so the bracket's cost is
+the same at 1/F + m and 1/F − m: a volume over both sides computes every cost twice. The bracket's volume over the
+defocus m alone (one side, over the wider of the two sides' ranges) gives each pixel's m and its confidence; the
+focus-stepped frame, whose blur k₂·|u − 1/F₂| differs on the two sides, is then scored at each pixel's two mirrored
+depths 1/F ± m, and the side whose joint cost is lower is the pixel's (:func:`folded_cost_volume`). Near the focus,
+where the bracket barely blurs and the stepped frame blurs most, the volume of all the frames over both sides within a
+narrow band of F gives the depth where it fits better. The polish (:mod:`.polish`) then scores all the frames.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import replace
+
+import torch
+
+from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
+from depth_server.solver.filters import aggregate
+from depth_server.solver.frames import DefocusInputs
+from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m
+from depth_server.solver.polish import POLISH_TILE_PX, offset_costs
+from depth_server.solver.scorer import plan_scoring
+from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
+
+SCORING_STEP_PX = 0.5
+"""The hypotheses' step when a frame is scored at given depths (:func:`costs_at`): three hypotheses of a piece
+interpolate its residual exactly, so the step sets only how finely the noise weights are tabulated."""
+FOCUS_BAND_PX = 2.0
+"""Where the widest bracket frame's CoC is under this (px) the bracket measures little and the stepped frame's blur
+(k₂·|Δ|, 3–5 px) most: there the volume of all the frames over both sides gives the depth, where its cost is the
+lower (the TUM frame focused at its median depth: AbsRel 0.049 → 0.029, against 0.024 for that volume everywhere;
+the side right on 99.9 % of the judged pixels, against 98.8 %). A 4 px band took as long as that volume everywhere."""
+
+
+def costs_at(
+    inputs: DefocusInputs, targets: torch.Tensor, window: int, *, guide: torch.Tensor | None = None,
+    eps: float = 1e-4, should_stop: Callable[[], bool] | None = None,
+) -> torch.Tensor:  # fmt: skip
+    """[J, 1, H, W]: the noise-normalised cost of ``inputs``' frames at each pixel's inverse depths ``targets``
+    ([J, 1, H, W], 1/m), aggregated over ``window`` px around it as the cost volume aggregates (a box, or the guided
+    filter with ``guide``); by tiles of about POLISH_TILE_PX, each computing the residuals its own pixels reach."""
+    plan = plan_scoring(inputs, SCORING_STEP_PX)
+    j, _, h, w = targets.shape
+    cost = torch.empty((j, 1, h, w), dtype=inputs.aif.dtype, device=targets.device)
+    for tile, scorer in tile_scorers(inputs, plan, plan_tiles(h, w, 0, POLISH_TILE_PX)):
+        at = (..., tile.rows, tile.cols)
+        everywhere = torch.ones_like(targets[:1, :1][at], dtype=torch.bool)
+        cost[at] = offset_costs(scorer, plan.hypotheses, targets[at], everywhere, should_stop)
+    return torch.cat([aggregate(part, guide, window, eps) for part in cost.split(1)])
+
+
+def folded_cost_volume(
+    inputs: DefocusInputs,
+    *,
+    aggregation: str = "box",
+    window: int = 7,
+    guided_eps: float = 1e-4,
+    should_stop: Callable[[], bool] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    coarse_to_fine: bool | None = None,
+) -> CostVolumeResult:
+    """The cost volume of ``inputs`` (side "both", exactly one focus-stepped frame at its fitted lens) as
+    :func:`~.cost_volume.cost_volume` gives it, its ``side_margin`` set: the bracket's volume over each pixel's defocus
+    m = |u − 1/F| (its depth, confidence and cost on the side chosen), and the side whose joint cost (the bracket's
+    at m, the stepped frame's at 1/F ± m, by the frames' weights) is lower. A side whose depth lies outside the range
+    is not chosen. Within FOCUS_BAND_PX of the widest bracket CoC either side of F, the volume of all the frames
+    (depth, confidence, side margin) where its cost is the lower. Arguments as :func:`~.cost_volume.cost_volume`'s;
+    coarse to fine applies to the bracket's volume (one side); ``progress`` counts each of the two volumes."""
+    start = time.perf_counter()
+    stepped = [f for f in inputs.frames if f.focus_step is not None]
+    if inputs.side != "both" or len(stepped) != 1:
+        raise ValueError(f"a folded volume needs side 'both' and one focus-stepped frame, got side {inputs.side!r} "
+                         f"and {len(stepped)}")  # fmt: skip
+    at = 1.0 / inputs.focus_distance_m
+    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
+    u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
+    widest = max(u_near - at, at - u_far)  # the defocus either side reaches
+    bracket = replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None), side="near",
+                      near_m=1.0 / (at + widest), far_m=None)  # fmt: skip
+    volume = cost_volume(bracket, aggregation=aggregation, window=window, guided_eps=guided_eps,
+                         should_stop=should_stop, progress=progress, coarse_to_fine=coarse_to_fine)  # fmt: skip
+    defocus = (volume.inverse_depth.double() - at).clamp(0.0, widest)
+    mirrored = torch.cat([at + defocus, at - defocus])  # [2, 1, H, W]: near, far
+    valid = torch.cat([mirrored[:1] <= u_near * (1 + 1e-12), mirrored[1:] >= u_far * (1 - 1e-12)])
+    guide = None
+    if aggregation == "guided":
+        guide = inputs.aif.mean(dim=1, keepdim=True)
+        guide = guide / guide.amax().clamp_min(1e-12)
+    alone = replace(inputs, frames=tuple(stepped))
+    share = stepped[0].weight / sum(inputs.weights)  # the stepped frame's share of the joint cost
+    joint = (1.0 - share) * volume.cost.double() + share * costs_at(
+        alone, mirrored, window, guide=guide, eps=guided_eps, should_stop=should_stop
+    ).double()
+    joint = torch.where(valid, joint, math.inf)
+    near_cost, far_cost = joint[:1], joint[1:]
+    nearer = near_cost < far_cost
+    margin = ((far_cost - near_cost) / torch.maximum(far_cost, near_cost).clamp_min(1e-30)).nan_to_num(0.0)
+    margin = torch.where(valid[:1] & ~valid[1:], 1.0, torch.where(valid[1:] & ~valid[:1], -1.0, margin))
+    dtype = inputs.aif.dtype
+    inverse = torch.where(nearer, mirrored[:1], mirrored[1:])
+    cost = torch.minimum(near_cost, far_cost)
+    # near the focus, the volume of all the frames over both sides, where it fits better
+    band = FOCUS_BAND_PX / coc_slope_px(bracket.lenses)
+    narrow = replace(inputs, near_m=1.0 / min(at + band, u_near),
+                     far_m=1.0 / (at - band) if at - band > u_far else inputs.far_m)  # fmt: skip
+    close = cost_volume(narrow, aggregation=aggregation, window=window, guided_eps=guided_eps,
+                        should_stop=should_stop, progress=progress)  # fmt: skip
+    confidence = volume.confidence
+    if close.cost is not None and close.side_margin is not None:  # None: the range holds one side of F alone
+        better = close.cost.double() < cost
+        inverse = torch.where(better, close.inverse_depth.double(), inverse)
+        margin = torch.where(better, close.side_margin.double(), margin)
+        confidence = torch.where(better, close.confidence, confidence)
+        cost = torch.minimum(cost, close.cost.double())
+    inverse = inverse.to(dtype)
+    return replace(
+        volume,
+        depth_m=torch.where(inverse > 1.0 / FAR_LIMIT_M, 1.0 / inverse.clamp_min(1e-300), FAR_LIMIT_M).to(dtype),
+        inverse_depth=inverse,
+        confidence=confidence,
+        bounds_m=(lo_d, hi_d),
+        seconds=time.perf_counter() - start,
+        cost=cost.to(dtype),
+        side_margin=margin.clamp(-1.0, 1.0).to(dtype),
+    )
