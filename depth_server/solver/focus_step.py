@@ -35,9 +35,9 @@ from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
 from defocus_common.scene import FOCUS_STEPS
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import quantile
-from depth_server.solver.folded_volume import costs_at
+from depth_server.solver.folded_volume import costs_at, folded_bracket, folded_cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m, widest_coc_px
+from depth_server.solver.hypotheses import FAR_LIMIT_M, depth_bounds_m, widest_coc_px
 from depth_server.solver.volume_depth import FILL_QUANTILE, SIDE_MARGIN
 
 FIT_PIXELS = 30_000
@@ -52,21 +52,22 @@ BRACKET_STEPS = 2
 """The search runs between the grid points this many steps either side of the grid's lowest: the grid's objective
 is flat near the true step, and on a scene with textureless parts its lowest point lies up to a step off."""
 GOLDEN_STEPS = 7
-"""Evaluations of the golden-section search (its bracket shrinks to 0.618⁵ of four grid steps). It scores each pixel
-at the bracket's own estimate of its depth, either side: a tenth of a volume's time, and on the TUM frame up to 6 %
-short of the step (where the bracket's depth is poor the stepped frame fits a shorter one)."""
+"""Evaluations of the golden-section search (its bracket shrinks to 0.618⁵ of four grid steps). The grid and the
+search score each pixel at the bracket's own estimate of its depth, either side: a tenth of a volume's time, and on
+the TUM frame up to 6 % short of the step (where the bracket's depth is poor the stepped frame fits a shorter one).
+The grid once scored each pixel within ±1 px of CoC of that estimate (18 depths, 2.3× the time), and bracketed the
+same Δ on every scene and step of ``bench.side_bench``."""
 VOLUME_SPACING, VOLUME_WALK = 0.03, 5
-"""Then the cost volume over both sides at the search's Δ and VOLUME_SPACING (in log Δ, 3 %) either side, and on by
-that spacing (at most VOLUME_WALK more) until its lowest has one either side: 3–6 volumes where a golden-section
-search of the volume took 7, and the fit's Δ as close (at 0.14 / 0.2 / 0.26 D: the step scene +0.1 / +0.2 / +0.4 %,
-the golden section's +0.5 / +0.2 / +0.6 %; the TUM frame +2.9 / −0.6 / −0.1 %, against −0.4 / −1.3 / −0.6 %)."""
+"""Then the solve's own volume over both sides (:func:`~.folded_volume.folded_cost_volume`, the bracket's volume
+computed once) at the search's Δ and VOLUME_SPACING (in log Δ, 3 %) either side, and on by that spacing (at most
+VOLUME_WALK more) until its lowest has one either side: 3–6 volumes, and the fit's Δ at 0.14 / 0.2 / 0.26 D the
+step scene's +0.6 / −0.1 / +0.5 %, the slant's −0.0 / −0.1 / −0.1 %, the TUM frame's +2.9 / −0.6 / −0.1 % (with
+the volume of all the frames over both sides, 1.7× the time: +0.1 / +0.2 / +0.4 %, 0.0 / −0.1 / −0.1 %, +2.9 / −0.6
+/ −0.1 %; the golden section alone: the TUM frame −5.9 / −2.6 %)."""
 FIT_STEP_PX = 0.5
 """The CoC step between the hypotheses of the fit's cost volumes (px)."""
 FIT_WINDOW_PX = 7
 """The box each pixel's costs are averaged over (the cost volume's)."""
-BAND_STEP_PX, BAND_STEPS = 0.25, 4
-"""Each pixel's defocus is tried within BAND_STEPS steps of BAND_STEP_PX of the widest bracket frame's CoC around
-the bracket's own estimate."""
 RANGE_QUANTILES = (0.002, 0.998)
 TRUSTED_SHARE = 1.0 - FILL_QUANTILE
 """The depth range and the lone side are read from the pixels the depth map trusts
@@ -209,12 +210,12 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     """Δ of ``inputs``' focus-stepped frame (exactly one, its ``focus_step`` the drive's direction), side "both".
 
     On the best-textured window of about FIT_PIXELS: over a geometric grid of the stepped frame's CoC at the bracket's
-    focus distance in STEP_RANGE_PX, each pixel's lowest cost at the depths the bracket gives it
+    focus distance in STEP_RANGE_PX, each pixel's lower cost at the two depths the bracket's estimate gives it
     (:func:`_defocus_band`, :func:`_lowest_joint_cost`); then between the grid points BRACKET_STEPS either side of
-    its lowest a golden-section search in log Δ, each pixel at the bracket's own estimate (:meth:`_Band.at_estimate`);
-    then the log mean lowest cost of the volume over both sides (within the depths the bracket's defocus reaches) at
-    the search's Δ and VOLUME_SPACING apart until the lowest lies between two, and the parabola through the lowest
-    three; then the depth range of one volume over the whole image at about OVERVIEW_SHORT_PX
+    its lowest a golden-section search in log Δ of the same; then the log mean lowest cost of the solve's volume over
+    both sides (:func:`~.folded_volume.folded_cost_volume`, within the depths the bracket's defocus reaches) at the
+    search's Δ and VOLUME_SPACING apart until the lowest lies between two, and the parabola through the lowest three;
+    then the depth range of one volume over the whole image at about OVERVIEW_SHORT_PX
     (:attr:`FocusStepFit.depth_range_m`)."""
     stepped = [i for i, f in enumerate(inputs.frames) if f.focus_step is not None]
     if len(stepped) != 1:
@@ -247,14 +248,14 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
         frames[index] = replace(frames[index], lens=stepped_lens(frames[index].lens, focus, sign * math.exp(log_delta)))
         return replace(at, frames=tuple(frames))
 
-    def rough(log_delta: float) -> float:  # the grid's: each pixel at the depths the bracket gives it
+    def rough(log_delta: float) -> float:  # each pixel at the bracket's own estimate of its depth, either side
         return _log_mean(_lowest_joint_cost(trial(window, log_delta), index, band)[..., inner[0], inner[1]])
 
     narrowed = replace(window, near_m=band.range_m[0], far_m=band.range_m[1])
     seen: dict[float, float] = {}
 
-    def objective(log_delta: float) -> float:  # the search's: the cost volume over both sides of the focus
-        volume = cost_volume(trial(narrowed, log_delta), step_px=FIT_STEP_PX)
+    def objective(log_delta: float) -> float:  # the solve's own volume over both sides of the focus
+        volume = folded_cost_volume(trial(narrowed, log_delta), step_px=FIT_STEP_PX, bracket=band.volume)
         seen[log_delta] = _log_mean(volume.cost[..., inner[0], inner[1]])
         return seen[log_delta]
 
@@ -262,12 +263,7 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     values = [rough(x) for x in grid]
     best = min(range(GRID), key=values.__getitem__)
     a, b = grid[max(best - BRACKET_STEPS, 0)], grid[min(best + BRACKET_STEPS, GRID - 1)]
-    estimate = band.at_estimate()
-
-    def centred(log_delta: float) -> float:  # each pixel at the bracket's own estimate of its depth, either side
-        return _log_mean(_lowest_joint_cost(trial(window, log_delta), index, estimate)[..., inner[0], inner[1]])
-
-    x = _lowest_of(_golden_section(centred, a, b, GOLDEN_STEPS))
+    x = _lowest_of(_golden_section(rough, a, b, GOLDEN_STEPS))
     for step in (-VOLUME_SPACING, 0.0, VOLUME_SPACING):
         objective(x + step)
     for _ in range(VOLUME_WALK):  # on until the lowest volume has one on either side
@@ -333,9 +329,10 @@ def _log_mean(cost: torch.Tensor) -> float:
 
 @dataclass(frozen=True)
 class _Band:
-    """Each pixel's trial depths: ``near`` and ``far`` [J, 1, H, W] the inverse depths 1/F ± m_j (1/m, float64) for
-    defocus m_j within BAND_STEPS steps of the bracket's estimate, ``valid`` [2·J, 1, H, W] (near first) where each
-    lies within the depth range, ``bracket`` [J, 1, H, W] the bracket's cost at m_j, alike on either side."""
+    """Each pixel's trial depths: ``near`` and ``far`` [1, 1, H, W] the inverse depths 1/F ± m (1/m, float64) for the
+    bracket's estimate m of its defocus, ``valid`` [2, 1, H, W] (near first) where each lies within the depth range,
+    ``bracket`` [1, 1, H, W] the bracket's cost at m, alike on either side; ``volume`` the bracket's
+    (:func:`~.folded_volume.folded_bracket`)."""
 
     near: torch.Tensor
     far: torch.Tensor
@@ -343,39 +340,32 @@ class _Band:
     bracket: torch.Tensor
     range_m: tuple[float | None, float | None]
     """The depths either side of F that the bracket's defocus reaches (:func:`mirrored_range_m`)."""
-
-    def at_estimate(self) -> _Band:
-        """The band of the bracket's own estimate alone (J = 1)."""
-        j, mid = self.near.shape[0], slice(BAND_STEPS, BAND_STEPS + 1)
-        valid = torch.cat([self.valid[:j][mid], self.valid[j:][mid]])
-        return replace(self, near=self.near[mid], far=self.far[mid], valid=valid, bracket=self.bracket[mid])
+    volume: CostVolumeResult
 
 
 def _defocus_band(inputs: DefocusInputs) -> _Band:
     """The trial depths of ``inputs``' pixels (:class:`_Band`): the bracket's frames share one focus distance F, so
     its cost is the same at 1/F + m and 1/F − m; its cost volume over the larger of the two sides' defocus ranges
-    gives each pixel's m, and the band around it allows for that estimate's error."""
+    gives each pixel's m."""
     at = 1.0 / inputs.focus_distance_m
     lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
     u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
     widest = max(u_near - at, at - u_far)  # the defocus |u − 1/F| either side reaches
-    bracket = replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None), side="near",
-                      near_m=1.0 / (at + widest), far_m=None)  # fmt: skip
+    bracket = folded_bracket(inputs)
     volume = cost_volume(bracket, window=FIT_WINDOW_PX)
-    step = BAND_STEP_PX / coc_slope_px(bracket.lenses)  # diopters
-    offsets = step * torch.arange(-BAND_STEPS, BAND_STEPS + 1, dtype=torch.float64).reshape(-1, 1, 1, 1)
-    defocus = ((volume.inverse_depth.double() - at) + offsets).clamp(0.0, widest)  # [J, 1, H, W]
+    defocus = (volume.inverse_depth.double() - at).clamp(0.0, widest)
     near, far = at + defocus, at - defocus
     valid = torch.cat([near <= u_near * (1 + 1e-12), far >= u_far * (1 - 1e-12)])
-    return _Band(near, far, valid, costs_at(bracket, near, FIT_WINDOW_PX), mirrored_range_m(volume, inputs))
+    bracket_cost = costs_at(bracket, near, FIT_WINDOW_PX)
+    return _Band(near, far, valid, bracket_cost, mirrored_range_m(volume, inputs), volume)
 
 
 def _lowest_joint_cost(inputs: DefocusInputs, index: int, band: _Band) -> torch.Tensor:
     """[1, 1, H, W]: each pixel's lowest cost of all of ``inputs``' frames (the stepped frame, ``index``, at its
-    trial lens) over its trial depths ``band``, on either side; inf where none is in the depth range."""
+    trial lens) at its two trial depths ``band``, either side; inf where neither is in the depth range."""
     stepped = inputs.frames[index]
     alone = replace(inputs, frames=(stepped,), side="both")
-    costs = costs_at(alone, torch.cat([band.near, band.far]), FIT_WINDOW_PX)  # [2·J, 1, H, W]
+    costs = costs_at(alone, torch.cat([band.near, band.far]), FIT_WINDOW_PX)  # [2, 1, H, W]
     share = stepped.weight / sum(inputs.weights)  # the stepped frame's share of the volume's cost
     joint = (1.0 - share) * torch.cat([band.bracket, band.bracket]) + share * costs
     return torch.where(band.valid, joint, math.inf).amin(dim=0, keepdim=True)

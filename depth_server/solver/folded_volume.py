@@ -62,6 +62,8 @@ def folded_cost_volume(
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[int, int], None] | None = None,
     coarse_to_fine: bool | None = None,
+    step_px: float = 0.25,
+    bracket: CostVolumeResult | None = None,
 ) -> CostVolumeResult:
     """The cost volume of ``inputs`` (side "both", exactly one focus-stepped frame at its fitted lens) as
     :func:`~.cost_volume.cost_volume` gives it, its ``side_margin`` set: the bracket's volume over each pixel's defocus
@@ -69,7 +71,8 @@ def folded_cost_volume(
     at m, the stepped frame's at 1/F ± m, by the frames' weights) is lower. A side whose depth lies outside the range
     is not chosen. Within FOCUS_BAND_PX of the widest bracket CoC either side of F, the volume of all the frames
     (depth, confidence, side margin) where its cost is the lower. Arguments as :func:`~.cost_volume.cost_volume`'s;
-    coarse to fine applies to the bracket's volume (one side); ``progress`` counts each of the two volumes."""
+    coarse to fine applies to the bracket's volume (one side); ``progress`` counts each of the two volumes.
+    ``bracket``: the volume of :func:`folded_bracket` where it is at hand (it does not depend on the step)."""
     start = time.perf_counter()
     stepped = [f for f in inputs.frames if f.focus_step is not None]
     if inputs.side != "both" or len(stepped) != 1:
@@ -79,10 +82,9 @@ def folded_cost_volume(
     lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
     u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
     widest = max(u_near - at, at - u_far)  # the defocus either side reaches
-    bracket = replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None), side="near",
-                      near_m=1.0 / (at + widest), far_m=None)  # fmt: skip
-    volume = cost_volume(bracket, aggregation=aggregation, window=window, guided_eps=guided_eps,
-                         should_stop=should_stop, progress=progress, coarse_to_fine=coarse_to_fine)  # fmt: skip
+    volume = bracket or cost_volume(folded_bracket(inputs), aggregation=aggregation, window=window,
+                                    guided_eps=guided_eps, should_stop=should_stop, progress=progress,
+                                    coarse_to_fine=coarse_to_fine, step_px=step_px)  # fmt: skip
     defocus = (volume.inverse_depth.double() - at).clamp(0.0, widest)
     mirrored = torch.cat([at + defocus, at - defocus])  # [2, 1, H, W]: near, far
     valid = torch.cat([mirrored[:1] <= u_near * (1 + 1e-12), mirrored[1:] >= u_far * (1 - 1e-12)])
@@ -104,11 +106,11 @@ def folded_cost_volume(
     inverse = torch.where(nearer, mirrored[:1], mirrored[1:])
     cost = torch.minimum(near_cost, far_cost)
     # near the focus, the volume of all the frames over both sides, where it fits better
-    band = FOCUS_BAND_PX / coc_slope_px(bracket.lenses)
+    band = FOCUS_BAND_PX / coc_slope_px([f.lens for f in inputs.frames if f.focus_step is None])
     narrow = replace(inputs, near_m=1.0 / min(at + band, u_near),
                      far_m=1.0 / (at - band) if at - band > u_far else inputs.far_m)  # fmt: skip
     close = cost_volume(narrow, aggregation=aggregation, window=window, guided_eps=guided_eps,
-                        should_stop=should_stop, progress=progress)  # fmt: skip
+                        should_stop=should_stop, progress=progress, step_px=step_px)  # fmt: skip
     confidence = volume.confidence
     if close.cost is not None and close.side_margin is not None:  # None: the range holds one side of F alone
         better = close.cost.double() < cost
@@ -127,3 +129,13 @@ def folded_cost_volume(
         cost=cost.to(dtype),
         side_margin=margin.clamp(-1.0, 1.0).to(dtype),
     )
+
+
+def folded_bracket(inputs: DefocusInputs) -> DefocusInputs:
+    """``inputs``' bracket (the focus-stepped frame left out) over each pixel's defocus m = |u − 1/F|, from 0 to the
+    wider of the two sides' ranges: its volume's ``inverse_depth`` is 1/F + m (side "near")."""
+    at = 1.0 / inputs.focus_distance_m
+    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
+    widest = max(1.0 / lo_d - at, at - (0.0 if math.isinf(hi_d) else 1.0 / hi_d))
+    return replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None), side="near",
+                   near_m=1.0 / (at + widest), far_m=None)  # fmt: skip
