@@ -26,6 +26,13 @@ CoC of at least this much (px). Then the stepped frame's two predictions differ 
 and a pixel that cannot tell them apart has too little texture for its own choice to count (weakly textured blobs
 on a step at 1600×1200 came out on the wrong side, 60 % off). Nearer the focus its own weak preference is the better
 guess: between 1 and 2 px on the TUM frame it was right nine times out of ten where its neighbours' side was."""
+UNDECIDED_WEIGHT = 0.01
+"""Over both sides of the focus, an undecided pixel's confidence counts this much of itself in the fill: more of
+them fall among the least confident and are filled, from decided pixels where any are near, and they weigh little as
+the fill's sources. At the rim of a weakly textured blob the bracket's defocus is near 0 (in focus fits no texture)
+and its mirror fits as well, and a fill from those pixels put the blob between the two sides (the step at 1600×1200:
+AbsRel 0.0086 → 0.0060, its oracle's 0.0044; at 640×480 0.0068 → 0.0066, at 0.14 and 0.26 D 1.16× and 1.13× its
+oracle's → 1.01× and 1.05×, the slant 0.0026 → 0.0024, the TUM frame the same)."""
 SMOOTH_TOLERANCE = 0.3
 SMOOTH_STEP = 4  # the wide median and both fits are smooth fields: taken at every 4th pixel, interpolated
 
@@ -115,7 +122,8 @@ def cost_volume_depth(
 
     Where the volume covered both sides of ``focus_distance_m`` (its ``side_margin`` set), undecided pixels first
     take their neighbours' side (:func:`sides_from_neighbours`, from SIDED_PX of the widest bracket frame's CoC:
-    ``coc_per_diopter_px`` its px per diopter of defocus), and each side is filled from its own pixels."""
+    ``coc_per_diopter_px`` its px per diopter of defocus), and each side is filled from its own pixels, an undecided
+    pixel's confidence counted UNDECIDED_WEIGHT of itself."""
     inverse, focus_inverse = estimate.inverse_depth, None
     if estimate.side_margin is not None and focus_distance_m is not None and coc_per_diopter_px is not None:
         focus_inverse = 1.0 / focus_distance_m
@@ -123,7 +131,11 @@ def cost_volume_depth(
         bounds = (1.0 / hi if math.isfinite(hi) else 0.0, 1.0 / lo)
         inverse = sides_from_neighbours(inverse, estimate.confidence, estimate.side_margin, focus_inverse,
                                         SIDED_PX / coc_per_diopter_px, bounds)  # fmt: skip
-    filled = fill_unconfident(inverse, estimate.confidence, focus_inverse=focus_inverse)
+    confidence = estimate.confidence
+    if focus_inverse is not None:
+        undecided = estimate.side_margin.abs() <= SIDE_MARGIN
+        confidence = torch.where(undecided, UNDECIDED_WEIGHT * confidence, confidence)
+    filled = fill_unconfident(inverse, confidence, focus_inverse=focus_inverse)
     nowhere = torch.zeros_like(filled, dtype=torch.bool)
     if median_px <= 1:
         return filled, nowhere

@@ -1,5 +1,7 @@
 """The defocus cost volume against independent references: numpy loops and the simulator's renders."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -181,6 +183,23 @@ def test_an_undecided_pixel_takes_its_decided_neighbours_side_where_its_blur_tel
     assert torch.equal(moved[untouched], u[untouched])
     # the patch's centre is 10 px from any decided pixel: only the second window (31 px) reaches them
     assert float(moved[0, 0, 20, 20]) == pytest.approx(0.25 - 0.1, abs=1e-12)
+
+
+def test_over_both_sides_a_weakly_textured_blob_is_filled_from_decided_pixels_not_its_undecided_rim():
+    """Far at 4 m (u 0.25) decided around a blob without texture (confidence 0) whose rim the bracket put in focus
+    (u 0.49, the focus at 2 m: undecided, as confident as the rest). The blob is filled from the decided far pixels;
+    counted as fully as the rest, the rim would have filled it near the focus."""
+    u = torch.full((1, 1, 64, 64), 0.25, dtype=torch.float64)
+    margin = torch.full_like(u, -0.6)
+    confidence = torch.full_like(u, 0.5)
+    u[..., 22:42, 22:42], margin[..., 22:42, 22:42] = 0.49, 0.0  # the rim, undecided
+    u[..., 26:38, 26:38], confidence[..., 26:38, 26:38] = 3.0, 0.0  # the blob
+    volume = CostVolumeResult(1.0 / u, u, confidence, 64, (0.8, math.inf), 0.0, side_margin=margin)
+    filled, _ = cost_volume_depth(volume, 1, 1, 2.0, 1e-6)  # no median; no blur wide enough to take a side from
+    assert float((filled[..., 22:42, 22:42] - 0.25).abs().max()) < 1e-9  # the rim too: filled from decided pixels
+    counted_alike = fill_unconfident(volume.inverse_depth, confidence, focus_inverse=0.5)
+    assert float(counted_alike[..., 26:38, 26:38].mean()) > 0.4
+    assert torch.equal(filled[..., :10, :], u[..., :10, :])  # decided, trusted pixels as they were
 
 
 def test_hypotheses_hold_every_kink_are_even_between_them_fine_enough_and_bounded():
