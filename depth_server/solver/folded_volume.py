@@ -21,7 +21,7 @@ import torch
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import aggregate
 from depth_server.solver.frames import DefocusInputs
-from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m
+from depth_server.solver.hypotheses import FAR_LIMIT_M, depth_bounds_m
 from depth_server.solver.polish import POLISH_TILE_PX, offset_costs
 from depth_server.solver.scorer import plan_scoring
 from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
@@ -29,11 +29,13 @@ from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 SCORING_STEP_PX = 0.5
 """The hypotheses' step when a frame is scored at given depths (:func:`costs_at`): three hypotheses of a piece
 interpolate its residual exactly, so the step sets only how finely the noise weights are tabulated."""
-FOCUS_BAND_PX = 2.0
-"""Where the widest bracket frame's CoC is under this (px) the bracket measures little and the stepped frame's blur
-(k₂·|Δ|, 3–5 px) most: there the volume of all the frames over both sides gives the depth, where its cost is the
-lower (the TUM frame focused at its median depth: AbsRel 0.049 → 0.029, against 0.024 for that volume everywhere;
-the side right on 99.9 % of the judged pixels, against 98.8 %). A 4 px band took as long as that volume everywhere."""
+FOCUS_BAND_SHARE = 0.5
+"""Within this share of the step |Δ| either side of the bracket's focus the bracket blurs less than the stepped frame
+does and measures little: there the volume of all the frames over both sides gives the depth, where its cost is the
+lower. On the TUM frame focused at its median depth (0.2 D, 640×480: the band 2 px of f/4's CoC) AbsRel 0.049 →
+0.029, against 0.024 for that volume everywhere, the side right on 99.9 % of the judged pixels against 98.8 %; twice
+as wide a band took as long as that volume everywhere. A band of 2 px at every resolution was narrower in depth at
+1600×1200: there the TUM frame 0.036 and the step 0.0060, against 0.030 and 0.0047 with this one."""
 
 
 def costs_at(
@@ -69,7 +71,7 @@ def folded_cost_volume(
     :func:`~.cost_volume.cost_volume` gives it, its ``side_margin`` set: the bracket's volume over each pixel's defocus
     m = |u − 1/F| (its depth, confidence and cost on the side chosen), and the side whose joint cost (the bracket's
     at m, the stepped frame's at 1/F ± m, by the frames' weights) is lower. A side whose depth lies outside the range
-    is not chosen. Within FOCUS_BAND_PX of the widest bracket CoC either side of F, the volume of all the frames
+    is not chosen. Within FOCUS_BAND_SHARE of the step either side of F, the volume of all the frames
     (depth, confidence, side margin) where its cost is the lower. Arguments as :func:`~.cost_volume.cost_volume`'s;
     coarse to fine applies to the bracket's volume (one side); ``progress`` counts each of the two volumes.
     ``bracket``: the volume of :func:`folded_bracket` where it is at hand (it does not depend on the step)."""
@@ -106,7 +108,7 @@ def folded_cost_volume(
     inverse = torch.where(nearer, mirrored[:1], mirrored[1:])
     cost = torch.minimum(near_cost, far_cost)
     # near the focus, the volume of all the frames over both sides, where it fits better
-    band = FOCUS_BAND_PX / coc_slope_px([f.lens for f in inputs.frames if f.focus_step is None])
+    band = FOCUS_BAND_SHARE * abs(1.0 / stepped[0].lens.focus_distance_m - at)  # diopters
     narrow = replace(inputs, near_m=1.0 / min(at + band, u_near),
                      far_m=1.0 / (at - band) if at - band > u_far else inputs.far_m)  # fmt: skip
     close = cost_volume(narrow, aggregation=aggregation, window=window, guided_eps=guided_eps,

@@ -25,9 +25,9 @@ from depth_server.solver.focus_step import (
     side_map,
     stepped_lens,
 )
-from depth_server.solver.folded_volume import FOCUS_BAND_PX, costs_at, folded_cost_volume
+from depth_server.solver.folded_volume import FOCUS_BAND_SHARE, costs_at, folded_cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from depth_server.solver.hypotheses import coc_slope_px, inverse_depth_hypotheses, resolved_side
+from depth_server.solver.hypotheses import inverse_depth_hypotheses, resolved_side
 from depth_server.solver.solve import solve
 from depth_server.solver.straddle import IN_FOCUS_PX, straddle_warning
 from tests.support.scenes import texture
@@ -181,7 +181,7 @@ def test_the_folded_volume_mirrors_the_brackets_defocus_and_takes_the_side_the_s
     bracket = replace(inputs, frames=tuple(frames), side="near", near_m=1.0 / (at + widest), far_m=None)
     one_side = cost_volume(bracket).inverse_depth - at
     defocus = (folded.inverse_depth - at).abs()
-    band = FOCUS_BAND_PX / coc_slope_px(bracket.lenses)
+    band = FOCUS_BAND_SHARE * STEP_D
     beyond = defocus > band * 1.01  # the band's volume holds no such depth: the bracket's volume gave it
     assert beyond.float().mean() > 0.5
     torch.testing.assert_close(defocus[beyond], one_side[beyond], rtol=1e-5, atol=1e-7)
