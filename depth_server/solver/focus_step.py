@@ -35,9 +35,9 @@ from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
 from defocus_common.scene import FOCUS_STEPS
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import quantile
-from depth_server.solver.folded_volume import costs_at, folded_bracket, folded_cost_volume
+from depth_server.solver.folded_volume import costs_at, folded_bracket, folded_cost_volume, mirrored_costs
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from depth_server.solver.hypotheses import FAR_LIMIT_M, depth_bounds_m, widest_coc_px
+from depth_server.solver.hypotheses import FAR_LIMIT_M, widest_coc_px
 from depth_server.solver.volume_depth import FILL_QUANTILE, SIDE_MARGIN
 
 FIT_PIXELS = 30_000
@@ -249,7 +249,7 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
         return replace(at, frames=tuple(frames))
 
     def rough(log_delta: float) -> float:  # each pixel at the bracket's own estimate of its depth, either side
-        return _log_mean(_lowest_joint_cost(trial(window, log_delta), index, band)[..., inner[0], inner[1]])
+        return _log_mean(_lowest_joint_cost(trial(window, log_delta), band)[..., inner[0], inner[1]])
 
     narrowed = replace(window, near_m=band.range_m[0], far_m=band.range_m[1])
     seen: dict[float, float] = {}
@@ -329,46 +329,30 @@ def _log_mean(cost: torch.Tensor) -> float:
 
 @dataclass(frozen=True)
 class _Band:
-    """Each pixel's trial depths: ``near`` and ``far`` [1, 1, H, W] the inverse depths 1/F ± m (1/m, float64) for the
-    bracket's estimate m of its defocus, ``valid`` [2, 1, H, W] (near first) where each lies within the depth range,
-    ``bracket`` [1, 1, H, W] the bracket's cost at m, alike on either side; ``volume`` the bracket's
-    (:func:`~.folded_volume.folded_bracket`)."""
+    """What each pixel is tried at: ``volume`` the bracket's over the defocus m
+    (:func:`~.folded_volume.folded_bracket`), ``bracket`` [1, 1, H, W] the bracket's cost at m, alike on either side
+    of F."""
 
-    near: torch.Tensor
-    far: torch.Tensor
-    valid: torch.Tensor
+    volume: CostVolumeResult
     bracket: torch.Tensor
     range_m: tuple[float | None, float | None]
     """The depths either side of F that the bracket's defocus reaches (:func:`mirrored_range_m`)."""
-    volume: CostVolumeResult
 
 
 def _defocus_band(inputs: DefocusInputs) -> _Band:
-    """The trial depths of ``inputs``' pixels (:class:`_Band`): the bracket's frames share one focus distance F, so
+    """The bracket's part of each pixel's trial (:class:`_Band`): the bracket's frames share one focus distance F, so
     its cost is the same at 1/F + m and 1/F − m; its cost volume over the larger of the two sides' defocus ranges
     gives each pixel's m."""
-    at = 1.0 / inputs.focus_distance_m
-    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
-    u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
-    widest = max(u_near - at, at - u_far)  # the defocus |u − 1/F| either side reaches
     bracket = folded_bracket(inputs)
     volume = cost_volume(bracket, window=FIT_WINDOW_PX)
-    defocus = (volume.inverse_depth.double() - at).clamp(0.0, widest)
-    near, far = at + defocus, at - defocus
-    valid = torch.cat([near <= u_near * (1 + 1e-12), far >= u_far * (1 - 1e-12)])
-    bracket_cost = costs_at(bracket, near, FIT_WINDOW_PX)
-    return _Band(near, far, valid, bracket_cost, mirrored_range_m(volume, inputs), volume)
+    return _Band(volume, costs_at(bracket, volume.inverse_depth.double(), FIT_WINDOW_PX),
+                 mirrored_range_m(volume, inputs))  # fmt: skip
 
 
-def _lowest_joint_cost(inputs: DefocusInputs, index: int, band: _Band) -> torch.Tensor:
-    """[1, 1, H, W]: each pixel's lowest cost of all of ``inputs``' frames (the stepped frame, ``index``, at its
-    trial lens) at its two trial depths ``band``, either side; inf where neither is in the depth range."""
-    stepped = inputs.frames[index]
-    alone = replace(inputs, frames=(stepped,), side="both")
-    costs = costs_at(alone, torch.cat([band.near, band.far]), FIT_WINDOW_PX)  # [2, 1, H, W]
-    share = stepped.weight / sum(inputs.weights)  # the stepped frame's share of the volume's cost
-    joint = (1.0 - share) * torch.cat([band.bracket, band.bracket]) + share * costs
-    return torch.where(band.valid, joint, math.inf).amin(dim=0, keepdim=True)
+def _lowest_joint_cost(inputs: DefocusInputs, band: _Band) -> torch.Tensor:
+    """[1, 1, H, W]: each pixel's lower cost of all of ``inputs``' frames (the stepped frame at its trial lens) at its
+    two mirrored depths (:func:`~.folded_volume.mirrored_costs`); inf where neither is in the depth range."""
+    return mirrored_costs(inputs, band.volume, band.bracket, FIT_WINDOW_PX)[1].amin(dim=0, keepdim=True)
 
 
 def _confident_inverse(volume: CostVolumeResult, edge: int = 0) -> torch.Tensor:

@@ -21,7 +21,7 @@ import torch
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import aggregate
 from depth_server.solver.frames import DefocusInputs
-from depth_server.solver.hypotheses import FAR_LIMIT_M, depth_bounds_m
+from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m
 from depth_server.solver.polish import POLISH_TILE_PX, offset_costs
 from depth_server.solver.scorer import plan_scoring
 from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
@@ -29,13 +29,14 @@ from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 SCORING_STEP_PX = 0.5
 """The hypotheses' step when a frame is scored at given depths (:func:`costs_at`): three hypotheses of a piece
 interpolate its residual exactly, so the step sets only how finely the noise weights are tabulated."""
-FOCUS_BAND_SHARE = 0.5
-"""Within this share of the step |Δ| either side of the bracket's focus the bracket blurs less than the stepped frame
-does and measures little: there the volume of all the frames over both sides gives the depth, where its cost is the
-lower. On the TUM frame focused at its median depth (0.2 D, 640×480: the band 2 px of f/4's CoC) AbsRel 0.049 →
-0.029, against 0.024 for that volume everywhere, the side right on 99.9 % of the judged pixels against 98.8 %; twice
-as wide a band took as long as that volume everywhere. A band of 2 px at every resolution was narrower in depth at
-1600×1200: there the TUM frame 0.036 and the step 0.0060, against 0.030 and 0.0047 with this one."""
+FOCUS_BAND_PX = 2.0
+"""Where the widest bracket frame's CoC is under this (px) the bracket measures little and the stepped frame's blur
+(k₂·|Δ|, 3–5 px) most: there the volume of all the frames over both sides gives the depth, where its cost is the
+lower (the TUM frame focused at its median depth: AbsRel 0.049 → 0.029, against 0.024 for that volume everywhere;
+the side right on 99.9 % of the judged pixels, against 98.8 %). A 4 px band took as long as that volume everywhere.
+Half the fitted step either side of F instead (the same 2 px at 0.2 D and 640×480, 5 px at 1600×1200) took the step
+scene at 1600×1200 from 1.36× its oracle's AbsRel to 1.07× and the TUM frame from 0.036 to 0.030, but at 640×480 and
+0.26 D (2.6 px) the TUM frame's side right from 99.79 % to 98.96 % and the step from 1.05× to 1.19×."""
 
 
 def costs_at(
@@ -71,7 +72,7 @@ def folded_cost_volume(
     :func:`~.cost_volume.cost_volume` gives it, its ``side_margin`` set: the bracket's volume over each pixel's defocus
     m = |u − 1/F| (its depth, confidence and cost on the side chosen), and the side whose joint cost (the bracket's
     at m, the stepped frame's at 1/F ± m, by the frames' weights) is lower. A side whose depth lies outside the range
-    is not chosen. Within FOCUS_BAND_SHARE of the step either side of F, the volume of all the frames
+    is not chosen. Within FOCUS_BAND_PX of the widest bracket CoC either side of F, the volume of all the frames
     (depth, confidence, side margin) where its cost is the lower. Arguments as :func:`~.cost_volume.cost_volume`'s;
     coarse to fine applies to the bracket's volume (one side); ``progress`` counts each of the two volumes.
     ``bracket``: the volume of :func:`folded_bracket` where it is at hand (it does not depend on the step)."""
@@ -83,23 +84,17 @@ def folded_cost_volume(
     at = 1.0 / inputs.focus_distance_m
     lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
     u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
-    widest = max(u_near - at, at - u_far)  # the defocus either side reaches
     volume = bracket or cost_volume(folded_bracket(inputs), aggregation=aggregation, window=window,
                                     guided_eps=guided_eps, should_stop=should_stop, progress=progress,
                                     coarse_to_fine=coarse_to_fine, step_px=step_px)  # fmt: skip
-    defocus = (volume.inverse_depth.double() - at).clamp(0.0, widest)
-    mirrored = torch.cat([at + defocus, at - defocus])  # [2, 1, H, W]: near, far
-    valid = torch.cat([mirrored[:1] <= u_near * (1 + 1e-12), mirrored[1:] >= u_far * (1 - 1e-12)])
     guide = None
     if aggregation == "guided":
         guide = inputs.aif.mean(dim=1, keepdim=True)
         guide = guide / guide.amax().clamp_min(1e-12)
-    alone = replace(inputs, frames=tuple(stepped))
-    share = stepped[0].weight / sum(inputs.weights)  # the stepped frame's share of the joint cost
-    joint = (1.0 - share) * volume.cost.double() + share * costs_at(
-        alone, mirrored, window, guide=guide, eps=guided_eps, should_stop=should_stop
-    ).double()
-    joint = torch.where(valid, joint, math.inf)
+    assert volume.cost is not None  # every volume keeps its lowest cost
+    mirrored, joint = mirrored_costs(inputs, volume, volume.cost, window, guide=guide, eps=guided_eps,
+                                     should_stop=should_stop)  # fmt: skip
+    valid = torch.isfinite(joint)
     near_cost, far_cost = joint[:1], joint[1:]
     nearer = near_cost < far_cost
     margin = ((far_cost - near_cost) / torch.maximum(far_cost, near_cost).clamp_min(1e-30)).nan_to_num(0.0)
@@ -108,7 +103,7 @@ def folded_cost_volume(
     inverse = torch.where(nearer, mirrored[:1], mirrored[1:])
     cost = torch.minimum(near_cost, far_cost)
     # near the focus, the volume of all the frames over both sides, where it fits better
-    band = FOCUS_BAND_SHARE * abs(1.0 / stepped[0].lens.focus_distance_m - at)  # diopters
+    band = FOCUS_BAND_PX / coc_slope_px([f.lens for f in inputs.frames if f.focus_step is None])  # diopters
     narrow = replace(inputs, near_m=1.0 / min(at + band, u_near),
                      far_m=1.0 / (at - band) if at - band > u_far else inputs.far_m)  # fmt: skip
     close = cost_volume(narrow, aggregation=aggregation, window=window, guided_eps=guided_eps,
@@ -141,3 +136,25 @@ def folded_bracket(inputs: DefocusInputs) -> DefocusInputs:
     widest = max(1.0 / lo_d - at, at - (0.0 if math.isinf(hi_d) else 1.0 / hi_d))
     return replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None), side="near",
                    near_m=1.0 / (at + widest), far_m=None)  # fmt: skip
+
+
+def mirrored_costs(
+    inputs: DefocusInputs, bracket: CostVolumeResult, bracket_cost: torch.Tensor, window: int, *,
+    guide: torch.Tensor | None = None, eps: float = 1e-4, should_stop: Callable[[], bool] | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Each pixel's two mirrored depths 1/F ± m, m its defocus in ``bracket`` (the volume of :func:`folded_bracket`),
+    and the joint cost of ``inputs``' frames there: [2, 1, H, W] each (1/m, float64; near first), the cost inf where
+    the depth lies outside ``inputs``' range. The joint cost is the bracket's ``bracket_cost`` ([1, 1, H, W], alike on
+    either side) and the focus-stepped frame's own at each depth (:func:`costs_at`), by the frames' weights."""
+    at = 1.0 / inputs.focus_distance_m
+    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
+    u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
+    defocus = (bracket.inverse_depth.double() - at).clamp(0.0, max(u_near - at, at - u_far))
+    mirrored = torch.cat([at + defocus, at - defocus])
+    valid = torch.cat([mirrored[:1] <= u_near * (1 + 1e-12), mirrored[1:] >= u_far * (1 - 1e-12)])
+    stepped = tuple(f for f in inputs.frames if f.focus_step is not None)
+    share = stepped[0].weight / sum(inputs.weights)  # the stepped frame's share of the joint cost
+    own = costs_at(replace(inputs, frames=stepped, side="both"), mirrored, window, guide=guide, eps=eps,
+                   should_stop=should_stop)  # fmt: skip
+    joint = (1.0 - share) * bracket_cost.double() + share * own.double()
+    return mirrored, torch.where(valid, joint, math.inf)

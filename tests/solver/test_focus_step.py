@@ -25,9 +25,9 @@ from depth_server.solver.focus_step import (
     side_map,
     stepped_lens,
 )
-from depth_server.solver.folded_volume import FOCUS_BAND_SHARE, costs_at, folded_cost_volume
+from depth_server.solver.folded_volume import FOCUS_BAND_PX, costs_at, folded_cost_volume, mirrored_costs
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from depth_server.solver.hypotheses import inverse_depth_hypotheses, resolved_side
+from depth_server.solver.hypotheses import coc_slope_px, inverse_depth_hypotheses, resolved_side
 from depth_server.solver.solve import solve
 from depth_server.solver.straddle import IN_FOCUS_PX, straddle_warning
 from tests.support.scenes import texture
@@ -124,11 +124,12 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
     aif, frames, stepped, _ = straddling
     inputs = DefocusInputs(aif, (*frames, stepped), _lens(22.0), "both", NEAR_M, FAR_M)
     band = _defocus_band(inputs)
-    np.testing.assert_allclose(band.near + band.far, 2.0 / FOCUS_M, rtol=1e-12)
+    (near, far), joint = mirrored_costs(inputs, band.volume, band.bracket, 7)
+    np.testing.assert_allclose(near + far, 2.0 / FOCUS_M, rtol=1e-12)
     bracket = replace(inputs, frames=tuple(frames), side="both")
-    both = (band.valid[: len(band.near)] & band.valid[len(band.near) :]).double()
+    both = torch.isfinite(joint).all(dim=0, keepdim=True).double()
     valid = F.avg_pool2d(both, 7, stride=1, padding=3) > 1 - 1e-9  # a box of pixels whose mirror is in the range
-    mirrored = costs_at(bracket, band.far, 7)  # the far-side depths, scored over both sides' hypotheses
+    mirrored = costs_at(bracket, far[None], 7)  # the far-side depths, scored over both sides' hypotheses
     assert valid.float().mean() > 0.5
     np.testing.assert_allclose(mirrored[valid].numpy(), band.bracket[valid].numpy(), rtol=2e-3, atol=1e-9)
     near_m, far_m = band.range_m
@@ -136,7 +137,7 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
 
     def cost(delta: float) -> float:
         trial = replace(stepped, lens=stepped_lens(stepped.lens, FOCUS_M, delta))
-        return _log_mean(_lowest_joint_cost(replace(inputs, frames=(*frames, trial)), 2, band))
+        return _log_mean(_lowest_joint_cost(replace(inputs, frames=(*frames, trial)), band))
 
     # the fit's grid (over STEP_RANGE_PX of the stepped CoC): its lowest point lies within the search's bracket
     per_diopter = coc_per_diopter_px(_lens(4.0))
@@ -181,7 +182,7 @@ def test_the_folded_volume_mirrors_the_brackets_defocus_and_takes_the_side_the_s
     bracket = replace(inputs, frames=tuple(frames), side="near", near_m=1.0 / (at + widest), far_m=None)
     one_side = cost_volume(bracket).inverse_depth - at
     defocus = (folded.inverse_depth - at).abs()
-    band = FOCUS_BAND_SHARE * STEP_D
+    band = FOCUS_BAND_PX / coc_slope_px(bracket.lenses)
     beyond = defocus > band * 1.01  # the band's volume holds no such depth: the bracket's volume gave it
     assert beyond.float().mean() > 0.5
     torch.testing.assert_close(defocus[beyond], one_side[beyond], rtol=1e-5, atol=1e-7)
