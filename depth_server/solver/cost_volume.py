@@ -307,10 +307,7 @@ def cost_volume(
     total, done = sum(last - first + 1 for tile_runs in runs for first, last in tile_runs), 0
     swept = sum(tile.region_pixels * (last - first + 1) for tile, tile_runs in zip(tiles, runs, strict=True)
                 for first, last in tile_runs)  # fmt: skip
-    guide = None
-    if aggregation == "guided":
-        guide = aif.mean(dim=1, keepdim=True)
-        guide = guide / guide.amax().clamp_min(1e-12)
+    guide = aggregation_guide(aif) if aggregation == "guided" else None
     # with both sides, the focus distance is a break: no piece straddles it, and a piece ending at or before it
     # lies on the far side (u ≤ 1/F)
     focus_index = _focus_index(u, inputs) if inputs.side == "both" else None
@@ -367,6 +364,12 @@ def cost_volume(
         swept_share=swept / (h * w * n),
         side_margin=None if side_margin is None else side_margin.to(dtype),
     )
+
+
+def aggregation_guide(aif: torch.Tensor) -> torch.Tensor:
+    """The guided filter's guide: the AIF's ([1, C, H, W]) luminance [1, 1, H, W], scaled to a peak of 1."""
+    guide = aif.mean(dim=1, keepdim=True)
+    return guide / guide.amax().clamp_min(1e-12)
 
 
 def _focus_index(u: torch.Tensor, inputs: DefocusInputs) -> int | None:

@@ -18,7 +18,7 @@ from dataclasses import replace
 
 import torch
 
-from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
+from depth_server.solver.cost_volume import CostVolumeResult, aggregation_guide, cost_volume
 from depth_server.solver.filters import aggregate
 from depth_server.solver.frames import DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m
@@ -81,16 +81,11 @@ def folded_cost_volume(
     if inputs.side != "both" or len(stepped) != 1:
         raise ValueError(f"a folded volume needs side 'both' and one focus-stepped frame, got side {inputs.side!r} "
                          f"and {len(stepped)}")  # fmt: skip
-    at = 1.0 / inputs.focus_distance_m
-    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
-    u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
+    at, u_near, u_far = _inverse_range(inputs)
     volume = bracket or cost_volume(folded_bracket(inputs), aggregation=aggregation, window=window,
                                     guided_eps=guided_eps, should_stop=should_stop, progress=progress,
                                     coarse_to_fine=coarse_to_fine, step_px=step_px)  # fmt: skip
-    guide = None
-    if aggregation == "guided":
-        guide = inputs.aif.mean(dim=1, keepdim=True)
-        guide = guide / guide.amax().clamp_min(1e-12)
+    guide = aggregation_guide(inputs.aif) if aggregation == "guided" else None
     assert volume.cost is not None  # every volume keeps its lowest cost
     mirrored, joint = mirrored_costs(inputs, volume, volume.cost, window, guide=guide, eps=guided_eps,
                                      should_stop=should_stop)  # fmt: skip
@@ -121,7 +116,7 @@ def folded_cost_volume(
         depth_m=torch.where(inverse > 1.0 / FAR_LIMIT_M, 1.0 / inverse.clamp_min(1e-300), FAR_LIMIT_M).to(dtype),
         inverse_depth=inverse,
         confidence=confidence,
-        bounds_m=(lo_d, hi_d),
+        bounds_m=depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m),
         seconds=time.perf_counter() - start,
         cost=cost.to(dtype),
         side_margin=margin.clamp(-1.0, 1.0).to(dtype),
@@ -131,9 +126,8 @@ def folded_cost_volume(
 def folded_bracket(inputs: DefocusInputs) -> DefocusInputs:
     """``inputs``' bracket (the focus-stepped frame left out) over each pixel's defocus m = |u − 1/F|, from 0 to the
     wider of the two sides' ranges: its volume's ``inverse_depth`` is 1/F + m (side "near")."""
-    at = 1.0 / inputs.focus_distance_m
-    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
-    widest = max(1.0 / lo_d - at, at - (0.0 if math.isinf(hi_d) else 1.0 / hi_d))
+    at, u_near, u_far = _inverse_range(inputs)
+    widest = max(u_near - at, at - u_far)
     return replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None), side="near",
                    near_m=1.0 / (at + widest), far_m=None)  # fmt: skip
 
@@ -146,9 +140,7 @@ def mirrored_costs(
     and the joint cost of ``inputs``' frames there: [2, 1, H, W] each (1/m, float64; near first), the cost inf where
     the depth lies outside ``inputs``' range. The joint cost is the bracket's ``bracket_cost`` ([1, 1, H, W], alike on
     either side) and the focus-stepped frame's own at each depth (:func:`costs_at`), by the frames' weights."""
-    at = 1.0 / inputs.focus_distance_m
-    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
-    u_near, u_far = 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
+    at, u_near, u_far = _inverse_range(inputs)
     defocus = (bracket.inverse_depth.double() - at).clamp(0.0, max(u_near - at, at - u_far))
     mirrored = torch.cat([at + defocus, at - defocus])
     valid = torch.cat([mirrored[:1] <= u_near * (1 + 1e-12), mirrored[1:] >= u_far * (1 - 1e-12)])
@@ -158,3 +150,9 @@ def mirrored_costs(
                    should_stop=should_stop)  # fmt: skip
     joint = (1.0 - share) * bracket_cost.double() + share * own.double()
     return mirrored, torch.where(valid, joint, math.inf)
+
+
+def _inverse_range(inputs: DefocusInputs) -> tuple[float, float, float]:
+    """1/F, and the nearest and farthest inverse depths (1/m) of ``inputs``' range over both sides of F."""
+    lo_d, hi_d = depth_bounds_m(inputs.focus_distance_m, "both", inputs.near_m, inputs.far_m)
+    return 1.0 / inputs.focus_distance_m, 1.0 / lo_d, 0.0 if math.isinf(hi_d) else 1.0 / hi_d
