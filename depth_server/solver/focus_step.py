@@ -40,9 +40,12 @@ from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, widest_coc_px
 from depth_server.solver.volume_depth import FILL_QUANTILE, SIDE_MARGIN
 
-FIT_PIXELS = 30_000
+FIT_PIXELS = 20_000
 """The fit runs on a window of about this many pixels, the image's best-textured, at full resolution (a volume at a
-reduced one lands up to 25 % off on a step scene: decimation aliases what small CoCs tell apart)."""
+reduced one lands up to 25 % off on a step scene: decimation aliases what small CoCs tell apart). A window must hold
+more than one depth: a plane fits its mirror step as well (:data:`HINT_FACTOR`). At 12,500 px the step scene's window
+at 0.26 D took the mirror (+113 %); at 20,000 every case of ``bench.side_bench`` is within 0.6 % in two seeds of
+noise, in 0.6 of the time 30,000 took (which fitted the TUM frame at 0.14 D 2.9 % long)."""
 OVERVIEW_SHORT_PX = 120
 """The depth range the solve's volume covers comes from one volume at about this many pixels on the shorter side."""
 STEP_RANGE_PX = (0.5, 16.0)
@@ -61,9 +64,9 @@ VOLUME_SPACING, VOLUME_WALK = 0.03, 5
 """Then the solve's own volume over both sides (:func:`~.folded_volume.folded_cost_volume`, the bracket's volume
 computed once) at the search's Δ and VOLUME_SPACING (in log Δ, 3 %) either side, and on by that spacing (at most
 VOLUME_WALK more) until its lowest has one either side: 3–6 volumes, and the fit's Δ at 0.14 / 0.2 / 0.26 D the
-step scene's +0.6 / −0.1 / +0.5 %, the slant's −0.0 / −0.1 / −0.1 %, the TUM frame's +2.9 / −0.6 / −0.1 % (with
-the volume of all the frames over both sides, 1.7× the time: +0.1 / +0.2 / +0.4 %, 0.0 / −0.1 / −0.1 %, +2.9 / −0.6
-/ −0.1 %; the golden section alone: the TUM frame −5.9 / −2.6 %)."""
+step scene's +0.4 / −0.1 / +0.5 %, the slant's −0.1 / −0.1 / −0.0 %, the TUM frame's +0.5 / −0.2 / −0.1 % (on a
+30,000 px window, with the volume of all the frames over both sides, 1.7× the time: within 2.9 % alike; the golden
+section alone: the TUM frame −5.9 / −2.6 %)."""
 FIT_STEP_PX = 0.5
 """The CoC step between the hypotheses of the fit's cost volumes (px)."""
 FIT_WINDOW_PX = 7

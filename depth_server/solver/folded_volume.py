@@ -6,7 +6,8 @@ defocus m alone (one side, over the wider of the two sides' ranges) gives each p
 focus-stepped frame, whose blur k₂·|u − 1/F₂| differs on the two sides, is then scored at each pixel's two mirrored
 depths 1/F ± m, and the side whose joint cost is lower is the pixel's (:func:`folded_cost_volume`). Near the focus,
 where the bracket barely blurs and the stepped frame blurs most, the volume of all the frames over both sides within a
-narrow band of F gives the depth where it fits better. The polish (:mod:`.polish`) then scores all the frames.
+narrow band of F gives the depth where it fits better. The polish (:mod:`.polish`) then scores the bracket, and the
+stepped frame too near the focus.
 """
 
 from __future__ import annotations

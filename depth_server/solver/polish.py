@@ -8,19 +8,25 @@ frames best over each window (:func:`polish_inverse_depth`).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import replace
 
 import torch
 
 from depth_server.solver.filters import box_filter, local_plane, separable_median
 from depth_server.solver.frames import DefocusInputs, Stopped
-from depth_server.solver.hypotheses import Hypotheses
+from depth_server.solver.hypotheses import Hypotheses, coc_slope_px
 from depth_server.solver.scorer import SAMPLES_PER_STEP, Scorer, lagrange, plan_scoring, refine_sampled
 from depth_server.solver.volume_depth import SMOOTH_STEP
 from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 
 POLISH_SPAN = 0.12  # the offsets reach ±12 % of the inverse depth: a window whose median sits in a textureless
 POLISH_SAMPLES = 25  # patch can be that far off, and a span that stops short leaves the window there
+POLISH_STEPPED_BAND_PX = 4.0
+"""A focus-stepped frame's cost is taken where the window's plane lies within this much of the widest bracket CoC
+(px) of the focus distance, where the bracket measures little; beyond it the bracket's alone (``bench.side_bench``,
+0.2 D: the step scene's AbsRel 0.0067 as with the stepped frame everywhere, 0.0071 with 2 px; the TUM frame's 0.029
+with either, 0.034 without the stepped frame at all)."""
 
 
 def polish_inverse_depth(
@@ -47,8 +53,7 @@ def polish_inverse_depth(
     is what the window takes, without asking the scene to be one plane. Streams over the hypotheses as the volume
     does (the residuals of three hypotheses interpolate any depth of their piece); :class:`Stopped` when
     ``should_stop`` says so."""
-    plan = plan_scoring(inputs, step_px)
-    hypotheses, u = plan.hypotheses, plan.hypotheses.inverse_depth
+    u = plan_scoring(inputs, step_px).hypotheses.inverse_depth
     groups = [smooth]
     if inputs.side == "both":  # a plane through both sides of the focus would carry one side into the other
         nearer = inverse > 1.0 / inputs.focus_distance_m
@@ -58,12 +63,7 @@ def polish_inverse_depth(
         base = torch.where(group, local_plane(inverse, group, window).to(inverse.dtype), base)
     offsets = torch.linspace(-POLISH_SPAN, POLISH_SPAN, samples, dtype=torch.float64)  # relative to the plane
     h, w = inverse.shape[-2:]
-    cost = torch.zeros((samples, 1, h, w), dtype=inverse.dtype, device=inverse.device)  # 0 off the smooth region
-    tiles = plan_tiles(h, w, 0, POLISH_TILE_PX)  # a pixel's cost is its own: no margin
-    for tile, scorer in tile_scorers(inputs, plan, tiles):
-        at = (..., tile.rows, tile.cols)
-        targets = base[at].double() * (1.0 + offsets).to(base.device).reshape(-1, 1, 1, 1)
-        cost[at] = offset_costs(scorer, hypotheses, targets, smooth[at], should_stop)
+    cost = polish_costs(inputs, base, offsets, smooth, step_px=step_px, should_stop=should_stop)
     factor = torch.ones((1, 1, h, w), dtype=torch.float64, device=inverse.device)
     for group in groups:  # each group's windows sum its own pixels' costs (0 off the smooth region)
         fit = cost if len(groups) == 1 else cost * group
@@ -76,6 +76,45 @@ def polish_inverse_depth(
     moved = (base.double() * factor).clamp(float(u[0]), float(u[-1])).to(inverse.dtype)
     polished = torch.where(smooth, moved, inverse)
     return torch.where(smooth, separable_median(polished, smooth_px, SMOOTH_STEP), inverse)
+
+
+def polish_costs(
+    inputs: DefocusInputs, base: torch.Tensor, offsets: torch.Tensor, where: torch.Tensor, *, step_px: float = 0.25,
+    should_stop: Callable[[], bool] | None = None,
+) -> torch.Tensor:  # fmt: skip
+    """[J, 1, H, W]: each pixel's noise-normalised cost at the inverse depths ``base`` · (1 + ``offsets``) (``base``
+    [1, 1, H, W], 1/m; ``offsets`` [J]) where ``where`` ([1, 1, H, W] bool), 0 elsewhere: of all ``inputs``' frames,
+    but with a focus-stepped frame among them, of the bracket alone except where ``base`` lies within
+    POLISH_STEPPED_BAND_PX of the widest bracket CoC of the focus distance (there the joint cost, each frame by its
+    weight). Beyond that band the bracket decides the depth and the stepped frame's blur adds little to it: its
+    share of the polish was half the polish's time."""
+    stepped = [f for f in inputs.frames if f.focus_step is not None]
+    bracket = replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None))
+    cost = torch.zeros((len(offsets), 1, *base.shape[-2:]), dtype=inputs.aif.dtype, device=base.device)
+    for at, part in _tile_costs(bracket if stepped else inputs, base, offsets, where, step_px, should_stop):
+        cost[at] = part
+    if stepped:
+        distance = (base.double() - 1.0 / inputs.focus_distance_m).abs() * coc_slope_px(bracket.lenses)
+        close = where & (distance <= POLISH_STEPPED_BAND_PX)
+        share = stepped[0].weight / sum(inputs.weights)
+        for at, part in _tile_costs(replace(inputs, frames=tuple(stepped)), base, offsets, close, step_px, should_stop):
+            cost[at] = torch.where(close[at], (1.0 - share) * cost[at] + share * part, cost[at])
+    return cost
+
+
+def _tile_costs(
+    inputs: DefocusInputs, base: torch.Tensor, offsets: torch.Tensor, where: torch.Tensor, step_px: float,
+    should_stop: Callable[[], bool] | None,
+) -> Iterator[tuple[tuple[object, slice, slice], torch.Tensor]]:  # fmt: skip
+    """Each tile of about POLISH_TILE_PX that holds a pixel of ``where``: its index and :func:`offset_costs` of
+    ``inputs``' frames there (its targets made a tile at a time: a full working frame's are a gigabyte)."""
+    plan = plan_scoring(inputs, step_px)
+    h, w = base.shape[-2:]
+    for tile, scorer in tile_scorers(inputs, plan, plan_tiles(h, w, 0, POLISH_TILE_PX)):  # a pixel's cost is its own
+        at = (..., tile.rows, tile.cols)
+        if bool(where[at].any()):
+            targets = base[at].double() * (1.0 + offsets).to(base.device).reshape(-1, 1, 1, 1)
+            yield at, offset_costs(scorer, plan.hypotheses, targets, where[at], should_stop)
 
 
 OFFSET_CHUNK = 1 << 18  # (offset, pixel) pairs scored at once: the temporaries are [C, chunk]

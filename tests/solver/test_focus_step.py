@@ -274,6 +274,31 @@ def test_the_polish_keeps_each_side_of_the_focus_to_itself(straddling):
     assert np.median(error[rows, 4:-4]) < 0.01
 
 
+def test_the_polish_scores_the_stepped_frame_near_the_focus_and_the_bracket_alone_beyond(straddling):
+    """Within POLISH_STEPPED_BAND_PX of the focus a pixel's polish cost is all the frames' (each by its weight), beyond
+    it the bracket's alone: against each pixel's cost at the same depths from the frames scored one pixel at a time."""
+    from depth_server.solver.polish import POLISH_STEPPED_BAND_PX, polish_costs
+
+    aif, frames, stepped, _ = straddling
+    moved = replace(stepped, lens=stepped_lens(stepped.lens, FOCUS_M, STEP_D))
+    inputs = DefocusInputs(aif, (*frames, moved), _lens(22.0), "both", NEAR_M, FAR_M)
+    at, slope = 1.0 / FOCUS_M, coc_slope_px([f.lens for f in frames])
+    base = torch.linspace(1.0 / NEAR_M - 0.1, 1.0 / FAR_M + 0.1, 96, dtype=torch.float64).expand(1, 1, 64, 96)
+    offsets = torch.tensor([-0.05, 0.0, 0.05], dtype=torch.float64)
+    where = torch.ones_like(base, dtype=torch.bool)
+    where[..., :8, :] = False
+    cost = polish_costs(inputs, base, offsets, where)
+    targets = base * (1.0 + offsets).reshape(-1, 1, 1, 1)
+    joint, bracket = costs_at(inputs, targets, 1), costs_at(replace(inputs, frames=tuple(frames)), targets, 1)
+    close = ((base - at).abs() * slope <= POLISH_STEPPED_BAND_PX).expand_as(cost)
+    assert 0.1 < close.double().mean() < 0.9
+    scored = where.expand_as(cost)
+    torch.testing.assert_close(cost[close & scored], joint[close & scored], rtol=2e-3, atol=1e-9)
+    torch.testing.assert_close(cost[~close & scored], bracket[~close & scored], rtol=2e-3, atol=1e-9)
+    assert float((joint - bracket)[close & scored].abs().mean()) > 0.05 * float(bracket[close & scored].mean())
+    assert not cost[~scored].any()
+
+
 def test_a_far_step_is_fitted_with_its_sign():
     rng = np.random.default_rng(4)
     sharp = texture(64, 64)
