@@ -22,11 +22,13 @@ from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 
 POLISH_SPAN = 0.12  # the offsets reach ±12 % of the inverse depth: a window whose median sits in a textureless
 POLISH_SAMPLES = 25  # patch can be that far off, and a span that stops short leaves the window there
-POLISH_STEPPED_BAND_PX = 4.0
+POLISH_STEPPED_BAND_PX = 3.0
 """A focus-stepped frame's cost is taken where the window's plane lies within this much of the widest bracket CoC
-(px) of the focus distance, where the bracket measures little; beyond it the bracket's alone (``bench.side_bench``,
-0.2 D: the step scene's AbsRel 0.0067 as with the stepped frame everywhere, 0.0071 with 2 px; the TUM frame's 0.029
-with either, 0.034 without the stepped frame at all)."""
+(px) of the focus distance, where the bracket measures little; beyond it the bracket's alone. ``bench.side_bench`` at
+0.2 and 0.26 D: the same AbsRel as with the stepped frame everywhere (TUM 0.029 / 0.030, the step 0.0067 / 0.0076);
+without the stepped frame in the polish the TUM frame's is 0.034. A plane at 1.3 m, 3.4 px from the focus at f/4
+(``bench.plane_bench --quick --focus-step near:3``), is one depth, so the step it fits is up to 10 % off: polished
+with the stepped frame (a 4 px band) it lay 3.2 % short, with the bracket alone 0.5 %."""
 
 
 def polish_inverse_depth(
