@@ -45,7 +45,9 @@ FIT_PIXELS = 20_000
 reduced one lands up to 25 % off on a step scene: decimation aliases what small CoCs tell apart). A window must hold
 more than one depth: a plane fits its mirror step as well (:data:`HINT_FACTOR`). At 12,500 px the step scene's window
 at 0.26 D took the mirror (+113 %); at 20,000 every case of ``bench.side_bench`` is within 0.6 % in two seeds of
-noise, in 0.6 of the time 30,000 took (which fitted the TUM frame at 0.14 D 2.9 % long)."""
+noise, in 0.6 of the time 30,000 took (which fitted the TUM frame at 0.14 D 2.9 % long). On the simulated DSLR body
+(``capture-agent simulate --focus-step near:2 --pixel-pitch-um 32 --focus-m 2.4``, seeds 0–2): −1.7 / +1.9 / −2.2 %
+at 20,000 px, +0.0 / +3.0 / −1.2 % at 30,000."""
 OVERVIEW_SHORT_PX = 120
 """The depth range the solve's volume covers comes from one volume at about this many pixels on the shorter side."""
 STEP_RANGE_PX = (0.5, 16.0)
