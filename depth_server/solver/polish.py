@@ -88,8 +88,8 @@ def polish_costs(
     [1, 1, H, W], 1/m; ``offsets`` [J]) where ``where`` ([1, 1, H, W] bool), 0 elsewhere: of all ``inputs``' frames,
     but with a focus-stepped frame among them, of the bracket alone except where ``base`` lies within
     POLISH_STEPPED_BAND_PX of the widest bracket CoC of the focus distance (there the joint cost, each frame by its
-    weight). Beyond that band the bracket decides the depth and the stepped frame's blur adds little to it: its
-    share of the polish was half the polish's time."""
+    weight). Beyond that band the bracket decides the depth and the stepped frame's blur adds little to it (scored
+    everywhere, it took the step scene's polish at 640×480 from 1.5 to 2.2 s, for the same AbsRel)."""
     stepped = [f for f in inputs.frames if f.focus_step is not None]
     bracket = replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None))
     cost = torch.zeros((len(offsets), 1, *base.shape[-2:]), dtype=inputs.aif.dtype, device=base.device)

@@ -276,7 +276,8 @@ def test_the_polish_keeps_each_side_of_the_focus_to_itself(straddling):
 
 def test_the_polish_scores_the_stepped_frame_near_the_focus_and_the_bracket_alone_beyond(straddling):
     """Within POLISH_STEPPED_BAND_PX of the focus a pixel's polish cost is all the frames' (each by its weight), beyond
-    it the bracket's alone: against each pixel's cost at the same depths from the frames scored one pixel at a time."""
+    it the bracket's alone: against :func:`costs_at` of all the frames and of the bracket alone at the same depths
+    (a window of one pixel), and 0 where it is not asked."""
     from depth_server.solver.polish import POLISH_STEPPED_BAND_PX, polish_costs
 
     aif, frames, stepped, _ = straddling
