@@ -23,9 +23,7 @@ from depth_server.solver.cost_volume import CostVolumeResult, aggregation_guide,
 from depth_server.solver.filters import aggregate
 from depth_server.solver.frames import DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, depth_bounds_m
-from depth_server.solver.polish import POLISH_TILE_PX, offset_costs
-from depth_server.solver.scorer import plan_scoring
-from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
+from depth_server.solver.polish import tile_costs
 
 SCORING_STEP_PX = 0.5
 """The hypotheses' step when a frame is scored at given depths (:func:`costs_at`): three hypotheses of a piece
@@ -46,14 +44,12 @@ def costs_at(
 ) -> torch.Tensor:  # fmt: skip
     """[J, 1, H, W]: the noise-normalised cost of ``inputs``' frames at each pixel's inverse depths ``targets``
     ([J, 1, H, W], 1/m), aggregated over ``window`` px around it as the cost volume aggregates (a box, or the guided
-    filter with ``guide``); by tiles of about POLISH_TILE_PX, each computing the residuals its own pixels reach."""
-    plan = plan_scoring(inputs, SCORING_STEP_PX)
+    filter with ``guide``); by :func:`~.polish.tile_costs`' tiles, each computing the residuals its own pixels reach."""
     j, _, h, w = targets.shape
     cost = torch.empty((j, 1, h, w), dtype=inputs.aif.dtype, device=targets.device)
-    for tile, scorer in tile_scorers(inputs, plan, plan_tiles(h, w, 0, POLISH_TILE_PX)):
-        at = (..., tile.rows, tile.cols)
-        everywhere = torch.ones_like(targets[:1, :1][at], dtype=torch.bool)
-        cost[at] = offset_costs(scorer, plan.hypotheses, targets[at], everywhere, should_stop)
+    everywhere = torch.ones((1, 1, h, w), dtype=torch.bool, device=targets.device)
+    for at, part in tile_costs(inputs, lambda at: targets[at], everywhere, SCORING_STEP_PX, should_stop):
+        cost[at] = part
     return torch.cat([aggregate(part, guide, window, eps) for part in cost.split(1)])
 
 

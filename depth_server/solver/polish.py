@@ -93,30 +93,38 @@ def polish_costs(
     stepped = [f for f in inputs.frames if f.focus_step is not None]
     bracket = replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None))
     cost = torch.zeros((len(offsets), 1, *base.shape[-2:]), dtype=inputs.aif.dtype, device=base.device)
-    for at, part in _tile_costs(bracket if stepped else inputs, base, offsets, where, step_px, should_stop):
+
+    def targets(at: TileIndex) -> torch.Tensor:  # made a tile at a time: a full working frame's are a gigabyte
+        return base[at].double() * (1.0 + offsets).to(base.device).reshape(-1, 1, 1, 1)
+
+    for at, part in tile_costs(bracket if stepped else inputs, targets, where, step_px, should_stop):
         cost[at] = part
     if stepped:
         distance = (base.double() - 1.0 / inputs.focus_distance_m).abs() * coc_slope_px(bracket.lenses)
         close = where & (distance <= POLISH_STEPPED_BAND_PX)
         share = stepped[0].weight / sum(inputs.weights)
-        for at, part in _tile_costs(replace(inputs, frames=tuple(stepped)), base, offsets, close, step_px, should_stop):
+        for at, part in tile_costs(replace(inputs, frames=tuple(stepped)), targets, close, step_px, should_stop):
             cost[at] = torch.where(close[at], (1.0 - share) * cost[at] + share * part, cost[at])
     return cost
 
 
-def _tile_costs(
-    inputs: DefocusInputs, base: torch.Tensor, offsets: torch.Tensor, where: torch.Tensor, step_px: float,
+TileIndex = tuple[object, slice, slice]
+"""A tile's part of a field [..., H, W]: (..., rows, cols)."""
+
+
+def tile_costs(
+    inputs: DefocusInputs, targets: Callable[[TileIndex], torch.Tensor], where: torch.Tensor, step_px: float,
     should_stop: Callable[[], bool] | None,
-) -> Iterator[tuple[tuple[object, slice, slice], torch.Tensor]]:  # fmt: skip
-    """Each tile of about POLISH_TILE_PX that holds a pixel of ``where``: its index and :func:`offset_costs` of
-    ``inputs``' frames there (its targets made a tile at a time: a full working frame's are a gigabyte)."""
+) -> Iterator[tuple[TileIndex, torch.Tensor]]:  # fmt: skip
+    """Each tile of about POLISH_TILE_PX that holds a pixel of ``where`` ([1, 1, H, W] bool): its index and
+    :func:`offset_costs` of ``inputs``' frames there at ``targets(index)`` ([J, 1, h, w] inverse depths, 1/m), the
+    tile's residuals from hypotheses ``step_px`` of CoC apart."""
     plan = plan_scoring(inputs, step_px)
-    h, w = base.shape[-2:]
+    h, w = where.shape[-2:]
     for tile, scorer in tile_scorers(inputs, plan, plan_tiles(h, w, 0, POLISH_TILE_PX)):  # a pixel's cost is its own
         at = (..., tile.rows, tile.cols)
         if bool(where[at].any()):
-            targets = base[at].double() * (1.0 + offsets).to(base.device).reshape(-1, 1, 1, 1)
-            yield at, offset_costs(scorer, plan.hypotheses, targets, where[at], should_stop)
+            yield at, offset_costs(scorer, plan.hypotheses, targets(at), where[at], should_stop)
 
 
 OFFSET_CHUNK = 1 << 18  # (offset, pixel) pairs scored at once: the temporaries are [C, chunk]

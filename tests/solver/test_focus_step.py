@@ -152,7 +152,7 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
 def test_a_frames_costs_at_given_depths_are_zero_at_the_true_depth_and_the_same_by_tiles(monkeypatch):
     """The cross residual is exact: on a noiseless plane the cost at its own depth is nought beside the cost a
     hypothesis step away. Tiles each compute their own residuals: the same costs as the whole frame at once."""
-    import depth_server.solver.folded_volume as folded
+    import depth_server.solver.polish as polish
 
     sharp = texture(48, 64)
     depth = np.full((48, 64), 3.0, np.float32)
@@ -165,7 +165,7 @@ def test_a_frames_costs_at_given_depths_are_zero_at_the_true_depth_and_the_same_
     inner = (..., slice(12, -12), slice(12, -12))  # light from beyond the edge is not in the scatter model's frame
     assert whole.shape == (3, 1, 48, 64)
     assert float(whole[0][inner].max()) < 0.02 * float(whole[1:][inner].min())
-    monkeypatch.setattr(folded, "POLISH_TILE_PX", 20)
+    monkeypatch.setattr(polish, "POLISH_TILE_PX", 20)
     np.testing.assert_allclose(costs_at(inputs, targets, 7).numpy(), whole.numpy(), rtol=1e-4, atol=1e-9)
 
 
