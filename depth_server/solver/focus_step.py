@@ -37,7 +37,7 @@ from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import quantile
 from depth_server.solver.folded_volume import costs_at, folded_bracket, folded_cost_volume, mirrored_costs
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
-from depth_server.solver.hypotheses import FAR_LIMIT_M, widest_coc_px
+from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, widest_coc_px
 from depth_server.solver.volume_depth import FILL_QUANTILE, SIDE_MARGIN
 
 FIT_PIXELS = 20_000
@@ -375,7 +375,7 @@ def _confident_inverse(volume: CostVolumeResult, edge: int = 0) -> torch.Tensor:
 
 def bracket_coc_per_diopter_px(inputs: DefocusInputs) -> float:
     """The widest bracket frame's :func:`coc_per_diopter_px` (a focus-stepped frame left out)."""
-    return max(coc_per_diopter_px(f.lens) for f in inputs.frames if f.focus_step is None)
+    return coc_slope_px(inputs.bracket.lenses)
 
 
 def _margin_diopters(inputs: DefocusInputs, margin_px: float) -> float:

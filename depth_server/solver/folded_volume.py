@@ -95,7 +95,7 @@ def folded_cost_volume(
     inverse = torch.where(nearer, mirrored[:1], mirrored[1:])
     cost = torch.minimum(near_cost, far_cost)
     # near the focus, the volume of all the frames over both sides, where it fits better
-    band = FOCUS_BAND_PX / coc_slope_px([f.lens for f in inputs.frames if f.focus_step is None])  # diopters
+    band = FOCUS_BAND_PX / coc_slope_px(inputs.bracket.lenses)  # diopters
     narrow = replace(inputs, near_m=1.0 / min(at + band, u_near),
                      far_m=1.0 / (at - band) if at - band > u_far else inputs.far_m)  # fmt: skip
     close = cost_volume(narrow, aggregation=aggregation, window=window, guided_eps=guided_eps,
@@ -125,8 +125,7 @@ def folded_bracket(inputs: DefocusInputs) -> DefocusInputs:
     wider of the two sides' ranges: its volume's ``inverse_depth`` is 1/F + m (side "near")."""
     at, u_near, u_far = _inverse_range(inputs)
     widest = max(u_near - at, at - u_far)
-    return replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None), side="near",
-                   near_m=1.0 / (at + widest), far_m=None)  # fmt: skip
+    return replace(inputs.bracket, side="near", near_m=1.0 / (at + widest), far_m=None)
 
 
 def mirrored_costs(

@@ -8,7 +8,7 @@ one. :class:`Stopped` is how a stage says that ``should_stop`` ended it.
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -56,6 +56,11 @@ class DefocusInputs:
         once: the volume, the polish and the forward model read the same (with diffraction, four FFT convolutions
         of the whole frame)."""
         return scored_images(self.aif, self.images, [lens.f_number for lens in self.lenses], self.diffraction)
+
+    @functools.cached_property
+    def bracket(self) -> DefocusInputs:
+        """These inputs with the focus-stepped frame left out: the bracket, whose frames share one focus distance."""
+        return replace(self, frames=tuple(f for f in self.frames if f.focus_step is None))
 
     @property
     def focus_distance_m(self) -> float:

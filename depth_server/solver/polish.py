@@ -91,7 +91,7 @@ def polish_costs(
     weight). Beyond that band the bracket decides the depth and the stepped frame's blur adds little to it (scored
     everywhere, it took the step scene's polish at 640×480 from 1.5 to 2.2 s, for the same AbsRel)."""
     stepped = [f for f in inputs.frames if f.focus_step is not None]
-    bracket = replace(inputs, frames=tuple(f for f in inputs.frames if f.focus_step is None))
+    bracket = inputs.bracket
     cost = torch.zeros((len(offsets), 1, *base.shape[-2:]), dtype=inputs.aif.dtype, device=base.device)
 
     def targets(at: TileIndex) -> torch.Tensor:  # made a tile at a time: a full working frame's are a gigabyte
