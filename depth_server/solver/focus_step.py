@@ -11,8 +11,9 @@ depth of field the two sides fit alike; there the pixel is *undecided* (and choo
 window at full resolution. The bracket's frames share one focus distance, so they tell each pixel's defocus
 |u − 1/F| but not its sign: 1/F ± |u − 1/F| fit them alike. At the true Δ the stepped frame fits one of the two at
 every pixel. So a grid over the stepped frame's CoC at the bracket's focus distance first scores every frame at
-each pixel's two depths, from one cost volume of the bracket alone (each evaluation then scores one frame at a band
-of depths a pixel, not a volume). That brackets Δ. A golden-section search in log Δ narrows it, each pixel at its
+each pixel's two depths, from one cost volume of the bracket alone (each evaluation then scores one frame at two
+depths a pixel, not a volume, and from tables of its kernels' convolutions that serve every trial:
+:mod:`.stepped_table`). That brackets Δ. A golden-section search in log Δ narrows it, each pixel at its
 bracket's own depth on either side. The cost volume over both sides ends it: its lowest cost, the log averaged over
 the window (a wrong Δ leaves the stepped frame's blur disagreeing with the bracket's on either side), over the depths
 the bracket's defocus reaches, at a few Δ around the search's, and the parabola through the lowest three. One volume
@@ -35,9 +36,10 @@ from defocus_common.results import SIDE_FAR, SIDE_NEAR, SIDE_UNDECIDED
 from defocus_common.scene import FOCUS_STEPS
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import quantile
-from depth_server.solver.folded_volume import costs_at, folded_bracket, folded_cost_volume, mirrored_costs
+from depth_server.solver.folded_volume import costs_at, folded_bracket, folded_cost_volume, mirrored_depths
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import FAR_LIMIT_M, coc_slope_px, widest_coc_px
+from depth_server.solver.stepped_table import SteppedCosts
 from depth_server.solver.volume_depth import FILL_QUANTILE, SIDE_MARGIN
 
 FIT_PIXELS = 20_000
@@ -58,10 +60,11 @@ BRACKET_STEPS = 2
 is flat near the true step, and on a scene with textureless parts its lowest point lies up to a step off."""
 GOLDEN_STEPS = 7
 """Evaluations of the golden-section search (its bracket shrinks to 0.618⁵ of four grid steps). The grid and the
-search score each pixel at the bracket's own estimate of its depth, either side: a tenth of a volume's time, and on
-the TUM frame up to 6 % short of the step (where the bracket's depth is poor the stepped frame fits a shorter one).
-The grid once scored each pixel within ±1 px of CoC of that estimate (18 depths, 2.3× the time), and bracketed the
-same Δ on every scene and step of ``bench.side_bench``."""
+search score each pixel at the bracket's own estimate of its depth, either side, from the tables of
+:class:`~.stepped_table.SteppedCosts` (the 16 scorings of the step scene at 640×480: 0.6–1.2 s scored anew, 0.12 s
+with the tables' build). On the TUM frame they land up to 6 % short of the step (where the bracket's depth is poor
+the stepped frame fits a shorter one). The grid once scored each pixel within ±1 px of CoC of that estimate (18
+depths, 2.3× the time), and bracketed the same Δ on every scene and step of ``bench.side_bench``."""
 VOLUME_SPACING, VOLUME_WALK = 0.03, 5
 """Then the solve's own volume over both sides (:func:`~.folded_volume.folded_cost_volume`, the bracket's volume
 computed once) at the search's Δ and VOLUME_SPACING (in log Δ, 3 %) either side, and on by that spacing (at most
@@ -247,24 +250,29 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
     margin = math.ceil(widest_coc_px(inputs.kernel_lenses, "both", inputs.near_m, inputs.far_m) / 2) + 2
     window, inner = _cropped(replace(inputs, side="both"), FIT_PIXELS, margin)
     band = _defocus_band(window)
+    scored = SteppedCosts(window, band.mirrored, FIT_WINDOW_PX)
 
-    def trial(at: DefocusInputs, log_delta: float) -> DefocusInputs:
-        frames = list(at.frames)
-        frames[index] = replace(frames[index], lens=stepped_lens(frames[index].lens, focus, sign * math.exp(log_delta)))
-        return replace(at, frames=tuple(frames))
+    def lens_at(log_delta: float) -> ThinLens:
+        return stepped_lens(frame.lens, focus, sign * math.exp(log_delta))
 
     def rough(log_delta: float) -> float:  # each pixel at the bracket's own estimate of its depth, either side
-        return _log_mean(_lowest_joint_cost(trial(window, log_delta), band)[..., inner[0], inner[1]])
+        joint = _lowest_joint_cost(band, scored.costs(lens_at(log_delta)), window.stepped_share)
+        return _log_mean(joint[..., inner[0], inner[1]])
 
     narrowed = replace(window, near_m=band.range_m[0], far_m=band.range_m[1])
+    narrowed_scored = SteppedCosts(narrowed, mirrored_depths(narrowed, band.volume)[0], FIT_WINDOW_PX, shared=scored)
     seen: dict[float, float] = {}
 
     def objective(log_delta: float) -> float:  # the solve's own volume over both sides of the focus
-        volume = folded_cost_volume(trial(narrowed, log_delta), step_px=FIT_STEP_PX, bracket=band.volume)
+        lens, frames = lens_at(log_delta), list(narrowed.frames)
+        frames[index] = replace(frames[index], lens=lens)
+        volume = folded_cost_volume(replace(narrowed, frames=tuple(frames)), step_px=FIT_STEP_PX, bracket=band.volume,
+                                    stepped_costs=narrowed_scored.costs(lens))  # fmt: skip
         seen[log_delta] = _log_mean(volume.cost[..., inner[0], inner[1]])
         return seen[log_delta]
 
     grid = [lo + (hi - lo) * i / (GRID - 1) for i in range(GRID)]
+    scored.reserve([lens_at(lo), lens_at(hi)])
     values = [rough(x) for x in grid]
     best = min(range(GRID), key=values.__getitem__)
     a, b = grid[max(best - BRACKET_STEPS, 0)], grid[min(best + BRACKET_STEPS, GRID - 1)]
@@ -278,7 +286,7 @@ def fit_focus_step(inputs: DefocusInputs) -> FocusStepFit:
         objective(low + (VOLUME_SPACING if low == max(seen) else -VOLUME_SPACING))
     x = _lowest_of(seen)
     delta = sign * math.exp(x)
-    lens = stepped_lens(frame.lens, focus, delta)
+    lens = lens_at(x)
     evaluations = tuple((sign * math.exp(k), v) for k, v in seen.items())
     # the depths the whole image holds, from one volume at a reduced resolution: what the solve's volume need cover
     scale = max(1, round(min(inputs.aif.shape[-2:]) / OVERVIEW_SHORT_PX))
@@ -336,10 +344,13 @@ def _log_mean(cost: torch.Tensor) -> float:
 class _Band:
     """What each pixel is tried at: ``volume`` the bracket's over the defocus m
     (:func:`~.folded_volume.folded_bracket`), ``bracket`` [1, 1, H, W] the bracket's cost at m, alike on either side
-    of F."""
+    of F, and ``mirrored`` [2, 1, H, W] the two depths 1/F ± m (1/m; near first), ``valid`` where each lies within
+    the depth range (:func:`~.folded_volume.mirrored_depths`)."""
 
     volume: CostVolumeResult
     bracket: torch.Tensor
+    mirrored: torch.Tensor
+    valid: torch.Tensor
     range_m: tuple[float | None, float | None]
     """The depths either side of F that the bracket's defocus reaches (:func:`mirrored_range_m`)."""
 
@@ -351,13 +362,15 @@ def _defocus_band(inputs: DefocusInputs) -> _Band:
     bracket = folded_bracket(inputs)
     volume = cost_volume(bracket, window=FIT_WINDOW_PX)
     return _Band(volume, costs_at(bracket, volume.inverse_depth.double(), FIT_WINDOW_PX),
-                 mirrored_range_m(volume, inputs))  # fmt: skip
+                 *mirrored_depths(inputs, volume), mirrored_range_m(volume, inputs))  # fmt: skip
 
 
-def _lowest_joint_cost(inputs: DefocusInputs, band: _Band) -> torch.Tensor:
-    """[1, 1, H, W]: each pixel's lower cost of all of ``inputs``' frames (the stepped frame at its trial lens) at its
-    two mirrored depths (:func:`~.folded_volume.mirrored_costs`); inf where neither is in the depth range."""
-    return mirrored_costs(inputs, band.volume, band.bracket, FIT_WINDOW_PX)[1].amin(dim=0, keepdim=True)
+def _lowest_joint_cost(band: _Band, stepped: torch.Tensor, share: float) -> torch.Tensor:
+    """[1, 1, H, W]: each pixel's lower joint cost at its two mirrored depths: the bracket's and the focus-stepped
+    frame's (``stepped`` [2, 1, H, W], :class:`~.stepped_table.SteppedCosts`), ``share`` the stepped frame's; inf where
+    neither depth is in the range."""
+    joint = (1.0 - share) * band.bracket.double() + share * stepped.double()
+    return torch.where(band.valid, joint, math.inf).amin(dim=0, keepdim=True)
 
 
 def _confident_inverse(volume: CostVolumeResult, edge: int = 0) -> torch.Tensor:

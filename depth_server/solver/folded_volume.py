@@ -64,6 +64,7 @@ def folded_cost_volume(
     coarse_to_fine: bool | None = None,
     step_px: float = 0.25,
     bracket: CostVolumeResult | None = None,
+    stepped_costs: torch.Tensor | None = None,
 ) -> CostVolumeResult:
     """The cost volume of ``inputs`` (side "both", exactly one focus-stepped frame at its fitted lens) as
     :func:`~.cost_volume.cost_volume` gives it, its ``side_margin`` set: the bracket's volume over each pixel's defocus
@@ -72,7 +73,9 @@ def folded_cost_volume(
     is not chosen. Within FOCUS_BAND_PX of the widest bracket CoC either side of F, the volume of all the frames
     (depth, confidence, side margin) where its cost is the lower. Arguments as :func:`~.cost_volume.cost_volume`'s;
     coarse to fine applies to the bracket's volume (one side); ``progress`` counts each of the two volumes.
-    ``bracket``: the volume of :func:`folded_bracket` where it is at hand (it does not depend on the step)."""
+    ``bracket``: the volume of :func:`folded_bracket` where it is at hand (it does not depend on the step);
+    ``stepped_costs``: the focus-stepped frame's own cost at that volume's mirrored depths (:func:`mirrored_depths`)
+    where at hand (the fit's, from tables: :class:`~.stepped_table.SteppedCosts`)."""
     start = time.perf_counter()
     stepped = [f for f in inputs.frames if f.focus_step is not None]
     if inputs.side != "both" or len(stepped) != 1:
@@ -85,7 +88,7 @@ def folded_cost_volume(
     guide = aggregation_guide(inputs.aif) if aggregation == "guided" else None
     assert volume.cost is not None  # every volume keeps its lowest cost
     mirrored, joint = mirrored_costs(inputs, volume, volume.cost, window, guide=guide, eps=guided_eps,
-                                     should_stop=should_stop)  # fmt: skip
+                                     should_stop=should_stop, own=stepped_costs)  # fmt: skip
     valid = torch.isfinite(joint)
     near_cost, far_cost = joint[:1], joint[1:]
     nearer = near_cost < far_cost
@@ -128,22 +131,30 @@ def folded_bracket(inputs: DefocusInputs) -> DefocusInputs:
     return replace(inputs.bracket, side="near", near_m=1.0 / (at + widest), far_m=None)
 
 
-def mirrored_costs(
-    inputs: DefocusInputs, bracket: CostVolumeResult, bracket_cost: torch.Tensor, window: int, *,
-    guide: torch.Tensor | None = None, eps: float = 1e-4, should_stop: Callable[[], bool] | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-    """Each pixel's two mirrored depths 1/F ± m, m its defocus in ``bracket`` (the volume of :func:`folded_bracket`),
-    and the joint cost of ``inputs``' frames there: [2, 1, H, W] each (1/m, float64; near first), the cost inf where
-    the depth lies outside ``inputs``' range. The joint cost is the bracket's ``bracket_cost`` ([1, 1, H, W], alike on
-    either side) and the focus-stepped frame's own at each depth (:func:`costs_at`), by the frames' weights."""
+def mirrored_depths(inputs: DefocusInputs, bracket: CostVolumeResult) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each pixel's two mirrored depths 1/F ± m, m its defocus in ``bracket`` (the volume of :func:`folded_bracket`):
+    [2, 1, H, W] (1/m, float64; near first), and whether each lies within ``inputs``' range ([2, 1, H, W] bool)."""
     at, u_near, u_far = _inverse_range(inputs)
     defocus = (bracket.inverse_depth.double() - at).clamp(0.0, max(u_near - at, at - u_far))
     mirrored = torch.cat([at + defocus, at - defocus])
-    valid = torch.cat([mirrored[:1] <= u_near * (1 + 1e-12), mirrored[1:] >= u_far * (1 - 1e-12)])
+    return mirrored, torch.cat([mirrored[:1] <= u_near * (1 + 1e-12), mirrored[1:] >= u_far * (1 - 1e-12)])
+
+
+def mirrored_costs(
+    inputs: DefocusInputs, bracket: CostVolumeResult, bracket_cost: torch.Tensor, window: int, *,
+    guide: torch.Tensor | None = None, eps: float = 1e-4, should_stop: Callable[[], bool] | None = None,
+    own: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Each pixel's two mirrored depths (:func:`mirrored_depths`) and the joint cost of ``inputs``' frames there:
+    [2, 1, H, W] each (1/m, float64; near first), the cost inf where the depth lies outside ``inputs``' range. The
+    joint cost is the bracket's ``bracket_cost`` ([1, 1, H, W], alike on either side) and the focus-stepped frame's
+    ``own`` at each depth ([2, 1, H, W]; None: :func:`costs_at`), by the frames' weights."""
+    mirrored, valid = mirrored_depths(inputs, bracket)
     stepped = tuple(f for f in inputs.frames if f.focus_step is not None)
-    share = stepped[0].weight / sum(inputs.weights)  # the stepped frame's share of the joint cost
-    own = costs_at(replace(inputs, frames=stepped, side="both"), mirrored, window, guide=guide, eps=eps,
-                   should_stop=should_stop)  # fmt: skip
+    share = inputs.stepped_share
+    if own is None:
+        own = costs_at(replace(inputs, frames=stepped, side="both"), mirrored, window, guide=guide, eps=eps,
+                       should_stop=should_stop)  # fmt: skip
     joint = (1.0 - share) * bracket_cost.double() + share * own.double()
     return mirrored, torch.where(valid, joint, math.inf)
 

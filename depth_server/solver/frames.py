@@ -63,6 +63,11 @@ class DefocusInputs:
         return replace(self, frames=tuple(f for f in self.frames if f.focus_step is None))
 
     @property
+    def stepped_share(self) -> float:
+        """The focus-stepped frames' share of the frames' joint cost (their weight over all of theirs; 0 without)."""
+        return sum(f.weight for f in self.frames if f.focus_step is not None) / sum(self.weights)
+
+    @property
     def focus_distance_m(self) -> float:
         """The bracket's focus distance (a focus-stepped frame has its own)."""
         return next(f.lens.focus_distance_m for f in self.frames if f.focus_step is None)

@@ -102,7 +102,7 @@ def polish_costs(
     if stepped:
         distance = (base.double() - 1.0 / inputs.focus_distance_m).abs() * coc_slope_px(bracket.lenses)
         close = where & (distance <= POLISH_STEPPED_BAND_PX)
-        share = stepped[0].weight / sum(inputs.weights)
+        share = inputs.stepped_share
         for at, part in tile_costs(replace(inputs, frames=tuple(stepped)), targets, close, step_px, should_stop):
             cost[at] = torch.where(close[at], (1.0 - share) * cost[at] + share * part, cost[at])
     return cost

@@ -29,6 +29,7 @@ from depth_server.solver.folded_volume import FOCUS_BAND_PX, costs_at, folded_co
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import coc_slope_px, inverse_depth_hypotheses, resolved_side
 from depth_server.solver.solve import solve
+from depth_server.solver.stepped_table import SteppedCosts
 from depth_server.solver.straddle import IN_FOCUS_PX, straddle_warning
 from tests.support.scenes import texture
 
@@ -135,9 +136,11 @@ def test_the_bracket_fits_mirrored_depths_alike_and_the_grids_cost_is_lowest_at_
     near_m, far_m = band.range_m
     assert NEAR_M <= near_m < 1.5 and 3.5 < far_m <= FAR_M  # the defocus of 1.5 m and 3.5 m, either side
 
+    scored = SteppedCosts(inputs, band.mirrored, 7)
+
     def cost(delta: float) -> float:
-        trial = replace(stepped, lens=stepped_lens(stepped.lens, FOCUS_M, delta))
-        return _log_mean(_lowest_joint_cost(replace(inputs, frames=(*frames, trial)), band))
+        lens = stepped_lens(stepped.lens, FOCUS_M, delta)
+        return _log_mean(_lowest_joint_cost(band, scored.costs(lens), inputs.stepped_share))
 
     # the fit's grid (over STEP_RANGE_PX of the stepped CoC): its lowest point lies within the search's bracket
     per_diopter = coc_per_diopter_px(_lens(4.0))
