@@ -77,6 +77,7 @@ class Scorer:
         total = float(sum(weights))
         self.shares = [weight / total for weight in weights]
         self.noise_memo = {} if noise_memo is None else noise_memo  # shared by the scorers of one frame's tiles
+        self.sharp_residuals: dict[int, torch.Tensor] = {}  # each frame's residual where both kernels are the delta
 
     def noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
         """[frames, S]: share_j / ((S_b·S_aif)²·(‖h_b‖² + ‖h_aif‖²)) at the inverse depths [S]: the factor that turns
@@ -99,13 +100,21 @@ class Scorer:
 
     def scaled_residuals(self, inverse: torch.Tensor) -> list[torch.Tensor]:
         """Each frame's residual [1, C, H, W] at one inverse depth ([1]) times both kernels' weight sums, S_b·S_aif·r:
-        within a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c)."""
+        within a piece it is a quadratic in 1/d (exactly so for the disc, whose W and S are linear in c). Where both
+        kernels are the delta (each CoC within a pixel) r is the same at every such depth: computed once a frame."""
         h_aif, s_aif = self._own_kernel(self.aif_lens, inverse)
-        aif_spectrum = self.residual.symmetric_spectra(h_aif)[0]
+        aif_spectrum: torch.Tensor | None = None
         out = []
         for j, lens in enumerate(self.lenses):
             h_b, s_b = self._own_kernel(lens, inverse)
-            r = self.residual(j, self.residual.symmetric_spectra(h_b)[0], aif_spectrum)
+            sharp = _is_delta(h_b) and _is_delta(h_aif)
+            r = self.sharp_residuals.get(j) if sharp else None
+            if r is None:
+                if aif_spectrum is None:
+                    aif_spectrum = self.residual.symmetric_spectra(h_aif)[0]
+                r = self.residual(j, self.residual.symmetric_spectra(h_b)[0], aif_spectrum)
+                if sharp:
+                    self.sharp_residuals[j] = r
             out.append(r * float(s_b * s_aif))
         return out
 
@@ -114,6 +123,12 @@ class Scorer:
         of the widest): the weights beyond it are zero, and its spectrum costs its width."""
         coc = coc_at_inverse(lens, inverse)
         return psf_kernels(self.kernel, coc, min(self.reach, math.ceil(self.kernel.support_px(float(coc[0])))))
+
+
+def _is_delta(kernel: torch.Tensor) -> bool:
+    """Whether a normalised kernel [1, K, K] is the delta: all its weight at its centre (W₀/S is exactly 1 then)."""
+    r = kernel.shape[-1] // 2
+    return float(kernel[0, r, r]) == 1.0
 
 
 @dataclass(frozen=True)

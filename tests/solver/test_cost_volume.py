@@ -275,6 +275,44 @@ def test_fronto_parallel_planes_are_unbiased_wherever_depth_is_identifiable(brac
     assert checked >= 2
 
 
+def test_where_both_kernels_are_the_delta_a_frames_residual_is_the_images_difference_computed_once(monkeypatch):
+    """Within a pixel of focus (every CoC under 1 px) both kernels are the delta, so a frame's residual is A − B at
+    every such depth: the scorer transforms it once a frame and scales it by S_b·S_aif, bit for bit what a scorer
+    that never saw it gives; a depth where a kernel blurs is transformed anew."""
+    from depth_server.optics.cross_residual import CrossResidual
+    from depth_server.solver.scorer import plan_scoring
+    from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
+
+    rng = np.random.default_rng(2)
+    focus = 2.0
+    lenses = [ThinLens(0.05, focus, n, 6.41e-6) for n in (8.0, 4.0)]
+    images = [_tensor(rng.uniform(0.1, 0.9, (24, 32, 3))) for _ in range(3)]
+    inputs = _inputs(images[0], images[1:], lenses, ThinLens(0.05, focus, 22.0, 6.41e-6))
+    plan = plan_scoring(inputs, 0.25)
+
+    def scorer():
+        return next(tile_scorers(inputs, plan, plan_tiles(24, 32, 0, None)))[1]
+
+    calls = []
+    transform = CrossResidual.__call__
+    monkeypatch.setattr(CrossResidual, "__call__", lambda self, *a: calls.append(a[0]) or transform(self, *a))
+    at = 1.0 / focus
+    sharp = [torch.tensor([at * (1 + e)], dtype=torch.float64) for e in (0.0, 1e-3, -1e-3)]
+    for lens in [*lenses, inputs.aif_lens]:
+        assert float(coc_diameter_px(1.0 / sharp[1], lens)) < 1.0 and float(coc_diameter_px(1.0 / sharp[2], lens)) < 1.0
+    kept = scorer()
+    for u in sharp:
+        fresh = scorer().scaled_residuals(u)
+        for frame, (r, alone) in enumerate(zip(kept.scaled_residuals(u), fresh, strict=True)):
+            assert torch.equal(r, alone)
+            scale = float(r.flatten()[0] / (images[0] - images[1 + frame]).flatten()[0])
+            torch.testing.assert_close(r, scale * (images[0] - images[1 + frame]), rtol=1e-5, atol=1e-6)
+    assert len(calls) == 2 + 2 * len(sharp)  # the kept scorer once a frame, each fresh one once a frame
+    calls.clear()
+    kept.scaled_residuals(torch.tensor([at * 0.5], dtype=torch.float64))  # blurred: each frame transformed
+    assert calls == [0, 1]
+
+
 def test_should_stop_is_asked_before_every_hypothesis_and_stops_the_volume():
     image = texture(24, 32).astype(np.float64)
     depth = np.full((24, 32), 2.0)
