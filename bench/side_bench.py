@@ -7,7 +7,9 @@ without the extra frame, and an oracle side map (each pixel taken from the one-s
 Beside them the flat plane at the true median depth. Scenes: the TUM frame's own depth focused at 2.4 m at 32 µm,
 a textured slant from 1.2 to 5 m focused at 2.2 m, a step 1.5 | 3.5 m focused at 2.3 m. Per scene: AbsRel of
 each, the fitted Δ against the true one, and where the widest frame's CoC is ≥ 2 px and the confidence is not low
-(above its 10th percentile), the share of pixels whose depth lies on the right side; the time of each solve.
+(above its 10th percentile), the share of pixels whose depth lies on the right side; the time of each solve, and
+its FFT work (the pixels the cross residual inverse-transforms over the solve: on a machine whose speed drifts, the
+ratio of the default's to ``--side far``'s is the figure that does not).
 
 ``--warning`` instead solves twelve scenes with the bracket alone (the three above, a vertical slant through the
 focus, and eight that lie on one side of it) and prints whether each got the warning that the scene probably
@@ -21,8 +23,9 @@ straddles the focus (:mod:`depth_server.solver.straddle`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -32,6 +35,7 @@ from capture_agent.sim.optics import render_defocus
 from capture_agent.sim.scene import sample_sim_scene
 from defocus_common.lens import ThinLens
 from defocus_common.solve_options import SolveOptions
+from depth_server.optics.cross_residual import CrossResidual
 from depth_server.prior import SmoothDepthPrior
 from depth_server.solver.focus_step import SIDE_UNDECIDED, stepped_lens
 from depth_server.solver.frames import BlurredFrame
@@ -65,6 +69,25 @@ def renderer(radiance: np.ndarray, depth: np.ndarray, seed: int = 0) -> Callable
     return frame
 
 
+@contextlib.contextmanager
+def fft_work() -> Iterator[list[int]]:
+    """[pixels]: what every cross residual computed within inverse-transforms (its output's elements, the channels
+    and the batch counted), summed: the solve's dominant work, whatever the machine's speed."""
+    counted = [0]
+    transform = CrossResidual.__call__
+
+    def call(self: CrossResidual, *args: object) -> torch.Tensor:
+        out = transform(self, *args)  # type: ignore[arg-type]
+        counted[0] += out.numel()
+        return out
+
+    CrossResidual.__call__ = call  # type: ignore[method-assign]
+    try:
+        yield counted
+    finally:
+        CrossResidual.__call__ = transform  # type: ignore[method-assign]
+
+
 def abs_rel(pred: np.ndarray, truth: np.ndarray) -> float:
     inner = (slice(BORDER, -BORDER), slice(BORDER, -BORDER))
     return float(np.mean(np.abs(pred[inner] - truth[inner]) / truth[inner]))
@@ -88,12 +111,13 @@ def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d
     bracket = [BlurredFrame(frame(lens(n)), lens(n)) for n in (8.0, 4.0)]
     stepped = BlurredFrame(frame(stepped_lens(lens(4.0), focus, step_d)), lens(4.0), focus_step="near")
     h, w = depth.shape
-    solved, seconds = {}, {}
+    solved, seconds, work = {}, {}, {}
     for label, frames, side in (("auto", [*bracket, stepped], "auto"), ("far", bracket, "far"),
                                 ("near", bracket, "near")):  # fmt: skip
         start = time.perf_counter()
-        solved[label] = solve(aif, frames, SmoothDepthPrior(h, w), SolveOptions(side=side), aif_lens=lens(22.0))
-        seconds[label] = time.perf_counter() - start
+        with fft_work() as counted:
+            solved[label] = solve(aif, frames, SmoothDepthPrior(h, w), SolveOptions(side=side), aif_lens=lens(22.0))
+        seconds[label], work[label] = time.perf_counter() - start, counted[0]
     auto = solved["auto"]
     truth_near = depth < focus
     oracle = np.where(truth_near, solved["near"].depth_m, solved["far"].depth_m)
@@ -120,7 +144,8 @@ def run(name: str, radiance: np.ndarray, depth: np.ndarray, focus: float, step_d
           f"confidence not low; {undecided:.1%} of all pixels undecided", flush=True)  # fmt: skip
     ratio = abs_rel(auto.depth_m, depth) / abs_rel(oracle, depth)
     print(f"the default's AbsRel {ratio:.2f}× the oracle's (floor 1.1×); its time "
-          f"{seconds['auto'] / seconds['far']:.1f}× `--side far`'s (floor 1.5×)", flush=True)  # fmt: skip
+          f"{seconds['auto'] / seconds['far']:.1f}× `--side far`'s (floor 1.5×); its FFT work {work['auto'] / 1e6:.0f} "
+          f"against {work['far'] / 1e6:.0f} Mpx, {work['auto'] / work['far']:.2f}×", flush=True)  # fmt: skip
 
 
 def warning_cases() -> list[tuple[str, np.ndarray, float, str, bool]]:
