@@ -7,8 +7,9 @@ B the stepped frame, as they are scored) has its second part fixed by the depths
 over S(c₂) = ΣW, and for the disc both W and S are linear in c between two of its kinks
 (:meth:`~depth_server.optics.psf.RadialPSF.kinks_px`). So tables of W(c) ⊛ A at every kink up to KINK_LIMIT_PX (and
 every TABLE_STEP_PX beyond, where the hypotheses stop following the kinks too) give any trial's residual by
-interpolation: one inverse FFT a table entry for the whole fit, where scoring each trial anew took one a hypothesis
-and trial (the fit's 16 rough scorings of the step scene at 640×480: 0.8 s).
+interpolation, exactly for the disc up to KINK_LIMIT_PX, and its noise ‖h‖² from three stored products of the two
+entries around it. One inverse FFT a table entry serves the whole fit, where scoring each trial anew took one a
+hypothesis and trial (the fit's 16 trials on the step scene at 640×480: 0.6–1.2 s anew, 0.12 s with the tables).
 """
 
 from __future__ import annotations
