@@ -38,6 +38,8 @@ from defocus_common.wire import (
 )
 
 RETRIED = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+RECONNECT_BACKOFF_MS = 5000
+"""The longest a client waits between two connects to a server that refused (gRPC's default: 120 s)."""
 T = TypeVar("T")
 
 
@@ -202,6 +204,12 @@ class DepthClient:
             ("grpc.http2.ping_timeout_ms", int(keepalive_s * 1000)),  # else an unanswered ping waits a minute
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.max_pings_without_data", 0),
+            # gRPC's core shares one connection per address between the channels alive at once, and its backoff
+            # after refused connects grows to two minutes: a new client (the field page makes one a call) would
+            # wait out what earlier ones built up while the server was away, though it is back. Each client has
+            # its own; and one that lives through a restart tries again within RECONNECT_BACKOFF_MS.
+            ("grpc.use_local_subchannel_pool", 1),
+            ("grpc.max_reconnect_backoff_ms", RECONNECT_BACKOFF_MS),
         ]
         if root_certificates is not None or client_certificate is not None:
             key, chain = client_certificate or (None, None)
