@@ -77,7 +77,7 @@ def folded_cost_volume(
     ``stepped_costs``: the focus-stepped frame's own cost at that volume's mirrored depths (:func:`mirrored_depths`)
     where at hand (the fit's, from tables: :class:`~.stepped_table.SteppedCosts`)."""
     start = time.perf_counter()
-    stepped = [f for f in inputs.frames if f.focus_step is not None]
+    stepped = inputs.stepped_frames
     if inputs.side != "both" or len(stepped) != 1:
         raise ValueError(f"a folded volume needs side 'both' and one focus-stepped frame, got side {inputs.side!r} "
                          f"and {len(stepped)}")  # fmt: skip
@@ -150,7 +150,7 @@ def mirrored_costs(
     joint cost is the bracket's ``bracket_cost`` ([1, 1, H, W], alike on either side) and the focus-stepped frame's
     ``own`` at each depth ([2, 1, H, W]; None: :func:`costs_at`), by the frames' weights."""
     mirrored, valid = mirrored_depths(inputs, bracket)
-    stepped = tuple(f for f in inputs.frames if f.focus_step is not None)
+    stepped = inputs.stepped_frames
     share = inputs.stepped_share
     if own is None:
         own = costs_at(replace(inputs, frames=stepped, side="both"), mirrored, window, guide=guide, eps=eps,

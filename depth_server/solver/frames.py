@@ -63,9 +63,14 @@ class DefocusInputs:
         return replace(self, frames=tuple(f for f in self.frames if f.focus_step is None))
 
     @property
+    def stepped_frames(self) -> tuple[BlurredFrame, ...]:
+        """The frames taken after a focus step (the bracket's complement)."""
+        return tuple(f for f in self.frames if f.focus_step is not None)
+
+    @property
     def stepped_share(self) -> float:
         """The focus-stepped frames' share of the frames' joint cost (their weight over all of theirs; 0 without)."""
-        return sum(f.weight for f in self.frames if f.focus_step is not None) / sum(self.weights)
+        return sum(f.weight for f in self.stepped_frames) / sum(self.weights)
 
     @property
     def focus_distance_m(self) -> float:

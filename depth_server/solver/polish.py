@@ -90,7 +90,7 @@ def polish_costs(
     POLISH_STEPPED_BAND_PX of the widest bracket CoC of the focus distance (there the joint cost, each frame by its
     weight). Beyond that band the bracket decides the depth and the stepped frame's blur adds little to it (scored
     everywhere, it took the step scene's polish at 640×480 from 1.5 to 2.2 s, for the same AbsRel)."""
-    stepped = [f for f in inputs.frames if f.focus_step is not None]
+    stepped = inputs.stepped_frames
     bracket = inputs.bracket
     cost = torch.zeros((len(offsets), 1, *base.shape[-2:]), dtype=inputs.aif.dtype, device=base.device)
 
@@ -103,7 +103,7 @@ def polish_costs(
         distance = (base.double() - 1.0 / inputs.focus_distance_m).abs() * coc_slope_px(bracket.lenses)
         close = where & (distance <= POLISH_STEPPED_BAND_PX)
         share = inputs.stepped_share
-        for at, part in tile_costs(replace(inputs, frames=tuple(stepped)), targets, close, step_px, should_stop):
+        for at, part in tile_costs(replace(inputs, frames=stepped), targets, close, step_px, should_stop):
             cost[at] = torch.where(close[at], (1.0 - share) * cost[at] + share * part, cost[at])
     return cost
 

@@ -104,10 +104,11 @@ class Scorer:
         kernels are the delta (each CoC within a pixel) r is the same at every such depth: computed once a frame."""
         h_aif, s_aif = self._own_kernel(self.aif_lens, inverse)
         aif_spectrum: torch.Tensor | None = None
+        sharp_aif = _is_delta(h_aif)
         out = []
         for j, lens in enumerate(self.lenses):
             h_b, s_b = self._own_kernel(lens, inverse)
-            sharp = _is_delta(h_b) and _is_delta(h_aif)
+            sharp = sharp_aif and _is_delta(h_b)
             r = self.sharp_residuals.get(j) if sharp else None
             if r is None:
                 if aif_spectrum is None:

@@ -87,7 +87,7 @@ class SteppedCosts:
     def __init__(
         self, inputs: DefocusInputs, depths: torch.Tensor, window: int, *, shared: SteppedCosts | None = None
     ) -> None:
-        stepped = tuple(f for f in inputs.frames if f.focus_step is not None)
+        stepped = inputs.stepped_frames
         if len(stepped) != 1:
             raise ValueError(f"stepped costs need exactly one focus-stepped frame, got {len(stepped)}")
         (aif,), (image,) = replace(inputs, frames=stepped, side="both").scored_images
