@@ -26,10 +26,13 @@ install: $(STAMP)
 proto: $(STAMP)
 	$(BIN)/python proto/generate.py
 
+# The tests run on TEST_WORKERS pytest-xdist workers, each computing on one core (tests/conftest.py); the Ray
+# tests on one of them, one cluster at a time. TEST_WORKERS=0 runs them in this process, one after another.
+TEST_WORKERS ?= 2
 test: $(STAMP)
 	@# the report test renders report.html in headless Chromium
 	@command -v chromium >/dev/null || $(APT_INSTALL) chromium
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -11,6 +11,12 @@ import torch
 # one, the tests run the compiled kernels on it.
 if not torch.cuda.is_available():
     os.environ.setdefault("TRITON_INTERPRET", "1")
+# Run by pytest-xdist's workers (`make test` runs two), each worker computes on one core: torch's default of a
+# thread a core in each worker oversubscribes the cores (a solve test took 7× its time alone). The servers and
+# Ray workers the tests start inherit it.
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    os.environ["OMP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
 # python-gphoto2 picks libgphoto2's virtual USB camera when this is set before its import; the gphoto2
 # backend tests put the files it serves there (tests/agent/test_gphoto.py).
 if "VCAMERADIR" not in os.environ:

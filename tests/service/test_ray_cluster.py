@@ -19,6 +19,8 @@ from tests.conftest import headway, torch_threads, wait_progressing  # noqa: E40
 from tests.support.processes import ray_temp_dir, started_here  # noqa: E402
 from tests.support.scenes import SceneFolders, refined, slanted_plane, texture, write_test_scene  # noqa: E402
 
+pytestmark = pytest.mark.xdist_group("ray")  # one Ray cluster at a time on a machine: `make test` runs two workers
+
 
 @pytest.fixture
 def processes():

@@ -28,6 +28,8 @@ from tests.support.scenes import SceneFolders, refined, slanted_plane, texture, 
 from tests.support.service_attack import fill_disk, small_disk  # noqa: E402
 from tests.support.tiny_marigold import add_tiny_text_encoder, build_tiny_marigold  # noqa: E402
 
+pytestmark = pytest.mark.xdist_group("ray")  # one Ray cluster at a time on a machine: `make test` runs two workers
+
 
 @pytest.fixture(scope="module")
 def address():

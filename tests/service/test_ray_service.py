@@ -33,6 +33,8 @@ from tests.support.processes import ProcessTree, ray_temp_dir
 from tests.support.scenes import make_scene, refined, slanted_plane, texture
 from tests.support.server_process import ServerProcess, free_port
 
+pytestmark = pytest.mark.xdist_group("ray")  # one Ray cluster at a time on a machine: `make test` runs two workers
+
 
 @pytest.fixture
 def ray_processes():
