@@ -29,6 +29,12 @@ import pytest
 from defocus_common.lens import PAPER_LENS, ThinLens
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The tests of an xdist group first: the Ray tests, a third of the suite's time, run on one worker in a row,
+    and the other worker takes the rest meanwhile (sent last, they could run alone at the end)."""
+    items.sort(key=lambda item: item.get_closest_marker("xdist_group") is None)
+
+
 @pytest.fixture(autouse=True)
 def _deterministic():
     torch.manual_seed(0)
