@@ -21,6 +21,9 @@ class RadialPSF(Protocol):
     """What the defocus operator needs to know of a PSF."""
 
     name: str
+    linear_between_kinks: bool
+    """Whether every weight is linear in c between two kinks (:meth:`kinks_px`): then so is the weights' sum, and their
+    noise is a quadratic there (:mod:`~depth_server.optics.kink_table`)."""
 
     def weight(self, dist_px: float, coc_px: torch.Tensor) -> torch.Tensor:
         """Unnormalised weight W(m; c) at distance ``dist_px`` for CoC diameters ``coc_px`` (any shape)."""
@@ -54,6 +57,7 @@ class DiscPSF:
     """
 
     name: str = "disc"
+    linear_between_kinks: bool = True
 
     # (c + 1)/2 − m, written to allocate one temporary: these run once per distance on full images.
     def weight(self, dist_px: float, coc_px: torch.Tensor) -> torch.Tensor:
@@ -86,6 +90,7 @@ class GaussianPSF:
 
     sigma_floor_px: float = 0.25
     name: str = "gaussian"
+    linear_between_kinks: bool = False
 
     def _sigma(self, coc_px: torch.Tensor) -> torch.Tensor:
         return torch.sqrt((0.25 * coc_px) ** 2 + self.sigma_floor_px**2)

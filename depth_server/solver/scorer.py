@@ -15,14 +15,17 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from defocus_common.lens import ThinLens
+from depth_server.optics.coc import coc_diameter_px
 from depth_server.optics.cross_residual import CrossResidual
 from depth_server.optics.diffraction import Diffraction, psf_energy
+from depth_server.optics.kink_table import MAX_REACH_PX, kink_table
 from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
 from depth_server.solver.frames import DefocusInputs
-from depth_server.solver.hypotheses import Hypotheses, coc_at_inverse, inverse_depth_hypotheses
+from depth_server.solver.hypotheses import Hypotheses, coc_at_inverse, depth_of_inverse, inverse_depth_hypotheses
 
 # Three evenly spaced hypotheses t = 0, 1, 2 of one piece interpolate the scaled residual, a quadratic in t, by the
 # Lagrange basis L_0 = (t − 1)(t − 2)/2, L_1 = −t(t − 2), L_2 = t(t − 1)/2: its aggregated square at t is
@@ -89,14 +92,29 @@ class Scorer:
         return self.noise_memo[key]
 
     def _noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
+        # (S_b·S_aif)²·(‖h_b‖² + ‖h_aif‖²) = S_aif²·‖W_b‖² + S_b²·‖W_aif‖², W = S·h the unnormalised weights
         diffraction = self.diffraction
-        h_aif, s_aif = psf_kernels(self.kernel, coc_at_inverse(self.aif_lens, inverse), self.reach)
-        e_aif = psf_energy(h_aif, diffraction, diffraction.aif_f_number if diffraction is not None else 0.0)
+        depth = depth_of_inverse(inverse.detach().cpu().double()).numpy()
+        s_aif, w_aif = self._sum_and_noise(self.aif_lens, depth, diffraction.aif_f_number if diffraction else 0.0)
         out = []
         for lens, share in zip(self.lenses, self.shares, strict=True):
-            h_b, s_b = psf_kernels(self.kernel, coc_at_inverse(lens, inverse), self.reach)
-            out.append(share / ((s_b * s_aif) ** 2 * (psf_energy(h_b, diffraction, lens.f_number) + e_aif)))
-        return torch.stack(out)
+            s_b, w_b = self._sum_and_noise(lens, depth, lens.f_number)
+            out.append(share / (s_aif**2 * w_b + s_b**2 * w_aif))
+        return torch.from_numpy(np.stack(out))
+
+    def _sum_and_noise(self, lens: ThinLens | None, depth_m: np.ndarray, f_number: float) -> tuple[np.ndarray, ...]:
+        """S and ‖W‖² (float64 [S]; with diffraction ‖W ⊛ D‖² of ``f_number``) of ``lens``'s kernels (None: the
+        pinhole's delta) at the depths [S] (m): from the PSF's :func:`~depth_server.optics.kink_table.kink_table`
+        where its weights are linear between kinks (the disc) and the table covers the CoCs, else from each kernel
+        built. NumPy: the scorer asks for a few depths at a time, a thousand times a solve."""
+        coc = np.zeros_like(depth_m) if lens is None else coc_diameter_px(depth_m, lens)
+        f_number = f_number if self.diffraction is not None else 0.0
+        if self.kernel.linear_between_kinks and self.reach <= MAX_REACH_PX:
+            table = kink_table(self.kernel.name, self.reach, self.diffraction, f_number)
+            if table.covers(coc):
+                return table.at(coc)
+        h, total = psf_kernels(self.kernel, torch.from_numpy(coc), self.reach)
+        return total.numpy(), (psf_energy(h, self.diffraction, f_number) * total**2).numpy()
 
     def scaled_residuals(self, inverse: torch.Tensor) -> list[torch.Tensor]:
         """Each frame's residual [1, C, H, W] at one inverse depth ([1]) times both kernels' weight sums, S_b·S_aif·r:

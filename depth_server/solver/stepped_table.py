@@ -23,7 +23,7 @@ import torch
 
 from defocus_common.lens import ThinLens
 from depth_server.optics.cross_residual import CrossResidual
-from depth_server.optics.diffraction import psf_energy
+from depth_server.optics.kink_table import noise_products
 from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
 from depth_server.solver.filters import box_filter
 from depth_server.solver.frames import DefocusInputs
@@ -127,8 +127,7 @@ class SteppedCosts:
         convolve = CrossResidual([image], [torch.zeros_like(image)], reach)
         kernels, sums = psf_kernels(self.kernel, grid, reach)
         weights = kernels * sums[:, None, None]
-        energy = psf_energy(weights, self.diffraction, f_number)
-        cross = (psf_energy(weights[:-1] + weights[1:], self.diffraction, f_number) - energy[:-1] - energy[1:]) / 2
+        energy, cross = noise_products(weights, self.diffraction, f_number)
         parts = []
         for chunk in weights.split(CHUNK):
             spectra = convolve.symmetric_spectra(chunk)
