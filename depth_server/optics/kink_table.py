@@ -7,7 +7,7 @@ t²·‖W_b‖² with t the position between the kinks a and b, s = 1 − t. The
 is then ‖W‖²/S². A table of S, ‖W‖² and the neighbours' products ⟨W_a, W_b⟩ at every kink gives them at any CoC in a
 few operations. The scorer's noise weights (:meth:`~depth_server.solver.scorer.Scorer.noise_weights`, a few depths
 at a time, a thousand times a solve) were each kernel built and its noise summed: on the simulated DSLR capture with
-a focus-stepped frame (diffraction modelled, 640×480) 1.16–1.19 s of a 6–8 s solve, from the tables 0.31–0.52 s,
+a focus-stepped frame (diffraction modelled, 640×480) 1.16–1.19 s of a 6–8 s solve, from the tables 0.28–0.52 s,
 the depth the same bit for bit.
 """
 
@@ -24,9 +24,9 @@ from depth_server.optics.psf import get_psf, psf_kernels
 
 CHUNK = 64  # kernels built and their noise computed at once (with diffraction, each an FFT a few times its width)
 MAX_REACH_PX = 32
-"""The widest kernel grid (half-width, px) tabulated: the kinks within a radius r number about r², each a kernel of
-(2r + 1)² weights (at 32 px 1,300 kernels, 0.1–0.3 s once a process; at 21 px, a 2808×1872 frame's, 580). Beyond, and
-at a CoC past the grid's, the scorer builds the kernels it asks for."""
+"""The widest kernel grid (half-width, px) tabulated: its kinks grow as r² (58 at 9 px, 283 at 21 px, a 2808×1872
+frame's, 624 at 32 px), each a kernel of (2r + 1)² weights (with diffraction 0.01 / 0.03–0.04 / 0.2 s a table, once a
+process). Beyond, and at a CoC past the grid's, the scorer builds the kernels it asks for."""
 
 
 @dataclass(frozen=True)
