@@ -4,7 +4,9 @@ and the cost's aggregation (a box, or kornia's guided filter); and the quantiles
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -40,16 +42,34 @@ def separable_median(x: torch.Tensor, window: int, step: int = 1) -> torch.Tenso
 
 
 def _median_along_both(x: torch.Tensor, window: int, step: int) -> torch.Tensor:
-    columns = _median_along_columns(x, window, step)
-    return _median_along_columns(columns.transpose(-1, -2), window, step).transpose(-1, -2)
+    # NumPy's partition on the CPU: the middle of each window by selection, 4.6× torch's median there (126 → 27 ms
+    # for 41 px on 640×520), the same values; torch's where a window holds NaN (which it spreads) or on a GPU
+    select = _middle_by_partition if x.device.type == "cpu" and not bool(x.isnan().any()) else _middle_by_median
+    columns = _median_along_columns(x, window, step, select)
+    return _median_along_columns(columns.transpose(-1, -2), window, step, select).transpose(-1, -2)
+
+
+def _middle_by_median(windows: torch.Tensor) -> torch.Tensor:
+    """The median of each window [..., n, window] (odd): [..., n]."""
+    return windows.median(dim=-1).values
+
+
+def _middle_by_partition(windows: torch.Tensor) -> torch.Tensor:
+    """:func:`_middle_by_median` of CPU windows without NaN, by NumPy's selection in place on their contiguous copy."""
+    values = windows.contiguous().numpy()
+    middle = values.shape[-1] // 2
+    values.partition(middle, axis=-1)
+    return torch.from_numpy(np.ascontiguousarray(values[..., middle]))
 
 
 MEDIAN_BAND_ELEMENTS = 1 << 24  # a band's unfolded copy (window × its rows × width): memory stays O(H·W)
 
 
-def _median_along_columns(x: torch.Tensor, window: int, step: int) -> torch.Tensor:
+def _median_along_columns(
+    x: torch.Tensor, window: int, step: int, select: Callable[[torch.Tensor], torch.Tensor]
+) -> torch.Tensor:
     """The median over ``window`` rows (replicated at the borders) at every ``step``-th row of [B, C, H, W], in
-    bands of rows."""
+    bands of rows, each window's middle taken by ``select``."""
     padded = F.pad(x, (0, 0, window // 2, window // 2), mode="replicate")
     centres = range(0, x.shape[-2], step)
     per_band = max(1, MEDIAN_BAND_ELEMENTS // (window * x[..., :1, :].numel()))
@@ -59,7 +79,7 @@ def _median_along_columns(x: torch.Tensor, window: int, step: int) -> torch.Tens
         rows = padded[..., centres[k] : centres[k] + (n - 1) * step + window, :]
         # each column made contiguous first: a median over contiguous windows is a fifth faster
         columns = rows.transpose(-1, -2).contiguous()
-        bands.append(columns.unfold(-1, window, step).median(dim=-1).values.transpose(-1, -2))
+        bands.append(select(columns.unfold(-1, window, step)).transpose(-1, -2))
     return torch.cat(bands, dim=-2)
 
 

@@ -77,6 +77,20 @@ def test_the_separable_median_matches_a_loop_in_bands_and_on_a_coarse_grid(monke
     np.testing.assert_allclose(separable_median(ramp, 21, 4)[inner].numpy(), ramp[inner].numpy(), rtol=0, atol=1e-12)
 
 
+def test_the_median_by_selection_is_torchs_median_and_a_nan_spreads_as_with_torchs():
+    from depth_server.solver.filters import _middle_by_median, _middle_by_partition
+
+    rng = np.random.default_rng(2)
+    x = torch.from_numpy(rng.integers(0, 6, (2, 3, 40, 25)).astype(np.float32))  # many ties
+    windows = x.unfold(-1, 7, 1)
+    np.testing.assert_array_equal(_middle_by_partition(windows).numpy(), _middle_by_median(windows).numpy())
+    holed = torch.rand(1, 1, 19, 23, dtype=torch.float64)
+    holed[0, 0, 9, 11] = torch.nan  # the windows that hold it are NaN, as np.median and torch's median give
+    got = separable_median(holed, 5).numpy()
+    np.testing.assert_array_equal(got, _median_loop(holed.numpy(), 5))
+    assert np.isnan(got[0, 0, 7:12, 9:14]).all() and np.isfinite(got[0, 0, :5]).all()
+
+
 def test_quantile_is_numpys_linear_one_also_beyond_torch_quantiles_limit():
     x = torch.from_numpy(np.random.default_rng(3).normal(size=(7, 11, 13)))
     for q in (0.0, 0.1, 0.5, 0.95, 0.999, 1.0):
