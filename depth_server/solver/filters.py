@@ -44,7 +44,7 @@ def separable_median(x: torch.Tensor, window: int, step: int = 1) -> torch.Tenso
 def _median_along_both(x: torch.Tensor, window: int, step: int) -> torch.Tensor:
     # NumPy's partition on the CPU: the middle of each window by selection, 4.6× torch's median there (126 → 27 ms
     # for 41 px on 640×520), the same values; torch's where a window holds NaN (which it spreads) or on a GPU
-    select = _middle_by_partition if x.device.type == "cpu" and not bool(x.isnan().any()) else _middle_by_median
+    select = _PartitionMiddle() if x.device.type == "cpu" and not bool(x.isnan().any()) else _middle_by_median
     columns = _median_along_columns(x, window, step, select)
     return _median_along_columns(columns.transpose(-1, -2), window, step, select).transpose(-1, -2)
 
@@ -54,15 +54,27 @@ def _middle_by_median(windows: torch.Tensor) -> torch.Tensor:
     return windows.median(dim=-1).values
 
 
-def _middle_by_partition(windows: torch.Tensor) -> torch.Tensor:
-    """:func:`_middle_by_median` of CPU windows without NaN, by NumPy's selection in place on their contiguous copy."""
-    values = windows.contiguous().numpy()
-    middle = values.shape[-1] // 2
-    values.partition(middle, axis=-1)
-    return torch.from_numpy(np.ascontiguousarray(values[..., middle]))
+class _PartitionMiddle:
+    """:func:`_middle_by_median` of CPU windows without NaN, by NumPy's selection in place on their copy in one buffer
+    that every band reuses (a copy allocated a band fragmented the heap: a 2808×1872 median peaked 0.7 GB higher
+    with bands of 8 million values)."""
+
+    def __init__(self) -> None:
+        self.buffer: np.ndarray | None = None
+
+    def __call__(self, windows: torch.Tensor) -> torch.Tensor:
+        source = windows.numpy()
+        size = source.size
+        if self.buffer is None or self.buffer.size < size or self.buffer.dtype != source.dtype:
+            self.buffer = np.empty(size, dtype=source.dtype)
+        values = self.buffer[:size].reshape(source.shape)
+        np.copyto(values, source)
+        middle = values.shape[-1] // 2
+        values.partition(middle, axis=-1)
+        return torch.from_numpy(values[..., middle].copy())
 
 
-MEDIAN_BAND_ELEMENTS = 1 << 24  # a band's unfolded copy (window × its rows × width): memory stays O(H·W)
+MEDIAN_BAND_ELEMENTS = 1 << 23  # a band's unfolded copy (window × its rows × width): memory stays O(H·W)
 
 
 def _median_along_columns(

@@ -78,12 +78,12 @@ def test_the_separable_median_matches_a_loop_in_bands_and_on_a_coarse_grid(monke
 
 
 def test_the_median_by_selection_is_torchs_median_and_a_nan_spreads_as_with_torchs():
-    from depth_server.solver.filters import _middle_by_median, _middle_by_partition
+    from depth_server.solver.filters import _middle_by_median, _PartitionMiddle
 
     rng = np.random.default_rng(2)
     x = torch.from_numpy(rng.integers(0, 6, (2, 3, 40, 25)).astype(np.float32))  # many ties
     windows = x.unfold(-1, 7, 1)
-    np.testing.assert_array_equal(_middle_by_partition(windows).numpy(), _middle_by_median(windows).numpy())
+    np.testing.assert_array_equal(_PartitionMiddle()(windows).numpy(), _middle_by_median(windows).numpy())
     holed = torch.rand(1, 1, 19, 23, dtype=torch.float64)
     holed[0, 0, 9, 11] = torch.nan  # the windows that hold it are NaN, as np.median and torch's median give
     got = separable_median(holed, 5).numpy()
