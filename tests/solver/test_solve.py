@@ -331,6 +331,7 @@ def test_each_iteration_reads_the_host_once(monkeypatch, tmp_path, prior_kind):
             assert [p.alpha for p in seen] == result.alpha_history and seen[-1].alpha == result.alpha
         return reads["n"]
 
+    run(1)  # fills the process's caches first (a kink table is built from host reads once, whichever solve asks)
     assert run(10) - run(5) == 5
 
 
