@@ -108,8 +108,10 @@ class _Stream:
     residual, and its products with the residuals of k−1 and k−2, summed over the frames and aggregated. Keeps the
     last two hypotheses' residuals and the last three's aggregated products (memory O(H·W))."""
 
-    def __init__(self, scorer: Scorer, u: torch.Tensor, aggregate: Callable[[torch.Tensor], torch.Tensor]) -> None:
-        self.scorer, self.u, self.aggregate = scorer, u, aggregate
+    def __init__(
+        self, scorer: Scorer, u: torch.Tensor, aggregate: Callable[[torch.Tensor], torch.Tensor], curve: bool = True
+    ) -> None:
+        self.scorer, self.u, self.aggregate, self.curve = scorer, u, aggregate, curve
         self.recent: list[list[torch.Tensor]] = []  # the scaled residuals of the last two hypotheses, per frame
         self.squares: list[torch.Tensor] = []  # the aggregated squares of the last three [1, 1, H, W], and the
         self.crossed: list[torch.Tensor] = []  # products of neighbours one and two apart (of the last two)
@@ -131,11 +133,15 @@ class _Stream:
         return out
 
     def push(self, k: int) -> torch.Tensor:
-        """Take hypothesis ``k`` (the next one); its noise-normalised cost [1, 1, H, W]."""
+        """Take hypothesis ``k`` (the next one); its noise-normalised cost [1, 1, H, W]. Without ``curve`` only that
+        cost: no products with the hypotheses before, no residuals kept."""
         u, noise_weights = self.u, self.scorer.noise_weights
         current = self.scorer.scaled_residuals(u[k : k + 1])
         weights_k = noise_weights(u[k : k + 1])[:, 0]
-        products = [self.combined([(r, r) for r in current], weights_k)]
+        square = self.combined([(r, r) for r in current], weights_k)
+        if not self.curve:
+            return float(weights_k[0]) * self.aggregate(square)
+        products = [square]
         if self.recent:
             midway = noise_weights((u[k - 1 : k] + u[k : k + 1]) / 2)[:, 0]
             products.append(self.combined(list(zip(self.recent[-1], current, strict=True)), midway))
@@ -190,6 +196,17 @@ class _BestHypothesis:
         self.best = torch.where(better, cost, self.best)
         self.previous_cost = cost
 
+    def parabola_minimum(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The lowest point of the parabola through each pixel's best hypothesis and the two beside it: its value and
+        position (the best's index plus at most half a hypothesis, float64), each [1, 1, H, W]; the best itself where
+        a neighbour is missing (the end of a run) or the costs do not bend upward there."""
+        left, best, right = self.left, self.best, self.right
+        bend = left - 2.0 * best + right
+        usable = torch.isfinite(bend) & (bend > 0)
+        half = 0.5 * (left - right)
+        shift = torch.where(usable, half / torch.where(usable, bend, 1.0), 0.0)
+        return torch.where(usable, best - 0.5 * half * shift, best), self.index.double() + shift.double()
+
 
 def _step_notes(taken_px: float, asked_px: float, largest_coc: float) -> tuple[str, ...]:
     if taken_px <= asked_px * (1 + 1e-9):
@@ -221,16 +238,16 @@ def _lowest_within(cost: torch.Tensor, reach: int) -> torch.Tensor:
 
 def _sweep(
     scorer: Scorer, hypotheses: Hypotheses, runs: list[Band], aggregate: Callable[[torch.Tensor], torch.Tensor],
-    focus_index: int | None, tick: Callable[[int], None],
+    focus_index: int | None, tick: Callable[[int], None], curve: bool = True,
 ) -> list[torch.Tensor]:  # fmt: skip
     """Stream over each run of hypotheses (first and last indices of ``hypotheses``, ascending) on ``scorer``'s frame
-    (or crop). Per pixel: the lowest point of the interpolated cost curve (the depth) and its value, the best
-    hypothesis and the costs beside it (for the confidence), and with ``focus_index`` each side's lowest cost.
-    ``tick(k)`` before hypothesis k."""
+    (or crop). Per pixel: the lowest point of the interpolated cost curve (the depth; without ``curve`` of the
+    parabola through the best hypothesis and its neighbours) and its value, the best hypothesis and the costs beside
+    it (for the confidence), and with ``focus_index`` each side's lowest cost. ``tick(k)`` before hypothesis k."""
     u = hypotheses.inverse_depth
     tracked: _BestHypothesis | None = None
     for first, last in runs:
-        stream = _Stream(scorer, u, aggregate)
+        stream = _Stream(scorer, u, aggregate, curve)
         starts = hypotheses.breaks | {first}  # a run's first hypothesis starts its first piece
         for k in range(first, last + 1):
             tick(k)
@@ -241,7 +258,10 @@ def _sweep(
                 per_side = [torch.full_like(cost, math.inf), torch.full_like(cost, math.inf)]  # far, near
             if k == first:
                 tracked.previous_cost = None  # the hypothesis before is not swept
-            if k >= first + 2 and k - 1 not in hypotheses.breaks:
+            if not curve and focus_index is not None:
+                near = int(k > focus_index)
+                per_side[near] = torch.minimum(per_side[near], cost)
+            if curve and k >= first + 2 and k - 1 not in hypotheses.breaks:
                 # (k−2, k−1, k) lie in one piece: they interpolate its segment [k−1, k], and [k−2, k−1] too when
                 # that is the piece's first.
                 value, where = stream.segment_minimum(k, 0.0 if k - 2 in starts else 1.0)
@@ -253,6 +273,8 @@ def _sweep(
                     per_side[near] = torch.minimum(per_side[near], value)
             tracked.update(k, cost)
     assert tracked is not None  # a run holds three hypotheses at least
+    if not curve:
+        lowest, position = tracked.parabola_minimum()
     return [lowest, position, tracked.best, tracked.left, tracked.right, tracked.second, *per_side]
 
 
@@ -266,6 +288,7 @@ def cost_volume(
     should_stop: Callable[[], bool] | None = None,
     progress: Callable[[int, int], None] | None = None,
     coarse_to_fine: bool | None = None,
+    curve: bool = True,
 ) -> CostVolumeResult:
     """Per-pixel depth from ``inputs``' blurred frames and AIF (all [1, C, H, W], linear, energy-normalised), each
     frame's share of the cost its weight.
@@ -279,6 +302,10 @@ def cost_volume(
             then of this one's).
         coarse_to_fine: sweep each tile only over the hypotheses a half-resolution pass puts its pixels in
             (:mod:`.volume_tiles`); None: where the frame has COARSE_MIN_PIXELS. Never on both sides of the focus.
+        curve: each pixel's depth at the lowest point of its interpolated cost curve; False: of the parabola through
+            its best hypothesis and the two beside it (the textbook sub-hypothesis estimate, which needs neither the
+            products of neighbouring hypotheses nor the curve's sampling: what the half-resolution pass takes, whose
+            depth only places the bands).
     """
     if aggregation not in AGGREGATIONS:
         raise InputError(f"aggregation must be one of {AGGREGATIONS}, got {aggregation!r}")
@@ -300,7 +327,7 @@ def cost_volume(
     runs, coarse_hypotheses = [[(0, n - 1)]] * len(tiles), None
     if coarse_to_fine:
         rough = cost_volume(halved(inputs), aggregation=aggregation, window=window, guided_eps=guided_eps,
-                            step_px=step_px, should_stop=should_stop, progress=progress)  # fmt: skip
+                            step_px=step_px, should_stop=should_stop, progress=progress, curve=False)  # fmt: skip
         slope = coc_slope_px(inputs.kernel_lenses)
         runs = bands(tiles, hypotheses, upsampled(rough.inverse_depth, h, w), slope, FAR_SHIFT_PX + 1)
         coarse_hypotheses = rough.hypotheses
@@ -326,7 +353,7 @@ def cost_volume(
     for (tile, scorer), tile_runs in zip(tile_scorers(inputs, plan, tiles), runs, strict=True):
         region_guide = None if guide is None else tile.region(guide)
         tile_fields = _sweep(scorer, hypotheses, tile_runs, functools.partial(aggregate, guide=region_guide,
-                             window=window, eps=guided_eps), focus_index, tick)  # fmt: skip
+                             window=window, eps=guided_eps), focus_index, tick, curve)  # fmt: skip
         rows, cols = tile.inner()
         fields = fields or [torch.empty((1, 1, h, w), device=device, dtype=part.dtype) for part in tile_fields]
         for whole, part in zip(fields, tile_fields, strict=True):

@@ -6,10 +6,13 @@ reach beyond it, so every residual its aggregation reads is the whole frame's: a
 whole frame's exactly, and memory is a tile's.
 
 Bands: a frame of at least COARSE_MIN_PIXELS is first solved at half resolution (:func:`halved`: 2×2 bins, the pixel
-pitch doubled, so every CoC halves and so does the number of hypotheses). Each tile is then swept only over the
-hypotheses within BAND_MARGIN_PX of CoC of any of its pixels' coarse inverse depths (:func:`bands`: runs of them).
-Where a pixel's minimum lies in that band its result is the whole volume's; where the band cuts its cost curve
-the best hypothesis lies on the band's edge, has no neighbour there and its confidence is zero (it is filled from
+pitch doubled, so every CoC halves and so does the number of hypotheses), each pixel's depth there from the parabola
+through its best hypothesis and the two beside it (``cost_volume(curve=False)``: no products of neighbouring hypotheses,
+no sampled curve; at 2808×1872 the half- and quarter-resolution passes took 6.9 s instead of 10.7 s, the bands swept
+51 % of the pixel-hypotheses instead of 48 %, and the volume's depth changed at 0.08 % of the pixels). Each tile is then
+swept only over the hypotheses within BAND_MARGIN_PX of CoC of any of its pixels' coarse inverse depths (:func:`bands`:
+runs of them). Where a pixel's minimum lies in that band its result is the whole volume's; where the band cuts its cost
+curve the best hypothesis lies on the band's edge, has no neighbour there and its confidence is zero (it is filled from
 its neighbours, as a textureless pixel is).
 """
 

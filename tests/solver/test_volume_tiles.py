@@ -12,8 +12,9 @@ from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics.diffraction import Diffraction
+from depth_server.solver import cost_volume as cost_volume_module
 from depth_server.solver import volume_tiles
-from depth_server.solver.cost_volume import cost_volume
+from depth_server.solver.cost_volume import _BestHypothesis, cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import coc_at_inverse, inverse_depth_hypotheses
 from depth_server.solver.polish import polish_inverse_depth
@@ -182,6 +183,34 @@ def test_the_half_resolution_pass_sees_the_same_scene():
     depth = coarse.depth_m[0, 0]
     assert float(depth[8:-8, 4:16].median()) == pytest.approx(1.0, rel=0.03)
     assert float(depth[8:-8, 30:-4].median()) == pytest.approx(2.2, rel=0.03)
+
+
+def test_the_parabola_through_the_best_hypothesis_finds_a_parabolas_vertex_and_keeps_the_best_at_a_runs_end():
+    vertex = torch.tensor([[[[3.3, 0.0, 2.0, 5.5]]]], dtype=torch.float64)
+    tracked = _BestHypothesis(vertex)
+    for k in range(7):  # a parabola at each pixel, 1 + 2·(k − vertex)²; a flat line at the third
+        cost = 1.0 + 2.0 * (k - vertex) ** 2
+        cost[..., 2] = 4.0
+        tracked.update(k, cost)
+    value, position = tracked.parabola_minimum()
+    np.testing.assert_allclose(position[0, 0, 0].numpy(), [3.3, 0.0, 0.0, 5.5], atol=1e-12)  # the first run end, flat
+    np.testing.assert_allclose(value[0, 0, 0].numpy(), [1.0, 1.0, 4.0, 1.0], atol=1e-12)
+    assert position.dtype == torch.float64
+
+
+def test_the_volume_by_parabola_finds_the_curves_depths_and_places_the_bands(monkeypatch):
+    inputs = _step_scene(96, 128, torch.float64)
+    curve, parabola = cost_volume(inputs, coarse_to_fine=False), cost_volume(inputs, coarse_to_fine=False, curve=False)
+    inner = (..., slice(8, -8), slice(8, -8))
+    relative = ((parabola.inverse_depth - curve.inverse_depth) / curve.inverse_depth)[inner].abs()
+    assert float(relative.median()) < 0.01 and float((relative < 0.03).double().mean()) > 0.9
+    for columns, depth in ((slice(4, 36), 1.0), (slice(50, -8), 2.2)):
+        assert float(parabola.depth_m[0, 0, 8:-8, columns].median()) == pytest.approx(depth, rel=0.03)
+    counted = []
+    monkeypatch.setattr(cost_volume_module, "cost_volume", lambda *a, **k: counted.append(k["curve"]) or
+                        cost_volume(*a, **k))  # fmt: skip
+    cost_volume(inputs, coarse_to_fine=True)
+    assert counted == [False]  # the half-resolution pass, whose depth only places the bands
 
 
 def test_the_volume_is_coarse_to_fine_by_default_from_its_size_and_never_on_both_sides(monkeypatch):
