@@ -165,7 +165,7 @@ def offset_costs(
     order = torch.argsort(which, stable=True)
     counts = torch.bincount(which, minlength=len(triples)).tolist()
     cost = torch.zeros(flat.shape, dtype=dtype, device=device)
-    residuals: dict[int, list[torch.Tensor]] = {}  # hypothesis → each frame's scaled residual [C, H·W]
+    residuals: dict[int, torch.Tensor] = {}  # hypothesis → the frames' scaled residuals in turn [frames·C, H·W]
     done = 0
     for a, count in zip(triples, counts, strict=True):
         if count == 0:
@@ -175,7 +175,7 @@ def offset_costs(
             raise Stopped(f"stopped refining at hypothesis {a} of {n}")
         for k in range(a, a + 3):
             if k not in residuals:
-                residuals[k] = [r.flatten(2)[0] for r in scorer.scaled_residuals(u[k : k + 1])]
+                residuals[k] = torch.cat([r.flatten(2)[0] for r in scorer.scaled_residuals(u[k : k + 1])])
         for k in [k for k in residuals if k < a]:
             del residuals[k]
         # The noise weights along the piece, interpolated linearly in t.
@@ -187,13 +187,10 @@ def offset_costs(
             position = (t * SAMPLES_PER_STEP).clamp(0, len(grid) - 1)
             below = position.floor().long().clamp(max=len(grid) - 2)
             frac = position - below
-            total = torch.zeros_like(t)
             source = pixels[part % len(pixels)]
-            for f in range(len(scorer.lenses)):
-                r = sum(basis[:, i] * residuals[a + i][f][:, source] for i in range(3))  # [C, m]
-                weight = table[f, below] * (1 - frac) + table[f, below + 1] * frac
-                total += weight * (r * r).mean(dim=0)
-            cost[part] = total
+            r = sum(basis[:, i] * residuals[a + i][:, source] for i in range(3))  # [frames·C, m]
+            weight = table[:, below] * (1 - frac) + table[:, below + 1] * frac  # [frames, m]
+            cost[part] = (weight * (r * r).reshape(len(weight), -1, len(t)).mean(dim=1)).sum(dim=0)
     out = torch.zeros((j, h * w), dtype=dtype, device=device)
     out[:, pixels] = cost.reshape(j, len(pixels))
     return out.reshape(j, 1, h, w)
