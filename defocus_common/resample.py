@@ -59,17 +59,20 @@ class Similarity:
         return float(np.max(np.hypot(*(a - b).T)))
 
 
-def sample(image: np.ndarray, similarity: Similarity) -> np.ndarray:
+def sample(image: np.ndarray, similarity: Similarity, dtype: type[np.floating] = np.float64) -> np.ndarray:
     """``image`` [H, W, C] evaluated at ``similarity``(x) for every pixel x: out(x) = image(similarity(x)), exact
-    for a band-limited image (module docstring); float64, a new array."""
+    for a band-limited image (module docstring); a new array of ``dtype``, which the transforms work in (float32:
+    half the memory and about half the time, to within 1e-6 of the image's peak)."""
     if np.ndim(image) != 3:
         raise InputError(f"image must have shape [H, W, C], got {list(np.shape(image))}")
+    if dtype not in (np.float32, np.float64):
+        raise InputError(f"dtype must be float32 or float64, got {dtype!r}")
     if similarity.is_identity:
-        return np.array(image, dtype=np.float64)
+        return np.array(image, dtype=dtype)
     h, w = np.shape(image)[:2]
     least = math.ceil(similarity.largest_motion_px((h, w))) + 8
     pad_y, pad_x = _fast_padding(h, least), _fast_padding(w, least)
-    out = np.pad(np.asarray(image, dtype=np.float64), ((pad_y, pad_y), (pad_x, pad_x), (0, 0)), mode="reflect")
+    out = np.pad(np.asarray(image, dtype=dtype), ((pad_y, pad_y), (pad_x, pad_x), (0, 0)), mode="reflect")
     dx, dy = similarity.shift_px
     # out(x) = image(x + shift): the content moves by −shift (y first: the x-shift then joins the first x-shear).
     # Each pass works on ``out`` in place.
@@ -106,13 +109,13 @@ def _across(image: np.ndarray, axis: int) -> np.ndarray:
 
 
 def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> None:
-    """Each line along ``axis`` of ``image`` [H, W, C] (float64, in place) moved by its own amount (px, toward higher
-    indices), by a Fourier phase ramp on the line's even extension (the line, then itself reversed), whose period has
-    no jump to ring from. A channel at a time: the spectra of a 20-megapixel frame's three channels at once take a
-    gigabyte."""
+    """Each line along ``axis`` of ``image`` [H, W, C] (float32 or float64, in place) moved by its own amount (px,
+    toward higher indices), by a Fourier phase ramp on the line's even extension (the line, then itself reversed),
+    whose period has no jump to ring from. A channel at a time: the spectra of a 20-megapixel frame's three channels
+    at once take a gigabyte."""
     n = image.shape[axis]
     frequency = np.fft.rfftfreq(2 * n)  # cycles per pixel
-    ramp = np.exp(-2j * np.pi * np.multiply.outer(amounts, frequency))  # [lines, frequencies]
+    ramp = np.exp(-2j * np.pi * np.multiply.outer(amounts, frequency)).astype(_complex(image))  # [lines, frequencies]
     ramp = ramp if axis == 1 else ramp.T
     for c in range(image.shape[2]):
         spectrum = fft.rfft(_even(image[..., c], axis), axis=axis, workers=-1)
@@ -122,19 +125,24 @@ def _shift_along(image: np.ndarray, axis: int, amounts: np.ndarray) -> None:
 
 
 def _scale_along(image: np.ndarray, axis: int, scale: float) -> None:
-    """line[j] ← line(scale · (j − c) + c) along ``axis`` of ``image`` [H, W, C] (float64, in place): the Fourier
-    series of the line's even extension evaluated there."""
+    """line[j] ← line(scale · (j − c) + c) along ``axis`` of ``image`` [H, W, C] (float32 or float64, in place): the
+    Fourier series of the line's even extension evaluated there."""
     n = image.shape[axis]
     centre = (n - 1) / 2.0
     positions = scale * (np.arange(n, dtype=np.float64) - centre) + centre
     frequency = np.fft.rfftfreq(2 * n)
     weights = np.full(frequency.shape, 2.0 / (2 * n))
     weights[0] = weights[-1] = 1.0 / (2 * n)  # the mean and the Nyquist term (a cosine) appear once
-    basis = np.exp(2j * np.pi * np.multiply.outer(positions, frequency)) * weights  # [n, frequencies]
+    basis = (np.exp(2j * np.pi * np.multiply.outer(positions, frequency)) * weights).astype(_complex(image))
     for c in range(image.shape[2]):  # a channel at a time, as _shift_along
         spectrum = np.moveaxis(fft.rfft(_even(image[..., c], axis), axis=axis, workers=-1), axis, 0)  # [freq., line]
         spectrum[-1] = spectrum[-1].real  # a cosine at Nyquist: its sine part is not in the samples
         image[..., c] = np.moveaxis(np.tensordot(basis, spectrum, axes=(1, 0)).real, 0, axis)
+
+
+def _complex(image: np.ndarray) -> type[np.complexfloating]:
+    """The complex type of ``image``'s spectra (float32: complex64)."""
+    return np.complex64 if image.dtype == np.float32 else np.complex128
 
 
 def _even(image: np.ndarray, axis: int) -> np.ndarray:

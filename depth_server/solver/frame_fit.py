@@ -234,7 +234,7 @@ def refine_by_phase(
     luminance = frame.mean(-1)
     turned = abs(p[2]) * math.hypot(w, h) / 2.0 > PHASE_ROLL_PX
     if turned:  # turned back first (exactly), so that what is left is nearly a shift everywhere
-        luminance = sample(luminance[..., None], Similarity((0.0, 0.0), math.degrees(p[2])))[..., 0]
+        luminance = sample(luminance[..., None], Similarity((0.0, 0.0), math.degrees(p[2])), np.float32)[..., 0]
     # rolled(x) = frame(R(x − c) + c + whole) (R the roll where turned): the AIF's x, up to what is left
     rolled = np.roll(luminance, (-whole[1], -whole[0]), axis=(0, 1)) / (field_ * float(np.exp(p[4:7]).mean()))
     a = aif.mean(-1)

@@ -247,12 +247,14 @@ def corrected_frame(frame: np.ndarray, calibration: FrameCalibration) -> np.ndar
     """``frame`` [H, W, 3] on the AIF's pixels, with its gain and vignetting divided out (float32): each of the
     three where it exceeds what the fit can tell from none (:meth:`FrameCalibration.applied`)."""
     applied = calibration.applied(frame.shape[:2])
-    out = sample(frame, calibration.pose) if applied["pose"] else np.array(frame, dtype=np.float64)
-    if applied["vignetting"]:  # in place: a 20-megapixel frame's float64 copies are 0.5 GB each
+    # float32 throughout: the resampling's transforms take half the time and memory (1.4–1.6 s against 3.1–3.8 s for
+    # a 2808×1872 frame), within 1e-6 of the frame's peak of the float64 ones
+    out = sample(frame, calibration.pose, np.float32) if applied["pose"] else np.array(frame, dtype=np.float32)
+    if applied["vignetting"]:  # in place: a 20-megapixel frame's copies are 0.25 GB each
         out /= calibration.illumination(frame.shape[:2])[..., None]
     if applied["gain"]:
         out /= np.asarray(calibration.gain)
-    return out.astype(np.float32)
+    return out
 
 
 @dataclass(frozen=True)

@@ -33,13 +33,18 @@ def _grid() -> tuple[np.ndarray, np.ndarray]:
         Similarity((-2.25, 3.5), 1.5, 1.0),
     ],
 )
-def test_sample_evaluates_the_image_at_the_mapped_points(similarity):
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_sample_evaluates_the_image_at_the_mapped_points(similarity, dtype):
     x, y = _grid()
     centre = np.array([(W - 1) / 2, (H - 1) / 2])
     mapped = np.einsum("ij,jhw->ihw", similarity.matrix(), np.stack([x - centre[0], y - centre[1]]))
     mapped += (centre + np.asarray(similarity.shift_px))[:, None, None]
-    out = sample(_smooth(x, y)[..., None], similarity)[..., 0]
+    out = sample(_smooth(x, y)[..., None], similarity, dtype)[..., 0]
+    assert out.dtype == dtype
     np.testing.assert_allclose(out[8:-8, 8:-8], _smooth(mapped[0], mapped[1])[8:-8, 8:-8], atol=2e-5)
+    if dtype is np.float32:  # its transforms in single precision: within a millionth of the peak of the double ones
+        double = sample(_smooth(x, y)[..., None], similarity)[..., 0]
+        assert np.abs(out - double).max() < 2e-6 * np.abs(double).max()
 
 
 def test_the_rotation_is_counter_clockwise_as_seen():
@@ -76,6 +81,8 @@ def test_largest_motion_is_at_a_corner():
 def test_an_image_without_channels_is_refused():
     with pytest.raises(InputError, match=r"image must have shape \[H, W, C\]"):
         sample(np.zeros((4, 4)), Similarity((1.0, 0.0)))
+    with pytest.raises(InputError, match=r"dtype must be float32 or float64, got .*float16"):
+        sample(np.zeros((4, 4, 1)), Similarity((1.0, 0.0)), np.float16)
 
 
 def test_the_distance_of_two_poses_is_that_of_their_farthest_pixel():
