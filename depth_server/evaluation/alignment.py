@@ -17,7 +17,7 @@ import numpy as np
 from defocus_common.calibration import RigCalibration
 from defocus_common.camera import PinholeCamera, RigidTransform
 from defocus_common.errors import InputError
-from defocus_common.reproject import pixel_rays, reproject_depth, zbuffer
+from defocus_common.reproject import DepthSplat, pixel_rays, point_chunks, reproject_depth
 from defocus_common.scene import SceneInfo
 
 
@@ -53,14 +53,17 @@ def realsense_in_dslr(
 ) -> np.ndarray:
     """The opposite direction, for overlays: RealSense depth splatted into the DSLR view at ``size``
     (distortion included), depth along the DSLR's axis."""
-    d = np.asarray(view.camera.undistort_depth(rs_depth_m), np.float64)
-    valid = d > 0
-    rays = pixel_rays(view.camera.K, view.camera.size)[valid]  # the depth map is on the ideal pinhole now
-    xyz = view.from_dslr.inverse().apply(np.concatenate([rays * d[valid][:, None], d[valid][:, None]], axis=1))
+    d = view.camera.undistort_depth(rs_depth_m)
+    rays = pixel_rays(view.camera.K, view.camera.size)  # the depth map is on the ideal pinhole now
+    to_dslr = view.from_dslr.inverse()
     dslr = calibration.dslr.scaled_to(size)
-    front = xyz[:, 2] > 1e-6
-    pixels = dslr.project(xyz[front])
-    return zbuffer(pixels[:, 0], pixels[:, 1], xyz[front, 2], size)
+    splat = DepthSplat(size)
+    for xyz in point_chunks(d, rays):
+        xyz = to_dslr.apply(xyz)
+        xyz = xyz[xyz[:, 2] > 1e-6]
+        pixels = dslr.project(xyz)
+        splat.add(pixels[:, 0], pixels[:, 1], xyz[:, 2])
+    return splat.depth()
 
 
 @dataclass(frozen=True)

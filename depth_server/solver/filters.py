@@ -95,24 +95,44 @@ def _median_along_columns(
     return torch.cat(bands, dim=-2)
 
 
+PLANE_ROWS = 256
+"""Rows of :func:`local_plane`'s fit at a time (with the window's halo): a 2808-wide band's nine float64 moments and
+their solution are about 0.1 GB, a whole 2808×1872 frame's took 1 GB at once."""
+
+
 def local_plane(inverse: torch.Tensor, mask: torch.Tensor, window: int, ridge_px2: float = 1e-3) -> torch.Tensor:
     """At every pixel, the least-squares plane a + b·x + c·y through the ``mask``ed values of ``inverse`` in the
     ``window``×``window`` box around it, evaluated there ([1, 1, H, W] float64; NaN where the box holds no masked
     pixel). Inverse depth is affine in the image coordinates on any plane of the scene, so a plane is kept exactly,
     also where the mask cuts the box (a box mean would pull a slope toward the masked pixels' centroid).
     ``ridge_px2`` is added to the coordinates' variances (a full box's are window²/12): a box whose masked pixels
-    lie on a line still fits."""
+    lie on a line still fits. Fitted PLANE_ROWS rows at a time, each band with the window's halo of rows around
+    it, so that the result is the whole frame's."""
+    h = inverse.shape[-2]
+    r = window // 2
+    plane = torch.empty((*inverse.shape[:-3], 1, *inverse.shape[-2:]), dtype=torch.float64, device=inverse.device)
+    for top in range(0, h, PLANE_ROWS):
+        bottom = min(top + PLANE_ROWS, h)
+        lo, hi = max(top - r, 0), min(bottom + r, h)
+        band = _plane_band(inverse[..., lo:hi, :], mask[..., lo:hi, :], window, ridge_px2, lo - h / 2)
+        plane[..., top:bottom, :] = band[..., top - lo : bottom - lo, :]
+    return plane
+
+
+def _plane_band(inverse: torch.Tensor, mask: torch.Tensor, window: int, ridge_px2: float, y0: float) -> torch.Tensor:
+    """:func:`local_plane` of rows whose first is at y = ``y0`` (x and y centred on the whole frame), [B, 1, h, W];
+    correct on the rows a window's halo away from a cut edge."""
     u, m = inverse.double(), mask.double()
     h, w = u.shape[-2:]
     y, x = torch.meshgrid(
-        torch.arange(h, dtype=torch.float64, device=u.device) - h / 2,
+        torch.arange(h, dtype=torch.float64, device=u.device) + y0,
         torch.arange(w, dtype=torch.float64, device=u.device) - w / 2,
         indexing="ij",
     )
     x, y = x.expand_as(u), y.expand_as(u)
     factors = ((), (x,), (y,), (u,), (x, x), (y, y), (x, y), (x, u), (y, u))
     moments = torch.empty((u.shape[0], len(factors), h, w), dtype=torch.float64, device=u.device)
-    for i, product in enumerate(factors):  # one at a time: the nine filtered at once took 1 GB more at 5 MP
+    for i, product in enumerate(factors):
         term = m
         for factor in product:
             term = term * factor

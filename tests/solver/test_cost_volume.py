@@ -10,6 +10,7 @@ from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.optics import DiscPSF, coc_diameter_px
 from depth_server.solver import cost_volume as cost_volume_module
+from depth_server.solver import filters
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import box_filter, local_plane, quantile, separable_median
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
@@ -357,7 +358,9 @@ def test_a_slanted_plane_and_the_confidence_of_a_textureless_patch():
     assert confidence[12:-12, 2:12].mean() < 0.5 * confidence[textured].mean()
 
 
-def test_the_local_plane_keeps_a_plane_where_the_mask_cuts_its_box_and_is_a_least_squares_fit():
+@pytest.mark.parametrize("band_rows", [256, 7, 13])  # the whole frame at once, and bands that cut the disc
+def test_the_local_plane_keeps_a_plane_where_the_mask_cuts_its_box_and_is_a_least_squares_fit(band_rows, monkeypatch):
+    monkeypatch.setattr(filters, "PLANE_ROWS", band_rows)
     h, w = 40, 52
     y, x = np.mgrid[0:h, 0:w].astype(np.float64)
     plane = torch.from_numpy(0.5 + 0.004 * x - 0.003 * y)[None, None]
@@ -372,6 +375,8 @@ def test_the_local_plane_keeps_a_plane_where_the_mask_cuts_its_box_and_is_a_leas
         design = np.stack([np.ones(inside.sum()), x[rows, cols][inside] - j, y[rows, cols][inside] - i], 1)
         coefficients, *_ = np.linalg.lstsq(design, field[0, 0, rows, cols].numpy()[inside], rcond=None)
         assert float(fitted[0, 0, i, j]) == pytest.approx(coefficients[0], abs=1e-9)
+    monkeypatch.setattr(filters, "PLANE_ROWS", h)
+    torch.testing.assert_close(fitted, local_plane(field, mask, 11, ridge_px2=0.0), rtol=0, atol=0, equal_nan=True)
 
 
 def _plane_frames(d: float, h: int = 72, w: int = 88):
