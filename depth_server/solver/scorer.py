@@ -12,7 +12,8 @@ Between two kinks the disc's weights and their sum S are linear in c, so S_b·S_
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,6 +74,7 @@ class Scorer:
         self, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor], lenses: Sequence[ThinLens],
         weights: Sequence[float], aif_lens: ThinLens | None, kernel: RadialPSF, reach: int,
         diffraction: Diffraction | None = None, noise_memo: dict[tuple[float, ...], torch.Tensor] | None = None,
+        kernel_memo: KernelMemo | None = None,
     ) -> None:  # fmt: skip
         self.residual = CrossResidual(aifs, images, reach, padded=True)  # crops carrying the kernels' reach
         self.lenses, self.aif_lens, self.kernel, self.reach = list(lenses), aif_lens, kernel, reach
@@ -80,6 +82,7 @@ class Scorer:
         total = float(sum(weights))
         self.shares = [weight / total for weight in weights]
         self.noise_memo = {} if noise_memo is None else noise_memo  # shared by the scorers of one frame's tiles
+        self.kernel_memo = KernelMemo() if kernel_memo is None else kernel_memo  # and so are the kernels
         self.sharp_residuals: dict[int, torch.Tensor] = {}  # each frame's residual where both kernels are the delta
 
     def noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
@@ -130,8 +133,8 @@ class Scorer:
             r = self.sharp_residuals.get(j) if sharp else None
             if r is None:
                 if aif_spectrum is None:
-                    aif_spectrum = self.residual.symmetric_spectra(h_aif)[0]
-                r = self.residual(j, self.residual.symmetric_spectra(h_b)[0], aif_spectrum)
+                    aif_spectrum = self._spectrum(self.aif_lens, inverse, h_aif)
+                r = self.residual(j, self._spectrum(lens, inverse, h_b), aif_spectrum)
                 if sharp:
                     self.sharp_residuals[j] = r
             out.append(r * float(s_b * s_aif))
@@ -139,9 +142,47 @@ class Scorer:
 
     def _own_kernel(self, lens: ThinLens | None, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:func:`psf_kernels` of ``lens`` at one inverse depth ([1]), as wide as its own support (not the reach
-        of the widest): the weights beyond it are zero, and its spectrum costs its width."""
-        coc = coc_at_inverse(lens, inverse)
-        return psf_kernels(self.kernel, coc, min(self.reach, math.ceil(self.kernel.support_px(float(coc[0])))))
+        of the widest): the weights beyond it are zero, and its spectrum costs its width. Built once a plan."""
+        key = (lens, float(inverse[0]))
+        if key not in self.kernel_memo.kernels:
+            coc = coc_at_inverse(lens, inverse)
+            width = min(self.reach, math.ceil(self.kernel.support_px(float(coc[0]))))
+            self.kernel_memo.kernels[key] = psf_kernels(self.kernel, coc, width)
+        return self.kernel_memo.kernels[key]
+
+    def _spectrum(self, lens: ThinLens | None, inverse: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
+        """The spectrum of ``lens``'s kernel at ``inverse`` on this scorer's FFT grid (``kernel`` is that kernel,
+        :meth:`_own_kernel`): taken from the plan's other tiles of the same grid where one has it."""
+        key = (lens, float(inverse[0]), self.residual.shape, self.residual.dtype, self.residual.device)
+        return self.kernel_memo.spectrum(key, lambda: self.residual.symmetric_spectra(kernel)[0])
+
+
+class KernelMemo:
+    """The kernels of a scoring plan's hypotheses (each lens's, by inverse depth) and their spectra on each tile's
+    FFT grid, shared by the plan's scorers: a full working frame's tiles sweep the same hypotheses on grids of
+    one size, and built per tile the kernels and spectra took a tenth of the volume. The spectra are held up to
+    SPECTRA_BYTES, the least recently used let go first."""
+
+    SPECTRA_BYTES = 128 << 20
+
+    def __init__(self) -> None:
+        self.kernels: dict[tuple[ThinLens | None, float], tuple[torch.Tensor, torch.Tensor]] = {}
+        self._spectra: OrderedDict[tuple, torch.Tensor] = OrderedDict()
+        self._bytes = 0
+
+    def spectrum(self, key: tuple, build: Callable[[], torch.Tensor]) -> torch.Tensor:
+        """The spectrum held under ``key``, or ``build()``'s, then held."""
+        held = self._spectra.get(key)
+        if held is not None:
+            self._spectra.move_to_end(key)
+            return held
+        spectrum = build()
+        self._spectra[key] = spectrum
+        self._bytes += spectrum.nbytes
+        while self._bytes > self.SPECTRA_BYTES and len(self._spectra) > 1:
+            _, dropped = self._spectra.popitem(last=False)
+            self._bytes -= dropped.nbytes
+        return spectrum
 
 
 def _is_delta(kernel: torch.Tensor) -> bool:
@@ -159,13 +200,14 @@ class ScoringPlan:
     reach: int
     largest_coc: float
     noise_memo: dict[tuple[float, ...], torch.Tensor] = field(default_factory=dict, compare=False, repr=False)
+    kernel_memo: KernelMemo = field(default_factory=KernelMemo, compare=False, repr=False)
 
     def scorer(self, inputs: DefocusInputs, aifs: Sequence[torch.Tensor], images: Sequence[torch.Tensor]) -> Scorer:
         """The scorer of ``inputs``' frames, scored as ``aifs`` and ``images`` (crops of the frame padded by the
         kernels' reach, :func:`~.volume_tiles.tile_scorers`); every scorer of this plan shares the noise weights it
         has computed."""
         return Scorer(aifs, images, inputs.lenses, inputs.weights, inputs.aif_lens, self.kernel, self.reach,
-                      inputs.diffraction, self.noise_memo)  # fmt: skip
+                      inputs.diffraction, self.noise_memo, self.kernel_memo)  # fmt: skip
 
 
 def plan_scoring(inputs: DefocusInputs, step_px: float) -> ScoringPlan:
