@@ -83,6 +83,7 @@ class Scorer:
         self.shares = [weight / total for weight in weights]
         self.noise_memo = {} if noise_memo is None else noise_memo  # shared by the scorers of one frame's tiles
         self.kernel_memo = KernelMemo() if kernel_memo is None else kernel_memo  # and so are the kernels
+        self.kernel_memo.scorer_on(self.residual.shape)
         self.sharp_residuals: dict[int, torch.Tensor] = {}  # each frame's residual where both kernels are the delta
 
     def noise_weights(self, inverse: torch.Tensor) -> torch.Tensor:
@@ -153,31 +154,46 @@ class Scorer:
     def _spectrum(self, lens: ThinLens | None, inverse: torch.Tensor, kernel: torch.Tensor) -> torch.Tensor:
         """The spectrum of ``lens``'s kernel at ``inverse`` on this scorer's FFT grid (``kernel`` is that kernel,
         :meth:`_own_kernel`): taken from the plan's other tiles of the same grid where one has it."""
-        key = (lens, float(inverse[0]), self.residual.shape, self.residual.dtype, self.residual.device)
-        return self.kernel_memo.spectrum(key, lambda: self.residual.symmetric_spectra(kernel)[0])
+        key = (lens, float(inverse[0]), self.residual.dtype, self.residual.device)
+        return self.kernel_memo.spectrum(self.residual.shape, key, lambda: self.residual.symmetric_spectra(kernel)[0])
 
 
 class KernelMemo:
     """The kernels of a scoring plan's hypotheses (each lens's, by inverse depth) and their spectra on each tile's
     FFT grid, shared by the plan's scorers: a full working frame's tiles sweep the same hypotheses on grids of
-    one size, and built per tile the kernels and spectra took a tenth of the volume. The spectra are held up to
-    SPECTRA_BYTES, the least recently used let go first."""
+    one size (at 2808×1872 two grids, of 10 and 25 tiles), and built per tile the kernels and spectra took a tenth of
+    the volume. Spectra are held only for a grid that a second scorer has come to (a frame swept whole would only
+    hold memory), up to SPECTRA_BYTES, the least recently used let go first: a tile sweeps about a hundred
+    hypotheses, three spectra each of 0.4 MB there, and a budget below the tiles' working set is a cycle that an LRU
+    misses through (128 MB kept 32 % of the 2808×1872 volume's spectra from being built, 256 MB 67 %)."""
 
-    SPECTRA_BYTES = 128 << 20
+    SPECTRA_BYTES = 256 << 20
 
     def __init__(self) -> None:
         self.kernels: dict[tuple[ThinLens | None, float], tuple[torch.Tensor, torch.Tensor]] = {}
+        self._scorers: dict[tuple[int, int], int] = {}  # scorers made on each grid
         self._spectra: OrderedDict[tuple, torch.Tensor] = OrderedDict()
         self._bytes = 0
 
-    def spectrum(self, key: tuple, build: Callable[[], torch.Tensor]) -> torch.Tensor:
-        """The spectrum held under ``key``, or ``build()``'s, then held."""
-        held = self._spectra.get(key)
+    @property
+    def held_bytes(self) -> int:
+        """The bytes of the spectra held."""
+        return self._bytes
+
+    def scorer_on(self, grid: tuple[int, int]) -> None:
+        """Count a scorer on the FFT ``grid``."""
+        self._scorers[grid] = self._scorers.get(grid, 0) + 1
+
+    def spectrum(self, grid: tuple[int, int], key: tuple, build: Callable[[], torch.Tensor]) -> torch.Tensor:
+        """The spectrum on ``grid`` held under ``key``, or ``build()``'s, then held if the grid is shared."""
+        held = self._spectra.get((grid, *key))
         if held is not None:
-            self._spectra.move_to_end(key)
+            self._spectra.move_to_end((grid, *key))
             return held
         spectrum = build()
-        self._spectra[key] = spectrum
+        if self._scorers.get(grid, 0) < 2:
+            return spectrum
+        self._spectra[(grid, *key)] = spectrum
         self._bytes += spectrum.nbytes
         while self._bytes > self.SPECTRA_BYTES and len(self._spectra) > 1:
             _, dropped = self._spectra.popitem(last=False)

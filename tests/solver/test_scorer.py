@@ -33,15 +33,15 @@ def test_tiles_of_one_plan_score_as_scorers_that_share_nothing(monkeypatch):
     )
     tiles = plan_tiles(48, 64, 8, 16)  # 3 × 4 tiles with margins: the inner ones on one FFT grid, the edge ones not
     shared = list(tile_scorers(inputs, plan, tiles))
-    alone = [dataclasses.replace(plan, noise_memo={}, kernel_memo=KernelMemo()) for _ in tiles]
+    alone = [dataclasses.replace(plan, noise_memo={}, kernel_memo=KernelMemo()) for _ in tiles]  # a plan a tile
+    fresh = [next(tile_scorers(inputs, own, [tile]))[1] for own, tile in zip(alone, tiles, strict=True)]
     # hypotheses where every kernel blurs (none is the delta, whose residual a scorer keeps apart)
     cocs = torch.stack([coc_at_inverse(lens, u) for lens in [*inputs.lenses, inputs.aif_lens]])
     blurred = torch.nonzero(cocs.min(dim=0).values > 1.5)[:6, 0].tolist()
     assert len(blurred) == 6
     for k in blurred:
-        for (tile, scorer), own in zip(shared, alone, strict=True):
-            fresh = next(tile_scorers(inputs, own, [tile]))[1]
-            for r, reference in zip(scorer.scaled_residuals(u[k : k + 1]), fresh.scaled_residuals(u[k : k + 1]),
+        for (_, scorer), own in zip(shared, fresh, strict=True):
+            for r, reference in zip(scorer.scaled_residuals(u[k : k + 1]), own.scaled_residuals(u[k : k + 1]),
                                     strict=True):  # fmt: skip
                 assert torch.equal(r, reference)
     grids = {scorer.residual.shape for _, scorer in shared}
@@ -49,6 +49,8 @@ def test_tiles_of_one_plan_score_as_scorers_that_share_nothing(monkeypatch):
     # the shared scorers built each hypothesis's three spectra (two frames, the AIF) once a grid, the fresh ones once
     # a tile
     assert len(built) == 6 * 3 * len(grids) + 6 * 3 * len(tiles)
+    # a plan of one scorer (a frame swept whole) holds no spectrum: none would be asked for again
+    assert plan.kernel_memo.held_bytes > 0 and all(own.kernel_memo.held_bytes == 0 for own in alone)
 
 
 def test_the_spectra_are_held_within_their_budget_least_recently_used_first(monkeypatch):
@@ -60,12 +62,19 @@ def test_the_spectra_are_held_within_their_budget_least_recently_used_first(monk
     def build(name):
         return lambda: builds.append(name) or spectrum.clone()
 
+    grid, alone = (64, 64), (32, 48)
+    memo.scorer_on(grid)
+    memo.scorer_on(alone)
+    memo.spectrum(grid, ("a",), build("a"))  # one scorer on the grid: nothing is held
+    memo.spectrum(grid, ("a",), build("a"))
+    assert builds == ["a", "a"] and memo.held_bytes == 0
+    memo.scorer_on(grid)
     for name in "abc":
-        memo.spectrum(name, build(name))
-    memo.spectrum("a", build("a"))  # held: a is now the most recently used
-    memo.spectrum("d", build("d"))  # over the budget: b, the least recently used, is let go
-    assert builds == ["a", "b", "c", "d"]
-    memo.spectrum("c", build("c"))
-    memo.spectrum("a", build("a"))
-    memo.spectrum("b", build("b"))
-    assert builds == ["a", "b", "c", "d", "b"]
+        memo.spectrum(grid, (name,), build(name))
+    memo.spectrum(grid, ("a",), build("a"))  # held: a is now the most recently used
+    memo.spectrum(grid, ("d",), build("d"))  # over the budget: b, the least recently used, is let go
+    assert builds == ["a", "a", "a", "b", "c", "d"] and memo.held_bytes == 3 * spectrum.nbytes
+    for name in "cab":
+        memo.spectrum(grid, (name,), build(name))
+    memo.spectrum(alone, ("c",), build("c"))  # the same key on another grid is another spectrum, not held
+    assert builds == ["a", "a", "a", "b", "c", "d", "b", "c"] and memo.held_bytes == 3 * spectrum.nbytes
