@@ -15,6 +15,7 @@ from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.focus_step import bracket_coc_per_diopter_px, side_map
 from depth_server.solver.folded_volume import folded_cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
+from depth_server.solver.heap import release_freed_memory
 from depth_server.solver.hypotheses import FAR_LIMIT_M, resolved_side
 from depth_server.solver.polish import polish_inverse_depth
 from depth_server.solver.volume_depth import cost_volume_depth
@@ -54,6 +55,7 @@ def estimate_depth(
     build = folded_cost_volume if side == "both" and any(f.focus_step for f in frames) else cost_volume
     volume = build(inputs, aggregation=options.dfd_aggregation, should_stop=should_stop, progress=progress,
                    coarse_to_fine=coarse_to_fine)  # fmt: skip
+    release_freed_memory()  # the volume's temporaries and shared spectra, before the polish's peak
     lo, hi = volume.bounds_m[0], min(volume.bounds_m[1], FAR_LIMIT_M)
     inverse, smooth = cost_volume_depth(volume, options.dfd_median_px, options.dfd_smooth_px,
                                         inputs.focus_distance_m, bracket_coc_per_diopter_px(inputs))  # fmt: skip

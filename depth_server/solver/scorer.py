@@ -163,13 +163,12 @@ class KernelMemo:
     FFT grid, shared by the plan's scorers: a full working frame's tiles sweep the same hypotheses on grids of
     one size (at 2808×1872 two grids, of 10 and 25 tiles), and built per tile the kernels and spectra took a tenth of
     the volume. Spectra are held only for a grid that a second scorer has come to (a frame swept whole would only
-    hold memory), up to SPECTRA_BYTES, the least recently used let go first: a tile sweeps about a hundred
+    hold memory), up to ``budget_bytes``, the least recently used let go first: a tile sweeps about a hundred
     hypotheses, three spectra each of 0.4 MB there, and a budget below the tiles' working set is a cycle that an LRU
     misses through (128 MB kept 32 % of the 2808×1872 volume's spectra from being built, 256 MB 67 %)."""
 
-    SPECTRA_BYTES = 256 << 20
-
-    def __init__(self) -> None:
+    def __init__(self, budget_bytes: int = 0) -> None:
+        self.budget_bytes = budget_bytes
         self.kernels: dict[tuple[ThinLens | None, float], tuple[torch.Tensor, torch.Tensor]] = {}
         self._scorers: dict[tuple[int, int], int] = {}  # scorers made on each grid
         self._spectra: OrderedDict[tuple, torch.Tensor] = OrderedDict()
@@ -191,11 +190,11 @@ class KernelMemo:
             self._spectra.move_to_end((grid, *key))
             return held
         spectrum = build()
-        if self._scorers.get(grid, 0) < 2:
+        if self._scorers.get(grid, 0) < 2 or spectrum.nbytes > self.budget_bytes:
             return spectrum
         self._spectra[(grid, *key)] = spectrum
         self._bytes += spectrum.nbytes
-        while self._bytes > self.SPECTRA_BYTES and len(self._spectra) > 1:
+        while self._bytes > self.budget_bytes and self._spectra:
             _, dropped = self._spectra.popitem(last=False)
             self._bytes -= dropped.nbytes
         return spectrum
@@ -234,4 +233,12 @@ def plan_scoring(inputs: DefocusInputs, step_px: float) -> ScoringPlan:
         inputs.kernel_lenses, inputs.side, inputs.near_m, inputs.far_m, step_px, kernel
     )
     largest_coc = float(max(coc_at_inverse(lens, hypotheses.inverse_depth).max() for lens in [*lenses, aif_lens]))
-    return ScoringPlan(hypotheses, kernel, math.ceil(kernel.support_px(largest_coc)), largest_coc)
+    budget = SPECTRA_BYTES_PER_PIXEL * inputs.aif.shape[-2] * inputs.aif.shape[-1]
+    return ScoringPlan(hypotheses, kernel, math.ceil(kernel.support_px(largest_coc)), largest_coc,
+                       kernel_memo=KernelMemo(budget))  # fmt: skip
+
+
+SPECTRA_BYTES_PER_PIXEL = 48
+"""The kernel memo's budget for spectra, bytes per pixel of the frame: 256 MB at 2808×1872, a tenth of that solve's
+peak; 15 MB at 640×480, whose polish tiles share one grid (a flat 256 MB raised that solve's peak 0.68 → 0.80 GB to
+spare a tenth of a second)."""

@@ -10,7 +10,7 @@ from defocus_common.lens import ThinLens
 from depth_server.optics.cross_residual import CrossResidual
 from depth_server.solver.frames import BlurredFrame, DefocusInputs
 from depth_server.solver.hypotheses import coc_at_inverse
-from depth_server.solver.scorer import KernelMemo, plan_scoring
+from depth_server.solver.scorer import SPECTRA_BYTES_PER_PIXEL, KernelMemo, plan_scoring
 from depth_server.solver.volume_tiles import plan_tiles, tile_scorers
 
 
@@ -25,6 +25,8 @@ def _inputs(h: int = 48, w: int = 64) -> DefocusInputs:
 def test_tiles_of_one_plan_score_as_scorers_that_share_nothing(monkeypatch):
     inputs = _inputs()
     plan = plan_scoring(inputs, 0.25)
+    assert plan.kernel_memo.budget_bytes == SPECTRA_BYTES_PER_PIXEL * 48 * 64  # the frame's pixels set the budget
+    plan = dataclasses.replace(plan, kernel_memo=KernelMemo(1 << 30))  # room for every spectrum below
     u = plan.hypotheses.inverse_depth
     built = []
     spectra = CrossResidual.symmetric_spectra
@@ -33,7 +35,7 @@ def test_tiles_of_one_plan_score_as_scorers_that_share_nothing(monkeypatch):
     )
     tiles = plan_tiles(48, 64, 8, 16)  # 3 × 4 tiles with margins: the inner ones on one FFT grid, the edge ones not
     shared = list(tile_scorers(inputs, plan, tiles))
-    alone = [dataclasses.replace(plan, noise_memo={}, kernel_memo=KernelMemo()) for _ in tiles]  # a plan a tile
+    alone = [dataclasses.replace(plan, noise_memo={}, kernel_memo=KernelMemo(1 << 30)) for _ in tiles]  # a plan a tile
     fresh = [next(tile_scorers(inputs, own, [tile]))[1] for own, tile in zip(alone, tiles, strict=True)]
     # hypotheses where every kernel blurs (none is the delta, whose residual a scorer keeps apart)
     cocs = torch.stack([coc_at_inverse(lens, u) for lens in [*inputs.lenses, inputs.aif_lens]])
@@ -53,10 +55,9 @@ def test_tiles_of_one_plan_score_as_scorers_that_share_nothing(monkeypatch):
     assert plan.kernel_memo.held_bytes > 0 and all(own.kernel_memo.held_bytes == 0 for own in alone)
 
 
-def test_the_spectra_are_held_within_their_budget_least_recently_used_first(monkeypatch):
-    memo = KernelMemo()
+def test_the_spectra_are_held_within_their_budget_least_recently_used_first():
     spectrum = torch.zeros(1000, dtype=torch.float32)  # 4000 bytes
-    monkeypatch.setattr(KernelMemo, "SPECTRA_BYTES", 3 * spectrum.nbytes)
+    memo = KernelMemo(3 * spectrum.nbytes)
     builds = []
 
     def build(name):
