@@ -132,7 +132,7 @@ def _plane_band(inverse: torch.Tensor, mask: torch.Tensor, window: int, ridge_px
     x, y = x.expand_as(u), y.expand_as(u)
     factors = ((), (x,), (y,), (u,), (x, x), (y, y), (x, y), (x, u), (y, u))
     moments = torch.empty((u.shape[0], len(factors), h, w), dtype=torch.float64, device=u.device)
-    for i, product in enumerate(factors):
+    for i, product in enumerate(factors):  # one at a time: the nine filtered at once took 1 GB more at 5 MP
         term = m
         for factor in product:
             term = term * factor

@@ -240,5 +240,5 @@ def plan_scoring(inputs: DefocusInputs, step_px: float) -> ScoringPlan:
 
 SPECTRA_BYTES_PER_PIXEL = 48
 """The kernel memo's budget for spectra, bytes per pixel of the frame: 256 MB at 2808×1872, a tenth of that solve's
-peak; 15 MB at 640×480, whose polish tiles share one grid (a flat 256 MB raised that solve's peak 0.68 → 0.80 GB to
-spare a tenth of a second)."""
+peak; 15 MB at 640×480, whose polish tiles share one grid (a flat 256 MB raised that solve's peak from 0.68 to
+0.80 GB)."""
