@@ -29,7 +29,7 @@ COARSE_MIN_PIXELS coarse to fine, each tile over the hypotheses a half-resolutio
 (:mod:`.volume_tiles`).
 
 Confidence comes from the cost curve: its curvature at the best hypothesis against the cost itself,
-and the uniqueness of the minimum (the best cost against the best one at least two hypotheses away).
+and the uniqueness of the minimum (the best cost against the lowest one two or more hypotheses after the best).
 :func:`~.volume_depth.cost_volume_depth` fills the least confident pixels from their neighbours and median filters
 (wider where the surface is smooth). The hypotheses are :mod:`.hypotheses`', the per-hypothesis cost is
 :mod:`.scorer`'s (shared with the polish, :mod:`.polish`).
@@ -176,7 +176,10 @@ class _Stream:
 
 class _BestHypothesis:
     """Per pixel, over the hypotheses so far: the lowest cost and its index, the costs beside it (left, right) and
-    the lowest at least two hypotheses away (second), which the confidence reads."""
+    the second, which the confidence reads: the lowest cost met two or more hypotheses after the best of its time. A
+    curve that falls to its minimum has none (its uniqueness is 1); where the best jumps two or more hypotheses ahead,
+    the curve has two minima, and the new best is its own second (its uniqueness is 0, and it is filled from its
+    neighbours: counted as the best it replaced instead, the plane at 1.6 m by f/22 + f/8 had 3.8 mm RMSE, not 3.2)."""
 
     def __init__(self, like: torch.Tensor) -> None:
         self.best = torch.full_like(like, math.inf)
@@ -189,7 +192,6 @@ class _BestHypothesis:
         far_from_best = self.index <= k - 2  # the best so far is an earlier hypothesis
         self.second = torch.where(far_from_best, torch.minimum(self.second, cost), self.second)
         better = cost < self.best
-        self.second = torch.where(better & far_from_best, torch.minimum(self.second, self.best), self.second)
         self.left = torch.where(better, self.previous_cost if self.previous_cost is not None else math.inf, self.left)
         self.right = torch.where(better, math.inf, self.right)
         self.index = torch.where(better, k, self.index)

@@ -2,6 +2,7 @@
 
 import dataclasses
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -196,6 +197,29 @@ def test_the_parabola_through_the_best_hypothesis_finds_a_parabolas_vertex_and_k
     np.testing.assert_allclose(position[0, 0, 0].numpy(), [3.3, 0.0, 0.0, 5.5], atol=1e-12)  # the first run end, flat
     np.testing.assert_allclose(value[0, 0, 0].numpy(), [1.0, 1.0, 4.0, 1.0], atol=1e-12)
     assert position.dtype == torch.float64
+
+
+def test_the_tracked_best_hypothesis_and_its_second_minimum_match_the_whole_curve():
+    # Per pixel (column) a cost curve over 9 hypotheses: its lowest cost, where, the costs beside it, against the whole
+    # curve read at once; and the second (the lowest cost two or more hypotheses after the best of its time). The
+    # curves: a second minimum after the lowest (the second is it); a second minimum before the lowest, and minima
+    # that alternate (the best jumps two or more ahead: two minima, the best is its own second); a descent (none).
+    curves = torch.tensor([[0.5, 2.0, 3.0, 3.0, 1.5, 4.0, 0.9, 4.0, 6.0],
+                           [1.0, 5.0, 5.0, 5.0, 0.5, 2.0, 3.0, 4.0, 6.0],
+                           [4.0, 6.0, 3.0, 6.0, 2.0, 6.0, 1.0, 6.0, 7.0],
+                           [9.0, 8.0, 7.0, 6.0, 5.0, 4.0, 3.0, 2.0, 2.5]], dtype=torch.float64).T  # fmt: skip
+    tracked = _BestHypothesis(curves[0][None, None, None])
+    for k, cost in enumerate(curves):
+        tracked.update(k, cost[None, None, None])
+    index = curves.argmin(dim=0)
+    assert tracked.index[0, 0, 0].tolist() == index.tolist()
+    assert tracked.best[0, 0, 0].tolist() == curves.min(dim=0).values.tolist()
+    for pixel, at in enumerate(index.tolist()):
+        column = curves[:, pixel]
+        assert float(tracked.left[0, 0, 0, pixel]) == (float(column[at - 1]) if at > 0 else math.inf)
+        assert float(tracked.right[0, 0, 0, pixel]) == float(column[at + 1])
+    after = min(float(c) for c in curves[int(index[0]) + 2 :, 0])
+    assert tracked.second[0, 0, 0].tolist() == [after, 0.5, 1.0, math.inf]
 
 
 def test_the_volume_by_parabola_finds_the_curves_depths_and_places_the_bands(monkeypatch):
