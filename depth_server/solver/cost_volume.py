@@ -176,10 +176,11 @@ class _Stream:
 
 class _BestHypothesis:
     """Per pixel, over the hypotheses so far: the lowest cost and its index, the costs beside it (left, right) and
-    the second, which the confidence reads: the lowest cost met two or more hypotheses after the best of its time. A
-    curve that falls to its minimum has none (its uniqueness is 1); where the best jumps two or more hypotheses ahead,
-    the curve has two minima, and the new best is its own second (its uniqueness is 0, and it is filled from its
-    neighbours: counted as the best it replaced instead, the plane at 1.6 m by f/22 + f/8 had 3.8 mm RMSE, not 3.2)."""
+    the second, which the confidence reads: the lowest cost met two or more hypotheses after the best of its time.
+    The slope down to the best is not counted (a curve that falls to its last hypothesis has none: uniqueness 1); where
+    the best jumps two or more hypotheses ahead, the curve has two minima and the new best is its own second
+    (uniqueness 0, so the pixel is filled from its neighbours: counted as the best it replaced instead, the plane at
+    1.6 m by f/22 + f/8 had 3.8 mm RMSE, not 3.2)."""
 
     def __init__(self, like: torch.Tensor) -> None:
         self.best = torch.full_like(like, math.inf)
