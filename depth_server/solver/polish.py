@@ -69,7 +69,9 @@ def polish_inverse_depth(
     factor = torch.ones((1, 1, h, w), dtype=torch.float64, device=inverse.device)
     for group in groups:  # each group's windows sum its own pixels' costs (0 off the smooth region)
         fit = cost if len(groups) == 1 else cost * group
-        for part in fit.split(FIT_CHUNK):  # in place: a full working frame's [samples, 1, H, W] costs are 0.5 GB
+        # in place, an offset at a time: a full working frame's [samples, 1, H, W] costs are 0.5 GB, the box filter's
+        # temporaries are then one offset's, and it runs faster (25 of 2808×1872: 0.8 s against 1.5 s five at a time)
+        for part in fit.split(1):
             part.copy_(box_filter(part, window))
         fit.div_(box_filter(group.to(inverse.dtype), window).clamp_min(1e-12))
         _, where = refine_sampled(fit.reshape(samples, h * w), torch.arange(samples, dtype=torch.float64))
@@ -131,7 +133,6 @@ OFFSET_CHUNK = 1 << 18  # (offset, pixel) pairs scored at once: the temporaries 
 POLISH_TILE_PX = 256  # the polish goes by tiles of about this size: each computes only the residuals of the
 # hypotheses its own pixels' offsets reach (640×480: 2 × 2 tiles take 0.46 s, the whole frame 0.66 s), and the memory
 # of its (offset, pixel) pairs, 25 per pixel, is a tile's
-FIT_CHUNK = 5  # offsets summed over their windows at once: the box filter's temporaries are theirs
 
 
 def offset_costs(

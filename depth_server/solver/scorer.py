@@ -52,9 +52,34 @@ def lowest_sample(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return best, index.long()
 
 
+SAMPLES_BYTES = 8 << 20
+"""Sampled cost curves are made and searched this many bytes at a time, a block of pixels each
+(:func:`sample_blocks`): a whole 1126×750 frame's 17 samples a pixel are 57 MB, past the CPU's cache, and made at
+once they took 1.6× as long; the polish's 25 a pixel of 2808×1872, searched at once, took 0.45 GB beyond themselves
+(0.22 GB by blocks, the results included). The same values bit for bit."""
+
+
+def sample_blocks(samples: int, pixels: int, element_bytes: int = 4) -> list[slice]:
+    """The blocks of ``pixels`` whose ``samples`` values each fill at most SAMPLES_BYTES."""
+    block = max(1, SAMPLES_BYTES // (samples * element_bytes))
+    return [slice(s, s + block) for s in range(0, pixels, block)]
+
+
+def joined(parts: list[torch.Tensor]) -> torch.Tensor:
+    """``parts`` concatenated (the one part itself, uncopied)."""
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
 def refine_sampled(values: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The minimum of a curve sampled at evenly spaced ``t`` ([S]) per pixel (``values`` [S, H·W]): the lowest
-    sample, moved by a parabola through it and its neighbours where both exist; its value and where it is."""
+    sample, moved by a parabola through it and its neighbours where both exist; its value and where it is. Searched
+    a block of pixels at a time (:func:`sample_blocks`)."""
+    parts = [_refine_block(values[:, block], t) for block in sample_blocks(*values.shape, values.element_size())]
+    value, where = (joined(list(x)) for x in zip(*parts, strict=True))
+    return value, where
+
+
+def _refine_block(values: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     best, index = lowest_sample(values)
     inner = index.clamp(1, len(t) - 2)
     below, above = (values.gather(0, (inner + d)[None])[0] for d in (-1, 1))
@@ -131,14 +156,17 @@ class Scorer:
         for j, lens in enumerate(self.lenses):
             h_b, s_b = self._own_kernel(lens, inverse)
             sharp = sharp_aif and _is_delta(h_b)
+            scale = float(s_b * s_aif)
             r = self.sharp_residuals.get(j) if sharp else None
             if r is None:
                 if aif_spectrum is None:
                     aif_spectrum = self._spectrum(self.aif_lens, inverse, h_aif)
-                r = self.residual(j, self._spectrum(lens, inverse, h_b), aif_spectrum)
-                if sharp:
-                    self.sharp_residuals[j] = r
-            out.append(r * float(s_b * s_aif))
+                spectrum = self._spectrum(lens, inverse, h_b)
+                if not sharp:  # scaled as it is made: no second pass over it
+                    out.append(self.residual(j, spectrum, aif_spectrum, scale))
+                    continue
+                r = self.sharp_residuals[j] = self.residual(j, spectrum, aif_spectrum)
+            out.append(r * scale)
         return out
 
     def _own_kernel(self, lens: ThinLens | None, inverse: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

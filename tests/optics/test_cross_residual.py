@@ -84,6 +84,25 @@ def test_a_padded_crop_gives_the_brute_force_residual_of_its_inner_part():
     np.testing.assert_allclose(cross(0, *spectra)[0].numpy(), want[:, 7:20, 12:28], atol=1e-11)
 
 
+def test_the_residual_is_scaled_as_asked_and_a_batch_of_spectra_gives_one_residual_each():
+    rng = np.random.default_rng(6)
+    aif, blurred = rng.random((16, 19, 3)), rng.random((16, 19, 3))
+    kernels = [rng.random((5, 5)) for _ in range(3)]
+    kernel_aif = rng.random((3, 3))
+    cross = CrossResidual([_tensor(aif)], [_tensor(blurred)], 2)
+    spectra = [cross.kernel_spectrum(torch.from_numpy(k)) for k in kernels]
+    aif_spectrum = cross.kernel_spectrum(torch.from_numpy(kernel_aif))
+    scaled = cross(0, spectra[0], aif_spectrum, -2.5)
+    assert scaled.shape == (1, 3, 16, 19) and scaled.is_contiguous()
+    want = convolve(aif.transpose(2, 0, 1), kernels[0]) - convolve(blurred.transpose(2, 0, 1), kernel_aif)
+    np.testing.assert_allclose(scaled[0].numpy(), -2.5 * want, atol=1e-10)
+    batch = cross(0, torch.stack(spectra)[:, None], aif_spectrum)  # [3, 1, …] spectra: [3, C, H, W]
+    assert batch.shape == (3, 3, 16, 19)
+    for kernel, residual in zip(kernels, batch, strict=True):
+        want = convolve(aif.transpose(2, 0, 1), kernel) - convolve(blurred.transpose(2, 0, 1), kernel_aif)
+        np.testing.assert_allclose(residual.numpy(), want, atol=1e-11)
+
+
 def test_each_frame_is_scored_against_its_own_aif_where_it_has_one():
     rng = np.random.default_rng(4)
     aifs, images = rng.random((2, 15, 18, 3)), rng.random((2, 15, 18, 3))

@@ -10,13 +10,13 @@ from capture_agent.sim.optics import render_defocus as sim_render
 from defocus_common.lens import PAPER_LENS, ThinLens
 from depth_server.optics import DiscPSF, coc_diameter_px
 from depth_server.solver import cost_volume as cost_volume_module
-from depth_server.solver import filters
+from depth_server.solver import filters, scorer
 from depth_server.solver.cost_volume import CostVolumeResult, cost_volume
 from depth_server.solver.filters import box_filter, local_plane, quantile, separable_median
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import KINK_LIMIT_PX, inverse_depth_hypotheses
 from depth_server.solver.polish import polish_inverse_depth
-from depth_server.solver.scorer import lowest_sample
+from depth_server.solver.scorer import lowest_sample, refine_sampled
 from depth_server.solver.volume_depth import cost_volume_depth, fill_unconfident, sides_from_neighbours
 from tests.support.scenes import slanted_plane, texture
 
@@ -419,6 +419,23 @@ def test_the_lowest_sample_is_torchs_minimum_and_its_first_index(rows):
     assert torch.equal(best, want_best) and torch.equal(index, want_index)
     assert bool((values[index, torch.arange(4000)] == best).all())  # the first row that holds it
     assert all(bool((values[:i, c] > best[c]).all()) for c, i in enumerate(index.tolist()[:200]))
+
+
+def test_a_sampled_minimum_is_found_alike_in_blocks_of_pixels_and_by_a_parabola_through_the_lowest_sample(
+    monkeypatch,
+):
+    t = torch.linspace(0.0, 2.0, 17, dtype=torch.float64)
+    vertex = torch.linspace(-0.3, 2.3, 1000, dtype=torch.float64)  # inside, between samples, beyond both ends
+    values = (1.0 + 3.0 * (t[:, None] - vertex[None]) ** 2).float()  # a parabola a pixel, least 1 at its vertex
+    whole_value, whole_where = refine_sampled(values, t)
+    inside = (vertex > 0.2) & (vertex < 1.8)
+    assert torch.allclose(whole_where[inside], vertex[inside], atol=1e-5)
+    assert torch.allclose(whole_value[inside], torch.ones(int(inside.sum())), atol=1e-5)
+    assert torch.equal(whole_where[vertex < 0], torch.zeros(int((vertex < 0).sum()), dtype=torch.float64))
+    monkeypatch.setattr(scorer, "SAMPLES_BYTES", 17 * 4 * 64)  # blocks of 64 pixels, the last one short
+    assert len(scorer.sample_blocks(17, 1000)) == 16
+    value, where = refine_sampled(values, t)
+    assert torch.equal(value, whole_value) and torch.equal(where, whole_where)
 
 
 def test_each_pixel_takes_the_window_nearby_that_fits_best_and_one_further_only_where_it_fits_clearly_better():

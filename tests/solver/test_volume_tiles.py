@@ -14,7 +14,7 @@ from defocus_common.lens import PAPER_LENS
 from defocus_common.solve_options import SolveOptions
 from depth_server.optics.diffraction import Diffraction
 from depth_server.solver import cost_volume as cost_volume_module
-from depth_server.solver import volume_tiles
+from depth_server.solver import scorer, volume_tiles
 from depth_server.solver.cost_volume import _BestHypothesis, cost_volume
 from depth_server.solver.frames import BlurredFrame, DefocusInputs, Stopped
 from depth_server.solver.hypotheses import coc_at_inverse, inverse_depth_hypotheses
@@ -59,6 +59,19 @@ def test_tiles_give_the_whole_frames_volume(monkeypatch, diffraction):
     for name in ("inverse_depth", "confidence"):
         tiled_field, whole_field = (getattr(r, name).numpy()[defined] for r in (tiled, whole))
         np.testing.assert_allclose(tiled_field, whole_field, rtol=1e-9, atol=1e-12)
+
+
+def test_the_cost_curve_searched_in_blocks_of_pixels_gives_the_whole_frames_volume(monkeypatch):
+    inputs = _step_scene(40, 50, torch.float32)
+    whole = cost_volume(inputs, coarse_to_fine=False)
+    made = []
+    refine = cost_volume_module.refine_sampled
+    monkeypatch.setattr(cost_volume_module, "refine_sampled", lambda v, t: made.append(v.shape[1]) or refine(v, t))
+    monkeypatch.setattr(scorer, "SAMPLES_BYTES", 17 * 4 * 300)  # blocks of 300 (or 566) of 2000 pixels
+    blocked = cost_volume(inputs, coarse_to_fine=False)
+    assert set(made) >= {300, 2000 % 300, 566, 2000 % 566}  # the first segment of a piece has 17 samples, others 9
+    for name in ("depth_m", "confidence", "cost"):
+        assert torch.equal(getattr(blocked, name), getattr(whole, name)), name
 
 
 def test_the_polish_in_tiles_is_the_whole_frames(monkeypatch):
