@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from defocus_common.lens import PAPER_LENS
-from depth_server.optics import CoCClampedWarning, coc_diameter_px, plan_window, render_defocus
+from depth_server.optics import CoCClampedWarning, coc_diameter_px, gather, plan_window, render_defocus
 from depth_server.optics.psf import DiscPSF, GaussianPSF
 from tests.conftest import depth_for_coc
 from tests.support import reference
@@ -36,6 +36,17 @@ def test_matches_bruteforce_scatter(psf, batch, channels, max_coc, max_window):
         warnings.simplefilter("ignore", CoCClampedWarning)
         got = render_defocus(aif, depth, PAPER_LENS, psf=psf, max_window=max_window)
     np.testing.assert_allclose(got.numpy(), _reference(aif, depth, psf, max_window), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("psf", ["disc", "gaussian"])
+@pytest.mark.parametrize("band_rows", [1, 2, 5])
+def test_the_render_by_bands_of_rows_is_the_whole_frames_bit_for_bit(monkeypatch, psf, band_rows):
+    aif, depth = _scene(2, 3, 13, 17, 9.0, seed=7)  # the window reaches 5 px: past several bands
+    whole = render_defocus(aif, depth, PAPER_LENS, psf=psf)
+    monkeypatch.setattr(gather, "BAND_BYTES", band_rows * 2 * 3 * 17 * 8)  # rows of 2 × 3 × 17 float64 values
+    banded = render_defocus(aif, depth, PAPER_LENS, psf=psf)
+    assert torch.equal(banded, whole)
+    np.testing.assert_allclose(banded.numpy(), _reference(aif, depth, psf, 63), rtol=1e-10, atol=1e-12)
 
 
 @pytest.mark.parametrize("psf", ["disc", "gaussian"])
