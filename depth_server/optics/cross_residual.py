@@ -26,6 +26,8 @@ from depth_server.optics.diffraction import Diffraction, psf_energy
 from depth_server.optics.psf import RadialPSF, get_psf, psf_kernels
 
 ENERGY_STEP_PX = 0.01
+JOINT_SPECTRA_BYTES = 8 << 20
+"""Up to this many bytes of an image's spectra (all its channels) the residual is made for every channel at once."""
 
 
 @functools.lru_cache(maxsize=16)
@@ -127,17 +129,25 @@ class CrossResidual:
         (:meth:`kernel_spectrum`, or the real ones of :meth:`symmetric_spectra`; [N, 1, …] spectra give [N, C, H, W]),
         times ``scale``.
 
-        A channel at a time: on the CPU the products and the inverse FFT of one channel's spectrum run 1.3–2× faster
-        than of three at once (640×480: 3.4 ms against 4.3–6.9 ms a frame), for the same values bit for bit."""
+        Past JOINT_SPECTRA_BYTES of the images' spectra a channel at a time: on the CPU the products and the inverse
+        FFT of one channel of a whole 1126×750 frame run 1.5× faster than of three at once (8.1–8.8 ms against
+        12.5–13.0 ms), where a 640×480 frame's or a tile's gain nothing that holds; the same values bit for bit."""
         aif = self.aifs[frame if len(self.aifs) > 1 else 0]
-        image, channels, r = self.images[frame], aif.shape[1], self.reach
+        image, r = self.images[frame], self.reach
+        rows, cols = slice(r, r + self.height), slice(r, r + self.width)
+        if aif.numel() * aif.element_size() <= JOINT_SPECTRA_BYTES:
+            crossed = aif * blurred_spectrum
+            crossed.sub_(image * aif_spectrum)  # in place: one frame-sized temporary fewer
+            return torch.fft.irfft2(crossed, s=self.shape)[..., rows, cols] * scale
         out: torch.Tensor | None = None
-        for c in range(channels):
+        for c in range(aif.shape[1]):
             crossed = aif[:, c : c + 1] * blurred_spectrum
-            crossed.sub_(image[:, c : c + 1] * aif_spectrum)  # in place: one temporary fewer
-            part = torch.fft.irfft2(crossed, s=self.shape)[..., r : r + self.height, r : r + self.width]
+            crossed.sub_(image[:, c : c + 1] * aif_spectrum)
+            part = torch.fft.irfft2(crossed, s=self.shape)[..., rows, cols]
             if out is None:
-                out = torch.empty((*part.shape[:-3], channels, *part.shape[-2:]), device=self.device, dtype=self.dtype)
+                out = torch.empty(
+                    (*part.shape[:-3], aif.shape[1], *part.shape[-2:]), device=self.device, dtype=self.dtype
+                )
             torch.mul(part, scale, out=out[..., c : c + 1, :, :])
         assert out is not None
         return out

@@ -53,14 +53,19 @@ def lowest_sample(values: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 SAMPLES_BYTES = 8 << 20
-"""Sampled cost curves are made and searched this many bytes at a time, a block of pixels each
-(:func:`sample_blocks`): a whole 1126×750 frame's 17 samples a pixel are 57 MB, past the CPU's cache, and made at
-once they took 1.6× as long; the polish's 25 a pixel of 2808×1872, searched at once, took 0.45 GB beyond themselves
-(0.22 GB by blocks, the results included). The same values bit for bit."""
+SAMPLES_WHOLE_BYTES = 32 << 20
+"""Sampled cost curves of more than SAMPLES_WHOLE_BYTES (the CPU's cache) are made and searched SAMPLES_BYTES at a
+time, a block of pixels each (:func:`sample_blocks`): a whole 1126×750 frame's 17 samples a pixel are 57 MB, and
+made at once they took 1.6× as long; the polish's 25 a pixel of 2808×1872, searched at once, took 0.45 GB beyond
+themselves (0.22 GB by blocks, the results included). Below, blocks gain nothing that holds. The same values bit for
+bit."""
 
 
 def sample_blocks(samples: int, pixels: int, element_bytes: int = 4) -> list[slice]:
-    """The blocks of ``pixels`` whose ``samples`` values each fill at most SAMPLES_BYTES."""
+    """The blocks of ``pixels`` whose ``samples`` values each fill at most SAMPLES_BYTES, or one of all of them where
+    they fill at most SAMPLES_WHOLE_BYTES."""
+    if samples * pixels * element_bytes <= SAMPLES_WHOLE_BYTES:
+        return [slice(0, pixels)]
     block = max(1, SAMPLES_BYTES // (samples * element_bytes))
     return [slice(s, s + block) for s in range(0, pixels, block)]
 

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from depth_server.optics import cross_residual
 from depth_server.optics.cross_residual import CrossResidual
 from depth_server.optics.diffraction import psf_energy
 from depth_server.optics.psf import psf_kernels
@@ -84,7 +85,9 @@ def test_a_padded_crop_gives_the_brute_force_residual_of_its_inner_part():
     np.testing.assert_allclose(cross(0, *spectra)[0].numpy(), want[:, 7:20, 12:28], atol=1e-11)
 
 
-def test_the_residual_is_scaled_as_asked_and_a_batch_of_spectra_gives_one_residual_each():
+@pytest.mark.parametrize("joint_bytes", [8 << 20, 0])  # every channel at once, and a channel at a time
+def test_the_residual_is_scaled_as_asked_and_a_batch_of_spectra_gives_one_residual_each(monkeypatch, joint_bytes):
+    monkeypatch.setattr(cross_residual, "JOINT_SPECTRA_BYTES", joint_bytes)
     rng = np.random.default_rng(6)
     aif, blurred = rng.random((16, 19, 3)), rng.random((16, 19, 3))
     kernels = [rng.random((5, 5)) for _ in range(3)]

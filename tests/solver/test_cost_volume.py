@@ -433,6 +433,7 @@ def test_a_sampled_minimum_is_found_alike_in_blocks_of_pixels_and_by_a_parabola_
     assert torch.allclose(whole_value[inside], torch.ones(int(inside.sum())), atol=1e-5)
     assert torch.equal(whole_where[vertex < 0], torch.zeros(int((vertex < 0).sum()), dtype=torch.float64))
     monkeypatch.setattr(scorer, "SAMPLES_BYTES", 17 * 4 * 64)  # blocks of 64 pixels, the last one short
+    monkeypatch.setattr(scorer, "SAMPLES_WHOLE_BYTES", 0)
     assert len(scorer.sample_blocks(17, 1000)) == 16
     value, where = refine_sampled(values, t)
     assert torch.equal(value, whole_value) and torch.equal(where, whole_where)

@@ -68,6 +68,7 @@ def test_the_cost_curve_searched_in_blocks_of_pixels_gives_the_whole_frames_volu
     refine = cost_volume_module.refine_sampled
     monkeypatch.setattr(cost_volume_module, "refine_sampled", lambda v, t: made.append(v.shape[1]) or refine(v, t))
     monkeypatch.setattr(scorer, "SAMPLES_BYTES", 17 * 4 * 300)  # blocks of 300 (or 566) of 2000 pixels
+    monkeypatch.setattr(scorer, "SAMPLES_WHOLE_BYTES", 0)
     blocked = cost_volume(inputs, coarse_to_fine=False)
     assert set(made) >= {300, 2000 % 300, 566, 2000 % 566}  # the first segment of a piece has 17 samples, others 9
     for name in ("depth_m", "confidence", "cost"):
