@@ -131,7 +131,7 @@ class CrossResidual:
 
         Past JOINT_SPECTRA_BYTES of the images' spectra a channel at a time: on the CPU the products and the inverse
         FFT of one channel of a whole 1126×750 frame run 1.5× faster than of three at once (8.1–8.8 ms against
-        12.5–13.0 ms), where a 640×480 frame's or a tile's gain nothing that holds; the same values bit for bit."""
+        12.5–13.0 ms), where a 640×480 frame or a tile gains nothing that holds; the same values bit for bit."""
         aif = self.aifs[frame if len(self.aifs) > 1 else 0]
         image, r = self.images[frame], self.reach
         rows, cols = slice(r, r + self.height), slice(r, r + self.width)
