@@ -52,16 +52,7 @@ from depth_server.solver import volume_tiles
 from depth_server.solver.filters import aggregate
 from depth_server.solver.frames import DefocusInputs, Stopped
 from depth_server.solver.hypotheses import FAR_LIMIT_M, MAX_HYPOTHESES, Hypotheses, coc_slope_px, depth_of_inverse
-from depth_server.solver.scorer import (
-    PAIRS,
-    SAMPLES_PER_STEP,
-    Scorer,
-    joined,
-    lagrange,
-    plan_scoring,
-    refine_sampled,
-    sample_blocks,
-)
+from depth_server.solver.scorer import PAIRS, SAMPLES_PER_STEP, Scorer, lagrange, plan_scoring, refine_made
 from depth_server.solver.volume_tiles import Band, bands, halved, plan_tiles, tile_scorers, tile_size, upsampled
 
 SHIFT_PX = 1  # each pixel takes the best fitting of the windows centred within this many pixels of it
@@ -179,10 +170,8 @@ class _Stream:
         noise = self.scorer.noise_weights(u[k - 2] + t * (u[k - 1] - u[k - 2]))[0]  # [S]
         columns = torch.stack([(1.0 if i == m else 2.0) * basis[:, i] * basis[:, m] * noise for i, m in PAIRS], 1)
         columns, flat = columns.to(gram.device, gram.dtype), gram[0].flatten(1)
-        blocks = sample_blocks(len(t), h * w, flat.element_size())
-        parts = [refine_sampled(columns @ flat[:, block], t) for block in blocks]  # each made [S, block]
-        value, where = (joined(list(x)).reshape(1, 1, h, w) for x in zip(*parts, strict=True))
-        return value, where
+        value, where = refine_made(lambda block: columns @ flat[:, block], t, h * w, flat.element_size())
+        return value.reshape(1, 1, h, w), where.reshape(1, 1, h, w)
 
 
 class _BestHypothesis:

@@ -70,17 +70,20 @@ def sample_blocks(samples: int, pixels: int, element_bytes: int = 4) -> list[sli
     return [slice(s, s + block) for s in range(0, pixels, block)]
 
 
-def joined(parts: list[torch.Tensor]) -> torch.Tensor:
-    """``parts`` concatenated (the one part itself, uncopied)."""
-    return parts[0] if len(parts) == 1 else torch.cat(parts)
-
-
 def refine_sampled(values: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The minimum of a curve sampled at evenly spaced ``t`` ([S]) per pixel (``values`` [S, H·W]): the lowest
     sample, moved by a parabola through it and its neighbours where both exist; its value and where it is. Searched
     a block of pixels at a time (:func:`sample_blocks`)."""
-    parts = [_refine_block(values[:, block], t) for block in sample_blocks(*values.shape, values.element_size())]
-    value, where = (joined(list(x)) for x in zip(*parts, strict=True))
+    return refine_made(lambda block: values[:, block], t, values.shape[1], values.element_size())
+
+
+def refine_made(
+    make: Callable[[slice], torch.Tensor], t: torch.Tensor, pixels: int, element_bytes: int = 4
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`refine_sampled` of the samples [S, H·W] that ``make(block)`` gives a block of pixels at a time (the
+    blocks of :func:`sample_blocks`): a block's samples are made only when it is searched."""
+    parts = [_refine_block(make(block), t) for block in sample_blocks(len(t), pixels, element_bytes)]
+    value, where = (x[0] if len(x) == 1 else torch.cat(x) for x in zip(*parts, strict=True))
     return value, where
 
 

@@ -65,8 +65,8 @@ def test_the_cost_curve_searched_in_blocks_of_pixels_gives_the_whole_frames_volu
     inputs = _step_scene(40, 50, torch.float32)
     whole = cost_volume(inputs, coarse_to_fine=False)
     made = []
-    refine = cost_volume_module.refine_sampled
-    monkeypatch.setattr(cost_volume_module, "refine_sampled", lambda v, t: made.append(v.shape[1]) or refine(v, t))
+    refine = scorer._refine_block
+    monkeypatch.setattr(scorer, "_refine_block", lambda v, t: made.append(v.shape[1]) or refine(v, t))
     monkeypatch.setattr(scorer, "SAMPLES_BYTES", 17 * 4 * 300)  # blocks of 300 (or 566) of 2000 pixels
     monkeypatch.setattr(scorer, "SAMPLES_WHOLE_BYTES", 0)
     blocked = cost_volume(inputs, coarse_to_fine=False)
